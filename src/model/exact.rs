@@ -1,0 +1,179 @@
+//! Exact error moments in O(1) per step (spec §2; spec §4 for measured input).
+//!
+//! The spec writes the variance as raw second moment minus squared mean, `E[x²] − E[x]²`. On a
+//! 4 km KITTI drive `E[x²]` is ~10⁷ m² while the variance is ~10⁻¹ m², so that difference would
+//! keep only eight digits. We propagate the *centred* covariance instead. For a pair of steps
+//! i < k the covariance of the two course terms factors as
+//!
+//! ```text
+//! Cov(v_i cos φᵐ_i, v_k cos φᵐ_k) = v_i v_k p_i p_k (A_k/A_i) [c_i c_k G_i + s_i s_k H_i]
+//! Cov(v_i sin φᵐ_i, v_k sin φᵐ_k) = v_i v_k p_i p_k (A_k/A_i) [c_i c_k H_i + s_i s_k G_i]
+//! Cov(x-term i, y-term k) + Cov(y-term i, x-term k)
+//!                                 = v_i v_k p_i p_k (A_k/A_i) K_i (c_i s_k + s_i c_k)
+//! with G_i = ½(1 + B_i) − A_i²,  H_i = ½(1 − B_i),  K_i = G_i − H_i = B_i − A_i²,
+//! ```
+//!
+//! which follows from the spec's `M_ik`, `P_ik` after subtracting `E[·]E[·]`. `G`, `H` are
+//! computed from the deficits `1 − A`, `1 − B` (kept to full relative precision, see
+//! [`super::noise`]), so nothing cancels catastrophically. The decayed sums `Gc, Gs, Hc, Hs`
+//! are the spec's `Dc/Ds/Pc/Ps` recursion with these weights: one multiplication by `a_k ≤ 1`
+//! per step, never a division.
+
+use super::noise::{Distribution, StepFactors, StepNoise};
+use super::{InputKind, ModelConfig, MomentModel, Moments, Origin, Step};
+
+/// Exact mean and covariance of the dead-reckoning error, streaming.
+#[derive(Debug, Clone)]
+pub struct ExactPropagator {
+    distribution: Distribution,
+    input: InputKind,
+    /// Heading psi of the (true or measured) path.
+    heading: f64,
+    /// A_k = Π a_j (times the initial-heading factor) and 1 − A_k; likewise B.
+    a_prod: f64,
+    a_deficit: f64,
+    b_prod: f64,
+    b_deficit: f64,
+    /// Decayed sums over earlier steps i < k of `v_i {c_i, s_i} p_i {G_i, H_i} (A_k/A_i)`.
+    gc: f64,
+    gs: f64,
+    hc: f64,
+    hs: f64,
+    /// The last step's own terms, folded into the sums (and decayed) when the next step arrives.
+    pending: [f64; 4],
+    mean_x: f64,
+    mean_y: f64,
+    var_x: f64,
+    var_y: f64,
+    cov_xy: f64,
+    /// Factors of the last step's noise: most streams have constant sigmas, so they are reused.
+    cached: Option<(StepNoise, StepFactors)>,
+}
+
+impl ExactPropagator {
+    pub fn new(config: &ModelConfig) -> Self {
+        let mut model = Self {
+            distribution: config.distribution,
+            input: config.input,
+            heading: 0.0,
+            a_prod: 1.0,
+            a_deficit: 0.0,
+            b_prod: 1.0,
+            b_deficit: 0.0,
+            gc: 0.0,
+            gs: 0.0,
+            hc: 0.0,
+            hs: 0.0,
+            pending: [0.0; 4],
+            mean_x: 0.0,
+            mean_y: 0.0,
+            var_x: 0.0,
+            var_y: 0.0,
+            cov_xy: 0.0,
+            cached: None,
+        };
+        model.reset(&config.origin);
+        model
+    }
+
+    #[inline]
+    fn factors(&mut self, noise: &StepNoise) -> StepFactors {
+        match self.cached {
+            Some((n, f)) if n == *noise => f,
+            _ => {
+                let f = StepFactors::new(self.distribution, noise);
+                self.cached = Some((*noise, f));
+                f
+            }
+        }
+    }
+}
+
+impl MomentModel for ExactPropagator {
+    #[inline]
+    fn push(&mut self, step: &Step, noise: &StepNoise) {
+        let f = self.factors(noise);
+        self.heading += step.theta;
+        let (s, c) = (self.heading + step.beta).sin_cos();
+        let v = step.v;
+
+        // A_k, B_k through this step (spec §2), deficits first since they use the old products.
+        self.a_deficit += self.a_prod * f.one_minus_a;
+        self.a_prod *= f.a;
+        self.b_deficit += self.b_prod * f.one_minus_b;
+        self.b_prod *= f.b;
+
+        // Decay the sums to step k, after adding step k−1's own terms: A_k/A_{k−1} = a_k.
+        self.gc = f.a * (self.gc + self.pending[0]);
+        self.gs = f.a * (self.gs + self.pending[1]);
+        self.hc = f.a * (self.hc + self.pending[2]);
+        self.hs = f.a * (self.hs + self.pending[3]);
+
+        // E[cos e_k] = A_k p_k and E[cos 2e_k] = B_k q_k, with their deficits.
+        let ap = self.a_prod * f.p;
+        let ap_deficit = self.a_deficit + self.a_prod * f.one_minus_p;
+        let bq = self.b_prod * f.q;
+        let bq_deficit = self.b_deficit + self.b_prod * f.one_minus_q;
+
+        // Mean error: Σ v c (A p − 1); for measured input the unbiased estimate divides by A p (§4).
+        let weight = match self.input {
+            InputKind::Reference => -ap_deficit,
+            InputKind::Measured => -ap_deficit / ap,
+        };
+        self.mean_x += v * c * weight;
+        self.mean_y += v * s * weight;
+
+        // Own variance of step k's term: E[(vᵐ)² cos² φᵐ] − (v c A p)², with E[(vᵐ)²] = v² + σ_v².
+        let g_own = ap_deficit * (2.0 - ap_deficit) - 0.5 * bq_deficit;
+        let h_own = 0.5 * bq_deficit;
+        let v2 = v * v;
+        let sv2 = noise.sigma_v * noise.sigma_v;
+        let cos2 = c * c - s * s;
+        self.var_x += v2 * (c * c * g_own + s * s * h_own) + sv2 * 0.5 * (1.0 + cos2 * bq);
+        self.var_y += v2 * (c * c * h_own + s * s * g_own) + sv2 * 0.5 * (1.0 - cos2 * bq);
+        self.cov_xy += v2 * c * s * (g_own - h_own) + sv2 * c * s * bq;
+
+        // Covariance with every earlier step (both orders, hence the 2 on the diagonal terms).
+        let vp = v * f.p;
+        self.var_x += 2.0 * vp * (c * self.gc + s * self.hs);
+        self.var_y += 2.0 * vp * (c * self.hc + s * self.gs);
+        self.cov_xy += vp * (s * (self.gc - self.hc) + c * (self.gs - self.hs));
+
+        // This step's terms for the sums seen by later steps: G_k, H_k without the slip factor.
+        let g = self.a_deficit * (2.0 - self.a_deficit) - 0.5 * self.b_deficit;
+        let h = 0.5 * self.b_deficit;
+        self.pending = [vp * c * g, vp * s * g, vp * c * h, vp * s * h];
+    }
+
+    fn moments(&self) -> Moments {
+        Moments {
+            mean_x: self.mean_x,
+            mean_y: self.mean_y,
+            var_x: self.var_x,
+            var_y: self.var_y,
+            cov_xy: Some(self.cov_xy),
+        }
+    }
+
+    fn reset(&mut self, origin: &Origin) {
+        // A Gaussian heading error of sd s0 at the origin multiplies every A_k by exp(−s0²/2)
+        // and every B_k by exp(−2 s0²); differences e_k − e_i do not see it (spec §2).
+        let s0 = origin.heading_sd * origin.heading_sd;
+        self.heading = origin.heading;
+        self.a_deficit = -(-0.5 * s0).exp_m1();
+        self.a_prod = 1.0 - self.a_deficit;
+        self.b_deficit = -(-2.0 * s0).exp_m1();
+        self.b_prod = 1.0 - self.b_deficit;
+        self.gc = 0.0;
+        self.gs = 0.0;
+        self.hc = 0.0;
+        self.hs = 0.0;
+        self.pending = [0.0; 4];
+        // The fix is unbiased; its position error is independent of everything after it.
+        self.mean_x = 0.0;
+        self.mean_y = 0.0;
+        self.var_x = origin.position_cov[0][0];
+        self.var_y = origin.position_cov[1][1];
+        self.cov_xy = origin.position_cov[0][1];
+    }
+}

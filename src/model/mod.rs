@@ -1,0 +1,198 @@
+//! The error-moment models: pure, synchronous, allocation-free per step.
+//!
+//! Three models answer the same question — what are the mean and covariance of the dead-reckoned
+//! position error after step n? — and sit behind one streaming trait, [`MomentModel`]:
+//!
+//! * [`ExactPropagator`] — spec §2 (and §4 for measured input): exact moments in O(1) per step.
+//! * [`PaperPropagator`] — spec §3: Zhang et al. 2022, eqs. (20), (23), (24), as published.
+//! * [`LinearizedPropagator`] — spec §5: first-order (EKF) covariance propagation.
+//!
+//! [`Propagator`] wraps the three in an enum so that callers (the prediction runner, the stream
+//! sessions, the Monte Carlo comparison) dispatch statically and keep the state on the stack.
+
+mod ellipse;
+mod exact;
+mod linearized;
+pub mod noise;
+mod paper;
+
+pub use ellipse::{chi2_2dof_quantile, Ellipse};
+pub use exact::ExactPropagator;
+pub use linearized::LinearizedPropagator;
+pub use noise::{Distribution, StepNoise};
+pub use paper::PaperPropagator;
+
+use serde::{Deserialize, Serialize};
+
+/// One odometry step as measured (or as the true path, see [`InputKind`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Step {
+    /// Distance travelled in the step (m).
+    pub v: f64,
+    /// Heading increment in the step (rad).
+    pub theta: f64,
+    /// Slip angle at the step (rad): velocity direction minus vehicle axis.
+    pub beta: f64,
+}
+
+/// Moments of the position error (dead-reckoned minus true) after some step.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Moments {
+    pub mean_x: f64,
+    pub mean_y: f64,
+    pub var_x: f64,
+    pub var_y: f64,
+    /// `None` for a model that does not give the cross term (the paper's).
+    pub cov_xy: Option<f64>,
+}
+
+impl Moments {
+    /// The error ellipse at `confidence` (in (0, 1)); a model without `cov_xy` gives an
+    /// axis-aligned ellipse.
+    pub fn ellipse(&self, confidence: f64) -> Ellipse {
+        Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
+    }
+}
+
+/// Which of the three models.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ModelKind {
+    /// Exact mean and covariance (spec §2).
+    Exact,
+    /// The paper's mean (eq. 20/23) and variance bound (eq. 24 form), no covariance.
+    Paper,
+    /// First-order EKF propagation (spec §5): zero mean.
+    Linearized,
+}
+
+impl ModelKind {
+    pub const ALL: [ModelKind; 3] = [Self::Exact, Self::Paper, Self::Linearized];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Exact => "exact",
+            Self::Paper => "paper",
+            Self::Linearized => "linearized",
+        }
+    }
+}
+
+/// What the step values describe.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum InputKind {
+    /// The true path (the moments are exact given it).
+    #[default]
+    Reference,
+    /// The noisy measurements themselves, as a fleet logger has them (spec §4).
+    Measured,
+}
+
+/// Where a model's error starts: at the origin with no error by default, or at a position fix
+/// whose own uncertainty carries into everything after it.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Origin {
+    /// Heading at the origin (rad): `psi0` of spec §1.
+    pub heading: f64,
+    /// sd of the heading error at the origin (rad, Gaussian): the initial-heading term of spec §2.
+    pub heading_sd: f64,
+    /// Covariance of the position error at the origin, `[[xx, xy], [xy, yy]]` (m²).
+    pub position_cov: [[f64; 2]; 2],
+}
+
+/// What every model is configured with, besides the steps.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ModelConfig {
+    pub distribution: Distribution,
+    pub input: InputKind,
+    pub origin: Origin,
+}
+
+/// A streaming error-moment model: push steps, read the moments after the last one.
+pub trait MomentModel {
+    /// Advance by one step with that step's noise sds.
+    fn push(&mut self, step: &Step, noise: &StepNoise);
+    /// Moments of the position error after the last pushed step (all zero before the first,
+    /// apart from the origin's position covariance).
+    fn moments(&self) -> Moments;
+    /// Restart the error from `origin` (a GPS or landmark fix), keeping the configuration.
+    fn reset(&mut self, origin: &Origin);
+}
+
+/// The three models as one statically dispatched type.
+#[derive(Debug, Clone)]
+pub enum Propagator {
+    Exact(ExactPropagator),
+    Paper(PaperPropagator),
+    Linearized(LinearizedPropagator),
+}
+
+impl Propagator {
+    pub fn new(kind: ModelKind, config: &ModelConfig) -> Self {
+        match kind {
+            ModelKind::Exact => Self::Exact(ExactPropagator::new(config)),
+            ModelKind::Paper => Self::Paper(PaperPropagator::new(config)),
+            ModelKind::Linearized => Self::Linearized(LinearizedPropagator::new(config)),
+        }
+    }
+
+    pub fn kind(&self) -> ModelKind {
+        match self {
+            Self::Exact(_) => ModelKind::Exact,
+            Self::Paper(_) => ModelKind::Paper,
+            Self::Linearized(_) => ModelKind::Linearized,
+        }
+    }
+}
+
+impl MomentModel for Propagator {
+    #[inline]
+    fn push(&mut self, step: &Step, noise: &StepNoise) {
+        match self {
+            Self::Exact(m) => m.push(step, noise),
+            Self::Paper(m) => m.push(step, noise),
+            Self::Linearized(m) => m.push(step, noise),
+        }
+    }
+
+    fn moments(&self) -> Moments {
+        match self {
+            Self::Exact(m) => m.moments(),
+            Self::Paper(m) => m.moments(),
+            Self::Linearized(m) => m.moments(),
+        }
+    }
+
+    fn reset(&mut self, origin: &Origin) {
+        match self {
+            Self::Exact(m) => m.reset(origin),
+            Self::Paper(m) => m.reset(origin),
+            Self::Linearized(m) => m.reset(origin),
+        }
+    }
+}
+
+/// The nominal dead-reckoned pose (spec §1): what the vehicle believes, no error model.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct DeadReckoner {
+    pub x: f64,
+    pub y: f64,
+    /// Vehicle heading psi (rad), unwrapped.
+    pub heading: f64,
+}
+
+impl DeadReckoner {
+    pub fn new(x: f64, y: f64, heading: f64) -> Self {
+        Self { x, y, heading }
+    }
+
+    /// Apply one step: turn by `theta`, then move `v` along the course `heading + beta`.
+    #[inline]
+    pub fn push(&mut self, step: &Step) {
+        self.heading += step.theta;
+        let (s, c) = (self.heading + step.beta).sin_cos();
+        self.x += step.v * c;
+        self.y += step.v * s;
+    }
+}

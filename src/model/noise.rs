@@ -1,0 +1,158 @@
+//! Noise families and their characteristic functions (spec §2, table).
+//!
+//! Every model needs, per step, `f(1)` and `f(2)` of the heading-increment and slip noise, and —
+//! to keep the centred variance recursion accurate when the noise is tiny — `1 − f(t)` computed
+//! without cancellation. A Gaussian heading noise of 5e-4 rad gives `1 − f(1) ≈ 1.25e-7`; the
+//! naive `1.0 - f` would keep only nine significant digits of it.
+
+use serde::{Deserialize, Serialize};
+
+/// The distribution of every odometry noise (zero mean, symmetric, parametrised by its sd).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum Distribution {
+    /// Normal with the given sd.
+    #[default]
+    Gaussian,
+    /// Uniform on [−h, h] with h = sd·√3.
+    Uniform,
+    /// Laplace with scale b = sd/√2.
+    Laplace,
+}
+
+impl Distribution {
+    pub const ALL: [Distribution; 3] = [Self::Gaussian, Self::Uniform, Self::Laplace];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Gaussian => "gaussian",
+            Self::Uniform => "uniform",
+            Self::Laplace => "laplace",
+        }
+    }
+
+    /// Characteristic function `f(t) = E[cos(tX)]` of a noise with sd `sd`.
+    pub fn cf(self, sd: f64, t: f64) -> f64 {
+        1.0 - self.one_minus_cf(sd, t)
+    }
+
+    /// `1 − f(t)`, accurate to full relative precision even when it is tiny.
+    pub fn one_minus_cf(self, sd: f64, t: f64) -> f64 {
+        match self {
+            Self::Gaussian => -(-0.5 * sd * sd * t * t).exp_m1(),
+            Self::Uniform => {
+                let x = (sd * 3f64.sqrt() * t).abs();
+                one_minus_sinc(x)
+            }
+            Self::Laplace => {
+                let bt2 = 0.5 * sd * sd * t * t;
+                bt2 / (1.0 + bt2)
+            }
+        }
+    }
+}
+
+/// `1 − sin(x)/x` without cancellation for small x (Taylor series up to x¹⁴, error < 1e-17 there).
+fn one_minus_sinc(x: f64) -> f64 {
+    if x == 0.0 {
+        return 0.0;
+    }
+    if x < 0.5 {
+        let x2 = x * x;
+        // Σ_{k≥1} (−1)^{k+1} x^{2k} / (2k+1)!
+        let mut term = x2 / 6.0;
+        let mut sum = term;
+        for k in 2..=7u32 {
+            let k = f64::from(k);
+            term *= -x2 / ((2.0 * k) * (2.0 * k + 1.0));
+            sum += term;
+        }
+        sum
+    } else {
+        1.0 - x.sin() / x
+    }
+}
+
+/// Sensor noise of one step: the standard deviations of the three measurement errors.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct StepNoise {
+    /// sd of the distance error (m).
+    pub sigma_v: f64,
+    /// sd of the heading-increment error (rad).
+    pub sigma_theta: f64,
+    /// sd of the slip-angle error (rad).
+    pub sigma_beta: f64,
+}
+
+/// The four characteristic-function values of spec §2 for one step, with their deficits.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct StepFactors {
+    /// a = f_theta(1), and 1 − a.
+    pub a: f64,
+    pub one_minus_a: f64,
+    /// b = f_theta(2), and 1 − b.
+    pub b: f64,
+    pub one_minus_b: f64,
+    /// p = f_beta(1), and 1 − p.
+    pub p: f64,
+    pub one_minus_p: f64,
+    /// q = f_beta(2), and 1 − q.
+    pub q: f64,
+    pub one_minus_q: f64,
+}
+
+impl StepFactors {
+    pub fn new(dist: Distribution, noise: &StepNoise) -> Self {
+        let one_minus_a = dist.one_minus_cf(noise.sigma_theta, 1.0);
+        let one_minus_b = dist.one_minus_cf(noise.sigma_theta, 2.0);
+        let one_minus_p = dist.one_minus_cf(noise.sigma_beta, 1.0);
+        let one_minus_q = dist.one_minus_cf(noise.sigma_beta, 2.0);
+        Self {
+            a: 1.0 - one_minus_a,
+            one_minus_a,
+            b: 1.0 - one_minus_b,
+            one_minus_b,
+            p: 1.0 - one_minus_p,
+            one_minus_p,
+            q: 1.0 - one_minus_q,
+            one_minus_q,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn characteristic_functions_match_closed_forms() {
+        let sd = 0.3;
+        let g = Distribution::Gaussian.cf(sd, 2.0);
+        assert!((g - (-0.5f64 * 0.09 * 4.0).exp()).abs() < 1e-15);
+        let h = sd * 3f64.sqrt();
+        let u = Distribution::Uniform.cf(sd, 2.0);
+        assert!((u - (2.0 * h).sin() / (2.0 * h)).abs() < 1e-15);
+        let b = sd / 2f64.sqrt();
+        let l = Distribution::Laplace.cf(sd, 2.0);
+        assert!((l - 1.0 / (1.0 + b * b * 4.0)).abs() < 1e-15);
+    }
+
+    #[test]
+    fn deficits_keep_relative_precision_for_tiny_noise() {
+        for dist in Distribution::ALL {
+            let sd = 5e-4;
+            let d = dist.one_minus_cf(sd, 1.0);
+            // All three families have 1 − f(t) = sd² t²/2 − O(sd⁴) near zero.
+            let leading = 0.5 * sd * sd;
+            assert!(((d - leading) / leading).abs() < 1e-6, "{dist:?}: {d}");
+        }
+    }
+
+    #[test]
+    fn sinc_series_joins_the_direct_formula() {
+        for x in [0.499_999, 0.5, 0.3, 0.1] {
+            let direct = 1.0 - f64::sin(x) / x;
+            assert!((one_minus_sinc(x) - direct).abs() < 1e-15, "{x}");
+        }
+    }
+}
