@@ -1,3 +1,27 @@
-//! driftcast: exact error moments of dead reckoning, as a library and a service.
+//! # driftcast
+//!
+//! How wrong has a dead-reckoned position become while GPS is denied? driftcast gives the
+//! **exact** mean and covariance of the position error of odometry dead reckoning, in O(1) per
+//! step, next to the model of Zhang et al. (Electronics 2022) and the linearized (EKF) model.
+//! The mathematics is in `spec/error-moments.md` of the project's shared folder; the model code
+//! cites its sections.
+//!
+//! ## Layout
+//!
+//! * [`model`] — the three models behind one streaming trait. Pure, synchronous,
+//!   allocation-free per step; knows nothing of HTTP.
+//! * [`formats`] — one parser per trajectory format (JSON, KITTI OXTS, KITTI poses, TUM, EuRoC).
+//! * [`predict`] — running the models over a trajectory; the request vocabulary shared by
+//!   the API, the stream and the CLI.
+//! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
+//! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
+//! * [`config`] — the service configuration (flags with environment variables).
+//! * [`cli`] — the command line (`serve`, `predict`, `openapi`).
+
+pub mod api;
+pub mod cli;
+pub mod config;
 pub mod formats;
 pub mod model;
+pub mod predict;
+pub mod server;

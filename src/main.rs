@@ -1,1 +1,46 @@
-fn main() {}
+//! The driftcast binary: parse the command line, then serve (or run a one-shot command).
+
+use clap::Parser;
+use driftcast::cli::{run_predict, Cli, Command};
+use driftcast::config::{LogFormat, ServeConfig};
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        None => serve(cli.serve),
+        Some(Command::Serve(config)) => serve(config),
+        Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
+        Some(Command::Openapi) => serde_json::to_string_pretty(&driftcast::api::openapi())
+            .map(|s| println!("{s}"))
+            .map_err(|e| e.to_string()),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("driftcast: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn serve(config: ServeConfig) -> Result<(), String> {
+    init_logging(config.log_format);
+    let runtime = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(config.addr)
+            .await
+            .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
+        tracing::info!(addr = %listener.local_addr().map_err(|e| e.to_string())?, "driftcast listening");
+        driftcast::server::run(listener, config, driftcast::server::shutdown_signal()).await.map_err(|e| e.to_string())
+    })
+}
+
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info,tower_http=info"));
+    let builder = tracing_subscriber::fmt().with_env_filter(filter);
+    match format {
+        LogFormat::Json => builder.json().init(),
+        LogFormat::Pretty => builder.init(),
+    }
+}

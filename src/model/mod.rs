@@ -101,6 +101,34 @@ pub struct Origin {
     pub position_cov: [[f64; 2]; 2],
 }
 
+/// Parse a lowercase name, listing the accepted ones on failure (for the CLI; serde has its own).
+macro_rules! from_str_by_name {
+    ($ty:ty, $all:expr) => {
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> Result<Self, String> {
+                $all.into_iter().find(|k| k.name() == s).ok_or_else(|| {
+                    let names: Vec<_> = $all.iter().map(|k| k.name()).collect();
+                    format!("unknown {s:?}; expected one of {}", names.join(", "))
+                })
+            }
+        }
+    };
+}
+
+from_str_by_name!(ModelKind, ModelKind::ALL);
+from_str_by_name!(Distribution, Distribution::ALL);
+from_str_by_name!(InputKind, [InputKind::Reference, InputKind::Measured]);
+
+impl InputKind {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Reference => "reference",
+            Self::Measured => "measured",
+        }
+    }
+}
+
 /// What every model is configured with, besides the steps.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct ModelConfig {

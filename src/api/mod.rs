@@ -1,0 +1,94 @@
+//! The HTTP edge: one shared state, one error type, one router per resource, merged here.
+
+pub mod error;
+pub mod extract;
+mod health;
+mod predictions;
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use axum::extract::DefaultBodyLimit;
+use axum::http::{Method, Uri};
+use axum::Router;
+use tower_http::compression::CompressionLayer;
+use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
+use tower_http::trace::TraceLayer;
+use utoipa::OpenApi;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_swagger_ui::SwaggerUi;
+
+use crate::config::ServeConfig;
+use error::ApiError;
+
+/// State shared by every handler; cheap to clone.
+#[derive(Clone)]
+pub struct AppState {
+    pub config: Arc<ServeConfig>,
+    draining: Arc<AtomicBool>,
+}
+
+impl AppState {
+    pub fn new(config: ServeConfig) -> Self {
+        Self { config: Arc::new(config), draining: Arc::new(AtomicBool::new(false)) }
+    }
+
+    /// Readiness goes 503 once shutdown has begun.
+    pub fn start_draining(&self) {
+        self.draining.store(true, Ordering::SeqCst);
+    }
+
+    pub fn is_draining(&self) -> bool {
+        self.draining.load(Ordering::SeqCst)
+    }
+}
+
+#[derive(OpenApi)]
+#[openapi(
+    info(
+        title = "driftcast",
+        description = "Exact mean and covariance of dead-reckoning position error while GPS is denied, \
+                       with the paper's model (Zhang et al. 2022) and the linearized (EKF) model for comparison.",
+        license(name = "MIT OR Apache-2.0"),
+    ),
+    tags(
+        (name = "predictions", description = "Error moments of a whole trajectory"),
+        (name = "operations", description = "Probes"),
+    ),
+    components(schemas(error::Problem, error::ProblemField))
+)]
+struct ApiDoc;
+
+/// Every resource's routes, with their OpenAPI paths.
+fn resources() -> OpenApiRouter<AppState> {
+    OpenApiRouter::with_openapi(ApiDoc::openapi()).merge(health::router()).merge(predictions::router())
+}
+
+/// The OpenAPI document the code describes (what `driftcast openapi` prints).
+pub fn openapi() -> utoipa::openapi::OpenApi {
+    resources().into_openapi()
+}
+
+/// The whole application: routes, docs and middleware.
+pub fn app(state: AppState) -> Router {
+    let (routes, api) = resources().split_for_parts();
+    let body_limit = state.config.max_body_bytes;
+    routes
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .with_state(state)
+        .merge(SwaggerUi::new("/docs").url("/openapi.json", api))
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(CompressionLayer::new())
+        .layer(TraceLayer::new_for_http())
+        .layer(PropagateRequestIdLayer::x_request_id())
+        .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+}
+
+async fn not_found(uri: Uri) -> ApiError {
+    ApiError::NotFound(format!("no resource at {}", uri.path()))
+}
+
+async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {
+    ApiError::MethodNotAllowed(format!("{method} is not allowed on {}", uri.path()))
+}

@@ -1,0 +1,50 @@
+//! `POST /v1/predictions`: a trajectory in, the models' error moments out.
+
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::error::{ApiError, Problem};
+use super::extract::{parse_json, JsonBody};
+use super::AppState;
+use crate::predict::{predict, Prediction, PredictionRequest};
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(create_prediction))
+}
+
+/// Predict the error moments of a trajectory.
+///
+/// Runs the requested models (`exact` by default) over the trajectory and returns, for every
+/// reported step, the mean and covariance of the dead-reckoned position error, its error
+/// ellipse, and the nominal dead-reckoned pose. Columnar: entry j of every array belongs to
+/// step `step[j]`.
+#[utoipa::path(
+    post,
+    path = "/v1/predictions",
+    tag = "predictions",
+    request_body = PredictionRequest,
+    responses(
+        (status = 200, description = "Moments per reported step", body = Prediction),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+    let max_steps = state.config.max_steps;
+    // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
+    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let request: PredictionRequest = parse_json(&body)?;
+        drop(body);
+        let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
+        let prediction = predict(&trajectory, &options);
+        serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+}

@@ -1,0 +1,147 @@
+//! The command line: `serve` (the default), `predict`, `openapi`.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use clap::{Args, Parser, Subcommand};
+
+use crate::config::ServeConfig;
+use crate::formats::json::TrajectoryInput;
+use crate::formats::{self, Format, Trajectory};
+use crate::model::{Distribution, InputKind, ModelKind};
+use crate::predict::{options_from_fields, predict, NoiseSpec, Prediction};
+
+/// driftcast — exact dead-reckoning error moments.
+#[derive(Debug, Parser)]
+#[command(version, about, args_conflicts_with_subcommands = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Option<Command>,
+    /// `serve`'s options, so that `driftcast --addr …` works without the subcommand.
+    #[command(flatten)]
+    pub serve: ServeConfig,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the HTTP/WebSocket service (the default).
+    Serve(ServeConfig),
+    /// Predict the error moments of a trajectory file; CSV to stdout.
+    Predict(PredictArgs),
+    /// Print the OpenAPI document.
+    Openapi,
+}
+
+#[derive(Debug, Args)]
+pub struct PredictArgs {
+    /// The trajectory file (for kitti_oxts: a drive folder, or its frame lines with --timestamps).
+    pub file: PathBuf,
+    #[arg(long, value_enum, default_value = "json")]
+    pub format: Format,
+    /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines.
+    #[arg(long)]
+    pub timestamps: Option<PathBuf>,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
+    pub sigma_v: f64,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
+    pub sigma_theta: f64,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
+    pub sigma_beta: f64,
+    #[arg(long, default_value = "gaussian")]
+    pub distribution: Distribution,
+    /// Comma-separated: exact, paper, linearized.
+    #[arg(long, value_delimiter = ',', default_value = "exact")]
+    pub models: Vec<ModelKind>,
+    #[arg(long, default_value = "reference")]
+    pub input: InputKind,
+    #[arg(long)]
+    pub initial_heading: Option<f64>,
+    #[arg(long, default_value_t = 0.0)]
+    pub initial_heading_sd: f64,
+    /// Report every k-th step (and the last).
+    #[arg(long, default_value_t = 1)]
+    pub every: usize,
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+    #[arg(long, default_value_t = 5_000_000)]
+    pub max_steps: usize,
+}
+
+/// Read a trajectory file of any format (a KITTI drive folder works for `kitti_oxts`).
+pub fn read_trajectory(path: &Path, format: Format, timestamps: Option<&Path>, max_steps: usize) -> Result<Trajectory, String> {
+    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()));
+    let trajectory = match format {
+        Format::Json => {
+            let text = read(path)?;
+            let input: TrajectoryInput =
+                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+            return input.into_trajectory(max_steps).map_err(|e| format!("{}: {e}", path.display()));
+        }
+        Format::KittiOxts => {
+            let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
+            formats::parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
+        }
+        _ => formats::parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
+    };
+    formats::json::validate(&trajectory, max_steps).map_err(|e| e.to_string())?;
+    Ok(trajectory)
+}
+
+/// `driftcast predict`.
+pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
+    let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
+    let noise = NoiseSpec {
+        sigma_v: args.sigma_v,
+        sigma_theta: args.sigma_theta,
+        sigma_beta: args.sigma_beta,
+        distribution: args.distribution,
+    };
+    let options = options_from_fields(
+        noise,
+        args.models,
+        args.input,
+        args.initial_heading,
+        args.initial_heading_sd,
+        args.every,
+        args.confidence,
+    )
+    .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
+    let prediction = predict(&trajectory, &options);
+    write_csv(&prediction, out).map_err(|e| e.to_string())
+}
+
+/// One row per reported step: step, nominal pose, reference (when known), then per model its
+/// moments and ellipse.
+pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
+    let mut header = vec!["step".to_owned(), "x".into(), "y".into(), "heading".into()];
+    if p.reference.is_some() {
+        header.extend(["ref_x".into(), "ref_y".into()]);
+    }
+    for kind in p.models.keys() {
+        for col in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "semi_major", "semi_minor", "orientation"] {
+            header.push(format!("{}_{col}", kind.name()));
+        }
+    }
+    writeln!(out, "{}", header.join(","))?;
+    for j in 0..p.step.len() {
+        let mut row = format!("{},{},{},{}", p.step[j], p.nominal.x[j], p.nominal.y[j], p.nominal.heading[j]);
+        if let Some(r) = &p.reference {
+            row.push_str(&format!(",{},{}", r.x[j], r.y[j]));
+        }
+        for s in p.models.values() {
+            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
+            row.push_str(&format!(
+                ",{},{},{},{},{cov},{},{},{}",
+                s.mean_x[j],
+                s.mean_y[j],
+                s.var_x[j],
+                s.var_y[j],
+                s.ellipse.semi_major[j],
+                s.ellipse.semi_minor[j],
+                s.ellipse.orientation[j]
+            ));
+        }
+        writeln!(out, "{row}")?;
+    }
+    Ok(())
+}

@@ -1,0 +1,396 @@
+//! Running the models over a whole trajectory: what `POST /v1/predictions` and
+//! `driftcast predict` both do.
+//!
+//! The request vocabulary shared by every entry point (noise, model list, input kind) lives
+//! here too, so the HTTP API, the stream and the CLI read the same fields with the same defaults.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::formats::json::{FieldError, TrajectoryInput};
+use crate::formats::Trajectory;
+use crate::model::{
+    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, Origin, Propagator, StepNoise,
+};
+
+/// Sensor noise: sds per step and the distribution family. Defaults are the paper's Table 2
+/// (0.01 m, 0.0005 rad heading, 0.005 rad slip, Gaussian).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct NoiseSpec {
+    /// sd of the distance error per step (m).
+    #[schema(example = 0.01, minimum = 0.0)]
+    pub sigma_v: f64,
+    /// sd of the heading-increment error per step (rad).
+    #[schema(example = 0.0005, minimum = 0.0)]
+    pub sigma_theta: f64,
+    /// sd of the slip-angle error per step (rad).
+    #[schema(example = 0.005, minimum = 0.0)]
+    pub sigma_beta: f64,
+    pub distribution: Distribution,
+}
+
+impl Default for NoiseSpec {
+    fn default() -> Self {
+        Self { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005, distribution: Distribution::Gaussian }
+    }
+}
+
+impl NoiseSpec {
+    pub fn step_noise(&self) -> StepNoise {
+        StepNoise { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta }
+    }
+
+    /// Sigmas must be finite and non-negative; errors point below `/noise`.
+    pub fn validate(&self) -> Result<(), FieldError> {
+        for (name, value) in [("sigma_v", self.sigma_v), ("sigma_theta", self.sigma_theta), ("sigma_beta", self.sigma_beta)] {
+            check_sd(&format!("/{name}"), value)?;
+        }
+        Ok(())
+    }
+}
+
+/// A standard deviation must be a finite, non-negative number.
+pub fn check_sd(pointer: &str, value: f64) -> Result<(), FieldError> {
+    if !value.is_finite() {
+        return Err(FieldError::new(pointer, "must be a finite number"));
+    }
+    if value < 0.0 {
+        return Err(FieldError::new(pointer, "a standard deviation cannot be negative"));
+    }
+    Ok(())
+}
+
+/// The model list: non-empty, no repeats.
+pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
+    if models.is_empty() {
+        return Err(FieldError::new("", "name at least one model: exact, paper or linearized"));
+    }
+    for (i, m) in models.iter().enumerate() {
+        if models[..i].contains(m) {
+            return Err(FieldError::new(format!("/{i}"), format!("{} is listed twice", m.name())));
+        }
+    }
+    Ok(())
+}
+
+/// The body of `POST /v1/predictions` (and, field for field, the core of a job request).
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct PredictionRequest {
+    pub trajectory: TrajectoryInput,
+    /// Initial heading psi0 (rad); defaults to the file's own (KITTI yaw, first pose) or 0.
+    #[serde(default)]
+    pub initial_heading: Option<f64>,
+    /// sd of the initial heading error (rad, Gaussian).
+    #[serde(default)]
+    #[schema(minimum = 0.0)]
+    pub initial_heading_sd: f64,
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Models to run; default `["exact"]`.
+    #[serde(default = "default_models")]
+    pub models: Vec<ModelKind>,
+    /// Whether the steps are the true path (`reference`) or the noisy measurements (`measured`).
+    #[serde(default)]
+    pub input: InputKind,
+    /// Report every k-th step, and always the last.
+    #[serde(default = "default_every")]
+    #[schema(minimum = 1, example = 1)]
+    pub every: usize,
+    /// Confidence of the error ellipses.
+    #[serde(default = "default_confidence")]
+    #[schema(example = 0.95, exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
+    pub confidence: f64,
+}
+
+pub fn default_models() -> Vec<ModelKind> {
+    vec![ModelKind::Exact]
+}
+
+pub fn default_every() -> usize {
+    1
+}
+
+pub fn default_confidence() -> f64 {
+    0.95
+}
+
+/// The options fields of a request, validated; pointers are relative to the request body.
+#[allow(clippy::too_many_arguments)]
+pub fn options_from_fields(
+    noise: NoiseSpec,
+    models: Vec<ModelKind>,
+    input: InputKind,
+    initial_heading: Option<f64>,
+    initial_heading_sd: f64,
+    every: usize,
+    confidence: f64,
+) -> Result<PredictionOptions, FieldError> {
+    noise.validate().map_err(|e| e.under("/noise"))?;
+    validate_models(&models).map_err(|e| e.under("/models"))?;
+    if let Some(h) = initial_heading {
+        if !h.is_finite() {
+            return Err(FieldError::new("/initial_heading", "must be a finite number"));
+        }
+    }
+    check_sd("/initial_heading_sd", initial_heading_sd)?;
+    if every == 0 {
+        return Err(FieldError::new("/every", "must be at least 1"));
+    }
+    if !(confidence > 0.0 && confidence < 1.0) {
+        return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
+    }
+    Ok(PredictionOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence })
+}
+
+impl PredictionRequest {
+    /// Validate everything; `max_steps` bounds the trajectory.
+    pub fn into_parts(self, max_steps: usize) -> Result<(Trajectory, PredictionOptions), FieldError> {
+        let options = options_from_fields(
+            self.noise,
+            self.models,
+            self.input,
+            self.initial_heading,
+            self.initial_heading_sd,
+            self.every,
+            self.confidence,
+        )?;
+        let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
+        Ok((trajectory, options))
+    }
+}
+
+/// Everything besides the trajectory that a prediction needs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PredictionOptions {
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub input: InputKind,
+    /// Initial heading psi0 (rad); `None` takes the trajectory's own, else 0.
+    pub initial_heading: Option<f64>,
+    /// sd of the initial heading error (rad, Gaussian).
+    pub initial_heading_sd: f64,
+    /// Report every k-th step (1-based k, 2k, …) and always the last.
+    pub every: usize,
+    /// Confidence of the error ellipses, in (0, 1).
+    pub confidence: f64,
+}
+
+impl Default for PredictionOptions {
+    fn default() -> Self {
+        Self {
+            noise: NoiseSpec::default(),
+            models: vec![ModelKind::Exact],
+            input: InputKind::Reference,
+            initial_heading: None,
+            initial_heading_sd: 0.0,
+            every: 1,
+            confidence: 0.95,
+        }
+    }
+}
+
+impl PredictionOptions {
+    pub fn model_config(&self, trajectory: &Trajectory) -> ModelConfig {
+        ModelConfig {
+            distribution: self.noise.distribution,
+            input: self.input,
+            origin: Origin {
+                heading: self.initial_heading.or(trajectory.initial_heading).unwrap_or(0.0),
+                heading_sd: self.initial_heading_sd,
+                position_cov: [[0.0; 2]; 2],
+            },
+        }
+    }
+}
+
+/// Whether 1-based `step` of `n` is reported at `every`: k, 2k, …, and always the last.
+#[inline]
+pub fn is_reported(step: usize, n: usize, every: usize) -> bool {
+    step % every.max(1) == 0 || step == n
+}
+
+/// The 1-based step numbers reported for `n` steps at `every`.
+pub fn reported_steps(n: usize, every: usize) -> impl Iterator<Item = usize> {
+    (1..=n).filter(move |&s| is_reported(s, n, every))
+}
+
+/// Columnar moments of one model at the reported steps.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct ModelSeries {
+    /// Mean of the x error (m).
+    pub mean_x: Vec<f64>,
+    /// Mean of the y error (m).
+    pub mean_y: Vec<f64>,
+    /// Variance of the x error (m²).
+    pub var_x: Vec<f64>,
+    /// Variance of the y error (m²).
+    pub var_y: Vec<f64>,
+    /// Covariance of the x and y errors (m²); null for the paper's model, which has none.
+    pub cov_xy: Option<Vec<f64>>,
+    pub ellipse: EllipseSeries,
+}
+
+/// The error ellipse at each reported step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct EllipseSeries {
+    /// Confidence level of the ellipse.
+    pub confidence: f64,
+    /// Semi-major axis (m).
+    pub semi_major: Vec<f64>,
+    /// Semi-minor axis (m).
+    pub semi_minor: Vec<f64>,
+    /// Angle of the major axis from +x (rad).
+    pub orientation: Vec<f64>,
+}
+
+/// The nominal dead-reckoned pose at each reported step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct NominalSeries {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    pub heading: Vec<f64>,
+}
+
+/// The reference (ground-truth) track at each reported step.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct ReferenceSeries {
+    pub x: Vec<f64>,
+    pub y: Vec<f64>,
+    /// Fix quality of the reference where the file reports it (KITTI `posmode`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fix_quality: Option<Vec<u8>>,
+}
+
+/// A whole prediction, columnar: entry j of every array belongs to step `step[j]`.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct Prediction {
+    /// Number of steps in the trajectory.
+    pub steps: usize,
+    /// The reported 1-based step numbers.
+    pub step: Vec<usize>,
+    pub nominal: NominalSeries,
+    pub reference: Option<ReferenceSeries>,
+    pub models: BTreeMap<ModelKind, ModelSeries>,
+}
+
+impl ModelSeries {
+    fn with_capacity(n: usize, has_cov: bool, confidence: f64) -> Self {
+        Self {
+            mean_x: Vec::with_capacity(n),
+            mean_y: Vec::with_capacity(n),
+            var_x: Vec::with_capacity(n),
+            var_y: Vec::with_capacity(n),
+            cov_xy: has_cov.then(|| Vec::with_capacity(n)),
+            ellipse: EllipseSeries {
+                confidence,
+                semi_major: Vec::with_capacity(n),
+                semi_minor: Vec::with_capacity(n),
+                orientation: Vec::with_capacity(n),
+            },
+        }
+    }
+
+    fn record(&mut self, model: &impl MomentModel, confidence: f64) {
+        let m = model.moments();
+        self.mean_x.push(m.mean_x);
+        self.mean_y.push(m.mean_y);
+        self.var_x.push(m.var_x);
+        self.var_y.push(m.var_y);
+        if let (Some(out), Some(c)) = (self.cov_xy.as_mut(), m.cov_xy) {
+            out.push(c);
+        }
+        let e = m.ellipse(confidence);
+        self.ellipse.semi_major.push(e.semi_major);
+        self.ellipse.semi_minor.push(e.semi_minor);
+        self.ellipse.orientation.push(e.orientation);
+    }
+}
+
+/// Run the requested models over the trajectory (already validated).
+pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Prediction {
+    let n = trajectory.len();
+    let every = options.every.max(1);
+    let reported = n / every + usize::from(n % every != 0);
+    let config = options.model_config(trajectory);
+    let default_noise = options.noise.step_noise();
+
+    let mut propagators: Vec<(Propagator, ModelSeries)> = options
+        .models
+        .iter()
+        .map(|&kind| {
+            let series = ModelSeries::with_capacity(reported, kind != ModelKind::Paper, options.confidence);
+            (Propagator::new(kind, &config), series)
+        })
+        .collect();
+    let mut nominal = DeadReckoner::new(0.0, 0.0, config.origin.heading);
+    let mut out = Prediction {
+        steps: n,
+        step: Vec::with_capacity(reported),
+        nominal: NominalSeries {
+            x: Vec::with_capacity(reported),
+            y: Vec::with_capacity(reported),
+            heading: Vec::with_capacity(reported),
+        },
+        ..Default::default()
+    };
+
+    for i in 0..n {
+        let step = trajectory.step(i);
+        let noise = trajectory.noise(i, &default_noise);
+        nominal.push(&step);
+        for (model, _) in &mut propagators {
+            model.push(&step, &noise);
+        }
+        let number = i + 1;
+        if is_reported(number, n, every) {
+            out.step.push(number);
+            out.nominal.x.push(nominal.x);
+            out.nominal.y.push(nominal.y);
+            out.nominal.heading.push(nominal.heading);
+            for (model, series) in &mut propagators {
+                series.record(model, options.confidence);
+            }
+        }
+    }
+
+    out.reference = trajectory.reference.as_ref().map(|r| ReferenceSeries {
+        x: out.step.iter().map(|&s| r.x[s]).collect(),
+        y: out.step.iter().map(|&s| r.y[s]).collect(),
+        fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
+    });
+    out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn reports_every_kth_and_the_last_step() {
+        assert_eq!(reported_steps(7, 3).collect::<Vec<_>>(), vec![3, 6, 7]);
+        assert_eq!(reported_steps(6, 3).collect::<Vec<_>>(), vec![3, 6]);
+        assert_eq!(reported_steps(2, 1).collect::<Vec<_>>(), vec![1, 2]);
+    }
+
+    #[test]
+    fn prediction_arrays_are_aligned_with_the_reported_steps() {
+        let t = Trajectory {
+            v: vec![1.0; 10],
+            theta: vec![0.1; 10],
+            beta: vec![0.0; 10],
+            ..Default::default()
+        };
+        let options = PredictionOptions { models: ModelKind::ALL.to_vec(), every: 4, ..Default::default() };
+        let p = predict(&t, &options);
+        assert_eq!(p.step, vec![4, 8, 10]);
+        for (kind, s) in &p.models {
+            assert_eq!(s.var_x.len(), 3, "{kind:?}");
+            assert_eq!(s.cov_xy.is_some(), *kind != ModelKind::Paper);
+        }
+        assert!((p.nominal.heading[2] - 1.0).abs() < 1e-12);
+    }
+}
