@@ -68,18 +68,27 @@ pub struct PredictArgs {
 }
 
 /// Read a trajectory file of any format (a KITTI drive folder works for `kitti_oxts`).
-pub fn read_trajectory(path: &Path, format: Format, timestamps: Option<&Path>, max_steps: usize) -> Result<Trajectory, String> {
+pub fn read_trajectory(
+    path: &Path,
+    format: Format,
+    timestamps: Option<&Path>,
+    max_steps: usize,
+) -> Result<Trajectory, String> {
     let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()));
     let trajectory = match format {
         Format::Json => {
             let text = read(path)?;
             let input: TrajectoryInput =
                 serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-            return input.into_trajectory(max_steps).map_err(|e| format!("{}: {e}", path.display()));
+            return input
+                .into_trajectory(max_steps)
+                .map_err(|e| format!("{}: {e}", path.display()));
         }
         Format::KittiOxts => {
-            let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
-            formats::parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
+            let ts =
+                timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
+            formats::parse_text(format, &read(path)?, Some(&read(ts)?))
+                .map_err(|e| e.to_string())?
         }
         _ => formats::parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
     };
@@ -89,7 +98,12 @@ pub fn read_trajectory(path: &Path, format: Format, timestamps: Option<&Path>, m
 
 /// `driftcast predict`.
 pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
-    let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
+    let trajectory = read_trajectory(
+        &args.file,
+        args.format,
+        args.timestamps.as_deref(),
+        args.max_steps,
+    )?;
     let noise = NoiseSpec {
         sigma_v: args.sigma_v,
         sigma_theta: args.sigma_theta,
@@ -105,7 +119,13 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
         args.every,
         args.confidence,
     )
-    .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
+    .map_err(|e| {
+        format!(
+            "option {}: {}",
+            e.pointer.trim_start_matches('/').replace('/', "."),
+            e.message
+        )
+    })?;
     let prediction = predict(&trajectory, &options);
     write_csv(&prediction, out).map_err(|e| e.to_string())
 }
@@ -118,18 +138,34 @@ pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
         header.extend(["ref_x".into(), "ref_y".into()]);
     }
     for kind in p.models.keys() {
-        for col in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "semi_major", "semi_minor", "orientation"] {
+        for col in [
+            "mean_x",
+            "mean_y",
+            "var_x",
+            "var_y",
+            "cov_xy",
+            "semi_major",
+            "semi_minor",
+            "orientation",
+        ] {
             header.push(format!("{}_{col}", kind.name()));
         }
     }
     writeln!(out, "{}", header.join(","))?;
     for j in 0..p.step.len() {
-        let mut row = format!("{},{},{},{}", p.step[j], p.nominal.x[j], p.nominal.y[j], p.nominal.heading[j]);
+        let mut row = format!(
+            "{},{},{},{}",
+            p.step[j], p.nominal.x[j], p.nominal.y[j], p.nominal.heading[j]
+        );
         if let Some(r) = &p.reference {
             row.push_str(&format!(",{},{}", r.x[j], r.y[j]));
         }
         for s in p.models.values() {
-            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
+            let cov = s
+                .cov_xy
+                .as_ref()
+                .map(|c| c[j].to_string())
+                .unwrap_or_default();
             row.push_str(&format!(
                 ",{},{},{},{},{cov},{},{},{}",
                 s.mean_x[j],

@@ -38,7 +38,12 @@ pub struct ServeConfig {
     pub request_timeout_s: u64,
 
     /// Log format.
-    #[arg(long, env = "DRIFTCAST_LOG_FORMAT", value_enum, default_value = "pretty")]
+    #[arg(
+        long,
+        env = "DRIFTCAST_LOG_FORMAT",
+        value_enum,
+        default_value = "pretty"
+    )]
     pub log_format: LogFormat,
 }
 

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::Trajectory;
 use crate::model::{
-    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, Origin, Propagator, StepNoise,
+    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, Origin, Propagator,
+    StepNoise,
 };
 
 /// Sensor noise: sds per step and the distribution family. Defaults are the paper's Table 2
@@ -33,18 +34,31 @@ pub struct NoiseSpec {
 
 impl Default for NoiseSpec {
     fn default() -> Self {
-        Self { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005, distribution: Distribution::Gaussian }
+        Self {
+            sigma_v: 0.01,
+            sigma_theta: 0.0005,
+            sigma_beta: 0.005,
+            distribution: Distribution::Gaussian,
+        }
     }
 }
 
 impl NoiseSpec {
     pub fn step_noise(&self) -> StepNoise {
-        StepNoise { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta }
+        StepNoise {
+            sigma_v: self.sigma_v,
+            sigma_theta: self.sigma_theta,
+            sigma_beta: self.sigma_beta,
+        }
     }
 
     /// Sigmas must be finite and non-negative; errors point below `/noise`.
     pub fn validate(&self) -> Result<(), FieldError> {
-        for (name, value) in [("sigma_v", self.sigma_v), ("sigma_theta", self.sigma_theta), ("sigma_beta", self.sigma_beta)] {
+        for (name, value) in [
+            ("sigma_v", self.sigma_v),
+            ("sigma_theta", self.sigma_theta),
+            ("sigma_beta", self.sigma_beta),
+        ] {
             check_sd(&format!("/{name}"), value)?;
         }
         Ok(())
@@ -57,7 +71,10 @@ pub fn check_sd(pointer: &str, value: f64) -> Result<(), FieldError> {
         return Err(FieldError::new(pointer, "must be a finite number"));
     }
     if value < 0.0 {
-        return Err(FieldError::new(pointer, "a standard deviation cannot be negative"));
+        return Err(FieldError::new(
+            pointer,
+            "a standard deviation cannot be negative",
+        ));
     }
     Ok(())
 }
@@ -65,11 +82,17 @@ pub fn check_sd(pointer: &str, value: f64) -> Result<(), FieldError> {
 /// The model list: non-empty, no repeats.
 pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
     if models.is_empty() {
-        return Err(FieldError::new("", "name at least one model: exact, paper or linearized"));
+        return Err(FieldError::new(
+            "",
+            "name at least one model: exact, paper or linearized",
+        ));
     }
     for (i, m) in models.iter().enumerate() {
         if models[..i].contains(m) {
-            return Err(FieldError::new(format!("/{i}"), format!("{} is listed twice", m.name())));
+            return Err(FieldError::new(
+                format!("/{i}"),
+                format!("{} is listed twice", m.name()),
+            ));
         }
     }
     Ok(())
@@ -132,7 +155,10 @@ pub fn options_from_fields(
     validate_models(&models).map_err(|e| e.under("/models"))?;
     if let Some(h) = initial_heading {
         if !h.is_finite() {
-            return Err(FieldError::new("/initial_heading", "must be a finite number"));
+            return Err(FieldError::new(
+                "/initial_heading",
+                "must be a finite number",
+            ));
         }
     }
     check_sd("/initial_heading_sd", initial_heading_sd)?;
@@ -140,14 +166,28 @@ pub fn options_from_fields(
         return Err(FieldError::new("/every", "must be at least 1"));
     }
     if !(confidence > 0.0 && confidence < 1.0) {
-        return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
+        return Err(FieldError::new(
+            "/confidence",
+            "must be strictly between 0 and 1",
+        ));
     }
-    Ok(PredictionOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence })
+    Ok(PredictionOptions {
+        noise,
+        models,
+        input,
+        initial_heading,
+        initial_heading_sd,
+        every,
+        confidence,
+    })
 }
 
 impl PredictionRequest {
     /// Validate everything; `max_steps` bounds the trajectory.
-    pub fn into_parts(self, max_steps: usize) -> Result<(Trajectory, PredictionOptions), FieldError> {
+    pub fn into_parts(
+        self,
+        max_steps: usize,
+    ) -> Result<(Trajectory, PredictionOptions), FieldError> {
         let options = options_from_fields(
             self.noise,
             self.models,
@@ -157,7 +197,10 @@ impl PredictionRequest {
             self.every,
             self.confidence,
         )?;
-        let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
+        let trajectory = self
+            .trajectory
+            .into_trajectory(max_steps)
+            .map_err(|e| e.under("/trajectory"))?;
         Ok((trajectory, options))
     }
 }
@@ -198,7 +241,10 @@ impl PredictionOptions {
             distribution: self.noise.distribution,
             input: self.input,
             origin: Origin {
-                heading: self.initial_heading.or(trajectory.initial_heading).unwrap_or(0.0),
+                heading: self
+                    .initial_heading
+                    .or(trajectory.initial_heading)
+                    .unwrap_or(0.0),
                 heading_sd: self.initial_heading_sd,
                 position_cov: [[0.0; 2]; 2],
             },
@@ -321,7 +367,8 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         .models
         .iter()
         .map(|&kind| {
-            let series = ModelSeries::with_capacity(reported, kind != ModelKind::Paper, options.confidence);
+            let series =
+                ModelSeries::with_capacity(reported, kind != ModelKind::Paper, options.confidence);
             (Propagator::new(kind, &config), series)
         })
         .collect();
@@ -359,9 +406,15 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     out.reference = trajectory.reference.as_ref().map(|r| ReferenceSeries {
         x: out.step.iter().map(|&s| r.x[s]).collect(),
         y: out.step.iter().map(|&s| r.y[s]).collect(),
-        fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
+        fix_quality: r
+            .fix_quality
+            .as_ref()
+            .map(|q| out.step.iter().map(|&s| q[s]).collect()),
     });
-    out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
+    out.models = propagators
+        .into_iter()
+        .map(|(model, series)| (model.kind(), series))
+        .collect();
     out
 }
 
@@ -384,7 +437,11 @@ mod tests {
             beta: vec![0.0; 10],
             ..Default::default()
         };
-        let options = PredictionOptions { models: ModelKind::ALL.to_vec(), every: 4, ..Default::default() };
+        let options = PredictionOptions {
+            models: ModelKind::ALL.to_vec(),
+            every: 4,
+            ..Default::default()
+        };
         let p = predict(&t, &options);
         assert_eq!(p.step, vec![4, 8, 10]);
         for (kind, s) in &p.models {

@@ -10,7 +10,11 @@ use crate::config::ServeConfig;
 
 /// Serve on `listener` until `shutdown` completes, then drain: readiness turns 503 and
 /// in-flight requests finish before this returns.
-pub async fn run(listener: TcpListener, config: ServeConfig, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+pub async fn run(
+    listener: TcpListener,
+    config: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
     let state = AppState::new(config);
     let router = app(state.clone());
     let drain_state = state.clone();

@@ -116,12 +116,17 @@ impl ApiError {
         let (slug, title) = self.slug_and_title();
         let errors = match self {
             Self::MalformedJson(f) | Self::InvalidField(f) => {
-                vec![ProblemField { pointer: f.pointer.clone(), detail: f.message.clone() }]
+                vec![ProblemField {
+                    pointer: f.pointer.clone(),
+                    detail: f.message.clone(),
+                }]
             }
             _ => Vec::new(),
         };
         let detail = match self {
-            Self::Internal(_) => "the server failed to handle the request; it has been logged".to_owned(),
+            Self::Internal(_) => {
+                "the server failed to handle the request; it has been logged".to_owned()
+            }
             other => other.to_string(),
         };
         Problem {
@@ -143,7 +148,10 @@ impl IntoResponse for ApiError {
         let body = serde_json::to_vec(&self.problem()).unwrap_or_default();
         let mut response = (status, body).into_response();
         let headers = response.headers_mut();
-        headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+        headers.insert(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("application/problem+json"),
+        );
         if let Self::TooManyRequests { retry_after_s, .. } = &self {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
         }

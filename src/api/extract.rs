@@ -31,20 +31,54 @@ impl FromRequest<AppState> for JsonBody {
             Err(rejection) if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE => {
                 Err(ApiError::PayloadTooLarge { limit })
             }
-            Err(rejection) => Err(ApiError::MalformedJson(FieldError::new("", rejection.body_text()))),
+            Err(rejection) => Err(ApiError::MalformedJson(FieldError::new(
+                "",
+                rejection.body_text(),
+            ))),
         }
     }
 }
 
 fn is_json(content_type: Option<&header::HeaderValue>) -> bool {
-    let Some(value) = content_type.and_then(|v| v.to_str().ok()) else { return false };
-    let essence = value.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
-    essence == "application/json" || (essence.starts_with("application/") && essence.ends_with("+json"))
+    let Some(value) = content_type.and_then(|v| v.to_str().ok()) else {
+        return false;
+    };
+    let essence = value
+        .split(';')
+        .next()
+        .unwrap_or("")
+        .trim()
+        .to_ascii_lowercase();
+    essence == "application/json"
+        || (essence.starts_with("application/") && essence.ends_with("+json"))
 }
 
 /// Deserialise `bytes`, turning syntax errors into 400 and type/value errors into 422, both
 /// with the JSON pointer of the place serde was at.
+///
+/// Every request body of this API is an object; serde would otherwise accept an array for a
+/// struct, field by position, which no client means.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+        None => {
+            return Err(ApiError::MalformedJson(FieldError::new(
+                "",
+                "the body is empty; expected a JSON object",
+            )))
+        }
+        Some(b'{') => {}
+        Some(_) => {
+            let kind = if bytes.trim_ascii_start().starts_with(b"[") {
+                "an array"
+            } else {
+                "not an object"
+            };
+            return Err(ApiError::InvalidField(FieldError::new(
+                "",
+                format!("the body is {kind}; expected a JSON object"),
+            )));
+        }
+    }
     let mut de = serde_json::Deserializer::from_slice(bytes);
     let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
         let pointer = json_pointer(e.path());
@@ -56,7 +90,8 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
         }
     })?;
     // Trailing garbage after the document is a syntax error too.
-    de.end().map_err(|e| ApiError::MalformedJson(FieldError::new("", e.to_string())))?;
+    de.end()
+        .map_err(|e| ApiError::MalformedJson(FieldError::new("", e.to_string())))?;
     Ok(value)
 }
 
@@ -92,10 +127,23 @@ mod tests {
             Err(ApiError::InvalidField(f)) => assert_eq!(f.pointer, "/a/1"),
             other => panic!("{other:?}"),
         }
-        assert!(matches!(parse_json::<Doc>(br#"{"a":[1,"#), Err(ApiError::MalformedJson(_))));
-        assert!(matches!(parse_json::<Doc>(br#"{"a":[1]} x"#), Err(ApiError::MalformedJson(_))));
-        assert!(matches!(parse_json::<Doc>(br#"{"a":[NaN]}"#), Err(ApiError::MalformedJson(_))));
-        assert!(is_json(Some(&header::HeaderValue::from_static("application/json; charset=utf-8"))));
-        assert!(!is_json(Some(&header::HeaderValue::from_static("text/plain"))));
+        assert!(matches!(
+            parse_json::<Doc>(br#"{"a":[1,"#),
+            Err(ApiError::MalformedJson(_))
+        ));
+        assert!(matches!(
+            parse_json::<Doc>(br#"{"a":[1]} x"#),
+            Err(ApiError::MalformedJson(_))
+        ));
+        assert!(matches!(
+            parse_json::<Doc>(br#"{"a":[NaN]}"#),
+            Err(ApiError::MalformedJson(_))
+        ));
+        assert!(is_json(Some(&header::HeaderValue::from_static(
+            "application/json; charset=utf-8"
+        ))));
+        assert!(!is_json(Some(&header::HeaderValue::from_static(
+            "text/plain"
+        ))));
     }
 }

@@ -30,7 +30,10 @@ pub struct AppState {
 
 impl AppState {
     pub fn new(config: ServeConfig) -> Self {
-        Self { config: Arc::new(config), draining: Arc::new(AtomicBool::new(false)) }
+        Self {
+            config: Arc::new(config),
+            draining: Arc::new(AtomicBool::new(false)),
+        }
     }
 
     /// Readiness goes 503 once shutdown has begun.
@@ -61,7 +64,9 @@ struct ApiDoc;
 
 /// Every resource's routes, with their OpenAPI paths.
 fn resources() -> OpenApiRouter<AppState> {
-    OpenApiRouter::with_openapi(ApiDoc::openapi()).merge(health::router()).merge(predictions::router())
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .merge(health::router())
+        .merge(predictions::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).

@@ -34,13 +34,18 @@ pub fn router() -> OpenApiRouter<AppState> {
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+async fn create_prediction(
+    State(state): State<AppState>,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ApiError> {
     let max_steps = state.config.max_steps;
     // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
     let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
         let request: PredictionRequest = parse_json(&body)?;
         drop(body);
-        let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
+        let (trajectory, options) = request
+            .into_parts(max_steps)
+            .map_err(ApiError::InvalidField)?;
         let prediction = predict(&trajectory, &options);
         serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))
     })

@@ -56,7 +56,10 @@ pub struct FieldError {
 
 impl FieldError {
     pub fn new(pointer: impl Into<String>, message: impl Into<String>) -> Self {
-        Self { pointer: pointer.into(), message: message.into() }
+        Self {
+            pointer: pointer.into(),
+            message: message.into(),
+        }
     }
 
     /// The same error seen from a parent document: `/v/3` under `/trajectory`.
@@ -68,7 +71,11 @@ impl FieldError {
 
 impl From<FormatError> for FieldError {
     fn from(e: FormatError) -> Self {
-        let pointer = if e.field == "timestamps" { "/timestamps" } else { "/data" };
+        let pointer = if e.field == "timestamps" {
+            "/timestamps"
+        } else {
+            "/data"
+        };
         FieldError::new(pointer, e.to_string())
     }
 }
@@ -79,28 +86,59 @@ impl TrajectoryInput {
         let columnar = self.v.is_some() || self.theta.is_some() || self.beta.is_some();
         let forms = [columnar, self.steps.is_some(), self.format.is_some()];
         match forms.iter().filter(|f| **f).count() {
-            0 => return Err(FieldError::new("", "give one of: columnar v/theta/beta arrays, steps rows, or format + data")),
+            0 => {
+                return Err(FieldError::new(
+                    "",
+                    "give one of: columnar v/theta/beta arrays, steps rows, or format + data",
+                ))
+            }
             1 => {}
-            _ => return Err(FieldError::new("", "give only one of: columnar v/theta/beta arrays, steps rows, or format + data")),
+            _ => {
+                return Err(FieldError::new(
+                    "",
+                    "give only one of: columnar v/theta/beta arrays, steps rows, or format + data",
+                ))
+            }
         }
         let trajectory = if let Some(format) = self.format {
             if format == Format::Json {
-                return Err(FieldError::new("/format", "\"json\" is this document itself: send v/theta/beta or steps directly"));
+                return Err(FieldError::new(
+                    "/format",
+                    "\"json\" is this document itself: send v/theta/beta or steps directly",
+                ));
             }
-            for (name, present) in [("sigma_v", self.sigma_v.is_some()), ("sigma_theta", self.sigma_theta.is_some()), ("sigma_beta", self.sigma_beta.is_some())] {
+            for (name, present) in [
+                ("sigma_v", self.sigma_v.is_some()),
+                ("sigma_theta", self.sigma_theta.is_some()),
+                ("sigma_beta", self.sigma_beta.is_some()),
+            ] {
                 if present {
-                    return Err(FieldError::new(format!("/{name}"), "per-step sigmas go with the columnar or row form, not with a file"));
+                    return Err(FieldError::new(
+                        format!("/{name}"),
+                        "per-step sigmas go with the columnar or row form, not with a file",
+                    ));
                 }
             }
-            let data = self.data.ok_or_else(|| FieldError::new("/data", "required with format"))?;
+            let data = self
+                .data
+                .ok_or_else(|| FieldError::new("/data", "required with format"))?;
             if format != Format::KittiOxts && self.timestamps.is_some() {
-                return Err(FieldError::new("/timestamps", "only the kitti_oxts format takes timestamps"));
+                return Err(FieldError::new(
+                    "/timestamps",
+                    "only the kitti_oxts format takes timestamps",
+                ));
             }
             super::parse_text(format, &data, self.timestamps.as_deref())?
         } else {
-            for (name, present) in [("data", self.data.is_some()), ("timestamps", self.timestamps.is_some())] {
+            for (name, present) in [
+                ("data", self.data.is_some()),
+                ("timestamps", self.timestamps.is_some()),
+            ] {
                 if present {
-                    return Err(FieldError::new(format!("/{name}"), "only allowed together with format"));
+                    return Err(FieldError::new(
+                        format!("/{name}"),
+                        "only allowed together with format",
+                    ));
                 }
             }
             let (v, theta, beta) = if let Some(rows) = self.steps {
@@ -114,8 +152,12 @@ impl TrajectoryInput {
                 }
                 (v, theta, beta)
             } else {
-                let v = self.v.ok_or_else(|| FieldError::new("/v", "required in the columnar form"))?;
-                let theta = self.theta.ok_or_else(|| FieldError::new("/theta", "required in the columnar form"))?;
+                let v = self
+                    .v
+                    .ok_or_else(|| FieldError::new("/v", "required in the columnar form"))?;
+                let theta = self
+                    .theta
+                    .ok_or_else(|| FieldError::new("/theta", "required in the columnar form"))?;
                 let n = v.len();
                 let beta = self.beta.unwrap_or_else(|| vec![0.0; n]);
                 (v, theta, beta)
@@ -124,7 +166,11 @@ impl TrajectoryInput {
                 v,
                 theta,
                 beta,
-                sigmas: StepSigmas { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta },
+                sigmas: StepSigmas {
+                    sigma_v: self.sigma_v,
+                    sigma_theta: self.sigma_theta,
+                    sigma_beta: self.sigma_beta,
+                },
                 initial_heading: None,
                 reference: None,
             }
@@ -143,7 +189,10 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
         return Err(FieldError::new("/v", "the trajectory has no steps"));
     }
     if n > max_steps {
-        return Err(FieldError::new("/v", format!("{n} steps is over the limit of {max_steps}")));
+        return Err(FieldError::new(
+            "/v",
+            format!("{n} steps is over the limit of {max_steps}"),
+        ));
     }
     let columns: [(&str, Option<&Vec<f64>>, bool); 6] = [
         ("v", Some(&t.v), false),
@@ -156,14 +205,23 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
     for (name, column, is_sigma) in columns {
         let Some(column) = column else { continue };
         if column.len() != n {
-            return Err(FieldError::new(format!("/{name}"), format!("has {} entries but v has {n}", column.len())));
+            return Err(FieldError::new(
+                format!("/{name}"),
+                format!("has {} entries but v has {n}", column.len()),
+            ));
         }
         if let Some(i) = column.iter().position(|x| !x.is_finite()) {
-            return Err(FieldError::new(format!("/{name}/{i}"), "must be a finite number"));
+            return Err(FieldError::new(
+                format!("/{name}/{i}"),
+                "must be a finite number",
+            ));
         }
         if is_sigma {
             if let Some(i) = column.iter().position(|x| *x < 0.0) {
-                return Err(FieldError::new(format!("/{name}/{i}"), "a standard deviation cannot be negative"));
+                return Err(FieldError::new(
+                    format!("/{name}/{i}"),
+                    "a standard deviation cannot be negative",
+                ));
             }
         }
     }
@@ -175,7 +233,9 @@ mod tests {
     use super::*;
 
     fn doc(s: &str) -> Result<Trajectory, FieldError> {
-        serde_json::from_str::<TrajectoryInput>(s).unwrap().into_trajectory(1000)
+        serde_json::from_str::<TrajectoryInput>(s)
+            .unwrap()
+            .into_trajectory(1000)
     }
 
     #[test]

@@ -56,7 +56,11 @@ impl Trajectory {
 
     #[inline]
     pub fn step(&self, i: usize) -> Step {
-        Step { v: self.v[i], theta: self.theta[i], beta: self.beta[i] }
+        Step {
+            v: self.v[i],
+            theta: self.theta[i],
+            beta: self.beta[i],
+        }
     }
 
     /// The noise of step `i`: the per-step override where there is one, else `default`.
@@ -72,7 +76,9 @@ impl Trajectory {
 }
 
 /// The file formats driftcast reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema, clap::ValueEnum)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema, clap::ValueEnum,
+)]
 #[serde(rename_all = "snake_case")]
 pub enum Format {
     /// The columnar or row JSON trajectory (see [`json`]).
@@ -111,8 +117,18 @@ pub struct FormatError {
 }
 
 impl FormatError {
-    pub fn new(format: Format, line: Option<usize>, field: impl Into<String>, message: impl Into<String>) -> Self {
-        Self { format, line, field: field.into(), message: message.into() }
+    pub fn new(
+        format: Format,
+        line: Option<usize>,
+        field: impl Into<String>,
+        message: impl Into<String>,
+    ) -> Self {
+        Self {
+            format,
+            line,
+            field: field.into(),
+            message: message.into(),
+        }
     }
 }
 
@@ -127,7 +143,11 @@ impl fmt::Display for FormatError {
 }
 
 /// Parse a text file of `format` (`timestamps`: KITTI OXTS's `timestamps.txt`).
-pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Result<Trajectory, FormatError> {
+pub fn parse_text(
+    format: Format,
+    data: &str,
+    timestamps: Option<&str>,
+) -> Result<Trajectory, FormatError> {
     let _ = (data, timestamps);
     Err(FormatError::new(format, None, "format", "not readable yet"))
 }

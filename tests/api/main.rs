@@ -1,0 +1,5 @@
+//! One integration-test crate: the real server on port 0, driven through `reqwest`.
+
+mod helpers;
+mod predictions;
+mod problems;

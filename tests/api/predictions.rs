@@ -1,0 +1,157 @@
+//! `POST /v1/predictions` against the real server.
+
+use serde_json::{json, Value};
+
+use crate::helpers::spawn_app;
+
+fn curvy_path(n: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    let v = (0..n)
+        .map(|i| 1.0 + 0.3 * (i as f64 * 0.05).sin())
+        .collect();
+    let theta = (0..n).map(|i| 0.02 * (i as f64 * 0.013).cos()).collect();
+    let beta = (0..n).map(|i| 0.01 * (i as f64 * 0.1).sin()).collect();
+    (v, theta, beta)
+}
+
+#[tokio::test]
+async fn columnar_prediction_matches_the_library() {
+    let app = spawn_app().await;
+    let (v, theta, beta) = curvy_path(500);
+    let body = json!({
+        "trajectory": {"v": v, "theta": theta, "beta": beta},
+        "models": ["exact", "paper", "linearized"],
+        "noise": {"sigma_v": 0.02, "sigma_theta": 0.001, "sigma_beta": 0.004, "distribution": "laplace"},
+        "initial_heading": 0.3,
+        "every": 7
+    });
+    let res = app.post_json("/v1/predictions", &body).await;
+    assert_eq!(res.status(), 200);
+    assert_eq!(res.headers()["content-type"], "application/json");
+    let got: Value = res.json().await.unwrap();
+
+    // The same computation through the library, serialised the same way.
+    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body).unwrap();
+    let (t, o) = request.into_parts(usize::MAX).unwrap();
+    let want = serde_json::to_value(driftcast::predict::predict(&t, &o)).unwrap();
+    for key in ["steps", "step", "nominal", "reference"] {
+        assert_eq!(got[key], want[key], "{key}");
+    }
+    for model in ["exact", "paper", "linearized"] {
+        for field in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "ellipse"] {
+            assert_eq!(
+                got["models"][model][field], want["models"][model][field],
+                "{model}.{field}"
+            );
+        }
+    }
+
+    assert_eq!(got["steps"], 500);
+    let steps: Vec<u64> = serde_json::from_value(got["step"].clone()).unwrap();
+    assert_eq!(steps.first(), Some(&7));
+    assert_eq!(steps.last(), Some(&500), "the last step is always reported");
+    assert_eq!(steps.len(), 500 / 7 + 1);
+    assert!(got["models"]["paper"]["cov_xy"].is_null());
+    assert_eq!(
+        got["models"]["exact"]["cov_xy"].as_array().unwrap().len(),
+        steps.len()
+    );
+    assert!(got["reference"].is_null());
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn rows_and_columns_give_the_same_answer() {
+    let app = spawn_app().await;
+    let (v, theta, beta) = curvy_path(50);
+    let rows: Vec<Value> = (0..50)
+        .map(|i| json!({"v": v[i], "theta": theta[i], "beta": beta[i]}))
+        .collect();
+    let a: Value = app
+        .post_json(
+            "/v1/predictions",
+            &json!({"trajectory": {"v": v, "theta": theta, "beta": beta}}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let b: Value = app
+        .post_json("/v1/predictions", &json!({"trajectory": {"steps": rows}}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(a, b);
+    assert_eq!(
+        a["models"].as_object().unwrap().keys().collect::<Vec<_>>(),
+        vec!["exact"],
+        "exact is the default"
+    );
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn straight_line_variance_is_n_sigma_v_squared() {
+    let app = spawn_app().await;
+    let n = 1000;
+    let body = json!({
+        "trajectory": {"v": vec![0.5; n], "theta": vec![0.0; n]},
+        "noise": {"sigma_v": 0.1, "sigma_theta": 0.0, "sigma_beta": 0.0},
+        "every": 100
+    });
+    let got: Value = app
+        .post_json("/v1/predictions", &body)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let exact = &got["models"]["exact"];
+    for (j, step) in got["step"].as_array().unwrap().iter().enumerate() {
+        let k = step.as_f64().unwrap();
+        let var_x = exact["var_x"][j].as_f64().unwrap();
+        assert!((var_x - k * 0.01).abs() <= 1e-12 * k, "step {k}: {var_x}");
+        assert_eq!(exact["var_y"][j].as_f64().unwrap(), 0.0);
+        assert_eq!(exact["mean_x"][j].as_f64().unwrap(), 0.0);
+    }
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn per_step_sigmas_override_the_noise() {
+    let app = spawn_app().await;
+    let body = json!({
+        "trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.0, 0.0], "sigma_v": [0.1, 0.0, 0.2]},
+        "noise": {"sigma_v": 5.0, "sigma_theta": 0.0, "sigma_beta": 0.0}
+    });
+    let got: Value = app
+        .post_json("/v1/predictions", &body)
+        .await
+        .json()
+        .await
+        .unwrap();
+    let var_x = got["models"]["exact"]["var_x"].as_array().unwrap();
+    let expected = [0.01, 0.01, 0.05];
+    for (g, e) in var_x.iter().zip(expected) {
+        assert!((g.as_f64().unwrap() - e).abs() < 1e-15);
+    }
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn probes_answer() {
+    let app = spawn_app().await;
+    let res = app.client.get(app.url("/healthz")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    let res = app.client.get(app.url("/readyz")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    let res = app
+        .client
+        .get(app.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap();
+    let doc: Value = res.json().await.unwrap();
+    assert_eq!(doc["openapi"], "3.1.0");
+    assert!(doc["paths"]["/v1/predictions"]["post"].is_object());
+    app.stop().await;
+}
