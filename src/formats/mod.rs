@@ -4,7 +4,13 @@
 //! how clients send a million steps and how the models consume them. Formats that carry ground
 //! truth (KITTI OXTS's GPS, pose files) also return it as the [`ReferenceTrack`].
 
+pub mod euroc;
 pub mod json;
+pub mod kitti_oxts;
+pub mod kitti_poses;
+pub mod poses;
+mod text;
+pub mod tum;
 
 use std::fmt;
 
@@ -126,8 +132,67 @@ impl fmt::Display for FormatError {
     }
 }
 
-/// Parse a text file of `format` (`timestamps`: KITTI OXTS's `timestamps.txt`).
-pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Result<Trajectory, FormatError> {
-    let _ = (data, timestamps);
-    Err(FormatError::new(format, None, "format", "not readable yet"))
+/// Parse a text file of `format` (`timestamps`: KITTI OXTS's `timestamps.txt`, required for that
+/// format and refused by the others, which carry their own times or none).
+pub fn parse_text(
+    format: Format,
+    data: &str,
+    timestamps: Option<&str>,
+) -> Result<Trajectory, FormatError> {
+    let error = |field: &str, message: &str| FormatError::new(format, None, field, message);
+    if format != Format::KittiOxts && timestamps.is_some() {
+        return Err(error(
+            "timestamps",
+            "only the kitti_oxts format takes timestamps",
+        ));
+    }
+    match format {
+        Format::Json => Err(error(
+            "format",
+            "JSON trajectories are read by formats::json",
+        )),
+        Format::KittiOxts => {
+            let timestamps = timestamps.ok_or_else(|| {
+                error("timestamps", "kitti_oxts needs the drive's timestamps.txt")
+            })?;
+            kitti_oxts::parse(data, timestamps)
+        }
+        Format::KittiPoses => kitti_poses::parse(data),
+        Format::Tum => tum::parse(data),
+        Format::Euroc => euroc::parse(data),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parse_text_dispatches_by_format() {
+        let tum = "0 0 0 0 0 0 0 1\n1 1 0 0 0 0 0 1\n";
+        assert_eq!(parse_text(Format::Tum, tum, None).unwrap().v, vec![1.0]);
+        let kitti = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 2\n";
+        assert_eq!(
+            parse_text(Format::KittiPoses, kitti, None).unwrap().v,
+            vec![2.0]
+        );
+        let euroc = "#t\n1,0,0,0,1,0,0,0\n2,0,3,0,1,0,0,0\n";
+        assert_eq!(parse_text(Format::Euroc, euroc, None).unwrap().v, vec![3.0]);
+    }
+
+    #[test]
+    fn parse_text_refuses_json_and_misplaced_timestamps() {
+        assert_eq!(
+            parse_text(Format::Json, "{}", None).unwrap_err().field,
+            "format"
+        );
+        assert_eq!(
+            parse_text(Format::KittiOxts, "", None).unwrap_err().field,
+            "timestamps"
+        );
+        assert_eq!(
+            parse_text(Format::Tum, "", Some("x")).unwrap_err().field,
+            "timestamps"
+        );
+    }
 }

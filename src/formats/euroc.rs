@@ -1,0 +1,98 @@
+//! EuRoC MAV ground truth (`state_groundtruth_estimate0/data.csv`): `#` header line(s), then
+//! `timestamp_ns, px, py, pz, qw, qx, qy, qz, vx, vy, vz, …` — note the quaternion is w first.
+//!
+//! Only the pose columns are read (the velocity and bias columns may be present or not); the
+//! ground plane is the world x–y plane (z is up in EuRoC's Vicon/Leica frame) and the heading is
+//! the body quaternion's yaw. Conversion to steps is [`super::poses`]'.
+
+use super::poses::{steps_from_poses, yaw_from_quaternion, PlanarPose};
+use super::text::{parse_record, record_lines, require_increasing, Separator};
+use super::{Format, FormatError, Trajectory};
+
+const FIELDS: [&str; 8] = ["timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz"];
+
+/// Parse a EuRoC ground-truth CSV file.
+pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
+    let mut poses = Vec::new();
+    let mut previous_t = None;
+    for (line_no, line) in record_lines(data) {
+        let [t, x, y, _z, qw, qx, qy, qz] = parse_record(
+            Format::Euroc,
+            line_no,
+            line,
+            Separator::Comma,
+            &FIELDS,
+            true,
+        )?;
+        // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
+        require_increasing(Format::Euroc, line_no, "timestamp", previous_t, t)?;
+        previous_t = Some(t);
+        let yaw = yaw_from_quaternion(qw, qx, qy, qz).ok_or_else(|| {
+            FormatError::new(Format::Euroc, Some(line_no), "qw", "the quaternion is zero")
+        })?;
+        poses.push(PlanarPose { x, y, yaw });
+    }
+    steps_from_poses(Format::Euroc, &poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::poses::tests::{assert_steps_match, poses_from_steps, synthetic_steps};
+
+    /// Write poses as a EuRoC CSV with all 17 columns; the attitude is a yaw plus a small roll,
+    /// which must not change the yaw read back.
+    fn write_euroc(poses: &[PlanarPose]) -> String {
+        let mut out = String::from(
+            "#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], …\n",
+        );
+        let (roll_c, roll_s) = (0.05_f64.cos(), 0.05_f64.sin());
+        for (i, p) in poses.iter().enumerate() {
+            // q = q_yaw ⊗ q_roll (z-y-x order: yaw applied last).
+            let (c, s) = ((p.yaw / 2.0).cos(), (p.yaw / 2.0).sin());
+            let (qw, qx, qy, qz) = (c * roll_c, c * roll_s, s * roll_s, s * roll_c);
+            let t = 1_403_715_524_907_143_168_u64 + 5_000_000 * i as u64;
+            out += &format!(
+                "{t},{:e},{:e},0.9,{qw:e},{qx:e},{qy:e},{qz:e},0,0,0,0,0,0,0,0,0\n",
+                p.x, p.y
+            );
+        }
+        out
+    }
+
+    #[test]
+    fn round_trip_reproduces_the_steps() {
+        let steps = synthetic_steps();
+        let poses = poses_from_steps(
+            PlanarPose {
+                x: -1.0,
+                y: 0.0,
+                yaw: -2.5,
+            },
+            &steps,
+        );
+        let t = parse(&write_euroc(&poses)).unwrap();
+        assert_steps_match(&t, &steps, 1e-9);
+    }
+
+    #[test]
+    fn errors_name_line_and_field() {
+        let good = "#timestamp,px\n1,0,0,0,1,0,0,0\n";
+        let cases = [
+            (format!("{good}2,1,0,0,1,0,0\n"), 3, "qz"),
+            (format!("{good}2,1,0,0,w,0,0,0\n"), 3, "qw"),
+            (format!("{good}2,1,,0,1,0,0,0\n"), 3, "py"),
+            (format!("{good}1,1,0,0,1,0,0,0\n"), 3, "timestamp"),
+            (format!("{good}2,1,0,0,0,0,0,0\n"), 3, "qw"),
+            (format!("{good}2,1,0,0,1,0,0,inf\n"), 3, "qz"),
+        ];
+        for (text, line, field) in cases {
+            let e = parse(&text).unwrap_err();
+            assert_eq!(
+                (e.line, e.field.as_str(), e.format),
+                (Some(line), field, Format::Euroc),
+                "{text:?}: {e}"
+            );
+        }
+    }
+}

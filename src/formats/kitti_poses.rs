@@ -1,0 +1,133 @@
+//! KITTI odometry poses: 12 numbers a line, the row-major 3×4 pose `[R | t]` of the left camera
+//! in the first camera's frame (camera axes: x right, y down, z forward).
+//!
+//! **Ground plane.** The vehicle drives in the camera's x–z plane. Driftcast's plane is
+//! right-handed with z up, forward motion at zero rotation along +X and left turns positive, so
+//! `X = t_z` (forward), `Y = −t_x` (left); up is `−y`, and `X × Y = z × (−x) = −y` checks the
+//! handedness. The heading is the direction of the camera's optical axis, the third column of
+//! `R`, `(R02, R12, R22)` in camera coordinates, projected the same way: `yaw = atan2(−R02, R22)`.
+//! (A yaw ψ to the left is a rotation by −ψ about the camera's y axis, whose third column is
+//! `(−sin ψ, 0, cos ψ)`, giving back ψ.) Conversion to steps is [`super::poses`]'.
+
+use super::poses::{steps_from_poses, PlanarPose};
+use super::text::{parse_record, record_lines, Separator};
+use super::{Format, FormatError, Trajectory};
+
+const FIELDS: [&str; 12] = [
+    "r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz",
+];
+
+/// Parse a KITTI odometry pose file.
+pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
+    let mut poses = Vec::new();
+    for (line_no, line) in record_lines(data) {
+        let [_, _, r02, tx, _, _, _, _, _, _, r22, tz] = parse_record(
+            Format::KittiPoses,
+            line_no,
+            line,
+            Separator::Whitespace,
+            &FIELDS,
+            false,
+        )?;
+        // The optical axis is (nearly) vertical only for a broken rotation; no yaw then.
+        if r02.hypot(r22) < 1e-6 {
+            return Err(FormatError::new(
+                Format::KittiPoses,
+                Some(line_no),
+                "r22",
+                "the optical axis has no horizontal component, so the pose has no heading",
+            ));
+        }
+        poses.push(PlanarPose {
+            x: tz,
+            y: -tx,
+            yaw: (-r02).atan2(r22),
+        });
+    }
+    steps_from_poses(Format::KittiPoses, &poses)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::poses::tests::{assert_steps_match, poses_from_steps, synthetic_steps};
+
+    /// Write planar poses as KITTI camera poses: rotation by −yaw about camera y, a small height
+    /// change in y (which must be ignored), `t = (−Y, y, X)`.
+    fn write_kitti(poses: &[PlanarPose]) -> String {
+        let mut out = String::new();
+        for (i, p) in poses.iter().enumerate() {
+            let (c, s) = (p.yaw.cos(), p.yaw.sin());
+            let height = 0.01 * i as f64;
+            out += &format!(
+                "{c:e} 0 {:e} {:e} 0 1 0 {height:e} {s:e} 0 {c:e} {:e}\n",
+                -s, -p.y, p.x
+            );
+        }
+        out
+    }
+
+    #[test]
+    fn round_trip_reproduces_the_steps() {
+        let steps = synthetic_steps();
+        let poses = poses_from_steps(
+            PlanarPose {
+                x: 0.0,
+                y: 0.0,
+                yaw: 0.0,
+            },
+            &steps,
+        );
+        let t = parse(&write_kitti(&poses)).unwrap();
+        assert_steps_match(&t, &steps, 1e-9);
+    }
+
+    #[test]
+    fn a_left_turn_is_positive_yaw_and_positive_y() {
+        // Hand-written camera poses for a car driving forward, then turning left by 0.1 rad per
+        // frame along a circle: the camera moves to its own −x (left) and rotates by a negative
+        // angle about its y (down) axis.
+        let mut text = String::from("1 0 0 0 0 1 0 0 0 0 1 0\n");
+        for k in 1..=5 {
+            let a = 0.1 * k as f64;
+            let (c, s) = (a.cos(), a.sin());
+            let (tx, tz) = (-(1.0 - c) * 10.0, 10.0 * s); // radius 10 m, centre at camera x = −10
+            text += &format!("{c} 0 {} {tx} 0 1 0 0 {s} 0 {c} {tz}\n", -s);
+        }
+        let t = parse(&text).unwrap();
+        assert!(
+            t.theta.iter().all(|th| (th - 0.1).abs() < 1e-12),
+            "{:?}",
+            t.theta
+        );
+        let reference = t.reference.unwrap();
+        assert!(reference.x[1] > 0.9 && reference.y[1] > 0.0 && reference.y[5] > reference.y[4]);
+        // Along a circle the course is half a step behind the heading: beta = −0.05.
+        assert!(
+            t.beta.iter().all(|b| (b + 0.05).abs() < 1e-12),
+            "{:?}",
+            t.beta
+        );
+    }
+
+    #[test]
+    fn errors_name_line_and_field() {
+        let good = "1 0 0 0 0 1 0 0 0 0 1 0\n";
+        let cases = [
+            (format!("{good}1 0 0 0 0 1 0 0 0 0 1\n"), 2, "tz"),
+            (format!("{good}1 0 0 0 0 1 0 0 0 0 1 0 0\n"), 2, "line"),
+            (format!("{good}1 0 0 x 0 1 0 0 0 0 1 0\n"), 2, "tx"),
+            (format!("{good}1 0 0 0 0 1 0 0 0 0 1 -inf\n"), 2, "tz"),
+            (format!("{good}1 0 0 0 0 0 1 0 0 -1 0 0\n"), 2, "r22"),
+        ];
+        for (text, line, field) in cases {
+            let e = parse(&text).unwrap_err();
+            assert_eq!(
+                (e.line, e.field.as_str(), e.format),
+                (Some(line), field, Format::KittiPoses),
+                "{text:?}: {e}"
+            );
+        }
+        assert_eq!(parse(good).unwrap_err().field, "data");
+    }
+}
