@@ -6,15 +6,25 @@
 //! * `dt_i = t_i − t_{i−1}` (must be positive),
 //! * `v_i = ½(vf_{i−1} + vf_i)·dt_i` — the trapezoid of the forward speed, signed,
 //! * `theta_i = wrap(yaw_i − yaw_{i−1})` into (−π, π],
-//! * `beta_i` = the slip of frame i's velocity `(vf, vl)` against the vehicle axis,
-//!   `atan2(vl, vf)`, or 0 below [`MIN_SLIP_SPEED`] where the direction is noise.
+//! * `beta_i` = the slip of frame i's velocity against the vehicle axis, counter-clockwise
+//!   positive like `yaw`: `atan2(−vl, vf)`, or 0 below [`MIN_SLIP_SPEED`] where the direction is
+//!   noise.
+//!
+//! **The sign of `vl`.** KITTI's `dataformat.txt` calls `vl` the "leftward velocity", which
+//! would make the slip `atan2(vl, vf)`. The data disagree: rotating `(vf, vl)` by `yaw` into
+//! east/north reproduces the files' own `(ve, vn)` only with `vl` taken as *rightward* (median
+//! residual 0.007 m/s over 2000 frames at > 5 m/s of 60 drives, against 0.088 m/s — twice the
+//! typical |vl| — with the documented sign). With the documented sign the OXTS-vs-GPS end-point
+//! error of the 52 moving drives has median 0.65 % and four drives over 2 %; with the measured
+//! sign, 0.29 %, and only drives whose own `vn`/`ve` already miss their GPS end are over 2 %.
+//! `tests/formats.rs` checks the sign against `vn`/`ve` on the shipped drives.
 //!
 //! **Reversing.** Because `v` keeps the sign of `vf`, a reversing frame (`vf < 0`) takes its slip
-//! against the *rear* axis, `atan2(−vl, −vf)` ∈ [−π/2, π/2]: taking `atan2(vl, vf) ≈ ±π` together
-//! with a negative `v` would flip the step twice and move the vehicle forwards. (The pose
-//! formats instead have `v ≥ 0` and `beta ≈ ±π`; both reproduce the motion, see
-//! [`super::poses`].) Real reversing is rare in KITTI, but `2011_09_26_drive_0093`, whose
-//! navigation solution degrades, reports `vf` down to −11 m/s.
+//! against the *rear* axis, `atan2(vl, −vf)` ∈ [−π/2, π/2]: a slip near ±π together with a
+//! negative `v` would flip the step twice and move the vehicle forwards. (The pose formats
+//! instead have `v ≥ 0` and `beta ≈ ±π`; both reproduce the motion, see [`super::poses`].)
+//! Real reversing is rare in KITTI, but `2011_09_26_drive_0093`, whose navigation solution
+//! degrades, reports `vf` down to −11 m/s.
 //!
 //! Times are parsed by hand (no date crate) from `YYYY-MM-DD HH:MM:SS.fffffffff` to whole
 //! seconds plus nanoseconds, and only differences are turned into `f64`: seconds since 1970 in
@@ -136,14 +146,16 @@ pub fn parse(data: &str, timestamps: &str) -> Result<Trajectory, FormatError> {
     })
 }
 
-/// Slip of the velocity `(vf, vl)` against the axis the signed `v` moves along (module docs).
+/// Slip (counter-clockwise) of the velocity `(vf, vl)`, `vl` rightward as the data have it,
+/// against the axis the signed `v` moves along (module docs).
 fn slip(vf: f64, vl: f64) -> f64 {
-    if vf.hypot(vl) <= MIN_SLIP_SPEED {
+    let leftward = -vl;
+    if vf.hypot(leftward) <= MIN_SLIP_SPEED {
         0.0
     } else if vf >= 0.0 {
-        vl.atan2(vf)
+        leftward.atan2(vf)
     } else {
-        (-vl).atan2(-vf)
+        (-leftward).atan2(-vf)
     }
 }
 
@@ -451,7 +463,7 @@ mod tests {
             let expected_beta = if vf1.hypot(vl1) <= MIN_SLIP_SPEED {
                 0.0
             } else {
-                (vl1 / vf1).atan()
+                (-vl1 / vf1).atan()
             };
             assert!(
                 (t.beta[i - 1] - expected_beta).abs() < 1e-9,
@@ -476,13 +488,25 @@ mod tests {
         ]
         .join("\n");
         let t = parse(&data, &timestamps_every(1_000_000_000, 2)).unwrap();
-        // The step points along the velocity (−2, −0.2); its length is vf·dt, as for any slip.
+        // vl = −0.2 is 0.2 m/s to the left: the step points along (−2, 0.2) (x forward, y left);
+        // its length is |vf|·dt, as for any slip.
         let end = dead_reckon(&t, 0.0)[1];
         assert!(
-            (end.1.atan2(end.0) - (-0.2_f64).atan2(-2.0)).abs() < 1e-12,
+            (end.1.atan2(end.0) - 0.2_f64.atan2(-2.0)).abs() < 1e-12,
             "{end:?}"
         );
         assert!((end.0.hypot(end.1) - 2.0).abs() < 1e-12, "{end:?}");
+    }
+
+    #[test]
+    fn a_rightward_vl_is_a_clockwise_slip() {
+        let data = [
+            frame_line(49.0, 8.4, 0.0, 10.0, 1.0),
+            frame_line(49.0, 8.4, 0.0, 10.0, 1.0),
+        ]
+        .join("\n");
+        let t = parse(&data, &timestamps_every(100_000_000, 2)).unwrap();
+        assert!((t.beta[0] + 0.1_f64.atan()).abs() < 1e-12, "{}", t.beta[0]);
     }
 
     #[test]
