@@ -346,7 +346,8 @@ fn oxts_course_matches_the_files_east_north_velocity() {
         }
         let (parsed_median, documented_median) = (median(&mut parsed), median(&mut documented));
         println!(
-            "{drive}: median |course velocity − (ve, vn)| {parsed_median:.4} m/s ({documented_median:.4} with vl leftward)"
+            "{drive}: median |course velocity − (ve, vn)| {parsed_median:.4} m/s \
+             ({documented_median:.4} with vl leftward)"
         );
         assert!(
             parsed.len() > 50 && parsed_median < 0.05,
