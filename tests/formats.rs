@@ -409,8 +409,8 @@ fn tum_and_euroc_slices_parse() {
     assert!(t.v.iter().all(|v| *v < 0.05));
 }
 
-/// Numbers from evo 1.38.1 (PyPI, numpy 2.4.6, Python venv under /tmp), script
-/// `/tmp/evo_formats_crosscheck.py`, run on these `tests/data` files:
+/// Numbers from evo 1.38.1 (PyPI, with numpy 2.4.6, in a throwaway venv), printed by
+/// `tests/data/evo_crosscheck.py` run on these `tests/data` files; its core:
 ///
 /// ```python
 /// tum = file_interface.read_tum_trajectory_file("tum-freiburg1_xyz-groundtruth-head.txt")
