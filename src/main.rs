@@ -10,9 +10,9 @@ fn main() -> std::process::ExitCode {
         None => serve(cli.serve),
         Some(Command::Serve(config)) => serve(config),
         Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
-        Some(Command::Openapi) => serde_json::to_string_pretty(&driftcast::api::openapi())
-            .map(|s| println!("{s}"))
-            .map_err(|e| e.to_string()),
+        Some(Command::Openapi) => {
+            serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -56,10 +56,7 @@ pub struct FieldError {
 
 impl FieldError {
     pub fn new(pointer: impl Into<String>, message: impl Into<String>) -> Self {
-        Self {
-            pointer: pointer.into(),
-            message: message.into(),
-        }
+        Self { pointer: pointer.into(), message: message.into() }
     }
 
     /// The same error seen from a parent document: `/v/3` under `/trajectory`.
@@ -71,11 +68,7 @@ impl FieldError {
 
 impl From<FormatError> for FieldError {
     fn from(e: FormatError) -> Self {
-        let pointer = if e.field == "timestamps" {
-            "/timestamps"
-        } else {
-            "/data"
-        };
+        let pointer = if e.field == "timestamps" { "/timestamps" } else { "/data" };
         FieldError::new(pointer, e.to_string())
     }
 }
@@ -119,26 +112,12 @@ impl TrajectoryInput {
                     ));
                 }
             }
-            let data = self
-                .data
-                .ok_or_else(|| FieldError::new("/data", "required with format"))?;
-            if format != Format::KittiOxts && self.timestamps.is_some() {
-                return Err(FieldError::new(
-                    "/timestamps",
-                    "only the kitti_oxts format takes timestamps",
-                ));
-            }
+            let data = self.data.ok_or_else(|| FieldError::new("/data", "required with format"))?;
             super::parse_text(format, &data, self.timestamps.as_deref())?
         } else {
-            for (name, present) in [
-                ("data", self.data.is_some()),
-                ("timestamps", self.timestamps.is_some()),
-            ] {
+            for (name, present) in [("data", self.data.is_some()), ("timestamps", self.timestamps.is_some())] {
                 if present {
-                    return Err(FieldError::new(
-                        format!("/{name}"),
-                        "only allowed together with format",
-                    ));
+                    return Err(FieldError::new(format!("/{name}"), "only allowed together with format"));
                 }
             }
             let (v, theta, beta) = if let Some(rows) = self.steps {
@@ -152,12 +131,8 @@ impl TrajectoryInput {
                 }
                 (v, theta, beta)
             } else {
-                let v = self
-                    .v
-                    .ok_or_else(|| FieldError::new("/v", "required in the columnar form"))?;
-                let theta = self
-                    .theta
-                    .ok_or_else(|| FieldError::new("/theta", "required in the columnar form"))?;
+                let v = self.v.ok_or_else(|| FieldError::new("/v", "required in the columnar form"))?;
+                let theta = self.theta.ok_or_else(|| FieldError::new("/theta", "required in the columnar form"))?;
                 let n = v.len();
                 let beta = self.beta.unwrap_or_else(|| vec![0.0; n]);
                 (v, theta, beta)
@@ -189,10 +164,7 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
         return Err(FieldError::new("/v", "the trajectory has no steps"));
     }
     if n > max_steps {
-        return Err(FieldError::new(
-            "/v",
-            format!("{n} steps is over the limit of {max_steps}"),
-        ));
+        return Err(FieldError::new("/v", format!("{n} steps is over the limit of {max_steps}")));
     }
     let columns: [(&str, Option<&Vec<f64>>, bool); 6] = [
         ("v", Some(&t.v), false),
@@ -205,23 +177,14 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
     for (name, column, is_sigma) in columns {
         let Some(column) = column else { continue };
         if column.len() != n {
-            return Err(FieldError::new(
-                format!("/{name}"),
-                format!("has {} entries but v has {n}", column.len()),
-            ));
+            return Err(FieldError::new(format!("/{name}"), format!("has {} entries but v has {n}", column.len())));
         }
         if let Some(i) = column.iter().position(|x| !x.is_finite()) {
-            return Err(FieldError::new(
-                format!("/{name}/{i}"),
-                "must be a finite number",
-            ));
+            return Err(FieldError::new(format!("/{name}/{i}"), "must be a finite number"));
         }
         if is_sigma {
             if let Some(i) = column.iter().position(|x| *x < 0.0) {
-                return Err(FieldError::new(
-                    format!("/{name}/{i}"),
-                    "a standard deviation cannot be negative",
-                ));
+                return Err(FieldError::new(format!("/{name}/{i}"), "a standard deviation cannot be negative"));
             }
         }
     }
@@ -233,9 +196,7 @@ mod tests {
     use super::*;
 
     fn doc(s: &str) -> Result<Trajectory, FieldError> {
-        serde_json::from_str::<TrajectoryInput>(s)
-            .unwrap()
-            .into_trajectory(1000)
+        serde_json::from_str::<TrajectoryInput>(s).unwrap().into_trajectory(1000)
     }
 
     #[test]

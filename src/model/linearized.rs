@@ -19,10 +19,7 @@ pub struct LinearizedPropagator {
 
 impl LinearizedPropagator {
     pub fn new(config: &ModelConfig) -> Self {
-        let mut model = Self {
-            heading: 0.0,
-            p: Matrix3::zeros(),
-        };
+        let mut model = Self { heading: 0.0, p: Matrix3::zeros() };
         model.reset(&config.origin);
         model
     }
@@ -47,23 +44,12 @@ impl MomentModel for LinearizedPropagator {
             s, v * c,
             0.0, 0.0,
         );
-        let q = Matrix2::new(
-            noise.sigma_v * noise.sigma_v,
-            0.0,
-            0.0,
-            noise.sigma_beta * noise.sigma_beta,
-        );
+        let q = Matrix2::new(noise.sigma_v * noise.sigma_v, 0.0, 0.0, noise.sigma_beta * noise.sigma_beta);
         self.p = f * self.p * f.transpose() + g * q * g.transpose();
     }
 
     fn moments(&self) -> Moments {
-        Moments {
-            mean_x: 0.0,
-            mean_y: 0.0,
-            var_x: self.p[(0, 0)],
-            var_y: self.p[(1, 1)],
-            cov_xy: Some(self.p[(0, 1)]),
-        }
+        Moments { mean_x: 0.0, mean_y: 0.0, var_x: self.p[(0, 0)], var_y: self.p[(1, 1)], cov_xy: Some(self.p[(0, 1)]) }
     }
 
     fn reset(&mut self, origin: &Origin) {

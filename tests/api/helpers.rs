@@ -20,12 +20,7 @@ impl TestApp {
     }
 
     pub async fn post_json(&self, path: &str, body: &serde_json::Value) -> reqwest::Response {
-        self.client
-            .post(self.url(path))
-            .json(body)
-            .send()
-            .await
-            .expect("request failed")
+        self.client.post(self.url(path)).json(body).send().await.expect("request failed")
     }
 
     /// Stop the server gracefully and wait for it.
@@ -34,10 +29,7 @@ impl TestApp {
             let _ = tx.send(());
         }
         if let Some(server) = self.server.take() {
-            server
-                .await
-                .expect("server task panicked")
-                .expect("server failed");
+            server.await.expect("server task panicked").expect("server failed");
         }
     }
 }
@@ -53,26 +45,16 @@ pub async fn spawn_app_with(adjust: impl FnOnce(&mut ServeConfig)) -> TestApp {
     let mut config = ServeConfig::defaults();
     config.data_dir = data_dir.path().to_path_buf();
     adjust(&mut config);
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
-        .await
-        .expect("bind");
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
     let addr = listener.local_addr().unwrap();
     let (tx, rx) = oneshot::channel::<()>();
     let server = tokio::spawn(driftcast::server::run(listener, config, async {
         let _ = rx.await;
     }));
-    TestApp {
-        addr,
-        client: reqwest::Client::new(),
-        data_dir,
-        shutdown: Some(tx),
-        server: Some(server),
-    }
+    TestApp { addr, client: reqwest::Client::new(), data_dir, shutdown: Some(tx), server: Some(server) }
 }
 
 /// The repository's test data folder.
 pub fn test_data(path: &str) -> std::path::PathBuf {
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data")
-        .join(path)
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(path)
 }

@@ -5,9 +5,7 @@ use serde_json::{json, Value};
 use crate::helpers::spawn_app;
 
 fn curvy_path(n: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-    let v = (0..n)
-        .map(|i| 1.0 + 0.3 * (i as f64 * 0.05).sin())
-        .collect();
+    let v = (0..n).map(|i| 1.0 + 0.3 * (i as f64 * 0.05).sin()).collect();
     let theta = (0..n).map(|i| 0.02 * (i as f64 * 0.013).cos()).collect();
     let beta = (0..n).map(|i| 0.01 * (i as f64 * 0.1).sin()).collect();
     (v, theta, beta)
@@ -38,10 +36,7 @@ async fn columnar_prediction_matches_the_library() {
     }
     for model in ["exact", "paper", "linearized"] {
         for field in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "ellipse"] {
-            assert_eq!(
-                got["models"][model][field], want["models"][model][field],
-                "{model}.{field}"
-            );
+            assert_eq!(got["models"][model][field], want["models"][model][field], "{model}.{field}");
         }
     }
 
@@ -51,10 +46,7 @@ async fn columnar_prediction_matches_the_library() {
     assert_eq!(steps.last(), Some(&500), "the last step is always reported");
     assert_eq!(steps.len(), 500 / 7 + 1);
     assert!(got["models"]["paper"]["cov_xy"].is_null());
-    assert_eq!(
-        got["models"]["exact"]["cov_xy"].as_array().unwrap().len(),
-        steps.len()
-    );
+    assert_eq!(got["models"]["exact"]["cov_xy"].as_array().unwrap().len(), steps.len());
     assert!(got["reference"].is_null());
     app.stop().await;
 }
@@ -63,30 +55,17 @@ async fn columnar_prediction_matches_the_library() {
 async fn rows_and_columns_give_the_same_answer() {
     let app = spawn_app().await;
     let (v, theta, beta) = curvy_path(50);
-    let rows: Vec<Value> = (0..50)
-        .map(|i| json!({"v": v[i], "theta": theta[i], "beta": beta[i]}))
-        .collect();
+    let rows: Vec<Value> = (0..50).map(|i| json!({"v": v[i], "theta": theta[i], "beta": beta[i]})).collect();
     let a: Value = app
-        .post_json(
-            "/v1/predictions",
-            &json!({"trajectory": {"v": v, "theta": theta, "beta": beta}}),
-        )
+        .post_json("/v1/predictions", &json!({"trajectory": {"v": v, "theta": theta, "beta": beta}}))
         .await
         .json()
         .await
         .unwrap();
-    let b: Value = app
-        .post_json("/v1/predictions", &json!({"trajectory": {"steps": rows}}))
-        .await
-        .json()
-        .await
-        .unwrap();
+    let b: Value =
+        app.post_json("/v1/predictions", &json!({"trajectory": {"steps": rows}})).await.json().await.unwrap();
     assert_eq!(a, b);
-    assert_eq!(
-        a["models"].as_object().unwrap().keys().collect::<Vec<_>>(),
-        vec!["exact"],
-        "exact is the default"
-    );
+    assert_eq!(a["models"].as_object().unwrap().keys().collect::<Vec<_>>(), vec!["exact"], "exact is the default");
     app.stop().await;
 }
 
@@ -99,12 +78,7 @@ async fn straight_line_variance_is_n_sigma_v_squared() {
         "noise": {"sigma_v": 0.1, "sigma_theta": 0.0, "sigma_beta": 0.0},
         "every": 100
     });
-    let got: Value = app
-        .post_json("/v1/predictions", &body)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let got: Value = app.post_json("/v1/predictions", &body).await.json().await.unwrap();
     let exact = &got["models"]["exact"];
     for (j, step) in got["step"].as_array().unwrap().iter().enumerate() {
         let k = step.as_f64().unwrap();
@@ -123,12 +97,7 @@ async fn per_step_sigmas_override_the_noise() {
         "trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.0, 0.0], "sigma_v": [0.1, 0.0, 0.2]},
         "noise": {"sigma_v": 5.0, "sigma_theta": 0.0, "sigma_beta": 0.0}
     });
-    let got: Value = app
-        .post_json("/v1/predictions", &body)
-        .await
-        .json()
-        .await
-        .unwrap();
+    let got: Value = app.post_json("/v1/predictions", &body).await.json().await.unwrap();
     let var_x = got["models"]["exact"]["var_x"].as_array().unwrap();
     let expected = [0.01, 0.01, 0.05];
     for (g, e) in var_x.iter().zip(expected) {
@@ -144,12 +113,7 @@ async fn probes_answer() {
     assert_eq!(res.status(), 200);
     let res = app.client.get(app.url("/readyz")).send().await.unwrap();
     assert_eq!(res.status(), 200);
-    let res = app
-        .client
-        .get(app.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap();
+    let res = app.client.get(app.url("/openapi.json")).send().await.unwrap();
     let doc: Value = res.json().await.unwrap();
     assert_eq!(doc["openapi"], "3.1.0");
     assert!(doc["paths"]["/v1/predictions"]["post"].is_object());
