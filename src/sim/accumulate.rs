@@ -1,0 +1,232 @@
+//! Per-step moments across runs, merged exactly and in a fixed order (spec §6).
+//!
+//! Each block of runs is summarised, per reported step, by its centred statistics
+//! `(n, mean, M2, C)` computed two-pass over the block's lanes (the lanes are in cache, so the
+//! second pass is free and there is no `Σe² − n·ē²` cancellation). Blocks are combined with
+//! Chan et al.'s pairwise update, always in block-index order, so the result depends on the
+//! seed and nothing else — not on threads, chunking, or a checkpoint in between.
+//!
+//! [`McAccumulator`] is that running merge, and it is the checkpoint: it serialises with serde,
+//! and every f64 is stored as its IEEE bits (`u64`), because serde_json's default float parser is
+//! only best-effort on the last ulp (its `float_roundtrip` feature is off here).
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::Moments;
+
+/// Centred statistics of one block of runs at every reported step.
+#[derive(Debug, Clone)]
+pub(crate) struct BlockStats {
+    runs: u64,
+    stats: StepStats,
+}
+
+/// Struct-of-arrays statistics, one entry per reported step.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct StepStats {
+    #[serde(with = "f64_bits")]
+    mean_x: Vec<f64>,
+    #[serde(with = "f64_bits")]
+    mean_y: Vec<f64>,
+    /// Σ (e_x − mean_x)² over the runs.
+    #[serde(with = "f64_bits")]
+    m2_x: Vec<f64>,
+    #[serde(with = "f64_bits")]
+    m2_y: Vec<f64>,
+    /// Σ (e_x − mean_x)(e_y − mean_y) over the runs.
+    #[serde(with = "f64_bits")]
+    c_xy: Vec<f64>,
+}
+
+impl StepStats {
+    fn zeros(slots: usize) -> Self {
+        Self {
+            mean_x: vec![0.0; slots],
+            mean_y: vec![0.0; slots],
+            m2_x: vec![0.0; slots],
+            m2_y: vec![0.0; slots],
+            c_xy: vec![0.0; slots],
+        }
+    }
+
+    fn len(&self) -> usize {
+        self.mean_x.len()
+    }
+}
+
+impl BlockStats {
+    pub fn new(runs: usize, slots: usize) -> Self {
+        Self {
+            runs: runs as u64,
+            stats: StepStats::zeros(slots),
+        }
+    }
+
+    /// Record reported step `slot` from the lanes' dead-reckoned positions and the true one;
+    /// only the first `runs` lanes are real runs (the last block may be partial).
+    #[inline]
+    pub fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
+        let n = self.runs as usize;
+        let (x, y) = (&x[..n], &y[..n]);
+        let (mut sx, mut sy) = (0.0, 0.0);
+        for (&xm, &ym) in x.iter().zip(y) {
+            sx += xm - true_x;
+            sy += ym - true_y;
+        }
+        let inv_n = 1.0 / n as f64;
+        let (mx, my) = (sx * inv_n, sy * inv_n);
+        let (mut m2x, mut m2y, mut cxy) = (0.0, 0.0, 0.0);
+        for (&xm, &ym) in x.iter().zip(y) {
+            let dx = (xm - true_x) - mx;
+            let dy = (ym - true_y) - my;
+            m2x += dx * dx;
+            m2y += dy * dy;
+            cxy += dx * dy;
+        }
+        let s = &mut self.stats;
+        s.mean_x[slot] = mx;
+        s.mean_y[slot] = my;
+        s.m2_x[slot] = m2x;
+        s.m2_y[slot] = m2y;
+        s.c_xy[slot] = cxy;
+    }
+}
+
+/// The merged state of blocks `0..blocks_done` of one Monte Carlo job: a resumable checkpoint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct McAccumulator {
+    /// Identifies the job (path, noise, seed, runs, sampler); resuming checks it.
+    pub fingerprint: u64,
+    /// Blocks merged so far; they are always a prefix `0..blocks_done`.
+    pub blocks_done: u64,
+    /// Runs merged so far.
+    pub runs_done: u64,
+    stats: StepStats,
+}
+
+impl McAccumulator {
+    pub(crate) fn new(fingerprint: u64, slots: usize) -> Self {
+        Self {
+            fingerprint,
+            blocks_done: 0,
+            runs_done: 0,
+            stats: StepStats::zeros(slots),
+        }
+    }
+
+    pub(crate) fn slots(&self) -> usize {
+        self.stats.len()
+    }
+
+    /// Merge the next block (Chan, Golub & LeVeque's pairwise update, per reported step).
+    pub(crate) fn merge_next(&mut self, block: &BlockStats) {
+        let (na, nb) = (self.runs_done as f64, block.runs as f64);
+        let n = na + nb;
+        let weight = nb / n;
+        let cross = na * nb / n;
+        let (a, b) = (&mut self.stats, &block.stats);
+        for i in 0..a.len() {
+            let dx = b.mean_x[i] - a.mean_x[i];
+            let dy = b.mean_y[i] - a.mean_y[i];
+            a.mean_x[i] += dx * weight;
+            a.mean_y[i] += dy * weight;
+            a.m2_x[i] += b.m2_x[i] + dx * dx * cross;
+            a.m2_y[i] += b.m2_y[i] + dy * dy * cross;
+            a.c_xy[i] += b.c_xy[i] + dx * dy * cross;
+        }
+        self.runs_done += block.runs;
+        self.blocks_done += 1;
+    }
+
+    /// Mean and unbiased (n − 1) variances and covariance at reported slot `slot`.
+    pub fn moments(&self, slot: usize) -> Moments {
+        let s = &self.stats;
+        let dof = self.runs_done.saturating_sub(1).max(1) as f64;
+        Moments {
+            mean_x: s.mean_x[slot],
+            mean_y: s.mean_y[slot],
+            var_x: s.m2_x[slot] / dof,
+            var_y: s.m2_y[slot] / dof,
+            cov_xy: Some(s.c_xy[slot] / dof),
+        }
+    }
+}
+
+/// Serialise `Vec<f64>` as the IEEE bit patterns, so a JSON round trip is exact.
+mod f64_bits {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(values: &[f64], s: S) -> Result<S::Ok, S::Error> {
+        let bits: Vec<u64> = values.iter().map(|v| v.to_bits()).collect();
+        bits.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+        Ok(Vec::<u64>::deserialize(d)?
+            .into_iter()
+            .map(f64::from_bits)
+            .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn block_of(xs: &[f64], ys: &[f64]) -> BlockStats {
+        let mut b = BlockStats::new(xs.len(), 1);
+        b.record(0, xs, ys, 1.0, -2.0);
+        b
+    }
+
+    #[test]
+    fn chan_merge_equals_one_pass_over_all_runs() {
+        let xs: Vec<f64> = (0..37).map(|i| 1.0 + (i as f64 * 0.37).sin()).collect();
+        let ys: Vec<f64> = (0..37)
+            .map(|i| -2.0 + (i as f64 * 0.11).cos() * 0.5)
+            .collect();
+        let mut acc = McAccumulator::new(0, 1);
+        for (cx, cy) in xs.chunks(10).zip(ys.chunks(10)) {
+            acc.merge_next(&block_of(cx, cy));
+        }
+        let whole = {
+            let mut a = McAccumulator::new(0, 1);
+            a.merge_next(&block_of(&xs, &ys));
+            a.moments(0)
+        };
+        let m = acc.moments(0);
+        for (a, b) in [
+            (m.mean_x, whole.mean_x),
+            (m.mean_y, whole.mean_y),
+            (m.var_x, whole.var_x),
+            (m.var_y, whole.var_y),
+            (m.cov_xy.unwrap(), whole.cov_xy.unwrap()),
+        ] {
+            assert!((a - b).abs() < 1e-14, "{a} vs {b}");
+        }
+        assert_eq!(acc.runs_done, 37);
+        assert_eq!(acc.blocks_done, 4);
+    }
+
+    #[test]
+    fn json_round_trip_is_bit_exact() {
+        // Values whose shortest decimal form is long or awkward.
+        let awkward = [
+            0.1 + 0.2,
+            1.0 / 3.0,
+            f64::MIN_POSITIVE,
+            5e-324,
+            -1.7976931348623157e308,
+            2.2250738585072011e-308,
+        ];
+        let mut acc = McAccumulator::new(42, awkward.len());
+        acc.stats.mean_x.copy_from_slice(&awkward);
+        acc.stats.c_xy.copy_from_slice(&awkward);
+        let back: McAccumulator =
+            serde_json::from_str(&serde_json::to_string(&acc).unwrap()).unwrap();
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&back.stats.mean_x), bits(&awkward));
+        assert_eq!(bits(&back.stats.c_xy), bits(&awkward));
+        assert_eq!(back, acc);
+    }
+}
