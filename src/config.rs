@@ -40,6 +40,27 @@ pub struct ServeConfig {
     /// Log format.
     #[arg(long, env = "DRIFTCAST_LOG_FORMAT", value_enum, default_value = "pretty")]
     pub log_format: LogFormat,
+
+    /// Most Monte Carlo runs in one job.
+    #[arg(long, env = "DRIFTCAST_MAX_RUNS", default_value_t = 1_000_000)]
+    pub max_runs: u64,
+
+    /// Most sample-steps (runs × steps) in one job.
+    #[arg(long, env = "DRIFTCAST_MAX_SAMPLE_STEPS", default_value_t = 100_000_000_000)]
+    pub max_sample_steps: u64,
+
+    /// Jobs that may wait in the queue; beyond it, submissions get 429.
+    #[arg(long, env = "DRIFTCAST_JOB_QUEUE", default_value_t = 16)]
+    pub job_queue: usize,
+
+    /// Jobs run at once (each already uses every core).
+    #[arg(long, env = "DRIFTCAST_JOB_CONCURRENCY", default_value_t = 1)]
+    pub job_concurrency: usize,
+
+    /// Hosts a job's `callback_url` may point at (comma-separated); none by default, so the
+    /// server cannot be made to reach arbitrary addresses.
+    #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
+    pub callback_allow_hosts: Vec<String>,
 }
 
 impl ServeConfig {

@@ -13,6 +13,9 @@
 //! * [`formats`] — one parser per trajectory format (JSON, KITTI OXTS, KITTI poses, TUM, EuRoC).
 //! * [`predict`] — running the models over a trajectory; the request vocabulary shared by
 //!   the API, the stream and the CLI.
+//! * [`sim`] — the Monte Carlo engine (spec §6): seeded, parallel, deterministic, resumable.
+//! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
+//! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`config`] — the service configuration (flags with environment variables).
@@ -20,8 +23,11 @@
 
 pub mod api;
 pub mod cli;
+pub mod compare;
 pub mod config;
 pub mod formats;
+pub mod jobs;
 pub mod model;
 pub mod predict;
 pub mod server;
+pub mod sim;

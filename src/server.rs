@@ -7,6 +7,7 @@ use tokio::net::TcpListener;
 
 use crate::api::{app, AppState};
 use crate::config::ServeConfig;
+use crate::jobs::{JobManager, JobStore};
 
 /// Serve on `listener` until `shutdown` completes, then drain: readiness turns 503 and
 /// in-flight requests finish before this returns.
@@ -15,7 +16,10 @@ pub async fn run(
     config: ServeConfig,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let state = AppState::new(config);
+    let store = JobStore::open(&config.data_dir).map_err(std::io::Error::other)?;
+    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, config.max_steps)
+        .map_err(std::io::Error::other)?;
+    let state = AppState::new(config, jobs);
     let router = app(state.clone());
     let drain_state = state.clone();
     axum::serve(listener, router)

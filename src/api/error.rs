@@ -68,6 +68,8 @@ pub enum ApiError {
     Unavailable(String),
     #[error("{0}")]
     Conflict(String),
+    #[error("expected a WebSocket upgrade: {0}")]
+    UpgradeRequired(String),
     /// A fault of ours; logged, and reported without internals.
     #[error("internal error: {0}")]
     Internal(String),
@@ -91,6 +93,7 @@ impl ApiError {
             Self::Forbidden(_) => StatusCode::FORBIDDEN,
             Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Conflict(_) => StatusCode::CONFLICT,
+            Self::UpgradeRequired(_) => StatusCode::UPGRADE_REQUIRED,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -108,6 +111,7 @@ impl ApiError {
             Self::Forbidden(_) => ("forbidden", "Forbidden"),
             Self::Unavailable(_) => ("unavailable", "Service unavailable"),
             Self::Conflict(_) => ("conflict", "Conflict"),
+            Self::UpgradeRequired(_) => ("upgrade-required", "Upgrade required"),
             Self::Internal(_) => ("internal", "Internal error"),
         }
     }

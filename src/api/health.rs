@@ -42,5 +42,10 @@ async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError>
     if state.is_draining() {
         return Err(ApiError::Unavailable("shutting down".into()));
     }
+    let store = state.jobs.store.clone();
+    let writable = tokio::task::spawn_blocking(move || store.is_writable()).await.unwrap_or(false);
+    if !writable {
+        return Err(ApiError::Unavailable("the job store is not writable".into()));
+    }
     Ok(Json(Health { status: "ready", version: env!("CARGO_PKG_VERSION") }))
 }

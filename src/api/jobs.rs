@@ -162,8 +162,12 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
         (status = 400, description = "Bad query", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn list_jobs(State(state): State<AppState>, params: Result<Query<ListParams>, QueryRejection>) -> Result<Json<JobList>, ApiError> {
-    let Query(params) = params.map_err(|e| ApiError::MalformedJson(crate::formats::json::FieldError::new("", e.body_text())))?;
+async fn list_jobs(
+    State(state): State<AppState>,
+    params: Result<Query<ListParams>, QueryRejection>,
+) -> Result<Json<JobList>, ApiError> {
+    let Query(params) =
+        params.map_err(|e| ApiError::MalformedJson(crate::formats::json::FieldError::new("", e.body_text())))?;
     let limit = params.limit.unwrap_or(20);
     if !(1..=100).contains(&limit) {
         return Err(ApiError::invalid("/limit", "must be between 1 and 100"));

@@ -3,6 +3,7 @@
 pub mod error;
 pub mod extract;
 mod health;
+mod jobs;
 mod predictions;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,24 +19,42 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::SwaggerUi;
 
+use tokio::sync::watch;
+
 use crate::config::ServeConfig;
+use crate::jobs::JobManager;
 use error::ApiError;
 
 /// State shared by every handler; cheap to clone.
 #[derive(Clone)]
 pub struct AppState {
     pub config: Arc<ServeConfig>,
+    pub jobs: Arc<JobManager>,
     draining: Arc<AtomicBool>,
+    /// Flips to `true` when shutdown begins; long-lived sockets watch it to close with 1001.
+    shutdown: watch::Sender<bool>,
 }
 
 impl AppState {
-    pub fn new(config: ServeConfig) -> Self {
-        Self { config: Arc::new(config), draining: Arc::new(AtomicBool::new(false)) }
+    pub fn new(config: ServeConfig, jobs: Arc<JobManager>) -> Self {
+        Self {
+            config: Arc::new(config),
+            jobs,
+            draining: Arc::new(AtomicBool::new(false)),
+            shutdown: watch::channel(false).0,
+        }
     }
 
-    /// Readiness goes 503 once shutdown has begun.
+    /// Begin shutdown: readiness goes 503, jobs checkpoint and stop, sockets close.
     pub fn start_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
+        self.jobs.stop();
+        self.shutdown.send_replace(true);
+    }
+
+    /// A receiver that changes when shutdown begins.
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.shutdown.subscribe()
     }
 
     pub fn is_draining(&self) -> bool {
@@ -53,6 +72,7 @@ impl AppState {
     ),
     tags(
         (name = "predictions", description = "Error moments of a whole trajectory"),
+        (name = "jobs", description = "Monte Carlo validation jobs"),
         (name = "operations", description = "Probes"),
     ),
     components(schemas(error::Problem, error::ProblemField))
@@ -61,7 +81,10 @@ struct ApiDoc;
 
 /// Every resource's routes, with their OpenAPI paths.
 fn resources() -> OpenApiRouter<AppState> {
-    OpenApiRouter::with_openapi(ApiDoc::openapi()).merge(health::router()).merge(predictions::router())
+    OpenApiRouter::with_openapi(ApiDoc::openapi())
+        .merge(health::router())
+        .merge(predictions::router())
+        .merge(jobs::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).

@@ -1,0 +1,285 @@
+//! Monte Carlo validation jobs: a bounded queue, a few workers, live progress, and the SQLite
+//! store that makes them survive restarts.
+//!
+//! A job's life: `POST /v1/jobs` validates the request into a [`JobSpec`], stores it `queued`
+//! and puts its id on the queue. A worker loads it, runs the engine block by block on a blocking
+//! thread, checkpoints the merged partial sums after every chunk, and stores the result. Every
+//! live job has a [`LiveJob`] whose `watch` channel carries its latest [`JobEvent`] to any
+//! number of WebSocket watchers. After a restart, `queued` and `running` jobs are put back on
+//! the queue and resume from their checkpoints, so their results are bit-identical.
+
+pub mod request;
+mod runner;
+pub mod store;
+
+use std::collections::HashMap;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::Serialize;
+use tokio::sync::{mpsc, watch};
+
+pub use request::{JobLimits, JobRequest, JobResult, JobSpec};
+pub use store::{JobRecord, JobStatus, JobStore, StoreError};
+
+/// Progress as the API shows it.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, utoipa::ToSchema)]
+pub struct JobProgress {
+    pub runs_done: u64,
+    pub runs_total: u64,
+    /// Recent simulation speed; 0 until measured.
+    pub sample_steps_per_s: f64,
+    /// Estimated seconds to go; null until measured.
+    pub eta_s: Option<f64>,
+}
+
+/// The Monte Carlo moments at the last step so far, so a watcher sees them converge.
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, utoipa::ToSchema)]
+pub struct PartialMoments {
+    pub step: usize,
+    pub runs: u64,
+    pub mean_x: f64,
+    pub mean_y: f64,
+    pub var_x: f64,
+    pub var_y: f64,
+    pub cov_xy: f64,
+}
+
+/// What a job's WebSocket sends: a snapshot on connect, progress, then one final message.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct JobEvent {
+    /// `snapshot`, `progress`, `succeeded`, `failed` or `cancelled`.
+    #[serde(rename = "type")]
+    pub kind: JobEventKind,
+    pub id: String,
+    pub status: JobStatus,
+    #[serde(flatten)]
+    pub progress: JobProgress,
+    /// Monte Carlo moments at the last step so far (absent before the first checkpoint).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub partial: Option<PartialMoments>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
+    /// Where the result is, once there is one.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub result_url: Option<String>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum JobEventKind {
+    Snapshot,
+    Progress,
+    Succeeded,
+    Failed,
+    Cancelled,
+}
+
+impl JobEvent {
+    pub fn is_final(&self) -> bool {
+        self.status.is_final()
+    }
+
+    /// The event a record stands for (for watchers of jobs not live in this process).
+    pub fn from_record(record: &JobRecord) -> Self {
+        let kind = match record.status {
+            JobStatus::Succeeded => JobEventKind::Succeeded,
+            JobStatus::Failed => JobEventKind::Failed,
+            JobStatus::Cancelled => JobEventKind::Cancelled,
+            _ => JobEventKind::Snapshot,
+        };
+        Self {
+            kind,
+            id: record.id.clone(),
+            status: record.status,
+            progress: JobProgress {
+                runs_done: record.runs_done,
+                runs_total: record.runs_total,
+                sample_steps_per_s: 0.0,
+                eta_s: None,
+            },
+            partial: None,
+            error: record.error.clone(),
+            result_url: (record.status == JobStatus::Succeeded).then(|| format!("/v1/jobs/{}", record.id)),
+        }
+    }
+}
+
+/// A job queued or running in this process.
+pub struct LiveJob {
+    /// Set by `DELETE /v1/jobs/{id}`.
+    pub cancelled: AtomicBool,
+    /// Set on user cancel or server shutdown: the engine stops at the next segment.
+    pub halt: AtomicBool,
+    pub events: watch::Sender<JobEvent>,
+}
+
+/// Why a job could not be accepted.
+#[derive(Debug, thiserror::Error)]
+pub enum SubmitError {
+    #[error("the job queue is full ({0} jobs waiting)")]
+    QueueFull(usize),
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// The queue, the workers and the live jobs.
+pub struct JobManager {
+    pub store: Arc<JobStore>,
+    live: Mutex<HashMap<String, Arc<LiveJob>>>,
+    queue: mpsc::Sender<String>,
+    queue_capacity: usize,
+    stopping: AtomicBool,
+    http: reqwest::Client,
+}
+
+impl JobManager {
+    /// Open the store, start `concurrency` workers, and requeue unfinished jobs.
+    pub fn start(
+        store: JobStore,
+        queue_capacity: usize,
+        concurrency: usize,
+        max_steps: usize,
+    ) -> Result<Arc<Self>, StoreError> {
+        let store = Arc::new(store);
+        let unfinished = store.unfinished()?;
+        // Room for the requeued jobs on top of the configured capacity, so a restart never drops any.
+        let (tx, rx) = mpsc::channel(queue_capacity.max(1) + unfinished.len());
+        let manager = Arc::new(Self {
+            store,
+            live: Mutex::new(HashMap::new()),
+            queue: tx,
+            queue_capacity: queue_capacity.max(1),
+            stopping: AtomicBool::new(false),
+            http: reqwest::Client::builder().timeout(std::time::Duration::from_secs(5)).build().unwrap_or_default(),
+        });
+        for record in unfinished {
+            tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
+            manager.register(&record);
+            let _ = manager.queue.try_send(record.id);
+        }
+        let rx = Arc::new(tokio::sync::Mutex::new(rx));
+        for _ in 0..concurrency.max(1) {
+            let (manager, rx) = (manager.clone(), rx.clone());
+            tokio::spawn(async move {
+                loop {
+                    let Some(id) = rx.lock().await.recv().await else { break };
+                    let m = manager.clone();
+                    let job = id.clone();
+                    if let Err(e) = tokio::task::spawn_blocking(move || runner::execute(&m, &job, max_steps)).await {
+                        tracing::error!(job = %id, error = %e, "job worker panicked");
+                        let _ = manager.store.finish(&id, JobStatus::Failed, 0, None, Some("internal error"));
+                    }
+                    manager.after_job(&id).await;
+                }
+            });
+        }
+        Ok(manager)
+    }
+
+    fn lock_live(&self) -> std::sync::MutexGuard<'_, HashMap<String, Arc<LiveJob>>> {
+        self.live.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    fn register(&self, record: &JobRecord) -> Arc<LiveJob> {
+        let (events, _) = watch::channel(JobEvent::from_record(record));
+        let live = Arc::new(LiveJob { cancelled: AtomicBool::new(false), halt: AtomicBool::new(false), events });
+        self.lock_live().insert(record.id.clone(), live.clone());
+        live
+    }
+
+    pub fn live(&self, id: &str) -> Option<Arc<LiveJob>> {
+        self.lock_live().get(id).cloned()
+    }
+
+    /// Jobs waiting in the queue now.
+    pub fn queued(&self) -> usize {
+        self.queue.max_capacity() - self.queue.capacity()
+    }
+
+    /// Store and enqueue a validated job.
+    pub fn submit(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, SubmitError> {
+        if self.stopping.load(Ordering::SeqCst) {
+            return Err(SubmitError::ShuttingDown);
+        }
+        let waiting = self.queued();
+        if waiting >= self.queue_capacity {
+            return Err(SubmitError::QueueFull(waiting));
+        }
+        let json = serde_json::to_string(spec)
+            .map_err(|e| StoreError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
+        let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
+        self.register(&record);
+        if self.queue.try_send(id.to_owned()).is_err() {
+            self.store.finish(id, JobStatus::Failed, 0, None, Some("the job queue was full"))?;
+            self.lock_live().remove(id);
+            return Err(SubmitError::QueueFull(waiting));
+        }
+        Ok(record)
+    }
+
+    /// Cancel a queued or running job; `Ok(false)` if it had already ended.
+    pub fn cancel(&self, id: &str) -> Result<bool, StoreError> {
+        let Some(live) = self.live(id) else { return Ok(false) };
+        live.cancelled.store(true, Ordering::SeqCst);
+        live.halt.store(true, Ordering::SeqCst);
+        let record = self.store.get(id)?;
+        if let Some(record) = record.filter(|r| r.status == JobStatus::Queued) {
+            // Not started: end it now; the worker will skip it.
+            self.store.finish(id, JobStatus::Cancelled, record.runs_done, None, None)?;
+            if let Some(r) = self.store.get(id)? {
+                live.events.send_replace(JobEvent::from_record(&r));
+            }
+        }
+        Ok(true)
+    }
+
+    /// Shutdown: refuse new jobs and make running ones checkpoint and stop (they stay
+    /// `running` in the store and resume at the next start).
+    pub fn stop(&self) {
+        self.stopping.store(true, Ordering::SeqCst);
+        for live in self.lock_live().values() {
+            live.halt.store(true, Ordering::SeqCst);
+        }
+    }
+
+    pub fn is_stopping(&self) -> bool {
+        self.stopping.load(Ordering::SeqCst)
+    }
+
+    /// Drop the live entry of an ended job and send its callback.
+    async fn after_job(&self, id: &str) {
+        let record = match self.store.get(id) {
+            Ok(Some(r)) => r,
+            _ => return,
+        };
+        if !record.status.is_final() {
+            return; // halted by shutdown: it stays live until the process exits
+        }
+        self.lock_live().remove(id);
+        let spec: Option<JobSpec> = serde_json::from_str(&record.request).ok();
+        if let Some(url) = spec.and_then(|s| s.callback_url) {
+            let body = JobEvent::from_record(&record);
+            let http = self.http.clone();
+            tokio::spawn(async move { deliver_callback(&http, &url, &body).await });
+        }
+    }
+}
+
+/// POST the final event, retrying with exponential backoff (0.5 s, 1 s, 2 s, 4 s).
+async fn deliver_callback(http: &reqwest::Client, url: &str, body: &JobEvent) {
+    let mut delay = std::time::Duration::from_millis(500);
+    for attempt in 1..=5 {
+        match http.post(url).json(body).send().await {
+            Ok(res) if res.status().is_success() => return,
+            Ok(res) => tracing::warn!(%url, attempt, status = %res.status(), "job callback refused"),
+            Err(e) => tracing::warn!(%url, attempt, error = %e, "job callback failed"),
+        }
+        if attempt < 5 {
+            tokio::time::sleep(delay).await;
+            delay *= 2;
+        }
+    }
+}

@@ -1,0 +1,225 @@
+//! What a Monte Carlo job is asked to do, and what it answers.
+
+use std::collections::BTreeMap;
+
+use serde::{Deserialize, Serialize};
+
+use crate::compare::{Comparison, McSeries};
+use crate::formats::json::{FieldError, TrajectoryInput};
+use crate::formats::Trajectory;
+use crate::model::{InputKind, ModelKind};
+use crate::predict::{
+    default_confidence, default_every, options_from_fields, ModelSeries, NoiseSpec, PredictionOptions,
+};
+
+/// The body of `POST /v1/jobs`: a prediction request's fields plus the Monte Carlo set-up.
+/// The trajectory is the true path; each run adds noise to it and dead-reckons.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JobRequest {
+    pub trajectory: TrajectoryInput,
+    /// Initial heading psi0 (rad); defaults to the file's own or 0.
+    #[serde(default)]
+    pub initial_heading: Option<f64>,
+    /// sd of the Gaussian initial heading error (rad).
+    #[serde(default)]
+    pub initial_heading_sd: f64,
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Models to compare with the simulation; default all three.
+    #[serde(default = "all_models")]
+    pub models: Vec<ModelKind>,
+    /// Report every k-th step, and always the last.
+    #[serde(default = "default_every")]
+    #[schema(minimum = 1)]
+    pub every: usize,
+    #[serde(default = "default_confidence")]
+    pub confidence: f64,
+    /// Number of Monte Carlo runs.
+    #[serde(default = "default_runs")]
+    #[schema(minimum = 2, example = 10000)]
+    pub runs: u64,
+    /// RNG seed; chosen and returned when absent. The same seed gives the same bits.
+    #[serde(default)]
+    pub seed: Option<u64>,
+    /// Also feed each run's noisy measurements to the models (input "measured", spec §4) and
+    /// report the mean over runs of their predictions.
+    #[serde(default)]
+    pub evaluate_measured: bool,
+    /// POSTed the final status when the job ends (host must be on the server's allow-list).
+    #[serde(default)]
+    pub callback_url: Option<String>,
+}
+
+fn all_models() -> Vec<ModelKind> {
+    ModelKind::ALL.to_vec()
+}
+
+fn default_runs() -> u64 {
+    10_000
+}
+
+/// A job request after validation: what the worker runs. Stored as JSON.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct JobSpec {
+    pub v: Vec<f64>,
+    pub theta: Vec<f64>,
+    pub beta: Vec<f64>,
+    pub sigma_v: Option<Vec<f64>>,
+    pub sigma_theta: Option<Vec<f64>>,
+    pub sigma_beta: Option<Vec<f64>>,
+    pub initial_heading: f64,
+    pub initial_heading_sd: f64,
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub every: usize,
+    pub confidence: f64,
+    pub runs: u64,
+    pub seed: u64,
+    pub evaluate_measured: bool,
+    pub callback_url: Option<String>,
+}
+
+impl JobSpec {
+    pub fn trajectory(&self) -> Trajectory {
+        Trajectory {
+            v: self.v.clone(),
+            theta: self.theta.clone(),
+            beta: self.beta.clone(),
+            sigmas: crate::formats::StepSigmas {
+                sigma_v: self.sigma_v.clone(),
+                sigma_theta: self.sigma_theta.clone(),
+                sigma_beta: self.sigma_beta.clone(),
+            },
+            initial_heading: Some(self.initial_heading),
+            reference: None,
+        }
+    }
+
+    pub fn options(&self) -> PredictionOptions {
+        PredictionOptions {
+            noise: self.noise,
+            models: self.models.clone(),
+            input: InputKind::Reference,
+            initial_heading: Some(self.initial_heading),
+            initial_heading_sd: self.initial_heading_sd,
+            every: self.every,
+            confidence: self.confidence,
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.v.len()
+    }
+}
+
+/// Limits a job must respect.
+#[derive(Debug, Clone)]
+pub struct JobLimits {
+    pub max_steps: usize,
+    pub max_runs: u64,
+    pub max_sample_steps: u64,
+    pub callback_allow_hosts: Vec<String>,
+}
+
+impl JobRequest {
+    /// Validate and resolve defaults (a missing seed is drawn here, so it can be returned).
+    pub fn into_spec(self, limits: &JobLimits) -> Result<JobSpec, FieldError> {
+        let options = options_from_fields(
+            self.noise,
+            self.models,
+            InputKind::Reference,
+            self.initial_heading,
+            self.initial_heading_sd,
+            self.every,
+            self.confidence,
+        )?;
+        if self.runs < 2 {
+            return Err(FieldError::new("/runs", "at least 2 runs are needed for a variance"));
+        }
+        if self.runs > limits.max_runs {
+            return Err(FieldError::new(
+                "/runs",
+                format!("{} runs is over the limit of {}", self.runs, limits.max_runs),
+            ));
+        }
+        if let Some(url) = &self.callback_url {
+            check_callback_url(url, &limits.callback_allow_hosts)?;
+        }
+        let t = self.trajectory.into_trajectory(limits.max_steps).map_err(|e| e.under("/trajectory"))?;
+        let sample_steps = self.runs.saturating_mul(t.len() as u64);
+        if sample_steps > limits.max_sample_steps {
+            return Err(FieldError::new(
+                "/runs",
+                format!(
+                    "{} runs × {} steps = {sample_steps} sample-steps is over the budget of {}",
+                    self.runs,
+                    t.len(),
+                    limits.max_sample_steps
+                ),
+            ));
+        }
+        let initial_heading = options.initial_heading.or(t.initial_heading).unwrap_or(0.0);
+        Ok(JobSpec {
+            v: t.v,
+            theta: t.theta,
+            beta: t.beta,
+            sigma_v: t.sigmas.sigma_v,
+            sigma_theta: t.sigmas.sigma_theta,
+            sigma_beta: t.sigmas.sigma_beta,
+            initial_heading,
+            initial_heading_sd: options.initial_heading_sd,
+            noise: options.noise,
+            models: options.models,
+            every: options.every,
+            confidence: options.confidence,
+            runs: self.runs,
+            seed: self.seed.unwrap_or_else(rand::random),
+            evaluate_measured: self.evaluate_measured,
+            callback_url: self.callback_url,
+        })
+    }
+}
+
+fn check_callback_url(url: &str, allow: &[String]) -> Result<(), FieldError> {
+    let pointer = "/callback_url";
+    let parsed = reqwest::Url::parse(url).map_err(|e| FieldError::new(pointer, format!("not a URL: {e}")))?;
+    if !matches!(parsed.scheme(), "http" | "https") {
+        return Err(FieldError::new(pointer, "only http and https callbacks"));
+    }
+    let host = parsed.host_str().unwrap_or_default();
+    if !allow.iter().any(|h| h.eq_ignore_ascii_case(host)) {
+        return Err(FieldError::new(pointer, format!("host {host:?} is not on the server's callback allow-list")));
+    }
+    Ok(())
+}
+
+/// The result of a finished job, columnar like `/v1/predictions`.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct JobResult {
+    /// Reported 1-based steps.
+    pub step: Vec<usize>,
+    pub runs: u64,
+    pub seed: u64,
+    /// Simulated moments of the error at each reported step.
+    pub monte_carlo: McSeries,
+    /// The models' predictions, as `/v1/predictions` gives them.
+    pub models: BTreeMap<ModelKind, ModelSeries>,
+    /// Each model against the simulation.
+    pub comparison: BTreeMap<ModelKind, Comparison>,
+    /// With `evaluate_measured`: the mean over runs of each model fed that run's measurements.
+    pub measured: Option<BTreeMap<ModelKind, MeasuredEvaluationSeries>>,
+    /// Runs × steps simulated.
+    pub sample_steps: u64,
+}
+
+/// A model's predictions averaged over runs of measured input, and how they compare.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct MeasuredEvaluationSeries {
+    pub mean_x: Vec<f64>,
+    pub mean_y: Vec<f64>,
+    pub var_x: Vec<f64>,
+    pub var_y: Vec<f64>,
+    pub cov_xy: Option<Vec<f64>>,
+    pub comparison: Comparison,
+}
