@@ -15,6 +15,8 @@ mod exact;
 mod linearized;
 pub mod noise;
 mod paper;
+#[cfg(test)]
+mod tests;
 
 pub use ellipse::{chi2_2dof_quantile, Ellipse};
 pub use exact::ExactPropagator;
@@ -50,12 +52,29 @@ impl Moments {
     /// The error ellipse at `confidence` (in (0, 1)); a model without `cov_xy` gives an
     /// axis-aligned ellipse.
     pub fn ellipse(&self, confidence: f64) -> Ellipse {
-        Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
+        Ellipse::from_covariance(
+            self.var_x,
+            self.var_y,
+            self.cov_xy.unwrap_or(0.0),
+            confidence,
+        )
     }
 }
 
 /// Which of the three models.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    PartialOrd,
+    Ord,
+    Serialize,
+    Deserialize,
+    utoipa::ToSchema,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelKind {
     /// Exact mean and covariance (spec §2).
