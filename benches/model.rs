@@ -1,1 +1,87 @@
-fn main() {}
+//! Throughput of the error-moment models on one core: steps per second over a 1,000,000-step
+//! synthetic curvy path.
+//!
+//! `CARGO_TARGET_DIR=/work/main/target cargo bench --bench model -- --warm-up-time 1 --measurement-time 3`
+
+use std::hint::black_box;
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
+use driftcast::model::{
+    ExactPropagator, LinearizedPropagator, ModelConfig, MomentModel, PaperPropagator, Propagator, Step, StepNoise,
+};
+
+const STEPS: usize = 1_000_000;
+
+/// A smooth, always-turning path with 10 Hz-like steps.
+fn curvy_path(n: usize) -> Vec<Step> {
+    (0..n)
+        .map(|k| {
+            let t = k as f64;
+            Step {
+                v: 1.0 + 0.5 * (0.07 * t).sin(),
+                theta: 0.01 + 0.03 * (0.05 * t).sin(),
+                beta: 0.02 * (0.11 * t).cos(),
+            }
+        })
+        .collect()
+}
+
+/// The paper's sigmas (KITTI).
+const PAPER: StepNoise = StepNoise { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005 };
+
+/// Per-step sigmas that change every step (heteroscedastic input defeats the factor cache).
+fn varying_noise(n: usize) -> Vec<StepNoise> {
+    (0..n)
+        .map(|k| {
+            let r = 1.0 + 0.5 * (0.013 * k as f64).sin();
+            StepNoise {
+                sigma_v: PAPER.sigma_v * r,
+                sigma_theta: PAPER.sigma_theta * r,
+                sigma_beta: PAPER.sigma_beta / r,
+            }
+        })
+        .collect()
+}
+
+fn push_all<M: MomentModel>(mut model: M, steps: &[Step], noise: &[StepNoise]) -> M {
+    for (s, n) in steps.iter().zip(noise) {
+        model.push(s, n);
+    }
+    model
+}
+
+fn bench_models(c: &mut Criterion) {
+    let steps = curvy_path(STEPS);
+    let constant = vec![PAPER; STEPS];
+    let varying = varying_noise(STEPS);
+    let config = ModelConfig::default();
+
+    let mut group = c.benchmark_group("model_1M_steps");
+    group.throughput(Throughput::Elements(STEPS as u64));
+    group.sample_size(20);
+
+    macro_rules! case {
+        ($name:expr, $make:expr, $noise:expr) => {
+            group.bench_function($name, |b| {
+                b.iter_batched(
+                    || $make,
+                    |m| black_box(push_all(m, black_box(&steps), black_box($noise)).moments()),
+                    BatchSize::SmallInput,
+                )
+            });
+        };
+    }
+    case!("exact/constant_sigmas", ExactPropagator::new(&config), &constant);
+    case!("exact/per_step_sigmas", ExactPropagator::new(&config), &varying);
+    case!(
+        "exact_via_propagator_enum/constant_sigmas",
+        Propagator::new(driftcast::model::ModelKind::Exact, &config),
+        &constant
+    );
+    case!("paper/constant_sigmas", PaperPropagator::new(&config), &constant);
+    case!("linearized/constant_sigmas", LinearizedPropagator::new(&config), &constant);
+    group.finish();
+}
+
+criterion_group!(benches, bench_models);
+criterion_main!(benches);

@@ -118,7 +118,12 @@ impl MomentModel for ExactPropagator {
         // Mean error: Σ v c (A p − 1); for measured input the unbiased estimate divides by A p (§4).
         let weight = match self.input {
             InputKind::Reference => -ap_deficit,
-            InputKind::Measured => -ap_deficit / ap,
+            // (Ap − 1)/(Ap) is singular where Ap → 0 (huge heading sd: the measurements carry no
+            // direction information), and `ap = 1 − deficit` is only known to absolute precision
+            // ε there. Unguarded, Ap rounding to 0 gave −inf, and NaN from 0·inf or inf − inf
+            // (e.g. a fix with heading_sd = 10, or σβ ≈ 10). Below ε the value of Ap is pure
+            // rounding, so bounding |Ap| ≥ ε loses nothing and keeps the moments finite.
+            InputKind::Measured => -ap_deficit / if ap.abs() < f64::EPSILON { f64::EPSILON.copysign(ap) } else { ap },
         };
         self.mean_x += v * c * weight;
         self.mean_y += v * s * weight;

@@ -19,10 +19,7 @@ pub struct LinearizedPropagator {
 
 impl LinearizedPropagator {
     pub fn new(config: &ModelConfig) -> Self {
-        let mut model = Self {
-            heading: 0.0,
-            p: Matrix3::zeros(),
-        };
+        let mut model = Self { heading: 0.0, p: Matrix3::zeros() };
         model.reset(&config.origin);
         model
     }

@@ -52,29 +52,12 @@ impl Moments {
     /// The error ellipse at `confidence` (in (0, 1)); a model without `cov_xy` gives an
     /// axis-aligned ellipse.
     pub fn ellipse(&self, confidence: f64) -> Ellipse {
-        Ellipse::from_covariance(
-            self.var_x,
-            self.var_y,
-            self.cov_xy.unwrap_or(0.0),
-            confidence,
-        )
+        Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
     }
 }
 
 /// Which of the three models.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    Hash,
-    PartialOrd,
-    Ord,
-    Serialize,
-    Deserialize,
-    utoipa::ToSchema,
-)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelKind {
     /// Exact mean and covariance (spec §2).

@@ -19,11 +19,7 @@ use crate::formats::Trajectory;
 const EPS: f64 = f64::EPSILON;
 
 /// The paper's Table 2 sigmas (KITTI, 10 Hz): sigma_v, sigma_theta, sigma_beta.
-const PAPER: StepNoise = StepNoise {
-    sigma_v: 0.01,
-    sigma_theta: 0.0005,
-    sigma_beta: 0.005,
-};
+const PAPER: StepNoise = StepNoise { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005 };
 
 // ------------------------------------------------------------------------------------------
 // Helpers: paths, noise schedules, running a model
@@ -49,11 +45,7 @@ fn cf(dist: Distribution, sd: f64, t: f64) -> f64 {
 }
 
 fn config(dist: Distribution, input: InputKind, origin: Origin) -> ModelConfig {
-    ModelConfig {
-        distribution: dist,
-        input,
-        origin,
-    }
+    ModelConfig { distribution: dist, input, origin }
 }
 
 /// Run one model over a path; the moments after every step.
@@ -69,18 +61,8 @@ fn run(kind: ModelKind, config: &ModelConfig, steps: &[Step], noise: &[StepNoise
         .collect()
 }
 
-fn run_exact(
-    dist: Distribution,
-    origin: Origin,
-    steps: &[Step],
-    noise: &[StepNoise],
-) -> Vec<Moments> {
-    run(
-        ModelKind::Exact,
-        &config(dist, InputKind::Reference, origin),
-        steps,
-        noise,
-    )
+fn run_exact(dist: Distribution, origin: Origin, steps: &[Step], noise: &[StepNoise]) -> Vec<Moments> {
+    run(ModelKind::Exact, &config(dist, InputKind::Reference, origin), steps, noise)
 }
 
 /// Random path of spec-sized steps: v in [0, 2], theta in ±0.3, beta in ±0.05.
@@ -95,13 +77,7 @@ fn random_path(rng: &mut StdRng, n: usize) -> Vec<Step> {
 }
 
 /// Random per-step sigmas, each uniform in its range.
-fn random_noise(
-    rng: &mut StdRng,
-    n: usize,
-    sv: (f64, f64),
-    st: (f64, f64),
-    sb: (f64, f64),
-) -> Vec<StepNoise> {
+fn random_noise(rng: &mut StdRng, n: usize, sv: (f64, f64), st: (f64, f64), sb: (f64, f64)) -> Vec<StepNoise> {
     (0..n)
         .map(|_| StepNoise {
             sigma_v: rng.random_range(sv.0..=sv.1),
@@ -155,13 +131,7 @@ struct Factors {
 fn factors(dist: Distribution, noise: &[StepNoise], heading_sd: f64) -> Factors {
     let s0 = heading_sd * heading_sd;
     let (mut big_a, mut big_b) = ((-0.5 * s0).exp(), (-2.0 * s0).exp());
-    let mut f = Factors {
-        a: vec![],
-        p: vec![],
-        q: vec![],
-        big_a: vec![],
-        big_b: vec![],
-    };
+    let mut f = Factors { a: vec![], p: vec![], q: vec![], big_a: vec![], big_b: vec![] };
     for n in noise {
         let a = cf(dist, n.sigma_theta, 1.0);
         big_a *= a;
@@ -191,12 +161,7 @@ struct Reference {
 /// over pairs i < k, `M_ik = Π_{i<j≤k} a_j p_i p_k` multiplied out pair by pair (no recursion,
 /// no division) and `P_ik = B_i M_ik`. The trigonometry uses the angle sums and differences
 /// directly. Prefix sums are accumulated step by step, so all n steps cost O(n²) in total.
-fn brute_force_raw(
-    dist: Distribution,
-    steps: &[Step],
-    noise: &[StepNoise],
-    origin: &Origin,
-) -> Vec<Reference> {
+fn brute_force_raw(dist: Distribution, steps: &[Step], noise: &[StepNoise], origin: &Origin) -> Vec<Reference> {
     let phi = courses(steps, origin.heading);
     let f = factors(dist, noise, origin.heading_sd);
     let (mut ex, mut ey, mut exx, mut eyy, mut exy) = (0.0, 0.0, 0.0, 0.0, 0.0);
@@ -278,9 +243,7 @@ fn ln_cf(dist: Distribution, sd: f64, t: f64) -> f64 {
                 // ln(sin x / x) = −x²/6 − x⁴/180 − x⁶/2835 − x⁸/37800 − x¹⁰/467775 − 691x¹²/3831077250 …;
                 // the first omitted term is < 1e-16 of the sum for x < 0.1.
                 let x2 = x * x;
-                -x2 * (1.0 / 6.0
-                    + x2 * (1.0 / 180.0
-                        + x2 * (1.0 / 2835.0 + x2 * (1.0 / 37800.0 + x2 / 467775.0))))
+                -x2 * (1.0 / 6.0 + x2 * (1.0 / 180.0 + x2 * (1.0 / 2835.0 + x2 * (1.0 / 37800.0 + x2 / 467775.0))))
             } else {
                 let f = x.sin() / x;
                 assert!(f > 0.0, "ln_cf: f ≤ 0");
@@ -296,26 +259,12 @@ fn ln_cf(dist: Distribution, sd: f64, t: f64) -> f64 {
 /// built from both orders `Cov(X_i, Y_k) + Cov(Y_i, X_k)` with their own product formulas.
 /// Cancellation now happens per pair (~v² against ~v²·s), not over the whole drive, and the
 /// characteristic-function products are taken in log space ([`ln_cf`]) so they carry no drift.
-fn brute_force_centred(
-    dist: Distribution,
-    steps: &[Step],
-    noise: &[StepNoise],
-    origin: &Origin,
-) -> Vec<Reference> {
+fn brute_force_centred(dist: Distribution, steps: &[Step], noise: &[StepNoise], origin: &Origin) -> Vec<Reference> {
     let phi = courses(steps, origin.heading);
     let s0 = origin.heading_sd * origin.heading_sd;
-    let la: Vec<f64> = noise
-        .iter()
-        .map(|n| ln_cf(dist, n.sigma_theta, 1.0))
-        .collect();
-    let lp: Vec<f64> = noise
-        .iter()
-        .map(|n| ln_cf(dist, n.sigma_beta, 1.0))
-        .collect();
-    let lq: Vec<f64> = noise
-        .iter()
-        .map(|n| ln_cf(dist, n.sigma_beta, 2.0))
-        .collect();
+    let la: Vec<f64> = noise.iter().map(|n| ln_cf(dist, n.sigma_theta, 1.0)).collect();
+    let lp: Vec<f64> = noise.iter().map(|n| ln_cf(dist, n.sigma_beta, 1.0)).collect();
+    let lq: Vec<f64> = noise.iter().map(|n| ln_cf(dist, n.sigma_beta, 2.0)).collect();
     // ln A_i, ln B_i including the initial-heading factors.
     let (mut la_sum, mut lb_sum) = (-0.5 * s0, -2.0 * s0);
     let (big_la, big_lb): (Vec<f64>, Vec<f64>) = noise
@@ -365,13 +314,7 @@ fn brute_force_centred(
             cov_xy += (exy - mx_i * my_k) + (eyx - my_i * mx_k);
         }
         out.push(Reference {
-            m: Moments {
-                mean_x,
-                mean_y,
-                var_x,
-                var_y,
-                cov_xy: Some(cov_xy),
-            },
+            m: Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy) },
             scale_mean: abs_mean,
             scale_xx: 0.0,
             scale_yy: 0.0,
@@ -401,49 +344,23 @@ fn assert_close(what: &str, got: f64, want: f64, tol: f64) {
 /// `4·n·ε·scale`. We also assert that this allowance stays well below the 1e-10 relative part
 /// for the variances, i.e. that the chosen sigmas make the raw form well-conditioned and the
 /// comparison really is 1e-10-relative.
-fn check_against_raw(
-    label: &str,
-    dist: Distribution,
-    steps: &[Step],
-    noise: &[StepNoise],
-    origin: Origin,
-) {
+fn check_against_raw(label: &str, dist: Distribution, steps: &[Step], noise: &[StepNoise], origin: Origin) {
     let exact = run_exact(dist, origin, steps, noise);
     let brute = brute_force_raw(dist, steps, noise, &origin);
     let rel = 1e-10;
     for (k, (e, b)) in exact.iter().zip(&brute).enumerate() {
         let round = 4.0 * (k + 1) as f64 * EPS;
         let at = |q: &str| format!("{label} {dist:?} step {}: {q}", k + 1);
-        assert_close(
-            &at("mean_x"),
-            e.mean_x,
-            b.m.mean_x,
-            rel * b.m.mean_x.abs() + round * b.scale_mean,
-        );
-        assert_close(
-            &at("mean_y"),
-            e.mean_y,
-            b.m.mean_y,
-            rel * b.m.mean_y.abs() + round * b.scale_mean,
-        );
-        for (q, got, want, scale) in [
-            ("var_x", e.var_x, b.m.var_x, b.scale_xx),
-            ("var_y", e.var_y, b.m.var_y, b.scale_yy),
-        ] {
-            assert!(
-                round * scale <= 0.1 * rel * want,
-                "{}: raw form ill-conditioned",
-                at(q)
-            );
+        assert_close(&at("mean_x"), e.mean_x, b.m.mean_x, rel * b.m.mean_x.abs() + round * b.scale_mean);
+        assert_close(&at("mean_y"), e.mean_y, b.m.mean_y, rel * b.m.mean_y.abs() + round * b.scale_mean);
+        for (q, got, want, scale) in
+            [("var_x", e.var_x, b.m.var_x, b.scale_xx), ("var_y", e.var_y, b.m.var_y, b.scale_yy)]
+        {
+            assert!(round * scale <= 0.1 * rel * want, "{}: raw form ill-conditioned", at(q));
             assert_close(&at(q), got, want, rel * want.abs() + round * scale);
         }
         let (got, want) = (e.cov_xy.unwrap(), b.m.cov_xy.unwrap());
-        assert_close(
-            &at("cov_xy"),
-            got,
-            want,
-            rel * want.abs() + round * b.scale_xy,
-        );
+        assert_close(&at("cov_xy"), got, want, rel * want.abs() + round * b.scale_xy);
     }
 }
 
@@ -456,18 +373,8 @@ fn exact_matches_raw_double_sum_on_random_paths_all_families() {
                 let n = 200;
                 let steps = random_path(&mut rng, n);
                 let noise = random_noise(&mut rng, n, (0.1, 0.1), (0.05, 0.3), (0.05, 0.2));
-                let origin = Origin {
-                    heading: rng.random_range(-3.0..3.0),
-                    heading_sd,
-                    ..Origin::default()
-                };
-                check_against_raw(
-                    &format!("heading_sd {heading_sd}"),
-                    dist,
-                    &steps,
-                    &noise,
-                    origin,
-                );
+                let origin = Origin { heading: rng.random_range(-3.0..3.0), heading_sd, ..Origin::default() };
+                check_against_raw(&format!("heading_sd {heading_sd}"), dist, &steps, &noise, origin);
             }
         }
     }
@@ -480,13 +387,7 @@ fn exact_matches_raw_double_sum_on_random_paths_all_families() {
 /// (≈ √(n²/2)·ε·v² absolute against a variance ~n²·v²·s): ~1e-11 relative, so 1e-9 is safe. Scales: variances relative to themselves, the
 /// covariance relative to sqrt(var_x var_y) (it crosses zero), the means relative to the sum of
 /// their absolute terms Σ|v (A p − 1)| (they cross zero too).
-fn check_against_centred(
-    label: &str,
-    dist: Distribution,
-    steps: &[Step],
-    noise: &[StepNoise],
-    origin: Origin,
-) {
+fn check_against_centred(label: &str, dist: Distribution, steps: &[Step], noise: &[StepNoise], origin: Origin) {
     let exact = run_exact(dist, origin, steps, noise);
     let brute = brute_force_centred(dist, steps, noise, &origin);
     let rel = 1e-9;
@@ -497,12 +398,7 @@ fn check_against_centred(
         assert_close(&at("var_x"), e.var_x, b.m.var_x, rel * b.m.var_x);
         assert_close(&at("var_y"), e.var_y, b.m.var_y, rel * b.m.var_y);
         let cov_scale = (b.m.var_x * b.m.var_y).sqrt();
-        assert_close(
-            &at("cov_xy"),
-            e.cov_xy.unwrap(),
-            b.m.cov_xy.unwrap(),
-            rel * cov_scale,
-        );
+        assert_close(&at("cov_xy"), e.cov_xy.unwrap(), b.m.cov_xy.unwrap(), rel * cov_scale);
     }
 }
 
@@ -512,27 +408,11 @@ fn exact_matches_centred_double_sum_at_paper_sigmas_all_families() {
     let n = 600;
     for dist in Distribution::ALL {
         for heading_sd in [0.0, 0.002] {
-            let origin = Origin {
-                heading: 0.7,
-                heading_sd,
-                ..Origin::default()
-            };
+            let origin = Origin { heading: 0.7, heading_sd, ..Origin::default() };
             let steps = curvy_path(n);
-            check_against_centred(
-                "curvy, constant",
-                dist,
-                &steps,
-                &constant_noise(n, PAPER),
-                origin,
-            );
+            check_against_centred("curvy, constant", dist, &steps, &constant_noise(n, PAPER), origin);
             let steps = random_path(&mut rng, n);
-            let noise = random_noise(
-                &mut rng,
-                n,
-                (0.005, 0.015),
-                (0.00025, 0.00075),
-                (0.0025, 0.0075),
-            );
+            let noise = random_noise(&mut rng, n, (0.005, 0.015), (0.00025, 0.00075), (0.0025, 0.0075));
             check_against_centred("random, per-step", dist, &steps, &noise, origin);
         }
     }
@@ -549,59 +429,22 @@ fn straight_line_without_heading_noise_has_var_x_n_sigma_v_squared() {
     // y^m ≡ 0, no bias, no covariance — exactly.
     let n = 500;
     let sigma_v = 0.1;
-    let steps: Vec<Step> = (0..n)
-        .map(|k| Step {
-            v: 0.5 + (k % 7) as f64 * 0.3,
-            theta: 0.0,
-            beta: 0.0,
-        })
-        .collect();
-    let noise = constant_noise(
-        n,
-        StepNoise {
-            sigma_v,
-            sigma_theta: 0.0,
-            sigma_beta: 0.0,
-        },
-    );
+    let steps: Vec<Step> = (0..n).map(|k| Step { v: 0.5 + (k % 7) as f64 * 0.3, theta: 0.0, beta: 0.0 }).collect();
+    let noise = constant_noise(n, StepNoise { sigma_v, sigma_theta: 0.0, sigma_beta: 0.0 });
     for dist in Distribution::ALL {
         for kind in [ModelKind::Exact, ModelKind::Linearized] {
-            let out = run(
-                kind,
-                &config(dist, InputKind::Reference, Origin::default()),
-                &steps,
-                &noise,
-            );
+            let out = run(kind, &config(dist, InputKind::Reference, Origin::default()), &steps, &noise);
             for (k, m) in out.iter().enumerate() {
                 let want = (k + 1) as f64 * sigma_v * sigma_v;
-                assert_close(
-                    &format!("{kind:?} {dist:?} var_x step {}", k + 1),
-                    m.var_x,
-                    want,
-                    1e-12 * want,
-                );
-                assert_eq!(
-                    (m.var_y, m.cov_xy, m.mean_x, m.mean_y),
-                    (0.0, Some(0.0), 0.0, 0.0),
-                    "{kind:?} {dist:?}"
-                );
+                assert_close(&format!("{kind:?} {dist:?} var_x step {}", k + 1), m.var_x, want, 1e-12 * want);
+                assert_eq!((m.var_y, m.cov_xy, m.mean_x, m.mean_y), (0.0, Some(0.0), 0.0, 0.0), "{kind:?} {dist:?}");
             }
         }
         // The paper's Cauchy–Schwarz bound is 2n·Σσ_v² = 2n² σ_v² here: a bound, not the value.
-        let out = run(
-            ModelKind::Paper,
-            &config(dist, InputKind::Reference, Origin::default()),
-            &steps,
-            &noise,
-        );
+        let out = run(ModelKind::Paper, &config(dist, InputKind::Reference, Origin::default()), &steps, &noise);
         for (k, m) in out.iter().enumerate() {
             let nn = (k + 1) as f64;
-            assert_close(
-                "paper var_x",
-                m.var_x,
-                2.0 * nn * nn * sigma_v * sigma_v,
-                1e-12 * m.var_x,
-            );
+            assert_close("paper var_x", m.var_x, 2.0 * nn * nn * sigma_v * sigma_v, 1e-12 * m.var_x);
             assert_eq!((m.var_y, m.mean_x, m.mean_y), (0.0, 0.0, 0.0));
         }
     }
@@ -614,24 +457,8 @@ fn zero_noise_gives_exactly_zero_moments_for_all_models() {
     for kind in ModelKind::ALL {
         for dist in Distribution::ALL {
             for input in [InputKind::Reference, InputKind::Measured] {
-                for m in run(
-                    kind,
-                    &config(
-                        dist,
-                        input,
-                        Origin {
-                            heading: 1.0,
-                            ..Origin::default()
-                        },
-                    ),
-                    &steps,
-                    &noise,
-                ) {
-                    assert_eq!(
-                        (m.mean_x, m.mean_y, m.var_x, m.var_y),
-                        (0.0, 0.0, 0.0, 0.0),
-                        "{kind:?} {dist:?}"
-                    );
+                for m in run(kind, &config(dist, input, Origin { heading: 1.0, ..Origin::default() }), &steps, &noise) {
+                    assert_eq!((m.mean_x, m.mean_y, m.var_x, m.var_y), (0.0, 0.0, 0.0, 0.0), "{kind:?} {dist:?}");
                     assert!(m.cov_xy.is_none_or(|c| c == 0.0), "{kind:?} {dist:?}");
                 }
             }
@@ -679,11 +506,7 @@ fn sample_stats(ex: &[f64], ey: &[f64]) -> McStats {
     let (m2x, m2y) = (central(ex, mx, 2), central(ey, my, 2));
     let (m4x, m4y) = (central(ex, mx, 4), central(ey, my, 4));
     // The sample covariance is the mean of z = dx·dy; its sd is sd(z)/√R.
-    let z: Vec<f64> = ex
-        .iter()
-        .zip(ey)
-        .map(|(x, y)| (x - mx) * (y - my))
-        .collect();
+    let z: Vec<f64> = ex.iter().zip(ey).map(|(x, y)| (x - mx) * (y - my)).collect();
     let mz = mean(&z);
     let m2z = central(&z, mz, 2);
     let unbias = r / (r - 1.0);
@@ -692,10 +515,7 @@ fn sample_stats(ex: &[f64], ey: &[f64]) -> McStats {
         se_mean: [(m2x * unbias / r).sqrt(), (m2y * unbias / r).sqrt()],
         var: [m2x * unbias, m2y * unbias],
         // sd of the sample variance ≈ sqrt((m4 − σ⁴)/R), from the sample fourth central moment.
-        se_var: [
-            ((m4x - m2x * m2x) / r).sqrt(),
-            ((m4y - m2y * m2y) / r).sqrt(),
-        ],
+        se_var: [((m4x - m2x * m2x) / r).sqrt(), ((m4y - m2y * m2y) / r).sqrt()],
         cov: mz * unbias,
         se_cov: (m2z / r).sqrt(),
     }
@@ -735,10 +555,7 @@ fn monte_carlo(
     let mut ex = vec![Vec::with_capacity(runs); checkpoints.len()];
     let mut ey = vec![Vec::with_capacity(runs); checkpoints.len()];
     for _ in 0..runs {
-        let (z1, z2): (f64, f64) = (
-            StandardNormal.sample(&mut rng),
-            StandardNormal.sample(&mut rng),
-        );
+        let (z1, z2): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
         let (mut x, mut y) = (l11 * z1, l21 * z1 + l22 * z2);
         let e0: f64 = origin.heading_sd * Sampler::<f64>::sample(&StandardNormal, &mut rng);
         let mut psi = origin.heading + e0;
@@ -756,34 +573,20 @@ fn monte_carlo(
             }
         }
     }
-    ex.iter()
-        .zip(&ey)
-        .map(|(x, y)| sample_stats(x, y))
-        .collect()
+    ex.iter().zip(&ey).map(|(x, y)| sample_stats(x, y)).collect()
 }
 
 /// Exact model vs simulation at every 10th step: means within 4 standard errors, variances and
 /// covariance within 5. Also asserts the bias is resolved (> 10 standard errors at the end), so
 /// the test would reject a zero-mean model such as the linearized one.
-fn assert_exact_matches_monte_carlo(
-    dist: Distribution,
-    noise: &[StepNoise],
-    origin: Origin,
-    runs: usize,
-    seed: u64,
-) {
+fn assert_exact_matches_monte_carlo(dist: Distribution, noise: &[StepNoise], origin: Origin, runs: usize, seed: u64) {
     let steps = curvy_path(noise.len());
     let checkpoints: Vec<usize> = (1..=noise.len() / 10).map(|j| 10 * j).collect();
     let exact = run_exact(dist, origin, &steps, noise);
     let mc = monte_carlo(dist, &steps, noise, &origin, runs, seed, &checkpoints);
     for (&k, s) in checkpoints.iter().zip(&mc) {
         let m = &exact[k - 1];
-        let at = |q: &str| {
-            format!(
-                "{dist:?} heading_sd {} step {k}: {q} (MC {s:?})",
-                origin.heading_sd
-            )
-        };
+        let at = |q: &str| format!("{dist:?} heading_sd {} step {k}: {q} (MC {s:?})", origin.heading_sd);
         assert_close(&at("mean_x"), m.mean_x, s.mean[0], 4.0 * s.se_mean[0]);
         assert_close(&at("mean_y"), m.mean_y, s.mean[1], 4.0 * s.se_mean[1]);
         assert_close(&at("var_x"), m.var_x, s.var[0], 5.0 * s.se_var[0]);
@@ -791,22 +594,13 @@ fn assert_exact_matches_monte_carlo(
         assert_close(&at("cov_xy"), m.cov_xy.unwrap(), s.cov, 5.0 * s.se_cov);
     }
     let last = mc.last().unwrap();
-    let bias_z = (last.mean[0] / last.se_mean[0])
-        .abs()
-        .max((last.mean[1] / last.se_mean[1]).abs());
-    assert!(
-        bias_z > 10.0,
-        "{dist:?}: bias not resolved by the simulation ({bias_z:.1} SE)"
-    );
+    let bias_z = (last.mean[0] / last.se_mean[0]).abs().max((last.mean[1] / last.se_mean[1]).abs());
+    assert!(bias_z > 10.0, "{dist:?}: bias not resolved by the simulation ({bias_z:.1} SE)");
 }
 
 /// Heading noise large enough for a bias of several standard errors (σθ = 0.03 rad/step over
 /// 100 steps: heading sd 0.3 rad at the end).
-const MC_NOISE: StepNoise = StepNoise {
-    sigma_v: 0.05,
-    sigma_theta: 0.03,
-    sigma_beta: 0.02,
-};
+const MC_NOISE: StepNoise = StepNoise { sigma_v: 0.05, sigma_theta: 0.03, sigma_beta: 0.02 };
 const MC_RUNS: usize = 30_000;
 
 #[test]
@@ -819,13 +613,7 @@ fn exact_matches_monte_carlo_gaussian_with_per_step_sigmas() {
             sigma_beta: 0.01 + 0.02 * ((k % 3) as f64 / 2.0),
         })
         .collect();
-    assert_exact_matches_monte_carlo(
-        Distribution::Gaussian,
-        &noise,
-        Origin::default(),
-        MC_RUNS,
-        11,
-    );
+    assert_exact_matches_monte_carlo(Distribution::Gaussian, &noise, Origin::default(), MC_RUNS, 11);
 }
 
 #[test]
@@ -854,19 +642,9 @@ fn exact_matches_monte_carlo_laplace() {
 fn exact_matches_monte_carlo_with_initial_heading_sd_and_position_cov() {
     // The origin of a fix: heading sd 0.2 rad (Gaussian, as the model assumes for every family)
     // and a correlated position covariance; checked for a non-Gaussian step noise too.
-    let origin = Origin {
-        heading: 0.4,
-        heading_sd: 0.2,
-        position_cov: [[0.3, 0.1], [0.1, 0.2]],
-    };
+    let origin = Origin { heading: 0.4, heading_sd: 0.2, position_cov: [[0.3, 0.1], [0.1, 0.2]] };
     for (dist, seed) in [(Distribution::Gaussian, 14), (Distribution::Laplace, 15)] {
-        assert_exact_matches_monte_carlo(
-            dist,
-            &constant_noise(100, MC_NOISE),
-            origin,
-            MC_RUNS,
-            seed,
-        );
+        assert_exact_matches_monte_carlo(dist, &constant_noise(100, MC_NOISE), origin, MC_RUNS, seed);
     }
 }
 
@@ -886,11 +664,7 @@ fn measured_input_mean_estimate_is_unbiased() {
     let n = 100;
     let runs = 20_000;
     let steps = curvy_path(n);
-    let sigma = StepNoise {
-        sigma_v: 0.05,
-        sigma_theta: 0.1,
-        sigma_beta: 0.05,
-    };
+    let sigma = StepNoise { sigma_v: 0.05, sigma_theta: 0.1, sigma_beta: 0.05 };
     let noise = constant_noise(n, sigma);
     let truth = brute_force_raw(dist, &steps, &noise, &Origin::default());
     let checkpoints: Vec<usize> = (1..=10).map(|j| 10 * j).collect();
@@ -930,20 +704,45 @@ fn measured_input_mean_estimate_is_unbiased() {
         let want = [truth[k - 1].m.mean_x, truth[k - 1].m.mean_y];
         for axis in 0..2 {
             let (got, se) = mean_se(&est[j][axis]);
-            assert_close(
-                &format!("measured-input mean, axis {axis}, step {k}"),
-                got,
-                want[axis],
-                4.0 * se,
-            );
+            assert_close(&format!("measured-input mean, axis {axis}, step {k}"), got, want[axis], 4.0 * se);
             let (p, se) = mean_se(&plug[j][axis]);
             plug_in_z = plug_in_z.max(((p - want[axis]) / se).abs());
         }
     }
-    assert!(
-        plug_in_z > 10.0,
-        "the plug-in (reference-weight) estimate should be biased: {plug_in_z:.1} SE"
-    );
+    assert!(plug_in_z > 10.0, "the plug-in (reference-weight) estimate should be biased: {plug_in_z:.1} SE");
+}
+
+#[test]
+fn measured_input_stays_finite_when_heading_information_is_lost() {
+    // Regression (found by the proptest below): with input Measured the weight (Ap − 1)/(Ap)
+    // divided by an A·p that had rounded to 0 — a fix with heading_sd = 10 rad ("heading
+    // unknown"), or σβ ≈ 10 — giving −inf, then NaN from 0·inf (a zero-length step) or
+    // inf − inf, which JSON cannot carry. Now the moments stay finite.
+    let steps = [
+        Step { v: 0.0, theta: 0.0, beta: 0.0 },
+        Step { v: 1.0, theta: 0.1, beta: 0.0 },
+        Step { v: -1.0, theta: 0.0, beta: 0.0 },
+    ];
+    let cases = [
+        (
+            Origin { heading_sd: 10.0, ..Origin::default() },
+            StepNoise { sigma_v: 0.1, sigma_theta: 0.01, sigma_beta: 0.01 },
+        ),
+        (Origin::default(), StepNoise { sigma_v: 0.0, sigma_theta: 0.0, sigma_beta: 9.9 }),
+        // Uniform noise with h = π: f(1) = sin(π)/π is exactly the singular point.
+        (
+            Origin::default(),
+            StepNoise { sigma_v: 0.0, sigma_theta: std::f64::consts::PI / 3f64.sqrt(), sigma_beta: 0.0 },
+        ),
+    ];
+    for dist in Distribution::ALL {
+        for (origin, noise) in cases {
+            let out = run(ModelKind::Exact, &config(dist, InputKind::Measured, origin), &steps, &[noise; 3]);
+            for m in out {
+                assert!(m.mean_x.is_finite() && m.mean_y.is_finite(), "{dist:?} {origin:?} {noise:?}: {m:?}");
+            }
+        }
+    }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -962,11 +761,7 @@ fn paper_mean_equals_exact_mean_to_first_order_on_kitti_sigmas() {
     let n = 3000;
     let steps = curvy_path(n);
     let noise = constant_noise(n, PAPER);
-    let cfg = config(
-        Distribution::Gaussian,
-        InputKind::Reference,
-        Origin::default(),
-    );
+    let cfg = config(Distribution::Gaussian, InputKind::Reference, Origin::default());
     let exact = run(ModelKind::Exact, &cfg, &steps, &noise);
     let paper = run(ModelKind::Paper, &cfg, &steps, &noise);
     let phi = courses(&steps, 0.0);
@@ -983,20 +778,14 @@ fn paper_mean_equals_exact_mean_to_first_order_on_kitti_sigmas() {
         for (axis, pe, ee, d) in [("x", p.mean_x, e.mean_x, dx), ("y", p.mean_y, e.mean_y, dy)] {
             let at = format!("step {}: mean_{axis}", k + 1);
             assert_close(&format!("{at} identity"), pe - ee, d, 1e-7 * abs_d + round);
-            assert!(
-                (pe - ee).abs() <= one_minus_c * abs_exact + round,
-                "{at}: not first-order close"
-            );
+            assert!((pe - ee).abs() <= one_minus_c * abs_exact + round, "{at}: not first-order close");
         }
     }
     // On this path the final means do not cancel: the relative difference is O(s_max).
     let s_max = n as f64 * PAPER.sigma_theta.powi(2) + PAPER.sigma_beta.powi(2);
     let (e, p) = (exact[n - 1], paper[n - 1]);
     let rel = ((p.mean_x - e.mean_x).hypot(p.mean_y - e.mean_y)) / e.mean_x.hypot(e.mean_y);
-    assert!(
-        rel < 10.0 * s_max,
-        "relative difference {rel:e} vs s_max {s_max:e}"
-    );
+    assert!(rel < 10.0 * s_max, "relative difference {rel:e} vs s_max {s_max:e}");
 }
 
 /// The paper's eq. (24) variance is a Cauchy–Schwarz bound: it must dominate the exact variance
@@ -1005,10 +794,7 @@ fn paper_mean_equals_exact_mean_to_first_order_on_kitti_sigmas() {
 /// overridden by the trajectory's per-step sigmas. The only slack is rounding of the exact
 /// variance, 1e-12 relative.
 pub(crate) fn assert_bound_dominates(traj: &Trajectory, noise: &StepNoise) {
-    let origin = Origin {
-        heading: traj.initial_heading.unwrap_or(0.0),
-        ..Origin::default()
-    };
+    let origin = Origin { heading: traj.initial_heading.unwrap_or(0.0), ..Origin::default() };
     let cfg = config(Distribution::Gaussian, InputKind::Reference, origin);
     let mut exact = ExactPropagator::new(&cfg);
     let mut paper = PaperPropagator::new(&cfg);
@@ -1017,20 +803,8 @@ pub(crate) fn assert_bound_dominates(traj: &Trajectory, noise: &StepNoise) {
         exact.push(&step, &sig);
         paper.push(&step, &sig);
         let (e, p) = (exact.moments(), paper.moments());
-        assert!(
-            p.var_x >= e.var_x * (1.0 - 1e-12),
-            "step {}: bound var_x {} < exact {}",
-            i + 1,
-            p.var_x,
-            e.var_x
-        );
-        assert!(
-            p.var_y >= e.var_y * (1.0 - 1e-12),
-            "step {}: bound var_y {} < exact {}",
-            i + 1,
-            p.var_y,
-            e.var_y
-        );
+        assert!(p.var_x >= e.var_x * (1.0 - 1e-12), "step {}: bound var_x {} < exact {}", i + 1, p.var_x, e.var_x);
+        assert!(p.var_y >= e.var_y * (1.0 - 1e-12), "step {}: bound var_y {} < exact {}", i + 1, p.var_y, e.var_y);
     }
 }
 
@@ -1058,11 +832,7 @@ fn paper_variance_bound_dominates_exact_variance_on_long_curvy_paths() {
         })
         .collect();
     let mut traj = trajectory(&steps, Some(1.2));
-    traj.sigmas.sigma_beta = Some(
-        (0..4000)
-            .map(|k| if k % 100 < 50 { 0.005 } else { 0.0005 })
-            .collect(),
-    );
+    traj.sigmas.sigma_beta = Some((0..4000).map(|k| if k % 100 < 50 { 0.005 } else { 0.0005 }).collect());
     assert_bound_dominates(&traj, &PAPER);
 }
 
@@ -1073,11 +843,7 @@ fn paper_variance_bound_dominates_exact_variance_on_long_curvy_paths() {
 /// Largest relative difference of the linearized covariance from the exact one over all steps
 /// (variances relative to themselves, covariance relative to sqrt(var_x var_y)).
 fn linearized_rel_diff(steps: &[Step], noise: &[StepNoise]) -> f64 {
-    let cfg = config(
-        Distribution::Gaussian,
-        InputKind::Reference,
-        Origin::default(),
-    );
+    let cfg = config(Distribution::Gaussian, InputKind::Reference, Origin::default());
     let exact = run(ModelKind::Exact, &cfg, steps, noise);
     let lin = run(ModelKind::Linearized, &cfg, steps, noise);
     exact
@@ -1101,27 +867,12 @@ fn linearized_covariance_equals_exact_to_first_order_for_tiny_noise() {
     // accept anything between 50 and 200, which excludes a linear (×10) or no convergence.
     let n = 200;
     let steps = curvy_path(n);
-    let scaled = |sc: f64| {
-        constant_noise(
-            n,
-            StepNoise {
-                sigma_v: sc,
-                sigma_theta: sc,
-                sigma_beta: 2.0 * sc,
-            },
-        )
-    };
-    let (small, large) = (
-        linearized_rel_diff(&steps, &scaled(1e-4)),
-        linearized_rel_diff(&steps, &scaled(1e-3)),
-    );
+    let scaled = |sc: f64| constant_noise(n, StepNoise { sigma_v: sc, sigma_theta: sc, sigma_beta: 2.0 * sc });
+    let (small, large) = (linearized_rel_diff(&steps, &scaled(1e-4)), linearized_rel_diff(&steps, &scaled(1e-3)));
     // Sanity of the first-order claim: at σ = 1e-3 over 200 steps the difference is still small.
     assert!(large < 1e-2, "relative difference at σ = 1e-3: {large:e}");
     let ratio = large / small;
-    assert!(
-        (50.0..200.0).contains(&ratio),
-        "difference shrinks by {ratio} (small {small:e}, large {large:e})"
-    );
+    assert!((50.0..200.0).contains(&ratio), "difference shrinks by {ratio} (small {small:e}, large {large:e})");
 }
 
 #[test]
@@ -1130,19 +881,8 @@ fn linearized_overestimates_variance_at_large_heading_noise() {
     // E[cos] factors < 1 damp the far-apart correlations; the EKF keeps them at full size).
     let n = 2000;
     let steps = curvy_path(n);
-    let noise = constant_noise(
-        n,
-        StepNoise {
-            sigma_v: 0.01,
-            sigma_theta: 0.05,
-            sigma_beta: 0.005,
-        },
-    );
-    let cfg = config(
-        Distribution::Gaussian,
-        InputKind::Reference,
-        Origin::default(),
-    );
+    let noise = constant_noise(n, StepNoise { sigma_v: 0.01, sigma_theta: 0.05, sigma_beta: 0.005 });
+    let cfg = config(Distribution::Gaussian, InputKind::Reference, Origin::default());
     let exact = run(ModelKind::Exact, &cfg, &steps, &noise);
     let lin = run(ModelKind::Linearized, &cfg, &steps, &noise);
     // Compared on the total variance var_x + var_y (the trace, rotation invariant): per axis the
@@ -1171,11 +911,7 @@ fn reset_equals_fresh_model_with_that_origin_bit_for_bit() {
     let before = random_path(&mut rng, 37);
     let after = random_path(&mut rng, 80);
     let noise = random_noise(&mut rng, 117, (0.0, 0.1), (0.0, 0.1), (0.0, 0.05));
-    let origin = Origin {
-        heading: -0.8,
-        heading_sd: 0.15,
-        position_cov: [[0.4, -0.1], [-0.1, 0.25]],
-    };
+    let origin = Origin { heading: -0.8, heading_sd: 0.15, position_cov: [[0.4, -0.1], [-0.1, 0.25]] };
     for kind in ModelKind::ALL {
         for dist in Distribution::ALL {
             for input in [InputKind::Reference, InputKind::Measured] {
@@ -1185,19 +921,11 @@ fn reset_equals_fresh_model_with_that_origin_bit_for_bit() {
                 }
                 used.reset(&origin);
                 let mut fresh = Propagator::new(kind, &config(dist, input, origin));
-                assert_eq!(
-                    used.moments(),
-                    fresh.moments(),
-                    "{kind:?} {dist:?} right after reset"
-                );
+                assert_eq!(used.moments(), fresh.moments(), "{kind:?} {dist:?} right after reset");
                 for (k, (s, n)) in after.iter().zip(&noise[37..]).enumerate() {
                     used.push(s, n);
                     fresh.push(s, n);
-                    assert_eq!(
-                        used.moments(),
-                        fresh.moments(),
-                        "{kind:?} {dist:?} {input:?} step {k} after reset"
-                    );
+                    assert_eq!(used.moments(), fresh.moments(), "{kind:?} {dist:?} {input:?} step {k} after reset");
                 }
             }
         }
@@ -1218,36 +946,20 @@ fn ellipse_semi_axes_are_scaled_eigenvalues_of_random_spd_matrices() {
     let k = chi2_2dof_quantile(0.95);
     for _ in 0..2000 {
         let scale = 10f64.powf(rng.random_range(-6.0..6.0));
-        let l = Matrix2::new(
-            rng.random_range(-1.0..1.0),
-            0.0,
-            rng.random_range(-1.0..1.0),
-            rng.random_range(-1.0..1.0),
-        );
+        let l =
+            Matrix2::new(rng.random_range(-1.0..1.0), 0.0, rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0));
         let sigma = (l * l.transpose()) * scale;
         let e = Ellipse::from_covariance(sigma[(0, 0)], sigma[(1, 1)], sigma[(0, 1)], 0.95);
         let eig = SymmetricEigen::new(sigma);
-        let (imax, imin) = if eig.eigenvalues[0] >= eig.eigenvalues[1] {
-            (0, 1)
-        } else {
-            (1, 0)
-        };
+        let (imax, imin) = if eig.eigenvalues[0] >= eig.eigenvalues[1] { (0, 1) } else { (1, 0) };
         let (lmax, lmin) = (eig.eigenvalues[imax], eig.eigenvalues[imin]);
         assert_close("major", e.semi_major * e.semi_major / k, lmax, 1e-12 * lmax);
-        assert_close(
-            "minor",
-            e.semi_minor * e.semi_minor / k,
-            lmin.max(0.0),
-            1e-12 * lmax,
-        );
+        assert_close("minor", e.semi_minor * e.semi_minor / k, lmin.max(0.0), 1e-12 * lmax);
         if lmax - lmin > 1e-6 * lmax {
             let u = eig.eigenvectors.column(imax);
             let (so, co) = e.orientation.sin_cos();
             let cross = (u[0] * so - u[1] * co).abs();
-            assert!(
-                cross <= 1e-12 * lmax / (lmax - lmin) + 1e-14,
-                "orientation off by {cross:e}"
-            );
+            assert!(cross <= 1e-12 * lmax / (lmax - lmin) + 1e-14, "orientation off by {cross:e}");
         }
     }
 }
@@ -1258,33 +970,15 @@ fn ellipse_semi_axes_are_scaled_eigenvalues_of_random_spd_matrices() {
 
 fn sigma_strategy() -> impl Strategy<Value = f64> {
     // Zero and the uniform's first zero of f(1) (h = π: sd = π/√3) are the interesting points.
-    prop_oneof![
-        Just(0.0),
-        Just(std::f64::consts::PI / 3f64.sqrt()),
-        0.0..10.0,
-        0.0..0.1
-    ]
+    prop_oneof![Just(0.0), Just(std::f64::consts::PI / 3f64.sqrt()), 0.0..10.0, 0.0..0.1]
 }
 
 fn step_strategy() -> impl Strategy<Value = (Step, StepNoise)> {
-    (
-        -1e3..1e3,
-        -10.0..10.0,
-        -10.0..10.0,
-        sigma_strategy(),
-        sigma_strategy(),
-        sigma_strategy(),
+    (-1e3..1e3, -10.0..10.0, -10.0..10.0, sigma_strategy(), sigma_strategy(), sigma_strategy()).prop_map(
+        |(v, theta, beta, sigma_v, sigma_theta, sigma_beta)| {
+            (Step { v, theta, beta }, StepNoise { sigma_v, sigma_theta, sigma_beta })
+        },
     )
-        .prop_map(|(v, theta, beta, sigma_v, sigma_theta, sigma_beta)| {
-            (
-                Step { v, theta, beta },
-                StepNoise {
-                    sigma_v,
-                    sigma_theta,
-                    sigma_beta,
-                },
-            )
-        })
 }
 
 proptest! {
