@@ -7,7 +7,8 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use driftcast::model::{
-    ExactPropagator, LinearizedPropagator, ModelConfig, MomentModel, PaperPropagator, Propagator, Step, StepNoise,
+    DeadReckoner, ExactPropagator, LinearizedPropagator, ModelConfig, ModelKind, MomentModel, PaperPropagator,
+    Propagator, Step, StepNoise,
 };
 
 const STEPS: usize = 1_000_000;
@@ -22,6 +23,17 @@ fn curvy_path(n: usize) -> Vec<Step> {
                 theta: 0.01 + 0.03 * (0.05 * t).sin(),
                 beta: 0.02 * (0.11 * t).cos(),
             }
+        })
+        .collect()
+}
+
+/// Like a real drive: the heading wiggles within about 1.2 rad instead of winding up to 1e4 rad
+/// (libm's sin_cos is slower on large arguments).
+fn bounded_heading_path(n: usize) -> Vec<Step> {
+    (0..n)
+        .map(|k| {
+            let t = k as f64;
+            Step { v: 1.0 + 0.5 * (0.07 * t).sin(), theta: 0.03 * (0.05 * t).sin(), beta: 0.02 * (0.11 * t).cos() }
         })
         .collect()
 }
@@ -51,7 +63,8 @@ fn push_all<M: MomentModel>(mut model: M, steps: &[Step], noise: &[StepNoise]) -
 }
 
 fn bench_models(c: &mut Criterion) {
-    let steps = curvy_path(STEPS);
+    let curvy = curvy_path(STEPS);
+    let bounded = bounded_heading_path(STEPS);
     let constant = vec![PAPER; STEPS];
     let varying = varying_noise(STEPS);
     let config = ModelConfig::default();
@@ -61,25 +74,33 @@ fn bench_models(c: &mut Criterion) {
     group.sample_size(20);
 
     macro_rules! case {
-        ($name:expr, $make:expr, $noise:expr) => {
+        ($name:expr, $make:expr, $steps:expr, $noise:expr) => {
             group.bench_function($name, |b| {
                 b.iter_batched(
                     || $make,
-                    |m| black_box(push_all(m, black_box(&steps), black_box($noise)).moments()),
+                    |m| black_box(push_all(m, black_box($steps), black_box($noise)).moments()),
                     BatchSize::SmallInput,
                 )
             });
         };
     }
-    case!("exact/constant_sigmas", ExactPropagator::new(&config), &constant);
-    case!("exact/per_step_sigmas", ExactPropagator::new(&config), &varying);
-    case!(
-        "exact_via_propagator_enum/constant_sigmas",
-        Propagator::new(driftcast::model::ModelKind::Exact, &config),
-        &constant
-    );
-    case!("paper/constant_sigmas", PaperPropagator::new(&config), &constant);
-    case!("linearized/constant_sigmas", LinearizedPropagator::new(&config), &constant);
+    case!("exact/constant_sigmas", ExactPropagator::new(&config), &curvy, &constant);
+    case!("exact/per_step_sigmas", ExactPropagator::new(&config), &curvy, &varying);
+    case!("exact/constant_sigmas_bounded_heading", ExactPropagator::new(&config), &bounded, &constant);
+    case!("exact_via_propagator_enum/constant_sigmas", Propagator::new(ModelKind::Exact, &config), &curvy, &constant);
+    case!("paper/constant_sigmas", PaperPropagator::new(&config), &curvy, &constant);
+    case!("linearized/constant_sigmas", LinearizedPropagator::new(&config), &curvy, &constant);
+
+    // The floor: dead reckoning alone (heading sum and one sin_cos per step), no error model.
+    group.bench_function("baseline/dead_reckoning_only", |b| {
+        b.iter(|| {
+            let mut dr = DeadReckoner::default();
+            for s in black_box(&curvy).iter() {
+                dr.push(s);
+            }
+            black_box(dr)
+        })
+    });
     group.finish();
 }
 
