@@ -80,25 +80,17 @@ impl ExactPropagator {
     fn factors(&mut self, noise: &StepNoise) -> StepFactors {
         match self.cached {
             Some((n, f)) if n == *noise => f,
-            _ => self.refresh_factors(noise),
+            _ => {
+                let f = StepFactors::new(self.distribution, noise);
+                self.cached = Some((*noise, f));
+                f
+            }
         }
-    }
-
-    /// The cache miss, kept out of line: inlined, its four `expm1` calls made `push` too big to
-    /// be inlined into callers' step loops, so the state went through memory on every step.
-    #[cold]
-    #[inline(never)]
-    fn refresh_factors(&mut self, noise: &StepNoise) -> StepFactors {
-        let f = StepFactors::new(self.distribution, noise);
-        self.cached = Some((*noise, f));
-        f
     }
 }
 
 impl MomentModel for ExactPropagator {
-    // `always`: with a plain hint LLVM kept `push` out of line in callers' step loops, so the
-    // ~20-number state was loaded and stored through memory on every step.
-    #[inline(always)]
+    #[inline]
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         let f = self.factors(noise);
         self.heading += step.theta;
