@@ -15,6 +15,8 @@ mod exact;
 mod linearized;
 pub mod noise;
 mod paper;
+#[cfg(test)]
+mod tests;
 
 pub use ellipse::{chi2_2dof_quantile, Ellipse};
 pub use exact::ExactPropagator;
