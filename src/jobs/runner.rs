@@ -12,8 +12,9 @@ use crate::model::Moments;
 use crate::predict::{predict, EllipseSeries, ModelSeries};
 use crate::sim::{McAccumulator, McSetup, MonteCarloEngine, Progress, RunControl, Sampler};
 
-/// Aim for a checkpoint about every this many sample-steps (~1 s of simulation).
-const CHECKPOINT_SAMPLE_STEPS: u64 = 200_000_000;
+/// Aim for a checkpoint about this often: chunks of blocks grow from one block until a chunk
+/// takes this long, so a job is checkpointed early and then about once a second.
+const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(750);
 
 pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
     let Some(live) = manager.live(id) else { return };
@@ -59,8 +60,7 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
 
     let steps = trajectory.len() as u64;
     let total_blocks = engine.total_blocks();
-    let runs_per_block = spec.runs.div_ceil(total_blocks.max(1));
-    let chunk_blocks = (CHECKPOINT_SAMPLE_STEPS / (runs_per_block * steps).max(1)).max(1);
+    let mut chunk_blocks = 1u64;
     let last_slot = engine.reported_steps().len() - 1;
     let rate = RateMeter::new(acc.runs_done * steps);
     let publisher = Publisher { live: &live, id, runs_total: spec.runs, steps, rate: &rate, partial: Mutex::new(None) };
@@ -69,6 +69,7 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
 
     while acc.blocks_done < total_blocks {
         let until = acc.blocks_done + chunk_blocks;
+        let started = Instant::now();
         let finished_chunk = match engine.advance(&mut acc, until, control) {
             Ok(done) => done,
             Err(e) => return fail(e.to_string()),
@@ -83,6 +84,9 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
         publisher.progress(acc.runs_done, acc.runs_done * steps);
         if !finished_chunk {
             return halted(manager, &live, id, acc.runs_done);
+        }
+        if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
+            chunk_blocks *= 2;
         }
     }
 

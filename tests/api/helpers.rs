@@ -58,3 +58,78 @@ pub async fn spawn_app_with(adjust: impl FnOnce(&mut ServeConfig)) -> TestApp {
 pub fn test_data(path: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(path)
 }
+
+/// The real `driftcast` binary, started as a child process on a free loopback port.
+pub struct ServerProcess {
+    pub child: std::process::Child,
+    pub base: String,
+}
+
+impl ServerProcess {
+    /// Start `driftcast serve` with `data_dir` and extra environment, and wait until it answers.
+    pub async fn start(data_dir: &std::path::Path, env: &[(&str, &str)]) -> Self {
+        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_driftcast"));
+        cmd.arg("serve")
+            .env("DRIFTCAST_ADDR", format!("127.0.0.1:{port}"))
+            .env("DRIFTCAST_DATA_DIR", data_dir)
+            .env("RUST_LOG", "warn")
+            .stdout(std::process::Stdio::null());
+        for (k, v) in env {
+            cmd.env(k, v);
+        }
+        let child = cmd.spawn().expect("start driftcast");
+        let base = format!("http://127.0.0.1:{port}");
+        let client = reqwest::Client::new();
+        for _ in 0..200 {
+            if client.get(format!("{base}/healthz")).send().await.is_ok() {
+                return Self { child, base };
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        panic!("driftcast did not come up on {base}");
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{path}", self.base)
+    }
+
+    /// kill -9.
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGTERM, then wait for the exit status.
+    pub fn terminate(&mut self) -> std::process::ExitStatus {
+        let _ = std::process::Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
+        self.child.wait().expect("wait for driftcast")
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// A KITTI drive shipped with the tests, as the `trajectory` field of a request.
+pub fn kitti_trajectory(drive: &str) -> serde_json::Value {
+    let read = |suffix: &str| {
+        std::fs::read_to_string(test_data(&format!("kitti-oxts/{drive}.{suffix}.txt"))).expect("shipped drive")
+    };
+    serde_json::json!({"format": "kitti_oxts", "data": read("oxts"), "timestamps": read("timestamps")})
+}
+
+/// Poll a job until it ends.
+pub async fn wait_for_job(client: &reqwest::Client, url: &str, timeout_s: u64) -> serde_json::Value {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(timeout_s);
+    loop {
+        let job: serde_json::Value = client.get(url).send().await.unwrap().json().await.unwrap();
+        if matches!(job["status"].as_str(), Some("succeeded" | "failed" | "cancelled")) {
+            return job;
+        }
+        assert!(std::time::Instant::now() < deadline, "job did not end in {timeout_s} s: {job}");
+        tokio::time::sleep(std::time::Duration::from_millis(100)).await;
+    }
+}

@@ -1,5 +1,7 @@
 //! One integration-test crate: the real server on port 0, driven through `reqwest`.
 
 mod helpers;
+mod jobs;
 mod predictions;
 mod problems;
+mod restart;

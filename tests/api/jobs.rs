@@ -1,0 +1,253 @@
+//! `/v1/jobs` against the real server: results, progress over WebSocket, cancel, limits.
+
+use futures_util::StreamExt;
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+use crate::helpers::{kitti_trajectory, spawn_app, spawn_app_with, wait_for_job};
+
+fn job(runs: u64, seed: u64) -> Value {
+    json!({
+        "trajectory": kitti_trajectory("2011_09_26_drive_0001_sync"),
+        "noise": {"sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005},
+        "runs": runs,
+        "seed": seed,
+        "every": 5
+    })
+}
+
+#[tokio::test]
+async fn a_job_reproduces_the_exact_model_on_a_real_drive() {
+    let app = spawn_app().await;
+    let res = app.post_json("/v1/jobs", &job(20_000, 7)).await;
+    assert_eq!(res.status(), 202);
+    let location = res.headers()["location"].to_str().unwrap().to_owned();
+    let accepted: Value = res.json().await.unwrap();
+    assert_eq!(accepted["seed"], 7);
+    assert_eq!(format!("/v1/jobs/{}", accepted["id"].as_str().unwrap()), location);
+
+    let done = wait_for_job(&app.client, &app.url(&location), 60).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let result = &done["result"];
+    assert_eq!(result["runs"], 20_000);
+    let steps = result["step"].as_array().unwrap().len();
+    assert_eq!(result["monte_carlo"]["var_x"].as_array().unwrap().len(), steps);
+    // The tolerance is the verdict's own: every mean within 5 standard errors of the MC mean,
+    // every variance within 5 sampling standard errors (sqrt(2/(R−1)) relative).
+    let exact = &result["comparison"]["exact"]["summary"];
+    assert_eq!(exact["verdict"], "consistent with Monte Carlo", "{exact}");
+    assert!(exact["max_abs_z_mean"].as_f64().unwrap() < 5.0);
+    // The paper's bound is far above the truth on this drive (spec §3: 70×–800× on long drives).
+    let paper = &result["comparison"]["paper"]["summary"];
+    assert!(paper["mean_var_ratio"].as_f64().unwrap() > 10.0, "{paper}");
+    assert!(paper["verdict"].as_str().unwrap().starts_with("overestimates variance by"));
+    assert!(result["models"]["linearized"]["var_x"].is_array());
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn the_same_seed_gives_the_same_bits_and_a_missing_seed_is_returned() {
+    let app = spawn_app().await;
+    let mut results = Vec::new();
+    for _ in 0..2 {
+        let res: Value = app.post_json("/v1/jobs", &job(3_000, 99)).await.json().await.unwrap();
+        let done = wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{}", res["id"].as_str().unwrap())), 60).await;
+        results.push(done["result"]["monte_carlo"].clone());
+    }
+    assert_eq!(results[0], results[1]);
+    let mut body = job(100, 0);
+    body.as_object_mut().unwrap().remove("seed");
+    let res: Value = app.post_json("/v1/jobs", &body).await.json().await.unwrap();
+    assert!(res["seed"].as_u64().is_some(), "{res}");
+    app.stop().await;
+}
+
+async fn next_json(
+    ws: &mut (impl StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin),
+) -> Option<Value> {
+    loop {
+        match ws.next().await? {
+            Ok(Message::Text(t)) => return Some(serde_json::from_str(&t).unwrap()),
+            Ok(Message::Close(frame)) => {
+                let code = frame.map(|f| u16::from(f.code));
+                assert_eq!(code, Some(1000), "normal close");
+                return None;
+            }
+            Ok(_) => continue,
+            Err(e) => panic!("socket error: {e}"),
+        }
+    }
+}
+
+#[tokio::test]
+async fn progress_streams_over_websocket_and_a_late_watcher_gets_the_end() {
+    let app = spawn_app().await;
+    let res: Value = app.post_json("/v1/jobs", &job(400_000, 3)).await.json().await.unwrap();
+    let id = res["id"].as_str().unwrap().to_owned();
+    let ws_url = format!("ws://{}/v1/jobs/{id}/events", app.addr);
+    let (mut ws, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
+    let first = next_json(&mut ws).await.unwrap();
+    assert!(matches!(first["type"].as_str(), Some("snapshot" | "succeeded")), "{first}");
+    let mut last_runs = first["runs_done"].as_u64().unwrap();
+    let mut messages = vec![first];
+    while let Some(msg) = next_json(&mut ws).await {
+        let runs = msg["runs_done"].as_u64().unwrap();
+        assert!(runs >= last_runs, "progress is monotone: {runs} after {last_runs}");
+        last_runs = runs;
+        messages.push(msg);
+    }
+    let last = messages.last().unwrap();
+    assert_eq!(last["type"], "succeeded", "{last}");
+    assert_eq!(last["runs_done"], 400_000);
+    assert_eq!(last["result_url"], format!("/v1/jobs/{id}"));
+    if messages.len() > 2 {
+        let progress = messages.iter().find(|m| m["type"] == "progress").unwrap();
+        assert!(progress["runs_total"] == 400_000 && progress["sample_steps_per_s"].is_number());
+    }
+
+    // After the end: the final message at once, then a normal close.
+    let (mut late, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
+    let msg = next_json(&mut late).await.unwrap();
+    assert_eq!(msg["type"], "succeeded");
+    assert!(next_json(&mut late).await.is_none());
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn cancelling_stops_a_running_job_within_a_second() {
+    let app = spawn_app().await;
+    let body = json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
+        "runs": 1_000_000, "seed": 1, "every": 100
+    });
+    let res: Value = app.post_json("/v1/jobs", &body).await.json().await.unwrap();
+    let url = app.url(&format!("/v1/jobs/{}", res["id"].as_str().unwrap()));
+    // Wait until it is running.
+    for _ in 0..100 {
+        let j: Value = app.client.get(&url).send().await.unwrap().json().await.unwrap();
+        if j["status"] == "running" {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+    let asked = std::time::Instant::now();
+    let res = app.client.delete(&url).send().await.unwrap();
+    assert_eq!(res.status(), 202);
+    let done = wait_for_job(&app.client, &url, 5).await;
+    assert!(asked.elapsed() < std::time::Duration::from_secs(1), "took {:?}", asked.elapsed());
+    assert_eq!(done["status"], "cancelled");
+    assert!(done["progress"]["runs_done"].as_u64().unwrap() < 1_000_000);
+    let again = app.client.delete(&url).send().await.unwrap();
+    assert_eq!(again.status(), 409);
+    assert_eq!(again.headers()["content-type"], "application/problem+json");
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn queue_and_budget_limits_answer_429_and_422() {
+    let app = spawn_app_with(|c| {
+        c.job_queue = 1;
+        c.max_runs = 2_000_000;
+        c.max_sample_steps = 2_000_000_000;
+    })
+    .await;
+    let long = json!({"trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"), "runs": 1_000_000, "seed": 1});
+    let mut statuses = Vec::new();
+    let mut retry_after = None;
+    for _ in 0..4 {
+        let res = app.post_json("/v1/jobs", &long).await;
+        if res.status() == 429 {
+            retry_after = res.headers().get("retry-after").map(|v| v.to_str().unwrap().to_owned());
+            assert_eq!(res.headers()["content-type"], "application/problem+json");
+        }
+        statuses.push(res.status().as_u16());
+    }
+    // One runs, one waits in the queue of length 1, the rest are refused.
+    assert!(statuses.contains(&429), "{statuses:?}");
+    assert!(retry_after.is_some());
+
+    let over = json!({"trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"), "runs": 1_500_000});
+    let res = app.post_json("/v1/jobs", &over).await;
+    assert_eq!(res.status(), 422);
+    let problem: Value = res.json().await.unwrap();
+    assert_eq!(problem["errors"][0]["pointer"], "/runs");
+    assert!(problem["detail"].as_str().unwrap().contains("budget"), "{problem}");
+
+    for (body, pointer) in [
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "runs": 3_000_000}), "/runs"),
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "runs": 1}), "/runs"),
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "seed": -1}), "/seed"),
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "callback_url": "http://example.com/x"}), "/callback_url"),
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "input": "measured"}), "/input"),
+        (json!({"runs": 10}), ""),
+    ] {
+        let res = app.post_json("/v1/jobs", &body).await;
+        assert_eq!(res.status(), 422, "{body}");
+        let problem: Value = res.json().await.unwrap();
+        assert_eq!(problem["errors"][0]["pointer"], pointer, "{problem}");
+    }
+    let res = app.client.get(app.url("/v1/jobs/nope")).send().await.unwrap();
+    assert_eq!(res.status(), 404);
+    let res = app.client.get(app.url("/v1/jobs?limit=0")).send().await.unwrap();
+    assert_eq!(res.status(), 422);
+    let res = app.client.get(app.url("/v1/jobs?limit=abc")).send().await.unwrap();
+    assert_eq!(res.status(), 400);
+    let res = app.client.get(app.url("/v1/jobs/nope/events")).send().await.unwrap();
+    assert_eq!(res.status(), 404);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn listing_is_newest_first_and_paginated() {
+    let app = spawn_app().await;
+    let mut ids = Vec::new();
+    for seed in 0..3 {
+        let res: Value = app.post_json("/v1/jobs", &job(10, seed)).await.json().await.unwrap();
+        ids.push(res["id"].as_str().unwrap().to_owned());
+    }
+    let page: Value = app.client.get(app.url("/v1/jobs?limit=2")).send().await.unwrap().json().await.unwrap();
+    let got: Vec<&str> = page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap()).collect();
+    assert_eq!(got, [ids[2].as_str(), ids[1].as_str()]);
+    let before = page["next_before"].as_i64().unwrap();
+    let page: Value = app
+        .client
+        .get(app.url(&format!("/v1/jobs?limit=2&before={before}")))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(page["jobs"][0]["id"], ids[0].as_str());
+    assert!(page["next_before"].is_null());
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends() {
+    use axum::routing::post;
+    let (tx, mut rx) = tokio::sync::mpsc::channel::<Value>(4);
+    let receiver = axum::Router::new().route(
+        "/hook",
+        post(move |axum::Json(body): axum::Json<Value>| {
+            let tx = tx.clone();
+            async move {
+                let _ = tx.send(body).await;
+                "ok"
+            }
+        }),
+    );
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let hook = format!("http://{}/hook", listener.local_addr().unwrap());
+    tokio::spawn(async move { axum::serve(listener, receiver).await });
+
+    let app = spawn_app_with(|c| c.callback_allow_hosts = vec!["127.0.0.1".into()]).await;
+    let mut body = job(100, 5);
+    body["callback_url"] = json!(hook);
+    let res: Value = app.post_json("/v1/jobs", &body).await.json().await.unwrap();
+    let got = tokio::time::timeout(std::time::Duration::from_secs(20), rx.recv()).await.unwrap().unwrap();
+    assert_eq!(got["id"], res["id"]);
+    assert_eq!(got["status"], "succeeded");
+    assert_eq!(got["result_url"], format!("/v1/jobs/{}", res["id"].as_str().unwrap()));
+    app.stop().await;
+}

@@ -1,0 +1,55 @@
+//! Persistence with the real binary: a job killed with SIGKILL mid-run resumes from its
+//! checkpoint, and its result is bit-identical to an uninterrupted run with the same seed.
+
+use serde_json::{json, Value};
+
+use crate::helpers::{kitti_trajectory, wait_for_job, ServerProcess};
+
+#[tokio::test]
+async fn a_job_survives_kill_9_and_finishes_bit_identical() {
+    let client = reqwest::Client::new();
+    let body = json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
+        "runs": 120_000,
+        "seed": 2024,
+        "every": 50,
+        "models": ["exact"]
+    });
+
+    // Uninterrupted reference run.
+    let ref_dir = tempfile::tempdir().unwrap();
+    let reference = ServerProcess::start(ref_dir.path(), &[]).await;
+    let res: Value = client.post(reference.url("/v1/jobs")).json(&body).send().await.unwrap().json().await.unwrap();
+    let want = wait_for_job(&client, &reference.url(&format!("/v1/jobs/{}", res["id"].as_str().unwrap())), 240).await;
+    drop(reference);
+    assert_eq!(want["status"], "succeeded", "{want}");
+
+    // Interrupted run: kill -9 once a checkpoint is stored, then restart on the same data dir.
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = ServerProcess::start(dir.path(), &[]).await;
+    let res: Value = client.post(server.url("/v1/jobs")).json(&body).send().await.unwrap().json().await.unwrap();
+    let path = format!("/v1/jobs/{}", res["id"].as_str().unwrap());
+    let mut killed_at = 0;
+    for _ in 0..2000 {
+        let j: Value = client.get(server.url(&path)).send().await.unwrap().json().await.unwrap();
+        let done = j["progress"]["runs_done"].as_u64().unwrap();
+        if j["status"] == "running" && done > 0 {
+            killed_at = done;
+            break;
+        }
+        assert_ne!(j["status"], "succeeded", "the job finished before it could be killed; make it longer");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    assert!(killed_at > 0, "no checkpoint seen");
+    server.kill();
+
+    let server = ServerProcess::start(dir.path(), &[]).await;
+    let got = wait_for_job(&client, &server.url(&path), 240).await;
+    assert_eq!(got["status"], "succeeded", "{got}");
+    assert!(killed_at < 120_000, "killed mid-run at {killed_at} runs");
+    assert_eq!(
+        got["result"]["monte_carlo"], want["result"]["monte_carlo"],
+        "bit-identical after kill -9 at {killed_at} runs"
+    );
+    assert_eq!(got["result"]["comparison"], want["result"]["comparison"]);
+}
