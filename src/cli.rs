@@ -1,4 +1,4 @@
-//! The command line: `serve` (the default), `predict`, `openapi`.
+//! The command line: `serve` (the default), `predict`, `openapi`, `validate`.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -30,6 +30,58 @@ pub enum Command {
     Predict(PredictArgs),
     /// Print the OpenAPI document.
     Openapi,
+    /// Reproduce the paper's experiment: Monte Carlo vs the three models on KITTI OXTS drives.
+    Validate(ValidateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ValidateArgs {
+    /// KITTI OXTS drive folders.
+    #[arg(required = true)]
+    pub drives: Vec<PathBuf>,
+    #[arg(long, default_value_t = 100_000)]
+    pub runs: u64,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Report every k-th step (and the last).
+    #[arg(long, default_value_t = 10)]
+    pub every: usize,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
+    pub sigma_v: f64,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
+    pub sigma_theta: f64,
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
+    pub sigma_beta: f64,
+    /// Folder for one CSV per drive (step-by-step moments); none when absent.
+    #[arg(long)]
+    pub csv_dir: Option<PathBuf>,
+}
+
+/// `driftcast validate`: prints the Markdown table to stdout.
+pub fn run_validate(args: ValidateArgs, out: &mut impl Write) -> Result<(), String> {
+    let noise = NoiseSpec {
+        sigma_v: args.sigma_v,
+        sigma_theta: args.sigma_theta,
+        sigma_beta: args.sigma_beta,
+        distribution: Distribution::Gaussian,
+    };
+    noise.validate().map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/'), e.message))?;
+    if args.runs < 2 || args.every == 0 {
+        return Err("--runs must be at least 2 and --every at least 1".into());
+    }
+    let mut reports = Vec::new();
+    for drive in &args.drives {
+        let trajectory = formats::kitti_oxts::read_drive_dir(drive).map_err(|e| e.to_string())?;
+        let name = drive.file_name().map_or_else(|| drive.display().to_string(), |n| n.to_string_lossy().into_owned());
+        let report = crate::validate::validate_drive(&name, &trajectory, noise, args.runs, args.seed, args.every)?;
+        eprintln!("{name}: {} steps × {} runs in {:.1} s", report.steps, args.runs, report.seconds);
+        if let Some(dir) = &args.csv_dir {
+            std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+            crate::validate::write_csv(&report, &dir.join(format!("{name}.csv"))).map_err(|e| e.to_string())?;
+        }
+        reports.push(report);
+    }
+    write!(out, "{}", crate::validate::markdown_table(&reports)).map_err(|e| e.to_string())
 }
 
 #[derive(Debug, Args)]

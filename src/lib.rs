@@ -16,6 +16,7 @@
 //! * [`sim`] — the Monte Carlo engine (spec §6): seeded, parallel, deterministic, resumable.
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
 //! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
+//! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`config`] — the service configuration (flags with environment variables).
@@ -31,3 +32,4 @@ pub mod model;
 pub mod predict;
 pub mod server;
 pub mod sim;
+pub mod validate;

@@ -1,7 +1,7 @@
 //! The driftcast binary: parse the command line, then serve (or run a one-shot command).
 
 use clap::Parser;
-use driftcast::cli::{run_predict, Cli, Command};
+use driftcast::cli::{run_predict, run_validate, Cli, Command};
 use driftcast::config::{LogFormat, ServeConfig};
 
 fn main() -> std::process::ExitCode {
@@ -10,6 +10,7 @@ fn main() -> std::process::ExitCode {
         None => serve(cli.serve),
         Some(Command::Serve(config)) => serve(config),
         Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
+        Some(Command::Validate(args)) => run_validate(args, &mut std::io::stdout().lock()),
         Some(Command::Openapi) => {
             serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
         }

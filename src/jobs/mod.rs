@@ -20,6 +20,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
 pub use request::{JobLimits, JobRequest, JobResult, JobSpec};
+pub use runner::assemble_result;
 pub use store::{JobRecord, JobStatus, JobStore, StoreError};
 
 /// Progress as the API shows it.

@@ -8,9 +8,12 @@ use std::time::Instant;
 use super::request::{JobResult, JobSpec, MeasuredEvaluationSeries};
 use super::{JobEvent, JobEventKind, JobManager, JobProgress, JobStatus, LiveJob, PartialMoments};
 use crate::compare::{compare, McSeries};
+use crate::formats::Trajectory;
 use crate::model::Moments;
-use crate::predict::{predict, EllipseSeries, ModelSeries};
-use crate::sim::{McAccumulator, McSetup, MonteCarloEngine, Progress, RunControl, Sampler};
+use crate::predict::{predict, EllipseSeries, ModelSeries, PredictionOptions};
+use crate::sim::{
+    McAccumulator, McResult, McSetup, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl, Sampler,
+};
 
 /// Aim for a checkpoint about this often: chunks of blocks grow from one block until a chunk
 /// takes this long, so a job is checkpointed early and then about once a second.
@@ -91,35 +94,16 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
     }
 
     let mc = engine.finish(&acc);
-    let mc_series = mc_series(&mc.moments);
-    let options = spec.options();
-    let prediction = predict(&trajectory, &options);
-    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(s, &mc_series, mc.runs))).collect();
     let measured = if spec.evaluate_measured {
         match engine.evaluate_measured(&spec.models, control) {
-            Ok(Some(eval)) => Some(
-                eval.models
-                    .iter()
-                    .zip(&eval.mean)
-                    .map(|(kind, per_step)| (*kind, measured_series(per_step, &mc_series, mc.runs)))
-                    .collect::<BTreeMap<_, _>>(),
-            ),
+            Ok(Some(eval)) => Some(eval),
             Ok(None) => return halted(manager, &live, id, acc.runs_done),
             Err(e) => return fail(e.to_string()),
         }
     } else {
         None
     };
-    let result = JobResult {
-        step: mc.steps.clone(),
-        runs: mc.runs,
-        seed: spec.seed,
-        monte_carlo: mc_series,
-        models: prediction.models,
-        comparison,
-        measured,
-        sample_steps: mc.sample_steps,
-    };
+    let result = assemble_result(&trajectory, &spec.options(), spec.seed, &mc, measured.as_ref());
     let json = match serde_json::to_string(&result) {
         Ok(j) => j,
         Err(e) => return fail(e.to_string()),
@@ -133,6 +117,37 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
         live.events.send_replace(event);
     }
     tracing::info!(job = %id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
+}
+
+/// The job's answer from the simulation: the models' predictions at the same steps, each
+/// compared with the Monte Carlo moments (and, when evaluated, with measured input).
+pub fn assemble_result(
+    trajectory: &Trajectory,
+    options: &PredictionOptions,
+    seed: u64,
+    mc: &McResult,
+    measured: Option<&MeasuredEvaluation>,
+) -> JobResult {
+    let mc_series = mc_series(&mc.moments);
+    let prediction = predict(trajectory, options);
+    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(s, &mc_series, mc.runs))).collect();
+    let measured = measured.map(|eval| {
+        eval.models
+            .iter()
+            .zip(&eval.mean)
+            .map(|(kind, per_step)| (*kind, measured_series(per_step, &mc_series, mc.runs)))
+            .collect::<BTreeMap<_, _>>()
+    });
+    JobResult {
+        step: mc.steps.clone(),
+        runs: mc.runs,
+        seed,
+        monte_carlo: mc_series,
+        models: prediction.models,
+        comparison,
+        measured,
+        sample_steps: mc.sample_steps,
+    }
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.

@@ -1022,3 +1022,30 @@ proptest! {
         }
     }
 }
+
+/// The paper's eq. (24) bound on the shipped real KITTI drives (and on every drive of the shared
+/// data set when it is there), with the paper's Table 2 sigmas.
+#[test]
+fn paper_bound_dominates_exact_variance_on_real_kitti_drives() {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let shipped = root.join("tests/data/kitti-oxts");
+    let mut checked = 0;
+    for drive in ["2011_09_26_drive_0001_sync", "2011_09_26_drive_0093_sync", "2011_09_30_drive_0033_sync"] {
+        let read = |s: &str| std::fs::read_to_string(shipped.join(format!("{drive}.{s}.txt"))).unwrap();
+        let traj = crate::formats::kitti_oxts::parse(&read("oxts"), &read("timestamps")).unwrap();
+        assert_bound_dominates(&traj, &PAPER);
+        checked += 1;
+    }
+    let shared = root.join("../shared/data/kitti-oxts");
+    if let Ok(entries) = std::fs::read_dir(&shared) {
+        for entry in entries.flatten() {
+            if let Ok(traj) = crate::formats::kitti_oxts::read_drive_dir(&entry.path()) {
+                assert_bound_dominates(&traj, &PAPER);
+                checked += 1;
+            }
+        }
+    } else {
+        eprintln!("note: {} absent; checked the {checked} shipped drives only", shared.display());
+    }
+    assert!(checked >= 3);
+}
