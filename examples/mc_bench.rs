@@ -58,24 +58,42 @@ fn read_kitti_steps(dir: &str) -> Trajectory {
     traj
 }
 
+/// CPU seconds (user + system) this process has used so far, from /proc/self/stat. The machine is
+/// shared, so wall-clock rates understate what the code does per core; both are printed.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after_name = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<f64> = after_name
+        .split_whitespace()
+        .map(|x| x.parse().unwrap_or(0.0))
+        .collect();
+    // utime, stime: fields 14, 15 of the line (12, 13 after the name), in 1/100 s ticks.
+    fields
+        .get(11)
+        .zip(fields.get(12))
+        .map_or(0.0, |(u, s)| (u + s) / 100.0)
+}
+
 fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> f64 {
     let pool = rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
         .build()
         .expect("pool");
-    let t = Instant::now();
+    let (t, cpu0) = (Instant::now(), cpu_seconds());
     let outcome = pool.install(|| engine.run(RunControl::default()));
     let secs = t.elapsed().as_secs_f64();
+    let cpu = cpu_seconds() - cpu0;
     let McOutcome::Finished(result) = outcome else {
         panic!("not cancelled")
     };
     let rate = result.sample_steps as f64 / secs;
     let last = result.moments.last().expect("a step");
     println!(
-        "{label:<34} threads={threads} runs={:>6} steps={} time={secs:>7.3}s  {:>8.1} M sample-steps/s   (last step: sd_x={:.4} m, sd_y={:.4} m)",
+        "{label:<34} threads={threads} runs={:>6} steps={} wall={secs:>7.3}s cpu={cpu:>7.2}s  {:>7.1} M sample-steps/s wall, {:>7.1} per CPU-second  (last step: sd_x={:.4} m, sd_y={:.4} m)",
         result.runs,
         result.steps.last().unwrap(),
         rate / 1e6,
+        result.sample_steps as f64 / cpu.max(1e-9) / 1e6,
         last.var_x.sqrt(),
         last.var_y.sqrt()
     );

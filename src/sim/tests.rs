@@ -460,3 +460,23 @@ fn measured_evaluation_tracks_the_monte_carlo_moments() {
     }
     assert!(eval.mean[1].iter().all(|m| m.cov_xy.is_none()));
 }
+
+/// Golden digest of one small job, so that kernel rewrites that should not change the streams
+/// (e.g. loop fusion) are checked to give the same bits.
+#[test]
+fn golden_digest_of_a_small_job() {
+    let traj = curvy_path(50);
+    for (dist, want) in Distribution::ALL.into_iter().zip(GOLDEN) {
+        let engine = MonteCarloEngine::new(&traj, &NOISE, setup(dist, 300, 77)).unwrap();
+        let digest = bits(&finished(engine.run(RunControl::default())))
+            .into_iter()
+            .fold(0u64, |h, b| rng::splitmix64(h ^ b));
+        assert_eq!(digest, want, "{dist:?}: {digest:#018x}");
+    }
+}
+
+const GOLDEN: [u64; 3] = [
+    0x2f88_b9c6_0a5c_3f4e,
+    0xe103_f659_5713_5a49,
+    0x71a3_3237_6a1a_4f58,
+];

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# One benchmark run: driftcast's Monte Carlo engine (release example) and the numpy peer, same
+# KITTI drive, sigmas, runs and per-step reporting. Prints both throughputs and the ratio.
+#   benches/mc_compare.sh [runs=20000]
+# Needs numpy: python3 -m venv /tmp/venv && /tmp/venv/bin/pip install numpy
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUNS="${1:-20000}"
+PY="${PYTHON:-/tmp/venv/bin/python}"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/work/main/target}"
+cargo build --release --example mc_bench
+rust_out="$("$CARGO_TARGET_DIR/release/examples/mc_bench" "$RUNS" 1)"
+echo "$rust_out"
+py_out="$("$PY" benches/mc_numpy.py "$RUNS")"
+echo "$py_out"
+fast=$(echo "$rust_out" | sed -n 's/.*fast_2t=\([0-9.]*\).*/\1/p')
+numpy=$(echo "$py_out" | sed -n 's/.*numpy=\([0-9.]*\).*/\1/p')
+python3 -c "print(f'COMPARE fast kernel 2 threads {float(\"$fast\"):.1f} vs numpy {float(\"$numpy\"):.2f} M sample-steps/s: {float(\"$fast\")/float(\"$numpy\"):.1f}x')"
