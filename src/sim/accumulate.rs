@@ -64,25 +64,22 @@ impl BlockStats {
 
     /// Record reported step `slot` from the lanes' dead-reckoned positions and the true one;
     /// only the first `runs` lanes are real runs (the last block may be partial).
+    ///
+    /// The sums run in [`SUM_LANES`] interleaved partial sums, combined in a fixed order at the
+    /// end: the compiler can vectorise that (it may not reorder one serial f64 sum), and the
+    /// result is still the same on every machine.
     #[inline]
     pub fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
         let n = self.runs as usize;
         let (x, y) = (&x[..n], &y[..n]);
-        let (mut sx, mut sy) = (0.0, 0.0);
-        for (&xm, &ym) in x.iter().zip(y) {
-            sx += xm - true_x;
-            sy += ym - true_y;
-        }
+        let [sx, sy] = lane_sums(x, y, |xm, ym| [xm - true_x, ym - true_y]);
         let inv_n = 1.0 / n as f64;
         let (mx, my) = (sx * inv_n, sy * inv_n);
-        let (mut m2x, mut m2y, mut cxy) = (0.0, 0.0, 0.0);
-        for (&xm, &ym) in x.iter().zip(y) {
+        let [m2x, m2y, cxy] = lane_sums(x, y, |xm, ym| {
             let dx = (xm - true_x) - mx;
             let dy = (ym - true_y) - my;
-            m2x += dx * dx;
-            m2y += dy * dy;
-            cxy += dx * dy;
-        }
+            [dx * dx, dy * dy, dx * dy]
+        });
         let s = &mut self.stats;
         s.mean_x[slot] = mx;
         s.mean_y[slot] = my;
@@ -90,6 +87,37 @@ impl BlockStats {
         s.m2_y[slot] = m2y;
         s.c_xy[slot] = cxy;
     }
+}
+
+/// Partial sums per reduction in [`BlockStats::record`].
+const SUM_LANES: usize = 8;
+
+/// `Σ_l term(x_l, y_l)` for K quantities at once, as [`SUM_LANES`] interleaved partial sums
+/// folded pairwise at the end (a fixed order, so the bits do not depend on the ISA).
+#[inline(always)]
+fn lane_sums<const K: usize>(
+    x: &[f64],
+    y: &[f64],
+    term: impl Fn(f64, f64) -> [f64; K],
+) -> [f64; K] {
+    let mut acc = [[0.0; SUM_LANES]; K];
+    let (xc, yc) = (x.chunks_exact(SUM_LANES), y.chunks_exact(SUM_LANES));
+    let (xr, yr) = (xc.remainder(), yc.remainder());
+    for (xs, ys) in xc.zip(yc) {
+        for j in 0..SUM_LANES {
+            let t = term(xs[j], ys[j]);
+            for k in 0..K {
+                acc[k][j] += t[k];
+            }
+        }
+    }
+    for (j, (&xm, &ym)) in xr.iter().zip(yr).enumerate() {
+        let t = term(xm, ym);
+        for k in 0..K {
+            acc[k][j] += t[k];
+        }
+    }
+    acc.map(|a| ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7])))
 }
 
 /// The merged state of blocks `0..blocks_done` of one Monte Carlo job: a resumable checkpoint.

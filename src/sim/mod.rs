@@ -357,12 +357,6 @@ impl<'a> Progressor<'a> {
         }
     }
 
-    /// For tests that drive a kernel directly.
-    #[cfg(test)]
-    fn silent() -> Progressor<'static> {
-        Progressor::new(RunControl::default(), 0, 0, 0)
-    }
-
     pub(crate) fn cancelled(&self) -> bool {
         self.control
             .cancel

@@ -466,17 +466,17 @@ fn measured_evaluation_tracks_the_monte_carlo_moments() {
 #[test]
 fn golden_digest_of_a_small_job() {
     let traj = curvy_path(50);
-    for (dist, want) in Distribution::ALL.into_iter().zip(GOLDEN) {
+    let digests = Distribution::ALL.map(|dist| {
         let engine = MonteCarloEngine::new(&traj, &NOISE, setup(dist, 300, 77)).unwrap();
-        let digest = bits(&finished(engine.run(RunControl::default())))
+        bits(&finished(engine.run(RunControl::default())))
             .into_iter()
-            .fold(0u64, |h, b| rng::splitmix64(h ^ b));
-        assert_eq!(digest, want, "{dist:?}: {digest:#018x}");
-    }
+            .fold(0u64, |h, b| rng::splitmix64(h ^ b))
+    });
+    assert_eq!(digests, GOLDEN, "{digests:#018x?}");
 }
 
 const GOLDEN: [u64; 3] = [
-    0x2f88_b9c6_0a5c_3f4e,
-    0xe103_f659_5713_5a49,
-    0x71a3_3237_6a1a_4f58,
+    0xaa0b_e854_f470_4f85,
+    0x9689_1e44_3a5a_b7af,
+    0x0f80_da78_b9a2_9467,
 ];
