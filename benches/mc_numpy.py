@@ -66,13 +66,13 @@ def main():
     d = sys.argv[2] if len(sys.argv) > 2 else DEFAULT_OXTS
     v, theta, beta, psi0 = read_kitti_steps(d)
     monte_carlo(v[:50], theta[:50], beta[:50], psi0, runs, 0.01, 0.0005, 0.005)  # warm-up
-    t = time.perf_counter()
+    t, cpu0 = time.perf_counter(), time.process_time()
     out = monte_carlo(v, theta, beta, psi0, runs, 0.01, 0.0005, 0.005)
-    secs = time.perf_counter() - t
+    secs, cpu = time.perf_counter() - t, time.process_time() - cpu0
     rate = runs * len(v) / secs
     print(
-        f"numpy (gaussian, numpy {np.__version__})  runs={runs} steps={len(v)} time={secs:.3f}s  "
-        f"{rate / 1e6:.1f} M sample-steps/s   (last step: sd_x={np.sqrt(out[-1, 2]):.4f} m, sd_y={np.sqrt(out[-1, 3]):.4f} m)"
+        f"numpy (gaussian, numpy {np.__version__})  runs={runs} steps={len(v)} wall={secs:.3f}s cpu={cpu:.2f}s  "
+        f"{rate / 1e6:.2f} M sample-steps/s wall, {runs * len(v) / cpu / 1e6:.2f} per CPU-second   (last step: sd_x={np.sqrt(out[-1, 2]):.4f} m, sd_y={np.sqrt(out[-1, 3]):.4f} m)"
     )
     print(f"RESULT numpy={rate / 1e6:.2f} (M sample-steps/s)")
 

@@ -11,7 +11,9 @@
 use std::time::Instant;
 
 use driftcast::formats::Trajectory;
-use driftcast::model::{Distribution, StepNoise};
+use driftcast::model::{
+    Distribution, ExactPropagator, ModelConfig, MomentModel, Origin, StepNoise,
+};
 use driftcast::sim::{KernelPath, McOutcome, McSetup, MonteCarloEngine, RunControl, Sampler};
 
 const DEFAULT_OXTS: &str = "/work/shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
@@ -124,6 +126,24 @@ fn main() {
         ..McSetup::default()
     };
     let engine = MonteCarloEngine::new(&traj, &noise, setup).expect("engine");
+    // The exact model (spec §2) on the same path, as the yardstick for the sd printed below.
+    let origin = Origin {
+        heading: traj.initial_heading.unwrap_or(0.0),
+        ..Default::default()
+    };
+    let mut exact = ExactPropagator::new(&ModelConfig {
+        origin,
+        ..Default::default()
+    });
+    (0..traj.len()).for_each(|i| exact.push(&traj.step(i), &noise));
+    let m = exact.moments();
+    println!(
+        "exact model at the last step: sd_x={:.4} m, sd_y={:.4} m, mean=({:.4}, {:.4}) m",
+        m.var_x.sqrt(),
+        m.var_y.sqrt(),
+        m.mean_x,
+        m.mean_y
+    );
     measure("warm-up", &engine, 2);
     let fast2 = measure("fast kernel (gaussian)", &engine, 2);
     let fast1 = measure("fast kernel (gaussian)", &engine, 1);

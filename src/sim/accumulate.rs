@@ -237,6 +237,7 @@ mod tests {
     }
 
     #[test]
+    #[allow(clippy::excessive_precision)] // 2.2250738585072011e-308: a classic parser trap, verbatim
     fn json_round_trip_is_bit_exact() {
         // Values whose shortest decimal form is long or awkward.
         let awkward = [

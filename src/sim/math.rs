@@ -14,6 +14,10 @@
 //! the three-part Cody–Waite reduction is exact for |x| < 2²⁰·π/2. `ln` within 2 ulp for
 //! positive normal numbers.
 
+// The fdlibm coefficients are quoted with their published digits, so they can be checked
+// against the source; the extra digits round to the same doubles.
+#![allow(clippy::excessive_precision)]
+
 /// 1.5·2⁵²: adding it rounds a |t| < 2⁵¹ to an integer and leaves that integer in the low bits.
 const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
 const TWO_OVER_PI: f64 = std::f64::consts::FRAC_2_PI;

@@ -250,7 +250,7 @@ impl SimPath {
             .or(traj.initial_heading)
             .unwrap_or(0.0);
         let s0 = setup.initial_heading_sd;
-        if !psi0.is_finite() || !(s0.is_finite() && s0 >= 0.0) {
+        if !(psi0.is_finite() && s0.is_finite() && s0 >= 0.0) {
             return Err(McError::BadValue {
                 step: 0,
                 what: "initial heading",
