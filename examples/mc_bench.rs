@@ -11,7 +11,7 @@
 use std::time::Instant;
 
 use driftcast::formats::Trajectory;
-use driftcast::model::{Distribution, StepNoise};
+use driftcast::model::{Distribution, ExactPropagator, ModelConfig, MomentModel, Origin, StepNoise};
 use driftcast::sim::{KernelPath, McOutcome, McSetup, MonteCarloEngine, RunControl, Sampler};
 
 const DEFAULT_OXTS: &str = "/work/shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
@@ -49,19 +49,31 @@ fn read_kitti_steps(dir: &str) -> Trajectory {
     traj
 }
 
+/// CPU seconds (user + system) this process has used so far, from /proc/self/stat. The machine is
+/// shared, so wall-clock rates understate what the code does per core; both are printed.
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let after_name = stat.rsplit(')').next().unwrap_or("");
+    let fields: Vec<f64> = after_name.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+    // utime, stime: fields 14, 15 of the line (12, 13 after the name), in 1/100 s ticks.
+    fields.get(11).zip(fields.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
+}
+
 fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> f64 {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
-    let t = Instant::now();
+    let (t, cpu0) = (Instant::now(), cpu_seconds());
     let outcome = pool.install(|| engine.run(RunControl::default()));
     let secs = t.elapsed().as_secs_f64();
+    let cpu = cpu_seconds() - cpu0;
     let McOutcome::Finished(result) = outcome else { panic!("not cancelled") };
     let rate = result.sample_steps as f64 / secs;
     let last = result.moments.last().expect("a step");
     println!(
-        "{label:<34} threads={threads} runs={:>6} steps={} time={secs:>7.3}s  {:>8.1} M sample-steps/s   (last step: sd_x={:.4} m, sd_y={:.4} m)",
+        "{label:<34} threads={threads} runs={:>6} steps={} wall={secs:>7.3}s cpu={cpu:>7.2}s  {:>7.1} M sample-steps/s wall, {:>7.1} per CPU-second  (last step: sd_x={:.4} m, sd_y={:.4} m)",
         result.runs,
         result.steps.last().unwrap(),
         rate / 1e6,
+        result.sample_steps as f64 / cpu.max(1e-9) / 1e6,
         last.var_x.sqrt(),
         last.var_y.sqrt()
     );
@@ -83,6 +95,18 @@ fn main() {
     );
     let setup = McSetup { runs, seed: 2027, report_every, ..McSetup::default() };
     let engine = MonteCarloEngine::new(&traj, &noise, setup).expect("engine");
+    // The exact model (spec §2) on the same path, as the yardstick for the sd printed below.
+    let origin = Origin { heading: traj.initial_heading.unwrap_or(0.0), ..Default::default() };
+    let mut exact = ExactPropagator::new(&ModelConfig { origin, ..Default::default() });
+    (0..traj.len()).for_each(|i| exact.push(&traj.step(i), &noise));
+    let m = exact.moments();
+    println!(
+        "exact model at the last step: sd_x={:.4} m, sd_y={:.4} m, mean=({:.4}, {:.4}) m",
+        m.var_x.sqrt(),
+        m.var_y.sqrt(),
+        m.mean_x,
+        m.mean_y
+    );
     measure("warm-up", &engine, 2);
     let fast2 = measure("fast kernel (gaussian)", &engine, 2);
     let fast1 = measure("fast kernel (gaussian)", &engine, 1);

@@ -228,7 +228,7 @@ impl SimPath {
         }
         let psi0 = setup.initial_heading.or(traj.initial_heading).unwrap_or(0.0);
         let s0 = setup.initial_heading_sd;
-        if !psi0.is_finite() || !(s0.is_finite() && s0 >= 0.0) {
+        if !(psi0.is_finite() && s0.is_finite() && s0 >= 0.0) {
             return Err(McError::BadValue { step: 0, what: "initial heading" });
         }
         let k = setup.report_every;
@@ -311,12 +311,6 @@ impl<'a> Progressor<'a> {
             last_report_ms: AtomicU64::new(0),
             report_lock: Mutex::new(()),
         }
-    }
-
-    /// For tests that drive a kernel directly.
-    #[cfg(test)]
-    fn silent() -> Progressor<'static> {
-        Progressor::new(RunControl::default(), 0, 0, 0)
     }
 
     pub(crate) fn cancelled(&self) -> bool {

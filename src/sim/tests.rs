@@ -325,3 +325,17 @@ fn measured_evaluation_tracks_the_monte_carlo_moments() {
     }
     assert!(eval.mean[1].iter().all(|m| m.cov_xy.is_none()));
 }
+
+/// Golden digest of one small job, so that kernel rewrites that should not change the streams
+/// (e.g. loop fusion) are checked to give the same bits.
+#[test]
+fn golden_digest_of_a_small_job() {
+    let traj = curvy_path(50);
+    let digests = Distribution::ALL.map(|dist| {
+        let engine = MonteCarloEngine::new(&traj, &NOISE, setup(dist, 300, 77)).unwrap();
+        bits(&finished(engine.run(RunControl::default()))).into_iter().fold(0u64, |h, b| rng::splitmix64(h ^ b))
+    });
+    assert_eq!(digests, GOLDEN, "{digests:#018x?}");
+}
+
+const GOLDEN: [u64; 3] = [0xaa0b_e854_f470_4f85, 0x9689_1e44_3a5a_b7af, 0x0f80_da78_b9a2_9467];
