@@ -146,7 +146,6 @@ pub fn read_trajectory(
 
 /// `driftcast predict`.
 pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
-    let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
     let noise = NoiseSpec {
         sigma_v: args.sigma_v,
         sigma_theta: args.sigma_theta,
@@ -163,6 +162,7 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
         args.confidence,
     )
     .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
+    let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
     let prediction = predict(&trajectory, &options);
     write_csv(&prediction, out).map_err(|e| e.to_string())
 }

@@ -80,6 +80,7 @@ impl Trajectory {
 /// The file formats driftcast reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum Format {
     /// The columnar or row JSON trajectory (see [`json`]).
     Json,

@@ -1,5 +1,6 @@
 //! One integration-test crate: the real server on port 0, driven through `reqwest`.
 
+mod cli;
 mod helpers;
 mod jobs;
 mod predictions;

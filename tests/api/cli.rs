@@ -1,0 +1,61 @@
+//! The command line, through the real binary.
+
+use std::process::Command;
+
+use crate::helpers::test_data;
+
+fn driftcast(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_driftcast")).args(args).output().expect("run driftcast")
+}
+
+#[test]
+fn predict_prints_one_csv_row_per_reported_step_from_a_kitti_drive_folder() {
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let out = driftcast(&[
+        "predict",
+        drive.to_str().unwrap(),
+        "--format",
+        "kitti_oxts",
+        "--models",
+        "exact,paper",
+        "--every",
+        "10",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(&header[..6], ["step", "x", "y", "heading", "ref_x", "ref_y"]);
+    assert!(header.contains(&"exact_var_x") && header.contains(&"paper_var_x"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    // 108 frames → 107 steps, reported at 10, 20, …, 100 and 107.
+    assert_eq!(rows.len(), 11);
+    assert_eq!(rows.last().unwrap()[0], "107");
+    assert!(rows.iter().all(|r| r.len() == header.len()));
+    let paper_cov = header.iter().position(|h| *h == "paper_cov_xy").unwrap();
+    assert_eq!(rows[0][paper_cov], "", "the paper's model has no covariance");
+    let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x").unwrap()].parse().unwrap();
+    assert!(exact_var > 0.0 && exact_var.is_finite());
+}
+
+#[test]
+fn predict_reads_the_other_formats_and_reports_bad_input_by_line() {
+    for (file, format) in [
+        ("tum-freiburg1_xyz-groundtruth-head.txt", "tum"),
+        ("kitti-poses-00-head.txt", "kitti_poses"),
+        ("euroc-V102_groundtruth-head.csv", "euroc"),
+    ] {
+        let out = driftcast(&["predict", test_data(file).to_str().unwrap(), "--format", format, "--every", "50"]);
+        assert!(out.status.success(), "{format}: {}", String::from_utf8_lossy(&out.stderr));
+        assert!(String::from_utf8(out.stdout).unwrap().lines().count() > 2);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.txt");
+    std::fs::write(&bad, "0 0 0 0 0 0 0 1\n1 1 0 0 0 0 x 1\n").unwrap();
+    let out = driftcast(&["predict", bad.to_str().unwrap(), "--format", "tum"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 2") && err.contains("qz"), "{err}");
+    let out = driftcast(&["predict", bad.to_str().unwrap(), "--format", "tum", "--sigma-v=-1"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("sigma_v"));
+}
