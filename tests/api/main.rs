@@ -3,6 +3,7 @@
 mod cli;
 mod helpers;
 mod jobs;
+mod openapi;
 mod predictions;
 mod problems;
 mod restart;
