@@ -45,6 +45,49 @@ pub struct ServeConfig {
         default_value = "pretty"
     )]
     pub log_format: LogFormat,
+
+    /// WebSocket streams: largest message (and frame) accepted, in bytes; larger closes 1009.
+    #[arg(long, env = "DRIFTCAST_STREAM_MAX_MESSAGE_BYTES", default_value_t = 4 * 1024 * 1024)]
+    pub stream_max_message_bytes: usize,
+
+    /// WebSocket streams: most steps in one `steps` batch.
+    #[arg(long, env = "DRIFTCAST_STREAM_MAX_BATCH", default_value_t = 100_000)]
+    pub stream_max_batch: usize,
+
+    /// WebSocket streams: most vehicle sessions (connected or resumable) at once; a `start`
+    /// beyond it is refused and closed with 1013.
+    #[arg(long, env = "DRIFTCAST_STREAM_MAX_SESSIONS", default_value_t = 10_000)]
+    pub stream_max_sessions: usize,
+
+    /// WebSocket streams: how long a disconnected vehicle's session stays resumable, in seconds.
+    #[arg(long, env = "DRIFTCAST_STREAM_SESSION_TTL_S", default_value_t = 600)]
+    pub stream_session_ttl_s: u64,
+
+    /// WebSocket streams: outgoing messages queued per connection.
+    #[arg(long, env = "DRIFTCAST_STREAM_QUEUE_CAPACITY", default_value_t = 256)]
+    pub stream_queue_capacity: usize,
+
+    /// WebSocket streams: how long the outgoing queue may stay full before the slow reader is
+    /// closed with 1008, in milliseconds.
+    #[arg(long, env = "DRIFTCAST_STREAM_MAX_LAG_MS", default_value_t = 5_000)]
+    pub stream_max_lag_ms: u64,
+
+    /// WebSocket streams: interval between server pings, in milliseconds.
+    #[arg(
+        long,
+        env = "DRIFTCAST_STREAM_PING_INTERVAL_MS",
+        default_value_t = 20_000
+    )]
+    pub stream_ping_interval_ms: u64,
+
+    /// WebSocket streams: a connection that sends nothing (not even a pong) for this long is
+    /// closed with 1001, in milliseconds.
+    #[arg(
+        long,
+        env = "DRIFTCAST_STREAM_IDLE_TIMEOUT_MS",
+        default_value_t = 60_000
+    )]
+    pub stream_idle_timeout_ms: u64,
 }
 
 impl ServeConfig {

@@ -15,6 +15,7 @@
 //!   the API, the stream and the CLI.
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
+//! * [`stream`] — live drift over a WebSocket: sessions, sequence numbers, the fleet view.
 //! * [`config`] — the service configuration (flags with environment variables).
 //! * [`cli`] — the command line (`serve`, `predict`, `openapi`).
 
@@ -25,3 +26,4 @@ pub mod formats;
 pub mod model;
 pub mod predict;
 pub mod server;
+pub mod stream;

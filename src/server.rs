@@ -18,14 +18,21 @@ pub async fn run(
     let state = AppState::new(config);
     let router = app(state.clone());
     let drain_state = state.clone();
-    axum::serve(listener, router)
+    let served = axum::serve(listener, router)
         .with_graceful_shutdown(async move {
             shutdown.await;
             drain_state.start_draining();
+            drain_state.stream.begin_shutdown();
             tracing::info!("shutting down: draining in-flight requests");
         })
-        .await
+        .await;
+    // Upgraded WebSockets outlive the HTTP connections: let them send their 1001 close.
+    state.stream.wait_closed(STREAM_CLOSE_LIMIT).await;
+    served
 }
+
+/// How long shutdown waits for WebSocket clients to get their last replies and the close.
+const STREAM_CLOSE_LIMIT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Completes on SIGINT or SIGTERM.
 pub async fn shutdown_signal() {

@@ -4,6 +4,8 @@ pub mod error;
 pub mod extract;
 mod health;
 mod predictions;
+pub mod stream;
+mod vehicles;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -26,11 +28,14 @@ use error::ApiError;
 pub struct AppState {
     pub config: Arc<ServeConfig>,
     draining: Arc<AtomicBool>,
+    /// Stream sessions, the fleet change signal and the shutdown signal of the WebSockets.
+    pub stream: stream::StreamState,
 }
 
 impl AppState {
     pub fn new(config: ServeConfig) -> Self {
         Self {
+            stream: stream::StreamState::new(&config),
             config: Arc::new(config),
             draining: Arc::new(AtomicBool::new(false)),
         }
@@ -57,8 +62,15 @@ impl AppState {
     tags(
         (name = "predictions", description = "Error moments of a whole trajectory"),
         (name = "operations", description = "Probes"),
+        (name = "stream", description = "Live error moments over a WebSocket, and the fleet view"),
     ),
-    components(schemas(error::Problem, error::ProblemField))
+    components(schemas(
+        error::Problem,
+        error::ProblemField,
+        crate::stream::ClientMessage,
+        crate::stream::ServerMessage,
+        crate::stream::FleetEvent
+    ))
 )]
 struct ApiDoc;
 
@@ -67,6 +79,8 @@ fn resources() -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(health::router())
         .merge(predictions::router())
+        .merge(stream::router())
+        .merge(vehicles::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).

@@ -1,0 +1,304 @@
+//! The JSON messages of `GET /v1/stream`, one named struct per message type so that the
+//! OpenAPI document can publish them, and the two tagged enums that carry them on the wire.
+//!
+//! The noise, model and input fields of [`StartMessage`] are the ones of `POST /v1/predictions`
+//! ([`NoiseSpec`], [`ModelKind`], [`InputKind`]) with the same defaults — except `input`, which
+//! defaults to `measured` here: a fleet logger has only its own odometry, never the truth.
+
+use std::collections::BTreeMap;
+
+use serde::de::IgnoredAny;
+use serde::{Deserialize, Serialize};
+
+use crate::model::{Ellipse, InputKind, ModelKind, Moments};
+use crate::predict::{default_confidence, default_every, default_models, NoiseSpec};
+
+/// What a client sends.
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ClientMessage {
+    Start(StartMessage),
+    Step(StepMessage),
+    Steps(StepsMessage),
+    Fix(FixMessage),
+}
+
+/// What the server sends.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum ServerMessage {
+    Started(StartedMessage),
+    Moments(MomentsMessage),
+    Ack(AckMessage),
+    Alert(AlertMessage),
+    Error(ErrorMessage),
+}
+
+/// Open (or resume) the session of one vehicle. Must be the first message of a connection.
+#[derive(Debug, Clone, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StartMessage {
+    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    #[serde(rename = "type", default)]
+    #[schema(ignore)]
+    tag: IgnoredAny,
+    /// Names the vehicle; a reconnect with the same id within the session TTL resumes its state.
+    /// 1–128 characters, no control characters.
+    #[schema(example = "truck-17")]
+    pub vehicle_id: String,
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Models to run; default `["exact"]`.
+    #[serde(default = "default_models")]
+    pub models: Vec<ModelKind>,
+    /// What the steps are; default `measured` (a logger has no truth, spec §4).
+    #[serde(default = "default_stream_input")]
+    pub input: InputKind,
+    /// Initial heading psi0 (rad); default 0.
+    #[serde(default)]
+    pub initial_heading: Option<f64>,
+    /// sd of the initial heading error (rad, Gaussian).
+    #[serde(default)]
+    pub initial_heading_sd: f64,
+    /// Send moments every k-th step (seq divisible by k), and always at the end of a batch.
+    #[serde(default = "default_every")]
+    #[schema(minimum = 1)]
+    pub report_every: usize,
+    /// Confidence of the error ellipses.
+    #[serde(default = "default_confidence")]
+    pub confidence: f64,
+    /// Warn when the error ellipse grows past a radius.
+    #[serde(default)]
+    pub alert: Option<AlertSpec>,
+}
+
+pub fn default_stream_input() -> InputKind {
+    InputKind::Measured
+}
+
+/// An alert on the error ellipse of the exact model (or the first model listed).
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct AlertSpec {
+    /// Radius (m) the semi-major axis must not exceed.
+    #[schema(example = 5.0, exclusive_minimum = 0.0)]
+    pub radius_m: f64,
+    /// Confidence of the ellipse compared with the radius; default 0.95.
+    #[serde(default = "default_confidence")]
+    pub confidence: f64,
+    /// How many steps ahead the crossing forecast looks (default 100 000, at most 1 000 000).
+    #[serde(default = "default_forecast_horizon")]
+    pub forecast_horizon: u64,
+}
+
+pub fn default_forecast_horizon() -> u64 {
+    100_000
+}
+
+/// One odometry step. `seq` numbers start at 1 and count steps and fixes alike.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StepMessage {
+    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    #[serde(rename = "type", default)]
+    #[schema(ignore)]
+    tag: IgnoredAny,
+    #[schema(minimum = 1)]
+    pub seq: u64,
+    /// Distance travelled (m).
+    pub v: f64,
+    /// Heading increment (rad).
+    pub theta: f64,
+    /// Slip angle (rad); default 0.
+    #[serde(default)]
+    pub beta: f64,
+    /// Per-step sd overrides of the session's noise.
+    #[serde(default)]
+    pub sigma_v: Option<f64>,
+    #[serde(default)]
+    pub sigma_theta: Option<f64>,
+    #[serde(default)]
+    pub sigma_beta: Option<f64>,
+}
+
+/// Consecutive steps `first_seq, first_seq + 1, …`, columnar like the JSON trajectory.
+#[derive(Debug, Clone, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StepsMessage {
+    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    #[serde(rename = "type", default)]
+    #[schema(ignore)]
+    tag: IgnoredAny,
+    #[schema(minimum = 1)]
+    pub first_seq: u64,
+    pub v: Vec<f64>,
+    pub theta: Vec<f64>,
+    /// All zero when absent.
+    #[serde(default)]
+    pub beta: Option<Vec<f64>>,
+    #[serde(default)]
+    pub sigma_v: Option<Vec<f64>>,
+    #[serde(default)]
+    pub sigma_theta: Option<Vec<f64>>,
+    #[serde(default)]
+    pub sigma_beta: Option<Vec<f64>>,
+}
+
+/// A position fix (GPS, landmark) taking effect after step `seq − 1`; it consumes `seq`.
+/// The error restarts from the fix's own uncertainty and the nominal pose jumps to it.
+#[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FixMessage {
+    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    #[serde(rename = "type", default)]
+    #[schema(ignore)]
+    tag: IgnoredAny,
+    #[schema(minimum = 1)]
+    pub seq: u64,
+    pub x: f64,
+    pub y: f64,
+    /// Heading at the fix (rad).
+    pub heading: f64,
+    /// Covariance of the fix's position error `[[xx, xy], [xy, yy]]` (m²); default zero.
+    #[serde(default)]
+    pub cov: [[f64; 2]; 2],
+    /// sd of the fix's heading error (rad, Gaussian); default 0.
+    #[serde(default)]
+    pub heading_sd: f64,
+}
+
+/// The session is open.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct StartedMessage {
+    /// Server-side id of the session (stable across resumes).
+    pub session: String,
+    pub vehicle_id: String,
+    /// The last applied seq (0 if none): resend from `seq + 1`.
+    pub seq: u64,
+    /// Whether an earlier session of this vehicle was resumed.
+    pub resumed: bool,
+}
+
+/// Moments after step (or fix) `seq`.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct MomentsMessage {
+    pub seq: u64,
+    pub models: BTreeMap<ModelKind, ModelMoments>,
+    pub nominal: NominalPose,
+    /// Present when an alert is configured: the seq at which the alert ellipse is forecast to
+    /// cross the radius if the last step's speed and turn rate continue; null when it is
+    /// already past the radius or does not cross within the forecast horizon.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<u64>)]
+    pub forecast_step: Option<Option<u64>>,
+}
+
+/// One model's moments at one step: the scalar counterpart of [`crate::predict::ModelSeries`].
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct ModelMoments {
+    pub mean_x: f64,
+    pub mean_y: f64,
+    pub var_x: f64,
+    pub var_y: f64,
+    /// null for the paper's model, which has no cross term.
+    pub cov_xy: Option<f64>,
+    pub ellipse: EllipseAxes,
+}
+
+impl ModelMoments {
+    pub fn new(m: &Moments, confidence: f64) -> Self {
+        Self {
+            mean_x: m.mean_x,
+            mean_y: m.mean_y,
+            var_x: m.var_x,
+            var_y: m.var_y,
+            cov_xy: m.cov_xy,
+            ellipse: m.ellipse(confidence).into(),
+        }
+    }
+}
+
+/// The error ellipse at the session's confidence.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct EllipseAxes {
+    /// Semi-major axis (m).
+    pub semi_major: f64,
+    /// Semi-minor axis (m).
+    pub semi_minor: f64,
+    /// Angle of the major axis from +x (rad).
+    pub orientation: f64,
+}
+
+impl From<Ellipse> for EllipseAxes {
+    fn from(e: Ellipse) -> Self {
+        Self {
+            semi_major: e.semi_major,
+            semi_minor: e.semi_minor,
+            orientation: e.orientation,
+        }
+    }
+}
+
+/// The nominal dead-reckoned pose.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct NominalPose {
+    pub x: f64,
+    pub y: f64,
+    pub heading: f64,
+}
+
+/// A message that changed nothing: a duplicate (`seq` ≤ last applied) was skipped.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct AckMessage {
+    /// The last applied seq.
+    pub seq: u64,
+    pub duplicate: bool,
+}
+
+/// The alert ellipse crossed the radius (`exceeded: true`) or came back inside it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct AlertMessage {
+    /// The step (or fix) at which it crossed.
+    pub seq: u64,
+    pub model: ModelKind,
+    pub radius_m: f64,
+    pub confidence: f64,
+    pub semi_major: f64,
+    pub exceeded: bool,
+    /// The forecast crossing seq, when back below the radius (null otherwise).
+    pub forecast_step: Option<u64>,
+}
+
+/// A message was refused; nothing of it was applied and the session goes on.
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct ErrorMessage {
+    /// `malformed_json`, `invalid_field`, `not_started`, `already_started`, `seq_gap`,
+    /// `config_mismatch`, `too_many_sessions`.
+    pub code: String,
+    pub detail: String,
+    /// JSON pointer (RFC 6901) of the field at fault; "" is the whole message.
+    pub field: String,
+    /// For `seq_gap`: the seq the server expects next.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub expected: Option<u64>,
+}
+
+impl ErrorMessage {
+    pub fn new(code: &str, field: impl Into<String>, detail: impl Into<String>) -> Self {
+        Self {
+            code: code.to_owned(),
+            detail: detail.into(),
+            field: field.into(),
+            expected: None,
+        }
+    }
+}
+
+impl ServerMessage {
+    /// The wire form. Serialising these types cannot fail (no maps with non-string keys).
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).unwrap_or_else(|e| {
+            format!(r#"{{"type":"error","code":"internal","detail":"{e}","field":""}}"#)
+        })
+    }
+}

@@ -1,0 +1,579 @@
+//! One vehicle's live state: the models, the nominal pose, the last applied seq, the alert.
+//!
+//! Pure logic, no I/O and no clock: the connection hands it validated messages and sends what
+//! it pushes into `out`. Keeping it free of sockets is what lets a reconnecting logger pick the
+//! state up unchanged (it lives in the [`super::SessionRegistry`], not in the connection) and
+//! what makes the resume test's bitwise equality possible: a step is applied exactly once, in
+//! seq order, whatever happens to the connections.
+
+use std::collections::BTreeMap;
+
+use crate::formats::json::{validate as validate_columns, FieldError};
+use crate::formats::{StepSigmas, Trajectory};
+use crate::model::{
+    DeadReckoner, InputKind, ModelConfig, ModelKind, MomentModel, Moments, Origin, Propagator,
+    Step, StepNoise,
+};
+use crate::predict::{check_sd, options_from_fields, NoiseSpec};
+
+use super::protocol::{
+    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixMessage, ModelMoments, MomentsMessage,
+    NominalPose, ServerMessage, StartMessage, StepMessage, StepsMessage,
+};
+
+/// Longest accepted `vehicle_id`, in characters.
+pub const MAX_VEHICLE_ID_CHARS: usize = 128;
+/// Longest accepted alert forecast horizon, in steps.
+pub const MAX_FORECAST_HORIZON: u64 = 1_000_000;
+
+/// A session's configuration: the validated fields of its `start` message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SessionConfig {
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub input: InputKind,
+    pub initial_heading: f64,
+    pub initial_heading_sd: f64,
+    pub report_every: u64,
+    pub confidence: f64,
+    pub alert: Option<AlertSpec>,
+}
+
+impl SessionConfig {
+    /// Validate a `start` message with the vocabulary of `POST /v1/predictions`; pointers are
+    /// relative to the message.
+    pub fn from_start(start: &StartMessage) -> Result<Self, FieldError> {
+        validate_vehicle_id(&start.vehicle_id)?;
+        let options = options_from_fields(
+            start.noise,
+            start.models.clone(),
+            start.input,
+            start.initial_heading,
+            start.initial_heading_sd,
+            start.report_every,
+            start.confidence,
+        )
+        .map_err(|mut e| {
+            // The prediction request calls it `every`; the stream says what it reports.
+            if e.pointer == "/every" {
+                e.pointer = "/report_every".to_owned();
+            }
+            e
+        })?;
+        if let Some(alert) = &start.alert {
+            validate_alert(alert).map_err(|e| e.under("/alert"))?;
+        }
+        Ok(Self {
+            noise: options.noise,
+            models: options.models,
+            input: options.input,
+            initial_heading: options.initial_heading.unwrap_or(0.0),
+            initial_heading_sd: options.initial_heading_sd,
+            report_every: options.every as u64,
+            confidence: options.confidence,
+            alert: start.alert,
+        })
+    }
+
+    fn model_config(&self) -> ModelConfig {
+        ModelConfig {
+            distribution: self.noise.distribution,
+            input: self.input,
+            origin: Origin {
+                heading: self.initial_heading,
+                heading_sd: self.initial_heading_sd,
+                position_cov: [[0.0; 2]; 2],
+            },
+        }
+    }
+
+    /// The model that alerts and the fleet view follow: exact if running, else the first.
+    pub fn lead_model(&self) -> usize {
+        self.models
+            .iter()
+            .position(|&m| m == ModelKind::Exact)
+            .unwrap_or(0)
+    }
+}
+
+/// 1–128 characters, none of them a control character.
+pub fn validate_vehicle_id(id: &str) -> Result<(), FieldError> {
+    let pointer = "/vehicle_id";
+    if id.is_empty() {
+        return Err(FieldError::new(pointer, "must not be empty"));
+    }
+    let chars = id.chars().count();
+    if chars > MAX_VEHICLE_ID_CHARS {
+        return Err(FieldError::new(
+            pointer,
+            format!("{chars} characters is over the limit of {MAX_VEHICLE_ID_CHARS}"),
+        ));
+    }
+    if id.chars().any(char::is_control) {
+        return Err(FieldError::new(
+            pointer,
+            "must not contain control characters",
+        ));
+    }
+    Ok(())
+}
+
+fn validate_alert(alert: &AlertSpec) -> Result<(), FieldError> {
+    if !(alert.radius_m.is_finite() && alert.radius_m > 0.0) {
+        return Err(FieldError::new(
+            "/radius_m",
+            "must be a finite number above 0",
+        ));
+    }
+    if !(alert.confidence > 0.0 && alert.confidence < 1.0) {
+        return Err(FieldError::new(
+            "/confidence",
+            "must be strictly between 0 and 1",
+        ));
+    }
+    if alert.forecast_horizon > MAX_FORECAST_HORIZON {
+        return Err(FieldError::new(
+            "/forecast_horizon",
+            format!("must be at most {MAX_FORECAST_HORIZON}"),
+        ));
+    }
+    Ok(())
+}
+
+fn check_finite(pointer: &str, value: f64) -> Result<(), FieldError> {
+    if value.is_finite() {
+        Ok(())
+    } else {
+        Err(FieldError::new(pointer, "must be a finite number"))
+    }
+}
+
+/// Where a message's seq falls relative to the last applied one.
+enum Admission {
+    /// Already applied (all of it): acknowledge, change nothing.
+    Duplicate,
+    /// Applies, after skipping this many already-applied leading steps.
+    Apply { skip: usize },
+}
+
+/// The alert's state: whether the ellipse is past the radius, and the cached forecast.
+#[derive(Debug, Clone, Default)]
+struct AlertState {
+    exceeded: bool,
+    /// The forecast computed for repeats of `step`; still exact while the steps repeat it.
+    forecast: Option<CachedForecast>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct CachedForecast {
+    step: Step,
+    noise: StepNoise,
+    crossing: Option<u64>,
+}
+
+/// The live state of one vehicle's stream.
+#[derive(Debug, Clone)]
+pub struct StreamSession {
+    id: String,
+    vehicle_id: String,
+    config: SessionConfig,
+    propagators: Vec<Propagator>,
+    nominal: DeadReckoner,
+    last_seq: u64,
+    /// The last applied step and its noise: what the forecast assumes continues.
+    last_step: Option<(Step, StepNoise)>,
+    alert: AlertState,
+    /// Set by the owner of the clock (the connection), read by the fleet view.
+    pub updated_unix_ms: u64,
+    /// Fleet-wide change counter at this session's last change (see the registry).
+    pub version: u64,
+}
+
+impl StreamSession {
+    pub fn new(id: String, vehicle_id: String, config: SessionConfig) -> Self {
+        let model_config = config.model_config();
+        let propagators = config
+            .models
+            .iter()
+            .map(|&kind| Propagator::new(kind, &model_config))
+            .collect();
+        let nominal = DeadReckoner::new(0.0, 0.0, config.initial_heading);
+        Self {
+            id,
+            vehicle_id,
+            config,
+            propagators,
+            nominal,
+            last_seq: 0,
+            last_step: None,
+            alert: AlertState::default(),
+            updated_unix_ms: 0,
+            version: 0,
+        }
+    }
+
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    pub fn vehicle_id(&self) -> &str {
+        &self.vehicle_id
+    }
+
+    pub fn config(&self) -> &SessionConfig {
+        &self.config
+    }
+
+    pub fn last_seq(&self) -> u64 {
+        self.last_seq
+    }
+
+    pub fn alert_exceeded(&self) -> Option<bool> {
+        self.config.alert.map(|_| self.alert.exceeded)
+    }
+
+    /// The lead model's kind and moments (see [`SessionConfig::lead_model`]).
+    pub fn lead_moments(&self) -> (ModelKind, Moments) {
+        let p = &self.propagators[self.config.lead_model()];
+        (p.kind(), p.moments())
+    }
+
+    pub fn nominal(&self) -> NominalPose {
+        NominalPose {
+            x: self.nominal.x,
+            y: self.nominal.y,
+            heading: self.nominal.heading,
+        }
+    }
+
+    fn admit(&self, first_seq: u64, len: usize) -> Result<Admission, ErrorMessage> {
+        let expected = self.last_seq + 1;
+        if first_seq == 0 {
+            return Err(ErrorMessage::new(
+                "invalid_field",
+                "/seq",
+                "seq numbers start at 1",
+            ));
+        }
+        if first_seq > expected {
+            let mut e = ErrorMessage::new(
+                "seq_gap",
+                "/seq",
+                format!(
+                    "seq {first_seq} leaves a gap: the last applied is {}; resend from {expected}",
+                    self.last_seq
+                ),
+            );
+            e.expected = Some(expected);
+            return Err(e);
+        }
+        let already = (expected - first_seq) as usize;
+        if already >= len {
+            Ok(Admission::Duplicate)
+        } else {
+            Ok(Admission::Apply { skip: already })
+        }
+    }
+
+    fn duplicate(&self, out: &mut Vec<ServerMessage>) {
+        out.push(ServerMessage::Ack(AckMessage {
+            seq: self.last_seq,
+            duplicate: true,
+        }));
+    }
+
+    /// One step. A reply is pushed when its seq is a multiple of `report_every`.
+    pub fn step(
+        &mut self,
+        m: &StepMessage,
+        out: &mut Vec<ServerMessage>,
+    ) -> Result<(), ErrorMessage> {
+        let invalid = |e: FieldError| ErrorMessage::new("invalid_field", e.pointer, e.message);
+        check_finite("/v", m.v).map_err(invalid)?;
+        check_finite("/theta", m.theta).map_err(invalid)?;
+        check_finite("/beta", m.beta).map_err(invalid)?;
+        let default = self.config.noise.step_noise();
+        let mut noise = default;
+        for (name, value, slot) in [
+            ("/sigma_v", m.sigma_v, &mut noise.sigma_v),
+            ("/sigma_theta", m.sigma_theta, &mut noise.sigma_theta),
+            ("/sigma_beta", m.sigma_beta, &mut noise.sigma_beta),
+        ] {
+            if let Some(value) = value {
+                check_sd(name, value).map_err(invalid)?;
+                *slot = value;
+            }
+        }
+        let seq_field = match self.admit(m.seq, 1)? {
+            Admission::Duplicate => return Ok(self.duplicate(out)),
+            Admission::Apply { .. } => m.seq,
+        };
+        let step = Step {
+            v: m.v,
+            theta: m.theta,
+            beta: m.beta,
+        };
+        self.advance(&step, &noise, out);
+        debug_assert_eq!(self.last_seq, seq_field);
+        Ok(())
+    }
+
+    /// A batch; validated whole before any of it applies. The duplicate prefix is skipped and
+    /// the moments are always sent after the last step.
+    pub fn steps(
+        &mut self,
+        m: StepsMessage,
+        max_batch: usize,
+        out: &mut Vec<ServerMessage>,
+    ) -> Result<(), ErrorMessage> {
+        let n = m.v.len();
+        let batch = Trajectory {
+            beta: m.beta.unwrap_or_else(|| vec![0.0; n]),
+            v: m.v,
+            theta: m.theta,
+            sigmas: StepSigmas {
+                sigma_v: m.sigma_v,
+                sigma_theta: m.sigma_theta,
+                sigma_beta: m.sigma_beta,
+            },
+            ..Default::default()
+        };
+        validate_columns(&batch, max_batch)
+            .map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
+        let skip = match self.admit(m.first_seq, n).map_err(|mut e| {
+            e.field = "/first_seq".to_owned();
+            e
+        })? {
+            Admission::Duplicate => return Ok(self.duplicate(out)),
+            Admission::Apply { skip } => skip,
+        };
+        let default = self.config.noise.step_noise();
+        let mut reported = false;
+        for i in skip..n {
+            reported = self.advance(&batch.step(i), &batch.noise(i, &default), out);
+        }
+        if !reported {
+            out.push(self.moments_message());
+        }
+        Ok(())
+    }
+
+    /// A position fix consuming `seq`: restart every model's error from the fix (spec: the
+    /// `reset` of [`MomentModel`]) and move the nominal pose to it. Always replies.
+    pub fn fix(
+        &mut self,
+        m: &FixMessage,
+        out: &mut Vec<ServerMessage>,
+    ) -> Result<(), ErrorMessage> {
+        let invalid = |e: FieldError| ErrorMessage::new("invalid_field", e.pointer, e.message);
+        for (name, value) in [("/x", m.x), ("/y", m.y), ("/heading", m.heading)] {
+            check_finite(name, value).map_err(invalid)?;
+        }
+        check_sd("/heading_sd", m.heading_sd).map_err(invalid)?;
+        validate_covariance(&m.cov).map_err(|e| invalid(e.under("/cov")))?;
+        if let Admission::Duplicate = self.admit(m.seq, 1)? {
+            self.duplicate(out);
+            return Ok(());
+        }
+        let origin = Origin {
+            heading: m.heading,
+            heading_sd: m.heading_sd,
+            position_cov: m.cov,
+        };
+        for p in &mut self.propagators {
+            p.reset(&origin);
+        }
+        self.nominal = DeadReckoner::new(m.x, m.y, m.heading);
+        self.last_seq = m.seq;
+        self.alert.forecast = None;
+        self.check_alert(out);
+        out.push(self.moments_message());
+        Ok(())
+    }
+
+    /// Apply one admitted step; returns whether a moments reply was pushed for it.
+    #[inline]
+    fn advance(&mut self, step: &Step, noise: &StepNoise, out: &mut Vec<ServerMessage>) -> bool {
+        self.nominal.push(step);
+        for p in &mut self.propagators {
+            p.push(step, noise);
+        }
+        self.last_seq += 1;
+        self.last_step = Some((*step, *noise));
+        if let Some(cached) = &self.alert.forecast {
+            if cached.step != *step || cached.noise != *noise {
+                self.alert.forecast = None;
+            }
+        }
+        if self.config.alert.is_some() {
+            self.check_alert(out);
+        }
+        if self.last_seq % self.config.report_every == 0 {
+            out.push(self.moments_message());
+            true
+        } else {
+            false
+        }
+    }
+
+    fn lead_semi_major(&self, model: &Propagator, alert: &AlertSpec) -> f64 {
+        let _ = self;
+        model.moments().ellipse(alert.confidence).semi_major
+    }
+
+    /// Emit an alert when the lead model's ellipse crosses the radius, either way.
+    fn check_alert(&mut self, out: &mut Vec<ServerMessage>) {
+        let Some(alert) = self.config.alert else {
+            return;
+        };
+        let lead = &self.propagators[self.config.lead_model()];
+        let semi_major = self.lead_semi_major(lead, &alert);
+        let model = lead.kind();
+        let exceeded = semi_major > alert.radius_m;
+        if exceeded == self.alert.exceeded {
+            return;
+        }
+        self.alert.exceeded = exceeded;
+        let forecast_step = if exceeded { None } else { self.forecast() };
+        out.push(ServerMessage::Alert(AlertMessage {
+            seq: self.last_seq,
+            model,
+            radius_m: alert.radius_m,
+            confidence: alert.confidence,
+            semi_major,
+            exceeded,
+            forecast_step,
+        }));
+    }
+
+    /// The seq at which the lead ellipse first passes the radius if the last step repeats:
+    /// computed by pushing those steps through a clone of the lead model (it is ~20 numbers),
+    /// up to the alert's horizon. The result stays exact, and is reused, while the real steps
+    /// repeat the last one; any other step or a fix invalidates it.
+    pub fn forecast(&mut self) -> Option<u64> {
+        let alert = self.config.alert?;
+        if self.alert.exceeded {
+            return None;
+        }
+        let (step, noise) = self.last_step?;
+        if let Some(cached) = &self.alert.forecast {
+            if cached.crossing.is_none_or(|c| c > self.last_seq) {
+                return cached.crossing;
+            }
+        }
+        let mut model = self.propagators[self.config.lead_model()].clone();
+        let mut crossing = None;
+        for k in 1..=alert.forecast_horizon {
+            model.push(&step, &noise);
+            if self.lead_semi_major(&model, &alert) > alert.radius_m {
+                crossing = Some(self.last_seq + k);
+                break;
+            }
+        }
+        self.alert.forecast = Some(CachedForecast {
+            step,
+            noise,
+            crossing,
+        });
+        crossing
+    }
+
+    /// The moments of every model after the last applied seq.
+    pub fn moments_message(&mut self) -> ServerMessage {
+        let confidence = self.config.confidence;
+        let models: BTreeMap<ModelKind, ModelMoments> = self
+            .propagators
+            .iter()
+            .map(|p| (p.kind(), ModelMoments::new(&p.moments(), confidence)))
+            .collect();
+        let forecast_step = self.config.alert.map(|_| self.forecast());
+        ServerMessage::Moments(MomentsMessage {
+            seq: self.last_seq,
+            models,
+            nominal: self.nominal(),
+            forecast_step,
+        })
+    }
+}
+
+/// A position covariance must be finite, symmetric and positive semi-definite.
+fn validate_covariance(cov: &[[f64; 2]; 2]) -> Result<(), FieldError> {
+    for (i, row) in cov.iter().enumerate() {
+        for (j, value) in row.iter().enumerate() {
+            check_finite(&format!("/{i}/{j}"), *value)?;
+        }
+    }
+    if cov[0][1] != cov[1][0] {
+        return Err(FieldError::new("/1/0", "the covariance must be symmetric"));
+    }
+    if cov[0][0] < 0.0 || cov[1][1] < 0.0 || cov[0][0] * cov[1][1] < cov[0][1] * cov[0][1] {
+        return Err(FieldError::new(
+            "",
+            "the covariance must be positive semi-definite",
+        ));
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde_json::json;
+
+    fn session(extra: serde_json::Value) -> StreamSession {
+        let mut start = json!({"type": "start", "vehicle_id": "v1"});
+        start
+            .as_object_mut()
+            .unwrap()
+            .extend(extra.as_object().unwrap().clone());
+        let start: StartMessage = serde_json::from_value(start).unwrap();
+        StreamSession::new(
+            "s".into(),
+            "v1".into(),
+            SessionConfig::from_start(&start).unwrap(),
+        )
+    }
+
+    fn step(seq: u64, v: f64, theta: f64) -> StepMessage {
+        serde_json::from_value(json!({"seq": seq, "v": v, "theta": theta})).unwrap()
+    }
+
+    #[test]
+    fn duplicates_are_acknowledged_and_gaps_refused() {
+        let mut s = session(json!({}));
+        let mut out = Vec::new();
+        s.step(&step(1, 1.0, 0.0), &mut out).unwrap();
+        s.step(&step(1, 1.0, 0.0), &mut out).unwrap();
+        assert!(matches!(
+            out[1],
+            ServerMessage::Ack(AckMessage {
+                seq: 1,
+                duplicate: true
+            })
+        ));
+        let e = s.step(&step(3, 1.0, 0.0), &mut out).unwrap_err();
+        assert_eq!((e.code.as_str(), e.expected), ("seq_gap", Some(2)));
+        assert_eq!(s.last_seq(), 1);
+    }
+
+    #[test]
+    fn forecast_is_where_the_repeated_step_crosses() {
+        let mut s = session(json!({"alert": {"radius_m": 0.5}, "noise": {"sigma_theta": 0.002}}));
+        let mut out = Vec::new();
+        s.step(&step(1, 1.0, 0.01), &mut out).unwrap();
+        let forecast = s.forecast().expect("crosses within the horizon");
+        // Feed the same step until the forecast seq: the alert fires exactly there.
+        let mut fired = None;
+        for seq in 2..=forecast + 5 {
+            out.clear();
+            s.step(&step(seq, 1.0, 0.01), &mut out).unwrap();
+            if out
+                .iter()
+                .any(|m| matches!(m, ServerMessage::Alert(a) if a.exceeded))
+            {
+                fired.get_or_insert(seq);
+            }
+        }
+        assert_eq!(fired, Some(forecast));
+    }
+}
