@@ -187,8 +187,9 @@ async fn serve_connection(socket: WebSocket, state: AppState) {
         vehicle: None,
         out: Vec::new(),
     };
+    let mut source = source;
     let close = connection
-        .read_loop(source, state.stream.shutdown_signal())
+        .read_loop(&mut source, state.stream.shutdown_signal())
         .await;
     if let Some((vehicle_id, _)) = &connection.vehicle {
         connection
@@ -198,8 +199,14 @@ async fn serve_connection(socket: WebSocket, state: AppState) {
     // The close goes behind the pending replies; if the queue stays full, the writer drops
     // them and sends the close at once.
     let Connection { queue, lag, .. } = connection;
+    // A message refused as too big is read (and dropped) only up to a few times the limit.
+    let drain = match &close {
+        Ended::Gone => false,
+        Ended::TooBig(_, size) => *size <= 4 * config.stream_max_message_bytes,
+        _ => true,
+    };
     match close {
-        Ended::Close(frame) => {
+        Ended::Close(frame) | Ended::TooBig(frame, _) => {
             if queue
                 .send_timeout(Message::Close(Some(frame.clone())), lag)
                 .await
@@ -214,7 +221,38 @@ async fn serve_connection(socket: WebSocket, state: AppState) {
         Ended::Gone => {}
     }
     drop(queue);
-    let _ = timeout(lag + CLOSE_GRACE, writer).await;
+    // Meanwhile, read until the client's close reply: closing a socket with unread input makes
+    // the kernel send a reset, which can destroy our close frame before the client reads it;
+    // and a client blocked on sending would never read the close.
+    let drained = async {
+        if !drain {
+            return;
+        }
+        let _ = timeout(lag + CLOSE_GRACE, async {
+            while let Some(frame) = source.next().await {
+                match frame {
+                    Ok(Message::Close(_)) => break,
+                    Ok(_) => {}
+                    Err(e) if too_big(&e).is_some() => {}
+                    Err(_) => break,
+                }
+            }
+        })
+        .await;
+    };
+    let _ = tokio::join!(timeout(lag + CLOSE_GRACE, writer), drained);
+}
+
+/// The size of a message refused as too big.
+fn too_big(e: &axum::Error) -> Option<usize> {
+    let source = std::error::Error::source(e)?;
+    match source.downcast_ref::<tungstenite::Error>() {
+        Some(tungstenite::Error::Capacity(tungstenite::error::CapacityError::MessageTooLong {
+            size,
+            ..
+        })) => Some(*size),
+        _ => None,
+    }
 }
 
 /// Drain the queue into the socket; on abort, drop what is queued and close at once.
@@ -258,6 +296,8 @@ enum Ended {
     Abort(CloseFrame),
     /// The peer is gone or closed; nothing to send.
     Gone,
+    /// A message of this many bytes was over the limit: close after the pending replies.
+    TooBig(CloseFrame, usize),
 }
 
 fn close_frame(code: u16, reason: &str) -> CloseFrame {
@@ -288,7 +328,7 @@ enum Then {
 impl Connection {
     async fn read_loop(
         &mut self,
-        mut source: SplitStream<WebSocket>,
+        source: &mut SplitStream<WebSocket>,
         shutdown: impl std::future::Future<Output = ()>,
     ) -> Ended {
         tokio::pin!(shutdown);
@@ -530,15 +570,20 @@ fn unknown_type(kind: &str) -> ErrorMessage {
 
 /// Close codes for what the WebSocket layer refuses before we see a message.
 fn read_error(e: axum::Error) -> Ended {
+    if let Some(size) = too_big(&e) {
+        return Ended::TooBig(
+            close_frame(
+                close_code::TOO_BIG,
+                &format!("a message of {size} bytes is over the limit"),
+            ),
+            size,
+        );
+    }
     let inner = e.into_inner();
     match inner.downcast_ref::<tungstenite::Error>() {
         Some(tungstenite::Error::Utf8(_)) => Ended::Close(close_frame(
             close_code::INVALID_PAYLOAD,
             "a text message is not valid UTF-8",
-        )),
-        Some(tungstenite::Error::Capacity(c)) => Ended::Close(close_frame(
-            close_code::TOO_BIG,
-            &format!("message too big: {c}"),
         )),
         Some(tungstenite::Error::Protocol(p)) => {
             Ended::Close(close_frame(1002, &format!("protocol error: {p}")))

@@ -3,3 +3,6 @@
 mod helpers;
 mod predictions;
 mod problems;
+mod stream;
+mod vehicles;
+mod ws;
