@@ -228,7 +228,7 @@ async fn serve_connection(socket: WebSocket, state: AppState) {
         if !drain {
             return;
         }
-        let _ = timeout(lag + CLOSE_GRACE, async {
+        let _ = timeout(CLOSE_GRACE, async {
             while let Some(frame) = source.next().await {
                 match frame {
                     Ok(Message::Close(_)) => break,
