@@ -413,7 +413,8 @@ impl Connection {
                 self.out.push(ServerMessage::Error(e));
                 Then::Continue
             }
-            Err(Refusal::Close(e, frame)) => {
+            Err(Refusal::Close(refused)) => {
+                let (e, frame) = *refused;
                 self.out.push(ServerMessage::Error(e));
                 Then::Close(frame)
             }
@@ -508,7 +509,7 @@ impl Connection {
                  same start fields, or use another vehicle_id",
             )
             .into()),
-            Err(ClaimError::Full { max }) => Err(Refusal::Close(
+            Err(ClaimError::Full { max }) => Err(Refusal::Close(Box::new((
                 ErrorMessage::new(
                     "too_many_sessions",
                     "",
@@ -518,7 +519,7 @@ impl Connection {
                     close_code::TRY_AGAIN_LATER,
                     "too many sessions; try again later",
                 ),
-            )),
+            )))),
         }
     }
 }
@@ -533,7 +534,7 @@ struct Peek {
 /// A refused message: an error reply, and possibly the end of the connection.
 enum Refusal {
     Reply(ErrorMessage),
-    Close(ErrorMessage, CloseFrame),
+    Close(Box<(ErrorMessage, CloseFrame)>),
 }
 
 impl From<ErrorMessage> for Refusal {

@@ -86,7 +86,8 @@ pub struct AlertSpec {
     /// Confidence of the ellipse compared with the radius; default 0.95.
     #[serde(default = "default_confidence")]
     pub confidence: f64,
-    /// How many steps ahead the crossing forecast looks (default 100 000, at most 1 000 000).
+    /// How many steps ahead the crossing forecast looks (default and maximum 100 000: the
+    /// forecast costs up to that many model steps per report).
     #[serde(default = "default_forecast_horizon")]
     pub forecast_horizon: u64,
 }

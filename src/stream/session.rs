@@ -24,7 +24,7 @@ use super::protocol::{
 /// Longest accepted `vehicle_id`, in characters.
 pub const MAX_VEHICLE_ID_CHARS: usize = 128;
 /// Longest accepted alert forecast horizon, in steps.
-pub const MAX_FORECAST_HORIZON: u64 = 1_000_000;
+pub const MAX_FORECAST_HORIZON: u64 = 100_000;
 
 /// A session's configuration: the validated fields of its `start` message.
 #[derive(Debug, Clone, PartialEq)]
@@ -305,7 +305,10 @@ impl StreamSession {
             }
         }
         let seq_field = match self.admit(m.seq, 1)? {
-            Admission::Duplicate => return Ok(self.duplicate(out)),
+            Admission::Duplicate => {
+                self.duplicate(out);
+                return Ok(());
+            }
             Admission::Apply { .. } => m.seq,
         };
         let step = Step {
@@ -344,7 +347,10 @@ impl StreamSession {
             e.field = "/first_seq".to_owned();
             e
         })? {
-            Admission::Duplicate => return Ok(self.duplicate(out)),
+            Admission::Duplicate => {
+                self.duplicate(out);
+                return Ok(());
+            }
             Admission::Apply { skip } => skip,
         };
         let default = self.config.noise.step_noise();

@@ -663,7 +663,7 @@ async fn every_malformed_message_gets_an_error_naming_its_field() {
             if reply["type"] != "error"
                 || reply["code"] != code
                 || field.is_some_and(|f| reply["field"] != f)
-                || !reply["detail"].as_str().is_some_and(|d| !d.is_empty())
+                || reply["detail"].as_str().is_none_or(|d| d.is_empty())
             {
                 failures.push(format!("{shown}\n  want {code} {field:?}\n  got  {reply}"));
             }
