@@ -151,3 +151,45 @@ async fn the_events_socket_pushes_coalesced_updates() {
     }
     app.stop().await;
 }
+
+#[tokio::test]
+async fn detached_sessions_expire_after_the_ttl() {
+    let app = crate::helpers::spawn_app_with(|c| c.stream_session_ttl_s = 1).await;
+    let mut c = WsClient::stream(&app).await;
+    c.start("ttl-1", json!({})).await;
+    c.send(&json!({"type": "step", "seq": 1, "v": 1.0, "theta": 0.0}))
+        .await;
+    c.recv().await;
+    drop(c);
+    // Within the TTL it resumes …
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let mut c = WsClient::stream(&app).await;
+    let started = c.start("ttl-1", json!({})).await;
+    assert_eq!(
+        (started["resumed"].as_bool(), started["seq"].as_u64()),
+        (Some(true), Some(1))
+    );
+    drop(c);
+    // … after it, the sweeper has removed it.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    loop {
+        let res = app
+            .client
+            .get(app.url("/v1/vehicles/ttl-1"))
+            .send()
+            .await
+            .unwrap();
+        if res.status() == 404 {
+            break;
+        }
+        assert!(Instant::now() < deadline, "not swept");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let mut c = WsClient::stream(&app).await;
+    let started = c.start("ttl-1", json!({})).await;
+    assert_eq!(
+        (started["resumed"].as_bool(), started["seq"].as_u64()),
+        (Some(false), Some(0))
+    );
+    app.stop().await;
+}
