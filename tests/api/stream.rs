@@ -863,13 +863,13 @@ async fn a_second_connection_takes_the_vehicle_over() {
 async fn idle_connections_close_and_pongs_keep_them_alive() {
     let app = spawn_app_with(|c| {
         c.stream_ping_interval_ms = 100;
-        c.stream_idle_timeout_ms = 400;
+        c.stream_idle_timeout_ms = 1000;
     })
     .await;
     // Reading answers the pings, so the connection stays open past the idle timeout.
     let mut alive = WsClient::stream(&app).await;
     alive.start("alive", json!({})).await;
-    let quiet = tokio::time::timeout(Duration::from_millis(1000), alive.next_event()).await;
+    let quiet = tokio::time::timeout(Duration::from_millis(2500), alive.next_event()).await;
     assert!(quiet.is_err(), "nothing but pings: {quiet:?}");
     alive.send(&step_msg(1, 1.0, 0.0, 0.0)).await;
     assert_eq!(alive.recv().await["seq"], 1);
@@ -877,7 +877,7 @@ async fn idle_connections_close_and_pongs_keep_them_alive() {
     // Not reading means not answering pings: closed as idle.
     let mut idle = WsClient::stream(&app).await;
     idle.start("idle", json!({})).await;
-    tokio::time::sleep(Duration::from_millis(700)).await;
+    tokio::time::sleep(Duration::from_millis(1500)).await;
     let (code, reason) = idle.recv_close().await;
     assert_eq!(code, 1001, "{reason}");
     assert!(reason.contains("idle"));

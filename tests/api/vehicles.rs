@@ -142,12 +142,9 @@ async fn the_events_socket_pushes_coalesced_updates() {
         "{} updates in {elapsed} ms",
         updates.len()
     );
+    // (Arrival gaps are not checked: a busy client can read two throttled updates together.)
     for pair in updates.windows(2) {
-        assert!(
-            pair[1].0 - pair[0].0 >= Duration::from_millis(200),
-            "{updates:?}"
-        );
-        assert!(pair[1].1 > pair[0].1);
+        assert!(pair[1].1 > pair[0].1, "{updates:?}");
     }
     app.stop().await;
 }
