@@ -422,8 +422,9 @@ impl StreamSession {
         }
     }
 
-    fn lead_semi_major(&self, model: &Propagator, alert: &AlertSpec) -> f64 {
-        let _ = self;
+    /// The semi-major axis the alert compares with its radius (one function for the alert and
+    /// the forecast, so that the forecast predicts exactly what the alert will do).
+    fn lead_semi_major(model: &Propagator, alert: &AlertSpec) -> f64 {
         model.moments().ellipse(alert.confidence).semi_major
     }
 
@@ -433,7 +434,7 @@ impl StreamSession {
             return;
         };
         let lead = &self.propagators[self.config.lead_model()];
-        let semi_major = self.lead_semi_major(lead, &alert);
+        let semi_major = Self::lead_semi_major(lead, &alert);
         let model = lead.kind();
         let exceeded = semi_major > alert.radius_m;
         if exceeded == self.alert.exceeded {
@@ -471,7 +472,7 @@ impl StreamSession {
         let mut crossing = None;
         for k in 1..=alert.forecast_horizon {
             model.push(&step, &noise);
-            if self.lead_semi_major(&model, &alert) > alert.radius_m {
+            if Self::lead_semi_major(&model, &alert) > alert.radius_m {
                 crossing = Some(self.last_seq + k);
                 break;
             }
