@@ -19,6 +19,7 @@
 //! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
+//! * [`stream`] — live drift over a WebSocket: sessions, sequence numbers, the fleet view.
 //! * [`config`] — the service configuration (flags with environment variables).
 //! * [`cli`] — the command line (`serve`, `predict`, `openapi`).
 
@@ -32,4 +33,5 @@ pub mod model;
 pub mod predict;
 pub mod server;
 pub mod sim;
+pub mod stream;
 pub mod validate;

@@ -3,7 +3,7 @@
 use std::time::Duration;
 
 use axum::extract::rejection::QueryRejection;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -14,7 +14,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::error::{ApiError, Problem};
-use super::extract::{parse_json, JsonBody};
+use super::extract::{parse_json, JsonBody, WsUpgrade};
 use super::AppState;
 use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus, SubmitError};
 
@@ -256,10 +256,10 @@ const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
 async fn job_events(
     State(state): State<AppState>,
     Path(id): Path<String>,
-    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+    ws: Result<WsUpgrade, ApiError>,
 ) -> Result<Response, ApiError> {
     let record = load(&state, id.clone()).await?;
-    let ws = ws.map_err(|e| ApiError::UpgradeRequired(e.body_text()))?;
+    let WsUpgrade(ws) = ws?;
     Ok(ws.on_upgrade(move |socket| watch_job(socket, state, record)))
 }
 

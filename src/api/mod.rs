@@ -5,6 +5,8 @@ pub mod extract;
 mod health;
 mod jobs;
 mod predictions;
+pub mod stream;
+mod vehicles;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -33,11 +35,14 @@ pub struct AppState {
     draining: Arc<AtomicBool>,
     /// Flips to `true` when shutdown begins; long-lived sockets watch it to close with 1001.
     shutdown: watch::Sender<bool>,
+    /// Stream sessions, the fleet change signal and the shutdown signal of the WebSockets.
+    pub stream: stream::StreamState,
 }
 
 impl AppState {
     pub fn new(config: ServeConfig, jobs: Arc<JobManager>) -> Self {
         Self {
+            stream: stream::StreamState::new(&config),
             config: Arc::new(config),
             jobs,
             draining: Arc::new(AtomicBool::new(false)),
@@ -50,6 +55,7 @@ impl AppState {
         self.draining.store(true, Ordering::SeqCst);
         self.jobs.stop();
         self.shutdown.send_replace(true);
+        self.stream.begin_shutdown();
     }
 
     /// A receiver that changes when shutdown begins.
@@ -74,8 +80,15 @@ impl AppState {
         (name = "predictions", description = "Error moments of a whole trajectory"),
         (name = "jobs", description = "Monte Carlo validation jobs"),
         (name = "operations", description = "Probes"),
+        (name = "stream", description = "Live error moments over a WebSocket, and the fleet view"),
     ),
-    components(schemas(error::Problem, error::ProblemField))
+    components(schemas(
+        error::Problem,
+        error::ProblemField,
+        crate::stream::ClientMessage,
+        crate::stream::ServerMessage,
+        crate::stream::FleetEvent
+    ))
 )]
 struct ApiDoc;
 
@@ -85,6 +98,8 @@ fn resources() -> OpenApiRouter<AppState> {
         .merge(health::router())
         .merge(predictions::router())
         .merge(jobs::router())
+        .merge(stream::router())
+        .merge(vehicles::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).

@@ -7,3 +7,6 @@ mod openapi;
 mod predictions;
 mod problems;
 mod restart;
+mod stream;
+mod vehicles;
+mod ws;
