@@ -61,6 +61,10 @@ pub struct ServeConfig {
     /// server cannot be made to reach arbitrary addresses.
     #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
     pub callback_allow_hosts: Vec<String>,
+
+    /// Folder of the web page served at `/` (index.html, app.js, vendor/).
+    #[arg(long, env = "DRIFTCAST_STATIC_DIR", default_value = "./static")]
+    pub static_dir: PathBuf,
 }
 
 impl ServeConfig {

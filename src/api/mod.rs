@@ -5,6 +5,7 @@ pub mod extract;
 mod health;
 mod jobs;
 mod predictions;
+mod web;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -97,7 +98,7 @@ pub fn app(state: AppState) -> Router {
     let (routes, api) = resources().split_for_parts();
     let body_limit = state.config.max_body_bytes;
     routes
-        .fallback(not_found)
+        .fallback(web::fallback)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
         .merge(SwaggerUi::new("/docs").url("/openapi.json", api))
@@ -106,10 +107,6 @@ pub fn app(state: AppState) -> Router {
         .layer(TraceLayer::new_for_http())
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
-}
-
-async fn not_found(uri: Uri) -> ApiError {
-    ApiError::NotFound(format!("no resource at {}", uri.path()))
 }
 
 async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {

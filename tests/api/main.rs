@@ -5,3 +5,4 @@ mod jobs;
 mod predictions;
 mod problems;
 mod restart;
+mod web;

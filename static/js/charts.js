@@ -1,0 +1,56 @@
+// Thin helpers over uPlot (a global from the vendored IIFE build) for the step-axis charts.
+
+const HEIGHT = 220;
+
+/**
+ * (Re)build a uPlot chart in `el`. `series`: [{label, data, color, dash, width, fill}];
+ * `bands`: [[hiIndex, loIndex, fill]] into `series` (0-based). `scale`: 'linear' | 'log' | 'symlog'.
+ */
+export function lineChart(el, { title, x, series, bands = [], scale = 'linear', yLabel }) {
+  el._uplot?.destroy();
+  el._resize?.disconnect();
+  // Log scales cannot show values ≤ 0: leave gaps there instead of breaking the axis.
+  const prep = (d) => (scale === 'log' ? d.map((v) => (v > 0 ? v : null)) : d);
+  let maxAbs = 0;
+  for (const s of series) for (const v of s.data) if (v != null && Math.abs(v) > maxAbs) maxAbs = Math.abs(v);
+  const y = scale === 'log' ? { distr: 3 } : scale === 'symlog' ? { distr: 4, asinh: Math.max(maxAbs * 1e-3, 1e-12) } : {};
+  const opts = {
+    title,
+    width: Math.max(200, el.clientWidth),
+    height: HEIGHT,
+    scales: { x: { time: false }, y },
+    axes: [{ label: 'step' }, { label: yLabel, size: 70 }],
+    legend: { live: true },
+    cursor: { drag: { x: true, y: false } },
+    series: [
+      { label: 'step' },
+      ...series.map((s) => ({
+        label: s.label,
+        stroke: s.color,
+        width: s.width ?? 1.5,
+        dash: s.dash,
+        points: { show: false },
+        value: (u, v) => (v == null ? '—' : Number(v).toPrecision(4)),
+      })),
+    ],
+    bands: bands.map(([hi, lo, fill]) => ({ series: [hi + 1, lo + 1], fill })),
+  };
+  const u = new uPlot(opts, [x, ...series.map((s) => prep(s.data))], el);
+  el._uplot = u;
+  // Follow the panel's width (grid reflow, phone rotation).
+  el._resize = new ResizeObserver(() => {
+    const w = Math.max(200, el.clientWidth);
+    if (Math.abs(w - u.width) > 2) u.setSize({ width: w, height: HEIGHT });
+  });
+  el._resize.observe(el);
+  return u;
+}
+
+export function clearChart(el) {
+  el._uplot?.destroy();
+  el._resize?.disconnect();
+  el._uplot = null;
+  el.replaceChildren();
+}
+
+export const sqrtAll = (a) => a.map((v) => (v >= 0 ? Math.sqrt(v) : null));

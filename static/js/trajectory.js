@@ -1,0 +1,172 @@
+// The trajectory panel: nominal path, reference track and error ellipses on a plain <canvas>.
+//
+// A plain canvas (not uPlot) because the plot needs equal axis scaling and rotated ellipses.
+// Big trajectories: the polyline is thinned to about one vertex per pixel column and the
+// ellipses to at most MAX_ELLIPSES, so drawing stays fast at 10⁶ reported steps.
+
+import { modelColor, NOMINAL_COLOR, REFERENCE_COLOR } from './colors.js';
+
+const MAX_ELLIPSES = 40;
+const MAX_VERTICES = 20000;
+const PAD = 36; // px around the data, room for tick labels
+
+/** Indices 0..n-1 thinned to at most `max`, always keeping the last. */
+export function strideIndices(n, max) {
+  const stride = Math.max(1, Math.ceil(n / max));
+  const out = [];
+  for (let i = stride - 1; i < n; i += stride) out.push(i);
+  if (n && out[out.length - 1] !== n - 1) out.push(n - 1);
+  return out;
+}
+
+function niceStep(range, target) {
+  const raw = range / Math.max(1, target);
+  const pow = 10 ** Math.floor(Math.log10(raw));
+  const f = raw / pow;
+  return (f < 1.5 ? 1 : f < 3.5 ? 2 : f < 7.5 ? 5 : 10) * pow;
+}
+
+export class TrajectoryPlot {
+  constructor(canvas, legend) {
+    this.canvas = canvas;
+    this.legend = legend;
+    this.prediction = null;
+    this.model = null;
+    this.scale = 1;
+    // Redraw at the new size (and device pixel ratio) when the layout changes.
+    new ResizeObserver(() => this.draw()).observe(canvas.parentElement);
+  }
+
+  set(prediction, { model, magnify }) {
+    this.prediction = prediction;
+    this.model = model;
+    this.magnify = magnify;
+    this.draw();
+  }
+
+  /** Ellipses to draw: {cx, cy, a, b, angle} in metres. */
+  ellipses() {
+    const p = this.prediction;
+    const m = p?.models?.[this.model];
+    if (!m?.ellipse) return [];
+    const e = m.ellipse;
+    return strideIndices(p.step.length, MAX_ELLIPSES).map((i) => ({
+      cx: p.nominal.x[i] + m.mean_x[i],
+      cy: p.nominal.y[i] + m.mean_y[i],
+      a: Math.max(0, e.semi_major[i] * this.magnify),
+      b: Math.max(0, e.semi_minor[i] * this.magnify),
+      angle: e.orientation[i],
+    }));
+  }
+
+  draw() {
+    const { canvas } = this;
+    const dpr = window.devicePixelRatio || 1;
+    const w = canvas.clientWidth;
+    const h = canvas.clientHeight;
+    if (!w || !h) return;
+    canvas.width = Math.round(w * dpr);
+    canvas.height = Math.round(h * dpr);
+    const ctx = canvas.getContext('2d');
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
+    ctx.fillStyle = '#fff';
+    ctx.fillRect(0, 0, w, h);
+    const p = this.prediction;
+    if (!p || !p.step.length) return;
+
+    const ells = this.ellipses();
+    const ref = p.reference;
+    // Bounds over everything drawn, ellipses included.
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    const grow = (x, y) => {
+      if (!Number.isFinite(x) || !Number.isFinite(y)) return;
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    };
+    p.nominal.x.forEach((x, i) => grow(x, p.nominal.y[i]));
+    if (ref) ref.x.forEach((x, i) => grow(x, ref.y[i]));
+    for (const e of ells) { grow(e.cx - e.a, e.cy - e.a); grow(e.cx + e.a, e.cy + e.a); }
+    if (!Number.isFinite(x0)) return;
+    const span = Math.max(x1 - x0, y1 - y0, 1e-6);
+    // Equal scaling: one metre is the same number of pixels on both axes.
+    const scale = Math.min((w - 2 * PAD) / Math.max(x1 - x0, span * 1e-3), (h - 2 * PAD) / Math.max(y1 - y0, span * 1e-3));
+    this.scale = scale;
+    const cxm = (x0 + x1) / 2;
+    const cym = (y0 + y1) / 2;
+    const px = (x) => w / 2 + (x - cxm) * scale;
+    const py = (y) => h / 2 - (y - cym) * scale; // y up
+
+    this.drawGrid(ctx, w, h, scale, cxm, cym, px, py);
+
+    if (ref) this.polyline(ctx, ref.x, ref.y, px, py, REFERENCE_COLOR, [6, 4], 2);
+    this.polyline(ctx, p.nominal.x, p.nominal.y, px, py, NOMINAL_COLOR, [], 2);
+
+    const color = modelColor(this.model);
+    ctx.strokeStyle = color;
+    ctx.fillStyle = color + '22';
+    ctx.lineWidth = 1.25;
+    ctx.setLineDash([]);
+    for (const e of ells) {
+      ctx.beginPath();
+      // Canvas y points down, so the angle from +x turns the other way.
+      ctx.ellipse(px(e.cx), py(e.cy), Math.max(e.a * scale, 0.5), Math.max(e.b * scale, 0.5), -e.angle, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.stroke();
+    }
+    this.updateLegend(ref, ells);
+  }
+
+  polyline(ctx, xs, ys, px, py, color, dash, width) {
+    const idx = strideIndices(xs.length, MAX_VERTICES);
+    ctx.beginPath();
+    ctx.strokeStyle = color;
+    ctx.setLineDash(dash);
+    ctx.lineWidth = width;
+    ctx.moveTo(px(xs[0]), py(ys[0]));
+    for (const i of idx) ctx.lineTo(px(xs[i]), py(ys[i]));
+    ctx.stroke();
+    ctx.setLineDash([]);
+  }
+
+  drawGrid(ctx, w, h, scale, cxm, cym, px, py) {
+    const step = niceStep(Math.max(w, h) / scale, 8);
+    const xmin = cxm - w / 2 / scale;
+    const xmax = cxm + w / 2 / scale;
+    const ymin = cym - h / 2 / scale;
+    const ymax = cym + h / 2 / scale;
+    ctx.strokeStyle = '#e6e8ec';
+    ctx.fillStyle = '#555d68';
+    ctx.lineWidth = 1;
+    ctx.font = '11px system-ui, sans-serif';
+    const label = (v) => (Math.abs(v) < step / 2 ? '0' : +v.toPrecision(6)) + ' m';
+    for (let x = Math.ceil(xmin / step) * step; x <= xmax; x += step) {
+      ctx.beginPath(); ctx.moveTo(px(x), 0); ctx.lineTo(px(x), h); ctx.stroke();
+      ctx.fillText(label(x), px(x) + 2, h - 4);
+    }
+    for (let y = Math.ceil(ymin / step) * step; y <= ymax; y += step) {
+      ctx.beginPath(); ctx.moveTo(0, py(y)); ctx.lineTo(w, py(y)); ctx.stroke();
+      ctx.fillText(label(y), 2, py(y) - 2);
+    }
+  }
+
+  updateLegend(ref, ells) {
+    const items = [[NOMINAL_COLOR, 'nominal dead-reckoned path']];
+    if (ref) items.push([REFERENCE_COLOR, 'reference (GPS) track, dashed']);
+    if (ells.length) {
+      const conf = this.prediction.models[this.model].ellipse.confidence;
+      const mag = this.magnify === 1 ? '' : `, magnified ×${this.magnify}`;
+      items.push([modelColor(this.model), `${Math.round(conf * 100)} % error ellipses, ${this.model} model (${ells.length} shown${mag})`]);
+    }
+    this.legend.replaceChildren(...items.map(([c, text]) => {
+      const li = document.createElement('li');
+      const sw = document.createElement('span');
+      sw.className = 'swatch';
+      sw.style.background = c;
+      li.append(sw, text);
+      return li;
+    }));
+    const last = ells[ells.length - 1];
+    const p = this.prediction;
+    this.canvas.setAttribute('aria-label', `Trajectory of ${p.steps} steps` +
+      (last ? `; final ellipse semi-major ${(last.a / this.magnify).toPrecision(3)} m` : ''));
+  }
+}

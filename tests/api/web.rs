@@ -1,0 +1,67 @@
+//! The web page under `/`: static files with content types and caching, problem+json elsewhere.
+
+use serde_json::Value;
+
+use crate::helpers::{spawn_app, spawn_app_with};
+
+fn header<'a>(res: &'a reqwest::Response, name: &str) -> &'a str {
+    res.headers().get(name).and_then(|v| v.to_str().ok()).unwrap_or("")
+}
+
+async fn problem_404(res: reqwest::Response) -> Value {
+    assert_eq!(res.status(), 404);
+    assert_eq!(header(&res, "content-type"), "application/problem+json");
+    let body: Value = res.json().await.unwrap();
+    assert_eq!(body["status"], 404);
+    body
+}
+
+#[tokio::test]
+async fn the_page_and_its_files_are_served_with_types_and_caching() {
+    let app = spawn_app().await;
+    let res = app.client.get(app.url("/")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert!(header(&res, "content-type").starts_with("text/html"), "{:?}", res.headers());
+    assert_eq!(header(&res, "cache-control"), "no-cache");
+    assert!(res.text().await.unwrap().contains("driftcast"));
+
+    for (path, kind) in [
+        ("/app.js", "javascript"),
+        ("/style.css", "text/css"),
+        ("/samples/kitti-2011_09_26_drive_0001.json", "application/json"),
+    ] {
+        let res = app.client.get(app.url(path)).send().await.unwrap();
+        assert_eq!(res.status(), 200, "{path}");
+        assert!(header(&res, "content-type").contains(kind), "{path}: {:?}", res.headers());
+        assert_eq!(header(&res, "cache-control"), "no-cache", "{path}");
+    }
+    let res = app.client.get(app.url("/vendor/uplot/uPlot.iife.min.js")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert!(header(&res, "content-type").contains("javascript"));
+    assert!(header(&res, "cache-control").contains("max-age=31536000"));
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn unknown_paths_stay_problem_json() {
+    let app = spawn_app().await;
+    for path in ["/v1/nothing-here", "/v1", "/no-such-file.html", "/../Cargo.toml", "/%2e%2e/Cargo.toml"] {
+        let body = problem_404(app.client.get(app.url(path)).send().await.unwrap()).await;
+        assert!(body["detail"].as_str().unwrap().contains("no resource"), "{path}: {body}");
+    }
+    // The page is GET-only; other methods get the same 404 problem as before.
+    problem_404(app.client.post(app.url("/")).send().await.unwrap()).await;
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_missing_static_folder_is_a_clear_404() {
+    let app = spawn_app_with(|c| c.static_dir = "/nonexistent/driftcast-static".into()).await;
+    let body = problem_404(app.client.get(app.url("/")).send().await.unwrap()).await;
+    let detail = body["detail"].as_str().unwrap();
+    assert!(detail.contains("static folder") && detail.contains("DRIFTCAST_STATIC_DIR"), "{detail}");
+    // The API is unaffected.
+    let res = app.client.get(app.url("/healthz")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    app.stop().await;
+}
