@@ -19,7 +19,7 @@ export function lineChart(el, { title, x, series, bands = [], scale = 'linear', 
     width: Math.max(200, el.clientWidth),
     height: HEIGHT,
     scales: { x: { time: false }, y },
-    axes: [{ label: 'step' }, { label: yLabel, size: 70 }],
+    axes: [{ label: 'step' }, { label: yLabel, size: 72, values: (u, splits) => splits.map(fmtTick) }],
     legend: { live: true },
     cursor: { drag: { x: true, y: false } },
     series: [
@@ -44,6 +44,14 @@ export function lineChart(el, { title, x, series, bands = [], scale = 'linear', 
   });
   el._resize.observe(el);
   return u;
+}
+
+/** Tick labels with enough digits for small errors (uPlot's default rounds 0.0015 to 0.002). */
+function fmtTick(v) {
+  if (v == null) return '';
+  if (v === 0) return '0';
+  const a = Math.abs(v);
+  return a >= 1e-3 && a < 1e5 ? String(+v.toPrecision(3)) : v.toExponential(1);
 }
 
 export function clearChart(el) {

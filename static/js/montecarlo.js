@@ -152,9 +152,11 @@ export class MonteCarloPanel {
     const sdRel = Z95 / Math.sqrt(2 * (R - 1));
     const mean = [];
     const sd = [];
-    for (const [name, m] of Object.entries(r.models)) {
-      mean.push({ label: name, data: m[`mean_${axis}`], color: modelColor(name) });
-      sd.push({ label: name, data: sqrtAll(m[`var_${axis}`]), color: modelColor(name) });
+    const models = Object.entries(r.models).sort(([a], [b]) => (a === 'exact') - (b === 'exact'));
+    for (const [name, m] of models) {
+      const width = name === 'exact' ? 2 : 1.5;
+      mean.push({ label: name, data: m[`mean_${axis}`], color: modelColor(name), width });
+      sd.push({ label: name, data: sqrtAll(m[`var_${axis}`]), color: modelColor(name), width });
     }
     const band = 'rgba(34,34,34,0.15)';
     const k = mean.length;

@@ -97,8 +97,9 @@ export class TrajectoryPlot {
 
     this.drawGrid(ctx, w, h, scale, cxm, cym, px, py);
 
-    if (ref) this.polyline(ctx, ref.x, ref.y, px, py, REFERENCE_COLOR, [6, 4], 2);
-    this.polyline(ctx, p.nominal.x, p.nominal.y, px, py, NOMINAL_COLOR, [], 2);
+    // Reference dashed on top of the nominal: with reference input the two nearly coincide.
+    this.polyline(ctx, p.nominal.x, p.nominal.y, px, py, NOMINAL_COLOR, [], 2.5);
+    if (ref) this.polyline(ctx, ref.x, ref.y, px, py, REFERENCE_COLOR, [6, 6], 1.5);
 
     const color = modelColor(this.model);
     ctx.strokeStyle = color;

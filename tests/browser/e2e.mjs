@@ -150,12 +150,13 @@ await check('upload of the shipped KITTI drive (oxts + timestamps) draws the API
   // The charts hold exactly the API's numbers (sd = sqrt(var)).
   const charted = await page.evaluate(() => {
     const c = window.driftcast.charts;
-    return { sdLabel: c.sd.series[1].label, sd: c.sd.data[1], mean: c.mean.data[1], x: c.sd.data[0] };
+    const i = c.sd.series.findIndex((s) => s.label === 'exact x');
+    const j = c.mean.series.findIndex((s) => s.label === 'exact y');
+    return { i, j, sd: c.sd.data[i], mean: c.mean.data[j], x: c.sd.data[0] };
   });
-  const first = Object.keys(prediction.models)[0];
-  assert(charted.sdLabel === `${first} x`, `first sd series is ${charted.sdLabel}`);
-  assert(charted.sd[last] === Math.sqrt(prediction.models[first].var_x[last]), 'sd chart ≠ sqrt(var_x)');
-  assert(charted.mean[last] === prediction.models[first].mean_x[last], 'mean chart ≠ mean_x');
+  assert(charted.i > 0 && charted.j > 0, 'no exact series in the charts');
+  assert(charted.sd[last] === Math.sqrt(prediction.models.exact.var_x[last]), 'sd chart ≠ sqrt(var_x)');
+  assert(charted.mean[last] === prediction.models.exact.mean_y[last], 'mean chart ≠ mean_y');
   assert(charted.x.length === prediction.step.length, 'chart x ≠ steps');
   const traj = await canvasStats('#trajectory-canvas');
   assert(traj.painted > 500, `trajectory canvas nearly blank (${traj.painted} px)`);
@@ -163,6 +164,7 @@ await check('upload of the shipped KITTI drive (oxts + timestamps) draws the API
   assert(sd.colour > 100, `sd chart has no model line (${sd.colour} px of its colour)`);
   const label = await page.getAttribute('#trajectory-canvas', 'aria-label');
   assert(label.includes(`${prediction.steps} steps`) && prediction.steps === 107, `canvas label: ${label}`); // 108 frames
+  await page.evaluate(() => window.scrollTo(0, 0));
   await page.screenshot({ path: join(shots, 'desktop-1280x800.png') });
   await page.screenshot({ path: join(shots, 'desktop-1280-full.png'), fullPage: true });
 });
@@ -193,7 +195,7 @@ await check('an API error is shown next to the offending field', async () => {
 
 await check('a 2,000-run Monte Carlo job reaches 100 % and fills the verdict table', async () => {
   await page.fill('#runs', '2000');
-  await page.fill('#seed', '20260101');
+  await page.fill('#seed', '1');
   await page.click('#launch');
   await page.waitForFunction(() => {
     const bar = document.getElementById('mc-progress');
@@ -202,7 +204,7 @@ await check('a 2,000-run Monte Carlo job reaches 100 % and fills the verdict tab
   await page.waitForFunction(() => document.querySelectorAll('#verdicts tbody tr[data-model]').length === 3);
   const job = await page.evaluate(() => window.driftcast.lastJob);
   assert(job.status === 'succeeded' && job.result.runs === 2000, `job ${job.status}`);
-  assert(String(job.seed) === '20260101', `seed ${job.seed}`);
+  assert(String(job.seed) === '1', `seed ${job.seed}`);
   const fromApi = await (await fetch(`${base}/v1/jobs/${job.id}`)).json();
   for (const [model, c] of Object.entries(fromApi.result.comparison)) {
     const cell = await page.textContent(`#verdicts tr[data-model="${model}"] td:nth-of-type(1)`);
@@ -267,6 +269,7 @@ await check('phone width (390×844): one column, no horizontal scroll', async ()
   assert(layout.scroll <= 391, `page is ${layout.scroll} px wide`);
   const traj = await canvasStats('#trajectory-canvas');
   assert(traj.painted > 200, 'trajectory canvas blank at phone width');
+  await page.evaluate(() => window.scrollTo(0, 0));
   await page.screenshot({ path: join(shots, 'phone-390x844.png') });
   await page.screenshot({ path: join(shots, 'phone-390-full.png'), fullPage: true });
 });
