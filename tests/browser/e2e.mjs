@@ -230,6 +230,25 @@ await check('a 2,000-run Monte Carlo job reaches 100 % and fills the verdict tab
   await page.locator('.panel-mc').screenshot({ path: join(shots, 'monte-carlo.png') });
 });
 
+await check('fleet panel renders the fleet API\'s vehicle shape (offline, detached table)', async () => {
+  // The shape of GET /v1/vehicles and the events socket on the stream branch (VehicleView).
+  const rows = await page.evaluate(async () => {
+    const { FleetPanel } = await import('./js/fleet.js');
+    const root = document.createElement('div');
+    root.innerHTML = document.querySelector('.panel-fleet').innerHTML;
+    const $ = (id) => root.querySelector(`#${id}`);
+    const panel = new FleetPanel($);
+    const v = (id, seq, semi, alert) => ({ vehicle_id: id, session: 's', last_seq: seq, updated_unix_ms: Date.now(), connected: seq > 2,
+      moments: { model: 'exact', mean_x: 0, mean_y: 0, var_x: 1, var_y: 1, semi_major: semi, confidence: 0.95 }, ...(alert === undefined ? {} : { alert_exceeded: alert }) });
+    panel.replaceAll([v('b', 2, 0.5), v('a', 7, 1.25, true)]);
+    panel.upsert(v('c', 3, 0.01, false));
+    panel.remove('b');
+    return [...$('fleet').tBodies[0].rows].map((tr) => [...tr.cells].map((c) => c.textContent).slice(0, 5));
+  });
+  const want = [['a', '● yes', '7', '1.25', '⚠ radius exceeded'], ['c', '● yes', '3', '0.0100', 'ok']];
+  assert(JSON.stringify(rows) === JSON.stringify(want), `rows ${JSON.stringify(rows)}`);
+});
+
 await check('fleet panel shows a vehicle streaming to /v1/stream', async () => {
   if (!hasFleet) {
     const status = await page.textContent('#fleet-status');
