@@ -230,6 +230,27 @@ await check('a 2,000-run Monte Carlo job reaches 100 % and fills the verdict tab
   await page.locator('.panel-mc').screenshot({ path: join(shots, 'monte-carlo.png') });
 });
 
+await check('a 10⁶-step JSON trajectory: `every` is suggested and the page stays quick', async () => {
+  const n = 1_000_000;
+  const v = new Array(n).fill(0.1);
+  const theta = Array.from({ length: n }, (_, i) => 0.002 * Math.sin(i / 5000));
+  const buffer = Buffer.from(JSON.stringify({ v, theta }));
+  await page.setInputFiles('#file', { name: 'long-drive.json', mimeType: 'application/json', buffer });
+  await page.waitForFunction(() => /detected json/.test(document.getElementById('file-name').textContent));
+  assert((await page.inputValue('#every')) === '200', `every suggested ${await page.inputValue('#every')}`);
+  const before = await page.evaluate(() => window.driftcast.predictions);
+  const t0 = Date.now();
+  await page.click('#predict');
+  await page.waitForFunction((b) => window.driftcast.predictions > b, before, { timeout: 60000 });
+  const ms = Date.now() - t0;
+  const p = await page.evaluate(() => ({ steps: window.driftcast.lastPrediction.steps, reported: window.driftcast.lastPrediction.step.length }));
+  assert(p.steps === n && p.reported === 5000, `steps ${p.steps}, reported ${p.reported}`);
+  const traj = await canvasStats('#trajectory-canvas');
+  assert(traj.painted > 500, 'trajectory canvas blank');
+  console.log(`     (10⁶ steps: upload + predict + draw in ${ms} ms)`);
+  assert(ms < 30000, `took ${ms} ms`);
+});
+
 await check('fleet panel renders the fleet API\'s vehicle shape (offline, detached table)', async () => {
   // The shape of GET /v1/vehicles and the events socket on the stream branch (VehicleView).
   const rows = await page.evaluate(async () => {
