@@ -96,6 +96,10 @@ pub struct ServeConfig {
     /// closed with 1001, in milliseconds.
     #[arg(long, env = "DRIFTCAST_STREAM_IDLE_TIMEOUT_MS", default_value_t = 60_000)]
     pub stream_idle_timeout_ms: u64,
+
+    /// Folder of the web page served at `/` (index.html, app.js, vendor/).
+    #[arg(long, env = "DRIFTCAST_STATIC_DIR", default_value = "./static")]
+    pub static_dir: PathBuf,
 }
 
 impl ServeConfig {

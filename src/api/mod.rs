@@ -7,6 +7,7 @@ mod jobs;
 mod predictions;
 pub mod stream;
 mod vehicles;
+mod web;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -112,7 +113,7 @@ pub fn app(state: AppState) -> Router {
     let (routes, api) = resources().split_for_parts();
     let body_limit = state.config.max_body_bytes;
     routes
-        .fallback(not_found)
+        .fallback(web::fallback)
         .method_not_allowed_fallback(method_not_allowed)
         .with_state(state)
         .merge(SwaggerUi::new("/docs").url("/openapi.json", api))
@@ -121,10 +122,6 @@ pub fn app(state: AppState) -> Router {
         .layer(TraceLayer::new_for_http())
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
-}
-
-async fn not_found(uri: Uri) -> ApiError {
-    ApiError::NotFound(format!("no resource at {}", uri.path()))
 }
 
 async fn method_not_allowed(method: Method, uri: Uri) -> ApiError {

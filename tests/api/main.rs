@@ -9,4 +9,5 @@ mod problems;
 mod restart;
 mod stream;
 mod vehicles;
+mod web;
 mod ws;
