@@ -30,6 +30,22 @@ pub enum Command {
     Predict(PredictArgs),
     /// Print the OpenAPI document.
     Openapi,
+    /// Probe a running server's `/healthz` (exit 0 if it answers 200, else 1); for container
+    /// `HEALTHCHECK`s, where there is no curl.
+    Healthcheck(HealthcheckArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct HealthcheckArgs {
+    /// The server's address (an unspecified address such as 0.0.0.0 means this host).
+    #[arg(long, env = "DRIFTCAST_ADDR", default_value = "127.0.0.1:8080")]
+    pub addr: std::net::SocketAddr,
+    /// The path to probe.
+    #[arg(long, default_value = "/healthz")]
+    pub path: String,
+    /// Seconds to wait for the answer.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout_s: f64,
 }
 
 #[derive(Debug, Args)]
@@ -90,6 +106,40 @@ pub fn read_trajectory(
     };
     formats::json::validate(&trajectory, max_steps).map_err(|e| e.to_string())?;
     Ok(trajectory)
+}
+
+/// `driftcast healthcheck`: a plain HTTP/1.0 GET over a `TcpStream`, no runtime needed.
+pub fn run_healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
+    use std::io::Read;
+    let mut addr = args.addr;
+    if addr.ip().is_unspecified() {
+        addr.set_ip(match addr {
+            std::net::SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+            std::net::SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+        });
+    }
+    let timeout = std::time::Duration::from_secs_f64(args.timeout_s.clamp(0.1, 60.0));
+    let mut stream =
+        std::net::TcpStream::connect_timeout(&addr, timeout).map_err(|e| format!("cannot connect to {addr}: {e}"))?;
+    stream.set_read_timeout(Some(timeout)).map_err(|e| e.to_string())?;
+    stream.set_write_timeout(Some(timeout)).map_err(|e| e.to_string())?;
+    write!(stream, "GET {} HTTP/1.0\r\nHost: {addr}\r\nConnection: close\r\n\r\n", args.path)
+        .map_err(|e| e.to_string())?;
+    let mut head = [0u8; 64];
+    let mut n = 0;
+    while n < 12 {
+        match stream.read(&mut head[n..]) {
+            Ok(0) => break,
+            Ok(k) => n += k,
+            Err(e) => return Err(format!("no answer from {addr}: {e}")),
+        }
+    }
+    let status_line = String::from_utf8_lossy(&head[..n]);
+    match status_line.split_whitespace().nth(1) {
+        Some("200") => Ok(()),
+        Some(code) => Err(format!("{addr}{} answered {code}", args.path)),
+        None => Err(format!("{addr}{} sent no HTTP status line", args.path)),
+    }
 }
 
 /// `driftcast predict`.

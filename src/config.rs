@@ -61,6 +61,55 @@ pub struct ServeConfig {
     /// server cannot be made to reach arbitrary addresses.
     #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
     pub callback_allow_hosts: Vec<String>,
+
+    /// Origins allowed to call the API from a browser (comma-separated, e.g.
+    /// `https://ops.example.com`; `*` allows any). None by default: no CORS headers are sent.
+    #[arg(long, env = "DRIFTCAST_CORS_ORIGINS", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
+
+    /// Behind a trusted gateway: take the client address for logs from `X-Forwarded-For`
+    /// (or `Forwarded: for=`) instead of the TCP peer. Leave off when clients connect directly,
+    /// since they can write those headers themselves.
+    #[arg(long, env = "DRIFTCAST_TRUST_FORWARDED_FOR")]
+    pub trust_forwarded_for: bool,
+
+    /// API keys (comma-separated). When any are set (here or in `--api-keys-file`), the job and
+    /// stream endpoints require `Authorization: Bearer <key>`. None by default: no auth.
+    #[arg(long, env = "DRIFTCAST_API_KEYS", value_delimiter = ',', hide_env_values = true)]
+    pub api_keys: Vec<ApiKey>,
+
+    /// File with API keys, one per line (blank lines and `#` comments ignored), e.g. a mounted
+    /// secret. Added to `--api-keys`.
+    #[arg(long, env = "DRIFTCAST_API_KEYS_FILE")]
+    pub api_keys_file: Option<PathBuf>,
+
+    /// Seconds a SIGTERM/SIGINT shutdown may take: in-flight requests finish and running jobs
+    /// checkpoint within it, then the process exits regardless.
+    #[arg(long, env = "DRIFTCAST_SHUTDOWN_DEADLINE_S", default_value_t = 20)]
+    pub shutdown_deadline_s: u64,
+}
+
+/// An API key; its `Debug` output is redacted so that a logged configuration never shows it.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ApiKey(pub String);
+
+impl ApiKey {
+    pub fn expose(&self) -> &str {
+        &self.0
+    }
+}
+
+impl std::fmt::Debug for ApiKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ApiKey(<redacted>)")
+    }
+}
+
+impl std::str::FromStr for ApiKey {
+    type Err = std::convert::Infallible;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Ok(Self(s.trim().to_owned()))
+    }
 }
 
 impl ServeConfig {
@@ -73,5 +122,21 @@ impl ServeConfig {
             config: ServeConfig,
         }
         Wrapper::parse_from(["driftcast"]).config
+    }
+
+    /// Every configured API key: `--api-keys` plus the lines of `--api-keys-file`, blanks dropped.
+    pub fn load_api_keys(&self) -> std::io::Result<Vec<ApiKey>> {
+        let mut keys: Vec<ApiKey> = self.api_keys.iter().filter(|k| !k.0.is_empty()).cloned().collect();
+        if let Some(path) = &self.api_keys_file {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("{}: {e}", path.display())))?;
+            keys.extend(
+                text.lines()
+                    .map(str::trim)
+                    .filter(|l| !l.is_empty() && !l.starts_with('#'))
+                    .map(|l| ApiKey(l.to_owned())),
+            );
+        }
+        Ok(keys)
     }
 }

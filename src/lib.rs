@@ -19,7 +19,8 @@
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`config`] — the service configuration (flags with environment variables).
-//! * [`cli`] — the command line (`serve`, `predict`, `openapi`).
+//! * [`cli`] — the command line (`serve`, `predict`, `openapi`, `healthcheck`).
+//! * [`telemetry`] — Prometheus metrics (`/metrics`) and the helpers that feed them.
 
 pub mod api;
 pub mod cli;
@@ -31,3 +32,4 @@ pub mod model;
 pub mod predict;
 pub mod server;
 pub mod sim;
+pub mod telemetry;

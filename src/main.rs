@@ -1,7 +1,7 @@
 //! The driftcast binary: parse the command line, then serve (or run a one-shot command).
 
 use clap::Parser;
-use driftcast::cli::{run_predict, Cli, Command};
+use driftcast::cli::{run_healthcheck, run_predict, Cli, Command};
 use driftcast::config::{LogFormat, ServeConfig};
 
 fn main() -> std::process::ExitCode {
@@ -10,6 +10,7 @@ fn main() -> std::process::ExitCode {
         None => serve(cli.serve),
         Some(Command::Serve(config)) => serve(config),
         Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
+        Some(Command::Healthcheck(args)) => run_healthcheck(&args),
         Some(Command::Openapi) => {
             serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
         }
@@ -26,13 +27,19 @@ fn main() -> std::process::ExitCode {
 fn serve(config: ServeConfig) -> Result<(), String> {
     init_logging(config.log_format);
     let runtime = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
-    runtime.block_on(async {
+    // `run` drains within the deadline less a second; the runtime gets the rest to wind down
+    // (it would otherwise wait for blocking tasks, such as a job mid-segment, indefinitely).
+    let deadline = std::time::Duration::from_secs(config.shutdown_deadline_s);
+    let wind_down = deadline.saturating_sub(driftcast::server::drain_budget(config.shutdown_deadline_s));
+    let result = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
             .map_err(|e| format!("cannot listen on {}: {e}", config.addr))?;
         tracing::info!(addr = %listener.local_addr().map_err(|e| e.to_string())?, "driftcast listening");
         driftcast::server::run(listener, config, driftcast::server::shutdown_signal()).await.map_err(|e| e.to_string())
-    })
+    });
+    runtime.shutdown_timeout(wind_down);
+    result
 }
 
 fn init_logging(format: LogFormat) {

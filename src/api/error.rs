@@ -70,6 +70,9 @@ pub enum ApiError {
     Conflict(String),
     #[error("expected a WebSocket upgrade: {0}")]
     UpgradeRequired(String),
+    /// A plain request took longer than the configured timeout.
+    #[error("{0}")]
+    RequestTimeout(String),
     /// A fault of ours; logged, and reported without internals.
     #[error("internal error: {0}")]
     Internal(String),
@@ -94,6 +97,7 @@ impl ApiError {
             Self::Unavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
             Self::Conflict(_) => StatusCode::CONFLICT,
             Self::UpgradeRequired(_) => StatusCode::UPGRADE_REQUIRED,
+            Self::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -112,6 +116,7 @@ impl ApiError {
             Self::Unavailable(_) => ("unavailable", "Service unavailable"),
             Self::Conflict(_) => ("conflict", "Conflict"),
             Self::UpgradeRequired(_) => ("upgrade-required", "Upgrade required"),
+            Self::RequestTimeout(_) => ("request-timeout", "Request timeout"),
             Self::Internal(_) => ("internal", "Internal error"),
         }
     }
@@ -150,6 +155,10 @@ impl IntoResponse for ApiError {
         headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
         if let Self::TooManyRequests { retry_after_s, .. } = &self {
             headers.insert(header::RETRY_AFTER, HeaderValue::from(*retry_after_s));
+        }
+        if let Self::RequestTimeout(_) = &self {
+            // The body may be half read; don't reuse the connection.
+            headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
         }
         response
     }

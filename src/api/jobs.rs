@@ -146,6 +146,7 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
         })
     })
     .await?;
+    crate::telemetry::job_submitted();
     let location = format!("/v1/jobs/{}", record.id);
     let body = view(&state, record, false);
     Ok((StatusCode::ACCEPTED, [(header::LOCATION, location)], Json(body)).into_response())
@@ -275,6 +276,7 @@ async fn close(socket: &mut WebSocket, code: u16, reason: &'static str) {
 }
 
 async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
+    let _session = crate::telemetry::WsSession::open();
     let Some(live) = state.jobs.live(&record.id) else {
         // Not live here: it has ended (or is about to be picked up after a restart).
         let _ = send_event(&mut socket, &JobEvent::from_record(&record)).await;

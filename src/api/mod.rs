@@ -4,6 +4,7 @@ pub mod error;
 pub mod extract;
 mod health;
 mod jobs;
+pub mod middleware;
 mod predictions;
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -14,7 +15,8 @@ use axum::http::{Method, Uri};
 use axum::Router;
 use tower_http::compression::CompressionLayer;
 use tower_http::request_id::{MakeRequestUuid, PropagateRequestIdLayer, SetRequestIdLayer};
-use tower_http::trace::TraceLayer;
+use tower_http::trace::{DefaultOnResponse, TraceLayer};
+use tower_http::LatencyUnit;
 use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::SwaggerUi;
@@ -85,6 +87,7 @@ fn resources() -> OpenApiRouter<AppState> {
         .merge(health::router())
         .merge(predictions::router())
         .merge(jobs::router())
+        .merge(crate::telemetry::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).
@@ -96,6 +99,10 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 pub fn app(state: AppState) -> Router {
     let (routes, api) = resources().split_for_parts();
     let body_limit = state.config.max_body_bytes;
+    let config = state.config.clone();
+    let timeout = std::time::Duration::from_secs(config.request_timeout_s.max(1));
+    let keys = middleware::ApiKeys::new(&config.api_keys);
+    crate::telemetry::init();
     routes
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
@@ -103,9 +110,17 @@ pub fn app(state: AppState) -> Router {
         .merge(SwaggerUi::new("/docs").url("/openapi.json", api))
         .layer(DefaultBodyLimit::max(body_limit))
         .layer(CompressionLayer::new())
-        .layer(TraceLayer::new_for_http())
+        .layer(axum::middleware::from_fn_with_state(timeout, middleware::timeout))
+        .layer(axum::middleware::from_fn_with_state(keys, middleware::require_key))
+        .layer(axum::middleware::from_fn(crate::telemetry::track_http))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(middleware::make_span(config.trust_forwarded_for))
+                .on_response(DefaultOnResponse::new().level(tracing::Level::INFO).latency_unit(LatencyUnit::Millis)),
+        )
         .layer(PropagateRequestIdLayer::x_request_id())
         .layer(SetRequestIdLayer::x_request_id(MakeRequestUuid))
+        .layer(tower::util::option_layer(middleware::cors(&config.cors_origins)))
 }
 
 async fn not_found(uri: Uri) -> ApiError {

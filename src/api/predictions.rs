@@ -41,6 +41,7 @@ async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBo
         let request: PredictionRequest = parse_json(&body)?;
         drop(body);
         let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
+        crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
         let prediction = predict(&trajectory, &options);
         serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))
     })

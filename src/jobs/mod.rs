@@ -13,7 +13,7 @@ mod runner;
 pub mod store;
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
 use serde::Serialize;
@@ -133,6 +133,8 @@ pub struct JobManager {
     queue_capacity: usize,
     stopping: AtomicBool,
     http: reqwest::Client,
+    /// Jobs a worker is executing now.
+    running: AtomicUsize,
 }
 
 impl JobManager {
@@ -154,6 +156,7 @@ impl JobManager {
             queue_capacity: queue_capacity.max(1),
             stopping: AtomicBool::new(false),
             http: reqwest::Client::builder().timeout(std::time::Duration::from_secs(5)).build().unwrap_or_default(),
+            running: AtomicUsize::new(0),
         });
         for record in unfinished {
             tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
@@ -168,7 +171,14 @@ impl JobManager {
                     let Some(id) = rx.lock().await.recv().await else { break };
                     let m = manager.clone();
                     let job = id.clone();
-                    if let Err(e) = tokio::task::spawn_blocking(move || runner::execute(&m, &job, max_steps)).await {
+                    crate::telemetry::set_jobs_running(manager.running.fetch_add(1, Ordering::SeqCst) + 1);
+                    let result = tokio::task::spawn_blocking(move || runner::execute(&m, &job, max_steps)).await;
+                    let now_running = manager.running.fetch_sub(1, Ordering::SeqCst) - 1;
+                    crate::telemetry::set_jobs_running(now_running);
+                    if now_running == 0 {
+                        crate::telemetry::set_mc_rate(0.0);
+                    }
+                    if let Err(e) = result {
                         tracing::error!(job = %id, error = %e, "job worker panicked");
                         let _ = manager.store.finish(&id, JobStatus::Failed, 0, None, Some("internal error"));
                     }
@@ -249,6 +259,19 @@ impl JobManager {
         self.stopping.load(Ordering::SeqCst)
     }
 
+    /// Jobs a worker is executing now.
+    pub fn running(&self) -> usize {
+        self.running.load(Ordering::SeqCst)
+    }
+
+    /// After [`stop`](Self::stop): completes once no worker is executing a job, i.e. every
+    /// running job has stored its checkpoint.
+    pub async fn wait_idle(&self) {
+        while self.running() > 0 {
+            tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+        }
+    }
+
     /// Drop the live entry of an ended job and send its callback.
     async fn after_job(&self, id: &str) {
         let record = match self.store.get(id) {
@@ -259,6 +282,7 @@ impl JobManager {
             return; // halted by shutdown: it stays live until the process exits
         }
         self.lock_live().remove(id);
+        crate::telemetry::job_finished(record.status.as_str());
         let spec: Option<JobSpec> = serde_json::from_str(&record.request).ok();
         if let Some(url) = spec.and_then(|s| s.callback_url) {
             let body = JobEvent::from_record(&record);

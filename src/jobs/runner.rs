@@ -223,6 +223,9 @@ struct Publisher<'a> {
 impl Publisher<'_> {
     fn progress(&self, runs_done: u64, sample_steps_done: u64) {
         let rate = self.rate.rate(sample_steps_done);
+        if rate > 0.0 {
+            crate::telemetry::set_mc_rate(rate);
+        }
         let remaining = (self.runs_total * self.steps).saturating_sub(sample_steps_done) as f64;
         let event = JobEvent {
             kind: JobEventKind::Progress,

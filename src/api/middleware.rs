@@ -1,0 +1,233 @@
+//! Middleware for running behind a gateway: request spans (with the request id and client
+//! address in every log line), timeouts for plain requests, optional bearer-key auth, CORS.
+//!
+//! Everything here is keyed on the request, never on a route list, so routes added later
+//! (the `/v1/stream` and `/v1/vehicles` WebSockets) get the same treatment: WebSocket
+//! upgrades are exempt from the timeout, and auth covers the protected path prefixes.
+
+use std::net::{IpAddr, SocketAddr};
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{ConnectInfo, MatchedPath, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, Method};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
+use subtle::ConstantTimeEq;
+use tower_http::cors::{AllowOrigin, CorsLayer};
+use tower_http::request_id::RequestId;
+
+use super::error::ApiError;
+use crate::config::ApiKey;
+
+/// Path prefixes that need a key when keys are configured (each also matches its subpaths).
+pub const PROTECTED_PREFIXES: &[&str] = &["/v1/jobs", "/v1/stream", "/v1/vehicles"];
+
+/// Is this a WebSocket upgrade request (`Upgrade: websocket`)?
+pub fn is_websocket_upgrade(headers: &HeaderMap) -> bool {
+    headers
+        .get(header::UPGRADE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.split(',').any(|p| p.trim().eq_ignore_ascii_case("websocket")))
+}
+
+/// The span every request's log lines are in: method, route template, path (no query: it may
+/// carry secrets), request id and client address.
+pub fn make_span(trust_forwarded_for: bool) -> impl Fn(&Request) -> tracing::Span + Clone {
+    move |req: &Request| {
+        let request_id =
+            req.extensions().get::<RequestId>().and_then(|id| id.header_value().to_str().ok()).unwrap_or("");
+        let route = req.extensions().get::<MatchedPath>().map(MatchedPath::as_str).unwrap_or("unmatched");
+        let peer = req.extensions().get::<ConnectInfo<SocketAddr>>().map(|c| c.0.ip());
+        let client = client_ip(req.headers(), peer, trust_forwarded_for).map(|ip| ip.to_string()).unwrap_or_default();
+        tracing::info_span!(
+            "request",
+            method = %req.method(),
+            route,
+            path = req.uri().path(),
+            request_id,
+            client_ip = client,
+        )
+    }
+}
+
+/// The client's address: the TCP peer, or (when the gateway is trusted) the first address of
+/// `X-Forwarded-For`, else the first `for=` of `Forwarded` (RFC 7239).
+pub fn client_ip(headers: &HeaderMap, peer: Option<IpAddr>, trust_forwarded_for: bool) -> Option<IpAddr> {
+    if trust_forwarded_for {
+        if let Some(ip) = forwarded_client(headers) {
+            return Some(ip);
+        }
+    }
+    peer
+}
+
+fn forwarded_client(headers: &HeaderMap) -> Option<IpAddr> {
+    let xff = headers.get_all("x-forwarded-for").iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(','));
+    if let Some(ip) = xff.map(str::trim).find_map(parse_node) {
+        return Some(ip);
+    }
+    headers
+        .get_all(header::FORWARDED)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split([',', ';']))
+        .filter_map(|pair| {
+            let (k, v) = pair.trim().split_once('=')?;
+            k.trim().eq_ignore_ascii_case("for").then(|| v.trim().trim_matches('"'))
+        })
+        .find_map(parse_node)
+}
+
+/// `1.2.3.4`, `1.2.3.4:5678`, `[::1]`, `[::1]:5678` or `::1`.
+fn parse_node(s: &str) -> Option<IpAddr> {
+    if let Ok(ip) = s.parse::<IpAddr>() {
+        return Some(ip);
+    }
+    if let Ok(sa) = s.parse::<SocketAddr>() {
+        return Some(sa.ip());
+    }
+    s.strip_prefix('[').and_then(|r| r.split(']').next()).and_then(|r| r.parse().ok())
+}
+
+/// Timeout for plain requests (WebSocket upgrades pass untouched: a socket lives long).
+pub async fn timeout(State(limit): State<Duration>, req: Request, next: Next) -> Response {
+    if is_websocket_upgrade(req.headers()) {
+        return next.run(req).await;
+    }
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(response) => response,
+        Err(_) => {
+            tracing::warn!(timeout_s = limit.as_secs_f64(), "request timed out");
+            ApiError::RequestTimeout(format!("the request took longer than {} s", limit.as_secs_f64())).into_response()
+        }
+    }
+}
+
+/// The configured keys, kept only as SHA-256 digests and compared in constant time.
+#[derive(Clone, Default)]
+pub struct ApiKeys(Arc<Vec<[u8; 32]>>);
+
+impl ApiKeys {
+    pub fn new(keys: &[ApiKey]) -> Self {
+        Self(Arc::new(keys.iter().filter(|k| !k.expose().is_empty()).map(|k| digest(k.expose().as_bytes())).collect()))
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// Does `presented` equal one of the keys? Looks at every key whatever matches, and
+    /// compares equal-length digests, so the time taken tells neither which key nor its length.
+    pub fn accepts(&self, presented: &str) -> bool {
+        let candidate = digest(presented.as_bytes());
+        let mut found = subtle::Choice::from(0u8);
+        for key in self.0.iter() {
+            found |= key.ct_eq(&candidate);
+        }
+        found.into()
+    }
+}
+
+fn digest(bytes: &[u8]) -> [u8; 32] {
+    Sha256::digest(bytes).into()
+}
+
+fn is_protected(path: &str) -> bool {
+    PROTECTED_PREFIXES.iter().any(|p| path.strip_prefix(p).is_some_and(|rest| rest.is_empty() || rest.starts_with('/')))
+}
+
+/// Bearer-key auth on [`PROTECTED_PREFIXES`]: 401 without a key, 403 with a wrong one (both
+/// problem+json with `WWW-Authenticate: Bearer`). Keys are never logged.
+pub async fn require_key(State(keys): State<ApiKeys>, req: Request, next: Next) -> Response {
+    let route = req.extensions().get::<MatchedPath>().map(|m| m.as_str().to_owned());
+    let protected = is_protected(req.uri().path()) || route.as_deref().is_some_and(is_protected);
+    if keys.is_empty() || !protected || req.method() == Method::OPTIONS {
+        return next.run(req).await;
+    }
+    let presented = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split_once(' '))
+        .filter(|(scheme, _)| scheme.eq_ignore_ascii_case("bearer"))
+        .map(|(_, key)| key.trim());
+    let (error, challenge) = match presented {
+        Some(key) if keys.accepts(key) => return next.run(req).await,
+        Some(_) => (
+            ApiError::Forbidden("the API key is not valid".into()),
+            r#"Bearer realm="driftcast", error="invalid_token""#,
+        ),
+        None => (
+            ApiError::Unauthorized("this endpoint needs an API key: send `Authorization: Bearer <key>`".into()),
+            r#"Bearer realm="driftcast""#,
+        ),
+    };
+    let mut response = error.into_response();
+    response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+    response
+}
+
+/// CORS for the configured origins (`*` = any); `None` when none are configured.
+pub fn cors(origins: &[String]) -> Option<CorsLayer> {
+    let origins: Vec<&str> = origins.iter().map(|o| o.trim()).filter(|o| !o.is_empty()).collect();
+    if origins.is_empty() {
+        return None;
+    }
+    let allow = if origins.contains(&"*") {
+        AllowOrigin::any()
+    } else {
+        AllowOrigin::list(origins.iter().filter_map(|o| HeaderValue::from_str(o).ok()))
+    };
+    Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([Method::GET, Method::POST, Method::DELETE, Method::OPTIONS])
+            .allow_headers([
+                header::CONTENT_TYPE,
+                header::AUTHORIZATION,
+                header::HeaderName::from_static("x-request-id"),
+            ])
+            .expose_headers([
+                header::LOCATION,
+                header::RETRY_AFTER,
+                header::WWW_AUTHENTICATE,
+                header::HeaderName::from_static("x-request-id"),
+            ])
+            .max_age(Duration::from_secs(600)),
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn forwarded_addresses() {
+        let mut h = HeaderMap::new();
+        let peer: IpAddr = "10.0.0.9".parse().unwrap();
+        h.insert("x-forwarded-for", HeaderValue::from_static("203.0.113.7, 10.0.0.1"));
+        assert_eq!(client_ip(&h, Some(peer), false), Some(peer));
+        assert_eq!(client_ip(&h, Some(peer), true), Some("203.0.113.7".parse().unwrap()));
+        let mut h = HeaderMap::new();
+        h.insert(header::FORWARDED, HeaderValue::from_static(r#"for="[2001:db8::1]:4711";proto=https"#));
+        assert_eq!(client_ip(&h, Some(peer), true), Some("2001:db8::1".parse().unwrap()));
+        let mut h = HeaderMap::new();
+        h.insert("x-forwarded-for", HeaderValue::from_static("garbage"));
+        assert_eq!(client_ip(&h, Some(peer), true), Some(peer));
+    }
+
+    #[test]
+    fn keys_and_paths() {
+        let keys = ApiKeys::new(&[ApiKey("alpha".into()), ApiKey("beta-key".into())]);
+        assert!(keys.accepts("alpha") && keys.accepts("beta-key"));
+        assert!(!keys.accepts("alph") && !keys.accepts("") && !keys.accepts("alphaa"));
+        assert!(ApiKeys::new(&[ApiKey(String::new())]).is_empty());
+        assert!(is_protected("/v1/jobs") && is_protected("/v1/jobs/x/events") && is_protected("/v1/stream"));
+        assert!(is_protected("/v1/vehicles/7"));
+        assert!(!is_protected("/v1/jobsx") && !is_protected("/v1/predictions") && !is_protected("/metrics"));
+        let debug = format!("{:?}", ApiKey("secret".into()));
+        assert!(!debug.contains("secret"));
+    }
+}
