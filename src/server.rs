@@ -43,11 +43,11 @@ pub async fn run(
     let mut began_at = began_rx.clone();
     // Completes when the budget, counted from the signal, has passed.
     let deadline = async move {
-        let t0 = match began_rx.wait_for(Option::is_some).await {
-            Ok(t) => t.unwrap_or_else(Instant::now),
-            Err(_) => return std::future::pending().await,
-        };
-        tokio::time::sleep_until(t0 + drain_budget).await;
+        let began = began_rx.wait_for(Option::is_some).await.ok().and_then(|t| *t);
+        match began {
+            Some(t0) => tokio::time::sleep_until(t0 + drain_budget).await,
+            None => std::future::pending().await,
+        }
     };
     tokio::select! {
         result = serve => result?,
@@ -57,7 +57,8 @@ pub async fn run(
         }
     }
     // Connections drained; running jobs get what is left of the budget to checkpoint.
-    let at = began_at.borrow_and_update().unwrap_or_else(Instant::now) + drain_budget;
+    let began = *began_at.borrow_and_update();
+    let at = began.unwrap_or_else(Instant::now) + drain_budget;
     if tokio::time::timeout_at(at, state.jobs.wait_idle()).await.is_err() {
         tracing::warn!("shutdown deadline reached before every running job checkpointed");
     } else {

@@ -169,6 +169,50 @@ pub async fn require_key(State(keys): State<ApiKeys>, req: Request, next: Next) 
     response
 }
 
+/// Any error response that is not yet `application/problem+json` (axum's own rejections, such
+/// as an undecodable path parameter, or a layer's bare status) becomes one, keeping the status
+/// and, for short plain-text bodies, the text as `detail`. Handlers' own errors pass untouched.
+pub async fn problem_for_bare_errors(req: Request, next: Next) -> Response {
+    let response = next.run(req).await;
+    let status = response.status();
+    let is_problem = response
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("application/problem+json"));
+    if !(status.is_client_error() || status.is_server_error()) || is_problem {
+        return response;
+    }
+    let (parts, body) = response.into_parts();
+    let plain = parts
+        .headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .is_some_and(|v| v.starts_with("text/plain"));
+    let text = if plain { axum::body::to_bytes(body, 2048).await.ok() } else { None };
+    let detail = text
+        .map(|b| String::from_utf8_lossy(&b).trim().to_owned())
+        .filter(|t| !t.is_empty())
+        .unwrap_or_else(|| status.canonical_reason().unwrap_or("error").to_owned());
+    let title = status.canonical_reason().unwrap_or("Error");
+    let slug = title.to_ascii_lowercase().replace(' ', "-");
+    let problem = super::error::Problem {
+        kind: format!("https://driftcast.dev/problems/{slug}"),
+        title: title.to_owned(),
+        status: status.as_u16(),
+        detail,
+        errors: Vec::new(),
+    };
+    let mut out = (status, serde_json::to_vec(&problem).unwrap_or_default()).into_response();
+    for (name, value) in parts.headers.iter() {
+        if name != header::CONTENT_TYPE && name != header::CONTENT_LENGTH {
+            out.headers_mut().append(name.clone(), value.clone());
+        }
+    }
+    out.headers_mut().insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+    out
+}
+
 /// CORS for the configured origins (`*` = any); `None` when none are configured.
 pub fn cors(origins: &[String]) -> Option<CorsLayer> {
     let origins: Vec<&str> = origins.iter().map(|o| o.trim()).filter(|o| !o.is_empty()).collect();

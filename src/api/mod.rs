@@ -109,6 +109,7 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
         .merge(SwaggerUi::new("/docs").url("/openapi.json", api))
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn(middleware::problem_for_bare_errors))
         .layer(CompressionLayer::new())
         .layer(axum::middleware::from_fn_with_state(timeout, middleware::timeout))
         .layer(axum::middleware::from_fn_with_state(keys, middleware::require_key))
