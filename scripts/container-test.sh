@@ -37,11 +37,11 @@ trap cleanup EXIT
 
 need() {
     local missing=()
-    for tool in buildah podman debootstrap; do command -v "$tool" >/dev/null || missing+=("$tool"); done
+    for tool in buildah podman debootstrap runc; do command -v "$tool" >/dev/null || missing+=("$tool"); done
     if ((${#missing[@]})); then
         step "installing ${missing[*]}"
         apt-get update -q >/dev/null
-        DEBIAN_FRONTEND=noninteractive apt-get install -y -q -o DPkg::Lock::Timeout=600 buildah podman debootstrap >/dev/null
+        DEBIAN_FRONTEND=noninteractive apt-get install -y -q -o DPkg::Lock::Timeout=600 buildah podman debootstrap runc >/dev/null
     fi
 }
 need
@@ -105,7 +105,11 @@ echo "   image built in $(($(date +%s) - B0)) s; $(podman image inspect "$IMAGE"
 
 # ---- run and check ----------------------------------------------------------------------
 step "run $IMAGE on 127.0.0.1:$PORT (host network)"
-podman run -d --name "$NAME" --network host -e DRIFTCAST_ADDR=127.0.0.1:$PORT -e DRIFTCAST_SHUTDOWN_DEADLINE_S=10 \
+# runc, not crun: crun refuses this machine's hybrid cgroups. Podman's default rlimits (nofile
+# 1048576) are above what this sandbox may set, so ask for what the host has. The periodic
+# healthcheck timer needs systemd; `podman healthcheck run` below runs it by hand.
+podman --runtime runc run -d --name "$NAME" --network host \
+    --ulimit "nofile=$(ulimit -Hn):$(ulimit -Hn)" --ulimit nproc=4096:4096 --health-interval=disable -e DRIFTCAST_ADDR=127.0.0.1:$PORT -e DRIFTCAST_SHUTDOWN_DEADLINE_S=10 \
     "$IMAGE" >/dev/null
 for _ in $(seq 1 100); do
     curl -fsS "http://127.0.0.1:$PORT/healthz" >/dev/null 2>&1 && break

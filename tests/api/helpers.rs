@@ -105,6 +105,21 @@ impl ServerProcess {
         let _ = std::process::Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
         self.child.wait().expect("wait for driftcast")
     }
+
+    /// SIGTERM, then wait at most `limit` for the exit status (`None`: still running; then
+    /// it is killed, so a test fails instead of hanging).
+    pub fn terminate_within(&mut self, limit: std::time::Duration) -> Option<std::process::ExitStatus> {
+        let _ = std::process::Command::new("kill").arg("-TERM").arg(self.child.id().to_string()).status();
+        let deadline = std::time::Instant::now() + limit;
+        while std::time::Instant::now() < deadline {
+            if let Ok(Some(status)) = self.child.try_wait() {
+                return Some(status);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        self.kill();
+        None
+    }
 }
 
 impl Drop for ServerProcess {

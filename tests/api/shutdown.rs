@@ -45,7 +45,7 @@ async fn sigterm_checkpoints_a_running_job_and_the_restart_finishes_it_identical
     }
     assert!(stopped_at > 0, "no checkpoint seen");
     let started = Instant::now();
-    let status = server.terminate();
+    let status = server.terminate_within(Duration::from_secs(15)).expect("still running 15 s after SIGTERM");
     let took = started.elapsed();
     assert_eq!(status.code(), Some(0), "{status:?}");
     assert!(took < Duration::from_secs(10), "exit took {took:?}, over the 10 s deadline");
@@ -142,7 +142,7 @@ async fn a_stuck_request_cannot_hold_the_process_past_the_deadline() {
         .unwrap();
     tokio::time::sleep(Duration::from_millis(200)).await;
     let started = Instant::now();
-    let status = server.terminate();
+    let status = server.terminate_within(Duration::from_secs(10)).expect("still running 10 s after SIGTERM");
     let took = started.elapsed();
     assert_eq!(status.code(), Some(0), "{status:?}");
     assert!(took >= Duration::from_millis(1500) && took < Duration::from_millis(3500), "exit after {took:?}");
