@@ -120,7 +120,15 @@ async fn an_inflight_prediction_completes_after_sigterm() {
     let text = String::from_utf8_lossy(&response);
     assert!(text.starts_with("HTTP/1.1 200"), "{}", &text[..text.len().min(400)]);
     assert!(text.contains("\"step\""), "a prediction body");
-    let status = server.child.wait().unwrap();
+    let mut status = None;
+    for _ in 0..3000 {
+        status = server.child.try_wait().unwrap();
+        if status.is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let status = status.expect("still running 30 s after the response");
     assert_eq!(status.code(), Some(0), "{status:?}");
     eprintln!("in-flight prediction finished, process exited {:?} after SIGTERM", started.elapsed());
 }
