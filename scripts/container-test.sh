@@ -133,7 +133,7 @@ if [[ ! -x "$PY" ]]; then python3 -m venv "$CACHE/venv" && "$CACHE/venv/bin/pip"
 "$PY" - "$PORT" <<'PYEOF'
 import asyncio, json, sys, urllib.request
 port = sys.argv[1]
-body = json.dumps({"trajectory": {"v": [1.0] * 200, "theta": [0.01] * 200}, "runs": 2000, "seed": 7}).encode()
+body = json.dumps({"trajectory": {"v": [1.0] * 200, "theta": [0.01] * 200}, "runs": 200000, "seed": 7}).encode()
 req = urllib.request.Request(f"http://127.0.0.1:{port}/v1/jobs", body, {"content-type": "application/json"})
 job = json.load(urllib.request.urlopen(req))
 import websockets
