@@ -100,7 +100,7 @@ fn corpus() -> Vec<Case> {
         post("unknown model", with("models", r#"["kalman"]"#)),
         post("empty model list", with("models", "[]")),
         post("unknown field", with("runz", "10")),
-        post("unknown nested field", format!(r#"{{"trajectory":{{"v":[1],"theta":[0],"w":[1]}},"runs":100}}"#)),
+        post("unknown nested field", r#"{"trajectory":{"v":[1],"theta":[0],"w":[1]}},"runs":100}"#),
         post("negative sigma", with("noise", r#"{"sigma_v":-0.1}"#)),
         post("sigma NaN string", with("noise", r#"{"sigma_v":"NaN"}"#)),
         post("unknown distribution", with("noise", r#"{"distribution":"cauchy"}"#)),
