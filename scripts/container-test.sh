@@ -101,6 +101,9 @@ B0=$(date +%s)
 buildah build --isolation chroot --pull=never --format docker --layers -t "$IMAGE" -f "$REPO/Dockerfile" "$CTX" \
     >"$CACHE/build.log" 2>&1 || { tail -n 60 "$CACHE/build.log"; exit 1; }
 echo "   image built in $(($(date +%s) - B0)) s; $(podman image inspect "$IMAGE" --format '{{.Size}}' | numfmt --to=iec) bytes"
+# The build stage's intermediate images (1.5 GB each) are of no use once the image exists:
+# the cargo caches live in buildah's cache mounts, not in layers.
+podman image prune -f >/dev/null
 ((BUILD_ONLY)) && { step "done (build only)"; exit 0; }
 
 # ---- run and check ----------------------------------------------------------------------
