@@ -21,7 +21,8 @@
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`stream`] — live drift over a WebSocket: sessions, sequence numbers, the fleet view.
 //! * [`config`] — the service configuration (flags with environment variables).
-//! * [`cli`] — the command line (`serve`, `predict`, `openapi`).
+//! * [`cli`] — the command line (`serve`, `predict`, `openapi`, `healthcheck`).
+//! * [`telemetry`] — Prometheus metrics (`/metrics`) and the helpers that feed them.
 
 pub mod api;
 pub mod cli;
@@ -34,4 +35,5 @@ pub mod predict;
 pub mod server;
 pub mod sim;
 pub mod stream;
+pub mod telemetry;
 pub mod validate;

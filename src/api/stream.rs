@@ -166,6 +166,7 @@ async fn open_stream(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) ->
 
 async fn serve_connection(socket: WebSocket, state: AppState) {
     let _guard = state.stream.track();
+    let _metrics = crate::telemetry::WsSession::open();
     let config = state.config.clone();
     state.stream.start_sweeper(Duration::from_secs(config.stream_session_ttl_s));
     let (sink, source) = socket.split();
@@ -428,13 +429,17 @@ impl Connection {
             "step" => {
                 let m: StepMessage = parse_json(text.as_bytes())?;
                 let mut s = lock(&session);
+                let before = s.last_seq();
                 s.step(&m, &mut self.out)?;
+                crate::telemetry::steps_ingested("stream", s.last_seq() - before);
                 self.registry.touch(&mut s, now);
             }
             "steps" => {
                 let m: StepsMessage = parse_json(text.as_bytes())?;
                 let mut s = lock(&session);
+                let before = s.last_seq();
                 s.steps(m, max_batch, &mut self.out)?;
+                crate::telemetry::steps_ingested("stream", s.last_seq() - before);
                 self.registry.touch(&mut s, now);
             }
             "fix" => {

@@ -89,6 +89,7 @@ async fn fleet_events(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) -
 
 async fn serve_fleet_events(socket: WebSocket, state: AppState) {
     let _guard = state.stream.track();
+    let _metrics = crate::telemetry::WsSession::open();
     let registry = state.stream.registry.clone();
     let lag = Duration::from_millis(state.config.stream_max_lag_ms);
     let (mut sink, mut source) = socket.split();

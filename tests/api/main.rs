@@ -1,12 +1,15 @@
 //! One integration-test crate: the real server on port 0, driven through `reqwest`.
 
 mod cli;
+mod deploy;
 mod helpers;
+mod hostile;
 mod jobs;
 mod openapi;
 mod predictions;
 mod problems;
 mod restart;
+mod shutdown;
 mod stream;
 mod vehicles;
 mod web;
