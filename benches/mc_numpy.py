@@ -74,7 +74,7 @@ def main():
         f"numpy (gaussian, numpy {np.__version__})  runs={runs} steps={len(v)} wall={secs:.3f}s cpu={cpu:.2f}s  "
         f"{rate / 1e6:.2f} M sample-steps/s wall, {runs * len(v) / cpu / 1e6:.2f} per CPU-second   (last step: sd_x={np.sqrt(out[-1, 2]):.4f} m, sd_y={np.sqrt(out[-1, 3]):.4f} m)"
     )
-    print(f"RESULT numpy={rate / 1e6:.2f} (M sample-steps/s)")
+    print(f"RESULT numpy={rate / 1e6:.2f} numpy_cpu={runs * len(v) / cpu / 1e6:.2f} (M sample-steps/s wall, per CPU-second)")
 
 
 if __name__ == "__main__":

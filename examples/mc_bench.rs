@@ -59,7 +59,8 @@ fn cpu_seconds() -> f64 {
     fields.get(11).zip(fields.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
 }
 
-fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> f64 {
+/// Sample-steps per second of wall time and per CPU-second.
+fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> (f64, f64) {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");
     let (t, cpu0) = (Instant::now(), cpu_seconds());
     let outcome = pool.install(|| engine.run(RunControl::default()));
@@ -67,17 +68,18 @@ fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> f64 {
     let cpu = cpu_seconds() - cpu0;
     let McOutcome::Finished(result) = outcome else { panic!("not cancelled") };
     let rate = result.sample_steps as f64 / secs;
+    let cpu_rate = result.sample_steps as f64 / cpu.max(1e-9);
     let last = result.moments.last().expect("a step");
     println!(
         "{label:<34} threads={threads} runs={:>6} steps={} wall={secs:>7.3}s cpu={cpu:>7.2}s  {:>7.1} M sample-steps/s wall, {:>7.1} per CPU-second  (last step: sd_x={:.4} m, sd_y={:.4} m)",
         result.runs,
         result.steps.last().unwrap(),
         rate / 1e6,
-        result.sample_steps as f64 / cpu.max(1e-9) / 1e6,
+        cpu_rate / 1e6,
         last.var_x.sqrt(),
         last.var_y.sqrt()
     );
-    rate
+    (rate, cpu_rate)
 }
 
 fn main() {
@@ -107,6 +109,21 @@ fn main() {
         m.mean_x,
         m.mean_y
     );
+    if let Ok(dist) = std::env::var("MC_BENCH_ONLY") {
+        // One measurement (for perf stat / callgrind): MC_BENCH_ONLY=gaussian|uniform|laplace|portable.
+        let mut e = match dist.as_str() {
+            "portable" => engine.clone(),
+            name => {
+                let dist = name.parse().expect("distribution");
+                MonteCarloEngine::new(&traj, &noise, McSetup { distribution: dist, ..setup }).expect("engine")
+            }
+        };
+        if dist == "portable" {
+            e.set_kernel(KernelPath::Portable);
+        }
+        measure(&format!("only {dist}"), &e, 1);
+        return;
+    }
     measure("warm-up", &engine, 2);
     let fast2 = measure("fast kernel (gaussian)", &engine, 2);
     let fast1 = measure("fast kernel (gaussian)", &engine, 1);
@@ -123,12 +140,19 @@ fn main() {
             .expect("engine");
     let ref2 = measure("rand_distr reference (gaussian)", &reference, 2);
     println!(
-        "RESULT fast_2t={:.1} fast_1t={:.1} portable_2t={:.1} reference_2t={:.1} (M sample-steps/s); 2t/1t={:.2}x fast/reference={:.1}x",
-        fast2 / 1e6,
-        fast1 / 1e6,
-        port2 / 1e6,
-        ref2 / 1e6,
-        fast2 / fast1,
-        fast2 / ref2
+        "RESULT fast_2t={:.1} fast_1t={:.1} portable_2t={:.1} reference_2t={:.1} (M sample-steps/s wall); 2t/1t={:.2}x fast/reference={:.1}x",
+        fast2.0 / 1e6,
+        fast1.0 / 1e6,
+        port2.0 / 1e6,
+        ref2.0 / 1e6,
+        fast2.0 / fast1.0,
+        fast2.0 / ref2.0
+    );
+    println!(
+        "RESULT_CPU fast_2t_cpu={:.1} fast_1t_cpu={:.1} portable_2t_cpu={:.1} reference_2t_cpu={:.1} (M sample-steps per CPU-second)",
+        fast2.1 / 1e6,
+        fast1.1 / 1e6,
+        port2.1 / 1e6,
+        ref2.1 / 1e6
     );
 }

@@ -28,6 +28,7 @@ pub mod compare;
 pub mod config;
 pub mod formats;
 pub mod jobs;
+pub(crate) mod math;
 pub mod model;
 pub mod predict;
 pub mod server;

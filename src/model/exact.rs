@@ -94,7 +94,7 @@ impl MomentModel for ExactPropagator {
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         let f = self.factors(noise);
         self.heading += step.theta;
-        let (s, c) = (self.heading + step.beta).sin_cos();
+        let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
         let v = step.v;
 
         // A_k, B_k through this step (spec §2), deficits first since they use the old products.

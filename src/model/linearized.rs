@@ -30,7 +30,7 @@ impl MomentModel for LinearizedPropagator {
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         self.heading += step.theta;
         self.p[(2, 2)] += noise.sigma_theta * noise.sigma_theta;
-        let (s, c) = (self.heading + step.beta).sin_cos();
+        let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
         let v = step.v;
         #[rustfmt::skip]
         let f = Matrix3::new(

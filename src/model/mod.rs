@@ -221,7 +221,7 @@ impl DeadReckoner {
     #[inline]
     pub fn push(&mut self, step: &Step) {
         self.heading += step.theta;
-        let (s, c) = (self.heading + step.beta).sin_cos();
+        let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
         self.x += step.v * c;
         self.y += step.v * s;
     }

@@ -71,7 +71,7 @@ impl MomentModel for PaperPropagator {
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         self.steps += 1;
         self.heading += step.theta;
-        let (s, c) = (self.heading + step.beta).sin_cos();
+        let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
         self.theta_var += noise.sigma_theta * noise.sigma_theta;
         let s_i = self.theta_var + noise.sigma_beta * noise.sigma_beta;
 

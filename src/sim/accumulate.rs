@@ -64,54 +64,53 @@ impl BlockStats {
     ///
     /// The sums run in [`SUM_LANES`] interleaved partial sums, combined in a fixed order at the
     /// end: the compiler can vectorise that (it may not reorder one serial f64 sum), and the
-    /// result is still the same on every machine.
-    #[inline]
+    /// result is still the same on every machine. Always inlined, so that it is compiled into
+    /// each copy of the kernel (AVX2 or portable) rather than once for the baseline target.
+    #[inline(always)]
     pub fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
         let n = self.runs as usize;
         let (x, y) = (&x[..n], &y[..n]);
-        let [sx, sy] = lane_sums(x, y, |xm, ym| [xm - true_x, ym - true_y]);
+        // One reduction per loop: with two accumulators in one loop LLVM's SLP vectoriser packs
+        // (x, y) pairs instead of four lanes of x, and shuffles every iteration.
         let inv_n = 1.0 / n as f64;
-        let (mx, my) = (sx * inv_n, sy * inv_n);
-        let [m2x, m2y, cxy] = lane_sums(x, y, |xm, ym| {
-            let dx = (xm - true_x) - mx;
-            let dy = (ym - true_y) - my;
-            [dx * dx, dy * dy, dx * dy]
-        });
+        let mx = lane_sum(x, x, |a, _| a - true_x) * inv_n;
+        let my = lane_sum(y, y, |a, _| a - true_y) * inv_n;
         let s = &mut self.stats;
         s.mean_x[slot] = mx;
         s.mean_y[slot] = my;
-        s.m2_x[slot] = m2x;
-        s.m2_y[slot] = m2y;
-        s.c_xy[slot] = cxy;
+        s.m2_x[slot] = lane_sum(x, x, |a, _| {
+            let d = (a - true_x) - mx;
+            d * d
+        });
+        s.m2_y[slot] = lane_sum(y, y, |a, _| {
+            let d = (a - true_y) - my;
+            d * d
+        });
+        s.c_xy[slot] = lane_sum(x, y, |a, b| ((a - true_x) - mx) * ((b - true_y) - my));
     }
 }
 
-/// Partial sums per reduction in [`BlockStats::record`].
-const SUM_LANES: usize = 8;
-
-/// `Σ_l term(x_l, y_l)` for K quantities at once, as [`SUM_LANES`] interleaved partial sums
-/// folded pairwise at the end (a fixed order, so the bits do not depend on the ISA).
+/// `Σ_l term(x_l, y_l)` as [`SUM_LANES`] interleaved partial sums folded pairwise at the end (a
+/// fixed order, so the bits do not depend on the ISA; the compiler may vectorise it, which it
+/// may not do with one serial f64 sum).
 #[inline(always)]
-fn lane_sums<const K: usize>(x: &[f64], y: &[f64], term: impl Fn(f64, f64) -> [f64; K]) -> [f64; K] {
-    let mut acc = [[0.0; SUM_LANES]; K];
+fn lane_sum(x: &[f64], y: &[f64], term: impl Fn(f64, f64) -> f64) -> f64 {
     let (xc, yc) = (x.chunks_exact(SUM_LANES), y.chunks_exact(SUM_LANES));
     let (xr, yr) = (xc.remainder(), yc.remainder());
+    let mut acc = [0.0; SUM_LANES];
     for (xs, ys) in xc.zip(yc) {
         for j in 0..SUM_LANES {
-            let t = term(xs[j], ys[j]);
-            for k in 0..K {
-                acc[k][j] += t[k];
-            }
+            acc[j] += term(xs[j], ys[j]);
         }
     }
-    for (j, (&xm, &ym)) in xr.iter().zip(yr).enumerate() {
-        let t = term(xm, ym);
-        for k in 0..K {
-            acc[k][j] += t[k];
-        }
+    for (j, (&a, &b)) in xr.iter().zip(yr).enumerate() {
+        acc[j] += term(a, b);
     }
-    acc.map(|a| ((a[0] + a[4]) + (a[2] + a[6])) + ((a[1] + a[5]) + (a[3] + a[7])))
+    (acc[0] + acc[2]) + (acc[1] + acc[3])
 }
+
+/// Partial sums per reduction in [`BlockStats::record`] (one AVX2 register of f64).
+const SUM_LANES: usize = 4;
 
 /// The merged state of blocks `0..blocks_done` of one Monte Carlo job: a resumable checkpoint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -14,7 +14,7 @@
 //! * **Progress and cancellation** every [`kernel::SEGMENT_STEPS`] steps of every block, so a
 //!   long trajectory still reports several times a second and stops within milliseconds.
 //! * **Speed.** [`kernel`] runs a block's lanes in lock-step, struct-of-arrays, with branch-free
-//!   samplers and trigonometry ([`math`]) compiled for AVX2+FMA when the CPU has it.
+//!   samplers and trigonometry ([`crate::math`]) compiled for AVX2+FMA when the CPU has it.
 //! * **A reference.** [`Sampler::Reference`] does the same with `rand_distr` and libm
 //!   ([`reference`]); the tests check the fast samplers' distributions against it and the CDFs.
 //!
@@ -22,7 +22,6 @@
 
 mod accumulate;
 mod kernel;
-mod math;
 mod measured;
 mod reference;
 mod rng;
@@ -45,6 +44,9 @@ use crate::model::{Distribution, Moments, StepNoise};
 /// Runs per block: the unit of random streams, of work, of merging and of checkpoints.
 /// Changing it changes every result, so it is a constant.
 pub const BLOCK_RUNS: usize = 256;
+/// Bumped whenever the fast kernel's random streams or arithmetic change (it is in the
+/// checkpoint fingerprint).
+const FAST_STREAMS_VERSION: u64 = 2;
 /// Blocks of one wave handed to each rayon thread, unless the caller says otherwise.
 const DEFAULT_BLOCKS_PER_TASK: usize = 2;
 /// Upper bound on the block statistics held in flight (f64 values), ~32 MB.
@@ -190,9 +192,13 @@ pub(crate) struct SimPath {
     sigma_beta: Vec<f64>,
     psi0: f64,
     s0: f64,
+    /// cos, sin of the true course phi_i (libm), for the fast kernel's error recursion.
+    cos_course: Vec<f64>,
+    sin_course: Vec<f64>,
     /// Reported steps, 1-based, increasing.
     reported: Vec<usize>,
-    truth_fast: TrueTrack,
+    /// The true position at the reported steps, for the reference sampler (which dead-reckons
+    /// positions, not errors).
     truth_libm: TrueTrack,
 }
 
@@ -246,11 +252,18 @@ impl SimPath {
             sigma_beta: noises.iter().map(|z| z.sigma_beta).collect(),
             psi0,
             s0,
+            cos_course: Vec::with_capacity(n),
+            sin_course: Vec::with_capacity(n),
             reported,
-            truth_fast: empty.clone(),
             truth_libm: empty,
         };
-        path.truth_fast = TrueTrack::new(&path, math::sin_cos);
+        let mut psi = psi0;
+        for i in 0..n {
+            psi += path.theta[i];
+            let (s, c) = (psi + path.beta[i]).sin_cos();
+            path.cos_course.push(c);
+            path.sin_course.push(s);
+        }
         path.truth_libm = TrueTrack::new(&path, f64::sin_cos);
         Ok(path)
     }
@@ -275,6 +288,11 @@ impl SimPath {
         eat(setup.runs);
         eat(setup.seed);
         eat(setup.sampler as u64);
+        if setup.sampler == Sampler::Fast {
+            // The fast kernel's streams changed (f32 noise from xoshiro128+, error recursion):
+            // checkpoints of the earlier kernel must not be resumed with this one.
+            eat(FAST_STREAMS_VERSION);
+        }
         eat(BLOCK_RUNS as u64);
         eat(self.psi0.to_bits());
         eat(self.s0.to_bits());

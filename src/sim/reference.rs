@@ -125,7 +125,7 @@ pub(crate) fn simulate_block_reference(
     let mut lanes: Vec<RunNoise> = (0..runs).map(|l| RunNoise::new(dist, seed, block, l)).collect();
     let psi = lanes.iter_mut().map(|r| path.psi0 + r.heading_error(path.s0)).collect();
     let mut sim = ReferenceBlock { runs: lanes, psi, x: vec![0.0; runs], y: vec![0.0; runs] };
-    walk_block(&mut sim, path, &path.truth_libm, runs, progress)
+    walk_block(&mut sim, path, Some(&path.truth_libm), runs, progress)
 }
 
 /// `count` unit-sd noises from the reference sampler (for the sampler tests).

@@ -4,19 +4,20 @@
 //! whether the job was interrupted and resumed. So no generator is ever shared: every block of
 //! [`super::BLOCK_RUNS`] runs derives its own key from `(seed, block index)` with SplitMix64
 //! (a bijective 64-bit mixer, so distinct blocks give distinct keys), and every lane (run) of the
-//! block gets its own xoshiro256+ state from that key. The state is kept struct-of-arrays, one
-//! array per state word, so that one generator step over all lanes is a straight-line loop of
-//! shifts, xors and adds that the compiler turns into 4-wide AVX2 code.
+//! block gets its own xoshiro128+ state from that key. The state is kept struct-of-arrays, one
+//! array per 32-bit state word, so that one generator step over all lanes is a straight-line
+//! loop of shifts, xors and adds that the compiler turns into 8-wide AVX2 code — the width of
+//! the f32 samplers it feeds.
 //!
-//! xoshiro256+ has weak lowest bits (linear complexity in bits 0–2); we only ever use bits
-//! 11–63 (see [`unit_open_closed`], [`unit_closed_open`], and the Laplace sign bit).
+//! xoshiro128+ (period 2¹²⁸ − 1 per lane; lanes are seeded independently) is the generator its
+//! authors recommend for single-precision floats. Its lowest bits are weak (low linear
+//! complexity in bits 0–2); we only ever use bits 8–31 (see `super::kernel`).
 
 use super::BLOCK_RUNS;
 
 const GOLDEN: u64 = 0x9E37_79B9_7F4A_7C15;
 /// Odd multiplier that spreads consecutive block indices before mixing.
 const BLOCK_SPREAD: u64 = 0xD1B5_4A32_D192_ED03;
-const ONE_BITS: u64 = 0x3FF0_0000_0000_0000;
 
 /// The SplitMix64 finaliser: a bijection on u64 with good avalanche.
 #[inline]
@@ -33,25 +34,13 @@ pub(crate) fn block_key(seed: u64, block: u64) -> u64 {
     splitmix64(splitmix64(seed) ^ block.wrapping_mul(BLOCK_SPREAD))
 }
 
-/// A 64-bit word to a uniform in (0, 1] on a 2⁻⁵² grid (never 0, so its log is finite).
-#[inline(always)]
-pub(crate) fn unit_open_closed(x: u64) -> f64 {
-    2.0 - f64::from_bits((x >> 12) | ONE_BITS)
-}
-
-/// A 64-bit word to a uniform in [0, 1) on a 2⁻⁵² grid.
-#[inline(always)]
-pub(crate) fn unit_closed_open(x: u64) -> f64 {
-    f64::from_bits((x >> 12) | ONE_BITS) - 1.0
-}
-
-/// One xoshiro256+ generator per lane of a block, struct-of-arrays.
+/// One xoshiro128+ generator per lane of a block, struct-of-arrays.
 #[derive(Clone)]
 pub(crate) struct LaneRng {
-    s0: [u64; BLOCK_RUNS],
-    s1: [u64; BLOCK_RUNS],
-    s2: [u64; BLOCK_RUNS],
-    s3: [u64; BLOCK_RUNS],
+    s0: [u32; BLOCK_RUNS],
+    s1: [u32; BLOCK_RUNS],
+    s2: [u32; BLOCK_RUNS],
+    s3: [u32; BLOCK_RUNS],
 }
 
 impl LaneRng {
@@ -65,24 +54,25 @@ impl LaneRng {
             splitmix64(counter)
         };
         for l in 0..BLOCK_RUNS {
-            // Four consecutive SplitMix64 outputs are never all zero (it is a bijection of a
+            // Two consecutive SplitMix64 outputs are never both zero (it is a bijection of a
             // counter), so every xoshiro state is valid.
-            rng.s0[l] = next();
-            rng.s1[l] = next();
-            rng.s2[l] = next();
-            rng.s3[l] = next();
+            let (a, b) = (next(), next());
+            rng.s0[l] = a as u32;
+            rng.s1[l] = (a >> 32) as u32;
+            rng.s2[l] = b as u32;
+            rng.s3[l] = (b >> 32) as u32;
         }
         rng
     }
 
     /// Three consecutive outputs of every lane's generator: the words of one step's three noises.
     #[inline(always)]
-    pub fn fill3(&mut self, a: &mut [u64; BLOCK_RUNS], b: &mut [u64; BLOCK_RUNS], c: &mut [u64; BLOCK_RUNS]) {
+    pub fn fill3(&mut self, a: &mut [u32; BLOCK_RUNS], b: &mut [u32; BLOCK_RUNS], c: &mut [u32; BLOCK_RUNS]) {
         for l in 0..BLOCK_RUNS {
             let mut s = [self.s0[l], self.s1[l], self.s2[l], self.s3[l]];
-            a[l] = xoshiro256plus(&mut s);
-            b[l] = xoshiro256plus(&mut s);
-            c[l] = xoshiro256plus(&mut s);
+            a[l] = xoshiro128plus(&mut s);
+            b[l] = xoshiro128plus(&mut s);
+            c[l] = xoshiro128plus(&mut s);
             self.s0[l] = s[0];
             self.s1[l] = s[1];
             self.s2[l] = s[2];
@@ -92,15 +82,15 @@ impl LaneRng {
 }
 
 #[inline(always)]
-fn xoshiro256plus(s: &mut [u64; 4]) -> u64 {
+fn xoshiro128plus(s: &mut [u32; 4]) -> u32 {
     let result = s[0].wrapping_add(s[3]);
-    let t = s[1] << 17;
+    let t = s[1] << 9;
     s[2] ^= s[0];
     s[3] ^= s[1];
     s[1] ^= s[2];
     s[0] ^= s[3];
     s[2] ^= t;
-    s[3] = s[3].rotate_left(45);
+    s[3] = s[3].rotate_left(11);
     result
 }
 
@@ -111,19 +101,9 @@ mod tests {
     #[test]
     fn xoshiro_matches_reference_vector() {
         // State 1,2,3,4: first outputs of the published algorithm, transcribed independently (Python).
-        let mut s = [1u64, 2, 3, 4];
-        let out: Vec<u64> = (0..3).map(|_| xoshiro256plus(&mut s)).collect();
-        assert_eq!(out, vec![5, 211106232532999, 211106635186183]);
-    }
-
-    #[test]
-    fn unit_conversions_stay_in_range() {
-        for x in [0u64, 1, u64::MAX, 1 << 12, (1 << 12) - 1] {
-            let a = unit_open_closed(x);
-            let b = unit_closed_open(x);
-            assert!(a > 0.0 && a <= 1.0, "{x}: {a}");
-            assert!((0.0..1.0).contains(&b), "{x}: {b}");
-        }
+        let mut s = [1u32, 2, 3, 4];
+        let out: Vec<u32> = (0..4).map(|_| xoshiro128plus(&mut s)).collect();
+        assert_eq!(out, vec![5, 12295, 25178119, 27286542]);
     }
 
     #[test]

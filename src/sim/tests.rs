@@ -58,12 +58,16 @@ fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
 }
 
 fn exact_moments(traj: &Trajectory, dist: Distribution, steps: &[usize]) -> Vec<Moments> {
+    exact_moments_with(traj, &NOISE, dist, steps)
+}
+
+fn exact_moments_with(traj: &Trajectory, noise: &StepNoise, dist: Distribution, steps: &[usize]) -> Vec<Moments> {
     let origin = Origin { heading: PSI0, heading_sd: S0, ..Default::default() };
     let config = ModelConfig { distribution: dist, input: InputKind::Reference, origin };
     let mut model = ExactPropagator::new(&config);
     let mut out = Vec::new();
     for i in 0..traj.len() {
-        model.push(&traj.step(i), &traj.noise(i, &NOISE));
+        model.push(&traj.step(i), &traj.noise(i, noise));
         if steps.contains(&(i + 1)) {
             out.push(model.moments());
         }
@@ -122,10 +126,14 @@ fn resume_from_a_json_checkpoint_is_bit_identical() {
 /// or Laplace step noise (at the first reported step, ten summed Laplace terms have excess
 /// kurtosis 0.3, which widens that sd by only 7 %). Covariance: sd sqrt((var_x var_y + cov²)/R).
 fn check_against_exact(dist: Distribution, sampler: Sampler, runs: u64, seed: u64) {
+    check_against_exact_with(&NOISE, dist, sampler, runs, seed);
+}
+
+fn check_against_exact_with(noise: &StepNoise, dist: Distribution, sampler: Sampler, runs: u64, seed: u64) {
     let traj = curvy_path(300);
-    let engine = MonteCarloEngine::new(&traj, &NOISE, McSetup { sampler, ..setup(dist, runs, seed) }).unwrap();
+    let engine = MonteCarloEngine::new(&traj, noise, McSetup { sampler, ..setup(dist, runs, seed) }).unwrap();
     let mc = finished(engine.run(RunControl::default()));
-    let exact = exact_moments(&traj, dist, &mc.steps);
+    let exact = exact_moments_with(&traj, noise, dist, &mc.steps);
     assert_eq!(mc.steps.len(), 30);
     let r = runs as f64;
     for ((step, m), e) in mc.steps.iter().zip(&mc.moments).zip(&exact) {
@@ -160,6 +168,21 @@ fn fast_kernel_matches_exact_model_uniform() {
 #[test]
 fn fast_kernel_matches_exact_model_laplace() {
     check_against_exact(Distribution::Laplace, Sampler::Fast, 20_000, 103);
+}
+
+/// Slip noise of 0.4 rad puts course errors beyond π/4 in every block at every step, so the
+/// kernel takes its range-reducing path throughout; it must still match the exact moments, and
+/// the portable and AVX2 copies must still agree bit for bit.
+#[test]
+fn fast_kernel_with_large_angle_errors() {
+    let wild = StepNoise { sigma_beta: 0.4, ..NOISE };
+    check_against_exact_with(&wild, Distribution::Gaussian, Sampler::Fast, 20_000, 106);
+    check_against_exact_with(&wild, Distribution::Uniform, Sampler::Fast, 20_000, 107);
+    let engine = MonteCarloEngine::new(&curvy_path(60), &wild, setup(Distribution::Laplace, 600, 8)).unwrap();
+    let mut portable = engine.clone();
+    portable.set_kernel(KernelPath::Portable);
+    let a = bits(&finished(engine.run(RunControl::default())));
+    assert_eq!(bits(&finished(portable.run(RunControl::default()))), a);
 }
 
 #[test]
@@ -338,4 +361,5 @@ fn golden_digest_of_a_small_job() {
     assert_eq!(digests, GOLDEN, "{digests:#018x?}");
 }
 
-const GOLDEN: [u64; 3] = [0xaa0b_e854_f470_4f85, 0x9689_1e44_3a5a_b7af, 0x0f80_da78_b9a2_9467];
+/// Changed with the f32-noise / xoshiro128+ / error-recursion kernel (FAST_STREAMS_VERSION 2).
+const GOLDEN: [u64; 3] = [0xffec_ba6d_4237_10ef, 0x0af0_a263_13ff_b25f, 0x70a9_c1c7_03a2_7b70];

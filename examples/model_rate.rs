@@ -1,0 +1,43 @@
+//! Steps per CPU-second of the exact model on one core (the machine may be shared, so CPU time
+//! from /proc/self/stat is reported next to wall time). Same curvy path and paper sigmas as
+//! `benches/model.rs`. Usage: model_rate [steps=2000000]
+use std::hint::black_box;
+use std::time::Instant;
+
+use driftcast::model::{ExactPropagator, ModelConfig, MomentModel, Step, StepNoise};
+
+fn cpu_seconds() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    let f: Vec<f64> =
+        stat.rsplit(')').next().unwrap_or("").split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
+    f.get(11).zip(f.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
+}
+
+fn main() {
+    let n: usize = std::env::args().nth(1).map_or(2_000_000, |s| s.parse().expect("steps"));
+    let steps: Vec<Step> = (0..n)
+        .map(|k| {
+            let t = k as f64;
+            Step {
+                v: 1.0 + 0.5 * (0.07 * t).sin(),
+                theta: 0.01 + 0.03 * (0.05 * t).sin(),
+                beta: 0.02 * (0.11 * t).cos(),
+            }
+        })
+        .collect();
+    let noise = StepNoise { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005 };
+    for round in 0..3 {
+        let (t, c) = (Instant::now(), cpu_seconds());
+        let mut m = ExactPropagator::new(&ModelConfig::default());
+        for s in black_box(&steps) {
+            m.push(s, &noise);
+        }
+        black_box(m.moments());
+        let (wall, cpu) = (t.elapsed().as_secs_f64(), cpu_seconds() - c);
+        println!(
+            "exact push round {round}: {n} steps wall={wall:.3}s cpu={cpu:.2}s  {:.1} M steps/s wall, {:.1} M per CPU-second",
+            n as f64 / wall / 1e6,
+            n as f64 / cpu.max(1e-9) / 1e6
+        );
+    }
+}
