@@ -56,15 +56,21 @@ fn reduce(x: f64) -> (f64, u64) {
     (((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3, quadrant)
 }
 
-/// sin r − r and cos r − 1 + r²/2 on [−π/4, π/4], as the fdlibm kernels (Horner).
+/// sin r − r and cos r − 1 + r²/2 on [−π/4, π/4]: the fdlibm kernels' coefficients in
+/// Estrin's form, a dependency chain about half as long as Horner's (the models' step and the
+/// Monte Carlo lane loops are latency-bound).
 #[inline(always)]
 fn sin_poly(r: f64, z: f64) -> f64 {
-    r * z * (S1 + z * (S2 + z * (S3 + z * (S4 + z * (S5 + z * S6)))))
+    let z2 = z * z;
+    let z4 = z2 * z2;
+    (r * z) * ((S1 + S2 * z) + z2 * (S3 + S4 * z) + z4 * (S5 + S6 * z))
 }
 
 #[inline(always)]
 fn cos_poly(z: f64) -> f64 {
-    z * z * (C1 + z * (C2 + z * (C3 + z * (C4 + z * (C5 + z * C6)))))
+    let z2 = z * z;
+    let z4 = z2 * z2;
+    z2 * ((C1 + C2 * z) + z2 * (C3 + C4 * z) + z4 * (C5 + C6 * z))
 }
 
 /// `(sin x, cos x)` with the fast reduction for |x| ≤ [`FAST_TRIG_LIMIT`] and libm beyond (and
@@ -101,17 +107,10 @@ pub(crate) fn sin_cos(x: f64) -> (f64, f64) {
 pub(crate) const SMALL_ANGLE: f64 = 0.78;
 
 /// `(sin x, cos x − 1)` for |x| ≤ π/4 (no reduction; beyond π/4 it loses accuracy).
-///
-/// The fdlibm polynomials in Estrin's form: the same coefficients as [`sin_cos`], a dependency
-/// chain of about half the length of Horner's (the Monte Carlo lane loops are latency-bound).
 #[inline(always)]
 pub(crate) fn sin_cosm1_small(x: f64) -> (f64, f64) {
     let z = x * x;
-    let z2 = z * z;
-    let z4 = z2 * z2;
-    let sp = (S1 + S2 * z) + z2 * (S3 + S4 * z) + z4 * (S5 + S6 * z);
-    let cp = (C1 + C2 * z) + z2 * (C3 + C4 * z) + z4 * (C5 + C6 * z);
-    (x + (x * z) * sp, z2 * cp - 0.5 * z)
+    (x + sin_poly(x, z), cos_poly(z) - 0.5 * z)
 }
 
 /// `(sin x, cos x − 1)` for any |x| < 2²⁰·π/2, without branches. Where |x| ≤ π/4 it gives the
