@@ -180,11 +180,13 @@ async fn a_fix_restarts_the_error_from_its_covariance_exactly() {
     let (model, nominal) = library_after_fix(&path, 101, 300, origin);
     let want = model.moments();
     let g = &end["models"]["exact"];
-    assert_eq!(g["mean_x"].as_f64(), Some(want.mean_x));
-    assert_eq!(g["mean_y"].as_f64(), Some(want.mean_y));
-    assert_eq!(g["var_x"].as_f64(), Some(want.var_x));
-    assert_eq!(g["var_y"].as_f64(), Some(want.var_y));
-    assert_eq!(g["cov_xy"].as_f64(), want.cov_xy);
+    // To 1e-12 like the other stream-vs-library checks: the two sides run the same code, but the
+    // fast sin/cos is inlined into different callers and the last bit has been seen to differ.
+    close_to(&g["mean_x"], &json!(want.mean_x), "mean_x");
+    close_to(&g["mean_y"], &json!(want.mean_y), "mean_y");
+    close_to(&g["var_x"], &json!(want.var_x), "var_x");
+    close_to(&g["var_y"], &json!(want.var_y), "var_y");
+    close_to(&g["cov_xy"], &json!(want.cov_xy.unwrap()), "cov_xy");
     close_to(&end["nominal"]["x"], &json!(10.0 + nominal.x), "nominal.x");
     close_to(&end["nominal"]["y"], &json!(-3.0 + nominal.y), "nominal.y");
 
