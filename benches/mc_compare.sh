@@ -8,7 +8,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 RUNS="${1:-20000}"
 PY="${PYTHON:-/tmp/venv/bin/python}"
-export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-/work/main/target}"
+export CARGO_TARGET_DIR="${CARGO_TARGET_DIR:-$PWD/target}"
 cargo build --release --example mc_bench
 rust_out="$("$CARGO_TARGET_DIR/release/examples/mc_bench" "$RUNS" 1)"
 echo "$rust_out"

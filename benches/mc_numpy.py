@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-DEFAULT_OXTS = "/work/shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts"
+DEFAULT_OXTS = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts"
 
 
 def seconds_of_day(line):

@@ -1,7 +1,7 @@
 //! Throughput of the error-moment models on one core: steps per second over a 1,000,000-step
 //! synthetic curvy path.
 //!
-//! `CARGO_TARGET_DIR=/work/main/target cargo bench --bench model -- --warm-up-time 1 --measurement-time 3`
+//! `cargo bench --bench model -- --warm-up-time 1 --measurement-time 3`
 
 use std::hint::black_box;
 

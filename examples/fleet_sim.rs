@@ -6,7 +6,7 @@
 //!
 //! ```text
 //! cargo run --release --example fleet_sim -- --url ws://127.0.0.1:18090/v1/stream \
-//!     --vehicles 1000 --rate 10 --batch 1 --duration 30 /work/shared/data/kitti-oxts/*_sync
+//!     --vehicles 1000 --rate 10 --batch 1 --duration 30 ../shared/data/kitti-oxts/*_sync
 //! cargo run --release --example fleet_sim -- --url ws://127.0.0.1:18090/v1/stream \
 //!     --vehicles 1 --rate 0 --batch 1000 --duration 20
 //! ```

@@ -14,7 +14,7 @@ use driftcast::formats::Trajectory;
 use driftcast::model::{Distribution, ExactPropagator, ModelConfig, MomentModel, Origin, StepNoise};
 use driftcast::sim::{KernelPath, McOutcome, McSetup, MonteCarloEngine, RunControl, Sampler};
 
-const DEFAULT_OXTS: &str = "/work/shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
+const DEFAULT_OXTS: &str = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
 
 fn seconds_of_day(line: &str) -> f64 {
     let time = line.split_whitespace().nth(1).expect("date and time");
