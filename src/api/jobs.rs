@@ -63,9 +63,11 @@ pub struct JobList {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListParams {
     /// Jobs per page (1–100, default 20).
+    #[param(minimum = 1, maximum = 100)]
     pub limit: Option<usize>,
     /// Cursor from the previous page's `next_before`.
     pub before: Option<i64>,
@@ -113,10 +115,17 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    request_body = JobRequest,
+    request_body(content = JobRequest, example = json!(super::examples::job_request())),
     responses(
         (status = 202, description = "Accepted; see Location", body = JobView,
-            headers(("Location" = String, description = "The job's URL"))),
+            headers(("Location" = String, description = "The job's URL")),
+            links(
+                ("GetJob" = (operation_id = "get_job", parameters(("id" = "$response.body#/id")),
+                    description = "The job's status, progress and result")),
+                ("CancelJob" = (operation_id = "cancel_job", parameters(("id" = "$response.body#/id")),
+                    description = "Cancel the job")),
+            ),
+            example = json!(super::examples::job_accepted())),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
@@ -158,8 +167,10 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
     tag = "jobs",
     params(ListParams),
     responses(
-        (status = 200, body = JobList),
+        (status = 200, description = "One page of jobs", body = JobList,
+            example = json!(super::examples::job_list())),
         (status = 400, description = "Bad query", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`limit` out of range", body = Problem, content_type = "application/problem+json"),
     )
 )]
 async fn list_jobs(
@@ -201,7 +212,7 @@ async fn load(state: &AppState, id: String) -> Result<JobRecord, ApiError> {
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
-        (status = 200, body = JobView),
+        (status = 200, description = "The job", body = JobView, example = json!(super::examples::job())),
         (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
     )
 )]

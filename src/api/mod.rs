@@ -1,6 +1,7 @@
 //! The HTTP edge: one shared state, one error type, one router per resource, merged here.
 
 pub mod error;
+mod examples;
 pub mod extract;
 mod health;
 mod jobs;
@@ -87,7 +88,8 @@ impl AppState {
         error::ProblemField,
         crate::stream::ClientMessage,
         crate::stream::ServerMessage,
-        crate::stream::FleetEvent
+        crate::stream::FleetEvent,
+        crate::jobs::JobEvent,
     ))
 )]
 struct ApiDoc;

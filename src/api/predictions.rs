@@ -25,9 +25,10 @@ pub fn router() -> OpenApiRouter<AppState> {
     post,
     path = "/v1/predictions",
     tag = "predictions",
-    request_body = PredictionRequest,
+    request_body(content = PredictionRequest, example = json!(super::examples::prediction_request())),
     responses(
-        (status = 200, description = "Moments per reported step", body = Prediction),
+        (status = 200, description = "Moments per reported step", body = Prediction,
+            example = json!(super::examples::prediction())),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),

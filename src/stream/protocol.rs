@@ -40,7 +40,7 @@ pub enum ServerMessage {
 pub struct StartMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_start)]
     tag: IgnoredAny,
     /// Names the vehicle; a reconnect with the same id within the session TTL resumes its state.
     /// 1–128 characters, no control characters.
@@ -70,6 +70,31 @@ pub struct StartMessage {
     /// Warn when the error ellipse grows past a radius.
     #[serde(default)]
     pub alert: Option<AlertSpec>,
+}
+
+/// The schema of a client message's `type` tag: the one value it may have. The struct's schema
+/// refuses unknown fields, so the tag must be one of its properties.
+fn tag_schema(tag: &str) -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some([tag]))
+        .build()
+}
+
+fn tag_start() -> utoipa::openapi::Object {
+    tag_schema("start")
+}
+
+fn tag_step() -> utoipa::openapi::Object {
+    tag_schema("step")
+}
+
+fn tag_steps() -> utoipa::openapi::Object {
+    tag_schema("steps")
+}
+
+fn tag_fix() -> utoipa::openapi::Object {
+    tag_schema("fix")
 }
 
 pub fn default_stream_input() -> InputKind {
@@ -102,7 +127,7 @@ pub fn default_forecast_horizon() -> u64 {
 pub struct StepMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_step)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub seq: u64,
@@ -128,7 +153,7 @@ pub struct StepMessage {
 pub struct StepsMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_steps)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub first_seq: u64,
@@ -152,7 +177,7 @@ pub struct StepsMessage {
 pub struct FixMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_fix)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub seq: u64,

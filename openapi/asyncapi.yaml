@@ -1,0 +1,333 @@
+# AsyncAPI 3.0 description of driftcast's three WebSockets. Every payload refers to a named
+# schema of the OpenAPI document beside this file (generated from the code: `driftcast openapi`);
+# tests/api/schemas.rs checks that each reference resolves and that the messages the server
+# really sends and accepts validate against them.
+asyncapi: 3.0.0
+info:
+  title: driftcast WebSockets
+  version: 0.1.0
+  description: |
+    JSON text messages, one per WebSocket text frame, each an object with a `type` tag.
+    Binary frames close the connection with 1003, invalid UTF-8 with 1007, messages over the
+    limit with 1009. A plain HTTP GET on these addresses gets a 426 problem (see openapi.json).
+  license:
+    name: MIT OR Apache-2.0
+defaultContentType: application/json
+servers:
+  local:
+    host: 127.0.0.1:8080
+    protocol: ws
+    description: A local `driftcast serve` (DRIFTCAST_ADDR).
+channels:
+  stream:
+    address: /v1/stream
+    title: One vehicle's live error moments
+    description: |
+      Start with `start`, then send `step`, `steps` and `fix` with consecutive seq numbers from 1.
+      Duplicates are acknowledged (`ack`), gaps refused (`error` with `expected`); a bad message
+      gets an `error` reply and the session goes on. Reconnecting with the same `vehicle_id`
+      within the session TTL resumes; a second connection for a connected vehicle takes it over
+      (the old one closes with 4000). Close codes: 1001 idle or shutting down, 1003 binary frame,
+      1007 invalid UTF-8, 1008 slow reader, 1009 message too big, 1013 too many sessions.
+    messages:
+      start: {$ref: '#/components/messages/start'}
+      step: {$ref: '#/components/messages/step'}
+      steps: {$ref: '#/components/messages/steps'}
+      fix: {$ref: '#/components/messages/fix'}
+      started: {$ref: '#/components/messages/started'}
+      moments: {$ref: '#/components/messages/moments'}
+      ack: {$ref: '#/components/messages/ack'}
+      alert: {$ref: '#/components/messages/alert'}
+      error: {$ref: '#/components/messages/error'}
+  jobEvents:
+    address: /v1/jobs/{id}/events
+    title: A Monte Carlo job's live progress
+    description: |
+      A `snapshot` on connect, `progress` at most every 250 ms, then one final `succeeded`,
+      `failed` or `cancelled` and a normal close (1000); 1001 when the server shuts down.
+      A watcher of an ended job gets the final message at once. Messages sent to the server
+      are ignored.
+    parameters:
+      id:
+        description: The job id (from `POST /v1/jobs`).
+    messages:
+      snapshot: {$ref: '#/components/messages/jobSnapshot'}
+      progress: {$ref: '#/components/messages/jobProgress'}
+      succeeded: {$ref: '#/components/messages/jobSucceeded'}
+      failed: {$ref: '#/components/messages/jobFailed'}
+      cancelled: {$ref: '#/components/messages/jobCancelled'}
+  fleetEvents:
+    address: /v1/vehicles/events
+    title: The fleet view, live
+    description: |
+      A `snapshot` of every vehicle on connect, then `vehicle` whenever one changes (at most
+      every 250 ms per vehicle) and `vehicle_removed` when a detached session expires.
+      Messages sent to the server are ignored; 1001 when the server shuts down.
+    messages:
+      snapshot: {$ref: '#/components/messages/fleetSnapshot'}
+      vehicle: {$ref: '#/components/messages/fleetVehicle'}
+      vehicleRemoved: {$ref: '#/components/messages/fleetVehicleRemoved'}
+operations:
+  receiveStreamInput:
+    action: receive
+    title: The server receives a vehicle's odometry
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/start'}
+      - {$ref: '#/channels/stream/messages/step'}
+      - {$ref: '#/channels/stream/messages/steps'}
+      - {$ref: '#/channels/stream/messages/fix'}
+    reply:
+      channel: {$ref: '#/channels/stream'}
+      messages:
+        - {$ref: '#/channels/stream/messages/started'}
+        - {$ref: '#/channels/stream/messages/moments'}
+        - {$ref: '#/channels/stream/messages/ack'}
+        - {$ref: '#/channels/stream/messages/error'}
+  sendStreamAlert:
+    action: send
+    title: The server warns that the error ellipse crossed the alert radius
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/alert'}
+  sendJobEvents:
+    action: send
+    title: The server pushes a job's progress
+    channel: {$ref: '#/channels/jobEvents'}
+    messages:
+      - {$ref: '#/channels/jobEvents/messages/snapshot'}
+      - {$ref: '#/channels/jobEvents/messages/progress'}
+      - {$ref: '#/channels/jobEvents/messages/succeeded'}
+      - {$ref: '#/channels/jobEvents/messages/failed'}
+      - {$ref: '#/channels/jobEvents/messages/cancelled'}
+  sendFleetEvents:
+    action: send
+    title: The server pushes fleet changes
+    channel: {$ref: '#/channels/fleetEvents'}
+    messages:
+      - {$ref: '#/channels/fleetEvents/messages/snapshot'}
+      - {$ref: '#/channels/fleetEvents/messages/vehicle'}
+      - {$ref: '#/channels/fleetEvents/messages/vehicleRemoved'}
+components:
+  messages:
+    start:
+      name: start
+      title: Start
+      summary: Open (or resume) the session of one vehicle; the first message of a connection.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/StartMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: start
+    step:
+      name: step
+      title: Step
+      summary: One odometry step.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/StepMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: step
+    steps:
+      name: steps
+      title: Steps
+      summary: Consecutive steps, columnar.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/StepsMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: steps
+    fix:
+      name: fix
+      title: Fix
+      summary: A position fix; it consumes a seq.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/FixMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: fix
+    started:
+      name: started
+      title: Started
+      summary: The session is open.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/StartedMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: started
+    moments:
+      name: moments
+      title: Moments
+      summary: Error moments after a step or fix.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/MomentsMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: moments
+    ack:
+      name: ack
+      title: Ack
+      summary: A duplicate was skipped.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/AckMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: ack
+    alert:
+      name: alert
+      title: Alert
+      summary: The alert ellipse crossed the radius (or came back inside).
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/AlertMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: alert
+    error:
+      name: error
+      title: Error
+      summary: A message was refused; the session goes on.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/ErrorMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: error
+    jobSnapshot:
+      name: snapshot
+      title: Job snapshot
+      summary: The job as it is, on connect.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/JobEvent'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: snapshot
+    jobProgress:
+      name: progress
+      title: Job progress
+      summary: Runs done, speed, ETA and the partial moments.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/JobEvent'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: progress
+    jobSucceeded:
+      name: succeeded
+      title: Job succeeded
+      summary: Final; the result is at result_url.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/JobEvent'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: succeeded
+    jobFailed:
+      name: failed
+      title: Job failed
+      summary: Final; see error.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/JobEvent'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: failed
+    jobCancelled:
+      name: cancelled
+      title: Job cancelled
+      summary: Final.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/JobEvent'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: cancelled
+    fleetSnapshot:
+      name: snapshot
+      title: Fleet snapshot
+      summary: Every vehicle, once, on connect.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/FleetSnapshot'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: snapshot
+    fleetVehicle:
+      name: vehicle
+      title: Vehicle changed
+      summary: One vehicle changed.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/VehicleUpdate'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: vehicle
+    fleetVehicleRemoved:
+      name: vehicle_removed
+      title: Vehicle removed
+      summary: A detached session expired.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/VehicleRemoved'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: vehicle_removed
