@@ -106,11 +106,44 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
     tokio::task::spawn_blocking(f).await.map_err(store_error)?
 }
 
+/// The largest magnitude of a job's steps, sds and heading: far beyond any vehicle, and small
+/// enough that no sum of squares of the simulation overflows (JSON has no infinity).
+const MAX_MAGNITUDE: f64 = 1e9;
+
+fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
+    let columns = [
+        ("/trajectory/v", Some(&spec.v)),
+        ("/trajectory/theta", Some(&spec.theta)),
+        ("/trajectory/beta", Some(&spec.beta)),
+        ("/trajectory/sigma_v", spec.sigma_v.as_ref()),
+        ("/trajectory/sigma_theta", spec.sigma_theta.as_ref()),
+        ("/trajectory/sigma_beta", spec.sigma_beta.as_ref()),
+    ];
+    for (pointer, values) in columns {
+        if let Some(i) = values.and_then(|v| v.iter().position(|x| x.abs() > MAX_MAGNITUDE)) {
+            return Err(ApiError::invalid(format!("{pointer}/{i}"), format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    let n = &spec.noise;
+    for (pointer, x) in [
+        ("/noise/sigma_v", n.sigma_v),
+        ("/noise/sigma_theta", n.sigma_theta),
+        ("/noise/sigma_beta", n.sigma_beta),
+        ("/initial_heading", spec.initial_heading),
+        ("/initial_heading_sd", spec.initial_heading_sd),
+    ] {
+        if x.abs() > MAX_MAGNITUDE {
+            return Err(ApiError::invalid(pointer, format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    Ok(())
+}
+
 /// Launch a Monte Carlo validation job.
 ///
 /// Simulates `runs` noisy dead-reckoning runs of the trajectory (taken as the true path),
 /// compares the simulated error moments with each model's prediction, and stores the result.
-/// Watch it on the `events` WebSocket.
+/// Watch it on the `events` WebSocket. Every step, sd and heading must be within ±1e9.
 #[utoipa::path(
     post,
     path = "/v1/jobs",
@@ -124,6 +157,8 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
                     description = "The job's status, progress and result")),
                 ("CancelJob" = (operation_id = "cancel_job", parameters(("id" = "$response.body#/id")),
                     description = "Cancel the job")),
+                ("JobEvents" = (operation_id = "job_events", parameters(("id" = "$response.body#/id")),
+                    description = "Watch the job's progress (WebSocket)")),
             ),
             example = json!(super::examples::job_accepted())),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
@@ -147,6 +182,7 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
     let record = blocking(move || {
         let request: JobRequest = parse_json(&body)?;
         let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
+        check_magnitudes(&spec)?;
         let id = uuid::Uuid::new_v4().to_string();
         jobs.submit(&id, &spec).map_err(|e| match e {
             SubmitError::QueueFull(_) => ApiError::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },

@@ -43,9 +43,41 @@ async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBo
         drop(body);
         let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
         let prediction = predict(&trajectory, &options);
+        if let Some(pointer) = non_finite(&prediction) {
+            // JSON has no infinity: the moments of absurd inputs (e.g. 1e308 m steps) overflow.
+            return Err(ApiError::invalid(
+                "/trajectory",
+                format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
+            ));
+        }
         serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))??;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+}
+
+/// The JSON pointer (into the response) of the first non-finite number of a prediction.
+fn non_finite(p: &Prediction) -> Option<String> {
+    fn first(name: &str, values: &[f64]) -> Option<String> {
+        values.iter().position(|x| !x.is_finite()).map(|i| format!("{name}/{i}"))
+    }
+    let n = &p.nominal;
+    first("/nominal/x", &n.x)
+        .or_else(|| first("/nominal/y", &n.y))
+        .or_else(|| first("/nominal/heading", &n.heading))
+        .or_else(|| {
+            p.models.iter().find_map(|(kind, s)| {
+                let at = format!("/models/{}", kind.name());
+                let e = &s.ellipse;
+                first(&format!("{at}/mean_x"), &s.mean_x)
+                    .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
+                    .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
+                    .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
+                    .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
+                    .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
+                    .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
+                    .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
+            })
+        })
 }
