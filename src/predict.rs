@@ -91,8 +91,9 @@ pub struct PredictionRequest {
     pub initial_heading_sd: f64,
     #[serde(default)]
     pub noise: NoiseSpec,
-    /// Models to run; default `["exact"]`.
+    /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]
+    #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// Whether the steps are the true path (`reference`) or the noisy measurements (`measured`).
     #[serde(default)]

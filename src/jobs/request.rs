@@ -23,17 +23,21 @@ pub struct JobRequest {
     pub initial_heading: Option<f64>,
     /// sd of the Gaussian initial heading error (rad).
     #[serde(default)]
+    #[schema(minimum = 0.0)]
     pub initial_heading_sd: f64,
     #[serde(default)]
     pub noise: NoiseSpec,
-    /// Models to compare with the simulation; default all three.
+    /// Models to compare with the simulation, each at most once; default all three.
     #[serde(default = "all_models")]
+    #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// Report every k-th step, and always the last.
     #[serde(default = "default_every")]
     #[schema(minimum = 1)]
     pub every: usize,
+    /// Confidence of the error ellipses.
     #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// Number of Monte Carlo runs.
     #[serde(default = "default_runs")]

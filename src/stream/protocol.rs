@@ -48,8 +48,9 @@ pub struct StartMessage {
     pub vehicle_id: String,
     #[serde(default)]
     pub noise: NoiseSpec,
-    /// Models to run; default `["exact"]`.
+    /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]
+    #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// What the steps are; default `measured` (a logger has no truth, spec §4).
     #[serde(default = "default_stream_input")]
@@ -59,6 +60,7 @@ pub struct StartMessage {
     pub initial_heading: Option<f64>,
     /// sd of the initial heading error (rad, Gaussian).
     #[serde(default)]
+    #[schema(minimum = 0.0)]
     pub initial_heading_sd: f64,
     /// Send moments every k-th step (seq divisible by k), and always at the end of a batch.
     #[serde(default = "default_every")]
@@ -66,6 +68,7 @@ pub struct StartMessage {
     pub report_every: usize,
     /// Confidence of the error ellipses.
     #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// Warn when the error ellipse grows past a radius.
     #[serde(default)]
@@ -110,6 +113,7 @@ pub struct AlertSpec {
     pub radius_m: f64,
     /// Confidence of the ellipse compared with the radius; default 0.95.
     #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// How many steps ahead the crossing forecast looks (default and maximum 100 000: the
     /// forecast costs up to that many model steps per report).
