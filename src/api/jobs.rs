@@ -63,9 +63,11 @@ pub struct JobList {
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 #[serde(deny_unknown_fields)]
 pub struct ListParams {
     /// Jobs per page (1–100, default 20).
+    #[param(minimum = 1, maximum = 100)]
     pub limit: Option<usize>,
     /// Cursor from the previous page's `next_before`.
     pub before: Option<i64>,
@@ -104,19 +106,61 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
     tokio::task::spawn_blocking(f).await.map_err(store_error)?
 }
 
+/// The largest magnitude of a job's steps, sds and heading: far beyond any vehicle, and small
+/// enough that no sum of squares of the simulation overflows (JSON has no infinity).
+const MAX_MAGNITUDE: f64 = 1e9;
+
+fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
+    let columns = [
+        ("/trajectory/v", Some(&spec.v)),
+        ("/trajectory/theta", Some(&spec.theta)),
+        ("/trajectory/beta", Some(&spec.beta)),
+        ("/trajectory/sigma_v", spec.sigma_v.as_ref()),
+        ("/trajectory/sigma_theta", spec.sigma_theta.as_ref()),
+        ("/trajectory/sigma_beta", spec.sigma_beta.as_ref()),
+    ];
+    for (pointer, values) in columns {
+        if let Some(i) = values.and_then(|v| v.iter().position(|x| x.abs() > MAX_MAGNITUDE)) {
+            return Err(ApiError::invalid(format!("{pointer}/{i}"), format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    let n = &spec.noise;
+    for (pointer, x) in [
+        ("/noise/sigma_v", n.sigma_v),
+        ("/noise/sigma_theta", n.sigma_theta),
+        ("/noise/sigma_beta", n.sigma_beta),
+        ("/initial_heading", spec.initial_heading),
+        ("/initial_heading_sd", spec.initial_heading_sd),
+    ] {
+        if x.abs() > MAX_MAGNITUDE {
+            return Err(ApiError::invalid(pointer, format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    Ok(())
+}
+
 /// Launch a Monte Carlo validation job.
 ///
 /// Simulates `runs` noisy dead-reckoning runs of the trajectory (taken as the true path),
 /// compares the simulated error moments with each model's prediction, and stores the result.
-/// Watch it on the `events` WebSocket.
+/// Watch it on the `events` WebSocket. Every step, sd and heading must be within ±1e9.
 #[utoipa::path(
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    request_body = JobRequest,
+    request_body(content = JobRequest, example = json!(super::examples::job_request())),
     responses(
         (status = 202, description = "Accepted; see Location", body = JobView,
-            headers(("Location" = String, description = "The job's URL"))),
+            headers(("Location" = String, description = "The job's URL")),
+            links(
+                ("GetJob" = (operation_id = "get_job", parameters(("id" = "$response.body#/id")),
+                    description = "The job's status, progress and result")),
+                ("CancelJob" = (operation_id = "cancel_job", parameters(("id" = "$response.body#/id")),
+                    description = "Cancel the job")),
+                ("JobEvents" = (operation_id = "job_events", parameters(("id" = "$response.body#/id")),
+                    description = "Watch the job's progress (WebSocket)")),
+            ),
+            example = json!(super::examples::job_accepted())),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
@@ -138,6 +182,7 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
     let record = blocking(move || {
         let request: JobRequest = parse_json(&body)?;
         let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
+        check_magnitudes(&spec)?;
         let id = uuid::Uuid::new_v4().to_string();
         jobs.submit(&id, &spec).map_err(|e| match e {
             SubmitError::QueueFull(_) => ApiError::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },
@@ -159,8 +204,10 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
     tag = "jobs",
     params(ListParams),
     responses(
-        (status = 200, body = JobList),
+        (status = 200, description = "One page of jobs", body = JobList,
+            example = json!(super::examples::job_list())),
         (status = 400, description = "Bad query", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "`limit` out of range", body = Problem, content_type = "application/problem+json"),
     )
 )]
 async fn list_jobs(
@@ -202,7 +249,7 @@ async fn load(state: &AppState, id: String) -> Result<JobRecord, ApiError> {
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
-        (status = 200, body = JobView),
+        (status = 200, description = "The job", body = JobView, example = json!(super::examples::job())),
         (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
     )
 )]

@@ -40,7 +40,7 @@ pub enum ServerMessage {
 pub struct StartMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_start)]
     tag: IgnoredAny,
     /// Names the vehicle; a reconnect with the same id within the session TTL resumes its state.
     /// 1–128 characters, no control characters.
@@ -48,8 +48,9 @@ pub struct StartMessage {
     pub vehicle_id: String,
     #[serde(default)]
     pub noise: NoiseSpec,
-    /// Models to run; default `["exact"]`.
+    /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]
+    #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// What the steps are; default `measured` (a logger has no truth, spec §4).
     #[serde(default = "default_stream_input")]
@@ -59,6 +60,7 @@ pub struct StartMessage {
     pub initial_heading: Option<f64>,
     /// sd of the initial heading error (rad, Gaussian).
     #[serde(default)]
+    #[schema(minimum = 0.0)]
     pub initial_heading_sd: f64,
     /// Send moments every k-th step (seq divisible by k), and always at the end of a batch.
     #[serde(default = "default_every")]
@@ -66,10 +68,36 @@ pub struct StartMessage {
     pub report_every: usize,
     /// Confidence of the error ellipses.
     #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// Warn when the error ellipse grows past a radius.
     #[serde(default)]
     pub alert: Option<AlertSpec>,
+}
+
+/// The schema of a client message's `type` tag: the one value it may have. The struct's schema
+/// refuses unknown fields, so the tag must be one of its properties.
+fn tag_schema(tag: &str) -> utoipa::openapi::Object {
+    utoipa::openapi::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some([tag]))
+        .build()
+}
+
+fn tag_start() -> utoipa::openapi::Object {
+    tag_schema("start")
+}
+
+fn tag_step() -> utoipa::openapi::Object {
+    tag_schema("step")
+}
+
+fn tag_steps() -> utoipa::openapi::Object {
+    tag_schema("steps")
+}
+
+fn tag_fix() -> utoipa::openapi::Object {
+    tag_schema("fix")
 }
 
 pub fn default_stream_input() -> InputKind {
@@ -85,6 +113,7 @@ pub struct AlertSpec {
     pub radius_m: f64,
     /// Confidence of the ellipse compared with the radius; default 0.95.
     #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// How many steps ahead the crossing forecast looks (default and maximum 100 000: the
     /// forecast costs up to that many model steps per report).
@@ -102,7 +131,7 @@ pub fn default_forecast_horizon() -> u64 {
 pub struct StepMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_step)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub seq: u64,
@@ -128,7 +157,7 @@ pub struct StepMessage {
 pub struct StepsMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_steps)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub first_seq: u64,
@@ -152,7 +181,7 @@ pub struct StepsMessage {
 pub struct FixMessage {
     /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
-    #[schema(ignore)]
+    #[schema(schema_with = tag_fix)]
     tag: IgnoredAny,
     #[schema(minimum = 1)]
     pub seq: u64,

@@ -2,6 +2,7 @@
 
 mod cli;
 mod deploy;
+mod examples;
 mod helpers;
 mod hostile;
 mod jobs;
@@ -9,6 +10,7 @@ mod openapi;
 mod predictions;
 mod problems;
 mod restart;
+mod schemas;
 mod shutdown;
 mod stream;
 mod vehicles;
