@@ -13,14 +13,14 @@
 #   DRIFTCAST_MAX_RUNS=20000 DRIFTCAST_MAX_SAMPLE_STEPS=20000000 DRIFTCAST_JOB_QUEUE=4
 # The WebSocket endpoints stay included: a plain GET on them must get the documented 426 problem.
 #
-# Knobs: VENV, ST_MAX_EXAMPLES (per operation and phase, default 60), ST_SEED (default 1),
+# Knobs: VENV, ST_MAX_EXAMPLES (per operation and phase, default 100), ST_SEED (default 1),
 # ST_WORKERS (default 2), CARGO_TARGET_DIR.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
 ST_VERSION=4.32.5
 VENV=${VENV:-.venv-schemathesis}
-MAX_EXAMPLES=${ST_MAX_EXAMPLES:-60}
+MAX_EXAMPLES=${ST_MAX_EXAMPLES:-100}
 SEED=${ST_SEED:-1}
 WORKERS=${ST_WORKERS:-2}
 TARGET=${CARGO_TARGET_DIR:-target}
