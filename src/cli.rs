@@ -37,6 +37,26 @@ pub enum Command {
     Healthcheck(HealthcheckArgs),
 }
 
+/// The sensor noise sds, shared by `predict` and `validate` (defaults: the paper's Table 2).
+#[derive(Debug, Args)]
+pub struct NoiseArgs {
+    /// sd of the distance error per step (m).
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
+    pub sigma_v: f64,
+    /// sd of the heading-increment error per step (rad).
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
+    pub sigma_theta: f64,
+    /// sd of the slip-angle error per step (rad).
+    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
+    pub sigma_beta: f64,
+}
+
+impl NoiseArgs {
+    fn spec(&self, distribution: Distribution) -> NoiseSpec {
+        NoiseSpec { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta, distribution }
+    }
+}
+
 #[derive(Debug, Args)]
 pub struct ValidateArgs {
     /// KITTI OXTS drive folders.
@@ -49,12 +69,8 @@ pub struct ValidateArgs {
     /// Report every k-th step (and the last).
     #[arg(long, default_value_t = 10)]
     pub every: usize,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
-    pub sigma_v: f64,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
-    pub sigma_theta: f64,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
-    pub sigma_beta: f64,
+    #[command(flatten)]
+    pub noise: NoiseArgs,
     /// Folder for one CSV per drive (step-by-step moments); none when absent.
     #[arg(long)]
     pub csv_dir: Option<PathBuf>,
@@ -62,12 +78,7 @@ pub struct ValidateArgs {
 
 /// `driftcast validate`: prints the Markdown table to stdout.
 pub fn run_validate(args: ValidateArgs, out: &mut impl Write) -> Result<(), String> {
-    let noise = NoiseSpec {
-        sigma_v: args.sigma_v,
-        sigma_theta: args.sigma_theta,
-        sigma_beta: args.sigma_beta,
-        distribution: Distribution::Gaussian,
-    };
+    let noise = args.noise.spec(Distribution::Gaussian);
     noise.validate().map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/'), e.message))?;
     if args.runs < 2 || args.every == 0 {
         return Err("--runs must be at least 2 and --every at least 1".into());
@@ -109,12 +120,8 @@ pub struct PredictArgs {
     /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines.
     #[arg(long)]
     pub timestamps: Option<PathBuf>,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
-    pub sigma_v: f64,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
-    pub sigma_theta: f64,
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
-    pub sigma_beta: f64,
+    #[command(flatten)]
+    pub noise: NoiseArgs,
     #[arg(long, default_value = "gaussian")]
     pub distribution: Distribution,
     /// Comma-separated: exact, paper, linearized.
@@ -196,12 +203,7 @@ pub fn run_healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
 
 /// `driftcast predict`.
 pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
-    let noise = NoiseSpec {
-        sigma_v: args.sigma_v,
-        sigma_theta: args.sigma_theta,
-        sigma_beta: args.sigma_beta,
-        distribution: args.distribution,
-    };
+    let noise = args.noise.spec(args.distribution);
     let options = options_from_fields(
         noise,
         args.models,
