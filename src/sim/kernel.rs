@@ -124,6 +124,25 @@ impl NoiseFamily for GaussianNoise {
     }
 }
 
+/// The unit noises of a family that turns each random word into one draw on its own.
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn one_draw_per_word(
+    a: &Lanes<u32>,
+    b: &Lanes<u32>,
+    c: &Lanes<u32>,
+    zv: &mut Lanes<f32>,
+    zt: &mut Lanes<f32>,
+    zb: &mut Lanes<f32>,
+    draw: impl Fn(u32) -> f32,
+) {
+    for l in 0..BLOCK_RUNS {
+        zv[l] = draw(a[l]);
+        zt[l] = draw(b[l]);
+        zb[l] = draw(c[l]);
+    }
+}
+
 #[inline(always)]
 fn uniform(word: u32) -> f32 {
     SQRT_3 * unit_symmetric(word)
@@ -139,11 +158,7 @@ impl NoiseFamily for UniformNoise {
         zt: &mut Lanes<f32>,
         zb: &mut Lanes<f32>,
     ) {
-        for l in 0..BLOCK_RUNS {
-            zv[l] = uniform(a[l]);
-            zt[l] = uniform(b[l]);
-            zb[l] = uniform(c[l]);
-        }
+        one_draw_per_word(a, b, c, zv, zt, zb, uniform);
     }
 }
 
@@ -163,11 +178,7 @@ impl NoiseFamily for LaplaceNoise {
         zt: &mut Lanes<f32>,
         zb: &mut Lanes<f32>,
     ) {
-        for l in 0..BLOCK_RUNS {
-            zv[l] = laplace(a[l]);
-            zt[l] = laplace(b[l]);
-            zb[l] = laplace(c[l]);
-        }
+        one_draw_per_word(a, b, c, zv, zt, zb, laplace);
     }
 }
 
