@@ -79,14 +79,9 @@ pub fn compare(model: &ModelSeries, mc: &McSeries, runs: u64) -> Comparison {
         let ry = ratio(model.var_y[j], mc.var_y[j]);
         let rc = model.cov_xy.as_ref().and_then(|c| ratio(c[j], mc.cov_xy[j]));
         let mut checks_inside = 0usize;
-        for zv in [zx, zy] {
-            match zv {
-                Some(zv) => {
-                    max_z = max_z.max(zv.abs());
-                    checks_inside += usize::from(zv.abs() <= Z95);
-                }
-                None => {}
-            }
+        for zv in [zx, zy].into_iter().flatten() {
+            max_z = max_z.max(zv.abs());
+            checks_inside += usize::from(zv.abs() <= Z95);
         }
         for (rv, pred, mcv) in [(rx, model.var_x[j], mc.var_x[j]), (ry, model.var_y[j], mc.var_y[j])] {
             match rv.filter(|v| *v > 0.0) {

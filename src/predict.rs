@@ -212,7 +212,7 @@ impl PredictionOptions {
 /// Whether 1-based `step` of `n` is reported at `every`: k, 2k, …, and always the last.
 #[inline]
 pub fn is_reported(step: usize, n: usize, every: usize) -> bool {
-    step % every.max(1) == 0 || step == n
+    step.is_multiple_of(every.max(1)) || step == n
 }
 
 /// The 1-based step numbers reported for `n` steps at `every`.
@@ -316,7 +316,7 @@ impl ModelSeries {
 pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Prediction {
     let n = trajectory.len();
     let every = options.every.max(1);
-    let reported = n / every + usize::from(n % every != 0);
+    let reported = n / every + usize::from(!n.is_multiple_of(every));
     let config = options.model_config(trajectory);
     let default_noise = options.noise.step_noise();
 

@@ -92,6 +92,20 @@ fn json_pointer(path: &serde_path_to_error::Path) -> String {
     out
 }
 
+/// A WebSocket upgrade; a plain request gets a 426 problem instead of axum's text rejection.
+pub struct WsUpgrade(pub axum::extract::ws::WebSocketUpgrade);
+
+impl<S: Send + Sync> axum::extract::FromRequestParts<S> for WsUpgrade {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut axum::http::request::Parts, state: &S) -> Result<Self, Self::Rejection> {
+        axum::extract::ws::WebSocketUpgrade::from_request_parts(parts, state)
+            .await
+            .map(Self)
+            .map_err(|e| ApiError::UpgradeRequired(e.body_text()))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -113,19 +127,5 @@ mod tests {
         assert!(matches!(parse_json::<Doc>(br#"{"a":[NaN]}"#), Err(ApiError::MalformedJson(_))));
         assert!(is_json(Some(&header::HeaderValue::from_static("application/json; charset=utf-8"))));
         assert!(!is_json(Some(&header::HeaderValue::from_static("text/plain"))));
-    }
-}
-
-/// A WebSocket upgrade; a plain request gets a 426 problem instead of axum's text rejection.
-pub struct WsUpgrade(pub axum::extract::ws::WebSocketUpgrade);
-
-impl<S: Send + Sync> axum::extract::FromRequestParts<S> for WsUpgrade {
-    type Rejection = ApiError;
-
-    async fn from_request_parts(parts: &mut axum::http::request::Parts, state: &S) -> Result<Self, Self::Rejection> {
-        axum::extract::ws::WebSocketUpgrade::from_request_parts(parts, state)
-            .await
-            .map(Self)
-            .map_err(|e| ApiError::UpgradeRequired(e.body_text()))
     }
 }

@@ -359,7 +359,7 @@ impl StreamSession {
         if self.config.alert.is_some() {
             self.check_alert(out);
         }
-        if self.last_seq % self.config.report_every == 0 {
+        if self.last_seq.is_multiple_of(self.config.report_every) {
             out.push(self.moments_message());
             true
         } else {

@@ -8,8 +8,8 @@ use tokio::sync::oneshot;
 pub struct TestApp {
     pub addr: SocketAddr,
     pub client: reqwest::Client,
-    /// Keeps the data folder alive for the app's lifetime.
-    pub data_dir: tempfile::TempDir,
+    /// Keeps the data folder alive for the app's lifetime (never read: dropping it deletes it).
+    _data_dir: tempfile::TempDir,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
 }
@@ -51,7 +51,7 @@ pub async fn spawn_app_with(adjust: impl FnOnce(&mut ServeConfig)) -> TestApp {
     let server = tokio::spawn(driftcast::server::run(listener, config, async {
         let _ = rx.await;
     }));
-    TestApp { addr, client: reqwest::Client::new(), data_dir, shutdown: Some(tx), server: Some(server) }
+    TestApp { addr, client: reqwest::Client::new(), _data_dir: data_dir, shutdown: Some(tx), server: Some(server) }
 }
 
 /// The repository's test data folder.
@@ -78,7 +78,7 @@ impl ServerProcess {
         for (k, v) in env {
             cmd.env(k, v);
         }
-        let child = cmd.spawn().expect("start driftcast");
+        let mut child = cmd.spawn().expect("start driftcast");
         let base = format!("http://127.0.0.1:{port}");
         let client = reqwest::Client::new();
         for _ in 0..200 {
@@ -87,6 +87,8 @@ impl ServerProcess {
             }
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
+        let _ = child.kill();
+        let _ = child.wait();
         panic!("driftcast did not come up on {base}");
     }
 

@@ -328,14 +328,9 @@ async fn job_events_speak_their_published_schema() {
     let first = ws.recv().await;
     s.check("JobEvent", "jobEvents", &first);
     app.client.delete(app.url(&format!("/v1/jobs/{id}"))).send().await.unwrap();
-    loop {
-        match ws.next_event().await {
-            Event::Json(m) => {
-                s.check("JobEvent", "jobEvents", &m);
-                seen.insert(m["type"].as_str().unwrap().to_owned());
-            }
-            _ => break,
-        }
+    while let Event::Json(m) = ws.next_event().await {
+        s.check("JobEvent", "jobEvents", &m);
+        seen.insert(m["type"].as_str().unwrap().to_owned());
     }
     assert!(seen.contains("cancelled"), "{seen:?}");
 
