@@ -11,20 +11,17 @@ FROM ${RUST_IMAGE} AS build
 WORKDIR /src
 COPY . .
 # The registry and target caches speed up rebuilds; the binary is copied out of the cached
-# target folder within the same step. `static/` may not exist yet: make sure it does.
+# target folder within the same step. The web page (static/) is compiled into the binary.
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
     cargo build --release --locked --bin driftcast \
-    && install -D -m 0755 target/release/driftcast /out/driftcast \
-    && mkdir -p static \
-    && cp -R static /out/static
+    && install -D -m 0755 target/release/driftcast /out/driftcast
 
 FROM ${RUNTIME_IMAGE}
 # The service user (no login, no home) owns the data volume.
 RUN mkdir -p /data && chown 10001:10001 /data
 WORKDIR /app
 COPY --from=build /out/driftcast /app/driftcast
-COPY --from=build /out/static /app/static
 ENV DRIFTCAST_ADDR=0.0.0.0:8080 \
     DRIFTCAST_DATA_DIR=/data \
     DRIFTCAST_LOG_FORMAT=json \

@@ -97,9 +97,10 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_STREAM_IDLE_TIMEOUT_MS", default_value_t = 60_000)]
     pub stream_idle_timeout_ms: u64,
 
-    /// Folder of the web page served at `/` (index.html, app.js, vendor/).
-    #[arg(long, env = "DRIFTCAST_STATIC_DIR", default_value = "./static")]
-    pub static_dir: PathBuf,
+    /// Serve the web page at `/` from this folder instead of the copy built into the binary
+    /// (for developing the page: edits show on reload).
+    #[arg(long, env = "DRIFTCAST_STATIC_DIR")]
+    pub static_dir: Option<PathBuf>,
 
     /// Origins allowed to call the API from a browser (comma-separated, e.g.
     /// `https://ops.example.com`; `*` allows any). None by default: no CORS headers are sent.

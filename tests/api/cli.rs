@@ -59,3 +59,24 @@ fn predict_reads_the_other_formats_and_reports_bad_input_by_line() {
     let out = driftcast(&["predict", bad.to_str().unwrap(), "--format", "tum", "--sigma-v=-1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("sigma_v"));
 }
+
+#[test]
+fn the_log_written_to_a_pipe_has_no_colour_codes() {
+    use std::io::{BufRead, BufReader};
+    let dir = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_driftcast"))
+        .args(["serve", "--log-format", "pretty"])
+        .current_dir(dir.path())
+        .env("DRIFTCAST_ADDR", "127.0.0.1:0")
+        .env("DRIFTCAST_DATA_DIR", dir.path())
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .expect("start driftcast");
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    let _ = child.kill();
+    let _ = child.wait();
+    assert!(line.contains("driftcast listening"), "{line:?}");
+    assert!(!line.contains('\u{1b}'), "ANSI escape in a piped log: {line:?}");
+}

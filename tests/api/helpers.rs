@@ -70,7 +70,9 @@ impl ServerProcess {
     pub async fn start(data_dir: &std::path::Path, env: &[(&str, &str)]) -> Self {
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_driftcast"));
+        // In its data folder, away from the repository, as an installed binary runs.
         cmd.arg("serve")
+            .current_dir(data_dir)
             .env("DRIFTCAST_ADDR", format!("127.0.0.1:{port}"))
             .env("DRIFTCAST_DATA_DIR", data_dir)
             .env("RUST_LOG", "warn")

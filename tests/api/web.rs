@@ -2,7 +2,7 @@
 
 use serde_json::Value;
 
-use crate::helpers::{spawn_app, spawn_app_with};
+use crate::helpers::{spawn_app, spawn_app_with, ServerProcess};
 
 fn header<'a>(res: &'a reqwest::Response, name: &str) -> &'a str {
     res.headers().get(name).and_then(|v| v.to_str().ok()).unwrap_or("")
@@ -56,7 +56,7 @@ async fn unknown_paths_stay_problem_json() {
 
 #[tokio::test]
 async fn a_missing_static_folder_is_a_clear_404() {
-    let app = spawn_app_with(|c| c.static_dir = "/nonexistent/driftcast-static".into()).await;
+    let app = spawn_app_with(|c| c.static_dir = Some("/nonexistent/driftcast-static".into())).await;
     let body = problem_404(app.client.get(app.url("/")).send().await.unwrap()).await;
     let detail = body["detail"].as_str().unwrap();
     assert!(detail.contains("static folder") && detail.contains("DRIFTCAST_STATIC_DIR"), "{detail}");
@@ -64,4 +64,29 @@ async fn a_missing_static_folder_is_a_clear_404() {
     let res = app.client.get(app.url("/healthz")).send().await.unwrap();
     assert_eq!(res.status(), 200);
     app.stop().await;
+}
+
+#[tokio::test]
+async fn the_binary_serves_its_built_in_page_from_any_folder() {
+    // The server process runs in an empty temporary folder: no `static/` beside it.
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = ServerProcess::start(dir.path(), &[]).await;
+    let client = reqwest::Client::new();
+    let res = client.get(server.url("/")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert!(header(&res, "content-type").starts_with("text/html"), "{:?}", res.headers());
+    let etag = header(&res, "etag").to_owned();
+    assert!(etag.len() == 66 && etag.starts_with('"'), "a quoted SHA-256: {etag}");
+    let page = res.text().await.unwrap();
+    assert_eq!(page, std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/static/index.html")).unwrap());
+
+    let res = client.get(server.url("/")).header("if-none-match", &etag).send().await.unwrap();
+    assert_eq!(res.status(), 304, "a revalidation with the same ETag");
+    let res = client.get(server.url("/js/api.js")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert!(header(&res, "content-type").contains("javascript"));
+    let res = client.get(server.url("/vendor/uplot/uPlot.iife.min.js")).send().await.unwrap();
+    assert!(header(&res, "cache-control").contains("immutable"));
+    problem_404(client.get(server.url("/no-such-file.js")).send().await.unwrap()).await;
+    server.kill();
 }
