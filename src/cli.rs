@@ -58,6 +58,7 @@ impl NoiseArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(allow_negative_numbers = true)]
 pub struct ValidateArgs {
     /// KITTI OXTS drive folders.
     #[arg(required = true)]
@@ -112,6 +113,8 @@ pub struct HealthcheckArgs {
 }
 
 #[derive(Debug, Args)]
+// Headings and corrections are signed: `--initial-heading -1.57` is a value, not a flag.
+#[command(allow_negative_numbers = true)]
 pub struct PredictArgs {
     /// The trajectory file (for kitti_oxts: a drive folder, or its frame lines with --timestamps).
     pub file: PathBuf,

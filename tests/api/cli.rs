@@ -80,3 +80,29 @@ fn the_log_written_to_a_pipe_has_no_colour_codes() {
     assert!(line.contains("driftcast listening"), "{line:?}");
     assert!(!line.contains('\u{1b}'), "ANSI escape in a piped log: {line:?}");
 }
+
+#[test]
+fn negative_numbers_are_values_not_flags() {
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let run = |heading: &str| {
+        let out = driftcast(&[
+            "predict",
+            drive.to_str().unwrap(),
+            "--format",
+            "kitti_oxts",
+            "--every",
+            "1000",
+            "--initial-heading",
+            heading,
+        ]);
+        assert!(out.status.success(), "{heading}: {}", String::from_utf8_lossy(&out.stderr));
+        String::from_utf8(out.stdout).unwrap()
+    };
+    let spaced = run("-1.57");
+    let header: Vec<&str> = spaced.lines().next().unwrap().split(',').collect();
+    let heading = header.iter().position(|h| *h == "heading").unwrap();
+    let first_heading: f64 = spaced.lines().nth(1).unwrap().split(',').nth(heading).unwrap().parse().unwrap();
+    // The drive turns by a few degrees only: the heading stays near the given start.
+    assert!((first_heading + 1.57).abs() < 0.5, "{first_heading}");
+    assert_eq!(spaced, run("-1.57e0"), "the same value in another spelling");
+}
