@@ -123,6 +123,9 @@ test "$(podman exec "$NAME" id -u)" = 10001 && echo "   runs as uid 10001"
 podman exec "$NAME" /app/driftcast healthcheck && echo "   healthcheck subcommand: ok"
 podman healthcheck run "$NAME" && echo "   podman healthcheck run: healthy"
 curl -fsS "http://127.0.0.1:$PORT/readyz" && echo
+# The image has no static/ folder: the page comes from the binary.
+podman exec "$NAME" test ! -e /app/static && curl -fsS "http://127.0.0.1:$PORT/" | grep -q '<title>driftcast' \
+    && echo "   web page served from the binary"
 
 step "prediction (examples/requests/kitti-2011_09_26_drive_0001.json)"
 curl -fsS -o "$CTX/prediction.json" -w '   HTTP %{http_code}, %{size_download} bytes in %{time_total} s\n' \

@@ -37,7 +37,8 @@ for attempt in 1 2 3; do
   cp "$target/debug/driftcast" "$work/driftcast"
   port="$(free_port)"
   mkdir -p "$work/data"
-  DRIFTCAST_ADDR="127.0.0.1:$port" DRIFTCAST_DATA_DIR="$work/data" DRIFTCAST_STATIC_DIR="$repo/static" \
+  # No --static-dir: the page under test is the one built into the binary.
+  DRIFTCAST_ADDR="127.0.0.1:$port" DRIFTCAST_DATA_DIR="$work/data" \
     RUST_LOG=warn "$work/driftcast" serve >"$work/server.log" 2>&1 &
   server_pid=$!
   base="http://127.0.0.1:$port"
