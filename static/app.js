@@ -110,7 +110,7 @@ function renderPrediction() {
   const names = Object.keys(p.models);
   const keep = names.includes(sel.value) ? sel.value : names.includes('exact') ? 'exact' : names[0];
   sel.replaceChildren(...names.map((n) => new Option(n, n, false, n === keep)));
-  plot.set(p, { model: keep, magnify: Number($('ellipse-scale').value) });
+  plot.set(p, { model: keep, magnify: $('ellipse-scale').value });
   driftcast.charts = drawMoments(p, { log: $('log-scale').checked, els: chartEls });
 }
 
@@ -139,7 +139,7 @@ async function predict(event) {
   }
 }
 
-const mc = new MonteCarloPanel($, ({ job }) => { driftcast.lastJob = job; });
+const mc = new MonteCarloPanel($, ({ job }) => { driftcast.lastJob = job; }, () => driftcast.lastPrediction);
 
 async function launchJob(event) {
   event.preventDefault();

@@ -6,7 +6,7 @@ const HEIGHT = 220;
  * (Re)build a uPlot chart in `el`. `series`: [{label, data, color, dash, width, fill}];
  * `bands`: [[hiIndex, loIndex, fill]] into `series` (0-based). `scale`: 'linear' | 'log' | 'symlog'.
  */
-export function lineChart(el, { title, x, series, bands = [], scale = 'linear', yLabel }) {
+export function lineChart(el, { title, x, series, bands = [], scale = 'linear', yLabel, xLabel = 'step' }) {
   el._uplot?.destroy();
   el._resize?.disconnect();
   // Log scales cannot show values ≤ 0: leave gaps there instead of breaking the axis.
@@ -19,11 +19,12 @@ export function lineChart(el, { title, x, series, bands = [], scale = 'linear', 
     width: Math.max(200, el.clientWidth),
     height: HEIGHT,
     scales: { x: { time: false }, y },
-    axes: [{ label: 'step' }, { label: yLabel, size: 72, values: (u, splits) => splits.map(fmtTick) }],
-    legend: { live: true },
+    axes: [{ label: xLabel }, { label: yLabel, size: 72, values: (u, splits) => splits.map(fmtTick) }],
+    // Legend markers drawn in the series' own line style, so solid (x) and dashed (y) tell apart.
+    legend: { live: true, markers: { width: 2, dash: (u, i) => (u.series[i].dash?.length ? 'dashed' : 'solid') } },
     cursor: { drag: { x: true, y: false } },
     series: [
-      { label: 'step' },
+      { label: xLabel },
       ...series.map((s) => ({
         label: s.label,
         stroke: s.color,

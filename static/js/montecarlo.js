@@ -1,7 +1,7 @@
 // The Monte Carlo panel: launch a job, follow its WebSocket, draw MC against the models.
 
 import { deleteJson, getJson, postJson, wsUrl } from './api.js';
-import { lineChart, sqrtAll } from './charts.js';
+import { clearChart, lineChart, sqrtAll } from './charts.js';
 import { MC_COLOR, modelColor } from './colors.js';
 
 const Z95 = 1.96;
@@ -27,14 +27,22 @@ export function rawSeed(text) {
 }
 
 export class MonteCarloPanel {
-  constructor($, onChange) {
+  /** `reference()`: the page's last prediction, drawn as the target of the live chart. */
+  constructor($, onChange, reference = () => null) {
     this.$ = $;
     this.onChange = onChange; // called with (job view or event) so app.js can expose it
+    this.reference = reference;
+    this.live = [];
     this.job = null;
     this.socket = null;
     this.pollTimer = null;
     this.result = null;
-    $('mc-axis').addEventListener('change', () => this.result && this.drawCurves());
+    const redraw = () => {
+      if (this.live.length) this.drawLive();
+      if (this.result) this.drawCurves();
+    };
+    $('mc-axis').addEventListener('change', redraw);
+    $('mc-log-scale').addEventListener('change', redraw);
     $('cancel').addEventListener('click', () => this.cancel());
   }
 
@@ -42,6 +50,8 @@ export class MonteCarloPanel {
   async launch(bodyText) {
     this.stopWatching();
     this.result = null;
+    this.live = [];
+    clearChart(this.$('chart-mc-live'));
     this.setProgress(0, 1, 'Submitting…');
     const { body, text } = await postJson('v1/jobs', bodyText);
     this.job = body;
@@ -96,6 +106,7 @@ export class MonteCarloPanel {
       const pct = total ? Math.floor((100 * done) / total) : 0;
       const parts = [`${fmtInt.format(done)} / ${fmtInt.format(total)} runs (${pct} %)`, fmtRate(ev.sample_steps_per_s), fmtEta(ev.eta_s)];
       this.setProgress(done, total, parts.filter(Boolean).join(' · '));
+      if (ev.partial) this.addLivePoint(ev.partial);
       return;
     }
     this.$('cancel').disabled = true;
@@ -137,6 +148,49 @@ export class MonteCarloPanel {
     s?.close();
   }
 
+  /**
+   * One progress event's partial moments (the last step, all runs so far): the MC sd there with
+   * its 95 % band against the runs done, and the prediction's sd at that step, so the band is
+   * seen closing around the model as runs accumulate.
+   */
+  addLivePoint(partial) {
+    if (!(partial.runs > 1) || this.live.at(-1)?.runs === partial.runs) return;
+    this.live.push(partial);
+    this.drawLive();
+  }
+
+  drawLive() {
+    const axis = this.$('mc-axis').value;
+    const pts = this.live;
+    const x = pts.map((p) => p.runs);
+    const sd = pts.map((p) => Math.sqrt(Math.max(p[`var_${axis}`], 0)));
+    const half = pts.map((p) => Z95 / Math.sqrt(2 * (p.runs - 1)));
+    const series = [
+      { label: 'Monte Carlo sd, last step', data: sd, color: MC_COLOR, width: 2 },
+      { label: 'MC 95 % upper', data: sd.map((v, i) => v * (1 + half[i])), color: 'rgba(34,34,34,0.35)', width: 1 },
+      { label: 'MC 95 % lower', data: sd.map((v, i) => v * (1 - half[i])), color: 'rgba(34,34,34,0.35)', width: 1 },
+    ];
+    const p = this.reference();
+    const step = pts.at(-1).step;
+    const at = p?.step ? p.step.indexOf(step) : -1;
+    if (at >= 0) {
+      for (const [name, m] of Object.entries(p.models)) {
+        const v = m[`var_${axis}`]?.[at];
+        if (Number.isFinite(v)) series.push({ label: `${name} (prediction)`, data: x.map(() => Math.sqrt(v)), color: modelColor(name), dash: [6, 4], width: 1.5 });
+      }
+    }
+    this.charts = this.charts || {};
+    this.charts.live = lineChart(this.$('chart-mc-live'), {
+      title: `sd of the ${axis} error at step ${step} as runs accumulate`,
+      x,
+      series,
+      bands: [[1, 2, 'rgba(34,34,34,0.15)']],
+      scale: this.$('mc-log-scale').checked ? 'log' : 'linear',
+      yLabel: 'm',
+      xLabel: 'runs',
+    });
+  }
+
   /** Models' and MC's mean and sd on one axis, with the MC 95 % bands. */
   drawCurves() {
     const r = this.result;
@@ -171,9 +225,11 @@ export class MonteCarloPanel {
       { label: 'MC 95 % lower', data: mcSd.map((v) => (v == null ? null : v * (1 - sdRel))), color: 'rgba(34,34,34,0.35)', width: 1 },
     );
     const x = r.step;
+    // Log by default: the paper's bound is tens of times the exact sd and would flatten it.
+    const log = this.$('mc-log-scale').checked;
     this.charts = {
-      mean: lineChart(this.$('chart-mc-mean'), { title: `Mean ${axis} error: models vs Monte Carlo`, x, series: mean, bands: [[k + 1, k + 2, band]], yLabel: 'm' }),
-      sd: lineChart(this.$('chart-mc-sd'), { title: `sd of the ${axis} error: models vs Monte Carlo`, x, series: sd, bands: [[k + 1, k + 2, band]], yLabel: 'm' }),
+      mean: lineChart(this.$('chart-mc-mean'), { title: `Mean ${axis} error: models vs Monte Carlo`, x, series: mean, bands: [[k + 1, k + 2, band]], scale: log ? 'symlog' : 'linear', yLabel: 'm' }),
+      sd: lineChart(this.$('chart-mc-sd'), { title: `sd of the ${axis} error: models vs Monte Carlo`, x, series: sd, bands: [[k + 1, k + 2, band]], scale: log ? 'log' : 'linear', yLabel: 'm' }),
     };
   }
 

@@ -19,6 +19,28 @@ export function strideIndices(n, max) {
   return out;
 }
 
+/** The largest 1-2-5 number ≤ x (x ≥ 1), for a readable magnification factor. */
+function niceFloor(x) {
+  const pow = 10 ** Math.floor(Math.log10(x));
+  const f = x / pow;
+  return (f >= 5 ? 5 : f >= 2 ? 2 : 1) * pow;
+}
+
+/** Share of the path's extent that the largest ellipse's semi-major axis gets with 'auto'. */
+const AUTO_ELLIPSE_SHARE = 0.04;
+
+/**
+ * The magnification for the ellipses: `requested` when it is a number, else ('auto') the 1-2-5
+ * factor that makes the largest semi-major axis about AUTO_ELLIPSE_SHARE of the path's extent
+ * (never below ×1: ellipses are never shrunk).
+ */
+export function autoMagnify(requested, pathSpan, largestSemiMajor) {
+  if (Number.isFinite(requested) && requested > 0) return requested;
+  if (!(largestSemiMajor > 0) || !(pathSpan > 0)) return 1;
+  const factor = (AUTO_ELLIPSE_SHARE * pathSpan) / largestSemiMajor;
+  return factor <= 1 ? 1 : niceFloor(factor);
+}
+
 function niceStep(range, target) {
   const raw = range / Math.max(1, target);
   const pow = 10 ** Math.floor(Math.log10(raw));
@@ -37,11 +59,30 @@ export class TrajectoryPlot {
     new ResizeObserver(() => this.draw()).observe(canvas.parentElement);
   }
 
+  /** `magnify`: a factor, or 'auto' (any non-number) to choose one that makes ellipses visible. */
   set(prediction, { model, magnify }) {
     this.prediction = prediction;
     this.model = model;
-    this.magnify = magnify;
+    this.requestedMagnify = Number(magnify);
+    this.magnify = 1;
     this.draw();
+  }
+
+  /** Resolve 'auto' against the path's extent and the largest true-size ellipse. */
+  resolveMagnify() {
+    const p = this.prediction;
+    const e = p?.models?.[this.model]?.ellipse;
+    let [x0, x1, y0, y1] = [Infinity, -Infinity, Infinity, -Infinity];
+    const grow = (x, y) => {
+      if (!Number.isFinite(x) || !Number.isFinite(y)) return;
+      x0 = Math.min(x0, x); x1 = Math.max(x1, x); y0 = Math.min(y0, y); y1 = Math.max(y1, y);
+    };
+    p.nominal.x.forEach((x, i) => grow(x, p.nominal.y[i]));
+    p.reference?.x.forEach((x, i) => grow(x, p.reference.y[i]));
+    const span = Math.max(x1 - x0, y1 - y0);
+    const largest = e ? Math.max(0, ...e.semi_major.filter(Number.isFinite)) : 0;
+    this.magnify = autoMagnify(this.requestedMagnify, span, largest);
+    this.canvas.dataset.magnify = String(this.magnify);
   }
 
   /** Ellipses to draw: {cx, cy, a, b, angle} in metres. */
@@ -74,6 +115,7 @@ export class TrajectoryPlot {
     const p = this.prediction;
     if (!p || !p.step.length) return;
 
+    this.resolveMagnify();
     const ells = this.ellipses();
     const ref = p.reference;
     // Bounds over everything drawn, ellipses included.
@@ -154,7 +196,8 @@ export class TrajectoryPlot {
     if (ref) items.push([REFERENCE_COLOR, 'reference (GPS) track, dashed']);
     if (ells.length) {
       const conf = this.prediction.models[this.model].ellipse.confidence;
-      const mag = this.magnify === 1 ? '' : `, magnified ×${this.magnify}`;
+      const auto = Number.isFinite(this.requestedMagnify) ? '' : ' (auto)';
+      const mag = this.magnify === 1 ? `, true size${auto}` : `, magnified ×${this.magnify}${auto}`;
       items.push([modelColor(this.model), `${Math.round(conf * 100)} % error ellipses, ${this.model} model (${ells.length} shown${mag})`]);
     }
     this.legend.replaceChildren(...items.map(([c, text]) => {

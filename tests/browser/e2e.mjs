@@ -169,6 +169,39 @@ await check('upload of the shipped KITTI drive (oxts + timestamps) draws the API
   await page.screenshot({ path: join(shots, 'desktop-1280-full.png'), fullPage: true });
 });
 
+await check('ellipses are magnified to be visible (auto) and the legend says by how much', async () => {
+  const prediction = await page.evaluate(() => window.driftcast.lastPrediction);
+  const magnify = Number(await page.getAttribute('#trajectory-canvas', 'data-magnify'));
+  const e = prediction.models.exact.ellipse;
+  const largest = Math.max(...e.semi_major);
+  const xs = [...prediction.nominal.x, ...prediction.reference.x];
+  const ys = [...prediction.nominal.y, ...prediction.reference.y];
+  const span = Math.max(Math.max(...xs) - Math.min(...xs), Math.max(...ys) - Math.min(...ys));
+  // At true size the drive's ellipses are specks (a few cm on ~100 m): auto must enlarge them
+  // to a 1-2-5 factor that puts the largest between 1.6 % and 4 % of the path's extent.
+  assert(largest * 50 < span, `the sample's ellipses are not small (${largest} m on ${span} m)`);
+  assert(magnify > 1 && /^[125]0*$/.test(String(magnify)), `magnification ×${magnify}`);
+  const share = (magnify * largest) / span;
+  assert(share > 0.016 && share <= 0.04 + 1e-12, `largest ellipse is ${(100 * share).toFixed(2)} % of the extent`);
+  const legend = await page.textContent('#trajectory-legend');
+  assert(legend.includes(`magnified ×${magnify} (auto)`), `legend: ${legend}`);
+  await page.selectOption('#ellipse-scale', '1');
+  assert((await page.getAttribute('#trajectory-canvas', 'data-magnify')) === '1', 'a chosen ×1 is kept');
+  await page.selectOption('#ellipse-scale', 'auto');
+});
+
+await check('chart legends show the line style (x solid, y dashed)', async () => {
+  const styles = await page.evaluate(() => {
+    const u = window.driftcast.charts.sd;
+    const marker = (label) => {
+      const i = u.series.findIndex((s) => s.label === label);
+      return getComputedStyle(u.root.querySelectorAll('.u-legend .u-series')[i].querySelector('.u-marker')).borderTopStyle;
+    };
+    return { x: marker('exact x'), y: marker('exact y') };
+  });
+  assert(styles.x === 'solid' && styles.y === 'dashed', `legend markers ${JSON.stringify(styles)}`);
+});
+
 await check('log scale toggle redraws the charts', async () => {
   await page.check('#log-scale');
   const distr = await page.evaluate(() => window.driftcast.charts.sd.scales.y.distr);
@@ -227,6 +260,8 @@ await check('a 2,000-run Monte Carlo job reaches 100 % and fills the verdict tab
   assert(Math.abs(band.mc - mcSd) < 1e-12 * mcSd, 'MC sd curve ≠ sqrt(MC var)');
   assert(Math.abs(band.hi - mcSd * (1 + 1.96 / Math.sqrt(2 * (R - 1)))) < 1e-9 * mcSd, 'sd band upper edge');
   assert(band.bands === 1, 'no band');
+  const mcDistr = await page.evaluate(() => document.getElementById('chart-mc-sd')._uplot.scales.y.distr);
+  assert(mcDistr === 3, `MC sd chart not on a log scale by default (distr ${mcDistr})`);
   await page.locator('.panel-mc').screenshot({ path: join(shots, 'monte-carlo.png') });
 });
 
@@ -249,6 +284,41 @@ await check('a 10⁶-step JSON trajectory: `every` is suggested and the page sta
   assert(traj.painted > 500, 'trajectory canvas blank');
   console.log(`     (10⁶ steps: upload + predict + draw in ${ms} ms)`);
   assert(ms < 30000, `took ${ms} ms`);
+});
+
+await check('a running Monte Carlo job draws its partial moments live, before it ends', async () => {
+  // A 20,000-step trajectory: a block of 256 runs is 5·10⁶ sample-steps, so checkpoints (and
+  // their partial moments) come every ~0.75 s, while 10⁶ runs take far longer than this check,
+  // which cancels the job once it has seen the band.
+  const n = 20_000;
+  const v = new Array(n).fill(0.5);
+  const theta = Array.from({ length: n }, (_, i) => 0.003 * Math.sin(i / 700));
+  await page.setInputFiles('#file', { name: 'live.json', mimeType: 'application/json', buffer: Buffer.from(JSON.stringify({ v, theta })) });
+  await page.waitForFunction(() => /detected json/.test(document.getElementById('file-name').textContent));
+  const before = await page.evaluate(() => window.driftcast.predictions);
+  await page.click('#predict');
+  await page.waitForFunction((b) => window.driftcast.predictions > b, before, { timeout: 60000 });
+  await page.fill('#runs', '1000000');
+  await page.fill('#seed', '3');
+  const t0 = Date.now();
+  await page.click('#launch');
+  await page.waitForFunction(() => (document.getElementById('chart-mc-live')._uplot?.data[0].length ?? 0) >= 3, null, { timeout: 120000 });
+  const firstMs = Date.now() - t0;
+  const live = await page.evaluate(() => {
+    const u = document.getElementById('chart-mc-live')._uplot;
+    return { labels: u.series.map((s) => s.label), data: u.data, distr: u.scales.y.distr, text: document.getElementById('mc-progress-text').textContent };
+  });
+  assert(!/^Done/.test(live.text), `the job ended before the check: ${live.text}`);
+  const [runs, sd, hi, lo] = live.data;
+  assert(runs.every((r, i) => i === 0 || r > runs[i - 1]), `runs not increasing: ${runs}`);
+  assert(sd.every((v, i) => v > 0 && lo[i] < v && v < hi[i]), 'band does not enclose the MC sd');
+  const exact = live.labels.indexOf('exact (prediction)');
+  assert(exact > 0, `no prediction line: ${live.labels}`);
+  assert(live.distr === 3, 'live chart not on a log scale by default');
+  const mcSd = await page.evaluate(() => document.getElementById('chart-mc-sd')._uplot?.scales.y.distr ?? null);
+  console.log(`     (three live points ${firstMs} ms after launch; ${runs.at(-1)} runs drawn; final-curve chart distr ${mcSd})`);
+  await page.click('#cancel');
+  await page.waitForFunction(() => /cancelled/.test(document.getElementById('mc-progress-text').textContent), null, { timeout: 30000 });
 });
 
 await check('fleet panel renders the fleet API\'s vehicle shape (offline, detached table)', async () => {
