@@ -37,6 +37,35 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_REQUEST_TIMEOUT_S", default_value_t = 120)]
     pub request_timeout_s: u64,
 
+    /// A connection must send a complete request head (request line and headers) within this
+    /// many seconds, also while it idles between requests: a keep-alive connection that sends
+    /// nothing for this long is closed.
+    #[arg(long, env = "DRIFTCAST_HEADER_READ_TIMEOUT_S", default_value_t = 10)]
+    pub header_read_timeout_s: u64,
+
+    /// Most TCP connections served at once (WebSockets count after their upgrade only against
+    /// their own caps); beyond it, a new connection is answered 503 and closed. Keep it below
+    /// the process's open-file limit (`ulimit -n`).
+    #[arg(long, env = "DRIFTCAST_MAX_CONNECTIONS", default_value_t = 768)]
+    pub max_connections: usize,
+
+    /// Most bytes the job store (SQLite) may take; past it, writes fail as on a full disk:
+    /// submissions get 507 and `/readyz` turns 503. None by default (the disk is the limit).
+    #[arg(long, env = "DRIFTCAST_STORE_MAX_BYTES")]
+    pub store_max_bytes: Option<u64>,
+
+    /// Ended jobs (succeeded, failed, cancelled) are deleted this many seconds after they
+    /// ended; 0 keeps them until `DELETE /v1/jobs/{id}`.
+    #[arg(long = "job-retention", env = "DRIFTCAST_JOB_RETENTION_S", default_value_t = 7 * 24 * 3600)]
+    pub job_retention_s: u64,
+
+    /// Memory that `POST /v1/predictions` requests in flight may take, in bytes: each reserves
+    /// 64 × its body size (what a prediction's response and working set take) before it is
+    /// read; a request that finds the budget spent gets 503 with `Retry-After: 1`. A single
+    /// request larger than the whole budget runs alone.
+    #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 1 << 30)]
+    pub prediction_memory_budget_bytes: u64,
+
     /// Log format.
     #[arg(long, env = "DRIFTCAST_LOG_FORMAT", value_enum, default_value = "pretty")]
     pub log_format: LogFormat,
@@ -61,6 +90,12 @@ pub struct ServeConfig {
     /// server cannot be made to reach arbitrary addresses.
     #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_HOSTS", value_delimiter = ',')]
     pub callback_allow_hosts: Vec<String>,
+
+    /// Let allow-listed host *names* resolve to private, loopback or link-local addresses
+    /// (off: such a callback is not sent). An allow-listed IP literal is always reached as
+    /// written. Callbacks never follow redirects.
+    #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_PRIVATE_ADDRESSES")]
+    pub callback_allow_private_addresses: bool,
 
     /// WebSocket streams: largest message (and frame) accepted, in bytes; larger closes 1009.
     #[arg(long, env = "DRIFTCAST_STREAM_MAX_MESSAGE_BYTES", default_value_t = 4 * 1024 * 1024)]

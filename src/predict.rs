@@ -81,6 +81,7 @@ pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct PredictionRequest {
+    #[serde(deserialize_with = "crate::formats::object::object")]
     pub trajectory: TrajectoryInput,
     /// Initial heading psi0 (rad); defaults to the file's own (KITTI yaw, first pose) or 0.
     #[serde(default)]
@@ -89,7 +90,7 @@ pub struct PredictionRequest {
     #[serde(default)]
     #[schema(minimum = 0.0)]
     pub initial_heading_sd: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::formats::object::object")]
     pub noise: NoiseSpec,
     /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]

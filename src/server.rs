@@ -1,18 +1,18 @@
 //! Serving the application on a listener until a shutdown signal (mini-redis style: the caller
 //! owns the listener and the signal, so tests bind port 0 and stop the server when they like).
 
-use std::future::{Future, IntoFuture};
-use std::net::SocketAddr;
+use std::future::Future;
+use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::watch;
+use tokio::sync::{watch, Semaphore};
 use tokio::time::Instant;
 
 use tokio::net::TcpListener;
 
 use crate::api::{app, AppState};
 use crate::config::ServeConfig;
-use crate::jobs::{JobManager, JobStore};
+use crate::jobs::{CallbackPolicy, JobManager, JobStore};
 
 /// Serve on `listener` until `shutdown` completes, then drain: readiness turns 503, the
 /// listener closes, in-flight requests finish and running jobs checkpoint — all within the
@@ -26,20 +26,32 @@ pub async fn run(
     config.api_keys = config.load_api_keys()?;
     let drain_budget = drain_budget(config.shutdown_deadline_s);
     let store = JobStore::open(&config.data_dir).map_err(std::io::Error::other)?;
-    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, config.max_steps)
+    if let Some(bytes) = config.store_max_bytes {
+        store.set_max_bytes(bytes).map_err(std::io::Error::other)?;
+    }
+    let callbacks = CallbackPolicy {
+        allow_hosts: config.callback_allow_hosts.clone(),
+        allow_private: config.callback_allow_private_addresses,
+    };
+    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, config.max_steps, callbacks)
         .map_err(std::io::Error::other)?;
+    if config.job_retention_s > 0 {
+        jobs.start_retention(Duration::from_secs(config.job_retention_s));
+    }
     let state = AppState::new(config, jobs);
     let router = app(state.clone());
     let drain_state = state.clone();
     let (began, mut began_rx) = watch::channel(None::<Instant>);
-    let serve = axum::serve(listener, router.into_make_service_with_connect_info::<SocketAddr>())
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            began.send_replace(Some(Instant::now()));
-            drain_state.start_draining();
-            tracing::info!(deadline_s = drain_budget.as_secs_f64(), "shutting down: draining in-flight requests");
-        })
-        .into_future();
+    let limits = ConnectionLimits {
+        header_read_timeout: Duration::from_secs(state.config.header_read_timeout_s.max(1)),
+        max_connections: state.config.max_connections.max(1),
+    };
+    let serve = serve_connections(listener, router, limits, async move {
+        shutdown.await;
+        began.send_replace(Some(Instant::now()));
+        drain_state.start_draining();
+        tracing::info!(deadline_s = drain_budget.as_secs_f64(), "shutting down: draining in-flight requests");
+    });
     let mut began_at = began_rx.clone();
     // Completes when the budget, counted from the signal, has passed.
     let deadline = async move {
@@ -67,6 +79,101 @@ pub async fn run(
         tracing::info!("drained");
     }
     Ok(())
+}
+
+/// Per-connection limits of the HTTP server.
+#[derive(Debug, Clone, Copy)]
+struct ConnectionLimits {
+    header_read_timeout: Duration,
+    max_connections: usize,
+}
+
+/// Accept and serve HTTP/1.1 connections until `shutdown` completes, then close idle
+/// connections at once and wait for the busy ones to finish their request.
+///
+/// Instead of `axum::serve` (no timer, so a partial or never-sent request head holds its
+/// connection forever, and no cap): hyper's header-read timeout bounds the request head and,
+/// since hyper waits for the next head the same way, the keep-alive idle time; a semaphore
+/// caps the connections, and a connection beyond the cap gets a bare 503 and is closed
+/// rather than left in the accept backlog, where it would hide the overload from the client.
+async fn serve_connections(
+    listener: TcpListener,
+    router: axum::Router,
+    limits: ConnectionLimits,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    use hyper_util::rt::{TokioIo, TokioTimer};
+    use tower::ServiceExt;
+
+    let mut http = hyper::server::conn::http1::Builder::new();
+    http.timer(TokioTimer::new()).header_read_timeout(limits.header_read_timeout).keep_alive(true);
+    let permits = Arc::new(Semaphore::new(limits.max_connections));
+    let (stop_tx, stop_rx) = watch::channel(false);
+    tokio::pin!(shutdown);
+    loop {
+        let (stream, peer) = tokio::select! {
+            biased;
+            () = &mut shutdown => break,
+            accepted = listener.accept() => match accepted {
+                Ok(pair) => pair,
+                Err(e) => {
+                    // EMFILE and friends: back off briefly instead of spinning, keep serving.
+                    tracing::warn!(error = %e, "accept failed");
+                    tokio::time::sleep(Duration::from_millis(20)).await;
+                    continue;
+                }
+            },
+        };
+        let Ok(permit) = permits.clone().try_acquire_owned() else {
+            tokio::spawn(refuse_over_capacity(stream, limits.max_connections));
+            continue;
+        };
+        let _ = stream.set_nodelay(true);
+        let router = router.clone();
+        let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+            req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+            router.clone().oneshot(req.map(axum::body::Body::new))
+        });
+        let conn = http.serve_connection(TokioIo::new(stream), service).with_upgrades();
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            let _permit = permit;
+            tokio::pin!(conn);
+            tokio::select! {
+                result = conn.as_mut() => {
+                    if let Err(e) = result {
+                        tracing::debug!(error = %e, "connection ended with an error");
+                    }
+                    return;
+                }
+                _ = stop.wait_for(|s| *s) => {}
+            }
+            // Idle: closes now. Busy: finishes its request, then closes.
+            conn.as_mut().graceful_shutdown();
+            let _ = conn.await;
+        });
+    }
+    drop(listener);
+    stop_tx.send_replace(true);
+    // Every connection holds a permit until it ends.
+    let _all = permits.acquire_many(limits.max_connections as u32).await;
+    Ok(())
+}
+
+/// Tell a connection beyond the cap why it is refused, then close it.
+async fn refuse_over_capacity(mut stream: tokio::net::TcpStream, max: usize) {
+    use tokio::io::AsyncWriteExt;
+    tracing::warn!(max_connections = max, "connection refused: at the connection cap");
+    let body = format!(
+        r#"{{"type":"https://driftcast.dev/problems/unavailable","title":"Service unavailable","status":503,"detail":"the server holds its maximum of {max} connections; try again later"}}"#
+    );
+    let reply = format!(
+        "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n\
+         connection: close\r\ncontent-length: {}\r\n\r\n{body}",
+        body.len()
+    );
+    let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(reply.as_bytes())).await;
+    let _ = stream.shutdown().await;
 }
 
 /// What `run` may spend draining: the deadline less a second for the runtime's own shutdown.

@@ -11,6 +11,7 @@
 //! | `driftcast_jobs_finished_total` | counter | `status` |
 //! | `driftcast_jobs_queued`, `driftcast_jobs_running` | gauge | |
 //! | `driftcast_mc_sample_steps_per_second` | gauge | |
+//! | `driftcast_job_store_bytes` | gauge | |
 //! | `driftcast_build_info` | gauge (1) | `version` |
 
 use std::sync::OnceLock;
@@ -37,6 +38,7 @@ const JOBS_QUEUED: &str = "driftcast_jobs_queued";
 const JOBS_RUNNING: &str = "driftcast_jobs_running";
 const MC_RATE: &str = "driftcast_mc_sample_steps_per_second";
 const BUILD_INFO: &str = "driftcast_build_info";
+const STORE_BYTES: &str = "driftcast_job_store_bytes";
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
@@ -82,6 +84,7 @@ fn describe() {
     describe_gauge!(JOBS_RUNNING, "Jobs running now");
     describe_gauge!(MC_RATE, "Monte Carlo speed of the latest running job, in sample-steps per second");
     describe_gauge!(BUILD_INFO, "Always 1; the labels tell the build");
+    describe_gauge!(STORE_BYTES, Unit::Bytes, "Size of the job store (SQLite pages in use)");
 }
 
 /// Trajectory steps taken in by `source` (`"predictions"`, `"stream"`).
@@ -135,16 +138,34 @@ pub fn set_mc_rate(sample_steps_per_s: f64) {
     }
 }
 
+/// The `method` label: a standard method's name, `other` for any other token (a client may
+/// send any token as the method, so the raw one would let it grow the label set at will).
+pub fn method_label(method: &axum::http::Method) -> &'static str {
+    match method.as_str() {
+        "GET" => "GET",
+        "POST" => "POST",
+        "PUT" => "PUT",
+        "DELETE" => "DELETE",
+        "HEAD" => "HEAD",
+        "OPTIONS" => "OPTIONS",
+        "PATCH" => "PATCH",
+        "CONNECT" => "CONNECT",
+        "TRACE" => "TRACE",
+        _ => "other",
+    }
+}
+
 /// Middleware: count and time every request by its matched route template (never the raw
-/// URI, so the label set stays small); unmatched requests are `route="unmatched"`.
+/// URI, so the label set stays small) and known method; unmatched requests are
+/// `route="unmatched"`, unknown methods `method="other"`.
 pub async fn track_http(req: Request, next: Next) -> Response {
     let started = Instant::now();
-    let method = req.method().as_str().to_owned();
+    let method = method_label(req.method());
     let route =
         req.extensions().get::<MatchedPath>().map(|m| m.as_str().to_owned()).unwrap_or_else(|| "unmatched".to_owned());
     let response = next.run(req).await;
     let status = response.status().as_u16().to_string();
-    let labels = [("method", method), ("route", route), ("status", status)];
+    let labels = [("method", method.to_owned()), ("route", route), ("status", status)];
     counter!(HTTP_REQUESTS, &labels).increment(1);
     histogram!(HTTP_DURATION, &labels).record(started.elapsed().as_secs_f64());
     response
@@ -164,6 +185,10 @@ pub fn router() -> OpenApiRouter<AppState> {
 async fn metrics(State(state): State<AppState>) -> Response {
     gauge!(JOBS_QUEUED).set(state.jobs.queued() as f64);
     set_jobs_running(state.jobs.running());
+    let store = state.jobs.store.clone();
+    if let Ok(Ok(bytes)) = tokio::task::spawn_blocking(move || store.size_bytes()).await {
+        gauge!(STORE_BYTES).set(bytes as f64);
+    }
     let body = init().map(|h| h.render()).unwrap_or_default();
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], body).into_response()
 }

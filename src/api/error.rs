@@ -52,6 +52,11 @@ pub enum ApiError {
     InvalidField(FieldError),
     #[error("expected Content-Type: application/json")]
     UnsupportedMediaType,
+    #[error("Content-Encoding {0:?} is not supported: send the body uncompressed")]
+    UnsupportedEncoding(String),
+    /// A query parameter is missing its type or value.
+    #[error("{0}")]
+    BadQuery(FieldError),
     #[error("request body is over the limit of {limit} bytes")]
     PayloadTooLarge { limit: usize },
     #[error("{0}")]
@@ -70,6 +75,9 @@ pub enum ApiError {
     Conflict(String),
     #[error("expected a WebSocket upgrade: {0}")]
     UpgradeRequired(String),
+    /// The job store has no room (disk full); nothing was stored.
+    #[error("{0}")]
+    InsufficientStorage(String),
     /// A plain request took longer than the configured timeout.
     #[error("{0}")]
     RequestTimeout(String),
@@ -87,7 +95,8 @@ impl ApiError {
         match self {
             Self::MalformedJson(_) => StatusCode::BAD_REQUEST,
             Self::InvalidField(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            Self::UnsupportedMediaType => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Self::UnsupportedMediaType | Self::UnsupportedEncoding(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Self::BadQuery(_) => StatusCode::BAD_REQUEST,
             Self::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::NotFound(_) => StatusCode::NOT_FOUND,
             Self::MethodNotAllowed(_) => StatusCode::METHOD_NOT_ALLOWED,
@@ -98,6 +107,7 @@ impl ApiError {
             Self::Conflict(_) => StatusCode::CONFLICT,
             Self::UpgradeRequired(_) => StatusCode::UPGRADE_REQUIRED,
             Self::RequestTimeout(_) => StatusCode::REQUEST_TIMEOUT,
+            Self::InsufficientStorage(_) => StatusCode::INSUFFICIENT_STORAGE,
             Self::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -107,6 +117,8 @@ impl ApiError {
             Self::MalformedJson(_) => ("malformed-json", "Malformed JSON"),
             Self::InvalidField(_) => ("invalid-field", "Invalid field"),
             Self::UnsupportedMediaType => ("unsupported-media-type", "Unsupported media type"),
+            Self::UnsupportedEncoding(_) => ("unsupported-encoding", "Unsupported content encoding"),
+            Self::BadQuery(_) => ("bad-query", "Bad query parameter"),
             Self::PayloadTooLarge { .. } => ("payload-too-large", "Payload too large"),
             Self::NotFound(_) => ("not-found", "Not found"),
             Self::MethodNotAllowed(_) => ("method-not-allowed", "Method not allowed"),
@@ -117,6 +129,7 @@ impl ApiError {
             Self::Conflict(_) => ("conflict", "Conflict"),
             Self::UpgradeRequired(_) => ("upgrade-required", "Upgrade required"),
             Self::RequestTimeout(_) => ("request-timeout", "Request timeout"),
+            Self::InsufficientStorage(_) => ("insufficient-storage", "Insufficient storage"),
             Self::Internal(_) => ("internal", "Internal error"),
         }
     }
@@ -124,7 +137,7 @@ impl ApiError {
     pub fn problem(&self) -> Problem {
         let (slug, title) = self.slug_and_title();
         let errors = match self {
-            Self::MalformedJson(f) | Self::InvalidField(f) => {
+            Self::MalformedJson(f) | Self::InvalidField(f) | Self::BadQuery(f) => {
                 vec![ProblemField { pointer: f.pointer.clone(), detail: f.message.clone() }]
             }
             _ => Vec::new(),

@@ -28,7 +28,8 @@ async fn healthz() -> Json<Health> {
     Json(Health { status: "ok", version: env!("CARGO_PKG_VERSION") })
 }
 
-/// Readiness: the service accepts work (503 while shutting down).
+/// Readiness: the service accepts work (503 while shutting down, and while the job store
+/// fails a committed write probe: a full disk or a damaged file).
 #[utoipa::path(
     get,
     path = "/readyz",
@@ -43,9 +44,9 @@ async fn readyz(State(state): State<AppState>) -> Result<Json<Health>, ApiError>
         return Err(ApiError::Unavailable("shutting down".into()));
     }
     let store = state.jobs.store.clone();
-    let writable = tokio::task::spawn_blocking(move || store.is_writable()).await.unwrap_or(false);
-    if !writable {
-        return Err(ApiError::Unavailable("the job store is not writable".into()));
+    let health = tokio::task::spawn_blocking(move || store.health()).await.unwrap_or_else(|e| Err(e.to_string()));
+    if let Err(reason) = health {
+        return Err(ApiError::Unavailable(format!("the job store is not writable: {reason}")));
     }
     Ok(Json(Health { status: "ready", version: env!("CARGO_PKG_VERSION") }))
 }

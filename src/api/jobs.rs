@@ -21,7 +21,8 @@ use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, Job
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
         .routes(routes!(create_job, list_jobs))
-        .routes(routes!(get_job, cancel_job))
+        .routes(routes!(get_job, delete_job))
+        .routes(routes!(cancel_job))
         .routes(routes!(job_events))
 }
 
@@ -168,6 +169,7 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
         (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait"))),
         (status = 503, description = "Shutting down", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The job store is full: the job was not stored", body = Problem, content_type = "application/problem+json"),
     )
 )]
 async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
@@ -187,6 +189,10 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
         jobs.submit(&id, &spec).map_err(|e| match e {
             SubmitError::QueueFull(_) => ApiError::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },
             SubmitError::ShuttingDown => ApiError::Unavailable(e.to_string()),
+            SubmitError::Store(e) if e.is_full() => ApiError::InsufficientStorage(format!(
+                "the job store has no room for the job, so it was not accepted ({e}); free disk space or raise \
+                 --store-max-bytes"
+            )),
             SubmitError::Store(e) => store_error(e),
         })
     })
@@ -214,8 +220,16 @@ async fn list_jobs(
     State(state): State<AppState>,
     params: Result<Query<ListParams>, QueryRejection>,
 ) -> Result<Json<JobList>, ApiError> {
-    let Query(params) =
-        params.map_err(|e| ApiError::MalformedJson(crate::formats::json::FieldError::new("", e.body_text())))?;
+    let Query(params) = params.map_err(|e| {
+        // serde names the parameter first ("limit: invalid digit found in string").
+        let text = e.body_text();
+        let detail = text.strip_prefix("Failed to deserialize query string: ").unwrap_or(&text).to_owned();
+        let name = detail.split_once(':').map(|(n, _)| n.trim()).filter(|n| ["limit", "before"].contains(n));
+        ApiError::BadQuery(crate::formats::json::FieldError::new(
+            name.map(|n| format!("/{n}")).unwrap_or_default(),
+            detail,
+        ))
+    })?;
     let limit = params.limit.unwrap_or(20);
     if !(1..=100).contains(&limit) {
         return Err(ApiError::invalid("/limit", "must be between 1 and 100"));
@@ -258,10 +272,37 @@ async fn get_job(State(state): State<AppState>, Path(id): Path<String>) -> Resul
     Ok(Json(view(&state, record, true)))
 }
 
-/// Cancel a queued or running job (a running job stops within a second).
+/// Delete an ended job (204), or cancel a queued or running one (202, as
+/// `POST /v1/jobs/{id}/cancel`; delete it once it has ended).
 #[utoipa::path(
     delete,
     path = "/v1/jobs/{id}",
+    tag = "jobs",
+    params(("id" = String, Path, description = "Job id")),
+    responses(
+        (status = 202, description = "The job had not ended: cancellation under way (or done)", body = JobView),
+        (status = 204, description = "The ended job is deleted"),
+        (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+async fn delete_job(State(state): State<AppState>, Path(id): Path<String>) -> Result<Response, ApiError> {
+    let record = load(&state, id.clone()).await?;
+    if !record.status.is_final() {
+        return cancel(state, id).await;
+    }
+    let store = state.jobs.store.clone();
+    let key = id.clone();
+    if blocking(move || store.delete_finished(&key).map_err(store_error)).await? {
+        Ok(StatusCode::NO_CONTENT.into_response())
+    } else {
+        Err(ApiError::NotFound(format!("no job {id}")))
+    }
+}
+
+/// Cancel a queued or running job (a running job stops within a second).
+#[utoipa::path(
+    post,
+    path = "/v1/jobs/{id}/cancel",
     tag = "jobs",
     params(("id" = String, Path, description = "Job id")),
     responses(
@@ -275,6 +316,10 @@ async fn cancel_job(State(state): State<AppState>, Path(id): Path<String>) -> Re
     if record.status.is_final() {
         return Err(ApiError::Conflict(format!("job {id} has already {}", record.status.as_str())));
     }
+    cancel(state, id).await
+}
+
+async fn cancel(state: AppState, id: String) -> Result<Response, ApiError> {
     let jobs = state.jobs.clone();
     let key = id.clone();
     blocking(move || jobs.cancel(&key).map_err(store_error)).await?;
@@ -308,7 +353,7 @@ async fn job_events(
 ) -> Result<Response, ApiError> {
     let record = load(&state, id.clone()).await?;
     let WsUpgrade(ws) = ws?;
-    Ok(ws.on_upgrade(move |socket| watch_job(socket, state, record)))
+    Ok(super::stream::socket_limits(ws, 64 * 1024).on_upgrade(move |socket| watch_job(socket, state, record)))
 }
 
 async fn send_event(socket: &mut WebSocket, event: &JobEvent) -> bool {
@@ -324,6 +369,7 @@ async fn close(socket: &mut WebSocket, code: u16, reason: &'static str) {
 
 async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
     let _session = crate::telemetry::WsSession::open();
+    let _guard = state.stream.track();
     let Some(live) = state.jobs.live(&record.id) else {
         // Not live here: it has ended (or is about to be picked up after a restart).
         let _ = send_event(&mut socket, &JobEvent::from_record(&record)).await;
@@ -343,8 +389,20 @@ async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
         return close(&mut socket, 1000, "job ended").await;
     }
     let mut last_sent = tokio::time::Instant::now();
+    let mut keep_alive = super::stream::KeepAlive::new(&state.config);
     loop {
+        let (due, idle) = keep_alive.next();
         tokio::select! {
+            () = tokio::time::sleep_until(due) => {
+                if idle {
+                    return close(&mut socket, 1001, "idle timeout").await;
+                }
+                keep_alive.pinged();
+                let ping = tokio::time::timeout(Duration::from_secs(5), socket.send(Message::Ping(Default::default())));
+                if !matches!(ping.await, Ok(Ok(()))) {
+                    return;
+                }
+            }
             changed = rx.changed() => {
                 if changed.is_err() {
                     // The job left this process (ended): report what the store says.
@@ -370,7 +428,7 @@ async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
             incoming = socket.recv() => {
                 match incoming {
                     Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => {} // watchers have nothing to say; ignore
+                    _ => keep_alive.heard(), // pongs; watchers have nothing else to say
                 }
             }
             _ = shutdown.changed() => {

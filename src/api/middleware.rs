@@ -91,9 +91,21 @@ fn parse_node(s: &str) -> Option<IpAddr> {
     s.strip_prefix('[').and_then(|r| r.split(']').next()).and_then(|r| r.parse().ok())
 }
 
-/// Timeout for plain requests (WebSocket upgrades pass untouched: a socket lives long).
+/// The routes that are WebSockets (route templates).
+pub const WEBSOCKET_ROUTES: &[&str] = &["/v1/stream", "/v1/vehicles/events", "/v1/jobs/{id}/events"];
+
+/// Is this a WebSocket upgrade of a WebSocket route? Only those may outlive the request
+/// timeout: an `Upgrade: websocket` header on anything else (a trickled `POST`) is ignored.
+fn is_websocket_route_upgrade(req: &Request) -> bool {
+    req.method() == Method::GET
+        && is_websocket_upgrade(req.headers())
+        && req.extensions().get::<MatchedPath>().is_some_and(|m| WEBSOCKET_ROUTES.contains(&m.as_str()))
+}
+
+/// Timeout for plain requests (WebSocket upgrades of WebSocket routes pass untouched: a
+/// socket lives long).
 pub async fn timeout(State(limit): State<Duration>, req: Request, next: Next) -> Response {
-    if is_websocket_upgrade(req.headers()) {
+    if is_websocket_route_upgrade(&req) {
         return next.run(req).await;
     }
     match tokio::time::timeout(limit, next.run(req)).await {
@@ -102,6 +114,138 @@ pub async fn timeout(State(limit): State<Duration>, req: Request, next: Next) ->
             tracing::warn!(timeout_s = limit.as_secs_f64(), "request timed out");
             ApiError::RequestTimeout(format!("the request took longer than {} s", limit.as_secs_f64())).into_response()
         }
+    }
+}
+
+/// The longest path segment any route or file can have (a file name's limit, 255 bytes).
+const MAX_SEGMENT_BYTES: usize = 255;
+
+/// Refusals that need no body: a path segment no resource can have (404, where the static
+/// files would fail with ENAMETOOLONG), a compressed body (415: bodies are read as they are,
+/// so a gzip body would be parsed as JSON), and a `Content-Length` over the limit (413 at once,
+/// before any of the body is read).
+pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Next) -> Response {
+    let path = req.uri().path();
+    if path.split('/').any(|segment| segment.len() > MAX_SEGMENT_BYTES) {
+        return ApiError::NotFound(format!(
+            "no resource at this path: a path segment is over {MAX_SEGMENT_BYTES} bytes"
+        ))
+        .into_response();
+    }
+    if let Some(encoding) = req.headers().get(header::CONTENT_ENCODING) {
+        let encoding = encoding.to_str().unwrap_or("?").trim();
+        if !encoding.eq_ignore_ascii_case("identity") {
+            return ApiError::UnsupportedEncoding(encoding.to_owned()).into_response();
+        }
+    }
+    let declared =
+        req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > max_body as u64) {
+        let mut response = ApiError::PayloadTooLarge { limit: max_body }.into_response();
+        // The body stays unread: the connection cannot be reused.
+        response.headers_mut().insert(header::CONNECTION, HeaderValue::from_static("close"));
+        return response;
+    }
+    next.run(req).await
+}
+
+/// Memory for `POST /v1/predictions` in flight, in MiB permits. A prediction's response and
+/// working set are about [`PREDICTION_AMPLIFICATION`] times its body (measured: a 6.5 MB body
+/// peaked at 344 MB RSS), so each request reserves that much of the budget before it is read,
+/// holds it until its response body is sent, and gets a 503 with `Retry-After` when the
+/// budget is spent. One request larger than the whole budget runs alone.
+pub struct MemoryBudget {
+    permits: Arc<tokio::sync::Semaphore>,
+    total_mib: u32,
+    max_body: usize,
+}
+
+/// Bytes of memory per byte of prediction request body (see [`MemoryBudget`]).
+pub const PREDICTION_AMPLIFICATION: u64 = 64;
+
+impl MemoryBudget {
+    pub fn new(budget_bytes: u64, max_body: usize) -> Arc<Self> {
+        let total_mib = (budget_bytes >> 20).clamp(1, u64::from(u32::MAX >> 4)) as u32;
+        Arc::new(Self { permits: Arc::new(tokio::sync::Semaphore::new(total_mib as usize)), total_mib, max_body })
+    }
+}
+
+/// Middleware: reserve a prediction's memory from the [`MemoryBudget`] (see there).
+pub async fn prediction_budget(State(budget): State<Arc<MemoryBudget>>, req: Request, next: Next) -> Response {
+    if !(req.method() == Method::POST && req.uri().path() == "/v1/predictions") {
+        return next.run(req).await;
+    }
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(budget.max_body as u64);
+    let need = ((declared.saturating_mul(PREDICTION_AMPLIFICATION)) >> 20).clamp(1, u64::from(budget.total_mib)) as u32;
+    let Ok(permit) = budget.permits.clone().try_acquire_many_owned(need) else {
+        tracing::warn!(need_mib = need, "prediction refused: the memory budget is in use");
+        let mut response = ApiError::Unavailable(
+            "the server's memory budget for predictions is in use by other requests; retry shortly".into(),
+        )
+        .into_response();
+        response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
+        return response;
+    };
+    next.run(req).await.map(|body| axum::body::Body::new(HoldPermit { body, _permit: permit }))
+}
+
+/// A response body that keeps its memory reservation until it is sent (or dropped).
+struct HoldPermit {
+    body: axum::body::Body,
+    _permit: tokio::sync::OwnedSemaphorePermit,
+}
+
+impl hyper::body::Body for HoldPermit {
+    type Data = axum::body::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<hyper::body::Frame<Self::Data>, Self::Error>>> {
+        hyper::body::Body::poll_frame(std::pin::Pin::new(&mut self.body), cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        hyper::body::Body::is_end_stream(&self.body)
+    }
+
+    fn size_hint(&self) -> hyper::body::SizeHint {
+        hyper::body::Body::size_hint(&self.body)
+    }
+}
+
+/// Does the client take gzip (`Accept-Encoding: gzip`, not `q=0`)?
+pub fn accepts_gzip(headers: &HeaderMap) -> bool {
+    headers.get_all(header::ACCEPT_ENCODING).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(',')).any(
+        |p| {
+            let mut parts = p.split(';');
+            let name = parts.next().unwrap_or("").trim();
+            let zero = parts.any(|q| q.trim().replace(' ', "") == "q=0");
+            (name.eq_ignore_ascii_case("gzip") || name == "*") && !zero
+        },
+    )
+}
+
+/// Bodies at least this large are compressed by their handler, on a blocking thread.
+pub const COMPRESS_IN_HANDLER_BYTES: usize = 64 * 1024;
+
+/// Gzip `body` (fast level) when the client takes it and it is large; returns the body and
+/// whether it is compressed. Blocking: call it off the runtime.
+pub fn gzip_if_large(body: Vec<u8>, gzip: bool) -> (Vec<u8>, bool) {
+    use std::io::Write;
+    if !gzip || body.len() < COMPRESS_IN_HANDLER_BYTES {
+        return (body, false);
+    }
+    let mut encoder = flate2::write::GzEncoder::new(Vec::with_capacity(body.len() / 4), flate2::Compression::fast());
+    match encoder.write_all(&body).and_then(|()| encoder.finish()) {
+        Ok(compressed) => (compressed, true),
+        Err(_) => (body, false),
     }
 }
 

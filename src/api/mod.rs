@@ -130,6 +130,11 @@ pub fn app(state: AppState) -> Router {
         .layer(axum::middleware::from_fn(middleware::problem_for_bare_errors))
         .layer(CompressionLayer::new())
         .layer(axum::middleware::from_fn_with_state(timeout, middleware::timeout))
+        .layer(axum::middleware::from_fn_with_state(
+            middleware::MemoryBudget::new(config.prediction_memory_budget_bytes, body_limit),
+            middleware::prediction_budget,
+        ))
+        .layer(axum::middleware::from_fn_with_state(body_limit, middleware::refuse_early))
         .layer(axum::middleware::from_fn_with_state(keys, middleware::require_key))
         .layer(axum::middleware::from_fn(crate::telemetry::track_http))
         .layer(

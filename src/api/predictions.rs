@@ -35,10 +35,15 @@ pub fn router() -> OpenApiRouter<AppState> {
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+async fn create_prediction(
+    State(state): State<AppState>,
+    headers: axum::http::HeaderMap,
+    JsonBody(body): JsonBody,
+) -> Result<Response, ApiError> {
     let max_steps = state.config.max_steps;
+    let gzip = super::middleware::accepts_gzip(&headers);
     // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
-    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+    let json = tokio::task::spawn_blocking(move || -> Result<(Vec<u8>, bool), ApiError> {
         let request: PredictionRequest = parse_json(&body)?;
         drop(body);
         let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
@@ -51,11 +56,19 @@ async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBo
                 format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
             ));
         }
-        serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))
+        let json = serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))?;
+        drop(prediction);
+        // Compress here, on the blocking thread: the compression layer would do it on the runtime.
+        Ok(super::middleware::gzip_if_large(json, gzip))
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))??;
-    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+    let mut response = ([(header::CONTENT_TYPE, "application/json")], json.0).into_response();
+    if json.1 {
+        response.headers_mut().insert(header::CONTENT_ENCODING, axum::http::HeaderValue::from_static("gzip"));
+        response.headers_mut().insert(header::VARY, axum::http::HeaderValue::from_static("accept-encoding"));
+    }
+    Ok(response)
 }
 
 /// The JSON pointer (into the response) of the first non-finite number of a prediction.

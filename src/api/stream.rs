@@ -57,6 +57,8 @@ pub struct StreamState {
     /// Number of open WebSocket connections (streams and fleet events).
     connections: watch::Sender<usize>,
     sweeper_started: Arc<AtomicBool>,
+    /// Heavy stream messages handled at once (one per core).
+    heavy: Arc<tokio::sync::Semaphore>,
 }
 
 impl StreamState {
@@ -69,6 +71,7 @@ impl StreamState {
             shutdown: watch::Sender::new(false),
             connections: watch::Sender::new(0),
             sweeper_started: Arc::new(AtomicBool::new(false)),
+            heavy: Arc::new(tokio::sync::Semaphore::new(std::thread::available_parallelism().map_or(2, |n| n.get()))),
         }
     }
 
@@ -156,12 +159,59 @@ pub(super) fn unix_ms() -> u64 {
 )]
 async fn open_stream(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) -> Response {
     let limit = state.config.stream_max_message_bytes;
-    ws.max_message_size(limit)
-        .max_frame_size(limit)
-        // Small buffers keep a thousand idle connections cheap; large messages still arrive.
+    socket_limits(ws, limit).on_upgrade(move |socket| serve_connection(socket, state))
+}
+
+/// The limits every WebSocket of the server has: messages and frames up to `max_message`,
+/// and small buffers, so that a thousand idle sockets stay cheap (tungstenite's default is
+/// 128 KiB each way); large messages still arrive.
+pub(super) fn socket_limits(
+    ws: axum::extract::ws::WebSocketUpgrade,
+    max_message: usize,
+) -> axum::extract::ws::WebSocketUpgrade {
+    ws.max_message_size(max_message)
+        .max_frame_size(max_message)
         .read_buffer_size(16 * 1024)
         .write_buffer_size(16 * 1024)
-        .on_upgrade(move |socket| serve_connection(socket, state))
+}
+
+/// Keep-alive of a socket that mostly listens (fleet and job events): pings every
+/// `stream_ping_interval_ms`, and the verdict that it is idle when nothing (not even a pong)
+/// came for `stream_idle_timeout_ms` — the same as the stream's.
+pub(super) struct KeepAlive {
+    ping_every: Duration,
+    idle_after: Duration,
+    next_ping: Instant,
+    last_heard: Instant,
+}
+
+impl KeepAlive {
+    pub(super) fn new(config: &ServeConfig) -> Self {
+        let now = Instant::now();
+        let ping_every = Duration::from_millis(config.stream_ping_interval_ms.max(1));
+        let idle_after = Duration::from_millis(config.stream_idle_timeout_ms.max(1));
+        Self { ping_every, idle_after, next_ping: now + ping_every, last_heard: now }
+    }
+
+    /// Something came from the peer.
+    pub(super) fn heard(&mut self) {
+        self.last_heard = Instant::now();
+    }
+
+    /// When something is due, and whether it is the idle verdict (else a ping). Sleep until
+    /// then with `sleep_until`; after sending a ping call [`pinged`](Self::pinged).
+    pub(super) fn next(&self) -> (Instant, bool) {
+        let idle_at = self.last_heard + self.idle_after;
+        if self.next_ping < idle_at {
+            (self.next_ping, false)
+        } else {
+            (idle_at, true)
+        }
+    }
+
+    pub(super) fn pinged(&mut self) {
+        self.next_ping = Instant::now() + self.ping_every;
+    }
 }
 
 async fn serve_connection(socket: WebSocket, state: AppState) {
@@ -182,6 +232,7 @@ async fn serve_connection(socket: WebSocket, state: AppState) {
         lag: Duration::from_millis(config.stream_max_lag_ms),
         vehicle: None,
         out: Vec::new(),
+        heavy: state.stream.heavy.clone(),
     };
     let mut source = source;
     let close = connection.read_loop(&mut source, state.stream.shutdown_signal()).await;
@@ -301,6 +352,21 @@ struct Connection {
     vehicle: Option<(String, SharedSession)>,
     /// Replies of the message being handled (reused).
     out: Vec<ServerMessage>,
+    /// Permits for heavy messages, shared by every connection.
+    heavy: Arc<tokio::sync::Semaphore>,
+}
+
+/// Messages larger than this are handled off the async workers.
+const HEAVY_MESSAGE_BYTES: usize = 64 * 1024;
+
+/// Run blocking work where it does not hold up the async workers: on a multi-threaded runtime
+/// the worker hands its other tasks to another thread first; a current-thread runtime (tests)
+/// has nowhere to hand them, so it runs in place.
+fn off_runtime<T>(f: impl FnOnce() -> T) -> T {
+    match tokio::runtime::Handle::try_current().map(|h| h.runtime_flavor()) {
+        Ok(tokio::runtime::RuntimeFlavor::MultiThread) => tokio::task::block_in_place(f),
+        _ => f(),
+    }
 }
 
 /// What a message's handling asks of the connection besides its replies.
@@ -359,7 +425,16 @@ impl Connection {
                 Some(Ok(m)) => m,
             };
             let then = match message {
-                Message::Text(text) => self.handle_text(&text, &mut takeover),
+                Message::Text(text) => {
+                    if self.is_heavy(&text) {
+                        // Heavy work (a forecast, a long batch) leaves the async workers: at most
+                        // `heavy` messages at once, each on a thread of its own.
+                        let _permit = self.heavy.clone().acquire_owned().await;
+                        off_runtime(|| self.handle_text(&text, &mut takeover))
+                    } else {
+                        self.handle_text(&text, &mut takeover)
+                    }
+                }
                 Message::Binary(_) => Then::Close(close_frame(
                     close_code::UNSUPPORTED,
                     "binary frames are not supported: send JSON text messages",
@@ -388,6 +463,12 @@ impl Connection {
                 return Ended::Close(frame);
             }
         }
+    }
+
+    /// Could handling this message take long: a batch of many steps, or any step of a session
+    /// with an alert (whose forecast costs up to its horizon in model steps)?
+    fn is_heavy(&self, text: &str) -> bool {
+        text.len() > HEAVY_MESSAGE_BYTES || self.vehicle.as_ref().is_some_and(|(_, s)| lock(s).config().alert.is_some())
     }
 
     fn handle_text(&mut self, text: &str, takeover: &mut Option<oneshot::Receiver<()>>) -> Then {

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use axum::extract::ws::{Message, WebSocket};
 use axum::extract::{Path, State};
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use axum::Json;
 use futures_util::{SinkExt, StreamExt};
 use serde::Serialize;
@@ -80,11 +80,23 @@ async fn get_vehicle(State(state): State<AppState>, Path(id): Path<String>) -> R
     tag = "stream",
     responses(
         (status = 101, description = "Switching to the WebSocket protocol; messages are FleetEvent"),
+        (status = 200, description = "Not an upgrade: the vehicle named `events`, when one has a session", body = VehicleView),
         (status = 426, description = "Not a WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn fleet_events(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) -> Response {
-    ws.max_message_size(64 * 1024).on_upgrade(move |socket| serve_fleet_events(socket, state))
+async fn fleet_events(State(state): State<AppState>, ws: Result<WsUpgrade, ApiError>) -> Response {
+    let ws = match ws {
+        Ok(WsUpgrade(ws)) => ws,
+        // A plain GET of `/v1/vehicles/events` is the vehicle named `events`, when there is one
+        // (the route shadows `/v1/vehicles/{id}` for that one name).
+        Err(e) => {
+            return match state.stream.registry.get("events") {
+                Some(view) => Json(view).into_response(),
+                None => e.into_response(),
+            }
+        }
+    };
+    super::stream::socket_limits(ws, 64 * 1024).on_upgrade(move |socket| serve_fleet_events(socket, state))
 }
 
 async fn serve_fleet_events(socket: WebSocket, state: AppState) {
@@ -108,14 +120,26 @@ async fn serve_fleet_events(socket: WebSocket, state: AppState) {
     if sink.send(send(FleetEvent::Snapshot(FleetSnapshot { vehicles }))).await.is_err() {
         return;
     }
+    let mut keep_alive = super::stream::KeepAlive::new(&state.config);
     let close = loop {
+        let (due, idle) = keep_alive.next();
         tokio::select! {
             biased;
             () = &mut shutdown => break Some((close_code::GOING_AWAY, "server shutting down")),
             frame = source.next() => match frame {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break None,
-                Some(Ok(_)) => continue, // nothing to say to us; pings are answered below
+                Some(Ok(_)) => { keep_alive.heard(); continue } // pongs; nothing else to say to us
             },
+            () = tokio::time::sleep_until(due) => {
+                if idle {
+                    break Some((close_code::GOING_AWAY, "idle timeout"));
+                }
+                keep_alive.pinged();
+                match timeout(lag, sink.send(Message::Ping(Default::default()))).await {
+                    Ok(Ok(())) => continue,
+                    Ok(Err(_)) | Err(_) => return,
+                }
+            }
             changed = changes.changed() => if changed.is_err() { break None },
         }
         changes.borrow_and_update();

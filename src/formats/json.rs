@@ -21,6 +21,7 @@ pub struct TrajectoryInput {
     /// Columnar: slip angle per step (rad); all zero when absent.
     pub beta: Option<Vec<f64>>,
     /// Rows: one object per step.
+    #[serde(default, deserialize_with = "super::object::objects_opt")]
     pub steps: Option<Vec<RowStep>>,
     /// Per-step sd of the distance error (m), overriding `noise.sigma_v`.
     pub sigma_v: Option<Vec<f64>>,

@@ -8,6 +8,7 @@ pub mod euroc;
 pub mod json;
 pub mod kitti_oxts;
 pub mod kitti_poses;
+pub mod object;
 pub mod poses;
 mod text;
 pub mod tum;

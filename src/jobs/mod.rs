@@ -133,7 +133,7 @@ pub struct JobManager {
     queue: mpsc::Sender<String>,
     queue_capacity: usize,
     stopping: AtomicBool,
-    http: reqwest::Client,
+    callbacks: CallbackPolicy,
     /// Jobs a worker is executing now.
     running: AtomicUsize,
 }
@@ -145,6 +145,7 @@ impl JobManager {
         queue_capacity: usize,
         concurrency: usize,
         max_steps: usize,
+        callbacks: CallbackPolicy,
     ) -> Result<Arc<Self>, StoreError> {
         let store = Arc::new(store);
         let unfinished = store.unfinished()?;
@@ -156,7 +157,7 @@ impl JobManager {
             queue: tx,
             queue_capacity: queue_capacity.max(1),
             stopping: AtomicBool::new(false),
-            http: reqwest::Client::builder().timeout(std::time::Duration::from_secs(5)).build().unwrap_or_default(),
+            callbacks,
             running: AtomicUsize::new(0),
         });
         for record in unfinished {
@@ -205,6 +206,30 @@ impl JobManager {
         self.lock_live().get(id).cloned()
     }
 
+    /// Delete ended jobs once they are `retention` old, checking now and then (at most every
+    /// minute), for as long as the manager lives.
+    pub fn start_retention(self: &Arc<Self>, retention: std::time::Duration) {
+        let manager = Arc::downgrade(self);
+        let period = (retention / 10).clamp(std::time::Duration::from_millis(100), std::time::Duration::from_secs(60));
+        tokio::spawn(async move {
+            loop {
+                let Some(m) = manager.upgrade() else { return };
+                let now = std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map_or(0, |d| d.as_millis() as i64);
+                let cutoff = now - retention.as_millis() as i64;
+                let store = m.store.clone();
+                drop(m);
+                match tokio::task::spawn_blocking(move || store.delete_finished_before(cutoff)).await {
+                    Ok(Ok(n)) if n > 0 => tracing::info!(deleted = n, "deleted ended jobs past the retention"),
+                    Ok(Err(e)) => tracing::warn!(error = %e, "job retention sweep failed"),
+                    _ => {}
+                }
+                tokio::time::sleep(period).await;
+            }
+        });
+    }
+
     /// Jobs waiting in the queue now.
     pub fn queued(&self) -> usize {
         self.queue.max_capacity() - self.queue.capacity()
@@ -215,19 +240,22 @@ impl JobManager {
         if self.stopping.load(Ordering::SeqCst) {
             return Err(SubmitError::ShuttingDown);
         }
+        // The queue slot is reserved before the row is written, so that a refused job leaves no
+        // row (checking the length first and sending after the insert raced: concurrent
+        // submitters could all pass the check and then find the queue full).
+        let Ok(slot) = self.queue.try_reserve() else {
+            return Err(SubmitError::QueueFull(self.queued()));
+        };
+        // The reservation counts itself; the channel has room for requeued jobs beyond it.
         let waiting = self.queued();
-        if waiting >= self.queue_capacity {
-            return Err(SubmitError::QueueFull(waiting));
+        if waiting > self.queue_capacity {
+            return Err(SubmitError::QueueFull(waiting - 1));
         }
         let json = serde_json::to_string(spec)
             .map_err(|e| StoreError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
         let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
         self.register(&record);
-        if self.queue.try_send(id.to_owned()).is_err() {
-            self.store.finish(id, JobStatus::Failed, 0, None, Some("the job queue was full"))?;
-            self.lock_live().remove(id);
-            return Err(SubmitError::QueueFull(waiting));
-        }
+        slot.send(id.to_owned());
         Ok(record)
     }
 
@@ -287,24 +315,143 @@ impl JobManager {
         let spec: Option<JobSpec> = serde_json::from_str(&record.request).ok();
         if let Some(url) = spec.and_then(|s| s.callback_url) {
             let body = JobEvent::from_record(&record);
-            let http = self.http.clone();
-            tokio::spawn(async move { deliver_callback(&http, &url, &body).await });
+            let policy = self.callbacks.clone();
+            tokio::spawn(async move { deliver_callback(&policy, &url, &body).await });
         }
     }
 }
 
 /// POST the final event, retrying with exponential backoff (0.5 s, 1 s, 2 s, 4 s).
-async fn deliver_callback(http: &reqwest::Client, url: &str, body: &JobEvent) {
+///
+/// The host was on the allow-list when the job was accepted; here it is resolved once per
+/// attempt, every address is checked ([`callback_address_allowed`]) and the request goes to
+/// the checked address only (no second lookup to rebind), and redirects are not followed: a
+/// 3xx from an allowed host must not send the job's event anywhere else.
+async fn deliver_callback(allow: &CallbackPolicy, url: &str, body: &JobEvent) {
     let mut delay = std::time::Duration::from_millis(500);
     for attempt in 1..=5 {
-        match http.post(url).json(body).send().await {
-            Ok(res) if res.status().is_success() => return,
-            Ok(res) => tracing::warn!(%url, attempt, status = %res.status(), "job callback refused"),
-            Err(e) => tracing::warn!(%url, attempt, error = %e, "job callback failed"),
+        match callback_client(allow, url).await {
+            Err(reason) => {
+                tracing::warn!(%url, reason, "job callback not sent");
+                return;
+            }
+            Ok(http) => match http.post(url).json(body).send().await {
+                Ok(res) if res.status().is_success() => return,
+                Ok(res) if res.status().is_redirection() => {
+                    tracing::warn!(%url, status = %res.status(), "job callback redirected; redirects are not followed");
+                    return;
+                }
+                Ok(res) => tracing::warn!(%url, attempt, status = %res.status(), "job callback refused"),
+                Err(e) => tracing::warn!(%url, attempt, error = %e, "job callback failed"),
+            },
         }
         if attempt < 5 {
             tokio::time::sleep(delay).await;
             delay *= 2;
         }
+    }
+}
+
+/// Which callback addresses may be reached.
+#[derive(Debug, Clone, Default)]
+pub struct CallbackPolicy {
+    /// The allow-listed hosts (names or IP literals).
+    pub allow_hosts: Vec<String>,
+    /// Whether names may resolve to private, loopback or link-local addresses.
+    pub allow_private: bool,
+}
+
+/// A client bound to the callback host's checked addresses, with redirects off.
+async fn callback_client(policy: &CallbackPolicy, url: &str) -> Result<reqwest::Client, String> {
+    let parsed = reqwest::Url::parse(url).map_err(|e| format!("not a URL: {e}"))?;
+    let host = parsed.host_str().ok_or("no host")?.to_owned();
+    if !policy.allow_hosts.iter().any(|h| h.eq_ignore_ascii_case(&host)) {
+        return Err(format!("host {host:?} is not on the allow-list"));
+    }
+    let port = parsed.port_or_known_default().ok_or("no port")?;
+    let builder = reqwest::Client::builder()
+        .timeout(std::time::Duration::from_secs(5))
+        .redirect(reqwest::redirect::Policy::none())
+        .no_proxy();
+    // An IP literal is connected to as written: allow-listing it is the explicit consent.
+    if host.trim_start_matches('[').trim_end_matches(']').parse::<std::net::IpAddr>().is_ok() {
+        return builder.build().map_err(|e| e.to_string());
+    }
+    let addrs: Vec<std::net::SocketAddr> = tokio::net::lookup_host((host.as_str(), port))
+        .await
+        .map_err(|e| format!("cannot resolve {host}: {e}"))?
+        .collect();
+    if addrs.is_empty() {
+        return Err(format!("{host} has no address"));
+    }
+    if let Some(bad) = addrs.iter().find(|a| !callback_address_allowed(a.ip(), policy.allow_private)) {
+        return Err(format!(
+            "{host} resolves to {}, a private, loopback or link-local address \
+             (allow with --callback-allow-private-addresses)",
+            bad.ip()
+        ));
+    }
+    builder.resolve_to_addrs(&host, &addrs).build().map_err(|e| e.to_string())
+}
+
+/// Is `ip` a public address (or are private ones allowed)? Loopback, private (RFC 1918, ULA),
+/// link-local, unspecified, CGNAT, broadcast and multicast addresses are not public.
+pub fn callback_address_allowed(ip: std::net::IpAddr, allow_private: bool) -> bool {
+    use std::net::IpAddr;
+    if allow_private {
+        return !ip.is_unspecified() && !ip.is_multicast();
+    }
+    match ip {
+        IpAddr::V4(v4) => {
+            let o = v4.octets();
+            !(v4.is_loopback()
+                || v4.is_private()
+                || v4.is_link_local()
+                || v4.is_unspecified()
+                || v4.is_broadcast()
+                || v4.is_multicast()
+                || v4.is_documentation()
+                || o[0] == 0
+                || (o[0] == 100 && (o[1] & 0xc0) == 64))
+        }
+        IpAddr::V6(v6) => {
+            if let Some(v4) = v6.to_ipv4_mapped() {
+                return callback_address_allowed(IpAddr::V4(v4), false);
+            }
+            let first = v6.segments()[0];
+            !(v6.is_loopback()
+                || v6.is_unspecified()
+                || v6.is_multicast()
+                || (first & 0xfe00) == 0xfc00
+                || (first & 0xffc0) == 0xfe80)
+        }
+    }
+}
+
+#[cfg(test)]
+mod callback_tests {
+    use super::callback_address_allowed as ok;
+
+    #[test]
+    fn only_public_addresses_unless_private_is_allowed() {
+        for private in [
+            "127.0.0.1",
+            "10.1.2.3",
+            "172.16.0.1",
+            "192.168.1.1",
+            "169.254.169.254",
+            "0.0.0.0",
+            "100.64.0.1",
+            "::1",
+            "fe80::1",
+            "fd00::1",
+            "::ffff:127.0.0.1",
+        ] {
+            assert!(!ok(private.parse().unwrap(), false), "{private}");
+        }
+        for public in ["93.184.216.34", "2606:4700::1111"] {
+            assert!(ok(public.parse().unwrap(), false), "{public}");
+        }
+        assert!(ok("127.0.0.1".parse().unwrap(), true));
     }
 }

@@ -17,6 +17,7 @@ use crate::predict::{
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct JobRequest {
+    #[serde(deserialize_with = "crate::formats::object::object")]
     pub trajectory: TrajectoryInput,
     /// Initial heading psi0 (rad); defaults to the file's own or 0.
     #[serde(default)]
@@ -25,7 +26,7 @@ pub struct JobRequest {
     #[serde(default)]
     #[schema(minimum = 0.0)]
     pub initial_heading_sd: f64,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::formats::object::object")]
     pub noise: NoiseSpec,
     /// Models to compare with the simulation, each at most once; default all three.
     #[serde(default = "all_models")]

@@ -66,7 +66,17 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
     let mut chunk_blocks = 1u64;
     let last_slot = engine.reported_steps().len() - 1;
     let rate = RateMeter::new(acc.runs_done * steps);
-    let publisher = Publisher { live: &live, id, runs_total: spec.runs, steps, rate: &rate, partial: Mutex::new(None) };
+    // The whole job's work: the simulation, then (when asked) as much again for the
+    // measured-input evaluation, so that progress only goes forward across the two phases.
+    let phases = if spec.evaluate_measured { 2 } else { 1 };
+    let publisher = Publisher {
+        live: &live,
+        id,
+        runs_total: spec.runs,
+        work_total: phases * spec.runs * steps,
+        rate: &rate,
+        partial: Mutex::new(None),
+    };
     let observer = |p: Progress| publisher.progress(p.runs_done, p.sample_steps_done);
     let control = RunControl { cancel: Some(&live.halt), observer: Some(&observer), blocks_per_task: 0 };
 
@@ -95,6 +105,10 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
 
     let mc = engine.finish(&acc);
     let measured = if spec.evaluate_measured {
+        // Its own progress counts from zero: report it after the simulation's, runs at the total.
+        let simulated = spec.runs * steps;
+        let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated + p.sample_steps_done);
+        let control = RunControl { observer: Some(&measured_observer), ..control };
         match engine.evaluate_measured(&spec.models, control) {
             Ok(Some(eval)) => Some(eval),
             Ok(None) => return halted(manager, &live, id, acc.runs_done),
@@ -230,7 +244,8 @@ struct Publisher<'a> {
     live: &'a LiveJob,
     id: &'a str,
     runs_total: u64,
-    steps: u64,
+    /// Sample-steps of the whole job (both phases).
+    work_total: u64,
     rate: &'a RateMeter,
     partial: Mutex<Option<PartialMoments>>,
 }
@@ -241,7 +256,7 @@ impl Publisher<'_> {
         if rate > 0.0 {
             crate::telemetry::set_mc_rate(rate);
         }
-        let remaining = (self.runs_total * self.steps).saturating_sub(sample_steps_done) as f64;
+        let remaining = self.work_total.saturating_sub(sample_steps_done) as f64;
         let event = JobEvent {
             kind: JobEventKind::Progress,
             id: self.id.to_owned(),

@@ -74,10 +74,33 @@ pub enum StoreError {
     Sqlite(#[from] rusqlite::Error),
     #[error("job store: cannot create {path}: {source}")]
     Io { path: String, source: std::io::Error },
+    /// Found damaged (or emptied) at start; the message says what to do.
+    #[error("job store {path} is damaged: {what}. {todo}")]
+    Damaged { path: String, what: String, todo: &'static str },
 }
+
+impl StoreError {
+    /// Did a write fail for want of space (`SQLITE_FULL`: the disk, or the page limit)?
+    pub fn is_full(&self) -> bool {
+        matches!(self, Self::Sqlite(rusqlite::Error::SqliteFailure(e, _)) if e.code == rusqlite::ErrorCode::DiskFull)
+    }
+}
+
+/// The `user_version` of the schema this build writes; a newer one is refused.
+pub const SCHEMA_VERSION: i64 = 1;
+
+/// A file next to the store saying it once held a store: an emptied or missing store file is
+/// then damage (lost jobs), not a first start.
+const MARKER: &str = "jobs.sqlite3.held";
+
+const DAMAGED_TODO: &str = "The server will not start on it, so that no job is lost silently: stop, \
+     keep a copy of the folder, then restore jobs.sqlite3 from a backup (or try `sqlite3 jobs.sqlite3 .recover`); \
+     to start over with an empty store instead, move jobs.sqlite3* and jobs.sqlite3.held away";
 
 pub struct JobStore {
     conn: Mutex<Connection>,
+    /// The last write's failure, while writes fail (readiness reports it).
+    write_failure: Mutex<Option<String>>,
 }
 
 const SCHEMA: &str = "
@@ -101,6 +124,10 @@ CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 
 const COLUMNS: &str =
     "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, checkpoint, result, error";
+
+/// [`COLUMNS`] with the large ones left empty.
+const SUMMARY_COLUMNS: &str =
+    "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, NULL, NULL, error";
 
 fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
@@ -126,16 +153,86 @@ fn from_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<JobRecord> {
 }
 
 impl JobStore {
-    /// Open (or create) `dir/jobs.sqlite3`.
+    /// Open (or create) `dir/jobs.sqlite3`, refusing a damaged one: it must pass
+    /// `PRAGMA quick_check`, have a known schema version, and — when the folder's marker says
+    /// a store was here — still hold the jobs table.
     pub fn open(dir: &Path) -> Result<Self, StoreError> {
         std::fs::create_dir_all(dir).map_err(|source| StoreError::Io { path: dir.display().to_string(), source })?;
-        let conn = Connection::open(dir.join("jobs.sqlite3"))?;
+        let path = dir.join("jobs.sqlite3");
+        let damaged = |what: String| StoreError::Damaged { path: path.display().to_string(), what, todo: DAMAGED_TODO };
+        let held = dir.join(MARKER).exists();
+        let conn = Connection::open(&path)?;
+        conn.busy_timeout(std::time::Duration::from_secs(5))?;
+        let check: Result<String, rusqlite::Error> = conn.query_row("PRAGMA quick_check", [], |r| r.get(0));
+        match check {
+            Ok(ok) if ok == "ok" => {}
+            Ok(problem) => return Err(damaged(format!("PRAGMA quick_check reports {problem:?}"))),
+            Err(e) => return Err(damaged(format!("it cannot be read ({e})"))),
+        }
+        let has_table: bool = conn
+            .query_row("SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = 'jobs'", [], |r| {
+                r.get::<_, i64>(0)
+            })
+            .map_err(|e| damaged(format!("it cannot be read ({e})")))?
+            > 0;
+        if held && !has_table {
+            return Err(damaged(format!(
+                "the folder held a job store ({MARKER} is there) but jobs.sqlite3 is empty or missing its jobs table"
+            )));
+        }
+        let version: i64 = conn.query_row("PRAGMA user_version", [], |r| r.get(0))?;
+        if version > SCHEMA_VERSION {
+            return Err(damaged(format!(
+                "its schema version {version} is newer than this build's {SCHEMA_VERSION} (written by a newer driftcast)"
+            )));
+        }
+        // Version 0 with the table: written before versions were recorded, the same schema.
         conn.pragma_update(None, "journal_mode", "WAL")?;
         // FULL: a checkpoint that was acknowledged survives a power cut, not only a kill -9.
         conn.pragma_update(None, "synchronous", "FULL")?;
-        conn.busy_timeout(std::time::Duration::from_secs(5))?;
         conn.execute_batch(SCHEMA)?;
-        Ok(Self { conn: Mutex::new(conn) })
+        conn.execute_batch(
+            "CREATE TABLE IF NOT EXISTS probe (k INTEGER PRIMARY KEY, v BLOB); INSERT OR IGNORE INTO probe VALUES (1, NULL);",
+        )?;
+        conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
+        if !held {
+            std::fs::write(dir.join(MARKER), "this folder holds a driftcast job store (jobs.sqlite3)\n")
+                .map_err(|source| StoreError::Io { path: dir.join(MARKER).display().to_string(), source })?;
+        }
+        Ok(Self { conn: Mutex::new(conn), write_failure: Mutex::new(None) })
+    }
+
+    /// Note a write's outcome: a failure is kept (readiness reports it) until a write succeeds.
+    fn noted<T>(&self, result: Result<T, rusqlite::Error>) -> Result<T, StoreError> {
+        let mut failure = self.write_failure.lock().unwrap_or_else(|p| p.into_inner());
+        match result {
+            Ok(v) => {
+                *failure = None;
+                Ok(v)
+            }
+            Err(e) => {
+                *failure = Some(e.to_string());
+                Err(e.into())
+            }
+        }
+    }
+
+    /// Limit the file to about `bytes` (SQLite's `max_page_count`): past it, writes fail as
+    /// on a full disk.
+    pub fn set_max_bytes(&self, bytes: u64) -> Result<(), StoreError> {
+        let conn = self.conn();
+        let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
+        let pages = (bytes / page.max(512) as u64).max(1);
+        conn.query_row(&format!("PRAGMA max_page_count = {pages}"), [], |_| Ok(()))?;
+        Ok(())
+    }
+
+    /// The store's size in bytes (pages in use × page size).
+    pub fn size_bytes(&self) -> Result<u64, StoreError> {
+        let conn = self.conn();
+        let pages: i64 = conn.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+        let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
+        Ok((pages * page) as u64)
     }
 
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
@@ -154,11 +251,11 @@ impl JobStore {
     ) -> Result<JobRecord, StoreError> {
         let now = now_ms();
         let conn = self.conn();
-        conn.execute(
+        self.noted(conn.execute(
             "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
              VALUES (?1, ?2, ?2, 'queued', ?3, ?4, ?5, 0, ?6)",
             params![id, now, request, seed as i64, runs_total as i64, steps as i64],
-        )?;
+        ))?;
         let record = conn.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row)?;
         Ok(record)
     }
@@ -167,11 +264,13 @@ impl JobStore {
         Ok(self.conn().query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row).optional()?)
     }
 
-    /// Newest first; `before` is the `seq` cursor of the previous page's last job.
+    /// Newest first; `before` is the `seq` cursor of the previous page's last job. Summary
+    /// columns only: `request`, `checkpoint` and `result` (megabytes for a long trajectory)
+    /// come back empty, so a listing reads a few hundred bytes per job.
     pub fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, StoreError> {
         let conn = self.conn();
         let mut stmt =
-            conn.prepare(&format!("SELECT {COLUMNS} FROM jobs WHERE seq < ?1 ORDER BY seq DESC LIMIT ?2"))?;
+            conn.prepare(&format!("SELECT {SUMMARY_COLUMNS} FROM jobs WHERE seq < ?1 ORDER BY seq DESC LIMIT ?2"))?;
         let rows = stmt.query_map(params![before.unwrap_or(i64::MAX), limit as i64], from_row)?;
         Ok(rows.collect::<Result<_, _>>()?)
     }
@@ -186,19 +285,21 @@ impl JobStore {
     }
 
     pub fn set_status(&self, id: &str, status: JobStatus) -> Result<(), StoreError> {
-        self.conn().execute(
+        let result = self.conn().execute(
             "UPDATE jobs SET status = ?2, updated_at_ms = ?3 WHERE id = ?1",
             params![id, status.as_str(), now_ms()],
-        )?;
+        );
+        self.noted(result)?;
         Ok(())
     }
 
     /// Record merged progress; the checkpoint and the count change together, in one statement.
     pub fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), StoreError> {
-        self.conn().execute(
+        let result = self.conn().execute(
             "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, updated_at_ms = ?4 WHERE id = ?1",
             params![id, runs_done as i64, checkpoint, now_ms()],
-        )?;
+        );
+        self.noted(result)?;
         Ok(())
     }
 
@@ -211,16 +312,54 @@ impl JobStore {
         result: Option<&str>,
         error: Option<&str>,
     ) -> Result<(), StoreError> {
-        self.conn().execute(
+        let outcome = self.conn().execute(
             "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6 WHERE id = ?1",
             params![id, status.as_str(), runs_done as i64, result, error, now_ms()],
-        )?;
+        );
+        self.noted(outcome)?;
         Ok(())
+    }
+
+    /// Remove an ended job; `Ok(false)` if there is no such ended job.
+    pub fn delete_finished(&self, id: &str) -> Result<bool, StoreError> {
+        let result = self
+            .conn()
+            .execute("DELETE FROM jobs WHERE id = ?1 AND status IN ('succeeded', 'failed', 'cancelled')", [id]);
+        Ok(self.noted(result)? > 0)
+    }
+
+    /// Remove the jobs that ended before `cutoff_ms`; returns how many.
+    pub fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, StoreError> {
+        let result = self.conn().execute(
+            "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND updated_at_ms < ?1",
+            [cutoff_ms],
+        );
+        self.noted(result)
     }
 
     /// Whether the store can be written (the readiness probe).
     pub fn is_writable(&self) -> bool {
-        self.conn().execute_batch("BEGIN IMMEDIATE; ROLLBACK;").is_ok()
+        self.health().is_ok()
+    }
+
+    /// The readiness probe: the store must pass a committed write of a job-sized page run
+    /// (so a full disk or page limit shows) and answer a read of its table.
+    pub fn health(&self) -> Result<(), String> {
+        let conn = self.conn();
+        let probe = conn
+            .execute_batch(
+                "BEGIN IMMEDIATE; UPDATE probe SET v = zeroblob(65536) WHERE k = 1; COMMIT;
+                 UPDATE probe SET v = NULL WHERE k = 1;",
+            )
+            .and_then(|()| conn.query_row("SELECT count(*) FROM jobs", [], |r| r.get::<_, i64>(0)));
+        if probe.is_err() {
+            let _ = conn.execute_batch("ROLLBACK;");
+        }
+        drop(conn);
+        match self.noted(probe) {
+            Ok(_) => Ok(()),
+            Err(e) => Err(e.to_string()),
+        }
     }
 
     /// `PRAGMA integrity_check` == "ok".

@@ -46,7 +46,7 @@ pub struct StartMessage {
     /// 1–128 characters, no control characters.
     #[schema(example = "truck-17")]
     pub vehicle_id: String,
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::formats::object::object")]
     pub noise: NoiseSpec,
     /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]
@@ -71,7 +71,7 @@ pub struct StartMessage {
     #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
     /// Warn when the error ellipse grows past a radius.
-    #[serde(default)]
+    #[serde(default, deserialize_with = "crate::formats::object::object_opt")]
     pub alert: Option<AlertSpec>,
 }
 
@@ -217,7 +217,9 @@ pub struct MomentsMessage {
     pub nominal: NominalPose,
     /// Present when an alert is configured: the seq at which the alert ellipse is forecast to
     /// cross the radius if the last step's speed and turn rate continue; null when it is
-    /// already past the radius or does not cross within the forecast horizon.
+    /// already past the radius or does not cross within the forecast horizon. Inside a `steps`
+    /// batch only the last moments carry it (a forecast costs up to the horizon in model
+    /// steps, so each message pays for at most one).
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<u64>)]
     pub forecast_step: Option<Option<u64>>,
@@ -291,7 +293,8 @@ pub struct AlertMessage {
     pub confidence: f64,
     pub semi_major: f64,
     pub exceeded: bool,
-    /// The forecast crossing seq, when back below the radius (null otherwise).
+    /// The forecast crossing seq, when back below the radius (null otherwise, and inside a
+    /// `steps` batch, whose last moments carry the forecast).
     pub forecast_step: Option<u64>,
 }
 

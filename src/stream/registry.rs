@@ -28,6 +28,9 @@ pub fn lock(session: &SharedSession) -> MutexGuard<'_, StreamSession> {
     session.lock().unwrap_or_else(|p| p.into_inner())
 }
 
+/// How long a session that never received a step stays resumable (at most the TTL).
+pub const EMPTY_SESSION_TTL: Duration = Duration::from_secs(10);
+
 struct Slot {
     session: SharedSession,
     owner: Option<Owner>,
@@ -161,7 +164,14 @@ impl SessionRegistry {
     fn sweep_locked(&self, slots: &mut HashMap<String, Slot>, now: Instant) -> Vec<String> {
         let expired: Vec<String> = slots
             .iter()
-            .filter(|(_, s)| s.detached_at.is_some_and(|t| now.duration_since(t) >= self.ttl))
+            .filter(|(_, s)| {
+                s.detached_at.is_some_and(|t| {
+                    // A session that never got a step has nothing worth keeping: holding it
+                    // for the whole TTL let start-then-disconnect connections fill the cap.
+                    let ttl = if lock(&s.session).last_seq() == 0 { self.ttl.min(EMPTY_SESSION_TTL) } else { self.ttl };
+                    now.duration_since(t) >= ttl
+                })
+            })
             .map(|(k, _)| k.clone())
             .collect();
         for k in &expired {

@@ -167,6 +167,10 @@ pub struct StreamSession {
     /// The last applied step and its noise: what the forecast assumes continues.
     last_step: Option<(Step, StepNoise)>,
     alert: AlertState,
+    /// Inside a `steps` batch: reports and alerts leave the forecast out (it costs up to the
+    /// horizon in model steps); the batch's last moments carry it, so one message costs at
+    /// most one forecast however many reports it makes.
+    in_batch: bool,
     /// Set by the owner of the clock (the connection), read by the fleet view.
     pub updated_unix_ms: u64,
     /// Fleet-wide change counter at this session's last change (see the registry).
@@ -187,6 +191,7 @@ impl StreamSession {
             last_seq: 0,
             last_step: None,
             alert: AlertState::default(),
+            in_batch: false,
             updated_unix_ms: 0,
             version: 0,
         }
@@ -274,7 +279,13 @@ impl StreamSession {
             Admission::Apply { .. } => m.seq,
         };
         let step = Step { v: m.v, theta: m.theta, beta: m.beta };
+        let (saved, replies) = (self.clone(), out.len());
         self.advance(&step, &noise, out);
+        if self.overflowed() {
+            *self = saved;
+            out.truncate(replies);
+            return Err(overflow("/v", m.seq));
+        }
         debug_assert_eq!(self.last_seq, seq_field);
         Ok(())
     }
@@ -308,11 +319,26 @@ impl StreamSession {
         };
         let default = self.config.noise.step_noise();
         let mut reported = false;
+        let (saved, replies) = (self.clone(), out.len());
+        self.in_batch = true;
         for i in skip..n {
             reported = self.advance(&batch.step(i), &batch.noise(i, &default), out);
+            if self.overflowed() {
+                let seq = self.last_seq;
+                *self = saved;
+                out.truncate(replies);
+                return Err(overflow(&format!("/v/{i}"), seq));
+            }
         }
+        self.in_batch = false;
         if !reported {
             out.push(self.moments_message());
+        } else if self.config.alert.is_some() {
+            // The last report of the batch is this seq's moments: give it the forecast.
+            let forecast = self.forecast();
+            if let Some(ServerMessage::Moments(m)) = out.last_mut() {
+                m.forecast_step = Some(forecast);
+            }
         }
         Ok(())
     }
@@ -367,6 +393,17 @@ impl StreamSession {
         }
     }
 
+    /// Did the last step overflow a model's moments or the nominal pose (JSON has no infinity,
+    /// so such a state could not be reported, nor alerted on)?
+    fn overflowed(&self) -> bool {
+        let n = &self.nominal;
+        !(n.x.is_finite() && n.y.is_finite() && n.heading.is_finite())
+            || self.propagators.iter().any(|p| {
+                let m = p.moments();
+                ![m.mean_x, m.mean_y, m.var_x, m.var_y, m.cov_xy.unwrap_or(0.0)].iter().all(|x| x.is_finite())
+            })
+    }
+
     /// The semi-major axis the alert compares with its radius (one function for the alert and
     /// the forecast, so that the forecast predicts exactly what the alert will do).
     fn lead_semi_major(model: &Propagator, alert: &AlertSpec) -> f64 {
@@ -386,7 +423,7 @@ impl StreamSession {
             return;
         }
         self.alert.exceeded = exceeded;
-        let forecast_step = if exceeded { None } else { self.forecast() };
+        let forecast_step = if exceeded || self.in_batch { None } else { self.forecast() };
         out.push(ServerMessage::Alert(AlertMessage {
             seq: self.last_seq,
             model,
@@ -431,9 +468,18 @@ impl StreamSession {
         let confidence = self.config.confidence;
         let models: BTreeMap<ModelKind, ModelMoments> =
             self.propagators.iter().map(|p| (p.kind(), ModelMoments::new(&p.moments(), confidence))).collect();
-        let forecast_step = self.config.alert.map(|_| self.forecast());
+        let forecast_step = if self.in_batch { None } else { self.config.alert.map(|_| self.forecast()) };
         ServerMessage::Moments(MomentsMessage { seq: self.last_seq, models, nominal: self.nominal(), forecast_step })
     }
+}
+
+/// The refusal of a step whose moments overflow; nothing of its message was applied.
+fn overflow(pointer: &str, seq: u64) -> ErrorMessage {
+    ErrorMessage::new(
+        "invalid_field",
+        pointer,
+        format!("the moments overflow at seq {seq} ({pointer} is too large): the steps or noise are too large"),
+    )
 }
 
 /// A position covariance must be finite, symmetric and positive semi-definite.

@@ -402,3 +402,545 @@ async fn kill_9_mid_job_loses_no_finished_job_and_keeps_the_store_intact() {
     let resumed = wait_for_job(&client, &server.url(&long_path), 240).await;
     assert_eq!(resumed["status"], "succeeded", "{resumed}");
 }
+
+// ---- issue 12: denial of service, SSRF, bounded resources (one test per finding) ----
+
+/// The latency of one `/healthz` (panics if it fails).
+async fn healthz_latency(client: &reqwest::Client, base: &str) -> std::time::Duration {
+    let t0 = std::time::Instant::now();
+    let r = client.get(format!("{base}/healthz")).send().await.expect("healthz");
+    assert_eq!(r.status(), 200);
+    t0.elapsed()
+}
+
+/// Finding 1: a batch of distinct steps with an alert that never fires paid one full-horizon
+/// forecast per report (1,000 × 100,000 model steps on the runtime). Now only the batch's last
+/// moments carry the forecast (one forecast per message), and it is the same forecast a single
+/// step message gives.
+#[tokio::test]
+async fn a_batch_with_an_alert_pays_for_one_forecast_not_one_per_report() {
+    let app = spawn_app_with(|_| {}).await;
+    let mut c = crate::ws::WsClient::stream(&app).await;
+    c.start("forecast-dos", json!({"report_every": 1, "alert": {"radius_m": 1.0e6}})).await;
+    let n = 3000;
+    let theta: Vec<f64> = (0..n).map(|i| 1e-4 * i as f64).collect();
+    let batch = json!({"type": "steps", "first_seq": 1, "v": vec![1.0; n], "theta": theta});
+    let base = format!("http://{}", app.addr);
+    let client = reqwest::Client::new();
+    c.send(&batch).await;
+    let mut moments = Vec::new();
+    while moments.len() < n {
+        let m = c.recv().await;
+        assert_eq!(m["type"], "moments", "{m}");
+        moments.push(m);
+    }
+    // The health probe answers promptly right after (it queued behind the batch before).
+    let latency = healthz_latency(&client, &base).await;
+    assert!(latency < std::time::Duration::from_secs(2), "healthz took {latency:?}");
+    for m in &moments[..n - 1] {
+        assert!(m.get("forecast_step").is_none(), "an intermediate report carries a forecast: {m}");
+    }
+    let last = &moments[n - 1];
+    assert_eq!(last["seq"], n as u64);
+    assert!(last.get("forecast_step").is_some_and(Value::is_null), "radius never reached: {last}");
+    // A single step message still carries the forecast.
+    c.send(&json!({"type": "step", "seq": n + 1, "v": 1.0, "theta": 0.0})).await;
+    let m = c.recv().await;
+    assert!(m.get("forecast_step").is_some_and(Value::is_null), "{m}");
+    app.stop().await;
+}
+
+/// Send raw bytes on a fresh TCP connection and read what comes back within `wait` (the
+/// bytes read so far if the server does not close).
+async fn raw_exchange(addr: std::net::SocketAddr, head: &[u8], wait: std::time::Duration) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    s.write_all(head).await.unwrap();
+    let mut buf = Vec::new();
+    let _ = tokio::time::timeout(wait, async {
+        let mut chunk = [0u8; 4096];
+        loop {
+            match s.read(&mut chunk).await {
+                Ok(0) | Err(_) => break,
+                Ok(n) => {
+                    buf.extend_from_slice(&chunk[..n]);
+                    if buf.windows(4).any(|w| w == b"\r\n\r\n") {
+                        break;
+                    }
+                }
+            }
+        }
+    })
+    .await;
+    String::from_utf8_lossy(&buf).into_owned()
+}
+
+/// Finding 3: an `Upgrade: websocket` header on a plain POST skipped the request timeout,
+/// so a trickled body held the request forever. Now it times out like any other.
+#[tokio::test]
+async fn an_upgrade_header_on_a_plain_post_does_not_skip_the_timeout() {
+    let app = spawn_app_with(|c| c.request_timeout_s = 1).await;
+    let head = b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+        Connection: Upgrade\r\nUpgrade: websocket\r\nContent-Length: 1000\r\n\r\n{\"trajectory\":";
+    let reply = raw_exchange(app.addr, head, std::time::Duration::from_secs(8)).await;
+    assert!(reply.starts_with("HTTP/1.1 408"), "no timeout: {reply:?}");
+    app.stop().await;
+}
+
+/// Finding 8: every distinct HTTP method became a metric label (5,000 random methods grew
+/// `/metrics` to 104 MB). Unknown methods are `method="other"` now.
+#[tokio::test]
+async fn random_http_methods_do_not_grow_the_metric_labels() {
+    let app = spawn_app_with(|_| {}).await;
+    for i in 0..20 {
+        let name = format!("X{i}{}", "Q".repeat(300));
+        let method = reqwest::Method::from_bytes(name.as_bytes()).unwrap();
+        let r = app.client.request(method, app.url("/v1/predictions")).send().await.unwrap();
+        assert!(r.status().is_client_error(), "{}", r.status());
+    }
+    let text = app.client.get(app.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(!text.contains("QQQQ"), "a raw method is a label");
+    assert!(text.contains(r#"method="other""#), "unknown methods are counted as other");
+    app.stop().await;
+}
+
+/// A local HTTP server answering every request with `reply`; counts the requests it got.
+async fn counting_server(reply: String) -> (std::net::SocketAddr, std::sync::Arc<std::sync::atomic::AtomicUsize>) {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let hits = std::sync::Arc::new(AtomicUsize::new(0));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let counter = hits.clone();
+    tokio::spawn(async move {
+        while let Ok((mut s, _)) = listener.accept().await {
+            counter.fetch_add(1, Ordering::SeqCst);
+            let reply = reply.clone();
+            tokio::spawn(async move {
+                let mut buf = vec![0u8; 65536];
+                let _ = tokio::time::timeout(std::time::Duration::from_millis(500), s.read(&mut buf)).await;
+                let _ = s.write_all(reply.as_bytes()).await;
+                let _ = s.shutdown().await;
+            });
+        }
+    });
+    (addr, hits)
+}
+
+fn small_job() -> Value {
+    json!({"trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.01, 0.02]}, "runs": 100, "seed": 1})
+}
+
+/// Finding 4: an allowed host answering 302/307 made the server call another (here: a
+/// `localhost` port); and a name resolving to loopback was reached. Neither happens now.
+#[tokio::test]
+async fn callbacks_follow_no_redirect_and_reach_no_private_name() {
+    use std::sync::atomic::Ordering;
+    let ok = "HTTP/1.1 200 OK\r\ncontent-length: 0\r\nconnection: close\r\n\r\n".to_owned();
+    let (inner, inner_hits) = counting_server(ok.clone()).await;
+    let redirect = format!(
+        "HTTP/1.1 307 Temporary Redirect\r\nlocation: http://localhost:{}/stolen\r\ncontent-length: 0\r\nconnection: close\r\n\r\n",
+        inner.port()
+    );
+    let (outer, outer_hits) = counting_server(redirect).await;
+    let app = spawn_app_with(|c| c.callback_allow_hosts = vec!["127.0.0.1".into(), "localhost".into()]).await;
+    for url in [format!("http://127.0.0.1:{}/hook", outer.port()), format!("http://localhost:{}/hook", inner.port())] {
+        let mut body = small_job();
+        body["callback_url"] = json!(url);
+        let res = app.post_json("/v1/jobs", &body).await;
+        assert_eq!(res.status(), 202);
+        let id = res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
+        wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{id}")), 30).await;
+    }
+    // The allowed IP literal got its callback (once: a redirect is not retried)...
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+    while outer_hits.load(Ordering::SeqCst) == 0 && std::time::Instant::now() < deadline {
+        tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+    }
+    tokio::time::sleep(std::time::Duration::from_secs(2)).await;
+    assert_eq!(outer_hits.load(Ordering::SeqCst), 1, "the allowed host is called once");
+    // ...and neither the redirect target nor the loopback name was reached.
+    assert_eq!(inner_hits.load(Ordering::SeqCst), 0, "a redirect or a private name was followed");
+    app.stop().await;
+}
+
+/// Finding 12: of concurrent submissions refused with 429, some left `failed` rows ("the job
+/// queue was full") the client never learned of. A refused job leaves no row.
+#[tokio::test]
+async fn refused_submissions_leave_no_rows() {
+    let app = spawn_app_with(|c| {
+        c.job_queue = 2;
+        c.job_concurrency = 1;
+    })
+    .await;
+    let mut big = small_job();
+    big["runs"] = json!(200_000);
+    big["trajectory"] = json!({"v": vec![1.0; 2000], "theta": vec![0.001; 2000]});
+    let mut tasks = Vec::new();
+    for _ in 0..40 {
+        let (client, url, body) = (app.client.clone(), app.url("/v1/jobs"), big.clone());
+        tasks.push(tokio::spawn(async move {
+            let res = client.post(url).json(&body).send().await.unwrap();
+            let status = res.status().as_u16();
+            let v: Value = res.json().await.unwrap();
+            (status, v["id"].as_str().map(str::to_owned))
+        }));
+    }
+    let mut accepted = std::collections::HashSet::new();
+    let mut refused = 0;
+    for t in tasks {
+        match t.await.unwrap() {
+            (202, Some(id)) => {
+                accepted.insert(id);
+            }
+            (429, _) => refused += 1,
+            other => panic!("unexpected {other:?}"),
+        }
+    }
+    assert!(refused > 0, "the queue of 2 refused none of 40");
+    let page: Value = app.client.get(app.url("/v1/jobs?limit=100")).send().await.unwrap().json().await.unwrap();
+    let listed: std::collections::HashSet<String> =
+        page["jobs"].as_array().unwrap().iter().map(|j| j["id"].as_str().unwrap().to_owned()).collect();
+    assert_eq!(listed, accepted, "rows the clients were never told of");
+    app.stop().await;
+}
+
+/// A job whose stored request is about `steps` × 40 bytes.
+fn job_of(steps: usize) -> Value {
+    let theta: Vec<f64> = (0..steps).map(|i| 1e-3 * (i % 97) as f64 + 1e-9 * i as f64).collect();
+    json!({"trajectory": {"v": vec![1.2345678901; steps], "theta": theta}, "runs": 100, "seed": 3})
+}
+
+async fn server_result(dir: &std::path::Path) -> Result<(), String> {
+    let mut config = driftcast::config::ServeConfig::defaults();
+    config.data_dir = dir.to_path_buf();
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    // A healthy store starts and serves: stop it at once.
+    driftcast::server::run(listener, config, async {}).await.map_err(|e| e.to_string())
+}
+
+/// Finding 9: a store truncated to 0 bytes came up empty and ready (every job gone, nothing
+/// logged); one with garbage in the middle came up ready and failed every read. Both are
+/// refused at start now, with what to do.
+#[tokio::test]
+async fn a_damaged_store_is_refused_at_start() {
+    for damage in ["truncate", "garbage"] {
+        let app = spawn_app_with(|_| {}).await;
+        for _ in 0..6 {
+            let res = app.post_json("/v1/jobs", &job_of(3000)).await;
+            assert_eq!(res.status(), 202);
+            let id = res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
+            wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{id}")), 60).await;
+        }
+        let dir = app.data_dir.path().to_path_buf();
+        let keep = tempfile::tempdir().unwrap();
+        let copy = keep.path().join("data");
+        // Copied while the server idles (every job ended): its folder goes with it on stop.
+        std::fs::create_dir(&copy).unwrap();
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let entry = entry.unwrap();
+            std::fs::copy(entry.path(), copy.join(entry.file_name())).unwrap();
+        }
+        app.stop().await;
+        let file = copy.join("jobs.sqlite3");
+        // Fold the write-ahead log into the file, so that the damage below hits the only copy.
+        let conn = rusqlite::Connection::open(&file).unwrap();
+        conn.query_row("PRAGMA wal_checkpoint(TRUNCATE)", [], |_| Ok(())).unwrap();
+        conn.pragma_update(None, "journal_mode", "DELETE").unwrap();
+        drop(conn);
+        // Intact, it starts (on a second copy: a started server keeps its file open).
+        let intact = keep.path().join("intact");
+        std::fs::create_dir(&intact).unwrap();
+        for name in ["jobs.sqlite3", "jobs.sqlite3.held"] {
+            std::fs::copy(copy.join(name), intact.join(name)).unwrap();
+        }
+        assert_eq!(server_result(&intact).await, Ok(()), "the intact store starts");
+        let len = std::fs::metadata(&file).unwrap().len();
+        assert!(len > 8 * 4096, "{len} bytes");
+        match damage {
+            "truncate" => std::fs::write(&file, b"").unwrap(),
+            _ => {
+                use std::io::{Seek, SeekFrom, Write};
+                let mut f = std::fs::OpenOptions::new().write(true).open(&file).unwrap();
+                f.seek(SeekFrom::Start(4096)).unwrap();
+                f.write_all(&vec![0xA5u8; 3 * 4096]).unwrap();
+            }
+        }
+        let err = server_result(&copy).await.expect_err(damage);
+        assert!(err.contains("damaged") && err.contains("backup"), "{damage}: {err}");
+    }
+}
+
+/// Finding 10: on a full disk submissions got a generic 500 and `/readyz` stayed 200. Now a
+/// job that cannot be stored is a 507 problem (and leaves no row), and readiness turns 503.
+/// The full disk is SQLite's page limit (`--store-max-bytes`), which fails writes the same way.
+#[tokio::test]
+async fn a_full_store_answers_507_and_turns_unready() {
+    let app = spawn_app_with(|c| {
+        c.store_max_bytes = Some(600 * 1024);
+        c.job_queue = 64;
+    })
+    .await;
+    assert_eq!(app.client.get(app.url("/readyz")).send().await.unwrap().status(), 200);
+    let mut accepted = Vec::new();
+    let mut full = None;
+    for _ in 0..40 {
+        let res = app.post_json("/v1/jobs", &job_of(3000)).await;
+        match res.status().as_u16() {
+            202 => accepted.push(res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned()),
+            507 => {
+                assert_eq!(res.headers()["content-type"], "application/problem+json");
+                full = Some(res.json::<Value>().await.unwrap());
+                break;
+            }
+            other => panic!("{other}: {}", res.text().await.unwrap()),
+        }
+    }
+    let full = full.expect("the store never filled");
+    assert_eq!(full["status"], 507, "{full}");
+    let ready = app.client.get(app.url("/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), 503, "readiness while writes fail");
+    // Every accepted job is there, and the refused one left nothing.
+    let page: Value = app.client.get(app.url("/v1/jobs?limit=100")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(page["jobs"].as_array().unwrap().len(), accepted.len());
+    for id in &accepted {
+        let r = app.client.get(app.url(&format!("/v1/jobs/{id}"))).send().await.unwrap();
+        assert_eq!(r.status(), 200);
+    }
+    app.stop().await;
+}
+
+/// Finding 13: a stream step whose moments overflow (`v = 1e308`) was applied, and replies
+/// carried `var_x: null`. It is refused now, naming the field, and nothing of it applies.
+#[tokio::test]
+async fn stream_steps_whose_moments_overflow_are_refused() {
+    let app = spawn_app_with(|_| {}).await;
+    let mut c = crate::ws::WsClient::stream(&app).await;
+    c.start("overflow", json!({"alert": {"radius_m": 5.0}})).await;
+    c.send(&json!({"type": "step", "seq": 1, "v": 1e308, "theta": 0.0})).await;
+    let e = c.recv().await;
+    assert_eq!((e["type"].as_str(), e["field"].as_str()), (Some("error"), Some("/v")), "{e}");
+    c.send(&json!({"type": "steps", "first_seq": 1, "v": [1.0, 1e308], "theta": [0.0, 0.0]})).await;
+    let e = c.recv().await;
+    assert_eq!((e["type"].as_str(), e["field"].as_str()), (Some("error"), Some("/v/1")), "{e}");
+    // Nothing applied: seq 1 is still next, and the moments are numbers.
+    c.send(&json!({"type": "step", "seq": 1, "v": 1.0, "theta": 0.0})).await;
+    let m = c.recv().await;
+    assert_eq!(m["seq"], 1, "{m}");
+    assert!(m["models"]["exact"]["var_x"].is_f64(), "{m}");
+    app.stop().await;
+}
+
+/// Finding 15 (the smaller ones): a 256-byte path segment was a 500; a gzip body was parsed
+/// as plain JSON; an over-limit Content-Length was read before the 413; bad `/v1/jobs` query
+/// parameters were titled "Malformed JSON".
+#[tokio::test]
+async fn smaller_refusals_are_the_right_4xx() {
+    let app = spawn_app_with(|c| c.max_body_bytes = 1024).await;
+    let long = format!("/{}", "a".repeat(300));
+    let r = app.client.get(app.url(&long)).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    assert_eq!(r.headers()["content-type"], "application/problem+json");
+    let r = app
+        .client
+        .post(app.url("/v1/predictions"))
+        .header("content-type", "application/json")
+        .header("content-encoding", "gzip")
+        .body(vec![0x1f, 0x8b, 8, 0, 0, 0, 0, 0])
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 415);
+    // 413 before the body: the server answers though not a byte of the body is sent.
+    let head =
+        b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 999999\r\n\r\n";
+    let reply = raw_exchange(app.addr, head, std::time::Duration::from_secs(5)).await;
+    assert!(reply.starts_with("HTTP/1.1 413"), "{reply:?}");
+    let r = app.client.get(app.url("/v1/jobs?limit=abc")).send().await.unwrap();
+    assert_eq!(r.status(), 400);
+    let p: Value = r.json().await.unwrap();
+    assert_eq!(p["title"], "Bad query parameter", "{p}");
+    assert_eq!(p["errors"][0]["pointer"], "/limit", "{p}");
+    app.stop().await;
+}
+
+/// Finding 2: a connection that never completes its request head, or idles after a request,
+/// was held forever. Both are closed after the header-read timeout now; and past the
+/// connection cap a new connection is told 503 instead of waiting in the backlog.
+#[tokio::test]
+async fn slow_or_idle_connections_are_closed_and_connections_capped() {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let app = spawn_app_with(|c| {
+        c.header_read_timeout_s = 1;
+        c.max_connections = 4;
+    })
+    .await;
+    // Partial head: closed (hyper answers 408 or just closes) within the timeout.
+    let mut partial = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+    partial.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n").await.unwrap();
+    let mut buf = Vec::new();
+    let read = tokio::time::timeout(std::time::Duration::from_secs(5), partial.read_to_end(&mut buf)).await;
+    assert!(read.is_ok(), "a partial request head was held open");
+    // Idle keep-alive after a request: closed too.
+    let mut idle = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+    idle.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
+    let mut buf = Vec::new();
+    let read = tokio::time::timeout(std::time::Duration::from_secs(5), idle.read_to_end(&mut buf)).await;
+    assert!(read.is_ok(), "an idle keep-alive connection was held open");
+    assert!(String::from_utf8_lossy(&buf).starts_with("HTTP/1.1 200"));
+    // The cap: 4 silent connections hold every slot; the fifth is told 503 at once.
+    let mut held = Vec::new();
+    for _ in 0..4 {
+        held.push(tokio::net::TcpStream::connect(app.addr).await.unwrap());
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    let reply =
+        raw_exchange(app.addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n", std::time::Duration::from_secs(3)).await;
+    assert!(reply.starts_with("HTTP/1.1 503"), "{reply:?}");
+    drop(held);
+    // Freed by the timeout, the server serves again.
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    assert_eq!(app.client.get(app.url("/healthz")).send().await.unwrap().status(), 200);
+    app.stop().await;
+}
+
+/// Finding 15: start-then-disconnect connections filled `--stream-max-sessions` for the whole
+/// session TTL (600 s). Sessions that never received a step expire after 10 s now, while a
+/// session with steps keeps its TTL.
+#[tokio::test]
+async fn sessions_without_steps_expire_quickly() {
+    let app = spawn_app_with(|c| c.stream_max_sessions = 3).await;
+    let mut kept = crate::ws::WsClient::stream(&app).await;
+    kept.start("kept", json!({})).await;
+    kept.send(&json!({"type": "step", "seq": 1, "v": 1.0, "theta": 0.0})).await;
+    kept.recv().await;
+    drop(kept);
+    for i in 0..2 {
+        let mut c = crate::ws::WsClient::stream(&app).await;
+        c.start(&format!("empty-{i}"), json!({})).await;
+    }
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let mut real = crate::ws::WsClient::stream(&app).await;
+    real.send(&json!({"type": "start", "vehicle_id": "real"})).await;
+    assert_eq!(real.recv().await["code"], "too_many_sessions");
+    tokio::time::sleep(driftcast::stream::registry::EMPTY_SESSION_TTL + std::time::Duration::from_millis(500)).await;
+    let mut real = crate::ws::WsClient::stream(&app).await;
+    real.start("real", json!({})).await;
+    // The session with a step is still resumable.
+    let mut again = crate::ws::WsClient::stream(&app).await;
+    let started = again.start("kept", json!({})).await;
+    assert_eq!((started["resumed"].as_bool(), started["seq"].as_u64()), (Some(true), Some(1)));
+    app.stop().await;
+}
+
+/// Finding 14: serde read positional arrays as structs: `"noise": [0.5, 0.1]` acted as
+/// `{"sigma_v": 0.5, "sigma_theta": 0.1}`, `"trajectory": [[1], [0], …]` was a prediction, a
+/// stream `start` took `"alert": [5]`. Only JSON objects are objects now, at every level.
+#[tokio::test]
+async fn positional_arrays_are_not_objects() {
+    let app = spawn_app_with(|_| {}).await;
+    let traj = json!({"v": [1.0, 1.0], "theta": [0.0, 0.1]});
+    for (body, pointer) in [
+        (json!({"trajectory": traj, "noise": [0.5, 0.1]}), "/noise"),
+        (json!({"trajectory": [[1], [0], null, null, null, null, null, null, null, null]}), "/trajectory"),
+        (json!({"trajectory": {"steps": [[1, 0]]}}), "/trajectory/steps/0"),
+    ] {
+        for path in ["/v1/predictions", "/v1/jobs"] {
+            let res = app.post_json(path, &body).await;
+            assert!(res.status().is_client_error(), "{path} {body}: {}", res.status());
+            let p: Value = res.json().await.unwrap();
+            assert_eq!(p["errors"][0]["pointer"], pointer, "{path} {body}: {p}");
+        }
+    }
+    let mut c = crate::ws::WsClient::stream(&app).await;
+    c.send(&json!({"type": "start", "vehicle_id": "arr", "alert": [5]})).await;
+    let e = c.recv().await;
+    assert_eq!((e["type"].as_str(), e["field"].as_str()), (Some("error"), Some("/alert")), "{e}");
+    app.stop().await;
+}
+
+/// Finding 6: nothing was ever deleted, and a listing read every row's request, checkpoint and
+/// result. An ended job can be deleted now (a running one is cancelled by `DELETE`, or by
+/// `POST …/cancel`), ended jobs expire after `--job-retention`, and `/metrics` has the store's
+/// size.
+#[tokio::test]
+async fn ended_jobs_can_be_deleted_and_expire() {
+    let app = spawn_app_with(|c| c.job_retention_s = 2).await;
+    let mut ids = Vec::new();
+    for _ in 0..2 {
+        let res: Value = app.post_json("/v1/jobs", &small_job()).await.json().await.unwrap();
+        let id = res["id"].as_str().unwrap().to_owned();
+        wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{id}")), 30).await;
+        ids.push(id);
+    }
+    let r = app.client.post(app.url(&format!("/v1/jobs/{}/cancel", ids[0]))).send().await.unwrap();
+    assert_eq!(r.status(), 409, "an ended job cannot be cancelled");
+    let r = app.client.delete(app.url(&format!("/v1/jobs/{}", ids[0]))).send().await.unwrap();
+    assert_eq!(r.status(), 204);
+    let r = app.client.get(app.url(&format!("/v1/jobs/{}", ids[0]))).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    let metrics = app.client.get(app.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("driftcast_job_store_bytes "), "store size in /metrics");
+    // The retention (2 s) removes the other one.
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(15);
+    loop {
+        let r = app.client.get(app.url(&format!("/v1/jobs/{}", ids[1]))).send().await.unwrap();
+        if r.status() == 404 {
+            break;
+        }
+        assert!(std::time::Instant::now() < deadline, "the ended job outlived its retention");
+        tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    }
+    app.stop().await;
+}
+
+/// Finding 5: predictions amplify memory ~50× (a 6.5 MB body peaked at 344 MB) with no bound
+/// on how many run at once, and their responses were compressed on the runtime. Each now
+/// reserves 64 × its body from `--prediction-memory-budget-bytes` before its body is read
+/// (503 + Retry-After when spent, released once the response is sent), and large responses
+/// are gzipped by the handler off the runtime.
+#[tokio::test]
+async fn predictions_reserve_memory_and_compress_off_the_runtime() {
+    use tokio::io::AsyncWriteExt;
+    let app = spawn_app_with(|c| c.prediction_memory_budget_bytes = 64 << 20).await;
+    // A trickled 1 MiB body reserves the whole 64 MiB budget while it is in flight.
+    let mut slow = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+    slow.write_all(b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1048576\r\n\r\n{\"trajectory\":").await.unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let small = json!({"trajectory": {"v": [1.0, 1.0], "theta": [0.0, 0.1]}});
+    let r = app.post_json("/v1/predictions", &small).await;
+    assert_eq!(r.status(), 503, "the budget is spent");
+    assert_eq!(r.headers()["retry-after"], "1");
+    drop(slow);
+    tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+    let r = app.post_json("/v1/predictions", &small).await;
+    assert_eq!(r.status(), 200, "released when the request ended");
+    // A large response comes gzipped (by the handler), and decodes to the prediction.
+    let n = 20_000;
+    let big = json!({"trajectory": {"v": vec![1.0; n], "theta": vec![0.001; n]}});
+    let r =
+        app.client.post(app.url("/v1/predictions")).header("accept-encoding", "gzip").json(&big).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["content-encoding"], "gzip");
+    let bytes = r.bytes().await.unwrap();
+    let mut text = String::new();
+    std::io::Read::read_to_string(&mut flate2::read::GzDecoder::new(&bytes[..]), &mut text).unwrap();
+    let v: Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["step"].as_array().unwrap().len(), n);
+    app.stop().await;
+}
+
+/// Finding 15: a vehicle named `events` could not be fetched (the fleet socket's route).
+#[tokio::test]
+async fn a_vehicle_named_events_can_be_fetched() {
+    let app = spawn_app_with(|_| {}).await;
+    let r = app.client.get(app.url("/v1/vehicles/events")).send().await.unwrap();
+    assert_eq!(r.status(), 426, "no such vehicle: still the socket's route");
+    let mut c = crate::ws::WsClient::stream(&app).await;
+    c.start("events", json!({})).await;
+    let r = app.client.get(app.url("/v1/vehicles/events")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["vehicle_id"], "events", "{v}");
+    app.stop().await;
+}

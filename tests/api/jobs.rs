@@ -137,7 +137,8 @@ async fn cancelling_stops_a_running_job_within_a_second() {
     assert!(asked.elapsed() < std::time::Duration::from_secs(1), "took {:?}", asked.elapsed());
     assert_eq!(done["status"], "cancelled");
     assert!(done["progress"]["runs_done"].as_u64().unwrap() < 1_000_000);
-    let again = app.client.delete(&url).send().await.unwrap();
+    // Cancelling an ended job is a conflict (DELETE would now delete it: issue 12, finding 6).
+    let again = app.client.post(format!("{url}/cancel")).send().await.unwrap();
     assert_eq!(again.status(), 409);
     assert_eq!(again.headers()["content-type"], "application/problem+json");
     app.stop().await;
