@@ -8,8 +8,8 @@ use tokio::sync::oneshot;
 pub struct TestApp {
     pub addr: SocketAddr,
     pub client: reqwest::Client,
-    /// Keeps the data folder alive for the app's lifetime.
-    pub data_dir: tempfile::TempDir,
+    /// Keeps the data folder alive for the app's lifetime (never read: dropping it deletes it).
+    _data_dir: tempfile::TempDir,
     shutdown: Option<oneshot::Sender<()>>,
     server: Option<tokio::task::JoinHandle<std::io::Result<()>>>,
 }
@@ -51,7 +51,7 @@ pub async fn spawn_app_with(adjust: impl FnOnce(&mut ServeConfig)) -> TestApp {
     let server = tokio::spawn(driftcast::server::run(listener, config, async {
         let _ = rx.await;
     }));
-    TestApp { addr, client: reqwest::Client::new(), data_dir, shutdown: Some(tx), server: Some(server) }
+    TestApp { addr, client: reqwest::Client::new(), _data_dir: data_dir, shutdown: Some(tx), server: Some(server) }
 }
 
 /// The repository's test data folder.
@@ -70,7 +70,9 @@ impl ServerProcess {
     pub async fn start(data_dir: &std::path::Path, env: &[(&str, &str)]) -> Self {
         let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
         let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_driftcast"));
+        // In its data folder, away from the repository, as an installed binary runs.
         cmd.arg("serve")
+            .current_dir(data_dir)
             .env("DRIFTCAST_ADDR", format!("127.0.0.1:{port}"))
             .env("DRIFTCAST_DATA_DIR", data_dir)
             .env("RUST_LOG", "warn")
@@ -78,7 +80,7 @@ impl ServerProcess {
         for (k, v) in env {
             cmd.env(k, v);
         }
-        let child = cmd.spawn().expect("start driftcast");
+        let mut child = cmd.spawn().expect("start driftcast");
         let base = format!("http://127.0.0.1:{port}");
         let client = reqwest::Client::new();
         for _ in 0..200 {
@@ -87,6 +89,8 @@ impl ServerProcess {
             }
             tokio::time::sleep(std::time::Duration::from_millis(50)).await;
         }
+        let _ = child.kill();
+        let _ = child.wait();
         panic!("driftcast did not come up on {base}");
     }
 
