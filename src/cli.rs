@@ -22,6 +22,9 @@ pub struct Cli {
     pub serve: ServeConfig,
 }
 
+// Parsed once per process: the size of the `Serve` variant (the whole configuration) costs
+// nothing worth a box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 pub enum Command {
     /// Run the HTTP/WebSocket service (the default).

@@ -391,7 +391,7 @@ async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
     let mut last_sent = tokio::time::Instant::now();
     let mut keep_alive = super::stream::KeepAlive::new(&state.config);
     loop {
-        let (due, idle) = keep_alive.next();
+        let (due, idle) = keep_alive.due();
         tokio::select! {
             () = tokio::time::sleep_until(due) => {
                 if idle {

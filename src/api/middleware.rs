@@ -181,7 +181,7 @@ pub async fn prediction_budget(State(budget): State<Arc<MemoryBudget>>, req: Req
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(budget.max_body as u64);
-    let need = ((declared.saturating_mul(PREDICTION_AMPLIFICATION)) >> 20).clamp(1, u64::from(budget.total_mib)) as u32;
+    let need = (declared.saturating_mul(PREDICTION_AMPLIFICATION) >> 20).clamp(1, u64::from(budget.total_mib)) as u32;
     let Ok(permit) = budget.permits.clone().try_acquire_many_owned(need) else {
         tracing::warn!(need_mib = need, "prediction refused: the memory budget is in use");
         let mut response = ApiError::Unavailable(

@@ -200,7 +200,7 @@ impl KeepAlive {
 
     /// When something is due, and whether it is the idle verdict (else a ping). Sleep until
     /// then with `sleep_until`; after sending a ping call [`pinged`](Self::pinged).
-    pub(super) fn next(&self) -> (Instant, bool) {
+    pub(super) fn due(&self) -> (Instant, bool) {
         let idle_at = self.last_heard + self.idle_after;
         if self.next_ping < idle_at {
             (self.next_ping, false)

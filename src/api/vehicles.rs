@@ -122,7 +122,7 @@ async fn serve_fleet_events(socket: WebSocket, state: AppState) {
     }
     let mut keep_alive = super::stream::KeepAlive::new(&state.config);
     let close = loop {
-        let (due, idle) = keep_alive.next();
+        let (due, idle) = keep_alive.due();
         tokio::select! {
             biased;
             () = &mut shutdown => break Some((close_code::GOING_AWAY, "server shutting down")),

@@ -19,6 +19,11 @@ impl TestApp {
         format!("http://{}{path}", self.addr)
     }
 
+    /// The app's data folder (it lives as long as the app).
+    pub fn data_path(&self) -> &std::path::Path {
+        self._data_dir.path()
+    }
+
     pub async fn post_json(&self, path: &str, body: &serde_json::Value) -> reqwest::Response {
         self.client.post(self.url(path)).json(body).send().await.expect("request failed")
     }

@@ -632,7 +632,7 @@ async fn a_damaged_store_is_refused_at_start() {
             let id = res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
             wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{id}")), 60).await;
         }
-        let dir = app.data_dir.path().to_path_buf();
+        let dir = app.data_path().to_path_buf();
         let keep = tempfile::tempdir().unwrap();
         let copy = keep.path().join("data");
         // Copied while the server idles (every job ended): its folder goes with it on stop.
@@ -663,7 +663,7 @@ async fn a_damaged_store_is_refused_at_start() {
                 use std::io::{Seek, SeekFrom, Write};
                 let mut f = std::fs::OpenOptions::new().write(true).open(&file).unwrap();
                 f.seek(SeekFrom::Start(4096)).unwrap();
-                f.write_all(&vec![0xA5u8; 3 * 4096]).unwrap();
+                f.write_all(&[0xA5u8; 3 * 4096]).unwrap();
             }
         }
         let err = server_result(&copy).await.expect_err(damage);
