@@ -38,6 +38,7 @@ channels:
       moments: {$ref: '#/components/messages/moments'}
       ack: {$ref: '#/components/messages/ack'}
       alert: {$ref: '#/components/messages/alert'}
+      localization_alert: {$ref: '#/components/messages/localization_alert'}
       error: {$ref: '#/components/messages/error'}
   jobEvents:
     address: /v1/jobs/{id}/events
@@ -90,6 +91,16 @@ operations:
     channel: {$ref: '#/channels/stream'}
     messages:
       - {$ref: '#/channels/stream/messages/alert'}
+  sendStreamLocalizationAlert:
+    action: send
+    title: The server reports a change of the Autoware-style localization level
+    description: |
+      Sent when the start message has `localization`: whenever the lead model's long-radius or
+      lateral level (ok / warn / error at the thresholds, default Autoware's 1.2/1.5 m and
+      0.25/0.3 m at 3σ) changes, either way.
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/localization_alert'}
   sendJobEvents:
     action: send
     title: The server pushes a job's progress
@@ -214,6 +225,19 @@ components:
             properties:
               type:
                 const: alert
+    localization_alert:
+      name: localization_alert
+      title: Localization alert
+      summary: The lead model's long-radius or lateral level changed.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/LocalizationAlertMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: localization_alert
     error:
       name: error
       title: Error

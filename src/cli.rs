@@ -30,6 +30,8 @@ pub enum Command {
     Predict(PredictArgs),
     /// Print the OpenAPI document.
     Openapi,
+    /// Stream a bag or trajectory file to a running server's /v1/stream, as a fleet logger.
+    Replay(crate::replay::ReplayArgs),
     /// Reproduce the paper's experiment: Monte Carlo vs the three models on KITTI OXTS drives.
     Validate(ValidateArgs),
     /// Probe a running server's `/healthz` (exit 0 if it answers 200, else 1); for container
@@ -140,6 +142,9 @@ pub struct PredictArgs {
     pub confidence: f64,
     #[arg(long, default_value_t = 5_000_000)]
     pub max_steps: usize,
+    /// For a ROS 2 bag (MCAP, recognised by its magic; --format is then ignored).
+    #[command(flatten)]
+    pub bag: crate::replay::BagArgs,
 }
 
 /// Read a trajectory file of any format (a KITTI drive folder works for `kitti_oxts`).
@@ -214,7 +219,11 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
         args.confidence,
     )
     .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
-    let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
+    let trajectory = if crate::replay::is_mcap_file(&args.file) {
+        args.bag.read(&args.file, args.max_steps)?
+    } else {
+        read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?
+    };
     let prediction = predict(&trajectory, &options);
     write_csv(&prediction, out).map_err(|e| e.to_string())
 }
@@ -227,7 +236,18 @@ pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
         header.extend(["ref_x".into(), "ref_y".into()]);
     }
     for kind in p.models.keys() {
-        for col in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "semi_major", "semi_minor", "orientation"] {
+        for col in [
+            "mean_x",
+            "mean_y",
+            "var_x",
+            "var_y",
+            "cov_xy",
+            "semi_major",
+            "semi_minor",
+            "orientation",
+            "long_radius",
+            "lateral",
+        ] {
             header.push(format!("{}_{col}", kind.name()));
         }
     }
@@ -240,14 +260,16 @@ pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
         for s in p.models.values() {
             let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
             row.push_str(&format!(
-                ",{},{},{},{},{cov},{},{},{}",
+                ",{},{},{},{},{cov},{},{},{},{},{}",
                 s.mean_x[j],
                 s.mean_y[j],
                 s.var_x[j],
                 s.var_y[j],
                 s.ellipse.semi_major[j],
                 s.ellipse.semi_minor[j],
-                s.ellipse.orientation[j]
+                s.ellipse.orientation[j],
+                s.localization.long_radius[j],
+                s.localization.lateral[j]
             ));
         }
         writeln!(out, "{row}")?;

@@ -33,6 +33,7 @@ pub mod jobs;
 pub(crate) mod math;
 pub mod model;
 pub mod predict;
+pub mod replay;
 pub mod server;
 pub mod sim;
 pub mod stream;

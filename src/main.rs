@@ -12,6 +12,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
         Some(Command::Validate(args)) => run_validate(args, &mut std::io::stdout().lock()),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
+        Some(Command::Replay(args)) => driftcast::replay::run_replay(args),
         Some(Command::Openapi) => {
             serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
         }

@@ -11,7 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::Trajectory;
 use crate::model::{
-    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, Origin, Propagator, StepNoise,
+    DeadReckoner, Distribution, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig, ModelKind,
+    MomentModel, Moments, Origin, Propagator, StepNoise,
 };
 
 /// Sensor noise: sds per step and the distribution family. Defaults are the paper's Table 2
@@ -77,6 +78,123 @@ pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
     Ok(())
 }
 
+/// The scale and the warn/error thresholds of the Autoware-style localization sizes (the long
+/// radius of the error ellipse and its size lateral to the vehicle, see `model::ellipse`).
+/// Defaults are Autoware `localization_error_monitor`'s: 3σ, 1.2/1.5 m, 0.25/0.3 m.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields, default)]
+pub struct LocalizationSpec {
+    /// Number of standard deviations the sizes are taken at.
+    #[schema(example = 3.0, exclusive_minimum = 0.0)]
+    pub scale: f64,
+    /// Long radius (m) from which the level is `warn`.
+    #[schema(example = 1.2, exclusive_minimum = 0.0)]
+    pub warn_long_radius_m: f64,
+    /// Long radius (m) from which the level is `error`.
+    #[schema(example = 1.5, exclusive_minimum = 0.0)]
+    pub error_long_radius_m: f64,
+    /// Lateral size (m) from which the level is `warn`.
+    #[schema(example = 0.25, exclusive_minimum = 0.0)]
+    pub warn_lateral_m: f64,
+    /// Lateral size (m) from which the level is `error`.
+    #[schema(example = 0.3, exclusive_minimum = 0.0)]
+    pub error_lateral_m: f64,
+}
+
+impl Default for LocalizationSpec {
+    fn default() -> Self {
+        let t = LocalizationThresholds::default();
+        Self {
+            scale: t.scale,
+            warn_long_radius_m: t.warn_long_radius_m,
+            error_long_radius_m: t.error_long_radius_m,
+            warn_lateral_m: t.warn_lateral_m,
+            error_lateral_m: t.error_lateral_m,
+        }
+    }
+}
+
+impl LocalizationSpec {
+    /// Validated; pointers are relative to the spec.
+    pub fn thresholds(&self) -> Result<LocalizationThresholds, FieldError> {
+        let t = LocalizationThresholds {
+            scale: self.scale,
+            warn_long_radius_m: self.warn_long_radius_m,
+            error_long_radius_m: self.error_long_radius_m,
+            warn_lateral_m: self.warn_lateral_m,
+            error_lateral_m: self.error_lateral_m,
+        };
+        match t.invalid_field() {
+            Some((name, why)) => Err(FieldError::new(format!("/{name}"), why)),
+            None => Ok(t),
+        }
+    }
+}
+
+/// A diagnostic level of a localization size (Autoware's OK / WARN / ERROR).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum DiagnosticLevel {
+    Ok,
+    Warn,
+    Error,
+}
+
+impl From<Level> for DiagnosticLevel {
+    fn from(l: Level) -> Self {
+        match l {
+            Level::Ok => Self::Ok,
+            Level::Warn => Self::Warn,
+            Level::Error => Self::Error,
+        }
+    }
+}
+
+/// The localization sizes of one model at one step (stream moments, fleet view).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct LocalizationMoments {
+    /// Standard deviations the sizes are taken at.
+    pub scale: f64,
+    /// Long radius of the error ellipse: scale·sqrt(largest eigenvalue of Σ) (m).
+    pub long_radius: f64,
+    /// Size lateral to the nominal heading: scale·sqrt(nᵀΣn), n the unit normal (m).
+    pub lateral: f64,
+    pub long_radius_level: DiagnosticLevel,
+    pub lateral_level: DiagnosticLevel,
+}
+
+impl LocalizationMoments {
+    /// The sizes of `m`'s covariance (no cross term: 0) for a vehicle heading `heading`.
+    pub fn new(m: &Moments, heading: f64, t: &LocalizationThresholds) -> Self {
+        let c = localization_check(m, heading, t);
+        Self {
+            scale: t.scale,
+            long_radius: c.size.long_radius,
+            lateral: c.size.lateral,
+            long_radius_level: c.long_radius_level.into(),
+            lateral_level: c.lateral_level.into(),
+        }
+    }
+}
+
+/// The Autoware-style check of a model's moments at a heading.
+pub fn localization_check(m: &Moments, heading: f64, t: &LocalizationThresholds) -> LocalizationCheck {
+    t.check(m.var_x, m.var_y, m.cov_xy.unwrap_or(0.0), heading)
+}
+
+/// The localization sizes at each reported step, taken at the nominal heading.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct LocalizationSeries {
+    /// Standard deviations the sizes are taken at.
+    pub scale: f64,
+    /// Long radius of the error ellipse (m).
+    pub long_radius: Vec<f64>,
+    /// Size lateral to the nominal heading (m).
+    pub lateral: Vec<f64>,
+    pub long_radius_level: Vec<DiagnosticLevel>,
+    pub lateral_level: Vec<DiagnosticLevel>,
+}
+
 /// The body of `POST /v1/predictions` (and, field for field, the core of a job request).
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
@@ -106,6 +224,9 @@ pub struct PredictionRequest {
     #[serde(default = "default_confidence")]
     #[schema(example = 0.95, exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
+    /// Scale and thresholds of the localization sizes; default Autoware's.
+    #[serde(default)]
+    pub localization: LocalizationSpec,
 }
 
 pub fn default_models() -> Vec<ModelKind> {
@@ -145,7 +266,16 @@ pub fn options_from_fields(
     if !(confidence > 0.0 && confidence < 1.0) {
         return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
     }
-    Ok(PredictionOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence })
+    Ok(PredictionOptions {
+        noise,
+        models,
+        input,
+        initial_heading,
+        initial_heading_sd,
+        every,
+        confidence,
+        localization: LocalizationThresholds::default(),
+    })
 }
 
 impl PredictionRequest {
@@ -160,8 +290,9 @@ impl PredictionRequest {
             self.every,
             self.confidence,
         )?;
+        let localization = self.localization.thresholds().map_err(|e| e.under("/localization"))?;
         let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
-        Ok((trajectory, options))
+        Ok((trajectory, PredictionOptions { localization, ..options }))
     }
 }
 
@@ -179,6 +310,8 @@ pub struct PredictionOptions {
     pub every: usize,
     /// Confidence of the error ellipses, in (0, 1).
     pub confidence: f64,
+    /// Scale and thresholds of the localization sizes.
+    pub localization: LocalizationThresholds,
 }
 
 impl Default for PredictionOptions {
@@ -191,6 +324,7 @@ impl Default for PredictionOptions {
             initial_heading_sd: 0.0,
             every: 1,
             confidence: 0.95,
+            localization: LocalizationThresholds::default(),
         }
     }
 }
@@ -234,6 +368,7 @@ pub struct ModelSeries {
     /// Covariance of the x and y errors (m²); null for the paper's model, which has none.
     pub cov_xy: Option<Vec<f64>>,
     pub ellipse: EllipseSeries,
+    pub localization: LocalizationSeries,
 }
 
 /// The error ellipse at each reported step.
@@ -280,7 +415,7 @@ pub struct Prediction {
 }
 
 impl ModelSeries {
-    fn with_capacity(n: usize, has_cov: bool, confidence: f64) -> Self {
+    fn with_capacity(n: usize, has_cov: bool, confidence: f64, scale: f64) -> Self {
         Self {
             mean_x: Vec::with_capacity(n),
             mean_y: Vec::with_capacity(n),
@@ -293,10 +428,17 @@ impl ModelSeries {
                 semi_minor: Vec::with_capacity(n),
                 orientation: Vec::with_capacity(n),
             },
+            localization: LocalizationSeries {
+                scale,
+                long_radius: Vec::with_capacity(n),
+                lateral: Vec::with_capacity(n),
+                long_radius_level: Vec::with_capacity(n),
+                lateral_level: Vec::with_capacity(n),
+            },
         }
     }
 
-    fn record(&mut self, model: &impl MomentModel, confidence: f64) {
+    fn record(&mut self, model: &impl MomentModel, confidence: f64, heading: f64, t: &LocalizationThresholds) {
         let m = model.moments();
         self.mean_x.push(m.mean_x);
         self.mean_y.push(m.mean_y);
@@ -309,6 +451,12 @@ impl ModelSeries {
         self.ellipse.semi_major.push(e.semi_major);
         self.ellipse.semi_minor.push(e.semi_minor);
         self.ellipse.orientation.push(e.orientation);
+        let c = localization_check(&m, heading, t);
+        let l = &mut self.localization;
+        l.long_radius.push(c.size.long_radius);
+        l.lateral.push(c.size.lateral);
+        l.long_radius_level.push(c.long_radius_level.into());
+        l.lateral_level.push(c.lateral_level.into());
     }
 }
 
@@ -324,7 +472,12 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         .models
         .iter()
         .map(|&kind| {
-            let series = ModelSeries::with_capacity(reported, kind != ModelKind::Paper, options.confidence);
+            let series = ModelSeries::with_capacity(
+                reported,
+                kind != ModelKind::Paper,
+                options.confidence,
+                options.localization.scale,
+            );
             (Propagator::new(kind, &config), series)
         })
         .collect();
@@ -354,7 +507,7 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
             out.nominal.y.push(nominal.y);
             out.nominal.heading.push(nominal.heading);
             for (model, series) in &mut propagators {
-                series.record(model, options.confidence);
+                series.record(model, options.confidence, nominal.heading, &options.localization);
             }
         }
     }

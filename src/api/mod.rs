@@ -1,5 +1,6 @@
 //! The HTTP edge: one shared state, one error type, one router per resource, merged here.
 
+mod bag;
 pub mod error;
 mod examples;
 pub mod extract;

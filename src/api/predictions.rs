@@ -1,6 +1,6 @@
 //! `POST /v1/predictions`: a trajectory in, the models' error moments out.
 
-use axum::extract::State;
+use axum::extract::{FromRequest, Request, State};
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
@@ -25,7 +25,15 @@ pub fn router() -> OpenApiRouter<AppState> {
     post,
     path = "/v1/predictions",
     tag = "predictions",
-    request_body(content = PredictionRequest, example = json!(super::examples::prediction_request())),
+    request_body(
+        description = "A JSON request, or a ROS 2 bag (MCAP) as `application/octet-stream` with the options \
+            as query parameters (the parameters below; ignored for JSON)",
+        content(
+            (PredictionRequest = "application/json", example = json!(super::examples::prediction_request())),
+            ("application/octet-stream"),
+        )
+    ),
+    params(super::bag::BagParams),
     responses(
         (status = 200, description = "Moments per reported step", body = Prediction,
             example = json!(super::examples::prediction())),
@@ -35,13 +43,21 @@ pub fn router() -> OpenApiRouter<AppState> {
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_prediction(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+async fn create_prediction(State(state): State<AppState>, req: Request) -> Result<Response, ApiError> {
     let max_steps = state.config.max_steps;
+    // A ROS 2 bag as the body, options in the query (src/api/bag.rs); else JSON.
+    let query = super::bag::is_bag(req.headers()).then(|| req.uri().query().unwrap_or("").to_owned());
+    let body = match query {
+        Some(_) => super::bag::body(req, &state).await?,
+        None => JsonBody::from_request(req, &state).await?.0,
+    };
     // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
     let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let request: PredictionRequest = parse_json(&body)?;
+        let (trajectory, options) = match &query {
+            Some(query) => super::bag::trajectory_and_options(Some(query), &body, max_steps)?,
+            None => parse_json::<PredictionRequest>(&body)?.into_parts(max_steps).map_err(ApiError::InvalidField)?,
+        };
         drop(body);
-        let (trajectory, options) = request.into_parts(max_steps).map_err(ApiError::InvalidField)?;
         crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
         let prediction = predict(&trajectory, &options);
         if let Some(pointer) = non_finite(&prediction) {

@@ -152,7 +152,7 @@ fn gps_track(frames: &[Frame]) -> ReferenceTrack {
     };
     let (x0, y0) = mercator(&frames[0]);
     let (x, y) = frames.iter().map(mercator).map(|(x, y)| (x - x0, y - y0)).unzip();
-    ReferenceTrack { x, y, fix_quality: Some(frames.iter().map(|f| f.posmode).collect()) }
+    ReferenceTrack { x, y, fix_quality: Some(frames.iter().map(|f| f.posmode).collect()), sd: None }
 }
 
 fn parse_frame(line_no: usize, line: &str) -> Result<Frame, FormatError> {

@@ -4,10 +4,12 @@
 //! how clients send a million steps and how the models consume them. Formats that carry ground
 //! truth (KITTI OXTS's GPS, pose files) also return it as the [`ReferenceTrack`].
 
+pub mod cdr;
 pub mod euroc;
 pub mod json;
 pub mod kitti_oxts;
 pub mod kitti_poses;
+pub mod mcap;
 pub mod poses;
 mod text;
 pub mod tum;
@@ -49,6 +51,8 @@ pub struct ReferenceTrack {
     /// Per-point fix quality where the source reports it (KITTI OXTS `posmode`: 0 no fix,
     /// 1 single, 2 differential, 4 RTK fixed, 5 RTK float). Lower than usual means "do not trust".
     pub fix_quality: Option<Vec<u8>>,
+    /// Per-point horizontal sd of the reference (m), where the source reports it.
+    pub sd: Option<Vec<f64>>,
 }
 
 impl Trajectory {

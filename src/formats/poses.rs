@@ -75,6 +75,7 @@ pub fn steps_from_poses(format: Format, poses: &[PlanarPose]) -> Result<Trajecto
         x: poses.iter().map(|p| p.x - first.x).collect(),
         y: poses.iter().map(|p| p.y - first.y).collect(),
         fix_quality: None,
+        sd: None,
     };
     Ok(Trajectory {
         v,

@@ -109,6 +109,7 @@ impl JobSpec {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
+            ..Default::default()
         }
     }
 

@@ -194,6 +194,7 @@ fn measured_series(per_step: &[Moments], mc: &McSeries, runs: u64) -> MeasuredEv
         var_y: per_step.iter().map(|m| m.var_y).collect(),
         cov_xy: has_cov.then(|| per_step.iter().map(|m| m.cov_xy.unwrap_or(0.0)).collect()),
         ellipse: EllipseSeries::default(),
+        localization: Default::default(),
     };
     let comparison = compare(&series, mc, runs);
     MeasuredEvaluationSeries {

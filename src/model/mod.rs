@@ -18,7 +18,7 @@ mod paper;
 #[cfg(test)]
 mod tests;
 
-pub use ellipse::{chi2_2dof_quantile, Ellipse};
+pub use ellipse::{chi2_2dof_quantile, Ellipse, Level, LocalizationCheck, LocalizationSize, LocalizationThresholds};
 pub use exact::ExactPropagator;
 pub use linearized::LinearizedPropagator;
 pub use noise::{Distribution, StepNoise};

@@ -10,8 +10,11 @@ use std::collections::BTreeMap;
 use serde::de::IgnoredAny;
 use serde::{Deserialize, Serialize};
 
-use crate::model::{Ellipse, InputKind, ModelKind, Moments};
-use crate::predict::{default_confidence, default_every, default_models, NoiseSpec};
+use crate::model::{Ellipse, InputKind, LocalizationThresholds, ModelKind, Moments};
+use crate::predict::{
+    default_confidence, default_every, default_models, DiagnosticLevel, LocalizationMoments, LocalizationSpec,
+    NoiseSpec,
+};
 
 /// What a client sends.
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
@@ -31,6 +34,7 @@ pub enum ServerMessage {
     Moments(MomentsMessage),
     Ack(AckMessage),
     Alert(AlertMessage),
+    LocalizationAlert(LocalizationAlertMessage),
     Error(ErrorMessage),
 }
 
@@ -73,6 +77,11 @@ pub struct StartMessage {
     /// Warn when the error ellipse grows past a radius.
     #[serde(default)]
     pub alert: Option<AlertSpec>,
+    /// Scale and thresholds of the Autoware-style localization sizes in every moments message
+    /// (default Autoware's). When given, a `localization_alert` is sent whenever the lead
+    /// model's long-radius or lateral level changes.
+    #[serde(default)]
+    pub localization: Option<LocalizationSpec>,
 }
 
 /// The schema of a client message's `type` tag: the one value it may have. The struct's schema
@@ -233,10 +242,12 @@ pub struct ModelMoments {
     /// null for the paper's model, which has no cross term.
     pub cov_xy: Option<f64>,
     pub ellipse: EllipseAxes,
+    /// Autoware-style sizes at the nominal heading.
+    pub localization: LocalizationMoments,
 }
 
 impl ModelMoments {
-    pub fn new(m: &Moments, confidence: f64) -> Self {
+    pub fn new(m: &Moments, confidence: f64, heading: f64, localization: &LocalizationThresholds) -> Self {
         Self {
             mean_x: m.mean_x,
             mean_y: m.mean_y,
@@ -244,6 +255,7 @@ impl ModelMoments {
             var_y: m.var_y,
             cov_xy: m.cov_xy,
             ellipse: m.ellipse(confidence).into(),
+            localization: LocalizationMoments::new(m, heading, localization),
         }
     }
 }
@@ -293,6 +305,22 @@ pub struct AlertMessage {
     pub exceeded: bool,
     /// The forecast crossing seq, when back below the radius (null otherwise).
     pub forecast_step: Option<u64>,
+}
+
+/// The lead model's localization level changed (Autoware's `localization_error_monitor` check:
+/// the long radius and the lateral size of the error ellipse at `scale` sds against thresholds).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct LocalizationAlertMessage {
+    /// The step (or fix) after which the level changed.
+    pub seq: u64,
+    pub model: ModelKind,
+    pub scale: f64,
+    /// Long radius (m) and its level.
+    pub long_radius: f64,
+    pub long_radius_level: DiagnosticLevel,
+    /// Size lateral to the nominal heading (m) and its level.
+    pub lateral: f64,
+    pub lateral_level: DiagnosticLevel,
 }
 
 /// A message was refused; nothing of it was applied and the session goes on.

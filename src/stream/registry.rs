@@ -19,6 +19,7 @@ use tokio::sync::{oneshot, watch};
 
 use super::session::{SessionConfig, StreamSession};
 use crate::model::ModelKind;
+use crate::predict::LocalizationMoments;
 
 /// A session shared between the registry and the connection that owns it.
 pub type SharedSession = Arc<Mutex<StreamSession>>;
@@ -240,6 +241,8 @@ pub struct VehicleMoments {
     /// Semi-major axis (m) of the error ellipse at `confidence`.
     pub semi_major: f64,
     pub confidence: f64,
+    /// Autoware-style sizes at the nominal heading.
+    pub localization: LocalizationMoments,
 }
 
 impl VehicleView {
@@ -260,6 +263,7 @@ impl VehicleView {
                 var_y: m.var_y,
                 semi_major: m.ellipse(confidence).semi_major,
                 confidence,
+                localization: LocalizationMoments::new(&m, s.nominal().heading, &s.config().localization),
             },
             alert_exceeded: s.alert_exceeded(),
         }

@@ -11,13 +11,14 @@ use std::collections::BTreeMap;
 use crate::formats::json::{validate as validate_columns, FieldError};
 use crate::formats::{StepSigmas, Trajectory};
 use crate::model::{
-    DeadReckoner, InputKind, ModelConfig, ModelKind, MomentModel, Moments, Origin, Propagator, Step, StepNoise,
+    DeadReckoner, InputKind, Level, LocalizationThresholds, ModelConfig, ModelKind, MomentModel, Moments, Origin,
+    Propagator, Step, StepNoise,
 };
-use crate::predict::{check_sd, options_from_fields, NoiseSpec};
+use crate::predict::{check_sd, localization_check, options_from_fields, NoiseSpec};
 
 use super::protocol::{
-    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixMessage, ModelMoments, MomentsMessage, NominalPose,
-    ServerMessage, StartMessage, StepMessage, StepsMessage,
+    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixMessage, LocalizationAlertMessage, ModelMoments,
+    MomentsMessage, NominalPose, ServerMessage, StartMessage, StepMessage, StepsMessage,
 };
 
 /// Longest accepted `vehicle_id`, in characters.
@@ -36,6 +37,10 @@ pub struct SessionConfig {
     pub report_every: u64,
     pub confidence: f64,
     pub alert: Option<AlertSpec>,
+    /// Scale and thresholds of the localization sizes.
+    pub localization: LocalizationThresholds,
+    /// Whether level changes of the localization sizes are sent as alerts.
+    pub localization_alert: bool,
 }
 
 impl SessionConfig {
@@ -62,6 +67,10 @@ impl SessionConfig {
         if let Some(alert) = &start.alert {
             validate_alert(alert).map_err(|e| e.under("/alert"))?;
         }
+        let localization = match &start.localization {
+            Some(spec) => spec.thresholds().map_err(|e| e.under("/localization"))?,
+            None => LocalizationThresholds::default(),
+        };
         Ok(Self {
             noise: options.noise,
             models: options.models,
@@ -71,6 +80,8 @@ impl SessionConfig {
             report_every: options.every as u64,
             confidence: options.confidence,
             alert: start.alert,
+            localization,
+            localization_alert: start.localization.is_some(),
         })
     }
 
@@ -167,6 +178,8 @@ pub struct StreamSession {
     /// The last applied step and its noise: what the forecast assumes continues.
     last_step: Option<(Step, StepNoise)>,
     alert: AlertState,
+    /// The lead model's last localization levels (long radius, lateral).
+    localization_levels: (Level, Level),
     /// Set by the owner of the clock (the connection), read by the fleet view.
     pub updated_unix_ms: u64,
     /// Fleet-wide change counter at this session's last change (see the registry).
@@ -187,6 +200,7 @@ impl StreamSession {
             last_seq: 0,
             last_step: None,
             alert: AlertState::default(),
+            localization_levels: (Level::Ok, Level::Ok),
             updated_unix_ms: 0,
             version: 0,
         }
@@ -338,6 +352,9 @@ impl StreamSession {
         self.last_seq = m.seq;
         self.alert.forecast = None;
         self.check_alert(out);
+        if self.config.localization_alert {
+            self.check_localization(out);
+        }
         out.push(self.moments_message());
         Ok(())
     }
@@ -358,6 +375,9 @@ impl StreamSession {
         }
         if self.config.alert.is_some() {
             self.check_alert(out);
+        }
+        if self.config.localization_alert {
+            self.check_localization(out);
         }
         if self.last_seq % self.config.report_every == 0 {
             out.push(self.moments_message());
@@ -398,6 +418,26 @@ impl StreamSession {
         }));
     }
 
+    /// Emit a `localization_alert` when either level of the lead model changes, either way.
+    fn check_localization(&mut self, out: &mut Vec<ServerMessage>) {
+        let lead = &self.propagators[self.config.lead_model()];
+        let c = localization_check(&lead.moments(), self.nominal.heading, &self.config.localization);
+        let levels = (c.long_radius_level, c.lateral_level);
+        if levels == self.localization_levels {
+            return;
+        }
+        self.localization_levels = levels;
+        out.push(ServerMessage::LocalizationAlert(LocalizationAlertMessage {
+            seq: self.last_seq,
+            model: lead.kind(),
+            scale: self.config.localization.scale,
+            long_radius: c.size.long_radius,
+            long_radius_level: c.long_radius_level.into(),
+            lateral: c.size.lateral,
+            lateral_level: c.lateral_level.into(),
+        }));
+    }
+
     /// The seq at which the lead ellipse first passes the radius if the last step repeats:
     /// computed by pushing those steps through a clone of the lead model (it is ~20 numbers),
     /// up to the alert's horizon. The result stays exact, and is reused, while the real steps
@@ -429,8 +469,12 @@ impl StreamSession {
     /// The moments of every model after the last applied seq.
     pub fn moments_message(&mut self) -> ServerMessage {
         let confidence = self.config.confidence;
-        let models: BTreeMap<ModelKind, ModelMoments> =
-            self.propagators.iter().map(|p| (p.kind(), ModelMoments::new(&p.moments(), confidence))).collect();
+        let (heading, localization) = (self.nominal.heading, &self.config.localization);
+        let models: BTreeMap<ModelKind, ModelMoments> = self
+            .propagators
+            .iter()
+            .map(|p| (p.kind(), ModelMoments::new(&p.moments(), confidence, heading, localization)))
+            .collect();
         let forecast_step = self.config.alert.map(|_| self.forecast());
         ServerMessage::Moments(MomentsMessage { seq: self.last_seq, models, nominal: self.nominal(), forecast_step })
     }

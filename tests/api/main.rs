@@ -1,5 +1,6 @@
 //! One integration-test crate: the real server on port 0, driven through `reqwest`.
 
+mod bag;
 mod cli;
 mod deploy;
 mod examples;
@@ -9,6 +10,7 @@ mod jobs;
 mod openapi;
 mod predictions;
 mod problems;
+mod replay;
 mod restart;
 mod schemas;
 mod shutdown;

@@ -1,0 +1,887 @@
+//! ROS 2 bags in MCAP (the default bag format since ROS 2 Iron) to a [`Trajectory`].
+//!
+//! The file is read in one streaming pass over its records with the `mcap` crate's sans-io
+//! [`LinearReader`](::mcap::sans_io::LinearReader): chunks (uncompressed, zstd or lz4) are
+//! decompressed one at a time, so the reader holds one chunk, not the file. Messages are CDR
+//! (see [`super::cdr`]) and are reduced on the fly to the few numbers a step needs. The summary
+//! and indexes are not needed: a bag written without them, or cut short by a crash, is read up to
+//! its last whole record (and reported as `truncated`).
+//!
+//! **Topics.** An odometry topic gives the steps: `nav_msgs/Odometry`,
+//! `geometry_msgs/TwistWithCovarianceStamped`, or a pose topic (`geometry_msgs/PoseStamped`,
+//! `PoseWithCovarianceStamped`). A reference topic, when there is one, gives the ground truth:
+//! `sensor_msgs/NavSatFix`, a pose topic or an `Odometry`. A `sensor_msgs/Imu` topic may give
+//! the yaw rate. Without a name, a role takes the bag's only topic of its preferred types
+//! (odometry: `Odometry`/twist, else a pose type; reference: `NavSatFix`, else the only pose
+//! topic that is not the odometry); two candidates are an [`BagError::Topics`] listing them all.
+//!
+//! **Steps** — message i−1 → message i, in header-stamp order, `dt = t_i − t_{i−1} > 0`, the
+//! same rules as [`super::kitti_oxts`] and [`super::poses`]:
+//! * distance: `v_i = ½(vx_{i−1} + vx_i)·dt` from the twist (body frame, REP 103: x forward,
+//!   y left) — or, for pose topics and for an `Odometry` whose twists are all zero, the planar
+//!   distance between successive poses ([`super::poses`], which also takes the slip from the
+//!   step's course);
+//! * heading increment: `wrap(yaw_i − yaw_{i−1})` of the orientation when every message has one
+//!   (non-zero quaternion), else the trapezoid `½(wz_{i−1} + wz_i)·dt` of the yaw rate — from
+//!   the IMU topic when one is used (its piecewise-linear yaw rate integrated over the step);
+//! * slip: `atan2(vy, vx)` of message i's velocity, against the rear axis when reversing
+//!   (`atan2(−vy, −vx)`), and 0 below [`MIN_SLIP_SPEED`];
+//! * initial heading: the first orientation's yaw, when there is one.
+//!
+//! **Per-step noise from the bag** (`noise_from_bag`): from the message covariances, with the
+//! errors of different messages taken as independent: `σ_v = ½dt·sqrt(var_vx,i−1 + var_vx,i)`,
+//! `σ_θ = sqrt(var_yaw,i−1 + var_yaw,i)` (orientation) or `½dt·sqrt(var_wz,i−1 + var_wz,i)`
+//! (yaw rate), `σ_β = sqrt(vx²·var_vy + vy²·var_vx)/(vx² + vy²)` linearised at message i (0 where
+//! the slip is set to 0). A covariance entry of −1 (ROS: unknown) or below 0 is refused.
+//!
+//! **Reference.** Positions are taken at each odometry stamp, linearly interpolated between the
+//! reference messages around it (held at the first or last outside their span), relative to the
+//! one at the first odometry stamp. `NavSatFix` is projected like the KITTI GPS (the devkit's
+//! Mercator, scale `cos lat` of the first fix); its status gives the fix quality (−1 → 0 no
+//! fix, 0 → 1 single, 1/2 → 2 augmented), and its covariance the reference sd
+//! `sqrt((var_e + var_n)/2)` (absent when a fix's covariance type is 0, unknown). A pose
+//! reference gives `sqrt((var_x + var_y)/2)` when it has a covariance.
+
+use std::collections::BTreeMap;
+use std::io::Read;
+
+use ::mcap::records::Record;
+use ::mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+
+use super::cdr::{self, CdrError, Stamp};
+use super::poses::{steps_from_poses, wrap_angle, yaw_from_quaternion, PlanarPose};
+use super::{Format, ReferenceTrack, StepSigmas, Trajectory};
+
+/// Below this speed (m/s) the direction of the velocity is noise: slip 0 (as for KITTI).
+pub const MIN_SLIP_SPEED: f64 = super::kitti_oxts::MIN_SLIP_SPEED;
+
+/// WGS-84 equatorial radius (m), as in the KITTI devkit.
+const EARTH_RADIUS_M: f64 = 6_378_137.0;
+
+/// The ROS 2 message types driftcast reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MessageType {
+    Odometry,
+    TwistWithCovarianceStamped,
+    PoseStamped,
+    PoseWithCovarianceStamped,
+    Imu,
+    NavSatFix,
+}
+
+impl MessageType {
+    pub const ALL: [MessageType; 6] = [
+        Self::Odometry,
+        Self::TwistWithCovarianceStamped,
+        Self::PoseStamped,
+        Self::PoseWithCovarianceStamped,
+        Self::Imu,
+        Self::NavSatFix,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Odometry => "nav_msgs/msg/Odometry",
+            Self::TwistWithCovarianceStamped => "geometry_msgs/msg/TwistWithCovarianceStamped",
+            Self::PoseStamped => "geometry_msgs/msg/PoseStamped",
+            Self::PoseWithCovarianceStamped => "geometry_msgs/msg/PoseWithCovarianceStamped",
+            Self::Imu => "sensor_msgs/msg/Imu",
+            Self::NavSatFix => "sensor_msgs/msg/NavSatFix",
+        }
+    }
+
+    /// The type of a schema name, `pkg/msg/Name` (ROS 2) or `pkg/Name`.
+    pub fn from_schema_name(name: &str) -> Option<Self> {
+        let short = name.replacen("/msg/", "/", 1);
+        Self::ALL.into_iter().find(|t| t.name().replacen("/msg/", "/", 1) == short)
+    }
+
+    fn is_pose(self) -> bool {
+        matches!(self, Self::PoseStamped | Self::PoseWithCovarianceStamped)
+    }
+
+    fn can_be_odometry(self) -> bool {
+        matches!(self, Self::Odometry | Self::TwistWithCovarianceStamped) || self.is_pose()
+    }
+
+    fn can_be_reference(self) -> bool {
+        matches!(self, Self::Odometry | Self::NavSatFix) || self.is_pose()
+    }
+}
+
+/// A topic of the bag, as listed in errors and by the info endpoint.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TopicInfo {
+    pub topic: String,
+    /// The schema name (message type), as in the bag.
+    pub message_type: String,
+    pub message_encoding: String,
+    pub message_count: u64,
+    /// Whether driftcast can read it (a known type in CDR).
+    pub supported: bool,
+}
+
+/// What to read from a bag.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct BagOptions {
+    pub odometry_topic: Option<String>,
+    pub reference_topic: Option<String>,
+    pub imu_topic: Option<String>,
+    /// Per-step sds from the message covariances (module docs).
+    pub noise_from_bag: bool,
+    /// Refuse more steps than this.
+    pub max_steps: usize,
+}
+
+/// What was read besides the trajectory.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BagInfo {
+    pub topics: Vec<TopicInfo>,
+    pub odometry_topic: String,
+    pub reference_topic: Option<String>,
+    pub imu_topic: Option<String>,
+    /// The file ended before its end magic (a recorder that crashed); what was whole was read.
+    pub truncated: bool,
+}
+
+/// A bag that cannot be turned into a trajectory.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum BagError {
+    /// Not an MCAP file, or a damaged one.
+    #[error("not a readable MCAP file: {0}")]
+    Mcap(String),
+    /// A topic role (`field`: `odometry_topic`, `reference_topic`, `imu_topic`) cannot be
+    /// resolved: missing, ambiguous, unknown or of an unsupported type. `topics` lists the bag's.
+    #[error("{field}: {message}")]
+    Topics { field: &'static str, message: String, topics: Vec<TopicInfo> },
+    /// A message that cannot be used (`index`: 0-based among the topic's messages).
+    #[error("{field} {topic:?} message {index}: {message}")]
+    Message { field: &'static str, topic: String, index: usize, message: String },
+}
+
+/// One odometry-like message, reduced.
+#[derive(Debug, Clone, Copy)]
+struct OdomSample {
+    stamp: Stamp,
+    x: f64,
+    y: f64,
+    /// Yaw of the orientation; `None` for a zero quaternion or a twist message.
+    yaw: Option<f64>,
+    vx: f64,
+    vy: f64,
+    wz: f64,
+    var_vx: f64,
+    var_vy: f64,
+    var_wz: f64,
+    var_yaw: f64,
+    /// Horizontal position variance (mean of x and y), when the message has a covariance.
+    var_xy: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct ImuSample {
+    stamp: Stamp,
+    wz: f64,
+    yaw: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct FixSample {
+    stamp: Stamp,
+    lat: f64,
+    lon: f64,
+    quality: u8,
+    /// `None` when the covariance is unknown.
+    var_h: Option<f64>,
+}
+
+#[derive(Debug)]
+enum Samples {
+    Odom(Vec<OdomSample>),
+    Imu(Vec<ImuSample>),
+    Fix(Vec<FixSample>),
+}
+
+/// A channel as the pass sees it.
+#[derive(Debug)]
+struct ChannelState {
+    topic: String,
+    message_type: String,
+    encoding: String,
+    kind: Option<MessageType>,
+    count: u64,
+    /// Collected when the channel can play a role asked for (or any, when unnamed).
+    samples: Option<Samples>,
+}
+
+/// Read a bag from any byte source and convert it (module docs).
+pub fn read_bag(source: impl Read, options: &BagOptions) -> Result<(Trajectory, BagInfo), BagError> {
+    let (channels, truncated) = scan(source, options)?;
+    convert(channels, truncated, options)
+}
+
+/// List a bag's topics with their message counts (reads the whole bag, decoding nothing).
+pub fn list_topics(source: impl Read) -> Result<Vec<TopicInfo>, BagError> {
+    let options = BagOptions { odometry_topic: Some(String::new()), ..Default::default() };
+    let (channels, _) = scan_with(source, &|_: &ChannelState| false, &options)?;
+    Ok(topic_list(&channels))
+}
+
+/// `/odom (nav_msgs/msg/Odometry, 108 messages), …` for error messages.
+pub fn describe_topics(topics: &[TopicInfo]) -> String {
+    if topics.is_empty() {
+        return "none".into();
+    }
+    topics
+        .iter()
+        .map(|t| {
+            let kind = if t.message_type.is_empty() { "no schema" } else { &t.message_type };
+            let unsupported = if t.supported { "" } else { ", unsupported" };
+            format!("{} ({kind}, {} messages{unsupported})", t.topic, t.message_count)
+        })
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn topic_list(channels: &BTreeMap<u16, ChannelState>) -> Vec<TopicInfo> {
+    let mut out: Vec<TopicInfo> = channels
+        .values()
+        .map(|c| TopicInfo {
+            topic: c.topic.clone(),
+            message_type: c.message_type.clone(),
+            message_encoding: c.encoding.clone(),
+            message_count: c.count,
+            supported: c.kind.is_some(),
+        })
+        .collect();
+    out.sort_by(|a, b| a.topic.cmp(&b.topic));
+    out
+}
+
+fn scan(source: impl Read, options: &BagOptions) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
+    let named: Vec<&str> = [&options.odometry_topic, &options.reference_topic, &options.imu_topic]
+        .into_iter()
+        .flatten()
+        .map(String::as_str)
+        .collect();
+    let all_named = options.odometry_topic.is_some() && options.reference_topic.is_some();
+    // Collect only what can be used: every usable channel when a role is left to choose.
+    let wanted = move |c: &ChannelState| {
+        c.kind.is_some()
+            && (named.contains(&c.topic.as_str())
+                || !all_named
+                || (options.imu_topic.is_none() && c.kind == Some(MessageType::Imu)))
+    };
+    scan_with(source, &wanted, options)
+}
+
+/// The one pass over the records.
+fn scan_with(
+    mut source: impl Read,
+    wanted: &dyn Fn(&ChannelState) -> bool,
+    _options: &BagOptions,
+) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
+    let mut reader = LinearReader::new_with_options(
+        // CRCs are checked for chunks (cheap next to decompression), not for the whole data
+        // section, which a truncated bag cannot have.
+        LinearReaderOptions::default().with_validate_chunk_crcs(true).with_skip_end_magic(false),
+    );
+    let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, ChannelState> = BTreeMap::new();
+    let mut past_data_end = false;
+    let mut truncated = false;
+    let mut records = 0u64;
+    while let Some(event) = reader.next_event() {
+        let event = match event {
+            Ok(e) => e,
+            Err(::mcap::McapError::UnexpectedEof) if records > 0 => {
+                truncated = true;
+                break;
+            }
+            Err(e) => return Err(BagError::Mcap(e.to_string())),
+        };
+        match event {
+            LinearReadEvent::ReadRequest(need) => {
+                let buf = reader.insert(need);
+                let n = read_some(&mut source, buf).map_err(|e| BagError::Mcap(format!("reading the bag: {e}")))?;
+                reader.notify_read(n);
+            }
+            LinearReadEvent::Record { opcode, data } => {
+                records += 1;
+                if past_data_end {
+                    continue;
+                }
+                if opcode == ::mcap::records::op::DATA_END {
+                    past_data_end = true;
+                    continue;
+                }
+                if opcode == ::mcap::records::op::MESSAGE {
+                    // The hot path, parsed by hand: channel id (u16), sequence (u32), log and
+                    // publish time (u64), then the payload.
+                    if data.len() < 22 {
+                        return Err(BagError::Mcap("a message record shorter than its header".into()));
+                    }
+                    let channel_id = u16::from_le_bytes([data[0], data[1]]);
+                    let Some(channel) = channels.get_mut(&channel_id) else {
+                        return Err(BagError::Mcap(format!(
+                            "a message on channel {channel_id}, which has no channel record"
+                        )));
+                    };
+                    let index = channel.count as usize;
+                    channel.count += 1;
+                    if channel.samples.is_some() {
+                        collect(channel, index, &data[22..])?;
+                    }
+                    continue;
+                }
+                let record = ::mcap::parse_record(opcode, data).map_err(|e| BagError::Mcap(e.to_string()))?;
+                match record {
+                    Record::Schema { header, .. } => {
+                        schemas.insert(header.id, (header.name, header.encoding));
+                    }
+                    Record::Channel(c) => {
+                        let (message_type, _schema_encoding) =
+                            schemas.get(&c.schema_id).cloned().unwrap_or_else(|| (String::new(), String::new()));
+                        let kind = if c.message_encoding == "cdr" {
+                            MessageType::from_schema_name(&message_type)
+                        } else {
+                            None
+                        };
+                        let mut state = ChannelState {
+                            topic: c.topic,
+                            message_type,
+                            encoding: c.message_encoding,
+                            kind,
+                            count: 0,
+                            samples: None,
+                        };
+                        if wanted(&state) {
+                            state.samples = Some(match kind {
+                                Some(MessageType::Imu) => Samples::Imu(Vec::new()),
+                                Some(MessageType::NavSatFix) => Samples::Fix(Vec::new()),
+                                _ => Samples::Odom(Vec::new()),
+                            });
+                        }
+                        // A channel repeated (in every chunk) keeps its count.
+                        channels.entry(c.id).or_insert(state);
+                    }
+                    _ => {}
+                }
+            }
+        }
+    }
+    Ok((channels, truncated))
+}
+
+/// `read` until some bytes or the end (0), retrying interruptions.
+fn read_some(source: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
+    loop {
+        match source.read(buf) {
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+            other => return other,
+        }
+    }
+}
+
+fn collect(channel: &mut ChannelState, index: usize, payload: &[u8]) -> Result<(), BagError> {
+    let kind = channel.kind.expect("only known types collect");
+    let decoded = decode(kind, payload).map_err(|e| BagError::Message {
+        field: "topic",
+        topic: channel.topic.clone(),
+        index,
+        message: format!("not a valid {} in CDR: {e}", channel.message_type),
+    })?;
+    match (decoded, channel.samples.as_mut()) {
+        (Decoded::Odom(s), Some(Samples::Odom(v))) => v.push(s),
+        (Decoded::Imu(s), Some(Samples::Imu(v))) => v.push(s),
+        (Decoded::Fix(s), Some(Samples::Fix(v))) => v.push(s),
+        _ => {}
+    }
+    Ok(())
+}
+
+enum Decoded {
+    Odom(OdomSample),
+    Imu(ImuSample),
+    Fix(FixSample),
+}
+
+fn decode(kind: MessageType, payload: &[u8]) -> Result<Decoded, CdrError> {
+    Ok(match kind {
+        MessageType::Odometry => {
+            let m = cdr::odometry(payload)?;
+            let (q, c, t) = (m.pose.orientation, &m.pose_covariance, &m.twist);
+            Decoded::Odom(OdomSample {
+                stamp: m.stamp,
+                x: m.pose.position[0],
+                y: m.pose.position[1],
+                yaw: yaw_from_quaternion(q[3], q[0], q[1], q[2]),
+                vx: t.linear[0],
+                vy: t.linear[1],
+                wz: t.angular[2],
+                var_vx: t.covariance[0],
+                var_vy: t.covariance[7],
+                var_wz: t.covariance[35],
+                var_yaw: c[35],
+                var_xy: Some(0.5 * (c[0] + c[7])),
+            })
+        }
+        MessageType::TwistWithCovarianceStamped => {
+            let (stamp, t) = cdr::twist_stamped(payload)?;
+            Decoded::Odom(OdomSample {
+                stamp,
+                x: 0.0,
+                y: 0.0,
+                yaw: None,
+                vx: t.linear[0],
+                vy: t.linear[1],
+                wz: t.angular[2],
+                var_vx: t.covariance[0],
+                var_vy: t.covariance[7],
+                var_wz: t.covariance[35],
+                var_yaw: 0.0,
+                var_xy: None,
+            })
+        }
+        MessageType::PoseStamped | MessageType::PoseWithCovarianceStamped => {
+            let (stamp, p, cov) = cdr::pose_stamped(payload, kind == MessageType::PoseWithCovarianceStamped)?;
+            let q = p.orientation;
+            Decoded::Odom(OdomSample {
+                stamp,
+                x: p.position[0],
+                y: p.position[1],
+                yaw: yaw_from_quaternion(q[3], q[0], q[1], q[2]),
+                vx: 0.0,
+                vy: 0.0,
+                wz: 0.0,
+                var_vx: 0.0,
+                var_vy: 0.0,
+                var_wz: 0.0,
+                var_yaw: cov.map_or(0.0, |c| c[35]),
+                var_xy: cov.map(|c| 0.5 * (c[0] + c[7])),
+            })
+        }
+        MessageType::Imu => {
+            let m = cdr::imu(payload)?;
+            let q = m.orientation;
+            let known = m.orientation_covariance[0] != -1.0;
+            Decoded::Imu(ImuSample {
+                stamp: m.stamp,
+                wz: m.angular_velocity[2],
+                yaw: if known { yaw_from_quaternion(q[3], q[0], q[1], q[2]) } else { None },
+            })
+        }
+        MessageType::NavSatFix => {
+            let m = cdr::nav_sat_fix(payload)?;
+            let quality = match m.status {
+                i8::MIN..=-1 => 0,
+                0 => 1,
+                _ => 2,
+            };
+            let c = m.position_covariance;
+            let var_h = (m.position_covariance_type != 0).then(|| 0.5 * (c[0] + c[4]));
+            Decoded::Fix(FixSample { stamp: m.stamp, lat: m.latitude, lon: m.longitude, quality, var_h })
+        }
+    })
+}
+
+/// Pick the channel of a role: the named topic, else the only one of the preferred types.
+fn resolve(
+    channels: &BTreeMap<u16, ChannelState>,
+    field: &'static str,
+    name: Option<&str>,
+    accepts: fn(MessageType) -> bool,
+    tiers: &[fn(MessageType) -> bool],
+    exclude: Option<u16>,
+    required: bool,
+) -> Result<Option<u16>, BagError> {
+    let topics = || topic_list(channels);
+    if let Some(name) = name {
+        let Some((&id, c)) = channels.iter().find(|(_, c)| c.topic == name) else {
+            return Err(BagError::Topics {
+                field,
+                message: format!("the bag has no topic {name:?}"),
+                topics: topics(),
+            });
+        };
+        return match c.kind {
+            Some(kind) if accepts(kind) => Ok(Some(id)),
+            Some(kind) => Err(BagError::Topics {
+                field,
+                message: format!("topic {name:?} is a {}, which cannot serve as {field}", kind.name()),
+                topics: topics(),
+            }),
+            None => Err(BagError::Topics {
+                field,
+                message: format!(
+                    "topic {name:?} has type {} ({} encoding), which driftcast cannot read; it reads {}",
+                    if c.message_type.is_empty() { "(no schema)" } else { &c.message_type },
+                    c.encoding,
+                    MessageType::ALL.map(MessageType::name).join(", ")
+                ),
+                topics: topics(),
+            }),
+        };
+    }
+    for tier in tiers {
+        let candidates: Vec<(&u16, &ChannelState)> = channels
+            .iter()
+            .filter(|(id, c)| Some(**id) != exclude && c.count > 0 && c.kind.is_some_and(|k| accepts(k) && tier(k)))
+            .collect();
+        match candidates.len() {
+            0 => continue,
+            1 => return Ok(Some(*candidates[0].0)),
+            _ => {
+                let names: Vec<&str> = candidates.iter().map(|(_, c)| c.topic.as_str()).collect();
+                return Err(BagError::Topics {
+                    field,
+                    message: format!("the bag has several candidate topics ({}): name one", names.join(", ")),
+                    topics: topics(),
+                });
+            }
+        }
+    }
+    if required {
+        let unsupported: Vec<String> = channels
+            .values()
+            .filter(|c| c.kind.is_none())
+            .map(|c| format!("{} ({})", c.topic, if c.message_type.is_empty() { "no schema" } else { &c.message_type }))
+            .collect();
+        let mut message = format!(
+            "the bag has no topic of a type that can give the steps ({})",
+            MessageType::ALL
+                .into_iter()
+                .filter(|k| k.can_be_odometry())
+                .map(MessageType::name)
+                .collect::<Vec<_>>()
+                .join(", ")
+        );
+        if !unsupported.is_empty() {
+            message.push_str(&format!("; unsupported: {}", unsupported.join(", ")));
+        }
+        return Err(BagError::Topics { field, message, topics: topics() });
+    }
+    Ok(None)
+}
+
+fn convert(
+    mut channels: BTreeMap<u16, ChannelState>,
+    truncated: bool,
+    options: &BagOptions,
+) -> Result<(Trajectory, BagInfo), BagError> {
+    let velocity_types: fn(MessageType) -> bool =
+        |k| matches!(k, MessageType::Odometry | MessageType::TwistWithCovarianceStamped);
+    let odom_id = resolve(
+        &channels,
+        "odometry_topic",
+        options.odometry_topic.as_deref(),
+        MessageType::can_be_odometry,
+        &[velocity_types, MessageType::is_pose],
+        None,
+        true,
+    )?
+    .expect("required");
+    let odom_kind = channels[&odom_id].kind.expect("resolved");
+    let reference_id = resolve(
+        &channels,
+        "reference_topic",
+        options.reference_topic.as_deref(),
+        MessageType::can_be_reference,
+        &[|k: MessageType| k == MessageType::NavSatFix, MessageType::is_pose],
+        Some(odom_id),
+        false,
+    )?;
+    if reference_id == Some(odom_id) {
+        return Err(BagError::Topics {
+            field: "reference_topic",
+            message: "the reference must be another topic than the odometry".into(),
+            topics: topic_list(&channels),
+        });
+    }
+    // An IMU for the yaw rate: when named, or the bag's only one for a twist-only odometry.
+    let imu_id = match &options.imu_topic {
+        Some(_) => resolve(
+            &channels,
+            "imu_topic",
+            options.imu_topic.as_deref(),
+            |k: MessageType| k == MessageType::Imu,
+            &[],
+            None,
+            false,
+        )?,
+        None if odom_kind == MessageType::TwistWithCovarianceStamped => resolve(
+            &channels,
+            "imu_topic",
+            None,
+            |k: MessageType| k == MessageType::Imu,
+            &[|_: MessageType| true],
+            None,
+            false,
+        )?,
+        None => None,
+    };
+
+    let topic_of = |id: u16, channels: &BTreeMap<u16, ChannelState>| channels[&id].topic.clone();
+    let info = BagInfo {
+        topics: topic_list(&channels),
+        odometry_topic: topic_of(odom_id, &channels),
+        reference_topic: reference_id.map(|id| topic_of(id, &channels)),
+        imu_topic: imu_id.map(|id| topic_of(id, &channels)),
+        truncated,
+    };
+    let mut take = |id: u16| channels.get_mut(&id).and_then(|c| c.samples.take());
+    let Some(Samples::Odom(mut odom)) = take(odom_id) else {
+        unreachable!("odometry channels collect odometry samples")
+    };
+    let imu = match imu_id.map(&mut take) {
+        Some(Some(Samples::Imu(v))) => Some(v),
+        _ => None,
+    };
+    let reference = reference_id.map(&mut take).flatten();
+
+    let field = "odometry_topic";
+    let message_error =
+        |index: usize, message: String| BagError::Message { field, topic: info.odometry_topic.clone(), index, message };
+    // Header-stamp order; a stable sort keeps file order for equal stamps, which are refused.
+    odom.sort_by_key(|s| s.stamp);
+    if odom.len() < 2 {
+        return Err(message_error(0, format!("need at least 2 messages to make a step, found {}", odom.len())));
+    }
+    let n = odom.len() - 1;
+    if n > options.max_steps {
+        return Err(message_error(n, format!("{n} steps is over the limit of {}", options.max_steps)));
+    }
+    let origin = odom[0].stamp;
+    let times: Vec<f64> = odom.iter().map(|s| s.stamp.seconds_since(origin)).collect();
+    if let Some(i) = (1..odom.len()).find(|&i| odom[i].stamp == odom[i - 1].stamp) {
+        return Err(message_error(i, "two messages have the same header stamp".into()));
+    }
+    for (i, s) in odom.iter().enumerate() {
+        let values = [s.x, s.y, s.vx, s.vy, s.wz, s.yaw.unwrap_or(0.0)];
+        if values.iter().any(|x| !x.is_finite()) {
+            return Err(message_error(i, "a pose or twist value is not finite".into()));
+        }
+    }
+
+    let from_poses =
+        odom_kind.is_pose() || (odom_kind == MessageType::Odometry && odom.iter().all(|s| s.vx == 0.0 && s.vy == 0.0));
+    let with_orientation = odom.iter().all(|s| s.yaw.is_some());
+    let mut trajectory = if from_poses {
+        if !with_orientation {
+            return Err(message_error(
+                odom.iter().position(|s| s.yaw.is_none()).unwrap_or(0),
+                "steps from poses need an orientation in every message (this one is a zero quaternion)".into(),
+            ));
+        }
+        let poses: Vec<PlanarPose> =
+            odom.iter().map(|s| PlanarPose { x: s.x, y: s.y, yaw: s.yaw.expect("checked") }).collect();
+        let mut t = steps_from_poses(Format::Json, &poses).map_err(|e| message_error(0, e.message))?;
+        t.reference = None;
+        t
+    } else {
+        let mut v = Vec::with_capacity(n);
+        let mut theta = Vec::with_capacity(n);
+        let mut beta = Vec::with_capacity(n);
+        let imu_theta = imu.as_deref().map(|imu| integrate_yaw_rate(imu, &odom, origin));
+        for i in 1..odom.len() {
+            let (prev, cur) = (&odom[i - 1], &odom[i]);
+            let dt = times[i] - times[i - 1];
+            v.push(0.5 * (prev.vx + cur.vx) * dt);
+            theta.push(match (&imu_theta, prev.yaw, cur.yaw) {
+                (Some(t), _, _) => t[i - 1],
+                (None, Some(a), Some(b)) if with_orientation => wrap_angle(b - a),
+                _ => 0.5 * (prev.wz + cur.wz) * dt,
+            });
+            beta.push(slip(cur.vx, cur.vy));
+        }
+        let initial_heading = if with_orientation {
+            odom[0].yaw
+        } else {
+            imu.as_deref().and_then(|imu| imu.iter().find(|s| s.stamp >= origin).and_then(|s| s.yaw))
+        };
+        Trajectory { v, theta, beta, initial_heading, ..Default::default() }
+    };
+
+    if options.noise_from_bag {
+        trajectory.sigmas = bag_sigmas(&odom, &times, from_poses, with_orientation && imu.is_none(), imu.is_some())
+            .map_err(|(i, m)| message_error(i, m))?;
+    }
+    if let Some(reference) = reference {
+        let field = "reference_topic";
+        let topic = info.reference_topic.clone().unwrap_or_default();
+        let track = reference_track(reference, &odom).map_err(|(index, message)| BagError::Message {
+            field,
+            topic: topic.clone(),
+            index,
+            message,
+        })?;
+        trajectory.reference = Some(track);
+    }
+    Ok((trajectory, info))
+}
+
+/// Slip of the body velocity `(vx, vy)` (y left) against the axis `v` moves along.
+fn slip(vx: f64, vy: f64) -> f64 {
+    if vx.hypot(vy) <= MIN_SLIP_SPEED {
+        0.0
+    } else if vx >= 0.0 {
+        vy.atan2(vx)
+    } else {
+        (-vy).atan2(-vx)
+    }
+}
+
+/// The IMU yaw rate, piecewise linear between samples (held outside them), integrated over each
+/// odometry step.
+fn integrate_yaw_rate(imu: &[ImuSample], odom: &[OdomSample], origin: Stamp) -> Vec<f64> {
+    let mut imu: Vec<(f64, f64)> = imu.iter().map(|s| (s.stamp.seconds_since(origin), s.wz)).collect();
+    imu.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let rate_at = |t: f64, j: usize| -> f64 {
+        // j: first sample with time > t (or len).
+        match (j.checked_sub(1).map(|k| imu[k]), imu.get(j)) {
+            (Some((t0, w0)), Some(&(t1, w1))) => w0 + (w1 - w0) * (t - t0) / (t1 - t0),
+            (Some((_, w)), None) | (None, Some(&(_, w))) => w,
+            (None, None) => 0.0,
+        }
+    };
+    let mut out = Vec::with_capacity(odom.len().saturating_sub(1));
+    let mut j = 0;
+    let times: Vec<f64> = odom.iter().map(|s| s.stamp.seconds_since(origin)).collect();
+    for w in times.windows(2) {
+        let (a, b) = (w[0], w[1]);
+        while j < imu.len() && imu[j].0 <= a {
+            j += 1;
+        }
+        // Trapezoids between a, the samples inside (a, b), and b.
+        let (mut t_prev, mut w_prev) = (a, rate_at(a, j));
+        let mut total = 0.0;
+        let mut k = j;
+        while k < imu.len() && imu[k].0 < b {
+            let (t, w) = imu[k];
+            total += 0.5 * (w_prev + w) * (t - t_prev);
+            (t_prev, w_prev) = (t, w);
+            k += 1;
+        }
+        total += 0.5 * (w_prev + rate_at(b, k)) * (b - t_prev);
+        out.push(total);
+    }
+    out
+}
+
+/// Per-step sds from the message covariances (module docs); `Err((message index, why))`.
+fn bag_sigmas(
+    odom: &[OdomSample],
+    times: &[f64],
+    from_poses: bool,
+    heading_from_orientation: bool,
+    heading_from_imu: bool,
+) -> Result<StepSigmas, (usize, String)> {
+    if from_poses || heading_from_imu {
+        return Err((
+            0,
+            if from_poses {
+                "noise_from_bag needs twist covariances; steps from poses have none".into()
+            } else {
+                "noise_from_bag is not available with an IMU heading".into()
+            },
+        ));
+    }
+    let check = |i: usize, name: &str, var: f64| {
+        if var.is_finite() && var >= 0.0 {
+            Ok(var)
+        } else {
+            Err((i, format!("noise_from_bag needs the {name} covariance, which is {var} (unknown)")))
+        }
+    };
+    let n = odom.len() - 1;
+    let (mut sv, mut st, mut sb) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
+    for i in 1..odom.len() {
+        let (prev, cur) = (&odom[i - 1], &odom[i]);
+        let dt = times[i] - times[i - 1];
+        sv.push(0.5 * dt * (check(i - 1, "vx", prev.var_vx)? + check(i, "vx", cur.var_vx)?).sqrt());
+        st.push(if heading_from_orientation {
+            (check(i - 1, "yaw", prev.var_yaw)? + check(i, "yaw", cur.var_yaw)?).sqrt()
+        } else {
+            0.5 * dt * (check(i - 1, "yaw rate", prev.var_wz)? + check(i, "yaw rate", cur.var_wz)?).sqrt()
+        });
+        let speed2 = cur.vx * cur.vx + cur.vy * cur.vy;
+        sb.push(if speed2.sqrt() <= MIN_SLIP_SPEED {
+            0.0
+        } else {
+            let (var_vx, var_vy) = (check(i, "vx", cur.var_vx)?, check(i, "vy", cur.var_vy)?);
+            (cur.vx * cur.vx * var_vy + cur.vy * cur.vy * var_vx).sqrt() / speed2
+        });
+    }
+    Ok(StepSigmas { sigma_v: Some(sv), sigma_theta: Some(st), sigma_beta: Some(sb) })
+}
+
+/// One reference point: position (m), fix quality, horizontal variance.
+type RefPoint = (i64, f64, f64, Option<u8>, Option<f64>);
+
+/// The reference at each odometry stamp (module docs).
+fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceTrack, (usize, String)> {
+    let mut points: Vec<RefPoint> = match reference {
+        Samples::Fix(fixes) => {
+            let Some(first) = fixes.first() else { return Err((0, "the reference topic has no messages".into())) };
+            if let Some(i) = fixes.iter().position(|f| !(f.lat.abs() < 90.0 && f.lon.abs() <= 180.0)) {
+                return Err((i, "latitude/longitude out of range".into()));
+            }
+            let scale = first.lat.to_radians().cos();
+            fixes
+                .iter()
+                .map(|f| {
+                    let x = scale * EARTH_RADIUS_M * f.lon.to_radians();
+                    let y = scale * EARTH_RADIUS_M * (std::f64::consts::PI * (90.0 + f.lat) / 360.0).tan().ln();
+                    (f.stamp.nanos(), x, y, Some(f.quality), f.var_h)
+                })
+                .collect()
+        }
+        Samples::Odom(poses) => poses.iter().map(|p| (p.stamp.nanos(), p.x, p.y, None, p.var_xy)).collect(),
+        Samples::Imu(_) => unreachable!("an IMU is never a reference"),
+    };
+    if points.is_empty() {
+        return Err((0, "the reference topic has no messages".into()));
+    }
+    if let Some(i) = points.iter().position(|p| !(p.1.is_finite() && p.2.is_finite())) {
+        return Err((i, "a reference position is not finite".into()));
+    }
+    points.sort_by_key(|p| p.0);
+    let has_sd = points.iter().all(|p| p.4.is_some_and(|v| v.is_finite() && v >= 0.0));
+    let has_quality = points.iter().all(|p| p.3.is_some());
+    let (mut x, mut y) = (Vec::with_capacity(odom.len()), Vec::with_capacity(odom.len()));
+    let mut quality = Vec::with_capacity(if has_quality { odom.len() } else { 0 });
+    let mut sd = Vec::with_capacity(if has_sd { odom.len() } else { 0 });
+    let mut j = 0;
+    for s in odom {
+        let t = s.stamp.nanos();
+        while j < points.len() && points[j].0 < t {
+            j += 1;
+        }
+        // points[j] is the first at or after t.
+        let (px, py, q, var) = match (j.checked_sub(1).map(|k| &points[k]), points.get(j)) {
+            (_, Some(b)) if b.0 == t => (b.1, b.2, b.3, b.4),
+            (Some(a), Some(b)) => {
+                let w = (t - a.0) as f64 / (b.0 - a.0) as f64;
+                let lerp = |u: f64, v: f64| u + (v - u) * w;
+                let var = a.4.zip(b.4).map(|(u, v)| lerp(u, v));
+                // The worse of the two fixes.
+                (lerp(a.1, b.1), lerp(a.2, b.2), a.3.zip(b.3).map(|(u, v)| u.min(v)), var)
+            }
+            (Some(a), None) => (a.1, a.2, a.3, a.4),
+            (None, Some(b)) => (b.1, b.2, b.3, b.4),
+            (None, None) => unreachable!("points is not empty"),
+        };
+        x.push(px);
+        y.push(py);
+        if has_quality {
+            quality.push(q.unwrap_or(0));
+        }
+        if has_sd {
+            sd.push(var.unwrap_or(0.0).max(0.0).sqrt());
+        }
+    }
+    let (x0, y0) = (x[0], y[0]);
+    x.iter_mut().for_each(|v| *v -= x0);
+    y.iter_mut().for_each(|v| *v -= y0);
+    Ok(ReferenceTrack { x, y, fix_quality: has_quality.then_some(quality), sd: has_sd.then_some(sd) })
+}

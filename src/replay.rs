@@ -1,0 +1,438 @@
+//! Reading a ROS 2 bag from the command line (`driftcast predict bag.mcap --odometry-topic …`).
+
+use std::io::Read;
+use std::path::Path;
+
+use clap::Args;
+
+use crate::formats::mcap::{read_bag, BagError, BagOptions};
+use crate::formats::Trajectory;
+
+/// The bag's options on the command line (the query parameters of a bag request).
+#[derive(Debug, Default, Args)]
+pub struct BagArgs {
+    /// Odometry topic (nav_msgs/Odometry, TwistWithCovarianceStamped or a pose type); optional
+    /// when the bag has one.
+    #[arg(long)]
+    pub odometry_topic: Option<String>,
+    /// Reference topic (sensor_msgs/NavSatFix or a pose type).
+    #[arg(long)]
+    pub reference_topic: Option<String>,
+    /// sensor_msgs/Imu topic for the yaw rate.
+    #[arg(long)]
+    pub imu_topic: Option<String>,
+    /// Per-step sds from the message covariances.
+    #[arg(long)]
+    pub noise_from_bag: bool,
+}
+
+impl BagArgs {
+    pub fn options(&self, max_steps: usize) -> BagOptions {
+        BagOptions {
+            odometry_topic: self.odometry_topic.clone(),
+            reference_topic: self.reference_topic.clone(),
+            imu_topic: self.imu_topic.clone(),
+            noise_from_bag: self.noise_from_bag,
+            max_steps,
+        }
+    }
+
+    /// Stream the bag from disk (one chunk in memory at a time).
+    pub fn read(&self, path: &Path, max_steps: usize) -> Result<Trajectory, String> {
+        let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let reader = std::io::BufReader::with_capacity(1 << 20, file);
+        let (trajectory, info) = read_bag(reader, &self.options(max_steps)).map_err(|e| match e {
+            BagError::Topics { field, message, topics } => format!(
+                "{}: --{}: {message}; the bag's topics: {}",
+                path.display(),
+                field.replace('_', "-"),
+                crate::formats::mcap::describe_topics(&topics)
+            ),
+            other => format!("{}: {other}", path.display()),
+        })?;
+        if info.truncated {
+            eprintln!("driftcast: {}: the bag is truncated; read up to its last whole record", path.display());
+        }
+        Ok(trajectory)
+    }
+}
+
+/// Whether the file starts with the MCAP magic.
+pub fn is_mcap_file(path: &Path) -> bool {
+    let mut magic = [0u8; 8];
+    std::fs::File::open(path).and_then(|mut f| f.read_exact(&mut magic)).is_ok() && magic[..] == *::mcap::MAGIC
+}
+
+// ---------------------------------------------------------------------------------------------
+// `driftcast replay`: stream a trajectory to `/v1/stream` as a fleet logger would.
+// ---------------------------------------------------------------------------------------------
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use serde_json::{json, Value};
+use tokio_tungstenite::tungstenite::Message;
+
+use crate::model::ModelKind;
+use crate::predict::NoiseSpec;
+
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// A ROS 2 bag (MCAP) or a trajectory file of any format (see `predict`).
+    pub file: PathBuf,
+    /// The server's stream endpoint.
+    #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
+    pub url: String,
+    #[arg(long, default_value = "replay-1")]
+    pub vehicle_id: String,
+    /// Steps per second at --speed 1 (a trajectory has no clock; 10 Hz is KITTI's and most
+    /// wheel odometry's).
+    #[arg(long, default_value_t = 10.0)]
+    pub rate: f64,
+    /// Time factor: 1 real time, 10 ten times faster, 0 as fast as the server takes them.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Send a fix from the reference track after every k steps (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub fix_every: usize,
+    #[arg(long, value_enum, default_value = "json")]
+    pub format: crate::formats::Format,
+    #[arg(long)]
+    pub timestamps: Option<PathBuf>,
+    #[command(flatten)]
+    pub bag: BagArgs,
+    #[command(flatten)]
+    pub noise: crate::cli::NoiseArgs,
+    /// Comma-separated: exact, paper, linearized.
+    #[arg(long, value_delimiter = ',', default_value = "exact")]
+    pub models: Vec<ModelKind>,
+    /// Most steps in one `steps` message.
+    #[arg(long, default_value_t = 500)]
+    pub batch: usize,
+    /// Give up after this many reconnects in a row.
+    #[arg(long, default_value_t = 20)]
+    pub max_reconnects: u32,
+    /// No progress line on stderr.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+/// One thing the logger sends: a step or a fix; item i has seq i + 1.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Item {
+    Step { v: f64, theta: f64, beta: f64, sigmas: [Option<f64>; 3] },
+    Fix { x: f64, y: f64, heading: f64, var: f64 },
+}
+
+/// The steps of `t` with a fix from its reference after every `fix_every` steps. The fix's
+/// heading is the odometry's own (initial heading plus the increments): a GPS gives no heading.
+pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item> {
+    let mut out = Vec::with_capacity(t.len() + t.len() / fix_every.max(1));
+    let mut heading = initial_heading;
+    let sd = |o: &Option<Vec<f64>>, i: usize| o.as_ref().map(|s| s[i]);
+    for i in 0..t.len() {
+        heading += t.theta[i];
+        out.push(Item::Step {
+            v: t.v[i],
+            theta: t.theta[i],
+            beta: t.beta[i],
+            sigmas: [sd(&t.sigmas.sigma_v, i), sd(&t.sigmas.sigma_theta, i), sd(&t.sigmas.sigma_beta, i)],
+        });
+        if let (Some(r), true) = (&t.reference, fix_every > 0 && (i + 1) % fix_every == 0 && i + 1 < t.len()) {
+            let var = r.sd.as_ref().map_or(0.0, |s| s[i + 1] * s[i + 1]);
+            out.push(Item::Fix { x: r.x[i + 1], y: r.y[i + 1], heading, var });
+        }
+    }
+    out
+}
+
+/// How a replay went.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct ReplaySummary {
+    pub steps: u64,
+    pub fixes: u64,
+    pub reconnects: u32,
+    /// Messages the server acknowledged as already applied (a resume race), none normally.
+    pub duplicates: u64,
+    pub alerts: u64,
+    /// The server's last moments message.
+    pub last_moments: Option<Value>,
+    pub seconds: f64,
+}
+
+/// What a replay sends and how.
+#[derive(Debug, Clone)]
+pub struct ReplayConfig {
+    pub url: String,
+    pub vehicle_id: String,
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub initial_heading: f64,
+    /// Items per second (0: unpaced).
+    pub items_per_second: f64,
+    pub batch: usize,
+    pub max_reconnects: u32,
+    /// Testing: drop the connection without a close after this many items, once.
+    pub drop_after: Option<usize>,
+}
+
+type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// The JSON of `items[from..to]` (one fix, or consecutive steps) starting at seq `from + 1`.
+fn message(items: &[Item], from: usize, to: usize) -> String {
+    match items[from] {
+        Item::Fix { x, y, heading, var } => json!({
+            "type": "fix", "seq": from + 1, "x": x, "y": y, "heading": heading,
+            "cov": [[var, 0.0], [0.0, var]],
+        })
+        .to_string(),
+        Item::Step { .. } => {
+            let steps: Vec<_> = items[from..to]
+                .iter()
+                .map(|i| match *i {
+                    Item::Step { v, theta, beta, sigmas } => (v, theta, beta, sigmas),
+                    Item::Fix { .. } => unreachable!("batches stop at fixes"),
+                })
+                .collect();
+            let mut m = json!({
+                "type": "steps", "first_seq": from + 1,
+                "v": steps.iter().map(|s| s.0).collect::<Vec<_>>(),
+                "theta": steps.iter().map(|s| s.1).collect::<Vec<_>>(),
+                "beta": steps.iter().map(|s| s.2).collect::<Vec<_>>(),
+            });
+            for (k, name) in ["sigma_v", "sigma_theta", "sigma_beta"].into_iter().enumerate() {
+                if steps.iter().all(|s| s.3[k].is_some()) {
+                    m[name] = json!(steps.iter().map(|s| s.3[k]).collect::<Vec<_>>());
+                }
+            }
+            m.to_string()
+        }
+    }
+}
+
+/// The end (exclusive) of the message that starts at `from`: a fix alone, else steps up to the
+/// next fix, `batch`, and (when paced) those already due.
+fn batch_end(items: &[Item], from: usize, batch: usize, due_until: usize) -> usize {
+    if matches!(items[from], Item::Fix { .. }) {
+        return from + 1;
+    }
+    let mut to = from + 1;
+    while to < items.len() && to - from < batch && to < due_until && matches!(items[to], Item::Step { .. }) {
+        to += 1;
+    }
+    to
+}
+
+/// Connect, start (or resume) the vehicle's session; the seq to send next.
+async fn connect(config: &ReplayConfig) -> Result<(Socket, u64), String> {
+    let (mut ws, _) =
+        tokio_tungstenite::connect_async(config.url.as_str()).await.map_err(|e| format!("{}: {e}", config.url))?;
+    let start = json!({
+        "type": "start", "vehicle_id": config.vehicle_id, "noise": config.noise, "models": config.models,
+        "initial_heading": config.initial_heading, "report_every": 1_000_000_000u64,
+    });
+    ws.send(Message::text(start.to_string())).await.map_err(|e| e.to_string())?;
+    loop {
+        match ws.next().await {
+            Some(Ok(Message::Text(t))) => {
+                let v: Value = serde_json::from_str(&t).map_err(|e| e.to_string())?;
+                match v["type"].as_str() {
+                    Some("started") => return Ok((ws, v["seq"].as_u64().unwrap_or(0) + 1)),
+                    Some("error") => return Err(format!("the server refused the start: {}", v["detail"])),
+                    _ => continue,
+                }
+            }
+            Some(Ok(_)) => continue,
+            Some(Err(e)) => return Err(e.to_string()),
+            None => return Err("the server closed the connection".into()),
+        }
+    }
+}
+
+/// Stream `items` to the server, resuming after disconnects; `progress(sent, total)` is called
+/// after each message.
+pub async fn replay(
+    items: &[Item],
+    config: &ReplayConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> Result<ReplaySummary, String> {
+    let started = Instant::now();
+    let mut summary = ReplaySummary::default();
+    let mut dropped = false;
+    let mut failures = 0u32;
+    let total = items.len();
+    'connection: loop {
+        let (ws, next_seq) = match connect(config).await {
+            Ok(c) => c,
+            Err(e) => {
+                failures += 1;
+                if failures > config.max_reconnects {
+                    return Err(format!("giving up after {failures} failed connects: {e}"));
+                }
+                tokio::time::sleep(Duration::from_millis(100 * u64::from(failures.min(20)))).await;
+                continue;
+            }
+        };
+        let (mut sink, mut source) = ws.split();
+        let mut at = (next_seq - 1) as usize;
+        // Replies confirm through `confirmed`; stop when the last item is confirmed.
+        let mut confirmed = at;
+        loop {
+            if confirmed >= total {
+                let _ = sink.send(Message::Close(None)).await;
+                break 'connection;
+            }
+            if let Some(k) = config.drop_after.filter(|&k| !dropped && at >= k) {
+                // A forced disconnect: no close frame, as when the radio link drops.
+                let _ = k;
+                dropped = true;
+                drop(sink);
+                drop(source);
+                summary.reconnects += 1;
+                continue 'connection;
+            }
+            let pace = (config.items_per_second > 0.0).then(|| config.items_per_second);
+            let due_until = match pace {
+                Some(rate) => (started.elapsed().as_secs_f64() * rate) as usize + 1,
+                None => usize::MAX,
+            };
+            let sendable = at < total && at < due_until;
+            let wait = match pace {
+                Some(rate) if !sendable && at < total => {
+                    Duration::from_secs_f64(((at as f64) / rate - started.elapsed().as_secs_f64()).max(0.0))
+                }
+                _ => Duration::from_secs(30),
+            };
+            tokio::select! {
+                biased;
+                frame = source.next() => match frame {
+                    Some(Ok(Message::Text(t))) => {
+                        let v: Value = serde_json::from_str(&t).map_err(|e| e.to_string())?;
+                        match v["type"].as_str() {
+                            Some("moments") => {
+                                confirmed = confirmed.max(v["seq"].as_u64().unwrap_or(0) as usize);
+                                summary.last_moments = Some(v);
+                            }
+                            Some("ack") => {
+                                confirmed = confirmed.max(v["seq"].as_u64().unwrap_or(0) as usize);
+                                if v["duplicate"] == true {
+                                    summary.duplicates += 1;
+                                }
+                            }
+                            Some("alert") | Some("localization_alert") => summary.alerts += 1,
+                            Some("error") if v["code"] == "seq_gap" => {
+                                // Resume where the server says.
+                                at = v["expected"].as_u64().map_or(at, |s| (s - 1) as usize);
+                            }
+                            Some("error") => return Err(format!("the server refused a message: {}", v["detail"])),
+                            _ => {}
+                        }
+                    }
+                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => {
+                        summary.reconnects += 1;
+                        failures += 1;
+                        if failures > config.max_reconnects {
+                            return Err(format!("giving up after {failures} disconnects"));
+                        }
+                        continue 'connection;
+                    }
+                    Some(Ok(_)) => {}
+                },
+                _ = tokio::time::sleep(wait), if !sendable => {}
+                result = async {
+                    let to = batch_end(items, at, config.batch.max(1), due_until);
+                    sink.send(Message::text(message(items, at, to))).await.map(|_| to)
+                }, if sendable => match result {
+                    Ok(to) => {
+                        at = to;
+                        failures = 0;
+                        progress(at, total);
+                    }
+                    Err(_) => {
+                        summary.reconnects += 1;
+                        continue 'connection;
+                    }
+                },
+            }
+        }
+    }
+    summary.steps = items.iter().filter(|i| matches!(i, Item::Step { .. })).count() as u64;
+    summary.fixes = total as u64 - summary.steps;
+    summary.seconds = started.elapsed().as_secs_f64();
+    Ok(summary)
+}
+
+/// `driftcast replay`.
+pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
+    let trajectory = if is_mcap_file(&args.file) {
+        args.bag.read(&args.file, usize::MAX)?
+    } else {
+        crate::cli::read_trajectory(&args.file, args.format, args.timestamps.as_deref(), usize::MAX)?
+    };
+    if args.fix_every > 0 && trajectory.reference.is_none() {
+        return Err(format!("{}: --fix-every needs a reference track, and the file has none", args.file.display()));
+    }
+    if !(args.rate > 0.0 && args.rate.is_finite() && args.speed >= 0.0 && args.speed.is_finite()) {
+        return Err("--rate must be above 0 and --speed at least 0".into());
+    }
+    let noise = NoiseSpec {
+        sigma_v: args.noise.sigma_v,
+        sigma_theta: args.noise.sigma_theta,
+        sigma_beta: args.noise.sigma_beta,
+        ..Default::default()
+    };
+    let initial_heading = trajectory.initial_heading.unwrap_or(0.0);
+    let items = items(&trajectory, initial_heading, args.fix_every);
+    // Fixes take no time: pace the items at the step rate, close enough at one fix per k steps.
+    let config = ReplayConfig {
+        url: args.url.clone(),
+        vehicle_id: args.vehicle_id.clone(),
+        noise,
+        models: args.models.clone(),
+        initial_heading,
+        items_per_second: args.rate * args.speed,
+        batch: args.batch,
+        max_reconnects: args.max_reconnects,
+        drop_after: None,
+    };
+    let runtime = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    let quiet = args.quiet;
+    let mut last_print = Instant::now() - Duration::from_secs(1);
+    let summary = runtime.block_on(replay(&items, &config, |sent, total| {
+        if !quiet && (last_print.elapsed() >= Duration::from_millis(200) || sent == total) {
+            last_print = Instant::now();
+            let width = 30;
+            let filled = sent * width / total.max(1);
+            eprint!("\r[{}{}] {sent}/{total}", "#".repeat(filled), " ".repeat(width - filled));
+        }
+    }))?;
+    if !quiet {
+        eprintln!();
+    }
+    println!(
+        "{}: {} steps and {} fixes as {} in {:.1} s; {} reconnects, {} duplicates, {} alerts",
+        args.file.display(),
+        summary.steps,
+        summary.fixes,
+        args.vehicle_id,
+        summary.seconds,
+        summary.reconnects,
+        summary.duplicates,
+        summary.alerts
+    );
+    if let Some(m) = &summary.last_moments {
+        for (model, mm) in m["models"].as_object().into_iter().flatten() {
+            println!(
+                "  {model}: semi-major {} m at seq {}, long radius {} m, lateral {} m ({}, {})",
+                mm["ellipse"]["semi_major"],
+                m["seq"],
+                mm["localization"]["long_radius"],
+                mm["localization"]["lateral"],
+                mm["localization"]["long_radius_level"],
+                mm["localization"]["lateral_level"]
+            );
+        }
+    }
+    Ok(())
+}
