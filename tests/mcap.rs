@@ -103,10 +103,21 @@ fn per_step_noise_comes_from_the_covariances() {
         .lines()
         .map(|l| l.split_whitespace().nth(24).unwrap().parse().unwrap())
         .collect();
-    let dt = 0.1037; // a generous bound on the drive's 10 Hz steps
+    // Time of day (ns) of each frame; the drive does not cross midnight.
+    let stamps: Vec<i64> = fs::read_to_string(data_dir().join("kitti-oxts/2011_09_26_drive_0001_sync.timestamps.txt"))
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| {
+            let (hms, frac) = l.split_whitespace().nth(1).unwrap().split_once('.').unwrap();
+            let s: i64 = hms.split(':').fold(0, |acc, p| acc * 60 + p.parse::<i64>().unwrap());
+            s * 1_000_000_000 + format!("{frac:0<9}")[..9].parse::<i64>().unwrap()
+        })
+        .collect();
     for i in 0..sv.len() {
-        let bound = 0.5 * dt * (velacc[i].powi(2) + velacc[i + 1].powi(2)).sqrt();
-        assert!(sv[i] > 0.0 && sv[i] <= bound, "step {i}: {} > {bound}", sv[i]);
+        let dt = (stamps[i + 1] - stamps[i]) as f64 * 1e-9;
+        let want = 0.5 * dt * (velacc[i].powi(2) + velacc[i + 1].powi(2)).sqrt();
+        assert!((sv[i] - want).abs() <= 1e-12 * want && want > 0.0, "step {i}: {} vs {want}", sv[i]);
     }
 }
 
