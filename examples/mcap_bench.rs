@@ -5,7 +5,8 @@
 //! cargo run --release --example mcap_bench -- [--mb 1024] [--compression none|zstd|lz4] [--path FILE]
 //! ```
 //!
-//! The big bag repeats `tests/data/kitti-0001.mcap`'s messages (all four topics), shifting each
+//! `--mb` counts the message bytes written (uncompressed), so a zstd file is much smaller on disk;
+//! MB/s is of the file's bytes. The big bag repeats `tests/data/kitti-0001.mcap`'s messages (all four topics), shifting each
 //! copy's header stamps and log times past the previous one so that the odometry stays strictly
 //! increasing. Reported: MB/s of file bytes per wall second and per CPU second of the reading
 //! thread, and the process's peak RSS (VmHWM) before and after the read.
