@@ -9,7 +9,7 @@ use crate::config::ServeConfig;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{self, Format, Trajectory};
 use crate::model::{Distribution, InputKind, ModelKind};
-use crate::predict::{options_from_fields, predict, NoiseSpec, Prediction};
+use crate::predict::{self, options_from_fields, predict, NoiseSpec, Prediction};
 
 /// driftcast — exact dead-reckoning error moments.
 #[derive(Debug, Parser)]
@@ -32,6 +32,11 @@ pub enum Command {
     Openapi,
     /// Reproduce the paper's experiment: Monte Carlo vs the three models on KITTI OXTS drives.
     Validate(ValidateArgs),
+    /// Fit the noise to drives with a reference track (maximum likelihood over outage windows);
+    /// JSON to stdout, whose `noise` is accepted by `predict`/`evaluate --noise`.
+    Calibrate(CalibrateArgs),
+    /// The honesty report: how often each model's ellipses hold the real error of outage windows.
+    Evaluate(EvaluateArgs),
     /// Probe a running server's `/healthz` (exit 0 if it answers 200, else 1); for container
     /// `HEALTHCHECK`s, where there is no curl.
     Healthcheck(HealthcheckArgs),
@@ -253,4 +258,140 @@ pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
         writeln!(out, "{row}")?;
     }
     Ok(())
+}
+
+/// The drives and window cutting shared by `calibrate` and `evaluate`.
+#[derive(Debug, Args)]
+pub struct HonestyArgs {
+    /// Trajectory files with a reference track (for kitti_oxts: drive folders).
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    #[arg(long, value_enum, default_value = "kitti_oxts")]
+    pub format: Format,
+    /// Step rate (Hz) for files without timestamps (poses).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// Time between window starts (s); default: each window's own length.
+    #[arg(long)]
+    pub stride: Option<f64>,
+    /// Skip windows whose reference sd at an end is above this (m).
+    #[arg(long, default_value_t = 0.1)]
+    pub max_reference_sd: f64,
+    /// Skip windows whose path is shorter than this (m).
+    #[arg(long, default_value_t = 1.0)]
+    pub min_distance: f64,
+    #[arg(long, default_value_t = 5_000_000)]
+    pub max_steps: usize,
+}
+
+impl HonestyArgs {
+    fn drives(&self) -> Result<Vec<crate::honesty::Drive>, String> {
+        self.files
+            .iter()
+            .map(|path| {
+                let trajectory = read_trajectory(path, self.format, None, self.max_steps)?;
+                let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
+                crate::honesty::Drive::from_trajectory(name, trajectory, self.rate_hz, "")
+                    .map_err(|e| format!("{}: {}", path.display(), e.message))
+            })
+            .collect()
+    }
+
+    fn windows(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> crate::honesty::WindowOptions {
+        crate::honesty::WindowOptions {
+            lengths_s,
+            stride_s: self.stride,
+            max_reference_sd_m: self.max_reference_sd,
+            min_distance_m: self.min_distance,
+            reference_sd_m,
+        }
+    }
+}
+
+#[derive(Debug, Args)]
+pub struct CalibrateArgs {
+    #[command(flatten)]
+    pub drives: HonestyArgs,
+    /// Comma-separated window lengths (s) to fit on.
+    #[arg(long, value_delimiter = ',', default_values_t = [5.0, 10.0, 30.0, 60.0])]
+    pub window_lengths: Vec<f64>,
+    /// Comma-separated terms to fit (default: every fittable term).
+    #[arg(long, value_delimiter = ',')]
+    pub fit: Vec<String>,
+}
+
+/// `driftcast calibrate`: the calibration JSON to stdout.
+pub fn run_calibrate(args: CalibrateArgs, out: &mut impl Write) -> Result<(), String> {
+    let drives = args.drives.drives()?;
+    let defaults = crate::honesty::CalibrationOptions::default();
+    let options = crate::honesty::CalibrationOptions {
+        fit: if args.fit.is_empty() { defaults.fit.clone() } else { args.fit },
+        windows: args.drives.windows(args.window_lengths, 0.0),
+        ..defaults
+    };
+    let result = crate::honesty::calibrate(&drives, &options).map_err(|e| honesty_option_error(&e))?;
+    serde_json::to_writer_pretty(&mut *out, &result).map_err(|e| e.to_string())?;
+    writeln!(out).map_err(|e| e.to_string())
+}
+
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    #[command(flatten)]
+    pub drives: HonestyArgs,
+    /// A JSON file holding a noise object, or a `driftcast calibrate` output (its `noise`);
+    /// overrides the --sigma-* options.
+    #[arg(long)]
+    pub noise: Option<PathBuf>,
+    #[command(flatten)]
+    pub sigmas: NoiseArgs,
+    /// Comma-separated window lengths (s).
+    #[arg(long, value_delimiter = ',', default_values_t = [10.0, 30.0, 60.0, 120.0])]
+    pub window_lengths: Vec<f64>,
+    /// Comma-separated: exact, paper, linearized.
+    #[arg(long, value_delimiter = ',', default_value = "exact,paper,linearized")]
+    pub models: Vec<ModelKind>,
+    /// sd of each reference coordinate (m) for files that give none; a calibration's
+    /// `reference_sd` estimate is used when --noise is a calibration output.
+    #[arg(long)]
+    pub reference_sd: Option<f64>,
+    /// Print a Markdown table instead of JSON.
+    #[arg(long)]
+    pub markdown: bool,
+}
+
+/// A noise JSON file: a calibration output (its `noise` and `reference_sd`) or a bare noise.
+pub fn read_noise_file(path: &Path) -> Result<(NoiseSpec, Option<f64>), String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let reference_sd = value.pointer("/estimates/reference_sd/value").and_then(serde_json::Value::as_f64);
+    let noise = value.get("noise").cloned().unwrap_or(value);
+    let noise: NoiseSpec = serde_json::from_value(noise).map_err(|e| format!("{}: noise: {e}", path.display()))?;
+    noise.validate().map_err(|e| format!("{}: noise{}: {}", path.display(), e.pointer, e.message))?;
+    Ok((noise, reference_sd))
+}
+
+fn honesty_option_error(e: &crate::honesty::HonestyError) -> String {
+    let option = e.field.trim_start_matches('/').replace('_', "-");
+    format!("{}: {}", if option.is_empty() { "input".into() } else { format!("option {option}") }, e.message)
+}
+
+/// `driftcast evaluate`: the report as JSON (or Markdown) to stdout.
+pub fn run_evaluate(args: EvaluateArgs, out: &mut impl Write) -> Result<(), String> {
+    let (noise, fitted_reference_sd) = match &args.noise {
+        Some(path) => read_noise_file(path)?,
+        None => (args.sigmas.spec(Distribution::Gaussian), None),
+    };
+    noise.validate().map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/'), e.message))?;
+    predict::validate_models(&args.models).map_err(|e| format!("option models: {}", e.message))?;
+    let reference_sd = args.reference_sd.or(fitted_reference_sd).unwrap_or(0.0);
+    let windows = args.drives.windows(args.window_lengths, reference_sd);
+    let drives = args.drives.drives()?;
+    let set = crate::honesty::cut_windows(&drives, &windows).map_err(|e| honesty_option_error(&e))?;
+    let report = crate::honesty::evaluate(&drives, &set, &args.models, &noise);
+    if args.markdown {
+        write!(out, "{}", crate::honesty::evaluate::markdown_table(&report)).map_err(|e| e.to_string())
+    } else {
+        serde_json::to_writer_pretty(&mut *out, &report).map_err(|e| e.to_string())?;
+        writeln!(out).map_err(|e| e.to_string())
+    }
 }

@@ -29,6 +29,7 @@ pub mod cli;
 pub mod compare;
 pub mod config;
 pub mod formats;
+pub mod honesty;
 pub mod jobs;
 pub(crate) mod math;
 pub mod model;

@@ -11,6 +11,8 @@ fn main() -> std::process::ExitCode {
         Some(Command::Serve(config)) => serve(config),
         Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
         Some(Command::Validate(args)) => run_validate(args, &mut std::io::stdout().lock()),
+        Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut std::io::stdout().lock()),
+        Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut std::io::stdout().lock()),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
         Some(Command::Openapi) => {
             serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())

@@ -1,6 +1,8 @@
 //! The HTTP edge: one shared state, one error type, one router per resource, merged here.
 
+mod calibrations;
 pub mod error;
+mod evaluations;
 mod examples;
 pub mod extract;
 mod health;
@@ -83,6 +85,7 @@ impl AppState {
     tags(
         (name = "predictions", description = "Error moments of a whole trajectory"),
         (name = "jobs", description = "Monte Carlo validation jobs"),
+        (name = "honesty", description = "Noise calibration and honesty reports on drives with a reference track"),
         (name = "operations", description = "Probes"),
         (name = "stream", description = "Live error moments over a WebSocket, and the fleet view"),
     ),
@@ -102,6 +105,8 @@ fn resources() -> OpenApiRouter<AppState> {
     OpenApiRouter::with_openapi(ApiDoc::openapi())
         .merge(health::router())
         .merge(predictions::router())
+        .merge(calibrations::router())
+        .merge(evaluations::router())
         .merge(jobs::router())
         .merge(stream::router())
         .merge(vehicles::router())

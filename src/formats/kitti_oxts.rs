@@ -33,7 +33,8 @@
 //! The reference track is the GPS position in the KITTI devkit's Mercator projection
 //! (`scale = cos lat_0`, `x = scale·R·lon`, `y = scale·R·ln tan(π(90 + lat)/360)`), minus the first
 //! point; with `yaw` measured from east, counter-clockwise, it is in the frame the steps are
-//! dead-reckoned in from `initial_heading = yaw_0`. `fix_quality` is `posmode`.
+//! dead-reckoned in from `initial_heading = yaw_0`. `fix_quality` is `posmode`, `sd` is `posacc`
+//! (field 24, the north/east position accuracy in metres) and `heading` is `yaw` per frame.
 
 use std::fs;
 use std::io;
@@ -65,6 +66,7 @@ struct Frame {
     yaw: f64,
     vf: f64,
     vl: f64,
+    posacc: f64,
     posmode: u8,
 }
 
@@ -111,6 +113,8 @@ pub fn parse(data: &str, timestamps: &str) -> Result<Trajectory, FormatError> {
         times.push(t);
     }
 
+    let mut reference = gps_track(&frames);
+    reference.t = Some(times.clone());
     let n = frames.len() - 1;
     let (mut v, mut theta, mut beta) = (Vec::with_capacity(n), Vec::with_capacity(n), Vec::with_capacity(n));
     for i in 1..frames.len() {
@@ -124,7 +128,7 @@ pub fn parse(data: &str, timestamps: &str) -> Result<Trajectory, FormatError> {
         theta,
         beta,
         initial_heading: Some(frames[0].yaw),
-        reference: Some(gps_track(&frames)),
+        reference: Some(reference),
         ..Default::default()
     })
 }
@@ -152,11 +156,18 @@ fn gps_track(frames: &[Frame]) -> ReferenceTrack {
     };
     let (x0, y0) = mercator(&frames[0]);
     let (x, y) = frames.iter().map(mercator).map(|(x, y)| (x - x0, y - y0)).unzip();
-    ReferenceTrack { x, y, fix_quality: Some(frames.iter().map(|f| f.posmode).collect()) }
+    ReferenceTrack {
+        x,
+        y,
+        fix_quality: Some(frames.iter().map(|f| f.posmode).collect()),
+        sd: Some(frames.iter().map(|f| f.posacc).collect()),
+        heading: Some(frames.iter().map(|f| f.yaw).collect()),
+        t: None,
+    }
 }
 
 fn parse_frame(line_no: usize, line: &str) -> Result<Frame, FormatError> {
-    let [lat, lon, _alt, _roll, _pitch, yaw, _vn, _ve, vf, vl, .., posmode_value, _velmode, _orimode] =
+    let [lat, lon, _alt, _roll, _pitch, yaw, _vn, _ve, vf, vl, .., posacc, _velacc, _navstat, _numsats, posmode_value, _velmode, _orimode] =
         parse_record(FMT, line_no, line, Separator::Whitespace, &FIELDS, false)?;
     if lat.abs() >= 90.0 {
         return Err(FormatError::new(FMT, Some(line_no), "lat", format!("latitude {lat} is not inside (−90, 90)")));
@@ -164,7 +175,10 @@ fn parse_frame(line_no: usize, line: &str) -> Result<Frame, FormatError> {
     if lon.abs() > 180.0 {
         return Err(FormatError::new(FMT, Some(line_no), "lon", format!("longitude {lon} is not inside [−180, 180]")));
     }
-    Ok(Frame { lat, lon, yaw, vf, vl, posmode: posmode(line_no, posmode_value)? })
+    if !(posacc >= 0.0) {
+        return Err(FormatError::new(FMT, Some(line_no), "posacc", format!("position accuracy {posacc} is negative")));
+    }
+    Ok(Frame { lat, lon, yaw, vf, vl, posacc, posmode: posmode(line_no, posmode_value)? })
 }
 
 /// `posmode` as a fix quality. Some files write it as a float (`4.00000000000000`), and
@@ -390,6 +404,8 @@ mod tests {
         // Mercator stretches north by 1/cos(lat): 111.2 m · (1/cos 49°) · cos 49° ≈ 111.3 m.
         assert!((reference.y[1] - 111.3).abs() < 0.1, "{}", reference.y[1]);
         assert_eq!(reference.fix_quality, Some(vec![4, 4]));
+        assert_eq!(reference.sd, Some(vec![0.0, 0.0]));
+        assert_eq!(reference.heading, Some(vec![0.0, 0.0]));
         assert_eq!((reference.x[0], reference.y[0]), (0.0, 0.0));
     }
 

@@ -49,6 +49,17 @@ pub struct ReferenceTrack {
     /// Per-point fix quality where the source reports it (KITTI OXTS `posmode`: 0 no fix,
     /// 1 single, 2 differential, 4 RTK fixed, 5 RTK float). Lower than usual means "do not trust".
     pub fix_quality: Option<Vec<u8>>,
+    /// Per-point sd of each position coordinate (m) where the source reports it (KITTI OXTS
+    /// `posacc`, the north/east position accuracy). The honesty windows add its square to both
+    /// axes of the covariance at both ends of a window, and skip points above a threshold.
+    pub sd: Option<Vec<f64>>,
+    /// Per-point heading of the vehicle (rad, counter-clockwise from +x, in the same frame as
+    /// the steps) where the source has it (KITTI OXTS `yaw`, pose orientation), so that an
+    /// outage window can dead-reckon from the reference pose at its start.
+    pub heading: Option<Vec<f64>>,
+    /// Time of each point (s from the first) where the source has it (KITTI OXTS timestamps):
+    /// outage windows are cut by time.
+    pub t: Option<Vec<f64>>,
 }
 
 impl Trajectory {

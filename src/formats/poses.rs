@@ -75,6 +75,9 @@ pub fn steps_from_poses(format: Format, poses: &[PlanarPose]) -> Result<Trajecto
         x: poses.iter().map(|p| p.x - first.x).collect(),
         y: poses.iter().map(|p| p.y - first.y).collect(),
         fix_quality: None,
+        sd: None,
+        heading: Some(poses.iter().map(|p| p.yaw).collect()),
+        t: None,
     };
     Ok(Trajectory {
         v,

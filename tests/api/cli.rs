@@ -59,3 +59,38 @@ fn predict_reads_the_other_formats_and_reports_bad_input_by_line() {
     let out = driftcast(&["predict", bad.to_str().unwrap(), "--format", "tum", "--sigma-v=-1"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("sigma_v"));
 }
+
+#[test]
+fn calibrate_writes_noise_that_evaluate_reads_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let out = driftcast(&["calibrate", drive.to_str().unwrap(), "--window-lengths", "2,5"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let calibration: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(calibration["windows"].as_u64().unwrap() >= 5, "{calibration}");
+    let path = dir.path().join("calibration.json");
+    std::fs::write(&path, &out.stdout).unwrap();
+
+    let out = driftcast(&[
+        "evaluate",
+        drive.to_str().unwrap(),
+        "--noise",
+        path.to_str().unwrap(),
+        "--window-lengths",
+        "2,5",
+        "--markdown",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let text = String::from_utf8(out.stdout).unwrap();
+    // One header, one rule, and a row per model and length.
+    assert_eq!(text.lines().filter(|l| l.starts_with("| exact |")).count(), 2, "{text}");
+    assert_eq!(text.lines().filter(|l| l.starts_with("| paper |")).count(), 2);
+
+    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "-1"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("window-lengths"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -4,6 +4,7 @@ mod cli;
 mod deploy;
 mod examples;
 mod helpers;
+mod honesty;
 mod hostile;
 mod jobs;
 mod openapi;

@@ -1,0 +1,171 @@
+//! `POST /v1/calibrations` and the shared request vocabulary of `POST /v1/evaluations`:
+//! trajectories with a reference track in, fitted noise (or the honesty report) out. The
+//! mathematics is in `crate::honesty`; this file only reads the request and maps errors.
+
+use axum::extract::State;
+use axum::http::header;
+use axum::response::{IntoResponse, Response};
+use serde::Deserialize;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
+
+use super::error::{ApiError, Problem};
+use super::extract::{parse_json, JsonBody};
+use super::AppState;
+use crate::formats::json::TrajectoryInput;
+use crate::honesty::{self, Drive, HonestyError, WindowOptions};
+use crate::predict::NoiseSpec;
+
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(create_calibration))
+}
+
+/// How windows are cut (shared by calibrations and evaluations).
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WindowFields {
+    /// Time between window starts (s); default: each window's own length.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub stride_s: Option<f64>,
+    /// Skip windows whose reference sd at an end is above this (m).
+    #[serde(default = "default_max_reference_sd")]
+    #[schema(minimum = 0.0, example = 0.1)]
+    pub max_reference_sd_m: f64,
+    /// Skip windows whose path is shorter than this (m): the vehicle stands still.
+    #[serde(default = "default_min_distance")]
+    #[schema(minimum = 0.0, example = 1.0)]
+    pub min_distance_m: f64,
+    /// Step rate (Hz) for trajectories without timestamps (the pose formats).
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub rate_hz: Option<f64>,
+}
+
+impl Default for WindowFields {
+    fn default() -> Self {
+        Self {
+            stride_s: None,
+            max_reference_sd_m: default_max_reference_sd(),
+            min_distance_m: default_min_distance(),
+            rate_hz: None,
+        }
+    }
+}
+
+fn default_max_reference_sd() -> f64 {
+    0.1
+}
+
+fn default_min_distance() -> f64 {
+    1.0
+}
+
+/// The body of `POST /v1/calibrations`.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationRequest {
+    /// Trajectories with a reference track, in any trajectory form (KITTI OXTS carries GPS and
+    /// its `pos_accuracy`; the pose formats carry ground truth, and then a reference sd is fitted).
+    #[schema(min_items = 1)]
+    pub trajectories: Vec<TrajectoryInput>,
+    /// Terms to fit (default: every fittable term).
+    #[serde(default)]
+    pub fit: Option<Vec<String>>,
+    /// Window lengths (s) to fit on.
+    #[serde(default = "default_fit_lengths")]
+    #[schema(example = json!([5.0, 10.0, 30.0, 60.0]))]
+    pub window_lengths_s: Vec<f64>,
+    /// Fixed values of the terms not fitted, and the starting point of the fitted ones.
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// How windows are cut and which are kept.
+    #[serde(default)]
+    pub windows: WindowFields,
+}
+
+fn default_fit_lengths() -> Vec<f64> {
+    vec![5.0, 10.0, 30.0, 60.0]
+}
+
+/// A `HonestyError` as a 422 naming the field.
+/// The window options sit under `/windows` in these requests.
+pub fn field_error(e: HonestyError) -> ApiError {
+    let under_windows = ["/stride_s", "/max_reference_sd_m", "/min_distance_m", "/rate_hz"];
+    let field = if under_windows.contains(&e.field.as_str()) { format!("/windows{}", e.field) } else { e.field };
+    ApiError::invalid(field, e.message)
+}
+
+/// Parse the trajectories into drives; errors point under `/trajectories/i`.
+pub fn read_drives(
+    trajectories: Vec<TrajectoryInput>,
+    rate_hz: Option<f64>,
+    max_steps: usize,
+) -> Result<Vec<Drive>, ApiError> {
+    if trajectories.is_empty() {
+        return Err(ApiError::invalid("/trajectories", "give at least one trajectory"));
+    }
+    let mut budget = max_steps;
+    trajectories
+        .into_iter()
+        .enumerate()
+        .map(|(i, input)| {
+            let at = format!("/trajectories/{i}");
+            let trajectory = input.into_trajectory(budget).map_err(|e| ApiError::InvalidField(e.under(&at)))?;
+            budget = budget.saturating_sub(trajectory.len());
+            Drive::from_trajectory(format!("trajectory {i}"), trajectory, rate_hz, &at).map_err(field_error)
+        })
+        .collect()
+}
+
+impl WindowFields {
+    pub fn options(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> WindowOptions {
+        WindowOptions {
+            lengths_s,
+            stride_s: self.stride_s,
+            max_reference_sd_m: self.max_reference_sd_m,
+            min_distance_m: self.min_distance_m,
+            reference_sd_m,
+        }
+    }
+}
+
+/// Fit the noise to trajectories with a reference track.
+///
+/// Cuts outage windows from each trajectory, dead-reckons each from the reference pose at its
+/// start, and maximises the likelihood of the windows' end errors under the exact model plus
+/// the reference noise. The `noise` of the answer is accepted as it is by predictions, jobs
+/// and the stream; `estimates` gives each fitted term with a 95 % interval.
+#[utoipa::path(
+    post,
+    path = "/v1/calibrations",
+    tag = "honesty",
+    request_body(content = CalibrationRequest),
+    responses(
+        (status = 200, description = "The fitted noise, with intervals", body = Object),
+        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+async fn create_calibration(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+    let max_steps = state.config.max_steps;
+    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let request: CalibrationRequest = parse_json(&body)?;
+        drop(body);
+        let drives = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
+        let defaults = honesty::CalibrationOptions::default();
+        let options = honesty::CalibrationOptions {
+            fit: request.fit.unwrap_or(defaults.fit),
+            windows: request.windows.options(request.window_lengths_s, 0.0),
+            start: request.noise,
+            start_reference_sd_m: defaults.start_reference_sd_m,
+        };
+        let result = honesty::calibrate(&drives, &options).map_err(field_error)?;
+        serde_json::to_vec(&result).map_err(|e| ApiError::Internal(e.to_string()))
+    })
+    .await
+    .map_err(|e| ApiError::Internal(e.to_string()))??;
+    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+}

@@ -1,0 +1,39 @@
+//! Honesty on real drives: does a noise model's ellipse hold the real error of dead reckoning
+//! during a GPS outage, and which noise makes it hold?
+//!
+//! * [`windows`] — cut outage windows from trajectories with a reference track: dead-reckon each
+//!   from the reference pose at its start, compare its end with the reference.
+//! * [`evaluate`] — the honesty report: coverage of the 50/95/99 % ellipses with binomial
+//!   bounds, NEES with χ² bounds, per model and window length.
+//! * [`calibrate`] — maximum-likelihood noise from the windows, with cluster-robust intervals.
+//!
+//! Pure: no HTTP, no async, no CLI types. The steps of a drive are what its sensors gave, so the
+//! models run with measured input (docs/math.md, measured input).
+
+pub mod accuracy;
+pub mod calibrate;
+pub mod evaluate;
+pub mod stats;
+pub mod windows;
+
+pub use calibrate::{calibrate, CalibrationOptions, CalibrationResult, Estimate};
+pub use evaluate::{evaluate, EvaluationReport, LengthReport};
+pub use windows::{cut_windows, Drive, SkipReason, Window, WindowOptions, WindowSet};
+
+/// A request the honesty code cannot serve, naming the offending field (a JSON pointer relative
+/// to the request body, or a CLI option).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct HonestyError {
+    pub field: String,
+    pub message: String,
+}
+
+impl HonestyError {
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { field: field.into(), message: message.into() }
+    }
+}
+
+#[cfg(test)]
+mod tests;

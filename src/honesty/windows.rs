@@ -1,0 +1,323 @@
+//! Outage windows: pretend GPS drops out at a reference point, dead-reckon the drive's own
+//! (measured) steps from the reference pose there, and compare the end with the reference.
+//!
+//! A window of nominal length L starts at reference point `s` and ends at the point `e` whose
+//! time is nearest `t_s + L` (within half a step). Starts follow each other by the stride
+//! (default: the window length, so windows of one length do not overlap). A window is skipped,
+//! and counted under its reason, when the reference at either end is worse than the accuracy
+//! threshold or has no fix, or when the vehicle stands still (its path is shorter than
+//! `min_distance_m`): a standing vehicle tests only the reference noise.
+
+use std::collections::BTreeMap;
+
+use serde::Serialize;
+
+use super::HonestyError;
+use crate::formats::Trajectory;
+use crate::model::{DeadReckoner, Step};
+
+/// One drive with a reference track and the time of every reference point.
+#[derive(Debug, Clone)]
+pub struct Drive {
+    pub name: String,
+    pub trajectory: Trajectory,
+    /// Time (s) of each reference point, `len == steps + 1`, increasing.
+    pub t: Vec<f64>,
+}
+
+impl Drive {
+    /// A drive whose reference carries its own times (KITTI OXTS), or, failing that, the
+    /// given constant step rate.
+    pub fn from_trajectory(
+        name: impl Into<String>,
+        trajectory: Trajectory,
+        rate_hz: Option<f64>,
+        field: &str,
+    ) -> Result<Self, HonestyError> {
+        let times = trajectory.reference.as_ref().and_then(|r| r.t.clone());
+        let t = match (times, rate_hz) {
+            (Some(t), _) => t,
+            (None, Some(hz)) if hz.is_finite() && hz > 0.0 => (0..=trajectory.len()).map(|i| i as f64 / hz).collect(),
+            (None, Some(_)) => return Err(HonestyError::new("/rate_hz", "must be a positive number")),
+            (None, None) => {
+                return Err(HonestyError::new(
+                    field,
+                    "has no times: windows are cut in seconds, so give rate_hz (or a format with timestamps)",
+                ))
+            }
+        };
+        Self::new(name, trajectory, t, field)
+    }
+
+    /// Check that the drive can be cut: a reference with headings, and times, all aligned.
+    /// `field` prefixes the error (e.g. `/trajectories/2`).
+    pub fn new(
+        name: impl Into<String>,
+        trajectory: Trajectory,
+        t: Vec<f64>,
+        field: &str,
+    ) -> Result<Self, HonestyError> {
+        let n = trajectory.len();
+        let Some(reference) = trajectory.reference.as_ref() else {
+            return Err(HonestyError::new(
+                field,
+                "has no reference track: use a format that carries one (kitti_oxts GPS, or poses)",
+            ));
+        };
+        if reference.heading.is_none() && n > 0 {
+            return Err(HonestyError::new(field, "its reference has no heading to dead-reckon each window from"));
+        }
+        if t.len() != n + 1 {
+            return Err(HonestyError::new(
+                field,
+                format!("needs a time for each of its {} points (steps + 1); it has {}", n + 1, t.len()),
+            ));
+        }
+        if t.windows(2).any(|w| !(w[1] > w[0])) || t.iter().any(|x| !x.is_finite()) {
+            return Err(HonestyError::new(field, "its times must be finite and increasing"));
+        }
+        Ok(Self { name: name.into(), trajectory, t })
+    }
+}
+
+/// How windows are cut and which are kept.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WindowOptions {
+    /// Window lengths (s).
+    pub lengths_s: Vec<f64>,
+    /// Time between window starts (s); `None`: the window's own length.
+    pub stride_s: Option<f64>,
+    /// Skip windows whose reference sd at either end is above this (m).
+    pub max_reference_sd_m: f64,
+    /// Skip windows whose path is shorter than this (m): the vehicle stands still.
+    pub min_distance_m: f64,
+    /// sd of each reference coordinate (m) for drives whose file gives none (poses).
+    pub reference_sd_m: f64,
+}
+
+impl Default for WindowOptions {
+    fn default() -> Self {
+        Self {
+            lengths_s: vec![10.0, 30.0, 60.0, 120.0],
+            stride_s: None,
+            max_reference_sd_m: 0.1,
+            min_distance_m: 1.0,
+            reference_sd_m: 0.0,
+        }
+    }
+}
+
+impl WindowOptions {
+    /// Check the numbers; errors name the field (relative pointer).
+    pub fn validate(&self) -> Result<(), HonestyError> {
+        if self.lengths_s.is_empty() {
+            return Err(HonestyError::new("/window_lengths_s", "name at least one window length"));
+        }
+        for (i, &l) in self.lengths_s.iter().enumerate() {
+            if !(l.is_finite() && l > 0.0) {
+                return Err(HonestyError::new(
+                    format!("/window_lengths_s/{i}"),
+                    "must be a positive number of seconds",
+                ));
+            }
+        }
+        if let Some(s) = self.stride_s {
+            if !(s.is_finite() && s > 0.0) {
+                return Err(HonestyError::new("/stride_s", "must be a positive number of seconds"));
+            }
+        }
+        for (name, v) in [
+            ("/max_reference_sd_m", self.max_reference_sd_m),
+            ("/min_distance_m", self.min_distance_m),
+            ("/reference_sd_m", self.reference_sd_m),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(HonestyError::new(name, "must be a finite, non-negative number"));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Why a window was not used.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkipReason {
+    /// The reference sd at an end is above the threshold.
+    ReferenceAccuracy,
+    /// The reference has no fix at an end (KITTI `posmode` 0).
+    NoFix,
+    /// The path is shorter than the minimum distance.
+    StandingStill,
+}
+
+/// One kept window.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Window {
+    /// Index of the drive in the list given to [`cut_windows`].
+    pub drive: usize,
+    /// Index of the nominal length in [`WindowOptions::lengths_s`].
+    pub length: usize,
+    /// First reference point (the window runs steps `start..end`).
+    pub start: usize,
+    pub end: usize,
+    /// Actual duration (s).
+    pub duration_s: f64,
+    /// Dead-reckoned minus reference position at the end (m).
+    pub error: [f64; 2],
+    /// Variance of the reference noise of both ends, per axis (m²).
+    pub reference_var: f64,
+    /// Whether the drive's file gave the reference sd (else the fitted/given `reference_sd_m`).
+    pub reference_sd_known: bool,
+    /// Path length Σ|v| (m).
+    pub distance_m: f64,
+}
+
+/// The windows of some drives: the kept ones, sorted by (drive, start, end), and the skips.
+#[derive(Debug, Clone, Default)]
+pub struct WindowSet {
+    pub lengths_s: Vec<f64>,
+    pub windows: Vec<Window>,
+    /// Per length index: skipped windows by reason.
+    pub skipped: Vec<BTreeMap<SkipReason, usize>>,
+}
+
+/// The end index for a window of `length` from `start`: the time nearest `t_s + length`,
+/// accepted only within half the local step.
+fn window_end(t: &[f64], start: usize, length: f64) -> Option<usize> {
+    let target = t[start] + length;
+    let e = t.partition_point(|&x| x < target);
+    let candidates = [e.checked_sub(1), (e < t.len()).then_some(e)];
+    let best = candidates
+        .into_iter()
+        .flatten()
+        .filter(|&i| i > start)
+        .min_by(|&a, &b| (t[a] - target).abs().total_cmp(&(t[b] - target).abs()))?;
+    let local_dt = if best + 1 < t.len() { t[best + 1] - t[best] } else { t[best] - t[best - 1] };
+    ((t[best] - target).abs() <= 0.5 * local_dt.max(t[best] - t[best - 1]) + 1e-9).then_some(best)
+}
+
+/// The nominal dead-reckoned end of steps `start..end` from the reference pose at `start`.
+pub fn dead_reckon_window(trajectory: &Trajectory, start: usize, end: usize) -> [f64; 2] {
+    let r = trajectory.reference.as_ref().expect("checked by Drive::new");
+    let heading = r.heading.as_ref().map_or(0.0, |h| h[start]);
+    let mut dr = DeadReckoner::new(r.x[start], r.y[start], heading);
+    for i in start..end {
+        dr.push(&Step { v: trajectory.v[i], theta: trajectory.theta[i], beta: trajectory.beta[i] });
+    }
+    [dr.x, dr.y]
+}
+
+/// Cut the windows of every length from every drive.
+pub fn cut_windows(drives: &[Drive], options: &WindowOptions) -> Result<WindowSet, HonestyError> {
+    options.validate()?;
+    let mut set = WindowSet {
+        lengths_s: options.lengths_s.clone(),
+        windows: Vec::new(),
+        skipped: vec![BTreeMap::new(); options.lengths_s.len()],
+    };
+    for (d, drive) in drives.iter().enumerate() {
+        let trajectory = &drive.trajectory;
+        let Some(reference) = trajectory.reference.as_ref() else { continue };
+        let t = &drive.t;
+        for (li, &length) in options.lengths_s.iter().enumerate() {
+            let stride = options.stride_s.unwrap_or(length);
+            let mut start = 0;
+            while let Some(end) = window_end(t, start, length) {
+                let sd = |i: usize| reference.sd.as_ref().map(|s| s[i]);
+                let skip = if reference.fix_quality.as_ref().is_some_and(|q| q[start] == 0 || q[end] == 0) {
+                    Some(SkipReason::NoFix)
+                } else if [sd(start), sd(end)].into_iter().flatten().any(|s| s > options.max_reference_sd_m) {
+                    Some(SkipReason::ReferenceAccuracy)
+                } else {
+                    None
+                };
+                let distance_m: f64 = trajectory.v[start..end].iter().map(|v| v.abs()).sum();
+                let skip = skip.or((distance_m < options.min_distance_m).then_some(SkipReason::StandingStill));
+                match skip {
+                    Some(reason) => *set.skipped[li].entry(reason).or_default() += 1,
+                    None => {
+                        let dr = dead_reckon_window(trajectory, start, end);
+                        let known = reference.sd.is_some();
+                        let var = |i: usize| sd(i).unwrap_or(options.reference_sd_m).powi(2);
+                        set.windows.push(Window {
+                            drive: d,
+                            length: li,
+                            start,
+                            end,
+                            duration_s: t[end] - t[start],
+                            error: [dr[0] - reference.x[end], dr[1] - reference.y[end]],
+                            reference_var: var(start) + var(end),
+                            reference_sd_known: known,
+                            distance_m,
+                        });
+                    }
+                }
+                // The next start: the point nearest t_s + stride, and always forward.
+                let next = window_end(t, start, stride).unwrap_or(t.len());
+                start = next.max(start + 1);
+                if start >= t.len() {
+                    break;
+                }
+            }
+        }
+    }
+    set.windows.sort_by_key(|w| (w.drive, w.start, w.end));
+    Ok(set)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::formats::ReferenceTrack;
+
+    /// A straight drive at 10 m/s and 10 Hz for `n` steps whose reference is the same path.
+    fn straight(n: usize, sd: f64) -> Drive {
+        let reference = ReferenceTrack {
+            x: (0..=n).map(|i| i as f64).collect(),
+            y: vec![0.0; n + 1],
+            sd: Some(vec![sd; n + 1]),
+            heading: Some(vec![0.0; n + 1]),
+            ..Default::default()
+        };
+        let trajectory = Trajectory {
+            v: vec![1.0; n],
+            theta: vec![0.0; n],
+            beta: vec![0.0; n],
+            reference: Some(reference),
+            ..Default::default()
+        };
+        Drive::new("s", trajectory, (0..=n).map(|i| 0.1 * i as f64).collect(), "").unwrap()
+    }
+
+    #[test]
+    fn windows_tile_the_drive_and_skip_bad_reference() {
+        let d = straight(600, 0.02);
+        let options = WindowOptions { lengths_s: vec![10.0, 30.0], ..Default::default() };
+        let set = cut_windows(std::slice::from_ref(&d), &options).unwrap();
+        let count = |l| set.windows.iter().filter(|w| w.length == l).count();
+        assert_eq!((count(0), count(1)), (6, 2));
+        for w in &set.windows {
+            assert!((w.duration_s - options.lengths_s[w.length]).abs() < 1e-9);
+            assert!(w.error[0].abs() < 1e-9 && w.error[1].abs() < 1e-9);
+            assert!((w.reference_var - 2.0 * 0.02f64.powi(2)).abs() < 1e-15);
+        }
+        let bad = straight(600, 0.5);
+        let set = cut_windows(&[bad], &options).unwrap();
+        assert!(set.windows.is_empty());
+        assert_eq!(set.skipped[0][&SkipReason::ReferenceAccuracy], 6);
+    }
+
+    #[test]
+    fn standing_still_is_skipped_and_missing_reference_is_an_error() {
+        let mut d = straight(200, 0.01);
+        d.trajectory.v.iter_mut().for_each(|v| *v = 0.001);
+        let set = cut_windows(&[d], &WindowOptions { lengths_s: vec![10.0], ..Default::default() }).unwrap();
+        assert_eq!(set.skipped[0][&SkipReason::StandingStill], 2);
+        let t = Trajectory { v: vec![1.0], theta: vec![0.0], beta: vec![0.0], ..Default::default() };
+        let e = Drive::new("x", t, vec![0.0, 0.1], "/trajectories/0").unwrap_err();
+        assert_eq!(e.field, "/trajectories/0");
+        let bad = WindowOptions { lengths_s: vec![-1.0], ..Default::default() };
+        assert_eq!(bad.validate().unwrap_err().field, "/window_lengths_s/0");
+    }
+}

@@ -1,0 +1,82 @@
+//! `POST /v1/calibrations` and `POST /v1/evaluations` through the real server.
+
+use serde_json::{json, Value};
+
+use crate::helpers::{kitti_trajectory, spawn_app};
+
+#[tokio::test]
+async fn calibrate_then_evaluate_then_predict_on_a_shipped_drive() {
+    let app = spawn_app().await;
+    let drive = kitti_trajectory("2011_09_30_drive_0033_sync");
+    let body = json!({"trajectories": [drive.clone()], "window_lengths_s": [10.0, 30.0]});
+    let response = app.post_json("/v1/calibrations", &body).await;
+    assert_eq!(response.status(), 200);
+    let calibration: Value = response.json().await.unwrap();
+    assert!(calibration["windows"].as_u64().unwrap() > 5, "{calibration}");
+    assert!(calibration["log_likelihood"].as_f64().unwrap().is_finite());
+    for (name, e) in calibration["estimates"].as_object().unwrap() {
+        let (v, lo, hi) =
+            (e["value"].as_f64().unwrap(), e["ci95"][0].as_f64().unwrap(), e["ci95"][1].as_f64().unwrap());
+        assert!(lo <= v && v <= hi && v > 0.0, "{name}: {e}");
+    }
+    let noise = calibration["noise"].clone();
+
+    // The fitted noise, verbatim, in an evaluation and a prediction.
+    let report: Value = app
+        .post_json(
+            "/v1/evaluations",
+            &json!({"trajectories": [drive], "noise": noise, "window_lengths_s": [10.0, 30.0]}),
+        )
+        .await
+        .json()
+        .await
+        .unwrap();
+    let exact = &report["models"]["exact"];
+    assert_eq!(exact.as_array().unwrap().len(), 2);
+    assert_eq!(exact[0]["coverage"][1]["level"], 0.95);
+    let count = exact[0]["count"].as_u64().unwrap();
+    let inside = exact[0]["coverage"][1]["inside"].as_u64().unwrap();
+    assert!(count > 0 && inside <= count);
+    assert!(report["models"]["paper"].is_array() && report["models"]["linearized"].is_array());
+    let prediction = app
+        .post_json("/v1/predictions", &json!({"trajectory": {"v": [1.0, 1.0], "theta": [0.0, 0.0]}, "noise": noise}))
+        .await;
+    assert_eq!(prediction.status(), 200);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn bad_honesty_requests_are_422_naming_the_field() {
+    let app = spawn_app().await;
+    let drive = kitti_trajectory("2011_09_26_drive_0001_sync");
+    let no_reference = json!({"v": [1.0, 1.0], "theta": [0.0, 0.0]});
+    let cases = [
+        ("/v1/calibrations", json!({"trajectories": []}), "/trajectories"),
+        ("/v1/calibrations", json!({"trajectories": [no_reference.clone()]}), "/trajectories/0"),
+        ("/v1/calibrations", json!({"trajectories": [drive.clone()], "fit": ["sigma_x"]}), "/fit/0"),
+        (
+            "/v1/calibrations",
+            json!({"trajectories": [drive.clone()], "window_lengths_s": [0.0]}),
+            "/window_lengths_s/0",
+        ),
+        ("/v1/evaluations", json!({"trajectories": [drive.clone()], "noise": {"sigma_v": -1.0}}), "/noise/sigma_v"),
+        (
+            "/v1/evaluations",
+            json!({"trajectories": [drive.clone()], "windows": {"stride_s": -2.0}}),
+            "/windows/stride_s",
+        ),
+        ("/v1/evaluations", json!({"trajectories": [no_reference]}), "/trajectories/0"),
+    ];
+    for (path, body, pointer) in cases {
+        let response = app.post_json(path, &body).await;
+        assert_eq!(response.status(), 422, "{path} {body}");
+        assert_eq!(response.headers()["content-type"], "application/problem+json");
+        let problem: Value = response.json().await.unwrap();
+        assert_eq!(problem["errors"][0]["pointer"], pointer, "{path} {body}: {problem}");
+    }
+    // A drive too short for the windows: no window is kept, and the answer says so.
+    let response =
+        app.post_json("/v1/calibrations", &json!({"trajectories": [drive], "window_lengths_s": [60.0]})).await;
+    assert_eq!(response.status(), 422);
+    app.stop().await;
+}
