@@ -13,7 +13,7 @@ use std::path::Path;
 
 use super::calibrate::{calibrate, default_fit, CalibrationOptions, CalibrationResult};
 use super::evaluate::{length_report, window_scores, LengthReport};
-use super::windows::{cut_windows, Drive, WindowOptions};
+use super::windows::{cut_windows, Drive, SkipReason, WindowOptions};
 use crate::formats::{self, Format};
 use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
@@ -76,6 +76,8 @@ pub struct Accuracy {
     pub rows: BTreeMap<(String, ModelKind), Vec<LengthReport>>,
     /// Per held-out day and variant: the calibration fitted on the other days.
     pub fits: Vec<(String, String, CalibrationResult)>,
+    /// Per test length: the held-out windows skipped, by reason.
+    pub skipped: Vec<BTreeMap<SkipReason, usize>>,
 }
 
 /// Run the leave-one-day-out experiment (module docs).
@@ -88,10 +90,16 @@ pub fn leave_one_day_out(drives: &[Drive], test_lengths: &[f64]) -> Result<Accur
     // (noise, model) → per length → (nees, error, radius) pooled over held-out days.
     let mut pooled: BTreeMap<(String, ModelKind), Vec<Vec<(f64, f64, f64)>>> = BTreeMap::new();
     let mut fits = Vec::new();
+    let mut skipped = vec![BTreeMap::new(); test_lengths.len()];
     for day in days.keys() {
         let (test, train): (Vec<Drive>, Vec<Drive>) =
             drives.iter().cloned().partition(|d| recording_day(&d.name) == *day);
         let set = cut_windows(&test, &test_windows).map_err(|e| e.to_string())?;
+        for (total, day_skips) in skipped.iter_mut().zip(&set.skipped) {
+            for (reason, n) in day_skips {
+                *total.entry(*reason).or_insert(0) += n;
+            }
+        }
         let mut noises = vec![("paper sigmas".to_string(), NoiseSpec::default())];
         for variant in variants() {
             let options = CalibrationOptions { fit: variant.fit.clone(), ..Default::default() };
@@ -120,7 +128,7 @@ pub fn leave_one_day_out(drives: &[Drive], test_lengths: &[f64]) -> Result<Accur
             (key, reports)
         })
         .collect();
-    Ok(Accuracy { days: days.into_iter().collect(), rows, fits })
+    Ok(Accuracy { days: days.into_iter().collect(), rows, fits, skipped })
 }
 
 /// The accuracy tables as Markdown.
@@ -158,6 +166,16 @@ pub fn markdown(a: &Accuracy) -> String {
                 );
             }
         }
+    }
+    for (reasons, r) in a.skipped.iter().zip(a.rows.values().next().into_iter().flatten()) {
+        let list: Vec<String> =
+            reasons.iter().map(|(k, n)| format!("{n} {}", super::evaluate::skip_name(*k))).collect();
+        let _ = writeln!(
+            out,
+            "\nSkipped {} s windows: {}.",
+            r.length_s,
+            if list.is_empty() { "none".into() } else { list.join(", ") }
+        );
     }
     out.push_str("\nThe noise fitted with each day held out (value and 95 % interval):\n\n");
     out.push_str("| held out | fit | windows | term | value | 95 % interval |\n|---|---|---:|---|---:|---|\n");

@@ -13,7 +13,8 @@
 //! `V = H⁻¹ (Σ_g s_g s_gᵀ) H⁻¹ · G/(G − 1)` with `s_g` the score of cluster g, H the Hessian of
 //! the total log-likelihood, both by central differences. Clusters are the drives when there are
 //! at least [`MIN_DRIVE_CLUSTERS`]; otherwise blocks of twice the longest window within a drive
-//! (few clusters make a sandwich noisy). The interval `exp(ln θ̂ ± 1.96 √V)` is reported.
+//! (few clusters make a sandwich noisy), and no variance is taken below the inverse-information
+//! one. The interval `exp(ln θ̂ ± 1.96 √V)` is reported.
 
 use std::collections::BTreeMap;
 
@@ -288,10 +289,13 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
     for (k, name) in names.into_iter().enumerate() {
         let value = x_hat[k].exp();
         let sd = covariance.get(k).map_or(f64::NAN, |row| row[k].max(0.0).sqrt());
+        // An interval reaching past the fit's range is cut there (0 below): the windows do not
+        // bound the term on that side. (JSON has no infinity either.)
         let ci95 = if sd.is_finite() {
-            [(x_hat[k] - Z95 * sd).exp(), (x_hat[k] + Z95 * sd).exp()]
+            let lo = (x_hat[k] - Z95 * sd).exp();
+            [if lo <= BOUNDS.0 { 0.0 } else { lo }, (x_hat[k] + Z95 * sd).exp().min(BOUNDS.1)]
         } else {
-            [0.0, f64::INFINITY]
+            [0.0, BOUNDS.1]
         };
         estimates.insert(name, Estimate { value, ci95 });
     }
@@ -381,7 +385,13 @@ fn robust_covariance(problem: &Problem, x: &[f64], clusters: &[usize]) -> Vec<Ve
         meat += &v * v.transpose();
     }
     let correction = if g > 1 { g as f64 / (g as f64 - 1.0) } else { f64::NAN };
-    let v = &bread * meat * &bread * correction;
+    let mut v = &bread * meat * &bread * correction;
+    // A sandwich from few clusters can be far too narrow (its meat has rank ≤ G − 1), most of
+    // all for a term the data hardly see. No interval is allowed narrower than the one that
+    // treats the windows as independent (the inverse information).
+    for i in 0..p {
+        v[(i, i)] = v[(i, i)].max(bread[(i, i)]);
+    }
     (0..p).map(|i| (0..p).map(|j| v[(i, j)]).collect()).collect()
 }
 

@@ -240,7 +240,7 @@ pub fn markdown_table(report: &EvaluationReport) -> String {
     out
 }
 
-fn skip_name(r: SkipReason) -> &'static str {
+pub fn skip_name(r: SkipReason) -> &'static str {
     match r {
         SkipReason::ReferenceAccuracy => "reference accuracy above the threshold",
         SkipReason::NoFix => "no GPS fix",

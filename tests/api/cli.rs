@@ -86,7 +86,7 @@ fn calibrate_writes_noise_that_evaluate_reads_back() {
     assert_eq!(text.lines().filter(|l| l.starts_with("| exact |")).count(), 2, "{text}");
     assert_eq!(text.lines().filter(|l| l.starts_with("| paper |")).count(), 2);
 
-    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "-1"]);
+    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths=-1"]);
     assert!(!out.status.success());
     assert!(
         String::from_utf8_lossy(&out.stderr).contains("window-lengths"),

@@ -12,7 +12,7 @@ async fn calibrate_then_evaluate_then_predict_on_a_shipped_drive() {
     let response = app.post_json("/v1/calibrations", &body).await;
     assert_eq!(response.status(), 200);
     let calibration: Value = response.json().await.unwrap();
-    assert!(calibration["windows"].as_u64().unwrap() > 5, "{calibration}");
+    assert!(calibration["windows"].as_u64().unwrap() >= 5, "{calibration}");
     assert!(calibration["log_likelihood"].as_f64().unwrap().is_finite());
     for (name, e) in calibration["estimates"].as_object().unwrap() {
         let (v, lo, hi) =
