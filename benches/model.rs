@@ -22,6 +22,7 @@ fn curvy_path(n: usize) -> Vec<Step> {
                 v: 1.0 + 0.5 * (0.07 * t).sin(),
                 theta: 0.01 + 0.03 * (0.05 * t).sin(),
                 beta: 0.02 * (0.11 * t).cos(),
+                dt: 0.0,
             }
         })
         .collect()
@@ -33,7 +34,12 @@ fn bounded_heading_path(n: usize) -> Vec<Step> {
     (0..n)
         .map(|k| {
             let t = k as f64;
-            Step { v: 1.0 + 0.5 * (0.07 * t).sin(), theta: 0.03 * (0.05 * t).sin(), beta: 0.02 * (0.11 * t).cos() }
+            Step {
+                v: 1.0 + 0.5 * (0.07 * t).sin(),
+                theta: 0.03 * (0.05 * t).sin(),
+                beta: 0.02 * (0.11 * t).cos(),
+                dt: 0.0,
+            }
         })
         .collect()
 }

@@ -113,7 +113,7 @@ components:
     start:
       name: start
       title: Start
-      summary: Open (or resume) the session of one vehicle; the first message of a connection.
+      summary: Open (or resume) the session of one vehicle; the first message of a connection. Its noise object is the one of predictions (densities, systematic errors); rate_hz gives steps without time a duration.
       contentType: application/json
       payload:
         allOf:
@@ -126,7 +126,7 @@ components:
     step:
       name: step
       title: Step
-      summary: One odometry step.
+      summary: One odometry step, with an optional duration dt (s).
       contentType: application/json
       payload:
         allOf:
@@ -139,7 +139,7 @@ components:
     steps:
       name: steps
       title: Steps
-      summary: Consecutive steps, columnar.
+      summary: Consecutive steps, columnar, with optional pose times t (len(v) + 1) or durations dt.
       contentType: application/json
       payload:
         allOf:

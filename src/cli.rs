@@ -49,11 +49,44 @@ pub struct NoiseArgs {
     /// sd of the slip-angle error per step (rad).
     #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
     pub sigma_beta: f64,
+    /// White speed-noise density (m/√s): σ_v = N·√dt per step (needs time).
+    #[arg(long, default_value_t = 0.0)]
+    pub speed_noise_density: f64,
+    /// White yaw-rate noise density (rad/√s): σ_θ = N·√dt per step (needs time).
+    #[arg(long, default_value_t = 0.0)]
+    pub yaw_rate_noise_density: f64,
+    /// Distance-proportional speed noise: σ_v = k·|v| per step (sd per metre).
+    #[arg(long, default_value_t = 0.0)]
+    pub sigma_v_per_m: f64,
+    /// sd of the per-run speed scale factor k (measured distance (1 + k)·v).
+    #[arg(long, default_value_t = 0.0)]
+    pub speed_scale_sd: f64,
+    /// sd of the per-run yaw-rate bias b (rad/s; heading drifts by b·t; needs time).
+    #[arg(long, default_value_t = 0.0)]
+    pub yaw_rate_bias_sd: f64,
+    /// Known speed scale error s: distances are divided by 1 + s.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub speed_scale: f64,
+    /// Known yaw-rate bias c (rad/s): c·dt is subtracted from each heading increment (needs time).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub yaw_rate_bias: f64,
 }
 
 impl NoiseArgs {
-    fn spec(&self, distribution: Distribution) -> NoiseSpec {
-        NoiseSpec { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta, distribution }
+    pub fn spec(&self, distribution: Distribution) -> NoiseSpec {
+        NoiseSpec {
+            sigma_v: self.sigma_v,
+            sigma_theta: self.sigma_theta,
+            sigma_beta: self.sigma_beta,
+            distribution,
+            speed_noise_density: self.speed_noise_density,
+            yaw_rate_noise_density: self.yaw_rate_noise_density,
+            sigma_v_per_m: self.sigma_v_per_m,
+            speed_scale_sd: self.speed_scale_sd,
+            yaw_rate_bias_sd: self.yaw_rate_bias_sd,
+            speed_scale: self.speed_scale,
+            yaw_rate_bias: self.yaw_rate_bias,
+        }
     }
 }
 
@@ -117,7 +150,8 @@ pub struct PredictArgs {
     pub file: PathBuf,
     #[arg(long, value_enum, default_value = "json")]
     pub format: Format,
-    /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines.
+    /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines; kitti_poses:
+    /// the sequence's `times.txt` (optional).
     #[arg(long)]
     pub timestamps: Option<PathBuf>,
     #[command(flatten)]
@@ -160,6 +194,10 @@ pub fn read_trajectory(
         Format::KittiOxts => {
             let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
             formats::parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
+        }
+        Format::KittiPoses => {
+            let times = timestamps.map(read).transpose()?;
+            formats::parse_text(format, &read(path)?, times.as_deref()).map_err(|e| e.to_string())?
         }
         _ => formats::parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
     };
@@ -215,6 +253,8 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
     )
     .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
     let trajectory = read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?;
+    crate::predict::resolve_noise(&options.noise, &trajectory)
+        .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('_', "-"), e.message))?;
     let prediction = predict(&trajectory, &options);
     write_csv(&prediction, out).map_err(|e| e.to_string())
 }

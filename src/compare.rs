@@ -1,4 +1,4 @@
-//! How well does a model's prediction fit the Monte Carlo truth? (spec §6)
+//! How well does a model's prediction fit the Monte Carlo truth? (docs/math.md §6)
 //!
 //! Per reported step: the z-score of the predicted mean against the MC mean (difference over
 //! the MC standard error `sqrt(var/R)`), and the ratio of predicted to MC variance and

@@ -3,8 +3,9 @@
 //! How wrong has a dead-reckoned position become while GPS is denied? driftcast gives the
 //! **exact** mean and covariance of the position error of odometry dead reckoning, in O(1) per
 //! step, next to the model of Zhang et al. (Electronics 2022) and the linearized (EKF) model.
-//! The mathematics is in `spec/error-moments.md` of the project's shared folder; the model code
-//! cites its sections.
+//! The mathematics is derived in the repository's `docs/math.md` (motion model, exact moments,
+//! the paper's model and its errata, measured input, the linearized model, the Monte Carlo
+//! design, densities and systematic errors); the code cites its sections and equations.
 //!
 //! ## Layout
 //!
@@ -13,7 +14,7 @@
 //! * [`formats`] — one parser per trajectory format (JSON, KITTI OXTS, KITTI poses, TUM, EuRoC).
 //! * [`predict`] — running the models over a trajectory; the request vocabulary shared by
 //!   the API, the stream and the CLI.
-//! * [`sim`] — the Monte Carlo engine (spec §6): seeded, parallel, deterministic, resumable.
+//! * [`sim`] — the Monte Carlo engine (docs/math.md §6): seeded, parallel, deterministic, resumable.
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
 //! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
 //! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).

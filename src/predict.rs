@@ -11,11 +11,14 @@ use serde::{Deserialize, Serialize};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::Trajectory;
 use crate::model::{
-    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, Origin, Propagator, StepNoise,
+    DeadReckoner, Distribution, InputKind, ModelConfig, ModelKind, MomentModel, NoiseModel, Origin, Propagator, Step,
+    StepNoise, Systematic,
 };
 
-/// Sensor noise: sds per step and the distribution family. Defaults are the paper's Table 2
-/// (0.01 m, 0.0005 rad heading, 0.005 rad slip, Gaussian).
+/// Sensor noise: sds per step, white-noise densities, systematic errors and known corrections,
+/// and the distribution family. Defaults are the paper's Table 2 (0.01 m, 0.0005 rad heading,
+/// 0.005 rad slip, Gaussian) and no other term. The terms combine as in docs/math.md §7: the
+/// white terms add to the per-step variances, the systematic ones are one draw per run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseSpec {
@@ -29,28 +32,147 @@ pub struct NoiseSpec {
     #[schema(example = 0.005, minimum = 0.0)]
     pub sigma_beta: f64,
     pub distribution: Distribution,
+    /// White speed-noise density (m/√s): adds σ_v = N·√dt per step. Needs time.
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 0.0)]
+    pub speed_noise_density: f64,
+    /// White yaw-rate noise density (rad/√s): adds σ_θ = N·√dt per step. Needs time.
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 0.0)]
+    pub yaw_rate_noise_density: f64,
+    /// Distance-proportional speed noise (sd per metre travelled): adds σ_v = k·|v| per step.
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 0.0)]
+    pub sigma_v_per_m: f64,
+    /// sd of the speed scale factor k, one draw per run: the measured distance is (1 + k)·v.
+    /// Exact and linearized models and the Monte Carlo; the paper's model ignores it.
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 0.0)]
+    pub speed_scale_sd: f64,
+    /// sd of the yaw-rate bias b (rad/s), one draw per run: the heading error grows by b·t.
+    /// Needs time. Exact and linearized models and the Monte Carlo; the paper's model ignores it.
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 0.0)]
+    pub yaw_rate_bias_sd: f64,
+    /// Known speed scale error s: the sensor reports (1 + s)·v, so every step's distance is
+    /// divided by 1 + s before use (> −1).
+    #[serde(skip_serializing_if = "is_zero")]
+    #[schema(exclusive_minimum = -1.0)]
+    pub speed_scale: f64,
+    /// Known yaw-rate bias c (rad/s): the sensor reports θ + c·dt, so c·dt is subtracted from
+    /// every step's heading increment. Needs time.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub yaw_rate_bias: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Default for NoiseSpec {
     fn default() -> Self {
-        Self { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005, distribution: Distribution::Gaussian }
+        Self {
+            sigma_v: 0.01,
+            sigma_theta: 0.0005,
+            sigma_beta: 0.005,
+            distribution: Distribution::Gaussian,
+            speed_noise_density: 0.0,
+            yaw_rate_noise_density: 0.0,
+            sigma_v_per_m: 0.0,
+            speed_scale_sd: 0.0,
+            yaw_rate_bias_sd: 0.0,
+            speed_scale: 0.0,
+            yaw_rate_bias: 0.0,
+        }
     }
 }
 
+/// The noise fields that only make sense with the time of each step.
+const NEEDS_TIME: [&str; 4] = ["speed_noise_density", "yaw_rate_noise_density", "yaw_rate_bias_sd", "yaw_rate_bias"];
+
 impl NoiseSpec {
+    /// The per-step sds alone (what a step without time-based terms uses).
     pub fn step_noise(&self) -> StepNoise {
         StepNoise { sigma_v: self.sigma_v, sigma_theta: self.sigma_theta, sigma_beta: self.sigma_beta }
     }
 
-    /// Sigmas must be finite and non-negative; errors point below `/noise`.
+    /// The systematic (per-run) part.
+    pub fn systematic(&self) -> Systematic {
+        Systematic { speed_scale_sd: self.speed_scale_sd, yaw_rate_bias_sd: self.yaw_rate_bias_sd, horizon_s: 0.0 }
+    }
+
+    /// Whether any term needs the time of each step.
+    pub fn needs_time(&self) -> bool {
+        self.time_terms().next().is_some()
+    }
+
+    fn time_terms(&self) -> impl Iterator<Item = &'static str> + '_ {
+        let values = [self.speed_noise_density, self.yaw_rate_noise_density, self.yaw_rate_bias_sd, self.yaw_rate_bias];
+        NEEDS_TIME.into_iter().zip(values).filter(|(_, v)| *v != 0.0).map(|(n, _)| n)
+    }
+
+    /// Every value in range; errors point below `/noise`.
     pub fn validate(&self) -> Result<(), FieldError> {
-        for (name, value) in
-            [("sigma_v", self.sigma_v), ("sigma_theta", self.sigma_theta), ("sigma_beta", self.sigma_beta)]
-        {
+        for (name, value) in [
+            ("sigma_v", self.sigma_v),
+            ("sigma_theta", self.sigma_theta),
+            ("sigma_beta", self.sigma_beta),
+            ("speed_noise_density", self.speed_noise_density),
+            ("yaw_rate_noise_density", self.yaw_rate_noise_density),
+            ("sigma_v_per_m", self.sigma_v_per_m),
+            ("speed_scale_sd", self.speed_scale_sd),
+            ("yaw_rate_bias_sd", self.yaw_rate_bias_sd),
+        ] {
             check_sd(&format!("/{name}"), value)?;
+        }
+        if !self.speed_scale.is_finite() || self.speed_scale <= -1.0 {
+            return Err(FieldError::new("/speed_scale", "must be a finite number above −1 (distances scale by 1 + s)"));
+        }
+        if !self.yaw_rate_bias.is_finite() {
+            return Err(FieldError::new("/yaw_rate_bias", "must be a finite number"));
         }
         Ok(())
     }
+
+    /// Resolve the validated noise for a trajectory that has (`has_time`) or lacks the time of
+    /// its steps: the one conversion every entry point (predictions, jobs, the stream, the CLI)
+    /// uses. A term that needs time without it is an error naming the term (below `/noise`).
+    pub fn resolve(&self, has_time: bool) -> Result<NoiseModel, FieldError> {
+        self.validate()?;
+        if !has_time {
+            if let Some(name) = self.time_terms().next() {
+                return Err(FieldError::new(
+                    format!("/{name}"),
+                    format!(
+                        "{name} needs the duration of each step, and the trajectory has no time: give \
+                         \"t\" (pose times), \"dt\" (step durations) or \"rate_hz\" with the steps, or \
+                         a file that carries timestamps (kitti_oxts, tum, euroc, kitti_poses with times)"
+                    ),
+                ));
+            }
+        }
+        Ok(NoiseModel {
+            base: self.step_noise(),
+            speed_noise_density: self.speed_noise_density,
+            yaw_rate_noise_density: self.yaw_rate_noise_density,
+            sigma_v_per_m: self.sigma_v_per_m,
+            speed_scale: self.speed_scale,
+            yaw_rate_bias: self.yaw_rate_bias,
+            systematic: self.systematic(),
+        })
+    }
+}
+
+/// [`NoiseSpec::resolve`] for a whole trajectory; errors point below `/noise`.
+pub fn resolve_noise(noise: &NoiseSpec, trajectory: &Trajectory) -> Result<NoiseModel, FieldError> {
+    noise.resolve(trajectory.has_time())
+}
+
+/// Step `i` of `trajectory` as the models see it: corrected, with its total white sds
+/// (docs/math.md §7.1).
+#[inline]
+pub fn resolved_step(trajectory: &Trajectory, i: usize, noise: &NoiseModel) -> (Step, StepNoise) {
+    noise.step(&trajectory.step(i), &trajectory.noise(i, &noise.base))
 }
 
 /// A standard deviation must be a finite, non-negative number.
@@ -161,6 +283,7 @@ impl PredictionRequest {
             self.confidence,
         )?;
         let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
+        resolve_noise(&options.noise, &trajectory).map_err(|e| e.under("/noise"))?;
         Ok((trajectory, options))
     }
 }
@@ -204,6 +327,11 @@ impl PredictionOptions {
                 heading: self.initial_heading.or(trajectory.initial_heading).unwrap_or(0.0),
                 heading_sd: self.initial_heading_sd,
                 position_cov: [[0.0; 2]; 2],
+            },
+            systematic: Systematic {
+                // The whole trajectory is known: choose the quadrature for its duration.
+                horizon_s: trajectory.t.as_ref().map_or(0.0, |t| t[t.len() - 1] - t[0]),
+                ..self.noise.systematic()
             },
         }
     }
@@ -277,6 +405,10 @@ pub struct Prediction {
     pub nominal: NominalSeries,
     pub reference: Option<ReferenceSeries>,
     pub models: BTreeMap<ModelKind, ModelSeries>,
+    /// What a model left out of the request, e.g. the paper's model ignoring the systematic
+    /// terms (it is kept as published, docs/math.md §3). Absent when there is nothing to say.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub notes: Vec<String>,
 }
 
 impl ModelSeries {
@@ -318,7 +450,9 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     let every = options.every.max(1);
     let reported = n / every + usize::from(n % every != 0);
     let config = options.model_config(trajectory);
-    let default_noise = options.noise.step_noise();
+    // Validated by `into_parts`; a caller that skipped it gets the white-noise terms it can have.
+    let noise_model =
+        resolve_noise(&options.noise, trajectory).unwrap_or_else(|_| NoiseModel::white(options.noise.step_noise()));
 
     let mut propagators: Vec<(Propagator, ModelSeries)> = options
         .models
@@ -341,8 +475,7 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     };
 
     for i in 0..n {
-        let step = trajectory.step(i);
-        let noise = trajectory.noise(i, &default_noise);
+        let (step, noise) = resolved_step(trajectory, i, &noise_model);
         nominal.push(&step);
         for (model, _) in &mut propagators {
             model.push(&step, &noise);
@@ -365,7 +498,21 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
     });
     out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
+    out.notes = model_notes(&options.models, &options.noise);
     out
+}
+
+/// The caveats of a model list for a noise spec (shared with jobs and the stream).
+pub fn model_notes(models: &[ModelKind], noise: &NoiseSpec) -> Vec<String> {
+    let mut notes = Vec::new();
+    if models.contains(&ModelKind::Paper) && !noise.systematic().is_zero() {
+        notes.push(
+            "paper: ignores speed_scale_sd and yaw_rate_bias_sd (the published model has no \
+             systematic terms; docs/math.md §3)"
+                .to_owned(),
+        );
+    }
+    notes
 }
 
 #[cfg(test)]

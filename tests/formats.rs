@@ -28,7 +28,7 @@ fn shipped_drive(drive: &str) -> Trajectory {
     formats::parse_text(Format::KittiOxts, &data, Some(&timestamps)).unwrap_or_else(|e| panic!("{drive}: {e}"))
 }
 
-/// Dead-reckoned end point (spec §1) from the trajectory's initial heading.
+/// Dead-reckoned end point (docs/math.md §1) from the trajectory's initial heading.
 fn dead_reckoned_end(t: &Trajectory) -> (f64, f64) {
     let (mut x, mut y, mut psi) = (0.0, 0.0, t.initial_heading.unwrap_or(0.0));
     for i in 0..t.len() {
@@ -136,6 +136,11 @@ fn shipped_drive_lengths_and_counts_match_the_sources_table() {
         let t = shipped_drive(drive);
         assert_eq!(t.len(), frames - 1, "{drive}");
         assert_eq!(t.reference.as_ref().unwrap().x.len(), frames, "{drive}");
+        // timestamps.txt gives every pose a time; KITTI raw is recorded at ~10 Hz.
+        let times = t.t.as_ref().unwrap();
+        assert_eq!(times.len(), frames, "{drive}");
+        let mean_dt = (times[frames - 1] - times[0]) / (frames - 1) as f64;
+        assert!((mean_dt - 0.1).abs() < 0.005, "{drive}: mean dt {mean_dt}");
         let signed_distance: f64 = t.v.iter().sum();
         assert!((signed_distance - distance).abs() < 0.05 + 1e-3 * distance.abs(), "{drive}: {signed_distance}");
     }

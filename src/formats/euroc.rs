@@ -14,10 +14,15 @@ const FIELDS: [&str; 8] = ["timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz"
 /// Parse a EuRoC ground-truth CSV file.
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
     let mut poses = Vec::new();
+    let mut stamps: Vec<i128> = Vec::new();
     let mut previous_t = None;
     for (line_no, line) in record_lines(data) {
         let [t, x, y, _z, qw, qx, qy, qz] =
             parse_record(Format::Euroc, line_no, line, Separator::Comma, &FIELDS, true)?;
+        // The pose times come from the integer nanoseconds where the file has them (an f64 holds
+        // 1.4e18 ns only to 256 ns, 5e-5 of a 5 ms step), else from the parsed number.
+        let first = line.split(',').next().unwrap_or("").trim();
+        stamps.push(first.parse::<i128>().unwrap_or(t.round() as i128));
         // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
         require_increasing(Format::Euroc, line_no, "timestamp", previous_t, t)?;
         previous_t = Some(t);
@@ -25,7 +30,10 @@ pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
             .ok_or_else(|| FormatError::new(Format::Euroc, Some(line_no), "qw", "the quaternion is zero"))?;
         poses.push(PlanarPose { x, y, yaw });
     }
-    steps_from_poses(Format::Euroc, &poses)
+    let mut trajectory = steps_from_poses(Format::Euroc, &poses)?;
+    let origin = stamps[0];
+    trajectory.t = Some(stamps.iter().map(|&s| (s - origin) as f64 * 1e-9).collect());
+    Ok(trajectory)
 }
 
 #[cfg(test)]

@@ -1,7 +1,13 @@
 //! The JSON trajectory: columnar `{"v":[…],"theta":[…],"beta":[…]}` (beta optional), rows
 //! `{"steps":[{"v":…,"theta":…,"beta":…},…]}`, or a text file in another format carried as a
-//! string, `{"format":"kitti_oxts","data":"…","timestamps":"…"}`. Per-step sigma arrays
-//! (`sigma_v`, `sigma_theta`, `sigma_beta`) are optional in the first two forms.
+//! string, `{"format":"kitti_oxts","data":"…","timestamps":"…"}` (or
+//! `{"format":"kitti_poses","data":"…","times":"…"}`). Per-step sigma arrays (`sigma_v`,
+//! `sigma_theta`, `sigma_beta`) are optional in the first two forms.
+//!
+//! Time: the file formats bring their own (OXTS and KITTI-poses time files, TUM and EuRoC
+//! stamps). Otherwise at most one of `t` (the `steps + 1` pose times, s), `dt` (the `steps`
+//! durations, s) or `rate_hz` (a constant step rate) gives it. The time-based noise terms need
+//! it (see [`crate::predict::NoiseSpec`]).
 //!
 //! The same document is the `trajectory` field of `POST /v1/predictions` and a `--format json`
 //! file for the CLI, so its validation lives here and reports JSON pointers relative to it.
@@ -34,6 +40,15 @@ pub struct TrajectoryInput {
     pub data: Option<String>,
     /// `kitti_oxts` only: the drive's `timestamps.txt`.
     pub timestamps: Option<String>,
+    /// `kitti_poses` only: the sequence's `times.txt` (one time in seconds per pose).
+    pub times: Option<String>,
+    /// Time of each pose (s): `steps + 1` strictly increasing values, the start first.
+    pub t: Option<Vec<f64>>,
+    /// Duration of each step (s): `steps` positive values.
+    pub dt: Option<Vec<f64>>,
+    /// A constant step rate (steps per second), for a logger sampling at a fixed rate.
+    #[schema(exclusive_minimum = 0.0, example = 10.0)]
+    pub rate_hz: Option<f64>,
 }
 
 /// One step in the row form.
@@ -68,7 +83,12 @@ impl FieldError {
 
 impl From<FormatError> for FieldError {
     fn from(e: FormatError) -> Self {
-        let pointer = if e.field == "timestamps" { "/timestamps" } else { "/data" };
+        let pointer = match e.field.as_str() {
+            "timestamps" if e.format == Format::KittiPoses => "/times",
+            "timestamps" => "/timestamps",
+            "times" => "/times",
+            _ => "/data",
+        };
         FieldError::new(pointer, e.to_string())
     }
 }
@@ -76,6 +96,19 @@ impl From<FormatError> for FieldError {
 impl TrajectoryInput {
     /// Validate and convert; `max_steps` bounds the trajectory length.
     pub fn into_trajectory(self, max_steps: usize) -> Result<Trajectory, FieldError> {
+        let time = TimeInput { t: self.t.clone(), dt: self.dt.clone(), rate_hz: self.rate_hz };
+        let mut trajectory = self.into_untimed()?;
+        validate(&trajectory, max_steps)?;
+        if let Some(t) = time.resolve(trajectory.len())? {
+            if trajectory.has_time() {
+                return Err(FieldError::new(time.pointer(), "the file already carries its times; leave this out"));
+            }
+            trajectory.t = Some(t);
+        }
+        Ok(trajectory)
+    }
+
+    fn into_untimed(self) -> Result<Trajectory, FieldError> {
         let columnar = self.v.is_some() || self.theta.is_some() || self.beta.is_some();
         let forms = [columnar, self.steps.is_some(), self.format.is_some()];
         match forms.iter().filter(|f| **f).count() {
@@ -113,9 +146,22 @@ impl TrajectoryInput {
                 }
             }
             let data = self.data.ok_or_else(|| FieldError::new("/data", "required with format"))?;
-            super::parse_text(format, &data, self.timestamps.as_deref())?
+            if self.times.is_some() && format != Format::KittiPoses {
+                return Err(FieldError::new("/times", "only the kitti_poses format takes a times file"));
+            }
+            if self.timestamps.is_some() && format != Format::KittiOxts {
+                return Err(FieldError::new(
+                    "/timestamps",
+                    "only the kitti_oxts format takes timestamps (kitti_poses: times)",
+                ));
+            }
+            super::parse_text(format, &data, self.timestamps.as_deref().or(self.times.as_deref()))?
         } else {
-            for (name, present) in [("data", self.data.is_some()), ("timestamps", self.timestamps.is_some())] {
+            for (name, present) in [
+                ("data", self.data.is_some()),
+                ("timestamps", self.timestamps.is_some()),
+                ("times", self.times.is_some()),
+            ] {
                 if present {
                     return Err(FieldError::new(format!("/{name}"), "only allowed together with format"));
                 }
@@ -148,10 +194,58 @@ impl TrajectoryInput {
                 },
                 initial_heading: None,
                 reference: None,
+                t: None,
             }
         };
-        validate(&trajectory, max_steps)?;
         Ok(trajectory)
+    }
+}
+
+/// The three ways a JSON document (or a stream message) gives time, before validation.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct TimeInput {
+    pub t: Option<Vec<f64>>,
+    pub dt: Option<Vec<f64>>,
+    pub rate_hz: Option<f64>,
+}
+
+impl TimeInput {
+    /// The pointer of the field given (for errors about the time as a whole).
+    pub fn pointer(&self) -> &'static str {
+        if self.t.is_some() {
+            "/t"
+        } else if self.dt.is_some() {
+            "/dt"
+        } else {
+            "/rate_hz"
+        }
+    }
+
+    /// The `steps + 1` pose times (starting at 0 for `dt` and `rate_hz`, as given for `t`), or
+    /// `None` when no time is given. At most one of the three may be present.
+    pub fn resolve(&self, steps: usize) -> Result<Option<Vec<f64>>, FieldError> {
+        let given = [self.t.is_some(), self.dt.is_some(), self.rate_hz.is_some()];
+        if given.iter().filter(|g| **g).count() > 1 {
+            let second = if self.t.is_some() && self.dt.is_some() { "/dt" } else { "/rate_hz" };
+            return Err(FieldError::new(second, "give the time one way only: t, dt or rate_hz"));
+        }
+        if let Some(t) = &self.t {
+            super::check_times(t, steps).map_err(|(i, m)| match i {
+                Some(i) => FieldError::new(format!("/t/{i}"), m),
+                None => FieldError::new("/t", m),
+            })?;
+            return Ok(Some(t.clone()));
+        }
+        if let Some(dt) = &self.dt {
+            if dt.len() != steps {
+                return Err(FieldError::new("/dt", format!("has {} entries but there are {steps} steps", dt.len())));
+            }
+            return super::times_from_dt(dt).map(Some).map_err(|(i, m)| FieldError::new(format!("/dt/{i}"), m));
+        }
+        if let Some(rate) = self.rate_hz {
+            return super::times_from_rate(rate, steps).map(Some).map_err(|m| FieldError::new("/rate_hz", m));
+        }
+        Ok(None)
     }
 }
 
@@ -174,6 +268,12 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
         ("sigma_theta", t.sigmas.sigma_theta.as_ref(), true),
         ("sigma_beta", t.sigmas.sigma_beta.as_ref(), true),
     ];
+    if let Some(times) = &t.t {
+        super::check_times(times, n).map_err(|(i, m)| match i {
+            Some(i) => FieldError::new(format!("/t/{i}"), m),
+            None => FieldError::new("/t", m),
+        })?;
+    }
     for (name, column, is_sigma) in columns {
         let Some(column) = column else { continue };
         if column.len() != n {
@@ -205,6 +305,51 @@ mod tests {
         let b = doc(r#"{"steps":[{"v":1,"theta":0.1},{"v":2,"theta":0.2,"beta":0.01}]}"#).unwrap();
         assert_eq!(a, b);
         assert_eq!(doc(r#"{"v":[1],"theta":[0]}"#).unwrap().beta, vec![0.0]);
+    }
+
+    #[test]
+    fn time_from_t_dt_or_rate() {
+        let t = doc(r#"{"v":[1,2],"theta":[0,0],"t":[5,5.1,5.3]}"#).unwrap();
+        assert_eq!(t.t, Some(vec![5.0, 5.1, 5.3]));
+        assert!((t.dt(1).unwrap() - 0.2).abs() < 1e-12);
+        let d = doc(r#"{"v":[1,2],"theta":[0,0],"dt":[0.1,0.2]}"#).unwrap();
+        assert_eq!(d.t, Some(vec![0.0, 0.1, 0.1 + 0.2]));
+        let r = doc(r#"{"v":[1,2],"theta":[0,0],"rate_hz":4}"#).unwrap();
+        assert_eq!(r.t, Some(vec![0.0, 0.25, 0.5]));
+        assert_eq!(r.step(0).dt, 0.25);
+        let none = doc(r#"{"v":[1],"theta":[0]}"#).unwrap();
+        assert!(!none.has_time() && none.dt(0).is_none() && none.step(0).dt == 0.0);
+    }
+
+    #[test]
+    fn time_errors_name_the_field() {
+        for (text, pointer) in [
+            (r#"{"v":[1,2],"theta":[0,0],"t":[0,1]}"#, "/t"),
+            (r#"{"v":[1,2],"theta":[0,0],"t":[0,2,1]}"#, "/t/2"),
+            (r#"{"v":[1,2],"theta":[0,0],"dt":[0.1]}"#, "/dt"),
+            (r#"{"v":[1,2],"theta":[0,0],"dt":[0.1,-1]}"#, "/dt/1"),
+            (r#"{"v":[1],"theta":[0],"rate_hz":-1}"#, "/rate_hz"),
+            (r#"{"v":[1],"theta":[0],"t":[0,1],"dt":[1]}"#, "/dt"),
+            (r#"{"v":[1],"theta":[0],"dt":[1],"rate_hz":1}"#, "/rate_hz"),
+            (r#"{"format":"kitti_oxts","data":"","times":"0"}"#, "/times"),
+            (r#"{"format":"kitti_poses","data":"","timestamps":"0"}"#, "/timestamps"),
+            (r#"{"v":[1],"theta":[0],"times":"0\n1"}"#, "/times"),
+        ] {
+            let e = doc(text).map(|_| ()).unwrap_err();
+            assert_eq!(e.pointer, pointer, "{text}: {e}");
+        }
+    }
+
+    #[test]
+    fn kitti_poses_take_a_times_file() {
+        let poses = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 2\n1 0 0 0 0 1 0 0 0 0 1 3\n";
+        let json = serde_json::json!({"format": "kitti_poses", "data": poses, "times": "1.0\n1.1\n1.3\n"});
+        let t = serde_json::from_value::<TrajectoryInput>(json).unwrap().into_trajectory(10).unwrap();
+        let times = t.t.unwrap();
+        assert!((times[2] - 0.3).abs() < 1e-12 && times[0] == 0.0, "{times:?}");
+        let bad = serde_json::json!({"format": "kitti_poses", "data": poses, "times": "1.0\n1.1\n"});
+        let e = serde_json::from_value::<TrajectoryInput>(bad).unwrap().into_trajectory(10).unwrap_err();
+        assert_eq!(e.pointer, "/times", "{e}");
     }
 
     #[test]

@@ -125,6 +125,7 @@ pub fn parse(data: &str, timestamps: &str) -> Result<Trajectory, FormatError> {
         beta,
         initial_heading: Some(frames[0].yaw),
         reference: Some(gps_track(&frames)),
+        t: Some(times),
         ..Default::default()
     })
 }

@@ -10,13 +10,44 @@
 //! `(−sin ψ, 0, cos ψ)`, giving back ψ.) Conversion to steps is [`super::poses`]'.
 
 use super::poses::{steps_from_poses, PlanarPose};
-use super::text::{parse_record, record_lines, Separator};
+use super::text::{parse_record, record_lines, require_increasing, Separator};
 use super::{Format, FormatError, Trajectory};
 
 const FIELDS: [&str; 12] = ["r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz"];
 
 /// Parse a KITTI odometry pose file.
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
+    parse_with_times(data, None)
+}
+
+/// Parse a poses file with, optionally, the sequence's `times.txt` (KITTI odometry: one time in
+/// seconds a line, one line per pose). The times must increase and match the poses one to one.
+pub fn parse_with_times(data: &str, times: Option<&str>) -> Result<Trajectory, FormatError> {
+    let mut trajectory = parse_poses(data)?;
+    if let Some(times) = times {
+        let mut t = Vec::new();
+        let mut previous = None;
+        for (line_no, line) in record_lines(times) {
+            let [value] = parse_record(Format::KittiPoses, line_no, line, Separator::Whitespace, &["times"], false)?;
+            require_increasing(Format::KittiPoses, line_no, "times", previous, value)?;
+            previous = Some(value);
+            t.push(value);
+        }
+        if t.len() != trajectory.len() + 1 {
+            return Err(FormatError::new(
+                Format::KittiPoses,
+                None,
+                "times",
+                format!("{} times for {} poses: give one time per pose", t.len(), trajectory.len() + 1),
+            ));
+        }
+        let origin = t[0];
+        trajectory.t = Some(t.iter().map(|x| x - origin).collect());
+    }
+    Ok(trajectory)
+}
+
+fn parse_poses(data: &str) -> Result<Trajectory, FormatError> {
     let mut poses = Vec::new();
     for (line_no, line) in record_lines(data) {
         let [_, _, r02, tx, _, _, _, _, _, _, r22, tz] =

@@ -30,6 +30,10 @@ pub struct Trajectory {
     pub initial_heading: Option<f64>,
     /// Ground-truth track, when the file has one.
     pub reference: Option<ReferenceTrack>,
+    /// Time (s) of each pose, `len() == steps + 1` like [`ReferenceTrack`]: index 0 is the start,
+    /// index i the end of step i. Strictly increasing; only differences matter, and the formats
+    /// make `t[0] = 0`. `None` when the input knows no time.
+    pub t: Option<Vec<f64>>,
 }
 
 /// Optional per-step standard deviations (heteroscedastic noise).
@@ -60,9 +64,21 @@ impl Trajectory {
         self.v.is_empty()
     }
 
+    /// Whether the trajectory carries the time of its poses.
+    pub fn has_time(&self) -> bool {
+        self.t.is_some()
+    }
+
+    /// Duration (s) of step `i` (0-based), when the trajectory has time.
+    #[inline]
+    pub fn dt(&self, i: usize) -> Option<f64> {
+        self.t.as_ref().map(|t| t[i + 1] - t[i])
+    }
+
+    /// Step `i` with its duration (0 when the trajectory has no time).
     #[inline]
     pub fn step(&self, i: usize) -> Step {
-        Step { v: self.v[i], theta: self.theta[i], beta: self.beta[i] }
+        Step { v: self.v[i], theta: self.theta[i], beta: self.beta[i], dt: self.dt(i).unwrap_or(0.0) }
     }
 
     /// The noise of step `i`: the per-step override where there is one, else `default`.
@@ -75,6 +91,51 @@ impl Trajectory {
             sigma_beta: pick(&self.sigmas.sigma_beta, default.sigma_beta),
         }
     }
+}
+
+/// Check a time column of `steps + 1` pose times: finite and strictly increasing. The error
+/// gives the offending index (into `t`) and what is wrong with it.
+pub fn check_times(t: &[f64], steps: usize) -> Result<(), (Option<usize>, String)> {
+    if t.len() != steps + 1 {
+        return Err((
+            None,
+            format!("has {} entries but needs steps + 1 = {} (the start and each step's end)", t.len(), steps + 1),
+        ));
+    }
+    if let Some(i) = t.iter().position(|x| !x.is_finite()) {
+        return Err((Some(i), "must be a finite number".into()));
+    }
+    if let Some(i) = (1..t.len()).find(|&i| t[i] <= t[i - 1]) {
+        return Err((Some(i), format!("time {} is not after the previous {}: times must increase", t[i], t[i - 1])));
+    }
+    Ok(())
+}
+
+/// Times from step durations: `t[0] = 0`, `t[i] = Σ_{j<i} dt[j]`. Each `dt` must be finite and
+/// positive; the error gives the offending index (into `dt`).
+pub fn times_from_dt(dt: &[f64]) -> Result<Vec<f64>, (usize, String)> {
+    let mut t = Vec::with_capacity(dt.len() + 1);
+    t.push(0.0);
+    let mut now = 0.0;
+    for (i, &d) in dt.iter().enumerate() {
+        if !d.is_finite() {
+            return Err((i, "must be a finite number".into()));
+        }
+        if d <= 0.0 {
+            return Err((i, "a step's duration must be positive".into()));
+        }
+        now += d;
+        t.push(now);
+    }
+    Ok(t)
+}
+
+/// Times of `steps` steps at a constant rate `rate_hz` (> 0): `t[i] = i / rate_hz`.
+pub fn times_from_rate(rate_hz: f64, steps: usize) -> Result<Vec<f64>, String> {
+    if !(rate_hz.is_finite() && rate_hz > 0.0) {
+        return Err("must be a finite, positive number of steps per second".into());
+    }
+    Ok((0..=steps).map(|i| i as f64 / rate_hz).collect())
 }
 
 /// The file formats driftcast reads.
@@ -133,12 +194,16 @@ impl fmt::Display for FormatError {
     }
 }
 
-/// Parse a text file of `format` (`timestamps`: KITTI OXTS's `timestamps.txt`, required for that
-/// format and refused by the others, which carry their own times or none).
+/// Parse a text file of `format`. `timestamps` is the format's companion time file: KITTI OXTS's
+/// `timestamps.txt` (required), or the KITTI odometry `times.txt` of a poses file (optional, one
+/// time in seconds a line, one line per pose). TUM and EuRoC carry their own times and refuse it.
 pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Result<Trajectory, FormatError> {
     let error = |field: &str, message: &str| FormatError::new(format, None, field, message);
-    if format != Format::KittiOxts && timestamps.is_some() {
-        return Err(error("timestamps", "only the kitti_oxts format takes timestamps"));
+    if !matches!(format, Format::KittiOxts | Format::KittiPoses) && timestamps.is_some() {
+        return Err(error(
+            "timestamps",
+            "only kitti_oxts (timestamps.txt) and kitti_poses (times.txt) take a time file",
+        ));
     }
     match format {
         Format::Json => Err(error("format", "JSON trajectories are read by formats::json")),
@@ -147,7 +212,7 @@ pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Resul
                 timestamps.ok_or_else(|| error("timestamps", "kitti_oxts needs the drive's timestamps.txt"))?;
             kitti_oxts::parse(data, timestamps)
         }
-        Format::KittiPoses => kitti_poses::parse(data),
+        Format::KittiPoses => kitti_poses::parse_with_times(data, timestamps),
         Format::Tum => tum::parse(data),
         Format::Euroc => euroc::parse(data),
     }
@@ -168,9 +233,38 @@ mod tests {
     }
 
     #[test]
+    fn pose_formats_carry_their_times() {
+        let tum = "10.5 0 0 0 0 0 0 1\n10.6 1 0 0 0 0 0 1\n10.8 2 0 0 0 0 0 1\n";
+        let t = parse_text(Format::Tum, tum, None).unwrap();
+        let times = t.t.as_ref().unwrap();
+        assert_eq!(times.len(), 3);
+        assert!((times[2] - 0.3).abs() < 1e-12 && times[0] == 0.0);
+        // EuRoC: integer nanoseconds, taken exactly.
+        let euroc = "#t\n1403715524907143168,0,0,0,1,0,0,0\n1403715524912143168,0,3,0,1,0,0,0\n";
+        let e = parse_text(Format::Euroc, euroc, None).unwrap();
+        assert_eq!(e.t, Some(vec![0.0, 0.005]));
+        let kitti = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 2\n";
+        assert!(!parse_text(Format::KittiPoses, kitti, None).unwrap().has_time());
+        let k = parse_text(Format::KittiPoses, kitti, Some("0.0\n0.1\n")).unwrap();
+        assert_eq!(k.t, Some(vec![0.0, 0.1]));
+        let e = parse_text(Format::KittiPoses, kitti, Some("0.0\n0.0\n")).unwrap_err();
+        assert_eq!(e.field, "times");
+    }
+
+    #[test]
+    fn time_helpers_check_their_input() {
+        assert!(check_times(&[0.0, 1.0], 1).is_ok());
+        assert_eq!(check_times(&[0.0, 1.0], 2).unwrap_err().0, None);
+        assert_eq!(check_times(&[0.0, f64::NAN], 1).unwrap_err().0, Some(1));
+        assert_eq!(times_from_dt(&[0.1, 0.0]).unwrap_err().0, 1);
+        assert!(times_from_rate(f64::INFINITY, 3).is_err());
+    }
+
+    #[test]
     fn parse_text_refuses_json_and_misplaced_timestamps() {
         assert_eq!(parse_text(Format::Json, "{}", None).unwrap_err().field, "format");
         assert_eq!(parse_text(Format::KittiOxts, "", None).unwrap_err().field, "timestamps");
         assert_eq!(parse_text(Format::Tum, "", Some("x")).unwrap_err().field, "timestamps");
+        assert_eq!(parse_text(Format::Euroc, "", Some("x")).unwrap_err().field, "timestamps");
     }
 }

@@ -91,7 +91,7 @@ pub(crate) mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// Dead-reckon steps from `psi0` (spec §1) and return every point, start included.
+    /// Dead-reckon steps from `psi0` (docs/math.md §1) and return every point, start included.
     pub(crate) fn dead_reckon(t: &Trajectory, psi0: f64) -> Vec<(f64, f64)> {
         let (mut x, mut y, mut psi) = (0.0, 0.0, psi0);
         let mut points = vec![(0.0, 0.0)];

@@ -13,17 +13,22 @@ const FIELDS: [&str; 8] = ["t", "x", "y", "z", "qx", "qy", "qz", "qw"];
 /// Parse a TUM trajectory file.
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
     let mut poses = Vec::new();
+    let mut times = Vec::new();
     let mut previous_t = None;
     for (line_no, line) in record_lines(data) {
         let [t, x, y, _z, qx, qy, qz, qw] =
             parse_record(Format::Tum, line_no, line, Separator::Whitespace, &FIELDS, false)?;
         require_increasing(Format::Tum, line_no, "t", previous_t, t)?;
         previous_t = Some(t);
+        times.push(t);
         let yaw = yaw_from_quaternion(qw, qx, qy, qz)
             .ok_or_else(|| FormatError::new(Format::Tum, Some(line_no), "qw", "the quaternion is zero"))?;
         poses.push(PlanarPose { x, y, yaw });
     }
-    steps_from_poses(Format::Tum, &poses)
+    let mut trajectory = steps_from_poses(Format::Tum, &poses)?;
+    let origin = times[0];
+    trajectory.t = Some(times.iter().map(|&t| t - origin).collect());
+    Ok(trajectory)
 }
 
 #[cfg(test)]

@@ -46,7 +46,7 @@ pub struct JobRequest {
     /// RNG seed; chosen and returned when absent. The same seed gives the same bits.
     #[serde(default)]
     pub seed: Option<u64>,
-    /// Also feed each run's noisy measurements to the models (input "measured", spec §4) and
+    /// Also feed each run's noisy measurements to the models (input "measured", docs/math.md §4) and
     /// report the mean over runs of their predictions.
     #[serde(default)]
     pub evaluate_measured: bool,
@@ -72,6 +72,9 @@ pub struct JobSpec {
     pub sigma_v: Option<Vec<f64>>,
     pub sigma_theta: Option<Vec<f64>>,
     pub sigma_beta: Option<Vec<f64>>,
+    /// Pose times (s), `steps + 1`, when the trajectory has them.
+    #[serde(default)]
+    pub t: Option<Vec<f64>>,
     pub initial_heading: f64,
     pub initial_heading_sd: f64,
     pub noise: NoiseSpec,
@@ -97,6 +100,7 @@ impl JobSpec {
             },
             initial_heading: Some(self.initial_heading),
             reference: None,
+            t: self.t.clone(),
         }
     }
 
@@ -151,6 +155,7 @@ impl JobRequest {
             check_callback_url(url, &limits.callback_allow_hosts)?;
         }
         let t = self.trajectory.into_trajectory(limits.max_steps).map_err(|e| e.under("/trajectory"))?;
+        crate::predict::resolve_noise(&options.noise, &t).map_err(|e| e.under("/noise"))?;
         let sample_steps = self.runs.saturating_mul(t.len() as u64);
         if sample_steps > limits.max_sample_steps {
             return Err(FieldError::new(
@@ -171,6 +176,7 @@ impl JobRequest {
             sigma_v: t.sigmas.sigma_v,
             sigma_theta: t.sigmas.sigma_theta,
             sigma_beta: t.sigmas.sigma_beta,
+            t: t.t,
             initial_heading,
             initial_heading_sd: options.initial_heading_sd,
             noise: options.noise,

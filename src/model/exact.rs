@@ -1,9 +1,9 @@
-//! Exact error moments in O(1) per step (spec §2; spec §4 for measured input).
+//! Exact error moments in O(1) per step (docs/math.md §2; §4 for measured input, §7 for the
+//! systematic terms, which live in [`super::systematic`]).
 //!
-//! The spec writes the variance as raw second moment minus squared mean, `E[x²] − E[x]²`. On a
-//! 4 km KITTI drive `E[x²]` is ~10⁷ m² while the variance is ~10⁻¹ m², so that difference would
-//! keep only eight digits. We propagate the *centred* covariance instead. For a pair of steps
-//! i < k the covariance of the two course terms factors as
+//! Raw second moment minus squared mean, `E[x²] − E[x]²`, would lose eight digits on a 4 km
+//! KITTI drive (`E[x²]` ~10⁷ m², the variance ~10⁻¹ m²), so we propagate the *centred*
+//! covariance instead. For a pair of steps i < k (docs/math.md eqs. 2.8–2.9)
 //!
 //! ```text
 //! Cov(v_i cos φᵐ_i, v_k cos φᵐ_k) = v_i v_k p_i p_k (A_k/A_i) [c_i c_k G_i + s_i s_k H_i]
@@ -13,13 +13,13 @@
 //! with G_i = ½(1 + B_i) − A_i²,  H_i = ½(1 − B_i),  K_i = G_i − H_i = B_i − A_i²,
 //! ```
 //!
-//! which follows from the spec's `M_ik`, `P_ik` after subtracting `E[·]E[·]`. `G`, `H` are
-//! computed from the deficits `1 − A`, `1 − B` (kept to full relative precision, see
-//! [`super::noise`]), so nothing cancels catastrophically. The decayed sums `Gc, Gs, Hc, Hs`
-//! are the spec's `Dc/Ds/Pc/Ps` recursion with these weights: one multiplication by `a_k ≤ 1`
-//! per step, never a division.
+//! `G`, `H` are computed from the deficits `1 − A`, `1 − B` (eq. 2.13, kept to full relative
+//! precision, see [`super::noise`]), so nothing cancels catastrophically. The decayed sums
+//! `Gc, Gs, Hc, Hs` (eqs. 2.10–2.12) take one multiplication by `a_k ≤ 1` per step, never a
+//! division.
 
 use super::noise::{Distribution, StepFactors, StepNoise};
+use super::systematic::SystematicState;
 use super::{InputKind, ModelConfig, MomentModel, Moments, Origin, Step};
 
 /// Exact mean and covariance of the dead-reckoning error, streaming.
@@ -48,9 +48,17 @@ pub struct ExactPropagator {
     cov_xy: f64,
     /// Factors of the last step's noise: most streams have constant sigmas, so they are reused.
     cached: Option<(StepNoise, StepFactors)>,
+    /// The per-run systematic errors, when there are any (docs/math.md §7); the white-noise
+    /// path above never touches it.
+    sys: Option<Box<SystematicState>>,
 }
 
 impl ExactPropagator {
+    /// Quadrature nodes in use for the yaw-rate bias (1 without it; 0 on the white-noise path).
+    pub fn bias_nodes(&self) -> usize {
+        self.sys.as_ref().map_or(0, |s| s.nodes())
+    }
+
     pub fn new(config: &ModelConfig) -> Self {
         let mut model = Self {
             distribution: config.distribution,
@@ -71,6 +79,8 @@ impl ExactPropagator {
             var_y: 0.0,
             cov_xy: 0.0,
             cached: None,
+            sys: (!config.systematic.is_zero())
+                .then(|| Box::new(SystematicState::new(&config.systematic, config.input))),
         };
         model.reset(&config.origin);
         model
@@ -79,7 +89,8 @@ impl ExactPropagator {
     #[inline]
     fn factors(&mut self, noise: &StepNoise) -> StepFactors {
         match self.cached {
-            Some((n, f)) if n == *noise => f,
+            // The factors depend on the angle sds only: σ_v may vary per step (σ_v per metre).
+            Some((n, f)) if n.sigma_theta == noise.sigma_theta && n.sigma_beta == noise.sigma_beta => f,
             _ => {
                 let f = StepFactors::new(self.distribution, noise);
                 self.cached = Some((*noise, f));
@@ -94,10 +105,19 @@ impl MomentModel for ExactPropagator {
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         let f = self.factors(noise);
         self.heading += step.theta;
+        if let Some(sys) = self.sys.as_deref_mut() {
+            self.a_deficit += self.a_prod * f.one_minus_a;
+            self.a_prod *= f.a;
+            self.b_deficit += self.b_prod * f.one_minus_b;
+            self.b_prod *= f.b;
+            let prods = [self.a_prod, self.a_deficit, self.b_prod, self.b_deficit];
+            sys.push(step, self.heading + step.beta, &f, prods, noise.sigma_v * noise.sigma_v);
+            return;
+        }
         let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
         let v = step.v;
 
-        // A_k, B_k through this step (spec §2), deficits first since they use the old products.
+        // A_k, B_k through this step (docs/math.md §2), deficits first since they use the old products.
         self.a_deficit += self.a_prod * f.one_minus_a;
         self.a_prod *= f.a;
         self.b_deficit += self.b_prod * f.one_minus_b;
@@ -151,6 +171,10 @@ impl MomentModel for ExactPropagator {
     }
 
     fn moments(&self) -> Moments {
+        if let Some(sys) = &self.sys {
+            let [mean_x, mean_y, var_x, var_y, cov_xy] = sys.moments();
+            return Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy) };
+        }
         Moments {
             mean_x: self.mean_x,
             mean_y: self.mean_y,
@@ -162,7 +186,7 @@ impl MomentModel for ExactPropagator {
 
     fn reset(&mut self, origin: &Origin) {
         // A Gaussian heading error of sd s0 at the origin multiplies every A_k by exp(−s0²/2)
-        // and every B_k by exp(−2 s0²); differences e_k − e_i do not see it (spec §2).
+        // and every B_k by exp(−2 s0²); differences e_k − e_i do not see it (docs/math.md §2).
         let s0 = origin.heading_sd * origin.heading_sd;
         self.heading = origin.heading;
         self.a_deficit = -(-0.5 * s0).exp_m1();
@@ -180,5 +204,8 @@ impl MomentModel for ExactPropagator {
         self.var_x = origin.position_cov[0][0];
         self.var_y = origin.position_cov[1][1];
         self.cov_xy = origin.position_cov[0][1];
+        if let Some(sys) = self.sys.as_deref_mut() {
+            sys.reset(origin);
+        }
     }
 }

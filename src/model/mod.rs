@@ -3,9 +3,9 @@
 //! Three models answer the same question — what are the mean and covariance of the dead-reckoned
 //! position error after step n? — and sit behind one streaming trait, [`MomentModel`]:
 //!
-//! * [`ExactPropagator`] — spec §2 (and §4 for measured input): exact moments in O(1) per step.
-//! * [`PaperPropagator`] — spec §3: Zhang et al. 2022, eqs. (20), (23), (24), as published.
-//! * [`LinearizedPropagator`] — spec §5: first-order (EKF) covariance propagation.
+//! * [`ExactPropagator`] — docs/math.md §2 (and §4 for measured input): exact moments in O(1) per step.
+//! * [`PaperPropagator`] — docs/math.md §3: Zhang et al. 2022, eqs. (20), (23), (24), as published.
+//! * [`LinearizedPropagator`] — docs/math.md §5: first-order (EKF) covariance propagation.
 //!
 //! [`Propagator`] wraps the three in an enum so that callers (the prediction runner, the stream
 //! sessions, the Monte Carlo comparison) dispatch statically and keep the state on the stack.
@@ -15,14 +15,16 @@ mod exact;
 mod linearized;
 pub mod noise;
 mod paper;
+mod systematic;
 #[cfg(test)]
 mod tests;
 
 pub use ellipse::{chi2_2dof_quantile, Ellipse};
 pub use exact::ExactPropagator;
 pub use linearized::LinearizedPropagator;
-pub use noise::{Distribution, StepNoise};
+pub use noise::{Distribution, NoiseModel, StepNoise, Systematic};
 pub use paper::PaperPropagator;
+pub use systematic::{DEFAULT_HORIZON_S, MAX_NODES, NODE_TOLERANCE};
 
 use serde::{Deserialize, Serialize};
 
@@ -35,6 +37,9 @@ pub struct Step {
     pub theta: f64,
     /// Slip angle at the step (rad): velocity direction minus vehicle axis.
     pub beta: f64,
+    /// Duration of the step (s); 0 when the input knows no time. Only the time-based noise terms
+    /// (densities, yaw-rate bias) read it.
+    pub dt: f64,
 }
 
 /// Moments of the position error (dead-reckoned minus true) after some step.
@@ -60,11 +65,11 @@ impl Moments {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ModelKind {
-    /// Exact mean and covariance (spec §2).
+    /// Exact mean and covariance (docs/math.md §2).
     Exact,
     /// The paper's mean (eq. 20/23) and variance bound (eq. 24 form), no covariance.
     Paper,
-    /// First-order EKF propagation (spec §5): zero mean.
+    /// First-order EKF propagation (docs/math.md §5): zero mean.
     Linearized,
 }
 
@@ -87,7 +92,7 @@ pub enum InputKind {
     /// The true path (the moments are exact given it).
     #[default]
     Reference,
-    /// The noisy measurements themselves, as a fleet logger has them (spec §4).
+    /// The noisy measurements themselves, as a fleet logger has them (docs/math.md §4).
     Measured,
 }
 
@@ -95,9 +100,9 @@ pub enum InputKind {
 /// whose own uncertainty carries into everything after it.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Origin {
-    /// Heading at the origin (rad): `psi0` of spec §1.
+    /// Heading at the origin (rad): `psi0` of docs/math.md §1.
     pub heading: f64,
-    /// sd of the heading error at the origin (rad, Gaussian): the initial-heading term of spec §2.
+    /// sd of the heading error at the origin (rad, Gaussian): the initial-heading term of docs/math.md §2.
     pub heading_sd: f64,
     /// Covariance of the position error at the origin, `[[xx, xy], [xy, yy]]` (m²).
     pub position_cov: [[f64; 2]; 2],
@@ -137,6 +142,8 @@ pub struct ModelConfig {
     pub distribution: Distribution,
     pub input: InputKind,
     pub origin: Origin,
+    /// Per-run systematic errors (docs/math.md §7); zero for the white-noise model.
+    pub systematic: Systematic,
 }
 
 /// A streaming error-moment model: push steps, read the moments after the last one.
@@ -203,7 +210,7 @@ impl MomentModel for Propagator {
     }
 }
 
-/// The nominal dead-reckoned pose (spec §1): what the vehicle believes, no error model.
+/// The nominal dead-reckoned pose (docs/math.md §1): what the vehicle believes, no error model.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct DeadReckoner {
     pub x: f64,

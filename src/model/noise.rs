@@ -1,4 +1,4 @@
-//! Noise families and their characteristic functions (spec §2, table).
+//! Noise families and their characteristic functions (docs/math.md §2, table).
 //!
 //! Every model needs, per step, `f(1)` and `f(2)` of the heading-increment and slip noise, and —
 //! to keep the centred variance recursion accurate when the noise is tiny — `1 − f(t)` computed
@@ -6,6 +6,8 @@
 //! naive `1.0 - f` would keep only nine significant digits of it.
 
 use serde::{Deserialize, Serialize};
+
+use super::Step;
 
 /// The distribution of every odometry noise (zero mean, symmetric, parametrised by its sd).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
@@ -84,7 +86,88 @@ pub struct StepNoise {
     pub sigma_beta: f64,
 }
 
-/// The four characteristic-function values of spec §2 for one step, with their deficits.
+/// The systematic errors of a run: constant over one run, random across runs (docs/math.md §7).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Systematic {
+    /// sd of the speed scale factor k: the measured distance is (1 + k)·v.
+    pub speed_scale_sd: f64,
+    /// sd of the yaw-rate bias b (rad/s): the heading error grows by b·t.
+    pub yaw_rate_bias_sd: f64,
+    /// Longest time from an origin (start or fix) the moments are wanted at (s): the exact model
+    /// chooses its quadrature nodes for it (docs/math.md §7.4). 0: one hour.
+    pub horizon_s: f64,
+}
+
+impl Systematic {
+    pub fn is_zero(&self) -> bool {
+        self.speed_scale_sd == 0.0 && self.yaw_rate_bias_sd == 0.0
+    }
+}
+
+/// The noise of a request resolved for the models: the white per-step terms, the known
+/// corrections, and the systematic part. Built (and validated) from the wire `NoiseSpec` by
+/// `predict::NoiseSpec::resolve`; [`NoiseModel::step`] is the one place where a raw step becomes
+/// the step and noise the models see (docs/math.md §7.1).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct NoiseModel {
+    /// Per-step sds used where the trajectory has no per-step override.
+    pub base: StepNoise,
+    /// White speed noise density N_v (m/√s): adds N_v²·dt to σ_v².
+    pub speed_noise_density: f64,
+    /// White yaw-rate noise density N_θ (rad/√s): adds N_θ²·dt to σ_θ².
+    pub yaw_rate_noise_density: f64,
+    /// Distance-proportional speed noise k_m (sd per metre): adds (k_m·|v|)² to σ_v².
+    pub sigma_v_per_m: f64,
+    /// Known scale error s of the distances: the sensor reports (1 + s)·v, corrected by ÷(1 + s).
+    pub speed_scale: f64,
+    /// Known yaw-rate bias c (rad/s): the sensor reports θ + c·dt, corrected by −c·dt.
+    pub yaw_rate_bias: f64,
+    pub systematic: Systematic,
+}
+
+impl NoiseModel {
+    /// The model with only per-step sds, as before the time-based terms.
+    pub fn white(base: StepNoise) -> Self {
+        Self { base, ..Default::default() }
+    }
+
+    /// Whether any term beyond the per-step sds is present (the fast path skips them all).
+    pub fn has_extras(&self) -> bool {
+        self.speed_noise_density != 0.0
+            || self.yaw_rate_noise_density != 0.0
+            || self.sigma_v_per_m != 0.0
+            || self.speed_scale != 0.0
+            || self.yaw_rate_bias != 0.0
+    }
+
+    /// A raw step (as given, with its `dt`) and its per-step sds (the trajectory's override or
+    /// [`Self::base`]) → the corrected step and the total white sds, the white terms adding as
+    /// independent variances: σ_v² = σ² + N_v²·dt + (k_m·|v|)², σ_θ² = σ² + N_θ²·dt
+    /// (docs/math.md eq. 7.1). Validation guarantees `dt` where a term needs it.
+    #[inline]
+    pub fn step(&self, raw: &Step, sigmas: &StepNoise) -> (Step, StepNoise) {
+        if !self.has_extras() {
+            return (*raw, *sigmas);
+        }
+        let dt = raw.dt;
+        let v = if self.speed_scale != 0.0 { raw.v / (1.0 + self.speed_scale) } else { raw.v };
+        let theta = raw.theta - self.yaw_rate_bias * dt;
+        let step = Step { v, theta, beta: raw.beta, dt };
+        let mut noise = *sigmas;
+        if self.speed_noise_density != 0.0 || self.sigma_v_per_m != 0.0 {
+            let nv = self.speed_noise_density;
+            let km = self.sigma_v_per_m * v;
+            noise.sigma_v = (sigmas.sigma_v * sigmas.sigma_v + nv * nv * dt + km * km).sqrt();
+        }
+        if self.yaw_rate_noise_density != 0.0 {
+            let nt = self.yaw_rate_noise_density;
+            noise.sigma_theta = (sigmas.sigma_theta * sigmas.sigma_theta + nt * nt * dt).sqrt();
+        }
+        (step, noise)
+    }
+}
+
+/// The four characteristic-function values of docs/math.md §2 for one step, with their deficits.
 #[derive(Debug, Clone, Copy)]
 pub(crate) struct StepFactors {
     /// a = f_theta(1), and 1 − a.

@@ -1,4 +1,4 @@
-//! The paper's model as published (spec §3): Zhang et al., Electronics 2022, 11, 647.
+//! The paper's model as published (docs/math.md §3): Zhang et al., Electronics 2022, 11, 647.
 //!
 //! Mean error, eqs. (20) and (23), evaluated on the measurements:
 //! `E[e_x,n] = Σ vᵐ_i (e^{−s_i} − e^{−s_i/2}) cos φᵐ_i`, `s_i = Σ_{j≤i} σθ_j² + σβ_i²`.
@@ -9,7 +9,7 @@
 //!       + 2n σ_v² Σ (C e^{−4s} − e^{−4s}/2 + ½)
 //! ```
 //!
-//! Errata, documented rather than copied (spec §3):
+//! Errata, documented rather than copied (docs/math.md §3):
 //! * eq. (9) prints `exp(+(…)/2)` and wrong signs; the derivation uses `E[cos X] = e^{−σ²/2}`,
 //!   `E[cos² X] = (1 + e^{−2σ²})/2`, `E[sin² X] = (1 − e^{−2σ²})/2`, which is what eq. (20)–(24) need.
 //! * eq. (10) prints the noise angles inside `cos` where the true angles belong.

@@ -1,9 +1,9 @@
-//! Independent checks of the three error-moment models (spec §2–§5).
+//! Independent checks of the three error-moment models (docs/math.md §2–§5).
 //!
 //! Nothing here reuses the models' arithmetic: the characteristic functions are re-derived from
-//! the spec's table ([`cf`]), the spec's double sums are evaluated literally in O(n²)
+//! the table of docs/math.md eq. 2.1 ([`cf`]), the double sums of eq. 2.4 are evaluated literally in O(n²)
 //! ([`brute_force_raw`], [`brute_force_centred`]), and the Monte Carlo simulation
-//! ([`monte_carlo`]) dead-reckons noisy copies of the path from spec §1. Every tolerance is
+//! ([`monte_carlo`]) dead-reckons noisy copies of the path from docs/math.md §1. Every tolerance is
 //! either a floating-point error bound (explained where it is used) or a multiple of a Monte
 //! Carlo standard error; all randomness comes from fixed seeds.
 
@@ -25,7 +25,7 @@ const PAPER: StepNoise = StepNoise { sigma_v: 0.01, sigma_theta: 0.0005, sigma_b
 // Helpers: paths, noise schedules, running a model
 // ------------------------------------------------------------------------------------------
 
-/// `E[cos(tX)]` for a noise of sd `sd`, straight from the spec §2 table (not from `noise.rs`).
+/// `E[cos(tX)]` for a noise of sd `sd`, straight from the docs/math.md eq. 2.1 table (not from `noise.rs`).
 fn cf(dist: Distribution, sd: f64, t: f64) -> f64 {
     match dist {
         Distribution::Gaussian => (-0.5 * sd * sd * t * t).exp(),
@@ -45,7 +45,7 @@ fn cf(dist: Distribution, sd: f64, t: f64) -> f64 {
 }
 
 fn config(dist: Distribution, input: InputKind, origin: Origin) -> ModelConfig {
-    ModelConfig { distribution: dist, input, origin }
+    ModelConfig { distribution: dist, input, origin, ..Default::default() }
 }
 
 /// Run one model over a path; the moments after every step.
@@ -65,13 +65,14 @@ fn run_exact(dist: Distribution, origin: Origin, steps: &[Step], noise: &[StepNo
     run(ModelKind::Exact, &config(dist, InputKind::Reference, origin), steps, noise)
 }
 
-/// Random path of spec-sized steps: v in [0, 2], theta in ±0.3, beta in ±0.05.
+/// Random path of moderate steps: v in [0, 2], theta in ±0.3, beta in ±0.05.
 fn random_path(rng: &mut StdRng, n: usize) -> Vec<Step> {
     (0..n)
         .map(|_| Step {
             v: rng.random_range(0.0..2.0),
             theta: rng.random_range(-0.3..0.3),
             beta: rng.random_range(-0.05..0.05),
+            dt: 0.0,
         })
         .collect()
 }
@@ -97,6 +98,7 @@ fn curvy_path(n: usize) -> Vec<Step> {
                 v: 1.0 + 0.5 * (0.07 * t).sin(),
                 theta: 0.01 + 0.03 * (0.05 * t).sin(),
                 beta: 0.02 * (0.11 * t).cos(),
+                dt: 0.0,
             }
         })
         .collect()
@@ -106,7 +108,7 @@ fn constant_noise(n: usize, noise: StepNoise) -> Vec<StepNoise> {
     vec![noise; n]
 }
 
-/// True course angles phi_i = psi0 + sum_{j<=i} theta_j + beta_i (spec §1).
+/// True course angles phi_i = psi0 + sum_{j<=i} theta_j + beta_i (docs/math.md §1).
 fn courses(steps: &[Step], psi0: f64) -> Vec<f64> {
     let mut psi = psi0;
     steps
@@ -118,7 +120,7 @@ fn courses(steps: &[Step], psi0: f64) -> Vec<f64> {
         .collect()
 }
 
-/// Per-step characteristic-function values and the products A_i, B_i of spec §2 (the
+/// Per-step characteristic-function values and the products A_i, B_i of docs/math.md §2 (the
 /// initial-heading factors exp(−s0²/2), exp(−2 s0²) included), as plain running products.
 struct Factors {
     a: Vec<f64>,
@@ -189,7 +191,7 @@ fn brute_force_raw(dist: Distribution, steps: &[Step], noise: &[StepNoise], orig
         abs_xx += txx.abs();
         abs_yy += tyy.abs();
         abs_xy += txy.abs();
-        // Pairs (i, k), i < k: the 2·½ of the spec cancel.
+        // Pairs (i, k), i < k: the 2·½ of the pair sums cancel.
         let mut ratio = 1.0; // A_k / A_i = Π_{i<j≤k} a_j, built up as i decreases
         for i in (0..k).rev() {
             ratio *= f.a[i + 1];
@@ -255,7 +257,7 @@ fn ln_cf(dist: Distribution, sd: f64, t: f64) -> f64 {
 
 /// Spec §2 in centred form, pair by pair: `Var x = Σ_i Var(X_i) + 2 Σ_{i<k} Cov(X_i, X_k)`
 /// with `Cov(X_i, X_k) = E[X_i X_k] − E[X_i] E[X_k]` formed for each pair separately from the
-/// spec's M_ik, P_ik (X_i = v^m_i cos φ^m_i, Y_i = v^m_i sin φ^m_i). The cross covariance is
+/// pair expectations of docs/math.md eq. 2.4 (X_i = v^m_i cos φ^m_i, Y_i = v^m_i sin φ^m_i). The cross covariance is
 /// built from both orders `Cov(X_i, Y_k) + Cov(Y_i, X_k)` with their own product formulas.
 /// Cancellation now happens per pair (~v² against ~v²·s), not over the whole drive, and the
 /// characteristic-function products are taken in log space ([`ln_cf`]) so they carry no drift.
@@ -429,7 +431,8 @@ fn straight_line_without_heading_noise_has_var_x_n_sigma_v_squared() {
     // y^m ≡ 0, no bias, no covariance — exactly.
     let n = 500;
     let sigma_v = 0.1;
-    let steps: Vec<Step> = (0..n).map(|k| Step { v: 0.5 + (k % 7) as f64 * 0.3, theta: 0.0, beta: 0.0 }).collect();
+    let steps: Vec<Step> =
+        (0..n).map(|k| Step { v: 0.5 + (k % 7) as f64 * 0.3, theta: 0.0, beta: 0.0, dt: 0.0 }).collect();
     let noise = constant_noise(n, StepNoise { sigma_v, sigma_theta: 0.0, sigma_beta: 0.0 });
     for dist in Distribution::ALL {
         for kind in [ModelKind::Exact, ModelKind::Linearized] {
@@ -467,7 +470,7 @@ fn zero_noise_gives_exactly_zero_moments_for_all_models() {
 }
 
 // ------------------------------------------------------------------------------------------
-// 3. Monte Carlo (spec §6): an independent simulation of spec §1
+// 3. Monte Carlo (docs/math.md §6): an independent simulation of docs/math.md §1
 // ------------------------------------------------------------------------------------------
 
 /// One draw of a zero-mean noise of sd `sd` from `dist`.
@@ -521,7 +524,7 @@ fn sample_stats(ex: &[f64], ey: &[f64]) -> McStats {
     }
 }
 
-/// Dead-reckon `runs` noisy copies of the path (spec §1): the origin's heading error is
+/// Dead-reckon `runs` noisy copies of the path (docs/math.md §1): the origin's heading error is
 /// Gaussian with sd `heading_sd`, its position error Gaussian with covariance `position_cov`,
 /// the step noises from `dist`. Returns the error statistics after each step in `checkpoints`
 /// (1-based step numbers).
@@ -649,14 +652,14 @@ fn exact_matches_monte_carlo_with_initial_heading_sd_and_position_cov() {
 }
 
 // ------------------------------------------------------------------------------------------
-// 4. Measured input (spec §4): the mean-error estimate is unbiased
+// 4. Measured input (docs/math.md §4): the mean-error estimate is unbiased
 // ------------------------------------------------------------------------------------------
 
 #[test]
 fn measured_input_mean_estimate_is_unbiased() {
     // For each simulated run, feed the run's own noisy measurements to the exact model with
     // `input: Measured` and average its predicted mean error over runs. The average must equal
-    // the true expected error (spec §2 on the true path, here from the brute force) within
+    // the true expected error (docs/math.md §2 on the true path, here from the brute force) within
     // 4 standard errors (sd of the per-run predictions / √R). At σθ = 0.1 rad/step the weights
     // (Ap − 1)/(Ap) and (Ap − 1) differ by the factor 1/(Ap) ≈ 1.7 at the end, so feeding the
     // measurements to the reference-input model must be visibly biased (> 10 standard errors).
@@ -682,6 +685,7 @@ fn measured_input_mean_estimate_is_unbiased() {
                 v: s.v + draw(dist, sigma.sigma_v, &mut rng),
                 theta: s.theta + draw(dist, sigma.sigma_theta, &mut rng),
                 beta: s.beta + draw(dist, sigma.sigma_beta, &mut rng),
+                dt: 0.0,
             };
             a.push(&measured, &sigma);
             b.push(&measured, &sigma);
@@ -719,9 +723,9 @@ fn measured_input_stays_finite_when_heading_information_is_lost() {
     // unknown"), or σβ ≈ 10 — giving −inf, then NaN from 0·inf (a zero-length step) or
     // inf − inf, which JSON cannot carry. Now the moments stay finite.
     let steps = [
-        Step { v: 0.0, theta: 0.0, beta: 0.0 },
-        Step { v: 1.0, theta: 0.1, beta: 0.0 },
-        Step { v: -1.0, theta: 0.0, beta: 0.0 },
+        Step { v: 0.0, theta: 0.0, beta: 0.0, dt: 0.0 },
+        Step { v: 1.0, theta: 0.1, beta: 0.0, dt: 0.0 },
+        Step { v: -1.0, theta: 0.0, beta: 0.0, dt: 0.0 },
     ];
     let cases = [
         (
@@ -829,6 +833,7 @@ fn paper_variance_bound_dominates_exact_variance_on_long_curvy_paths() {
             v: rng.random_range(0.0..2.0),
             theta: rng.random_range(-0.05..0.05),
             beta: rng.random_range(-0.01..0.01),
+            dt: 0.0,
         })
         .collect();
     let mut traj = trajectory(&steps, Some(1.2));
@@ -976,7 +981,7 @@ fn sigma_strategy() -> impl Strategy<Value = f64> {
 fn step_strategy() -> impl Strategy<Value = (Step, StepNoise)> {
     (-1e3..1e3, -10.0..10.0, -10.0..10.0, sigma_strategy(), sigma_strategy(), sigma_strategy()).prop_map(
         |(v, theta, beta, sigma_v, sigma_theta, sigma_beta)| {
-            (Step { v, theta, beta }, StepNoise { sigma_v, sigma_theta, sigma_beta })
+            (Step { v, theta, beta, dt: 0.0 }, StepNoise { sigma_v, sigma_theta, sigma_beta })
         },
     )
 }

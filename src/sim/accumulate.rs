@@ -1,4 +1,4 @@
-//! Per-step moments across runs, merged exactly and in a fixed order (spec §6).
+//! Per-step moments across runs, merged exactly and in a fixed order (docs/math.md §6).
 //!
 //! Each block of runs is summarised, per reported step, by its centred statistics
 //! `(n, mean, M2, C)` computed two-pass over the block's lanes (the lanes are in cache, so the

@@ -1,4 +1,4 @@
-//! The hot loop: one block of runs in lock-step, struct-of-arrays, vectorisable (spec §1, §6).
+//! The hot loop: one block of runs in lock-step, struct-of-arrays, vectorisable (docs/math.md §1, §6).
 //!
 //! A [`RunBlock`] holds, for each of its [`BLOCK_RUNS`] lanes (runs), the heading error and the
 //! position error (dead-reckoned minus true) accumulated so far. Per step it draws the three
@@ -235,6 +235,9 @@ pub(crate) struct RunBlock<D> {
     ey: Lanes<f64>,
     words: [Lanes<u32>; 3],
     z: [Lanes<f32>; 3],
+    /// Per-run speed scale 1 + k and yaw-rate bias b (only read when the path is systematic).
+    scale: Lanes<f64>,
+    bias: Lanes<f64>,
     family: std::marker::PhantomData<D>,
 }
 
@@ -250,8 +253,15 @@ impl<D: NoiseFamily> RunBlock<D> {
             ey: [0.0; BLOCK_RUNS],
             words: [[0; BLOCK_RUNS]; 3],
             z: [[0.0; BLOCK_RUNS]; 3],
+            scale: [1.0; BLOCK_RUNS],
+            bias: [0.0; BLOCK_RUNS],
             family: std::marker::PhantomData,
         });
+        if path.systematic {
+            for l in 0..BLOCK_RUNS {
+                (b.scale[l], b.bias[l]) = path.systematic_draw(seed, block, l);
+            }
+        }
         let [wa, wb, wc] = &mut b.words;
         b.rng.fill3(wa, wb, wc);
         for l in 0..BLOCK_RUNS {
@@ -287,10 +297,40 @@ impl<D: NoiseFamily> RunBlock<D> {
     }
 }
 
+impl<D: NoiseFamily> RunBlock<D> {
+    /// Step `i` with the run's systematic errors: the heading error also gains b·dt, and the
+    /// measured distance is (1 + k)·v + σv·zv, so the error's own-course part is k·v + σv·zv.
+    #[allow(clippy::needless_range_loop)]
+    #[inline(always)]
+    fn step_systematic(&mut self, path: &SimPath, i: usize) {
+        let (st, sb, dt) = (path.sigma_theta[i], path.sigma_beta[i], path.dt(i));
+        let (zt, zb) = (&self.z[1], &self.z[2]);
+        for l in 0..BLOCK_RUNS {
+            let psi = self.psi_err[l] + st * f64::from(zt[l]) + self.bias[l] * dt;
+            self.psi_err[l] = psi;
+            self.course_err[l] = psi + sb * f64::from(zb[l]);
+        }
+        let (v, sv) = (path.v[i], path.sigma_v[i]);
+        let (cphi, sphi) = (path.cos_course[i], path.sin_course[i]);
+        let zv = &self.z[0];
+        for l in 0..BLOCK_RUNS {
+            let (se, cm1) = sin_cosm1(self.course_err[l]);
+            let dv = (self.scale[l] - 1.0) * v + sv * f64::from(zv[l]);
+            let vm = v + dv;
+            self.ex[l] += dv * cphi + vm * (cphi * cm1 - sphi * se);
+            self.ey[l] += dv * sphi + vm * (sphi * cm1 + cphi * se);
+        }
+    }
+}
+
 impl<D: NoiseFamily> LaneSimulator for RunBlock<D> {
     #[inline(always)]
     fn step(&mut self, path: &SimPath, i: usize) {
         self.draw();
+        if path.systematic {
+            self.step_systematic(path, i);
+            return;
+        }
         let (st, sb) = (path.sigma_theta[i], path.sigma_beta[i]);
         let (zt, zb) = (&self.z[1], &self.z[2]);
         // The sign bit of `limit − |e|` (as integers) is set iff |e| > limit.

@@ -1,7 +1,7 @@
 //! Feeding measured runs to the models: what the job API's "measured input" mode predicts.
 //!
 //! A fleet logger has only the noisy measurements, and the models then run with
-//! [`InputKind::Measured`] (spec §4). To see how well that works, each Monte Carlo run's measured
+//! [`InputKind::Measured`] (docs/math.md §4). To see how well that works, each Monte Carlo run's measured
 //! steps are pushed through every requested model, and the models' predicted moments are averaged
 //! over the runs at the reported steps; compare with the Monte Carlo moments of the same job.
 //! This is a scalar path (the models dominate the cost), built on the reference sampler, with the
@@ -104,13 +104,19 @@ impl MonteCarloEngine {
     ) -> Option<()> {
         debug_assert!(lane < BLOCK_RUNS);
         let path = &self.path;
-        let mut noise = RunNoise::new(self.setup.distribution, self.setup.seed, block, lane);
+        let mut noise = RunNoise::for_path(path, self.setup.distribution, self.setup.seed, block, lane);
         let origin = Origin {
             heading: path.psi0 + noise.heading_error(path.s0),
             heading_sd: path.s0,
             position_cov: [[0.0; 2]; 2],
         };
-        let config = ModelConfig { distribution: self.setup.distribution, input: InputKind::Measured, origin };
+        let systematic = crate::model::Systematic {
+            speed_scale_sd: path.scale_sd,
+            yaw_rate_bias_sd: path.bias_sd,
+            horizon_s: path.dt.iter().sum(),
+        };
+        let config =
+            ModelConfig { distribution: self.setup.distribution, input: InputKind::Measured, origin, systematic };
         let mut props: Vec<Propagator> = models.iter().map(|&k| Propagator::new(k, &config)).collect();
         let (mut slot, mut unreported) = (0, 0u64);
         for i in 0..path.len() {

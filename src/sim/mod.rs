@@ -1,7 +1,7 @@
-//! Monte Carlo validation of the error moments: the ground truth of spec §6.
+//! Monte Carlo validation of the error moments: the ground truth of docs/math.md §6.
 //!
-//! The exact model (spec §2) is only as trustworthy as its check, and the check is brute force:
-//! draw the odometry noises (spec §1: measured = true + independent zero-mean noise, the heading
+//! The exact model (docs/math.md §2) is only as trustworthy as its check, and the check is brute force:
+//! draw the odometry noises (docs/math.md §1: measured = true + independent zero-mean noise, the heading
 //! error starting from N(0, s0²)), dead-reckon every run, and accumulate per reported step the
 //! mean of `e = x^m − x_true` and the unbiased variances and covariance across runs.
 //!
@@ -39,7 +39,7 @@ use std::time::Instant;
 use rayon::prelude::*;
 
 use crate::formats::Trajectory;
-use crate::model::{Distribution, Moments, StepNoise};
+use crate::model::{Distribution, Moments, NoiseModel, StepNoise};
 
 /// Runs per block: the unit of random streams, of work, of merging and of checkpoints.
 /// Changing it changes every result, so it is a constant.
@@ -200,10 +200,17 @@ pub(crate) struct SimPath {
     /// The true position at the reported steps, for the reference sampler (which dead-reckons
     /// positions, not errors).
     truth_libm: TrueTrack,
+    /// Per-run systematic errors (docs/math.md §6.3): sd of k and of b; `dt` of each step
+    /// (empty without time). `systematic` is false on the white-noise path, which then runs
+    /// exactly the code (and gives exactly the bits) it did before these terms existed.
+    systematic: bool,
+    scale_sd: f64,
+    bias_sd: f64,
+    dt: Vec<f64>,
 }
 
 impl SimPath {
-    fn new(traj: &Trajectory, noise: &StepNoise, setup: &McSetup) -> Result<Self, McError> {
+    fn new(traj: &Trajectory, noise: &NoiseModel, setup: &McSetup) -> Result<Self, McError> {
         let n = traj.len();
         if n == 0 {
             return Err(McError::EmptyTrajectory);
@@ -222,9 +229,12 @@ impl SimPath {
                 return Err(McError::LengthMismatch(name));
             }
         }
-        let noises: Vec<StepNoise> = (0..n).map(|i| traj.noise(i, noise)).collect();
+        // The steps as the models see them (corrected) and their total white sds (docs/math.md
+        // §7.1): the simulation samples exactly the model the predictions compute.
+        let (steps, noises): (Vec<_>, Vec<StepNoise>) =
+            (0..n).map(|i| noise.step(&traj.step(i), &traj.noise(i, &noise.base))).unzip();
         for (i, nz) in noises.iter().enumerate() {
-            let step = traj.step(i);
+            let step = steps[i];
             if ![step.v, step.theta, step.beta].iter().all(|x| x.is_finite()) {
                 return Err(McError::BadValue { step: i + 1, what: "v, theta, beta" });
             }
@@ -243,10 +253,11 @@ impl SimPath {
             reported.push(n);
         }
         let empty = TrueTrack { x: Vec::new(), y: Vec::new() };
+        let sys = noise.systematic;
         let mut path = Self {
-            v: traj.v.clone(),
-            theta: traj.theta.clone(),
-            beta: traj.beta.clone(),
+            v: steps.iter().map(|s| s.v).collect(),
+            theta: steps.iter().map(|s| s.theta).collect(),
+            beta: steps.iter().map(|s| s.beta).collect(),
             sigma_v: noises.iter().map(|z| z.sigma_v).collect(),
             sigma_theta: noises.iter().map(|z| z.sigma_theta).collect(),
             sigma_beta: noises.iter().map(|z| z.sigma_beta).collect(),
@@ -256,7 +267,19 @@ impl SimPath {
             sin_course: Vec::with_capacity(n),
             reported,
             truth_libm: empty,
+            systematic: !sys.is_zero(),
+            scale_sd: sys.speed_scale_sd,
+            bias_sd: sys.yaw_rate_bias_sd,
+            dt: if traj.has_time() { steps.iter().map(|s| s.dt).collect() } else { Vec::new() },
         };
+        if !(sys.speed_scale_sd.is_finite() && sys.speed_scale_sd >= 0.0)
+            || !(sys.yaw_rate_bias_sd.is_finite() && sys.yaw_rate_bias_sd >= 0.0)
+        {
+            return Err(McError::BadValue { step: 0, what: "systematic sd" });
+        }
+        if sys.yaw_rate_bias_sd > 0.0 && path.dt.is_empty() {
+            return Err(McError::BadValue { step: 0, what: "time (the yaw-rate bias needs dt)" });
+        }
         let mut psi = psi0;
         for i in 0..n {
             psi += path.theta[i];
@@ -277,7 +300,7 @@ impl SimPath {
     fn for_sampler_tests() -> Self {
         let traj = Trajectory { v: vec![0.0], theta: vec![0.0], beta: vec![0.0], ..Default::default() };
         let noise = StepNoise { sigma_v: 1.0, sigma_theta: 1.0, sigma_beta: 1.0 };
-        Self::new(&traj, &noise, &McSetup::default()).expect("valid")
+        Self::new(&traj, &NoiseModel::white(noise), &McSetup::default()).expect("valid")
     }
 
     /// A hash of everything that determines the result, to tie checkpoints to their job.
@@ -301,7 +324,27 @@ impl SimPath {
             col.iter().for_each(|x| eat(x.to_bits()));
         }
         self.reported.iter().for_each(|&s| eat(s as u64));
+        if self.systematic {
+            // Only then, so that every white-noise fingerprint (and checkpoint) stays valid.
+            eat(self.scale_sd.to_bits());
+            eat(self.bias_sd.to_bits());
+            eat(self.dt.len() as u64);
+            self.dt.iter().for_each(|x| eat(x.to_bits()));
+        }
         h
+    }
+
+    /// Duration of step `i` (0 without time).
+    #[inline(always)]
+    fn dt(&self, i: usize) -> f64 {
+        self.dt.get(i).copied().unwrap_or(0.0)
+    }
+
+    /// (1 + k, b) of run `lane` of block `block`.
+    #[inline]
+    fn systematic_draw(&self, seed: u64, block: u64, lane: usize) -> (f64, f64) {
+        let (zk, zb) = rng::systematic_unit_normals(seed, block, lane);
+        (1.0 + self.scale_sd * zk, self.bias_sd * zb)
     }
 }
 
@@ -424,6 +467,12 @@ pub struct MonteCarloEngine {
 impl MonteCarloEngine {
     /// `noise` is the default for steps without per-step sigma overrides.
     pub fn new(traj: &Trajectory, noise: &StepNoise, setup: McSetup) -> Result<Self, McError> {
+        Self::with_noise(traj, &NoiseModel::white(*noise), setup)
+    }
+
+    /// With the full noise model: densities, corrections and per-run systematic errors
+    /// (one k and one b per run, docs/math.md §6.3).
+    pub fn with_noise(traj: &Trajectory, noise: &NoiseModel, setup: McSetup) -> Result<Self, McError> {
         let path = SimPath::new(traj, noise, &setup)?;
         let fingerprint = path.fingerprint(&setup);
         Ok(Self { path, setup, kernel: KernelPath::detect(), fingerprint })

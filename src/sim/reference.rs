@@ -62,14 +62,26 @@ pub(crate) fn run_rng(seed: u64, block: u64, lane: usize) -> StdRng {
 pub(crate) struct RunNoise {
     rng: StdRng,
     noise: ReferenceNoise,
+    /// The run's speed scale 1 + k and yaw-rate bias b (1 and 0 without systematic errors).
+    scale: f64,
+    bias: f64,
 }
 
 impl RunNoise {
     pub fn new(dist: Distribution, seed: u64, block: u64, lane: usize) -> Self {
-        Self { rng: run_rng(seed, block, lane), noise: ReferenceNoise::new(dist) }
+        Self { rng: run_rng(seed, block, lane), noise: ReferenceNoise::new(dist), scale: 1.0, bias: 0.0 }
     }
 
-    /// The initial heading error, always Gaussian (spec §2); drawn first.
+    /// With the run's systematic draws, when the path has them.
+    pub fn for_path(path: &SimPath, dist: Distribution, seed: u64, block: u64, lane: usize) -> Self {
+        let mut run = Self::new(dist, seed, block, lane);
+        if path.systematic {
+            (run.scale, run.bias) = path.systematic_draw(seed, block, lane);
+        }
+        run
+    }
+
+    /// The initial heading error, always Gaussian (docs/math.md §2); drawn first.
     pub fn heading_error(&mut self, s0: f64) -> f64 {
         s0 * ReferenceNoise::new(Distribution::Gaussian).draw(&mut self.rng)
     }
@@ -80,10 +92,20 @@ impl RunNoise {
         let zv = self.noise.draw(&mut self.rng);
         let zt = self.noise.draw(&mut self.rng);
         let zb = self.noise.draw(&mut self.rng);
+        if path.systematic {
+            let dt = path.dt(i);
+            return Step {
+                v: self.scale * path.v[i] + path.sigma_v[i] * zv,
+                theta: path.theta[i] + path.sigma_theta[i] * zt + self.bias * dt,
+                beta: path.beta[i] + path.sigma_beta[i] * zb,
+                dt,
+            };
+        }
         Step {
             v: path.v[i] + path.sigma_v[i] * zv,
             theta: path.theta[i] + path.sigma_theta[i] * zt,
             beta: path.beta[i] + path.sigma_beta[i] * zb,
+            dt: path.dt(i),
         }
     }
 }
@@ -122,7 +144,7 @@ pub(crate) fn simulate_block_reference(
     progress: &Progressor,
 ) -> Option<BlockStats> {
     debug_assert!(runs <= BLOCK_RUNS);
-    let mut lanes: Vec<RunNoise> = (0..runs).map(|l| RunNoise::new(dist, seed, block, l)).collect();
+    let mut lanes: Vec<RunNoise> = (0..runs).map(|l| RunNoise::for_path(path, dist, seed, block, l)).collect();
     let psi = lanes.iter_mut().map(|r| path.psi0 + r.heading_error(path.s0)).collect();
     let mut sim = ReferenceBlock { runs: lanes, psi, x: vec![0.0; runs], y: vec![0.0; runs] };
     walk_block(&mut sim, path, Some(&path.truth_libm), runs, progress)

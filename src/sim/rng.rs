@@ -1,4 +1,4 @@
-//! Random streams that depend only on (seed, block, lane) — the root of determinism (spec §6).
+//! Random streams that depend only on (seed, block, lane) — the root of determinism (docs/math.md §6).
 //!
 //! A Monte Carlo result must not depend on how the runs were spread over threads, or on
 //! whether the job was interrupted and resumed. So no generator is ever shared: every block of
@@ -115,4 +115,21 @@ mod tests {
         assert_ne!(a.s0[0], c.s0[0]);
         assert_ne!(a.s0[0], a.s0[1]);
     }
+}
+
+/// Tag that separates the systematic-error stream from the white-noise streams.
+const SYSTEMATIC_TAG: u64 = 0x7379_7374_656d_6174; // "systemat"
+
+/// The two unit normals (z_k, z_b) of run `lane` of block `block`: the speed-scale and yaw-rate
+/// bias draws, one each per run (docs/math.md §6.3). A stream of their own, so the white-noise
+/// streams, and every result without systematic errors, are unchanged by them.
+pub(crate) fn systematic_unit_normals(seed: u64, block: u64, lane: usize) -> (f64, f64) {
+    let h1 = splitmix64(block_key(seed, block) ^ SYSTEMATIC_TAG ^ (lane as u64).wrapping_mul(GOLDEN));
+    let h2 = splitmix64(h1);
+    // Box–Muller in f64 on (0, 1) uniforms with 53-bit resolution.
+    let u1 = ((h1 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
+    let u2 = ((h2 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
 }

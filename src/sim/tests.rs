@@ -1,4 +1,4 @@
-//! Engine tests: determinism, checkpoints, agreement with the exact model (spec §2, §6),
+//! Engine tests: determinism, checkpoints, agreement with the exact model (docs/math.md §2, §6),
 //! sampler distributions, cancellation and progress. Fixed seeds; tolerances from standard errors.
 
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -63,7 +63,7 @@ fn exact_moments(traj: &Trajectory, dist: Distribution, steps: &[usize]) -> Vec<
 
 fn exact_moments_with(traj: &Trajectory, noise: &StepNoise, dist: Distribution, steps: &[usize]) -> Vec<Moments> {
     let origin = Origin { heading: PSI0, heading_sd: S0, ..Default::default() };
-    let config = ModelConfig { distribution: dist, input: InputKind::Reference, origin };
+    let config = ModelConfig { distribution: dist, input: InputKind::Reference, origin, ..Default::default() };
     let mut model = ExactPropagator::new(&config);
     let mut out = Vec::new();
     for i in 0..traj.len() {
@@ -342,7 +342,7 @@ fn measured_evaluation_tracks_the_monte_carlo_moments() {
     assert_eq!(eval.steps, engine.reported_steps());
     let exact = exact_moments(&traj, Distribution::Gaussian, &eval.steps);
     for (m, e) in eval.mean[0].iter().zip(&exact) {
-        // Plug-in variances on measured paths are close to the truth-conditioned ones (spec §4).
+        // Plug-in variances on measured paths are close to the truth-conditioned ones (docs/math.md §4).
         assert!((m.var_x / e.var_x - 1.0).abs() < 0.05, "{} vs {}", m.var_x, e.var_x);
         assert!(m.cov_xy.is_some());
     }

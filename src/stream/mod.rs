@@ -1,7 +1,7 @@
 //! Live drift over a WebSocket: the pure logic behind `GET /v1/stream` and the fleet view.
 //!
 //! A fleet logger streams its odometry one step (or one batch) at a time and gets the error
-//! moments back as it drives — the O(1)-per-step recursion of spec §2 is what makes a stream
+//! moments back as it drives — the O(1)-per-step recursion of docs/math.md §2 is what makes a stream
 //! cheap. Everything here is synchronous and socket-free so that it can be tested without a
 //! server; the connection handling is in `api::stream`.
 //!

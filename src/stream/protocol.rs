@@ -52,7 +52,7 @@ pub struct StartMessage {
     #[serde(default = "default_models")]
     #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
-    /// What the steps are; default `measured` (a logger has no truth, spec §4).
+    /// What the steps are; default `measured` (a logger has no truth, docs/math.md §4).
     #[serde(default = "default_stream_input")]
     pub input: InputKind,
     /// Initial heading psi0 (rad); default 0.
@@ -73,6 +73,11 @@ pub struct StartMessage {
     /// Warn when the error ellipse grows past a radius.
     #[serde(default)]
     pub alert: Option<AlertSpec>,
+    /// Constant step rate (steps per second): the duration of every step that carries no `dt`
+    /// or `t` of its own. The time-based noise terms need it or per-step times.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0, example = 10.0)]
+    pub rate_hz: Option<f64>,
 }
 
 /// The schema of a client message's `type` tag: the one value it may have. The struct's schema
@@ -149,6 +154,10 @@ pub struct StepMessage {
     pub sigma_theta: Option<f64>,
     #[serde(default)]
     pub sigma_beta: Option<f64>,
+    /// Duration of the step (s); default 1/`rate_hz` of the session when it has one.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub dt: Option<f64>,
 }
 
 /// Consecutive steps `first_seq, first_seq + 1, …`, columnar like the JSON trajectory.
@@ -172,6 +181,13 @@ pub struct StepsMessage {
     pub sigma_theta: Option<Vec<f64>>,
     #[serde(default)]
     pub sigma_beta: Option<Vec<f64>>,
+    /// Pose times (s) of the batch, like a trajectory's `t`: `len(v) + 1` increasing values,
+    /// the start of the first step first. At most one of `t`, `dt`.
+    #[serde(default)]
+    pub t: Option<Vec<f64>>,
+    /// Durations (s) of the batch's steps, like a trajectory's `dt`.
+    #[serde(default)]
+    pub dt: Option<Vec<f64>>,
 }
 
 /// A position fix (GPS, landmark) taking effect after step `seq − 1`; it consumes `seq`.

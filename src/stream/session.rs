@@ -36,6 +36,8 @@ pub struct SessionConfig {
     pub report_every: u64,
     pub confidence: f64,
     pub alert: Option<AlertSpec>,
+    /// Duration of steps that carry no time of their own (1 / `rate_hz`).
+    pub rate_hz: Option<f64>,
 }
 
 impl SessionConfig {
@@ -62,6 +64,9 @@ impl SessionConfig {
         if let Some(alert) = &start.alert {
             validate_alert(alert).map_err(|e| e.under("/alert"))?;
         }
+        if let Some(rate) = start.rate_hz {
+            crate::formats::times_from_rate(rate, 0).map_err(|m| FieldError::new("/rate_hz", m))?;
+        }
         Ok(Self {
             noise: options.noise,
             models: options.models,
@@ -71,6 +76,7 @@ impl SessionConfig {
             report_every: options.every as u64,
             confidence: options.confidence,
             alert: start.alert,
+            rate_hz: start.rate_hz,
         })
     }
 
@@ -83,7 +89,31 @@ impl SessionConfig {
                 heading_sd: self.initial_heading_sd,
                 position_cov: [[0.0; 2]; 2],
             },
+            systematic: self.noise.systematic(),
         }
+    }
+
+    /// The resolved noise (validated at start; the time check is per step, see [`Self::step_dt`]).
+    fn noise_model(&self) -> crate::model::NoiseModel {
+        self.noise.resolve(true).unwrap_or_else(|_| crate::model::NoiseModel::white(self.noise.step_noise()))
+    }
+
+    /// A step's duration: its own, else the session's 1/`rate_hz`, else 0 — which is an error
+    /// (naming the noise term) only when the session's noise needs time.
+    fn step_dt(&self, own: Option<f64>, pointer: &str) -> Result<f64, FieldError> {
+        if let Some(dt) = own {
+            if !(dt.is_finite() && dt > 0.0) {
+                return Err(FieldError::new(pointer, "a step's duration must be a finite, positive number"));
+            }
+            return Ok(dt);
+        }
+        if let Some(rate) = self.rate_hz {
+            return Ok(1.0 / rate);
+        }
+        self.noise.resolve(false).map_err(|e| {
+            FieldError::new(pointer, format!("{} (noise{}; or set rate_hz in start)", e.message, e.pointer))
+        })?;
+        Ok(0.0)
     }
 
     /// The model that alerts and the fleet view follow: exact if running, else the first.
@@ -273,7 +303,8 @@ impl StreamSession {
             }
             Admission::Apply { .. } => m.seq,
         };
-        let step = Step { v: m.v, theta: m.theta, beta: m.beta };
+        let dt = self.config.step_dt(m.dt, "/dt").map_err(invalid)?;
+        let (step, noise) = self.config.noise_model().step(&Step { v: m.v, theta: m.theta, beta: m.beta, dt }, &noise);
         self.advance(&step, &noise, out);
         debug_assert_eq!(self.last_seq, seq_field);
         Ok(())
@@ -296,6 +327,16 @@ impl StreamSession {
             ..Default::default()
         };
         validate_columns(&batch, max_batch).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
+        let invalid = |e: FieldError| ErrorMessage::new("invalid_field", e.pointer, e.message);
+        let time = crate::formats::json::TimeInput { t: m.t, dt: m.dt, rate_hz: None };
+        let mut batch = batch;
+        batch.t = match time.resolve(n).map_err(invalid)? {
+            Some(t) => Some(t),
+            None => {
+                let dt = self.config.step_dt(None, "/dt").map_err(invalid)?;
+                (dt > 0.0).then(|| (0..=n).map(|i| i as f64 * dt).collect())
+            }
+        };
         let skip = match self.admit(m.first_seq, n).map_err(|mut e| {
             e.field = "/first_seq".to_owned();
             e
@@ -306,10 +347,11 @@ impl StreamSession {
             }
             Admission::Apply { skip } => skip,
         };
-        let default = self.config.noise.step_noise();
+        let noise_model = self.config.noise_model();
         let mut reported = false;
         for i in skip..n {
-            reported = self.advance(&batch.step(i), &batch.noise(i, &default), out);
+            let (step, noise) = crate::predict::resolved_step(&batch, i, &noise_model);
+            reported = self.advance(&step, &noise, out);
         }
         if !reported {
             out.push(self.moments_message());

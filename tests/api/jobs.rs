@@ -37,7 +37,7 @@ async fn a_job_reproduces_the_exact_model_on_a_real_drive() {
     let exact = &result["comparison"]["exact"]["summary"];
     assert_eq!(exact["verdict"], "consistent with Monte Carlo", "{exact}");
     assert!(exact["max_abs_z_mean"].as_f64().unwrap() < 5.0);
-    // The paper's bound is far above the truth on this drive (spec §3: 70×–800× on long drives).
+    // The paper's bound is far above the truth on this drive (docs/math.md §3: 70×–800× on long drives).
     let paper = &result["comparison"]["paper"]["summary"];
     assert!(paper["mean_var_ratio"].as_f64().unwrap() > 10.0, "{paper}");
     assert!(paper["verdict"].as_str().unwrap().starts_with("overestimates variance by"));

@@ -119,3 +119,40 @@ async fn probes_answer() {
     assert!(doc["paths"]["/v1/predictions"]["post"].is_object());
     app.stop().await;
 }
+
+/// The noise terms of docs/math.md §7 over HTTP: time from `rate_hz` gives the densities and the
+/// bias their effect, the answer equals the library's, and the paper's model says what it ignores.
+#[tokio::test]
+async fn timed_trajectory_with_systematic_noise() {
+    let app = spawn_app().await;
+    let (v, theta, beta) = curvy_path(300);
+    let noise = json!({
+        "sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005,
+        "speed_noise_density": 0.02, "yaw_rate_noise_density": 0.001, "sigma_v_per_m": 0.002,
+        "speed_scale_sd": 0.01, "yaw_rate_bias_sd": 0.002, "speed_scale": 0.01, "yaw_rate_bias": 0.0005
+    });
+    let body = json!({
+        "trajectory": {"v": v, "theta": theta, "beta": beta, "rate_hz": 10.0},
+        "models": ["exact", "paper", "linearized"],
+        "noise": noise,
+        "every": 50
+    });
+    let res = app.post_json("/v1/predictions", &body).await;
+    assert_eq!(res.status(), 200);
+    let got: Value = res.json().await.unwrap();
+    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
+    let (t, o) = request.into_parts(usize::MAX).unwrap();
+    let want = serde_json::to_value(driftcast::predict::predict(&t, &o)).unwrap();
+    assert_eq!(got["models"], want["models"]);
+    assert!(got["notes"][0].as_str().unwrap().starts_with("paper: ignores"), "{}", got["notes"]);
+
+    // Without the systematic terms the exact variance is smaller at the end.
+    let mut white = body.clone();
+    white["noise"]["speed_scale_sd"] = json!(0.0);
+    white["noise"]["yaw_rate_bias_sd"] = json!(0.0);
+    let w: Value = app.post_json("/v1/predictions", &white).await.json().await.unwrap();
+    let last = |v: &Value| v["models"]["exact"]["var_x"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+    assert!(last(&got) > last(&w), "{} vs {}", last(&got), last(&w));
+    assert!(w.get("notes").is_none());
+    app.stop().await;
+}

@@ -139,12 +139,13 @@ fn library_after_fix(
     to: usize,
     origin: Origin,
 ) -> (Propagator, DeadReckoner) {
-    let config = ModelConfig { distribution: Distribution::Laplace, input: InputKind::Measured, origin };
+    let config =
+        ModelConfig { distribution: Distribution::Laplace, input: InputKind::Measured, origin, ..Default::default() };
     let noise = StepNoise { sigma_v: 0.02, sigma_theta: 0.001, sigma_beta: 0.004 };
     let mut model = Propagator::new(ModelKind::Exact, &config);
     let mut nominal = DeadReckoner::new(0.0, 0.0, origin.heading);
     for i in from..to {
-        let step = Step { v: path.0[i], theta: path.1[i], beta: path.2[i] };
+        let step = Step { v: path.0[i], theta: path.1[i], beta: path.2[i], dt: 0.0 };
         model.push(&step, &noise);
         nominal.push(&step);
     }
@@ -655,4 +656,61 @@ async fn shutdown_sends_pending_replies_then_1001() {
     assert_eq!(replies, 2000, "every pending reply before the close");
     assert_eq!(close.0, 1001, "{}", close.1);
     stopping.await.unwrap();
+}
+
+/// Time on the stream (docs/math.md §7.1): a time-needing noise term without time is refused
+/// naming the field; with `dt` per step, `t` per batch or `rate_hz` in start, the moments equal
+/// `POST /v1/predictions` on the same timed trajectory.
+#[tokio::test]
+async fn stream_time_and_systematic_noise_match_predictions() {
+    let app = spawn_app().await;
+    let path = curvy_path(40);
+    let noise = json!({"sigma_v": 0.02, "sigma_theta": 0.001, "sigma_beta": 0.004,
+                       "yaw_rate_noise_density": 0.002, "speed_scale_sd": 0.02, "yaw_rate_bias_sd": 0.01});
+
+    // No time anywhere: the step is refused, naming dt and the term.
+    let mut c = WsClient::stream(&app).await;
+    c.send(&json!({"type": "start", "vehicle_id": "timed-0", "noise": noise, "input": "reference"})).await;
+    assert_eq!(c.recv().await["type"], "started");
+    c.send(&step_msg(1, 1.0, 0.0, 0.0)).await;
+    let e = c.recv().await;
+    assert_eq!((e["type"].as_str(), e["field"].as_str()), (Some("error"), Some("/dt")), "{e}");
+    assert!(e["detail"].as_str().unwrap().contains("yaw_rate_noise_density"), "{e}");
+
+    // The prediction on the trajectory at 10 Hz.
+    let body = json!({"trajectory": {"v": path.0, "theta": path.1, "beta": path.2, "rate_hz": 10.0},
+                      "noise": noise, "models": ["exact", "linearized"]});
+    let want: Value = app.post_json("/v1/predictions", &body).await.json().await.unwrap();
+    let last = |key: &str, model: &str| want["models"][model][key].as_array().unwrap().last().unwrap().clone();
+
+    for (id, start_extra, timing) in
+        [("timed-1", json!(null), "dt"), ("timed-2", json!(null), "t"), ("timed-3", json!(10.0), "rate")]
+    {
+        let mut c = WsClient::stream(&app).await;
+        let mut start = json!({"type": "start", "vehicle_id": id, "noise": noise, "input": "reference",
+                               "models": ["exact", "linearized"]});
+        if !start_extra.is_null() {
+            start["rate_hz"] = start_extra;
+        }
+        c.send(&start).await;
+        assert_eq!(c.recv().await["type"], "started");
+        let mut msg = batch(&path, 1, 40);
+        match timing {
+            "dt" => msg["dt"] = json!(vec![0.1; 40]),
+            "t" => msg["t"] = json!((0..=40).map(|i| 100.0 + i as f64 * 0.1).collect::<Vec<_>>()),
+            _ => {}
+        }
+        c.send(&msg).await;
+        let m = c.recv().await;
+        assert_eq!(m["type"], "moments", "{id}: {m}");
+        for model in ["exact", "linearized"] {
+            for key in ["mean_x", "var_x", "var_y", "cov_xy"] {
+                let got = &m["models"][model][key];
+                let (a, b) = (got.as_f64().unwrap(), last(key, model).as_f64().unwrap());
+                // t from 100 s differs from i/10 in the last bits of each dt.
+                assert!((a - b).abs() <= 1e-9 * a.abs().max(1e-12), "{id} {model}.{key}: {a} vs {b}");
+            }
+        }
+    }
+    app.stop().await;
 }
