@@ -129,6 +129,7 @@ pub fn parse(data: &str, timestamps: &str) -> Result<Trajectory, FormatError> {
         beta,
         initial_heading: Some(frames[0].yaw),
         reference: Some(reference),
+        t: Some(times),
         ..Default::default()
     })
 }

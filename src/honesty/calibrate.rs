@@ -43,6 +43,11 @@ pub fn fittable() -> &'static [(&'static str, fn(&NoiseSpec) -> f64, fn(&mut Noi
         ("sigma_v", |n| n.sigma_v, |n, v| n.sigma_v = v),
         ("sigma_theta", |n| n.sigma_theta, |n, v| n.sigma_theta = v),
         ("sigma_beta", |n| n.sigma_beta, |n, v| n.sigma_beta = v),
+        ("speed_noise_density", |n| n.speed_noise_density, |n, v| n.speed_noise_density = v),
+        ("yaw_rate_noise_density", |n| n.yaw_rate_noise_density, |n, v| n.yaw_rate_noise_density = v),
+        ("sigma_v_per_m", |n| n.sigma_v_per_m, |n, v| n.sigma_v_per_m = v),
+        ("speed_scale_sd", |n| n.speed_scale_sd, |n, v| n.speed_scale_sd = v),
+        ("yaw_rate_bias_sd", |n| n.yaw_rate_bias_sd, |n, v| n.yaw_rate_bias_sd = v),
     ]
 }
 

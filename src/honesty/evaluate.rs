@@ -13,8 +13,9 @@ use serde::Serialize;
 
 use super::stats::{binomial_band, mean_nees_bounds, median, median_nees_bounds, wilson_interval};
 use super::windows::{Drive, SkipReason, WindowSet};
+use crate::model::noise::{NoiseModel, Systematic};
 use crate::model::{chi2_2dof_quantile, InputKind, ModelConfig, ModelKind, MomentModel, Moments, Origin, Propagator};
-use crate::predict::NoiseSpec;
+use crate::predict::{resolve_noise, resolved_step, NoiseSpec};
 
 /// Ellipse levels the report counts.
 pub const LEVELS: [f64; 3] = [0.5, 0.95, 0.99];
@@ -23,24 +24,30 @@ pub const LEVELS: [f64; 3] = [0.5, 0.95, 0.99];
 /// Windows that share a start share one run of the model: it is pushed once to the farthest end
 /// and read at every end on the way (the recursion is O(1) per step).
 pub fn window_moments(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise: &NoiseSpec) -> Vec<Moments> {
-    let default_noise = noise.step_noise();
+    let longest = set.lengths_s.iter().cloned().fold(0.0, f64::max);
     let mut out = Vec::with_capacity(set.windows.len());
     let mut i = 0;
     while i < set.windows.len() {
         let first = set.windows[i];
         let trajectory = &drives[first.drive].trajectory;
+        // Terms needing time fall back to white noise only where a trajectory has no time,
+        // which `Drive` does not allow; the fallback keeps this function total.
+        let noise_model = resolve_noise(noise, trajectory).unwrap_or_else(|_| NoiseModel::white(noise.step_noise()));
         let heading = trajectory.reference.as_ref().and_then(|r| r.heading.as_ref()).map_or(0.0, |h| h[first.start]);
         let config = ModelConfig {
             distribution: noise.distribution,
             input: InputKind::Measured,
             origin: Origin { heading, ..Default::default() },
+            // Each window restarts at its origin; its longest window sets the quadrature.
+            systematic: Systematic { horizon_s: 1.5 * longest, ..noise.systematic() },
         };
         let mut model = Propagator::new(kind, &config);
         let mut step = first.start;
         while i < set.windows.len() && set.windows[i].drive == first.drive && set.windows[i].start == first.start {
             let end = set.windows[i].end;
             while step < end {
-                model.push(&trajectory.step(step), &trajectory.noise(step, &default_noise));
+                let (s, n) = resolved_step(trajectory, step, &noise_model);
+                model.push(&s, &n);
                 step += 1;
             }
             out.push(model.moments());

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use super::HonestyError;
 use crate::formats::Trajectory;
-use crate::model::{DeadReckoner, Step};
+use crate::model::DeadReckoner;
 
 /// One drive with a reference track and the time of every reference point.
 #[derive(Debug, Clone)]
@@ -34,7 +34,7 @@ impl Drive {
         rate_hz: Option<f64>,
         field: &str,
     ) -> Result<Self, HonestyError> {
-        let times = trajectory.reference.as_ref().and_then(|r| r.t.clone());
+        let times = trajectory.reference.as_ref().and_then(|r| r.t.clone()).or_else(|| trajectory.t.clone());
         let t = match (times, rate_hz) {
             (Some(t), _) => t,
             (None, Some(hz)) if hz.is_finite() && hz > 0.0 => (0..=trajectory.len()).map(|i| i as f64 / hz).collect(),
@@ -203,7 +203,7 @@ pub fn dead_reckon_window(trajectory: &Trajectory, start: usize, end: usize) -> 
     let heading = r.heading.as_ref().map_or(0.0, |h| h[start]);
     let mut dr = DeadReckoner::new(r.x[start], r.y[start], heading);
     for i in start..end {
-        dr.push(&Step { v: trajectory.v[i], theta: trajectory.theta[i], beta: trajectory.beta[i] });
+        dr.push(&trajectory.step(i));
     }
     [dr.x, dr.y]
 }
