@@ -76,6 +76,8 @@ pub fn steps_from_poses(format: Format, poses: &[PlanarPose]) -> Result<Trajecto
         y: poses.iter().map(|p| p.y - first.y).collect(),
         fix_quality: None,
         sd: None,
+        heading: Some(poses.iter().map(|p| p.yaw).collect()),
+        t: None,
     };
     Ok(Trajectory {
         v,
@@ -92,7 +94,7 @@ pub(crate) mod tests {
     use super::*;
     use std::f64::consts::PI;
 
-    /// Dead-reckon steps from `psi0` (spec §1) and return every point, start included.
+    /// Dead-reckon steps from `psi0` (docs/math.md §1) and return every point, start included.
     pub(crate) fn dead_reckon(t: &Trajectory, psi0: f64) -> Vec<(f64, f64)> {
         let (mut x, mut y, mut psi) = (0.0, 0.0, psi0);
         let mut points = vec![(0.0, 0.0)];

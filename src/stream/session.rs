@@ -41,6 +41,8 @@ pub struct SessionConfig {
     pub localization: LocalizationThresholds,
     /// Whether level changes of the localization sizes are sent as alerts.
     pub localization_alert: bool,
+    /// Duration of steps that carry no time of their own (1 / `rate_hz`).
+    pub rate_hz: Option<f64>,
 }
 
 impl SessionConfig {
@@ -71,6 +73,9 @@ impl SessionConfig {
             Some(spec) => spec.thresholds().map_err(|e| e.under("/localization"))?,
             None => LocalizationThresholds::default(),
         };
+        if let Some(rate) = start.rate_hz {
+            crate::formats::times_from_rate(rate, 0).map_err(|m| FieldError::new("/rate_hz", m))?;
+        }
         Ok(Self {
             noise: options.noise,
             models: options.models,
@@ -82,6 +87,7 @@ impl SessionConfig {
             alert: start.alert,
             localization,
             localization_alert: start.localization.is_some(),
+            rate_hz: start.rate_hz,
         })
     }
 
@@ -94,7 +100,31 @@ impl SessionConfig {
                 heading_sd: self.initial_heading_sd,
                 position_cov: [[0.0; 2]; 2],
             },
+            systematic: self.noise.systematic(),
         }
+    }
+
+    /// The resolved noise (validated at start; the time check is per step, see [`Self::step_dt`]).
+    fn noise_model(&self) -> crate::model::NoiseModel {
+        self.noise.resolve(true).unwrap_or_else(|_| crate::model::NoiseModel::white(self.noise.step_noise()))
+    }
+
+    /// A step's duration: its own, else the session's 1/`rate_hz`, else 0 — which is an error
+    /// (naming the noise term) only when the session's noise needs time.
+    fn step_dt(&self, own: Option<f64>, pointer: &str) -> Result<f64, FieldError> {
+        if let Some(dt) = own {
+            if !(dt.is_finite() && dt > 0.0) {
+                return Err(FieldError::new(pointer, "a step's duration must be a finite, positive number"));
+            }
+            return Ok(dt);
+        }
+        if let Some(rate) = self.rate_hz {
+            return Ok(1.0 / rate);
+        }
+        self.noise.resolve(false).map_err(|e| {
+            FieldError::new(pointer, format!("{} (noise{}; or set rate_hz in start)", e.message, e.pointer))
+        })?;
+        Ok(0.0)
     }
 
     /// The model that alerts and the fleet view follow: exact if running, else the first.
@@ -292,7 +322,8 @@ impl StreamSession {
             }
             Admission::Apply { .. } => m.seq,
         };
-        let step = Step { v: m.v, theta: m.theta, beta: m.beta };
+        let dt = self.config.step_dt(m.dt, "/dt").map_err(invalid)?;
+        let (step, noise) = self.config.noise_model().step(&Step { v: m.v, theta: m.theta, beta: m.beta, dt }, &noise);
         let (saved, replies) = (self.clone(), out.len());
         self.advance(&step, &noise, out);
         if self.overflowed() {
@@ -321,6 +352,16 @@ impl StreamSession {
             ..Default::default()
         };
         validate_columns(&batch, max_batch).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
+        let invalid = |e: FieldError| ErrorMessage::new("invalid_field", e.pointer, e.message);
+        let time = crate::formats::json::TimeInput { t: m.t, dt: m.dt, rate_hz: None };
+        let mut batch = batch;
+        batch.t = match time.resolve(n).map_err(invalid)? {
+            Some(t) => Some(t),
+            None => {
+                let dt = self.config.step_dt(None, "/dt").map_err(invalid)?;
+                (dt > 0.0).then(|| (0..=n).map(|i| i as f64 * dt).collect())
+            }
+        };
         let skip = match self.admit(m.first_seq, n).map_err(|mut e| {
             e.field = "/first_seq".to_owned();
             e
@@ -331,12 +372,13 @@ impl StreamSession {
             }
             Admission::Apply { skip } => skip,
         };
-        let default = self.config.noise.step_noise();
+        let noise_model = self.config.noise_model();
         let mut reported = false;
         let (saved, replies) = (self.clone(), out.len());
         self.in_batch = true;
         for i in skip..n {
-            reported = self.advance(&batch.step(i), &batch.noise(i, &default), out);
+            let (step, noise) = crate::predict::resolved_step(&batch, i, &noise_model);
+            reported = self.advance(&step, &noise, out);
             if self.overflowed() {
                 let seq = self.last_seq;
                 *self = saved;
