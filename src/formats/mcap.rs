@@ -883,5 +883,12 @@ fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceT
     let (x0, y0) = (x[0], y[0]);
     x.iter_mut().for_each(|v| *v -= x0);
     y.iter_mut().for_each(|v| *v -= y0);
-    Ok(ReferenceTrack { x, y, fix_quality: has_quality.then_some(quality), sd: has_sd.then_some(sd) })
+    Ok(ReferenceTrack {
+        x,
+        y,
+        fix_quality: has_quality.then_some(quality),
+        sd: has_sd.then_some(sd),
+        heading: None,
+        t: None,
+    })
 }
