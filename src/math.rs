@@ -178,6 +178,61 @@ pub(crate) fn sin_cos_turn_f32(word: u32) -> (f32, f32) {
     (f32::from_bits(sin_bits ^ sin_sign), f32::from_bits(cos_bits ^ cos_sign))
 }
 
+/// Gauss–Hermite rule for the standard normal: `n` nodes z_j and weights w_j (Σ w_j = 1) with
+/// `E[f(Z)] ≈ Σ w_j f(z_j)`, exact for polynomials of degree ≤ 2n − 1 (docs/math.md §7.4).
+///
+/// Golub–Welsch: the nodes are the eigenvalues of the Jacobi matrix of the probabilists'
+/// Hermite polynomials (zero diagonal, off-diagonal √k), the weights the squared first
+/// components of the unit eigenvectors. Symmetric to rounding; we symmetrise it exactly so that
+/// odd functions of the bias integrate to exactly zero.
+pub fn gauss_hermite(n: usize) -> (Vec<f64>, Vec<f64>) {
+    assert!(n >= 1, "a quadrature rule needs a node");
+    if n == 1 {
+        return (vec![0.0], vec![1.0]);
+    }
+    let mut j = nalgebra::DMatrix::<f64>::zeros(n, n);
+    for k in 1..n {
+        let off = (k as f64).sqrt();
+        j[(k - 1, k)] = off;
+        j[(k, k - 1)] = off;
+    }
+    let eig = j.symmetric_eigen();
+    let mut pairs: Vec<(f64, f64)> =
+        (0..n).map(|i| (eig.eigenvalues[i], eig.eigenvectors[(0, i)] * eig.eigenvectors[(0, i)])).collect();
+    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // Symmetrise: z_j = −z_{n−1−j}, w_j = w_{n−1−j}, middle node exactly 0.
+    let mut z = vec![0.0; n];
+    let mut w = vec![0.0; n];
+    for i in 0..n {
+        let m = n - 1 - i;
+        z[i] = 0.5 * (pairs[i].0 - pairs[m].0);
+        w[i] = 0.5 * (pairs[i].1 + pairs[m].1);
+    }
+    let total: f64 = w.iter().sum();
+    w.iter_mut().for_each(|x| *x /= total);
+    (z, w)
+}
+
+/// ln Γ(n + 1) = ln n! for the node-count bound (exact sum; n is at most a few hundred).
+fn ln_factorial(n: usize) -> f64 {
+    (2..=n).map(|k| (k as f64).ln()).sum()
+}
+
+/// The Gauss–Hermite error bound of docs/math.md eq. (7.9), relative to the effect of the bias:
+/// `n!·ω^{2n} / ((2n)!·(1 − e^{−ω²/2}))`, for `E[cos(ωZ)]`, Z ~ N(0, 1). Increasing in ω.
+pub fn gauss_hermite_relative_bound(n: usize, omega: f64) -> f64 {
+    if omega == 0.0 {
+        return 0.0;
+    }
+    let effect = -(-0.5 * omega * omega).exp_m1();
+    (ln_factorial(n) - ln_factorial(2 * n) + 2.0 * n as f64 * omega.ln() - effect.ln()).exp()
+}
+
+/// The fewest nodes whose bound at `omega_max` is ≤ `tol` (capped at `max_nodes`).
+pub fn gauss_hermite_nodes_for(omega_max: f64, tol: f64, max_nodes: usize) -> usize {
+    (1..=max_nodes).find(|&n| gauss_hermite_relative_bound(n, omega_max) <= tol).unwrap_or(max_nodes)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -269,59 +324,4 @@ mod tests {
         }
         assert!(worst_trig < 2e-7, "{worst_trig:e}");
     }
-}
-
-/// Gauss–Hermite rule for the standard normal: `n` nodes z_j and weights w_j (Σ w_j = 1) with
-/// `E[f(Z)] ≈ Σ w_j f(z_j)`, exact for polynomials of degree ≤ 2n − 1 (docs/math.md §7.4).
-///
-/// Golub–Welsch: the nodes are the eigenvalues of the Jacobi matrix of the probabilists'
-/// Hermite polynomials (zero diagonal, off-diagonal √k), the weights the squared first
-/// components of the unit eigenvectors. Symmetric to rounding; we symmetrise it exactly so that
-/// odd functions of the bias integrate to exactly zero.
-pub fn gauss_hermite(n: usize) -> (Vec<f64>, Vec<f64>) {
-    assert!(n >= 1, "a quadrature rule needs a node");
-    if n == 1 {
-        return (vec![0.0], vec![1.0]);
-    }
-    let mut j = nalgebra::DMatrix::<f64>::zeros(n, n);
-    for k in 1..n {
-        let off = (k as f64).sqrt();
-        j[(k - 1, k)] = off;
-        j[(k, k - 1)] = off;
-    }
-    let eig = j.symmetric_eigen();
-    let mut pairs: Vec<(f64, f64)> =
-        (0..n).map(|i| (eig.eigenvalues[i], eig.eigenvectors[(0, i)] * eig.eigenvectors[(0, i)])).collect();
-    pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-    // Symmetrise: z_j = −z_{n−1−j}, w_j = w_{n−1−j}, middle node exactly 0.
-    let mut z = vec![0.0; n];
-    let mut w = vec![0.0; n];
-    for i in 0..n {
-        let m = n - 1 - i;
-        z[i] = 0.5 * (pairs[i].0 - pairs[m].0);
-        w[i] = 0.5 * (pairs[i].1 + pairs[m].1);
-    }
-    let total: f64 = w.iter().sum();
-    w.iter_mut().for_each(|x| *x /= total);
-    (z, w)
-}
-
-/// ln Γ(n + 1) = ln n! for the node-count bound (exact sum; n is at most a few hundred).
-fn ln_factorial(n: usize) -> f64 {
-    (2..=n).map(|k| (k as f64).ln()).sum()
-}
-
-/// The Gauss–Hermite error bound of docs/math.md eq. (7.9), relative to the effect of the bias:
-/// `n!·ω^{2n} / ((2n)!·(1 − e^{−ω²/2}))`, for `E[cos(ωZ)]`, Z ~ N(0, 1). Increasing in ω.
-pub fn gauss_hermite_relative_bound(n: usize, omega: f64) -> f64 {
-    if omega == 0.0 {
-        return 0.0;
-    }
-    let effect = -(-0.5 * omega * omega).exp_m1();
-    (ln_factorial(n) - ln_factorial(2 * n) + 2.0 * n as f64 * omega.ln() - effect.ln()).exp()
-}
-
-/// The fewest nodes whose bound at `omega_max` is ≤ `tol` (capped at `max_nodes`).
-pub fn gauss_hermite_nodes_for(omega_max: f64, tol: f64, max_nodes: usize) -> usize {
-    (1..=max_nodes).find(|&n| gauss_hermite_relative_bound(n, omega_max) <= tol).unwrap_or(max_nodes)
 }

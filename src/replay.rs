@@ -292,7 +292,7 @@ pub async fn replay(
                 summary.reconnects += 1;
                 continue 'connection;
             }
-            let pace = (config.items_per_second > 0.0).then(|| config.items_per_second);
+            let pace = (config.items_per_second > 0.0).then_some(config.items_per_second);
             let due_until = match pace {
                 Some(rate) => (started.elapsed().as_secs_f64() * rate) as usize + 1,
                 None => usize::MAX,

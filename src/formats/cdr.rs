@@ -296,7 +296,7 @@ mod tests {
         }
         fn pad(&mut self, n: usize) {
             let a = n.min(self.max_align);
-            while (self.out.len() - 4) % a != 0 {
+            while !(self.out.len() - 4).is_multiple_of(a) {
                 self.out.push(0);
             }
         }

@@ -637,7 +637,7 @@ fn convert(
         Some(Some(Samples::Imu(v))) => Some(v),
         _ => None,
     };
-    let reference = reference_id.map(&mut take).flatten();
+    let reference = reference_id.and_then(&mut take);
 
     let field = "odometry_topic";
     let message_error =

@@ -44,9 +44,8 @@ pub fn load_kitti_drives(dir: &Path) -> Result<Vec<Drive>, String> {
         } else {
             continue;
         };
-        if !by_name.contains_key(&name) {
-            let drive = Drive::from_trajectory(name.clone(), trajectory, None, &name).map_err(|e| e.to_string())?;
-            by_name.insert(name, drive);
+        if let std::collections::btree_map::Entry::Vacant(slot) = by_name.entry(name.clone()) {
+            slot.insert(Drive::from_trajectory(name.clone(), trajectory, None, &name).map_err(|e| e.to_string())?);
         }
     }
     Ok(by_name.into_values().collect())
@@ -88,6 +87,7 @@ pub fn leave_one_day_out(drives: &[Drive], test_lengths: &[f64]) -> Result<Accur
     }
     let test_windows = WindowOptions { lengths_s: test_lengths.to_vec(), ..Default::default() };
     // (noise, model) → per length → (nees, error, radius) pooled over held-out days.
+    #[allow(clippy::type_complexity)] // (drive, model) → per-length (error², NEES, radius) triples
     let mut pooled: BTreeMap<(String, ModelKind), Vec<Vec<(f64, f64, f64)>>> = BTreeMap::new();
     let mut fits = Vec::new();
     let mut skipped = vec![BTreeMap::new(); test_lengths.len()];

@@ -38,6 +38,7 @@ pub const REFERENCE_SD: &str = "reference_sd";
 const BOUNDS: (f64, f64) = (1e-9, 10.0);
 
 /// The noise terms that can be fitted, with how to read and write them.
+#[allow(clippy::type_complexity)] // a static table of (name, getter, setter)
 pub fn fittable() -> &'static [(&'static str, fn(&NoiseSpec) -> f64, fn(&mut NoiseSpec, f64))] {
     &[
         ("sigma_v", |n| n.sigma_v, |n, v| n.sigma_v = v),
@@ -212,8 +213,8 @@ pub fn nelder_mead(f: &dyn Fn(&[f64]) -> f64, x0: &[f64], step: f64, ftol: f64, 
             } else {
                 let x_best = simplex[0].0.clone();
                 for s in simplex.iter_mut().skip(1) {
-                    for j in 0..p {
-                        s.0[j] = x_best[j] + 0.5 * (s.0[j] - x_best[j]);
+                    for (sj, &bj) in s.0.iter_mut().zip(&x_best) {
+                        *sj = bj + 0.5 * (*sj - bj);
                     }
                     s.1 = f(&s.0);
                     evals += 1;
@@ -351,6 +352,7 @@ fn robust_covariance(problem: &Problem, x: &[f64], clusters: &[usize]) -> Vec<Ve
     };
     // Scores per cluster by central differences.
     let mut scores = vec![vec![0.0; p]; g];
+    #[allow(clippy::needless_range_loop)] // k is the parameter, a column of `scores`
     for k in 0..p {
         let plus = problem.window_ll(&shifted(k, h));
         let minus = problem.window_ll(&shifted(k, -h));

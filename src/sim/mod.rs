@@ -272,9 +272,8 @@ impl SimPath {
             bias_sd: sys.yaw_rate_bias_sd,
             dt: if traj.has_time() { steps.iter().map(|s| s.dt).collect() } else { Vec::new() },
         };
-        if !(sys.speed_scale_sd.is_finite() && sys.speed_scale_sd >= 0.0)
-            || !(sys.yaw_rate_bias_sd.is_finite() && sys.yaw_rate_bias_sd >= 0.0)
-        {
+        let valid_sd = |sd: f64| sd.is_finite() && sd >= 0.0;
+        if !valid_sd(sys.speed_scale_sd) || !valid_sd(sys.yaw_rate_bias_sd) {
             return Err(McError::BadValue { step: 0, what: "systematic sd" });
         }
         if sys.yaw_rate_bias_sd > 0.0 && path.dt.is_empty() {

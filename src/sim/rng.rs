@@ -94,6 +94,23 @@ fn xoshiro128plus(s: &mut [u32; 4]) -> u32 {
     result
 }
 
+/// Tag that separates the systematic-error stream from the white-noise streams.
+const SYSTEMATIC_TAG: u64 = 0x7379_7374_656d_6174; // "systemat"
+
+/// The two unit normals (z_k, z_b) of run `lane` of block `block`: the speed-scale and yaw-rate
+/// bias draws, one each per run (docs/math.md §6.3). A stream of their own, so the white-noise
+/// streams, and every result without systematic errors, are unchanged by them.
+pub(crate) fn systematic_unit_normals(seed: u64, block: u64, lane: usize) -> (f64, f64) {
+    let h1 = splitmix64(block_key(seed, block) ^ SYSTEMATIC_TAG ^ (lane as u64).wrapping_mul(GOLDEN));
+    let h2 = splitmix64(h1);
+    // Box–Muller in f64 on (0, 1) uniforms with 53-bit resolution.
+    let u1 = ((h1 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
+    let u2 = ((h2 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
+    let r = (-2.0 * u1.ln()).sqrt();
+    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
+    (r * c, r * s)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -115,21 +132,4 @@ mod tests {
         assert_ne!(a.s0[0], c.s0[0]);
         assert_ne!(a.s0[0], a.s0[1]);
     }
-}
-
-/// Tag that separates the systematic-error stream from the white-noise streams.
-const SYSTEMATIC_TAG: u64 = 0x7379_7374_656d_6174; // "systemat"
-
-/// The two unit normals (z_k, z_b) of run `lane` of block `block`: the speed-scale and yaw-rate
-/// bias draws, one each per run (docs/math.md §6.3). A stream of their own, so the white-noise
-/// streams, and every result without systematic errors, are unchanged by them.
-pub(crate) fn systematic_unit_normals(seed: u64, block: u64, lane: usize) -> (f64, f64) {
-    let h1 = splitmix64(block_key(seed, block) ^ SYSTEMATIC_TAG ^ (lane as u64).wrapping_mul(GOLDEN));
-    let h2 = splitmix64(h1);
-    // Box–Muller in f64 on (0, 1) uniforms with 53-bit resolution.
-    let u1 = ((h1 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
-    let u2 = ((h2 >> 11) as f64 + 0.5) * (1.0 / (1u64 << 53) as f64);
-    let r = (-2.0 * u1.ln()).sqrt();
-    let (s, c) = (std::f64::consts::TAU * u2).sin_cos();
-    (r * c, r * s)
 }
