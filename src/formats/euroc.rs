@@ -14,7 +14,8 @@ const FIELDS: [&str; 8] = ["timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz"
 /// Parse a EuRoC ground-truth CSV file.
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
     let mut poses = Vec::new();
-    let mut stamps: Vec<i128> = Vec::new();
+    let mut stamps: Vec<Option<i64>> = Vec::new();
+    let mut float_stamps: Vec<f64> = Vec::new();
     let mut previous_t = None;
     for (line_no, line) in record_lines(data) {
         let [t, x, y, _z, qw, qx, qy, qz] =
@@ -22,7 +23,8 @@ pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
         // The pose times come from the integer nanoseconds where the file has them (an f64 holds
         // 1.4e18 ns only to 256 ns, 5e-5 of a 5 ms step), else from the parsed number.
         let first = line.split(',').next().unwrap_or("").trim();
-        stamps.push(first.parse::<i128>().unwrap_or(t.round() as i128));
+        stamps.push(first.parse::<i64>().ok());
+        float_stamps.push(t);
         // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
         require_increasing(Format::Euroc, line_no, "timestamp", previous_t, t)?;
         previous_t = Some(t);
@@ -31,8 +33,11 @@ pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
         poses.push(PlanarPose { x, y, yaw });
     }
     let mut trajectory = steps_from_poses(Format::Euroc, &poses)?;
-    let origin = stamps[0];
-    trajectory.t = Some(stamps.iter().map(|&s| (s - origin) as f64 * 1e-9).collect());
+    trajectory.t = Some(match stamps.iter().copied().collect::<Option<Vec<i64>>>() {
+        // i64 differences taken in i128 cannot overflow.
+        Some(ints) => ints.iter().map(|&s| (i128::from(s) - i128::from(ints[0])) as f64 * 1e-9).collect(),
+        None => float_stamps.iter().map(|&s| (s - float_stamps[0]) * 1e-9).collect(),
+    });
     Ok(trajectory)
 }
 

@@ -539,3 +539,31 @@ mod tests {
         assert!(a.moments().var_x > 0.0);
     }
 }
+
+#[cfg(test)]
+mod horizon_tests {
+    use super::*;
+    use crate::model::{Distribution, ExactPropagator, ModelConfig, MomentModel, StepNoise};
+
+    /// More nodes than needed (a longer horizon) give the same moments to the tolerance.
+    #[test]
+    fn a_longer_horizon_changes_nothing_but_the_node_count() {
+        let noise = StepNoise { sigma_v: 0.02, sigma_theta: 0.001, sigma_beta: 0.004 };
+        let run = |horizon_s: f64| {
+            let systematic = Systematic { speed_scale_sd: 0.02, yaw_rate_bias_sd: 0.01, horizon_s };
+            let config = ModelConfig { distribution: Distribution::Gaussian, systematic, ..Default::default() };
+            let mut m = ExactPropagator::new(&config);
+            for i in 0..40 {
+                let step = Step { v: 1.0, theta: 0.02 * (i as f64 * 0.3).cos(), beta: 0.0, dt: 0.1 };
+                m.push(&step, &noise);
+            }
+            (m.bias_nodes(), m.moments())
+        };
+        let (n_short, short) = run(4.0);
+        let (n_long, long) = run(3600.0);
+        assert!(n_long > n_short, "{n_short} {n_long}");
+        for (a, b) in [(short.mean_x, long.mean_x), (short.mean_y, long.mean_y), (short.var_x, long.var_x)] {
+            assert!((a - b).abs() <= 1e-9 * short.var_x.max(a.abs()), "{a} vs {b}");
+        }
+    }
+}

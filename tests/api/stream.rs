@@ -688,7 +688,7 @@ async fn stream_time_and_systematic_noise_match_predictions() {
     {
         let mut c = WsClient::stream(&app).await;
         let mut start = json!({"type": "start", "vehicle_id": id, "noise": noise, "input": "reference",
-                               "models": ["exact", "linearized"]});
+                               "models": ["exact", "linearized"], "report_every": 40});
         if !start_extra.is_null() {
             start["rate_hz"] = start_extra;
         }
@@ -702,7 +702,7 @@ async fn stream_time_and_systematic_noise_match_predictions() {
         }
         c.send(&msg).await;
         let m = c.recv().await;
-        assert_eq!(m["type"], "moments", "{id}: {m}");
+        assert_eq!((m["type"].as_str(), m["seq"].as_u64()), (Some("moments"), Some(40)), "{id}: {m}");
         for model in ["exact", "linearized"] {
             for key in ["mean_x", "var_x", "var_y", "cov_xy"] {
                 let got = &m["models"][model][key];
