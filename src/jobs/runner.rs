@@ -46,7 +46,13 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
         initial_heading_sd: spec.initial_heading_sd,
         sampler: Sampler::Fast,
     };
-    let engine = match MonteCarloEngine::new(&trajectory, &spec.noise.step_noise(), setup) {
+    // The full noise model (densities, corrections, one k and one b per run: docs/math.md §6.3),
+    // so the simulation samples what the models predict; white noise gives the same bits as before.
+    let noise = match crate::predict::resolve_noise(&spec.noise, &trajectory) {
+        Ok(n) => n,
+        Err(e) => return fail(format!("noise: {} ({})", e.message, e.pointer)),
+    };
+    let engine = match MonteCarloEngine::with_noise(&trajectory, &noise, setup) {
         Ok(e) => e,
         Err(e) => return fail(e.to_string()),
     };

@@ -252,3 +252,29 @@ async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends() {
     assert_eq!(got["result_url"], format!("/v1/jobs/{}", res["id"].as_str().unwrap()));
     app.stop().await;
 }
+
+#[tokio::test]
+async fn a_job_with_systematic_errors_simulates_them_too() {
+    // A per-run speed scale and yaw-rate bias (docs/math.md §7) on the timed KITTI drive: the
+    // exact model includes them, so the Monte Carlo must draw one k and one b per run as well,
+    // or the comparison would find the model's variance hundreds of times too large.
+    let app = spawn_app().await;
+    let mut body = job(20_000, 11);
+    body["noise"] = json!({"sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005,
+                           "speed_scale_sd": 0.02, "yaw_rate_bias_sd": 0.005});
+    let res = app.post_json("/v1/jobs", &body).await;
+    assert_eq!(res.status(), 202, "{}", res.text().await.unwrap());
+    let location = res.headers()["location"].to_str().unwrap().to_owned();
+    let done = wait_for_job(&app.client, &app.url(&location), 120).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    let exact = &done["result"]["comparison"]["exact"]["summary"];
+    assert_eq!(exact["verdict"], "consistent with Monte Carlo", "{exact}");
+    // The systematic part dominates: the MC sd at the end is far above the white-noise one.
+    let mc_var = done["result"]["monte_carlo"]["var_x"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+    let white = app.post_json("/v1/jobs", &job(2_000, 11)).await;
+    let white_loc = white.headers()["location"].to_str().unwrap().to_owned();
+    let white = wait_for_job(&app.client, &app.url(&white_loc), 60).await;
+    let white_var = white["result"]["monte_carlo"]["var_x"].as_array().unwrap().last().unwrap().as_f64().unwrap();
+    assert!(mc_var > 10.0 * white_var, "systematic {mc_var} vs white {white_var}");
+    app.stop().await;
+}
