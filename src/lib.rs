@@ -9,35 +9,38 @@
 //!
 //! ## Layout
 //!
-//! * [`model`] — the three models behind one streaming trait. Pure, synchronous,
-//!   allocation-free per step; knows nothing of HTTP.
-//! * [`formats`] — one parser per trajectory format (JSON, KITTI OXTS, KITTI poses, TUM, EuRoC).
-//! * [`predict`] — running the models over a trajectory; the request vocabulary shared by
-//!   the API, the stream and the CLI.
+//! The mathematics lives in the pure core crate, `driftcast-core` (`core/`), re-exported here;
+//! this crate is the edges over it. `docs/architecture.md` draws the layers and what each may
+//! import (checked by `tests/architecture.rs` and `scripts/check-boundary.sh`).
+//!
+//! Core (re-exported):
+//!
+//! * [`model`] — the three models behind one streaming trait; synchronous, allocation-free.
+//! * [`formats`] — one parser per trajectory format into one [`formats::Trajectory`].
+//! * [`predict`] — running the models over a trajectory; the noise and options vocabulary.
 //! * [`sim`] — the Monte Carlo engine (docs/math.md §6): seeded, parallel, deterministic, resumable.
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
-//! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
-//! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
+//! * [`honesty`] — outage windows, NEES and coverage, noise calibration (docs/math.md §7).
+//!
+//! Edges:
+//!
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
+//! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
 //! * [`stream`] — live drift over a WebSocket: sessions, sequence numbers, the fleet view.
+//! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
 //! * [`config`] — the service configuration (flags with environment variables).
-//! * [`cli`] — the command line (`serve`, `predict`, `openapi`, `healthcheck`).
-//! * [`telemetry`] — Prometheus metrics (`/metrics`) and the helpers that feed them.
+//! * [`cli`] — the command line (`serve`, `predict`, `replay`, `calibrate`, `openapi`, …).
+//! * [`telemetry`] — the Prometheus recorder and the helpers that feed it.
+
+// The pure core, re-exported so that `driftcast::model` and `crate::model` name the same thing.
+pub use driftcast_core::{compare, formats, honesty, model, predict, sim};
 
 pub mod api;
 pub mod cli;
-pub mod compare;
 pub mod config;
-pub mod formats;
-pub mod honesty;
 pub mod jobs;
-pub(crate) mod math;
-pub mod model;
-pub mod predict;
-pub mod replay;
 pub mod server;
-pub mod sim;
 pub mod stream;
 pub mod telemetry;
 pub mod validate;

@@ -14,7 +14,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut std::io::stdout().lock()),
         Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut std::io::stdout().lock()),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
-        Some(Command::Replay(args)) => driftcast::replay::run_replay(args),
+        Some(Command::Replay(args)) => driftcast::cli::replay::run_replay(args),
         Some(Command::Openapi) => {
             serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
         }

@@ -1,4 +1,5 @@
-//! Prometheus metrics: one process-wide recorder, the `/metrics` route, and small helpers the
+//! Prometheus metrics: one process-wide recorder, its rendering for `/metrics` (served by
+//! `api::metrics`), and small helpers the
 //! rest of the code calls (`steps_ingested`, `ws_opened`/`ws_closed` or [`WsSession`], …).
 //!
 //! | metric | kind | labels |
@@ -17,16 +18,11 @@
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
-use axum::extract::{MatchedPath, Request, State};
-use axum::http::header;
+use axum::extract::{MatchedPath, Request};
 use axum::middleware::Next;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use metrics::{counter, describe_counter, describe_gauge, describe_histogram, gauge, histogram, Unit};
 use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
-use utoipa_axum::router::OpenApiRouter;
-use utoipa_axum::routes;
-
-use crate::api::AppState;
 
 const HTTP_REQUESTS: &str = "driftcast_http_requests_total";
 const HTTP_DURATION: &str = "driftcast_http_request_duration_seconds";
@@ -171,24 +167,13 @@ pub async fn track_http(req: Request, next: Next) -> Response {
     response
 }
 
-pub fn router() -> OpenApiRouter<AppState> {
-    OpenApiRouter::new().routes(routes!(metrics))
-}
-
-/// Prometheus metrics (text exposition format 0.0.4).
-#[utoipa::path(
-    get,
-    path = "/metrics",
-    tag = "operations",
-    responses((status = 200, description = "Prometheus text format", body = String, content_type = "text/plain"))
-)]
-async fn metrics(State(state): State<AppState>) -> Response {
-    gauge!(JOBS_QUEUED).set(state.jobs.queued() as f64);
-    set_jobs_running(state.jobs.running());
-    let store = state.jobs.store.clone();
-    if let Ok(Ok(bytes)) = tokio::task::spawn_blocking(move || store.size_bytes()).await {
+/// The metrics in the Prometheus text exposition format (0.0.4), after setting the job gauges
+/// the caller read from the job manager (telemetry knows nothing of the API or the jobs).
+pub fn render(jobs_queued: usize, jobs_running: usize, store_bytes: Option<u64>) -> String {
+    gauge!(JOBS_QUEUED).set(jobs_queued as f64);
+    set_jobs_running(jobs_running);
+    if let Some(bytes) = store_bytes {
         gauge!(STORE_BYTES).set(bytes as f64);
     }
-    let body = init().map(|h| h.render()).unwrap_or_default();
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], body).into_response()
+    init().map(|h| h.render()).unwrap_or_default()
 }

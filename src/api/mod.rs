@@ -8,6 +8,7 @@ mod examples;
 pub mod extract;
 mod health;
 mod jobs;
+mod metrics;
 pub mod middleware;
 mod predictions;
 pub mod stream;
@@ -111,7 +112,7 @@ fn resources() -> OpenApiRouter<AppState> {
         .merge(jobs::router())
         .merge(stream::router())
         .merge(vehicles::router())
-        .merge(crate::telemetry::router())
+        .merge(metrics::router())
 }
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).

@@ -2,8 +2,10 @@
 //!
 //! A fleet logger streams its odometry one step (or one batch) at a time and gets the error
 //! moments back as it drives — the O(1)-per-step recursion of docs/math.md §2 is what makes a stream
-//! cheap. Everything here is synchronous and socket-free so that it can be tested without a
-//! server; the connection handling is in `api::stream`.
+//! cheap. Everything here is socket-free, so that it can be tested without a server: a session is
+//! plain synchronous state, and the registry only uses tokio's `watch`/`oneshot` channels to
+//! signal changes and hand a vehicle over between connections. The connection handling is in
+//! `api::stream`.
 //!
 //! * [`protocol`] — the JSON messages, one named struct per message type.
 //! * [`session`] — [`StreamSession`]: one vehicle's models, nominal pose, last seq and alert.

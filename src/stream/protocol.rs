@@ -365,7 +365,8 @@ impl ErrorMessage {
 impl ServerMessage {
     /// The wire form. Serialising these types cannot fail (no maps with non-string keys).
     pub fn to_json(&self) -> String {
-        serde_json::to_string(self)
-            .unwrap_or_else(|e| format!(r#"{{"type":"error","code":"internal","detail":"{e}","field":""}}"#))
+        serde_json::to_string(self).unwrap_or_else(|e| {
+            serde_json::json!({"type": "error", "code": "internal", "detail": e.to_string(), "field": ""}).to_string()
+        })
     }
 }

@@ -1,9 +1,9 @@
 //! `driftcast replay`'s client against the real server: a bag streamed with fixes, once
 //! straight through and once with a forced disconnect; the server must end in the same state.
 
+use driftcast::cli::replay::{items, replay, Item, ReplayConfig};
 use driftcast::formats::mcap::{read_bag, BagOptions};
 use driftcast::predict::NoiseSpec;
-use driftcast::replay::{items, replay, Item, ReplayConfig};
 use serde_json::Value;
 
 use crate::helpers::{spawn_app, test_data};

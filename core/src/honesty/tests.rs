@@ -104,7 +104,7 @@ fn the_true_noise_is_honest_and_the_paper_sigmas_are_not() {
 #[test]
 fn docs_accuracy_excerpt_regenerates_from_the_shipped_drives() {
     use super::accuracy::{test_excerpt, EXCERPT_END, EXCERPT_START};
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
     let doc = std::fs::read_to_string(root.join("docs/accuracy.md")).expect("docs/accuracy.md");
     let start = doc.find(EXCERPT_START).expect("excerpt start marker") + EXCERPT_START.len();
     let end = doc.find(EXCERPT_END).expect("excerpt end marker");

@@ -13,7 +13,8 @@ use serde::Serialize;
 use crate::predict::ModelSeries;
 
 /// Moments estimated by Monte Carlo, columnar, one entry per reported step.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct McSeries {
     pub mean_x: Vec<f64>,
     pub mean_y: Vec<f64>,
@@ -24,7 +25,8 @@ pub struct McSeries {
 }
 
 /// One model against Monte Carlo, step by step and in summary.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Comparison {
     /// (predicted − MC mean) / standard error, x; null where the MC variance is 0.
     pub z_mean_x: Vec<Option<f64>>,
@@ -37,7 +39,8 @@ pub struct Comparison {
     pub summary: ComparisonSummary,
 }
 
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ComparisonSummary {
     /// Largest |z| of the mean over both axes and all steps.
     pub max_abs_z_mean: f64,

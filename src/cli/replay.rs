@@ -368,7 +368,7 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     let trajectory = if is_mcap_file(&args.file) {
         args.bag.read(&args.file, usize::MAX)?
     } else {
-        crate::cli::read_trajectory(&args.file, args.format, args.timestamps.as_deref(), usize::MAX)?
+        crate::formats::read_path(&args.file, args.format, args.timestamps.as_deref(), usize::MAX)?
     };
     if args.fix_every > 0 && trajectory.reference.is_none() {
         return Err(format!("{}: --fix-every needs a reference track, and the file has none", args.file.display()));

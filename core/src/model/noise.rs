@@ -10,7 +10,8 @@ use serde::{Deserialize, Serialize};
 use super::Step;
 
 /// The distribution of every odometry noise (zero mean, symmetric, parametrised by its sd).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "lowercase")]
 pub enum Distribution {
     /// Normal with the given sd.

@@ -16,6 +16,7 @@ mod text;
 pub mod tum;
 
 use std::fmt;
+use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -153,9 +154,9 @@ pub fn times_from_rate(rate_hz: f64, steps: usize) -> Result<Vec<f64>, String> {
 }
 
 /// The file formats driftcast reads.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
-#[value(rename_all = "snake_case")]
 pub enum Format {
     /// The columnar or row JSON trajectory (see [`json`]).
     Json,
@@ -170,6 +171,10 @@ pub enum Format {
 }
 
 impl Format {
+    /// Every format, in the order the documentation lists them.
+    pub const ALL: [Format; 5] = [Self::Json, Self::KittiOxts, Self::KittiPoses, Self::Tum, Self::Euroc];
+
+    /// The format's wire and command-line name (`kitti_oxts`, ...).
     pub fn name(self) -> &'static str {
         match self {
             Self::Json => "json",
@@ -178,6 +183,17 @@ impl Format {
             Self::Tum => "tum",
             Self::Euroc => "euroc",
         }
+    }
+}
+
+impl std::str::FromStr for Format {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        Self::ALL.into_iter().find(|f| f.name() == name).ok_or_else(|| {
+            let names: Vec<_> = Self::ALL.iter().map(|f| f.name()).collect();
+            format!("unknown format `{name}`; one of {}", names.join(", "))
+        })
     }
 }
 
@@ -230,6 +246,38 @@ pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Resul
         Format::Tum => tum::parse(data),
         Format::Euroc => euroc::parse(data),
     }
+}
+
+/// Read a trajectory file of any format from disk (a KITTI drive folder works for
+/// `kitti_oxts`; `timestamps` is `timestamps.txt` for concatenated OXTS frames or a KITTI
+/// poses `times.txt`), validated for at most `max_steps` steps. What the command line reads.
+pub fn read_path(
+    path: &Path,
+    format: Format,
+    timestamps: Option<&Path>,
+    max_steps: usize,
+) -> Result<Trajectory, String> {
+    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()));
+    let trajectory = match format {
+        Format::Json => {
+            let text = read(path)?;
+            let input: json::TrajectoryInput =
+                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+            return input.into_trajectory(max_steps).map_err(|e| format!("{}: {e}", path.display()));
+        }
+        Format::KittiOxts if path.is_dir() => kitti_oxts::read_drive_dir(path).map_err(|e| e.to_string())?,
+        Format::KittiOxts => {
+            let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
+            parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
+        }
+        Format::KittiPoses => {
+            let times = timestamps.map(read).transpose()?;
+            parse_text(format, &read(path)?, times.as_deref()).map_err(|e| e.to_string())?
+        }
+        _ => parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
+    };
+    json::validate(&trajectory, max_steps).map_err(|e| e.to_string())?;
+    Ok(trajectory)
 }
 
 #[cfg(test)]

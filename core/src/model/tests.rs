@@ -1032,7 +1032,7 @@ proptest! {
 /// data set when it is there), with the paper's Table 2 sigmas.
 #[test]
 fn paper_bound_dominates_exact_variance_on_real_kitti_drives() {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let root = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
     let shipped = root.join("tests/data/kitti-oxts");
     let mut checked = 0;
     for drive in ["2011_09_26_drive_0001_sync", "2011_09_26_drive_0093_sync", "2011_09_30_drive_0033_sync"] {

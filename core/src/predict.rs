@@ -19,45 +19,46 @@ use crate::model::{
 /// and the distribution family. Defaults are the paper's Table 2 (0.01 m, 0.0005 rad heading,
 /// 0.005 rad slip, Gaussian) and no other term. The terms combine as in docs/math.md §7: the
 /// white terms add to the per-step variances, the systematic ones are one draw per run.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, default)]
 pub struct NoiseSpec {
     /// sd of the distance error per step (m).
-    #[schema(example = 0.01, minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.01, minimum = 0.0))]
     pub sigma_v: f64,
     /// sd of the heading-increment error per step (rad).
-    #[schema(example = 0.0005, minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.0005, minimum = 0.0))]
     pub sigma_theta: f64,
     /// sd of the slip-angle error per step (rad).
-    #[schema(example = 0.005, minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.005, minimum = 0.0))]
     pub sigma_beta: f64,
     pub distribution: Distribution,
     /// White speed-noise density (m/√s): adds σ_v = N·√dt per step. Needs time.
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub speed_noise_density: f64,
     /// White yaw-rate noise density (rad/√s): adds σ_θ = N·√dt per step. Needs time.
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub yaw_rate_noise_density: f64,
     /// Distance-proportional speed noise (sd per metre travelled): adds σ_v = k·|v| per step.
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub sigma_v_per_m: f64,
     /// sd of the speed scale factor k, one draw per run: the measured distance is (1 + k)·v.
     /// Exact and linearized models and the Monte Carlo; the paper's model ignores it.
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub speed_scale_sd: f64,
     /// sd of the yaw-rate bias b (rad/s), one draw per run: the heading error grows by b·t.
     /// Needs time. Exact and linearized models and the Monte Carlo; the paper's model ignores it.
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub yaw_rate_bias_sd: f64,
     /// Known speed scale error s: the sensor reports (1 + s)·v, so every step's distance is
     /// divided by 1 + s before use (> −1).
     #[serde(skip_serializing_if = "is_zero")]
-    #[schema(exclusive_minimum = -1.0)]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = -1.0))]
     pub speed_scale: f64,
     /// Known yaw-rate bias c (rad/s): the sensor reports θ + c·dt, so c·dt is subtracted from
     /// every step's heading increment. Needs time.
@@ -202,23 +203,24 @@ pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
 /// The scale and the warn/error thresholds of the Autoware-style localization sizes (the long
 /// radius of the error ellipse and its size lateral to the vehicle, see `model::ellipse`).
 /// Defaults are Autoware `localization_error_monitor`'s: 3σ, 1.2/1.5 m, 0.25/0.3 m.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields, default)]
 pub struct LocalizationSpec {
     /// Number of standard deviations the sizes are taken at.
-    #[schema(example = 3.0, exclusive_minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 3.0, exclusive_minimum = 0.0))]
     pub scale: f64,
     /// Long radius (m) from which the level is `warn`.
-    #[schema(example = 1.2, exclusive_minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 1.2, exclusive_minimum = 0.0))]
     pub warn_long_radius_m: f64,
     /// Long radius (m) from which the level is `error`.
-    #[schema(example = 1.5, exclusive_minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 1.5, exclusive_minimum = 0.0))]
     pub error_long_radius_m: f64,
     /// Lateral size (m) from which the level is `warn`.
-    #[schema(example = 0.25, exclusive_minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.25, exclusive_minimum = 0.0))]
     pub warn_lateral_m: f64,
     /// Lateral size (m) from which the level is `error`.
-    #[schema(example = 0.3, exclusive_minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.3, exclusive_minimum = 0.0))]
     pub error_lateral_m: f64,
 }
 
@@ -253,7 +255,8 @@ impl LocalizationSpec {
 }
 
 /// A diagnostic level of a localization size (Autoware's OK / WARN / ERROR).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum DiagnosticLevel {
     Ok,
@@ -272,7 +275,8 @@ impl From<Level> for DiagnosticLevel {
 }
 
 /// The localization sizes of one model at one step (stream moments, fleet view).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct LocalizationMoments {
     /// Standard deviations the sizes are taken at.
     pub scale: f64,
@@ -304,7 +308,8 @@ pub fn localization_check(m: &Moments, heading: f64, t: &LocalizationThresholds)
 }
 
 /// The localization sizes at each reported step, taken at the nominal heading.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct LocalizationSeries {
     /// Standard deviations the sizes are taken at.
     pub scale: f64,
@@ -317,7 +322,8 @@ pub struct LocalizationSeries {
 }
 
 /// The body of `POST /v1/predictions` (and, field for field, the core of a job request).
-#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct PredictionRequest {
     #[serde(deserialize_with = "crate::formats::object::object")]
@@ -327,24 +333,24 @@ pub struct PredictionRequest {
     pub initial_heading: Option<f64>,
     /// sd of the initial heading error (rad, Gaussian).
     #[serde(default)]
-    #[schema(minimum = 0.0)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
     pub initial_heading_sd: f64,
     #[serde(default, deserialize_with = "crate::formats::object::object")]
     pub noise: NoiseSpec,
     /// Models to run, each at most once; default `["exact"]`.
     #[serde(default = "default_models")]
-    #[schema(min_items = 1, max_items = 3)]
+    #[cfg_attr(feature = "openapi", schema(min_items = 1, max_items = 3))]
     pub models: Vec<ModelKind>,
     /// Whether the steps are the true path (`reference`) or the noisy measurements (`measured`).
     #[serde(default)]
     pub input: InputKind,
     /// Report every k-th step, and always the last.
     #[serde(default = "default_every")]
-    #[schema(minimum = 1, example = 1)]
+    #[cfg_attr(feature = "openapi", schema(minimum = 1, example = 1))]
     pub every: usize,
     /// Confidence of the error ellipses.
     #[serde(default = "default_confidence")]
-    #[schema(example = 0.95, exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
+    #[cfg_attr(feature = "openapi", schema(example = 0.95, exclusive_minimum = 0.0, exclusive_maximum = 1.0))]
     pub confidence: f64,
     /// Scale and thresholds of the localization sizes; default Autoware's.
     #[serde(default)]
@@ -483,7 +489,8 @@ pub fn reported_steps(n: usize, every: usize) -> impl Iterator<Item = usize> {
 }
 
 /// Columnar moments of one model at the reported steps.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ModelSeries {
     /// Mean of the x error (m).
     pub mean_x: Vec<f64>,
@@ -500,7 +507,8 @@ pub struct ModelSeries {
 }
 
 /// The error ellipse at each reported step.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct EllipseSeries {
     /// Confidence level of the ellipse.
     pub confidence: f64,
@@ -513,7 +521,8 @@ pub struct EllipseSeries {
 }
 
 /// The nominal dead-reckoned pose at each reported step.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct NominalSeries {
     pub x: Vec<f64>,
     pub y: Vec<f64>,
@@ -521,7 +530,8 @@ pub struct NominalSeries {
 }
 
 /// The reference (ground-truth) track at each reported step.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ReferenceSeries {
     pub x: Vec<f64>,
     pub y: Vec<f64>,
@@ -531,7 +541,8 @@ pub struct ReferenceSeries {
 }
 
 /// A whole prediction, columnar: entry j of every array belongs to step `step[j]`.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Prediction {
     /// Number of steps in the trajectory.
     pub steps: usize,

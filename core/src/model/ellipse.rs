@@ -14,7 +14,7 @@
 use serde::Serialize;
 
 /// Semi-axes (m) and orientation (rad, of the major axis from +x, in (−π/2, π/2]).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Ellipse {
     pub semi_major: f64,
     pub semi_minor: f64,

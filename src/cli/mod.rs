@@ -5,9 +5,10 @@ use std::path::{Path, PathBuf};
 
 use clap::{Args, Parser, Subcommand};
 
+pub mod replay;
+
 use crate::config::ServeConfig;
-use crate::formats::json::TrajectoryInput;
-use crate::formats::{self, Format, Trajectory};
+use crate::formats::{self, Format};
 use crate::model::{Distribution, InputKind, ModelKind};
 use crate::predict::{self, options_from_fields, predict, NoiseSpec, Prediction};
 
@@ -34,7 +35,7 @@ pub enum Command {
     /// Print the OpenAPI document.
     Openapi,
     /// Stream a bag or trajectory file to a running server's /v1/stream, as a fleet logger.
-    Replay(crate::replay::ReplayArgs),
+    Replay(crate::cli::replay::ReplayArgs),
     /// Reproduce the paper's experiment: Monte Carlo vs the three models on KITTI OXTS drives.
     Validate(ValidateArgs),
     /// Fit the noise to drives with a reference track (maximum likelihood over outage windows);
@@ -161,7 +162,8 @@ pub struct HealthcheckArgs {
 pub struct PredictArgs {
     /// The trajectory file (for kitti_oxts: a drive folder, or its frame lines with --timestamps).
     pub file: PathBuf,
-    #[arg(long, value_enum, default_value = "json")]
+    /// The file's format.
+    #[arg(long, default_value = "json", value_parser = format_parser())]
     pub format: Format,
     /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines; kitti_poses:
     /// the sequence's `times.txt` (optional).
@@ -189,36 +191,13 @@ pub struct PredictArgs {
     pub max_steps: usize,
     /// For a ROS 2 bag (MCAP, recognised by its magic; --format is then ignored).
     #[command(flatten)]
-    pub bag: crate::replay::BagArgs,
+    pub bag: crate::cli::replay::BagArgs,
 }
 
-/// Read a trajectory file of any format (a KITTI drive folder works for `kitti_oxts`).
-pub fn read_trajectory(
-    path: &Path,
-    format: Format,
-    timestamps: Option<&Path>,
-    max_steps: usize,
-) -> Result<Trajectory, String> {
-    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()));
-    let trajectory = match format {
-        Format::Json => {
-            let text = read(path)?;
-            let input: TrajectoryInput = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-            return input.into_trajectory(max_steps).map_err(|e| format!("{}: {e}", path.display()));
-        }
-        Format::KittiOxts if path.is_dir() => formats::kitti_oxts::read_drive_dir(path).map_err(|e| e.to_string())?,
-        Format::KittiOxts => {
-            let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
-            formats::parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
-        }
-        Format::KittiPoses => {
-            let times = timestamps.map(read).transpose()?;
-            formats::parse_text(format, &read(path)?, times.as_deref()).map_err(|e| e.to_string())?
-        }
-        _ => formats::parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
-    };
-    formats::json::validate(&trajectory, max_steps).map_err(|e| e.to_string())?;
-    Ok(trajectory)
+/// `--format` takes the formats' own names; the core stays free of clap (docs/architecture.md).
+fn format_parser() -> impl clap::builder::TypedValueParser<Value = Format> {
+    use clap::builder::TypedValueParser as _;
+    clap::builder::PossibleValuesParser::new(Format::ALL.map(Format::name)).try_map(|name| name.parse::<Format>())
 }
 
 /// `driftcast healthcheck`: a plain HTTP/1.0 GET over a `TcpStream`, no runtime needed.
@@ -268,10 +247,10 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
         args.confidence,
     )
     .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
-    let trajectory = if crate::replay::is_mcap_file(&args.file) {
+    let trajectory = if crate::cli::replay::is_mcap_file(&args.file) {
         args.bag.read(&args.file, args.max_steps)?
     } else {
-        read_trajectory(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?
+        formats::read_path(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?
     };
     crate::predict::resolve_noise(&options.noise, &trajectory)
         .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('_', "-"), e.message))?;
@@ -334,7 +313,8 @@ pub struct HonestyArgs {
     /// Trajectory files with a reference track (for kitti_oxts: drive folders).
     #[arg(required = true)]
     pub files: Vec<PathBuf>,
-    #[arg(long, value_enum, default_value = "kitti_oxts")]
+    /// The files' format.
+    #[arg(long, default_value = "kitti_oxts", value_parser = format_parser())]
     pub format: Format,
     /// Step rate (Hz) for files without timestamps (poses).
     #[arg(long)]
@@ -357,7 +337,7 @@ impl HonestyArgs {
         self.files
             .iter()
             .map(|path| {
-                let trajectory = read_trajectory(path, self.format, None, self.max_steps)?;
+                let trajectory = formats::read_path(path, self.format, None, self.max_steps)?;
                 let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
                 crate::honesty::Drive::from_trajectory(name, trajectory, self.rate_hz, "")
                     .map_err(|e| format!("{}: {}", path.display(), e.message))

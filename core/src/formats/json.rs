@@ -17,7 +17,8 @@ use serde::Deserialize;
 use super::{Format, FormatError, StepSigmas, Trajectory};
 
 /// The JSON trajectory document (see the module docs for its three forms).
-#[derive(Debug, Clone, Default, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Default, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct TrajectoryInput {
     /// Columnar: distance per step (m).
@@ -48,12 +49,13 @@ pub struct TrajectoryInput {
     /// Duration of each step (s): `steps` positive values.
     pub dt: Option<Vec<f64>>,
     /// A constant step rate (steps per second), for a logger sampling at a fixed rate.
-    #[schema(exclusive_minimum = 0.0, example = 10.0)]
+    #[cfg_attr(feature = "openapi", schema(exclusive_minimum = 0.0, example = 10.0))]
     pub rate_hz: Option<f64>,
 }
 
 /// One step in the row form.
-#[derive(Debug, Clone, Copy, Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(deny_unknown_fields)]
 pub struct RowStep {
     pub v: f64,

@@ -7,8 +7,9 @@
 //! seed and nothing else — not on threads, chunking, or a checkpoint in between.
 //!
 //! [`McAccumulator`] is that running merge, and it is the checkpoint: it serialises with serde,
-//! and every f64 is stored as its IEEE bits (`u64`), because serde_json's default float parser is
-//! only best-effort on the last ulp (its `float_roundtrip` feature is off here).
+//! and every f64 is stored as its IEEE bits (`u64`), so that a checkpoint resumes bit for bit
+//! whatever JSON reader loads it (a float parser without serde_json's `float_roundtrip` may miss
+//! the last ulp).
 
 use serde::{Deserialize, Serialize};
 
