@@ -72,7 +72,7 @@ pub async fn run(
     let began = *began_at.borrow_and_update();
     let at = began.unwrap_or_else(Instant::now) + drain_budget;
     // Upgraded WebSockets outlive the HTTP connections: let them send their 1001 close.
-    let _ = tokio::time::timeout_at(at, state.stream.wait_closed(STREAM_CLOSE_LIMIT)).await;
+    let _ = tokio::time::timeout_at(at, state.sockets.wait_closed(STREAM_CLOSE_LIMIT)).await;
     if tokio::time::timeout_at(at, state.jobs.wait_idle()).await.is_err() {
         tracing::warn!("shutdown deadline reached before every running job checkpointed");
     } else {

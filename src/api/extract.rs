@@ -8,7 +8,7 @@
 use axum::body::Bytes;
 use axum::extract::{FromRequest, Request};
 use axum::http::{header, StatusCode};
-use serde::de::DeserializeOwned;
+use serde::de::{DeserializeOwned, DeserializeSeed};
 use serde_path_to_error::Segment;
 
 use super::error::ApiError;
@@ -50,6 +50,11 @@ fn is_json(content_type: Option<&header::HeaderValue>) -> bool {
 /// Every request body of this API is an object; serde would otherwise accept an array for a
 /// struct, field by position, which no client means.
 pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
+    parse_json_seed(bytes, std::marker::PhantomData::<T>)
+}
+
+/// [`parse_json`] with a seed: a deserialiser that knows its context (the stream's dispatch).
+pub fn parse_json_seed<'de, S: DeserializeSeed<'de>>(bytes: &'de [u8], seed: S) -> Result<S::Value, ApiError> {
     match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
         None => return Err(ApiError::MalformedJson(FieldError::new("", "the body is empty; expected a JSON object"))),
         Some(b'{') => {}
@@ -62,9 +67,9 @@ pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, ApiError> {
         }
     }
     let mut de = serde_json::Deserializer::from_slice(bytes);
-    let value = serde_path_to_error::deserialize(&mut de).map_err(|e| {
-        let pointer = json_pointer(e.path());
-        let inner = e.into_inner();
+    let mut track = serde_path_to_error::Track::new();
+    let value = seed.deserialize(serde_path_to_error::Deserializer::new(&mut de, &mut track)).map_err(|inner| {
+        let pointer = json_pointer(&track.path());
         let field = FieldError::new(pointer, inner.to_string());
         match inner.classify() {
             serde_json::error::Category::Data => ApiError::InvalidField(field),

@@ -3,7 +3,6 @@
 use std::time::Duration;
 
 use axum::extract::rejection::QueryRejection;
-use axum::extract::ws::{CloseFrame, Message, WebSocket};
 use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
@@ -15,6 +14,7 @@ use utoipa_axum::routes;
 
 use super::error::{ApiError, Problem};
 use super::extract::{parse_json, JsonBody, WsUpgrade};
+use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus, SubmitError};
 
@@ -353,87 +353,84 @@ async fn job_events(
 ) -> Result<Response, ApiError> {
     let record = load(&state, id.clone()).await?;
     let WsUpgrade(ws) = ws?;
-    Ok(super::stream::socket_limits(ws, 64 * 1024).on_upgrade(move |socket| watch_job(socket, state, record)))
-}
-
-async fn send_event(socket: &mut WebSocket, event: &JobEvent) -> bool {
-    match serde_json::to_string(event) {
-        Ok(text) => socket.send(Message::Text(text.into())).await.is_ok(),
-        Err(_) => false,
-    }
-}
-
-async fn close(socket: &mut WebSocket, code: u16, reason: &'static str) {
-    let _ = socket.send(Message::Close(Some(CloseFrame { code, reason: reason.into() }))).await;
-}
-
-async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
-    let _session = crate::telemetry::WsSession::open();
-    let _guard = state.stream.track();
-    let Some(live) = state.jobs.live(&record.id) else {
-        // Not live here: it has ended (or is about to be picked up after a restart).
-        let _ = send_event(&mut socket, &JobEvent::from_record(&record)).await;
-        close(&mut socket, 1000, "job ended").await;
-        return;
+    let watcher = JobWatcher {
+        jobs: state.jobs.clone(),
+        rx: None,
+        record,
+        changed: false,
+        left: false,
+        last_sent: tokio::time::Instant::now(),
     };
-    let mut rx = live.events.subscribe();
-    let mut shutdown = state.shutdown_signal();
-    let mut first = rx.borrow_and_update().clone();
-    if !first.is_final() {
-        first.kind = JobEventKind::Snapshot;
-    }
-    if !send_event(&mut socket, &first).await {
-        return;
-    }
-    if first.is_final() {
-        return close(&mut socket, 1000, "job ended").await;
-    }
-    let mut last_sent = tokio::time::Instant::now();
-    let mut keep_alive = super::stream::KeepAlive::new(&state.config);
-    loop {
-        let (due, idle) = keep_alive.due();
-        tokio::select! {
-            () = tokio::time::sleep_until(due) => {
-                if idle {
-                    return close(&mut socket, 1001, "idle timeout").await;
-                }
-                keep_alive.pinged();
-                let ping = tokio::time::timeout(Duration::from_secs(5), socket.send(Message::Ping(Default::default())));
-                if !matches!(ping.await, Ok(Ok(()))) {
-                    return;
-                }
-            }
-            changed = rx.changed() => {
-                if changed.is_err() {
-                    // The job left this process (ended): report what the store says.
-                    if let Ok(Some(r)) = state.jobs.store.get(&record.id) {
-                        let _ = send_event(&mut socket, &JobEvent::from_record(&r)).await;
-                    }
-                    return close(&mut socket, 1000, "job ended").await;
-                }
-                let is_final = rx.borrow().is_final();
-                if !is_final {
-                    // Throttle: coalesce everything within the interval into one message.
-                    tokio::time::sleep_until(last_sent + PROGRESS_INTERVAL).await;
-                }
-                let event = rx.borrow_and_update().clone();
-                if !send_event(&mut socket, &event).await {
-                    return;
-                }
-                last_sent = tokio::time::Instant::now();
-                if event.is_final() {
-                    return close(&mut socket, 1000, "job ended").await;
-                }
-            }
-            incoming = socket.recv() => {
-                match incoming {
-                    Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
-                    _ => keep_alive.heard(), // pongs; watchers have nothing else to say
-                }
-            }
-            _ = shutdown.changed() => {
-                return close(&mut socket, 1001, "server shutting down").await;
-            }
+    Ok(super::ws::upgrade(ws, &state.sockets, &state.config, 64 * 1024, watcher))
+}
+
+/// One job-events socket.
+struct JobWatcher {
+    jobs: std::sync::Arc<crate::jobs::JobManager>,
+    /// The live job's events, once open (none: the job is not live here).
+    rx: Option<tokio::sync::watch::Receiver<JobEvent>>,
+    record: JobRecord,
+    /// An event was seen and is not yet sent; `left`: the job left this process (it ended).
+    /// Kept here: `ready` may be cancelled.
+    changed: bool,
+    left: bool,
+    last_sent: tokio::time::Instant,
+}
+
+fn job_ended() -> End {
+    End::close(close_code::NORMAL, "job ended")
+}
+
+impl Handler for JobWatcher {
+    async fn open(&mut self, out: &mut Outbox) -> Flow {
+        let Some(live) = self.jobs.live(&self.record.id) else {
+            // Not live here: it has ended (or is about to be picked up after a restart).
+            out.send_json(&JobEvent::from_record(&self.record)).await?;
+            return Err(job_ended());
+        };
+        let mut rx = live.events.subscribe();
+        let mut first = rx.borrow_and_update().clone();
+        self.rx = Some(rx);
+        if !first.is_final() {
+            first.kind = JobEventKind::Snapshot;
         }
+        out.send_json(&first).await?;
+        self.last_sent = tokio::time::Instant::now();
+        if first.is_final() {
+            return Err(job_ended());
+        }
+        Ok(())
+    }
+
+    async fn ready(&mut self) {
+        let Some(rx) = self.rx.as_mut() else { return std::future::pending().await };
+        if !self.changed {
+            self.left = rx.changed().await.is_err();
+            self.changed = true;
+        }
+        if !self.left && !rx.borrow().is_final() {
+            // Throttle: coalesce everything within the interval into one message.
+            tokio::time::sleep_until(self.last_sent + PROGRESS_INTERVAL).await;
+        }
+    }
+
+    async fn wake(&mut self, out: &mut Outbox) -> Flow {
+        self.changed = false;
+        let Some(rx) = self.rx.as_mut() else { return Ok(()) };
+        if self.left {
+            // The job left this process (ended): report what the store says.
+            let (store, id) = (self.jobs.store.clone(), self.record.id.clone());
+            if let Ok(Ok(Some(r))) = tokio::task::spawn_blocking(move || store.get(&id)).await {
+                out.send_json(&JobEvent::from_record(&r)).await?;
+            }
+            return Err(job_ended());
+        }
+        let event = rx.borrow_and_update().clone();
+        out.send_json(&event).await?;
+        self.last_sent = tokio::time::Instant::now();
+        if event.is_final() {
+            return Err(job_ended());
+        }
+        Ok(())
     }
 }

@@ -13,6 +13,7 @@ mod predictions;
 pub mod stream;
 mod vehicles;
 mod web;
+pub mod ws;
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -28,8 +29,6 @@ use utoipa::OpenApi;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_swagger_ui::SwaggerUi;
 
-use tokio::sync::watch;
-
 use crate::config::ServeConfig;
 use crate::jobs::JobManager;
 use error::ApiError;
@@ -40,9 +39,9 @@ pub struct AppState {
     pub config: Arc<ServeConfig>,
     pub jobs: Arc<JobManager>,
     draining: Arc<AtomicBool>,
-    /// Flips to `true` when shutdown begins; long-lived sockets watch it to close with 1001.
-    shutdown: watch::Sender<bool>,
-    /// Stream sessions, the fleet change signal and the shutdown signal of the WebSockets.
+    /// Every open WebSocket and their shutdown signal.
+    pub sockets: ws::Sockets,
+    /// Stream sessions and the fleet change signal.
     pub stream: stream::StreamState,
 }
 
@@ -53,21 +52,16 @@ impl AppState {
             config: Arc::new(config),
             jobs,
             draining: Arc::new(AtomicBool::new(false)),
-            shutdown: watch::channel(false).0,
+            sockets: ws::Sockets::default(),
         }
     }
 
-    /// Begin shutdown: readiness goes 503, jobs checkpoint and stop, sockets close.
+    /// Begin shutdown: readiness goes 503, sockets close, jobs checkpoint and stop. Sockets go
+    /// first so that a job's watcher says "shutting down" (1001), not that the job ended.
     pub fn start_draining(&self) {
         self.draining.store(true, Ordering::SeqCst);
+        self.sockets.begin_shutdown();
         self.jobs.stop();
-        self.shutdown.send_replace(true);
-        self.stream.begin_shutdown();
-    }
-
-    /// A receiver that changes when shutdown begins.
-    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
-        self.shutdown.subscribe()
     }
 
     pub fn is_draining(&self) -> bool {

@@ -1,30 +1,30 @@
 //! The fleet view: `GET /v1/vehicles`, `GET /v1/vehicles/{id}`, and the
 //! `GET /v1/vehicles/events` WebSocket that pushes changes.
 //!
-//! The events socket coalesces: it wakes on the registry's change counter, sends every vehicle
-//! changed since it last looked, then waits [`FLEET_EVENT_INTERVAL`] before looking again, so a
-//! vehicle streaming at 100 Hz costs a watcher four updates a second, and the last change is
-//! never lost (it is sent on the next look).
+//! The events socket (on the skeleton of [`super::ws`]) coalesces: it wakes on the registry's
+//! change counter, sends every vehicle changed since it last looked, and looks again no sooner
+//! than [`FLEET_EVENT_INTERVAL`] later, so a vehicle streaming at 100 Hz costs a watcher four
+//! updates a second, and the last change is never lost (it is sent on the next look).
 
 use std::collections::HashMap;
+use std::sync::Arc;
 use std::time::Duration;
 
-use axum::extract::ws::{Message, WebSocket};
 use axum::extract::{Path, State};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use futures_util::{SinkExt, StreamExt};
 use serde::Serialize;
-use tokio::time::timeout;
+use tokio::sync::watch;
+use tokio::time::{sleep_until, Instant};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::error::{ApiError, Problem};
 use super::extract::WsUpgrade;
-use super::stream::close_code;
+use super::ws::{Flow, Handler, Outbox};
 use super::AppState;
 use crate::stream::registry::{FleetEvent, FleetSnapshot, VehicleRemoved, VehicleUpdate};
-use crate::stream::VehicleView;
+use crate::stream::{SessionRegistry, VehicleView};
 
 /// The shortest interval between two updates of one vehicle on the events socket.
 pub const FLEET_EVENT_INTERVAL: Duration = Duration::from_millis(250);
@@ -96,78 +96,71 @@ async fn fleet_events(State(state): State<AppState>, ws: Result<WsUpgrade, ApiEr
             }
         }
     };
-    super::stream::socket_limits(ws, 64 * 1024).on_upgrade(move |socket| serve_fleet_events(socket, state))
+    let registry = state.stream.registry.clone();
+    let watcher = FleetWatcher {
+        changes: registry.subscribe(),
+        registry,
+        seen: HashMap::new(),
+        changed: false,
+        next_look: Instant::now(),
+    };
+    super::ws::upgrade(ws, &state.sockets, &state.config, 64 * 1024, watcher)
 }
 
-async fn serve_fleet_events(socket: WebSocket, state: AppState) {
-    let _guard = state.stream.track();
-    let _metrics = crate::telemetry::WsSession::open();
-    let registry = state.stream.registry.clone();
-    let lag = Duration::from_millis(state.config.stream_max_lag_ms);
-    let (mut sink, mut source) = socket.split();
-    let mut changes = registry.subscribe();
-    let shutdown = state.stream.shutdown_signal();
-    tokio::pin!(shutdown);
+/// One events socket: what it has sent of each vehicle, and whether the fleet changed since.
+struct FleetWatcher {
+    registry: Arc<SessionRegistry>,
+    changes: watch::Receiver<u64>,
+    /// The change counter at which each vehicle was last sent.
+    seen: HashMap<String, u64>,
+    /// A change was seen and is not yet sent (kept here: `ready` may be cancelled).
+    changed: bool,
+    /// Not before: [`FLEET_EVENT_INTERVAL`] after the last look.
+    next_look: Instant,
+}
 
-    let send = |event: FleetEvent| Message::Text(serde_json::to_string(&event).unwrap_or_default().into());
-    let mut seen: HashMap<String, u64> = HashMap::new();
-    // Read the counter before listing: a change racing the listing is then sent again, never lost.
-    let listed_at = *changes.borrow_and_update();
-    let vehicles = registry.list();
-    for v in &vehicles {
-        seen.insert(v.vehicle_id.clone(), listed_at);
-    }
-    if sink.send(send(FleetEvent::Snapshot(FleetSnapshot { vehicles }))).await.is_err() {
-        return;
-    }
-    let mut keep_alive = super::stream::KeepAlive::new(&state.config);
-    let close = loop {
-        let (due, idle) = keep_alive.due();
-        tokio::select! {
-            biased;
-            () = &mut shutdown => break Some((close_code::GOING_AWAY, "server shutting down")),
-            frame = source.next() => match frame {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break None,
-                Some(Ok(_)) => { keep_alive.heard(); continue } // pongs; nothing else to say to us
-            },
-            () = tokio::time::sleep_until(due) => {
-                if idle {
-                    break Some((close_code::GOING_AWAY, "idle timeout"));
-                }
-                keep_alive.pinged();
-                match timeout(lag, sink.send(Message::Ping(Default::default()))).await {
-                    Ok(Ok(())) => continue,
-                    Ok(Err(_)) | Err(_) => return,
-                }
-            }
-            changed = changes.changed() => if changed.is_err() { break None },
+impl Handler for FleetWatcher {
+    async fn open(&mut self, out: &mut Outbox) -> Flow {
+        // Read the counter before listing: a change racing the listing is then sent again, never lost.
+        let listed_at = *self.changes.borrow_and_update();
+        let vehicles = self.registry.list();
+        for v in &vehicles {
+            self.seen.insert(v.vehicle_id.clone(), listed_at);
         }
-        changes.borrow_and_update();
+        out.send_json(&FleetEvent::Snapshot(FleetSnapshot { vehicles })).await
+    }
+
+    async fn ready(&mut self) {
+        if !self.changed {
+            if self.changes.changed().await.is_err() {
+                return std::future::pending().await; // the registry lives as long as the server
+            }
+            self.changed = true;
+        }
+        sleep_until(self.next_look).await;
+    }
+
+    async fn wake(&mut self, out: &mut Outbox) -> Flow {
+        self.changed = false;
+        self.changes.borrow_and_update();
         let mut events: Vec<FleetEvent> = Vec::new();
-        registry.sweep();
-        let present = registry.vehicle_ids();
-        seen.retain(|id, _| {
+        self.registry.sweep();
+        let present = self.registry.vehicle_ids();
+        self.seen.retain(|id, _| {
             let keep = present.contains(id);
             if !keep {
                 events.push(FleetEvent::VehicleRemoved(VehicleRemoved { vehicle_id: id.clone() }));
             }
             keep
         });
-        for (version, vehicle) in registry.changed_since(&seen) {
-            seen.insert(vehicle.vehicle_id.clone(), version);
+        for (version, vehicle) in self.registry.changed_since(&self.seen) {
+            self.seen.insert(vehicle.vehicle_id.clone(), version);
             events.push(FleetEvent::Vehicle(VehicleUpdate { vehicle }));
         }
-        for event in events {
-            match timeout(lag, sink.send(send(event))).await {
-                Ok(Ok(())) => {}
-                // A watcher that does not read is dropped, not buffered for.
-                Ok(Err(_)) | Err(_) => return,
-            }
+        for event in &events {
+            out.send_json(event).await?;
         }
-        tokio::time::sleep(FLEET_EVENT_INTERVAL).await;
-    };
-    if let Some((code, reason)) = close {
-        let frame = axum::extract::ws::CloseFrame { code, reason: reason.into() };
-        let _ = timeout(Duration::from_secs(2), sink.send(Message::Close(Some(frame)))).await;
+        self.next_look = Instant::now() + FLEET_EVENT_INTERVAL;
+        Ok(())
     }
 }

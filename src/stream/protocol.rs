@@ -7,7 +7,8 @@
 
 use std::collections::BTreeMap;
 
-use serde::de::IgnoredAny;
+use serde::de::value::MapAccessDeserializer;
+use serde::de::{DeserializeSeed, Deserializer, IgnoredAny, MapAccess, Visitor};
 use serde::{Deserialize, Serialize};
 
 use crate::model::{Ellipse, InputKind, LocalizationThresholds, ModelKind, Moments};
@@ -17,13 +18,133 @@ use crate::predict::{
 };
 
 /// What a client sends.
-#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+// (Parsed with [`ClientSeed`], which reads the tag and then its struct in one pass.)
+#[derive(Debug, Clone, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum ClientMessage {
     Start(StartMessage),
     Step(StepMessage),
     Steps(StepsMessage),
     Fix(FixMessage),
+}
+
+/// A client message read by its `type` tag, or why its tag is refused.
+#[derive(Debug)]
+pub enum Parsed {
+    Message(ClientMessage),
+    /// The tag is missing or unknown, or the message needs a started session.
+    Refused(ErrorMessage),
+    /// The tag came after other fields: parse again with the tag as the seed.
+    Again(Tag),
+}
+
+/// Reads a client message in one pass when its `type` comes first (as every documented
+/// example has it): the tag picks the struct that reads the rest of the same object, so errors
+/// keep their JSON pointers. A tag after other fields costs a second pass (serde could buffer
+/// the fields before it, but errors in buffered fields lose their pointers).
+#[derive(Debug, Clone, Copy)]
+pub struct ClientSeed {
+    /// Whether the connection has started a session: before, steps and fixes are refused unread.
+    pub started: bool,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Tag {
+    Start,
+    Step,
+    Steps,
+    Fix,
+}
+
+impl ClientSeed {
+    /// The tag's variant, or the error reply it gets.
+    fn resolve(&self, tag: Option<&str>) -> Result<Tag, ErrorMessage> {
+        let tag = match tag {
+            None => return Err(invalid("/type", "missing: expected start, step, steps or fix")),
+            Some("start") => return Ok(Tag::Start),
+            Some("step") => Tag::Step,
+            Some("steps") => Tag::Steps,
+            Some("fix") => Tag::Fix,
+            Some(other) => {
+                return Err(invalid(
+                    "/type",
+                    &format!("unknown message type {other:?}: expected start, step, steps or fix"),
+                ))
+            }
+        };
+        if !self.started {
+            return Err(ErrorMessage::new("not_started", "/type", "send a start message first"));
+        }
+        Ok(tag)
+    }
+}
+
+fn invalid(pointer: &str, detail: &str) -> ErrorMessage {
+    ErrorMessage::new("invalid_field", pointer, detail)
+}
+
+impl Tag {
+    /// Read `tag`'s struct from `d`, a whole message or the rest of one after its tag.
+    fn read<'de, D: Deserializer<'de>>(self, d: D) -> Result<ClientMessage, D::Error> {
+        Ok(match self {
+            Tag::Start => ClientMessage::Start(StartMessage::deserialize(d)?),
+            Tag::Step => ClientMessage::Step(StepMessage::deserialize(d)?),
+            Tag::Steps => ClientMessage::Steps(StepsMessage::deserialize(d)?),
+            Tag::Fix => ClientMessage::Fix(FixMessage::deserialize(d)?),
+        })
+    }
+}
+
+impl<'de> DeserializeSeed<'de> for ClientSeed {
+    type Value = Parsed;
+
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<Parsed, D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+/// The second pass, knowing the tag: the structs read the `type` field as their (ignored) tag.
+impl<'de> DeserializeSeed<'de> for Tag {
+    type Value = ClientMessage;
+
+    fn deserialize<D: Deserializer<'de>>(self, d: D) -> Result<ClientMessage, D::Error> {
+        self.read(d)
+    }
+}
+
+impl<'de> Visitor<'de> for ClientSeed {
+    type Value = Parsed;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("a JSON object")
+    }
+
+    fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Parsed, A::Error> {
+        let mut first = true;
+        let mut tag: Option<Option<String>> = None;
+        while let Some(key) = map.next_key::<std::borrow::Cow<'de, str>>()? {
+            if key != "type" {
+                map.next_value::<IgnoredAny>()?;
+            } else if first {
+                let value: Option<String> = map.next_value()?;
+                return match self.resolve(value.as_deref()) {
+                    Ok(tag) => tag.read(MapAccessDeserializer::new(map)).map(Parsed::Message),
+                    Err(refused) => {
+                        // Read the rest: a syntax error anywhere is reported as such.
+                        while map.next_entry::<IgnoredAny, IgnoredAny>()?.is_some() {}
+                        Ok(Parsed::Refused(refused))
+                    }
+                };
+            } else {
+                tag = Some(map.next_value()?);
+            }
+            first = false;
+        }
+        Ok(match self.resolve(tag.flatten().as_deref()) {
+            Ok(tag) => Parsed::Again(tag),
+            Err(refused) => Parsed::Refused(refused),
+        })
+    }
 }
 
 /// What the server sends.
@@ -42,7 +163,7 @@ pub enum ServerMessage {
 #[derive(Debug, Clone, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StartMessage {
-    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    /// The `type` tag, read by [`ClientSeed`]; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
     #[schema(schema_with = tag_start)]
     tag: IgnoredAny,
@@ -143,7 +264,7 @@ pub fn default_forecast_horizon() -> u64 {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepMessage {
-    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    /// The `type` tag, read by [`ClientSeed`]; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
     #[schema(schema_with = tag_step)]
     tag: IgnoredAny,
@@ -173,7 +294,7 @@ pub struct StepMessage {
 #[derive(Debug, Clone, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct StepsMessage {
-    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    /// The `type` tag, read by [`ClientSeed`]; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
     #[schema(schema_with = tag_steps)]
     tag: IgnoredAny,
@@ -204,7 +325,7 @@ pub struct StepsMessage {
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FixMessage {
-    /// The `type` tag, already read by the dispatcher; declared so that unknown fields are refused.
+    /// The `type` tag, read by [`ClientSeed`]; declared so that unknown fields are refused.
     #[serde(rename = "type", default)]
     #[schema(schema_with = tag_fix)]
     tag: IgnoredAny,

@@ -15,6 +15,7 @@ mod replay;
 mod restart;
 mod schemas;
 mod shutdown;
+mod sockets;
 mod stream;
 mod vehicles;
 mod web;

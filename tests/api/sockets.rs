@@ -1,0 +1,82 @@
+//! What every WebSocket shares (`src/api/ws.rs`): shutdown closes each kind of socket with
+//! 1001 and a reason, and a silent socket is closed as idle.
+
+use std::time::Duration;
+
+use serde_json::{json, Value};
+
+use crate::helpers::spawn_app_with;
+use crate::ws::{Event, WsClient};
+
+/// A job long enough (10¹⁰ sample-steps, minutes) to be running when the test acts; shutdown
+/// checkpoints it.
+fn long_job() -> Value {
+    let v = vec![1.0; 10_000];
+    json!({
+        "trajectory": {"v": v, "theta": vec![0.001; 10_000]},
+        "noise": {"sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005},
+        "runs": 1_000_000,
+        "seed": 7,
+        "every": 1000
+    })
+}
+
+/// Submit `long_job` and open its events socket; returns the socket after its snapshot.
+async fn watch_running_job(app: &crate::helpers::TestApp) -> WsClient {
+    let res: Value = app.post_json("/v1/jobs", &long_job()).await.json().await.unwrap();
+    let id = res["id"].as_str().expect("a job id").to_owned();
+    let mut watcher = WsClient::connect(app, &format!("/v1/jobs/{id}/events")).await;
+    let first = watcher.recv().await;
+    assert_eq!(first["type"], "snapshot", "the job should still run: {first}");
+    watcher
+}
+
+#[tokio::test]
+async fn shutdown_closes_every_kind_of_socket_with_1001_and_a_reason() {
+    let app = spawn_app_with(|_| {}).await;
+    let mut job = watch_running_job(&app).await;
+    let mut fleet = WsClient::connect(&app, "/v1/vehicles/events").await;
+    assert_eq!(fleet.recv().await["type"], "snapshot");
+    let mut stream = WsClient::stream(&app).await;
+    stream.start("bye-all", json!({})).await;
+
+    let stopping = tokio::spawn(app.stop());
+    for (name, socket) in [("job", &mut job), ("fleet", &mut fleet), ("stream", &mut stream)] {
+        let (code, reason) = socket.recv_close().await;
+        assert_eq!(code, 1001, "{name}: {reason}");
+        assert_eq!(reason, "server shutting down", "{name}");
+    }
+    tokio::time::timeout(Duration::from_secs(20), stopping).await.expect("the server stopped").unwrap();
+}
+
+/// Not reading means not answering pings: a watcher that stays silent past the idle timeout
+/// is closed with 1001 "idle timeout", while one that reads (and so answers pings) stays open.
+#[tokio::test]
+async fn silent_watchers_are_closed_as_idle() {
+    let app = spawn_app_with(|c| {
+        c.stream_ping_interval_ms = 100;
+        c.stream_idle_timeout_ms = 600;
+    })
+    .await;
+    let mut alive = WsClient::connect(&app, "/v1/vehicles/events").await;
+    assert_eq!(alive.recv().await["type"], "snapshot");
+    let mut silent_fleet = WsClient::connect(&app, "/v1/vehicles/events").await;
+    assert_eq!(silent_fleet.recv().await["type"], "snapshot");
+    let mut silent_job = watch_running_job(&app).await;
+
+    // `alive` reads through the pings for twice the idle timeout: nothing else arrives.
+    let quiet = tokio::time::timeout(Duration::from_millis(1200), alive.next_event()).await;
+    assert!(quiet.is_err(), "a reading watcher was closed: {quiet:?}");
+
+    for (name, socket) in [("fleet", &mut silent_fleet), ("job", &mut silent_job)] {
+        let close = loop {
+            match socket.next_event().await {
+                Event::Json(m) => assert_eq!(m["type"], "progress", "{name}: {m}"),
+                Event::Close(code, reason) => break (code, reason),
+                Event::Ended => panic!("{name}: ended without a close frame"),
+            }
+        };
+        assert_eq!(close, (1001, "idle timeout".to_owned()), "{name}");
+    }
+    app.stop().await;
+}
