@@ -80,3 +80,43 @@ async fn silent_watchers_are_closed_as_idle() {
     }
     app.stop().await;
 }
+
+/// A stream message is read by its `type` in one pass when the tag comes first, and in two
+/// when it comes later (`src/stream/protocol.rs` `ClientSeed`): both read the same, and name
+/// the same field when it is wrong.
+#[tokio::test]
+async fn the_tag_may_come_anywhere_in_a_stream_message() {
+    let app = spawn_app_with(|_| {}).await;
+    let mut c = WsClient::stream(&app).await;
+    c.send_text(r#"{"seq":1,"v":1,"theta":0,"type":"step"}"#).await;
+    assert_eq!(c.recv().await["code"], "not_started");
+    c.send_text(r#"{"vehicle_id":"order","report_every":1,"type":"start"}"#).await;
+    assert_eq!(c.recv().await["type"], "started");
+    for (first, later) in [
+        (r#"{"type":"step","seq":1,"v":"x","theta":0}"#, r#"{"seq":1,"v":"x","theta":0,"type":"step"}"#),
+        (
+            r#"{"type":"fix","seq":1,"x":0,"y":0,"heading":0,"cov":[[1,0.5],[0,1]]}"#,
+            r#"{"seq":1,"x":0,"y":0,"heading":0,"cov":[[1,0.5],[0,1]],"type":"fix"}"#,
+        ),
+        (r#"{"type":"teleport","seq":1}"#, r#"{"seq":1,"type":"teleport"}"#),
+        (r#"{"type":"step","seq":1,"v":1,"theta":0,"w":2}"#, r#"{"seq":1,"type":"step","v":1,"theta":0,"w":2}"#),
+        (r#"{"type":"teleport","seq":1,"#, r#"{"seq":1,"type":"teleport","#),
+    ] {
+        c.send_text(first).await;
+        let a = c.recv().await;
+        c.send_text(later).await;
+        let b = c.recv().await;
+        assert_eq!(a["type"], "error", "{first}: {a}");
+        assert_eq!((&a["code"], &a["field"]), (&b["code"], &b["field"]), "{first}: {a}\n{later}: {b}");
+    }
+    for (seq, text) in [
+        (1, r#"{"type":"step","seq":1,"v":1,"theta":0.1}"#),
+        (2, r#"{"seq":2,"v":1,"theta":0.1,"type":"step"}"#),
+        (3, r#"{"first_seq":3,"v":[1],"type":"steps","theta":[0.1]}"#),
+    ] {
+        c.send_text(text).await;
+        let m = c.recv().await;
+        assert_eq!((m["type"].as_str(), m["seq"].as_u64()), (Some("moments"), Some(seq)), "{text}: {m}");
+    }
+    app.stop().await;
+}
