@@ -8,8 +8,12 @@ info:
   version: 0.1.0
   description: |
     JSON text messages, one per WebSocket text frame, each an object with a `type` tag.
-    Binary frames close the connection with 1003, invalid UTF-8 with 1007, messages over the
-    limit with 1009. A plain HTTP GET on these addresses gets a 426 problem (see openapi.json).
+    Binary frames close the stream with 1003, invalid UTF-8 any socket with 1007, messages over
+    the limit with 1009. Every socket is pinged (DRIFTCAST_STREAM_PING_INTERVAL_MS) and closed
+    with 1001 "idle timeout" when nothing, not even a pong, came for
+    DRIFTCAST_STREAM_IDLE_TIMEOUT_MS; 1001 "server shutting down" at shutdown; 1008 when its
+    outgoing queue stays full past DRIFTCAST_STREAM_MAX_LAG_MS (a client that does not read).
+    A plain HTTP GET on these addresses gets a 426 problem (see openapi.json).
   license:
     name: MIT OR Apache-2.0
 defaultContentType: application/json
