@@ -8,9 +8,14 @@
 //! The variance interval uses the Gaussian sampling sd of a variance, `var·sqrt(2/(R−1))`: the
 //! dead-reckoning error is a sum of many small terms, so it is close to Gaussian.
 
+use std::collections::BTreeMap;
+
 use serde::Serialize;
 
-use crate::predict::ModelSeries;
+use crate::formats::Trajectory;
+use crate::model::{ModelKind, Moments};
+use crate::predict::{predict, EllipseSeries, ModelSeries, PredictionOptions};
+use crate::sim::{McResult, MeasuredEvaluation};
 
 /// Moments estimated by Monte Carlo, columnar, one entry per reported step.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize, utoipa::ToSchema)]
@@ -135,6 +140,86 @@ fn times(x: f64) -> String {
         format!("{x:.1}×")
     } else {
         format!("{:.0} %", (x - 1.0) * 100.0)
+    }
+}
+
+/// The result of a finished job, columnar like `/v1/predictions`.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct JobResult {
+    /// Reported 1-based steps.
+    pub step: Vec<usize>,
+    pub runs: u64,
+    pub seed: u64,
+    /// Simulated moments of the error at each reported step.
+    pub monte_carlo: McSeries,
+    /// The models' predictions, as `/v1/predictions` gives them.
+    pub models: BTreeMap<ModelKind, ModelSeries>,
+    /// Each model against the simulation.
+    pub comparison: BTreeMap<ModelKind, Comparison>,
+    /// With `evaluate_measured`: the mean over runs of each model fed that run's measurements.
+    pub measured: Option<BTreeMap<ModelKind, MeasuredEvaluationSeries>>,
+    /// Runs × steps simulated.
+    pub sample_steps: u64,
+}
+
+/// A model's predictions averaged over runs of measured input, and how they compare.
+#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+pub struct MeasuredEvaluationSeries {
+    pub mean_x: Vec<f64>,
+    pub mean_y: Vec<f64>,
+    pub var_x: Vec<f64>,
+    pub var_y: Vec<f64>,
+    pub cov_xy: Option<Vec<f64>>,
+    pub comparison: Comparison,
+}
+
+/// A simulation's answer: the models' predictions at the same steps, each compared with the
+/// Monte Carlo moments (and, when evaluated, with measured input).
+pub fn assemble_result(
+    trajectory: &Trajectory,
+    options: &PredictionOptions,
+    seed: u64,
+    mc: &McResult,
+    measured: Option<&MeasuredEvaluation>,
+) -> JobResult {
+    let column = |f: fn(&Moments) -> f64| mc.moments.iter().map(f).collect::<Vec<_>>();
+    let mc_series = McSeries {
+        mean_x: column(|m| m.mean_x),
+        mean_y: column(|m| m.mean_y),
+        var_x: column(|m| m.var_x),
+        var_y: column(|m| m.var_y),
+        cov_xy: column(|m| m.cov_xy.unwrap_or(0.0)),
+    };
+    let prediction = predict(trajectory, options);
+    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(s, &mc_series, mc.runs))).collect();
+    let measured = measured.map(|eval| {
+        let series = |per_step: &[Moments]| {
+            let column = |f: fn(&Moments) -> f64| per_step.iter().map(f).collect::<Vec<_>>();
+            let has_cov = per_step.first().is_some_and(|m| m.cov_xy.is_some());
+            let series = ModelSeries {
+                mean_x: column(|m| m.mean_x),
+                mean_y: column(|m| m.mean_y),
+                var_x: column(|m| m.var_x),
+                var_y: column(|m| m.var_y),
+                cov_xy: has_cov.then(|| column(|m| m.cov_xy.unwrap_or(0.0))),
+                ellipse: EllipseSeries::default(),
+                localization: Default::default(),
+            };
+            let comparison = compare(&series, &mc_series, mc.runs);
+            let ModelSeries { mean_x, mean_y, var_x, var_y, cov_xy, .. } = series;
+            MeasuredEvaluationSeries { mean_x, mean_y, var_x, var_y, cov_xy, comparison }
+        };
+        eval.models.iter().zip(&eval.mean).map(|(kind, per_step)| (*kind, series(per_step))).collect()
+    });
+    JobResult {
+        step: mc.steps.clone(),
+        runs: mc.runs,
+        seed,
+        monte_carlo: mc_series,
+        models: prediction.models,
+        comparison,
+        measured,
+        sample_steps: mc.sample_steps,
     }
 }
 

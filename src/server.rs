@@ -25,15 +25,24 @@ pub async fn run(
 ) -> std::io::Result<()> {
     config.api_keys = config.load_api_keys()?;
     let drain_budget = drain_budget(config.shutdown_deadline_s);
-    let store = JobStore::open(&config.data_dir).map_err(std::io::Error::other)?;
-    if let Some(bytes) = config.store_max_bytes {
-        store.set_max_bytes(bytes).map_err(std::io::Error::other)?;
-    }
+    let (dir, max_bytes) = (config.data_dir.clone(), config.store_max_bytes);
+    // Opening checks the whole file (quick_check): a blocking thread's work.
+    let store = tokio::task::spawn_blocking(move || {
+        let store = JobStore::open(&dir)?;
+        if let Some(bytes) = max_bytes {
+            store.set_max_bytes(bytes)?;
+        }
+        Ok::<_, crate::jobs::JobError>(store)
+    })
+    .await
+    .map_err(std::io::Error::other)?
+    .map_err(std::io::Error::other)?;
     let callbacks = CallbackPolicy {
         allow_hosts: config.callback_allow_hosts.clone(),
         allow_private: config.callback_allow_private_addresses,
     };
-    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, config.max_steps, callbacks)
+    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, callbacks, crate::api::job_url)
+        .await
         .map_err(std::io::Error::other)?;
     if config.job_retention_s > 0 {
         jobs.start_retention(Duration::from_secs(config.job_retention_s));

@@ -4,8 +4,8 @@
 use std::fmt::Write as _;
 use std::path::Path;
 
+use crate::compare::{assemble_result, JobResult};
 use crate::formats::Trajectory;
-use crate::jobs::{assemble_result, JobResult};
 use crate::model::ModelKind;
 use crate::predict::{NoiseSpec, PredictionOptions};
 use crate::sim::{McOutcome, McSetup, MonteCarloEngine, RunControl, Sampler};

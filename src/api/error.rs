@@ -156,6 +156,21 @@ impl ApiError {
     }
 }
 
+/// The jobs layer's errors, converted here once.
+impl From<crate::jobs::JobError> for ApiError {
+    fn from(e: crate::jobs::JobError) -> Self {
+        use crate::jobs::JobError;
+        match e {
+            JobError::QueueFull(_) => Self::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },
+            JobError::ShuttingDown => Self::Unavailable(e.to_string()),
+            e if e.is_full() => Self::InsufficientStorage(format!(
+                "the job store has no room, so nothing was stored ({e}); free disk space or raise --store-max-bytes"
+            )),
+            e => Self::Internal(e.to_string()),
+        }
+    }
+}
+
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         if let Self::Internal(msg) = &self {

@@ -16,7 +16,7 @@ use utoipa_axum::routes;
 use super::error::{ApiError, Problem};
 use super::extract::{parse_json, JsonBody, WsUpgrade};
 use super::AppState;
-use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus, SubmitError};
+use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -42,7 +42,7 @@ pub struct JobView {
     pub error: Option<String>,
     /// The result, once the job has succeeded (absent in listings).
     #[serde(skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<crate::jobs::JobResult>)]
+    #[schema(value_type = Option<crate::compare::JobResult>)]
     pub result: Option<Box<RawValue>>,
     pub links: JobLinks,
 }
@@ -74,6 +74,19 @@ pub struct ListParams {
     pub before: Option<i64>,
 }
 
+/// A job's URL: the API names jobs, the jobs layer is given this to name results.
+pub fn job_url(id: &str) -> String {
+    format!("/v1/jobs/{id}")
+}
+
+impl JobEvent {
+    /// The event a stored record stands for (for watchers of jobs not live in this process).
+    pub fn from_record(record: &JobRecord) -> Self {
+        let event = Self::at_rest(&record.id, record.status, record.runs_done, record.runs_total, record.error.clone());
+        Self { result_url: (record.status == JobStatus::Succeeded).then(|| job_url(&record.id)), ..event }
+    }
+}
+
 fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
     let live = state.jobs.live(&record.id).map(|l| l.events.borrow().progress);
     let progress = live.unwrap_or(JobProgress {
@@ -84,7 +97,7 @@ fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
     });
     let result = if with_result { record.result.and_then(|r| RawValue::from_string(r).ok()) } else { None };
     JobView {
-        links: JobLinks { this: format!("/v1/jobs/{}", record.id), events: format!("/v1/jobs/{}/events", record.id) },
+        links: JobLinks { this: job_url(&record.id), events: format!("{}/events", job_url(&record.id)) },
         id: record.id,
         status: record.status,
         seed: record.seed,
@@ -98,13 +111,9 @@ fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
     }
 }
 
-fn store_error(e: impl std::fmt::Display) -> ApiError {
-    ApiError::Internal(e.to_string())
-}
-
 /// Blocking store access off the async runtime.
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + Send + 'static) -> Result<T, ApiError> {
-    tokio::task::spawn_blocking(f).await.map_err(store_error)?
+    tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(e.to_string()))?
 }
 
 /// The largest magnitude of a job's steps, sds and heading: far beyond any vehicle, and small
@@ -186,19 +195,11 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
         let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
         check_magnitudes(&spec)?;
         let id = uuid::Uuid::new_v4().to_string();
-        jobs.submit(&id, &spec).map_err(|e| match e {
-            SubmitError::QueueFull(_) => ApiError::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },
-            SubmitError::ShuttingDown => ApiError::Unavailable(e.to_string()),
-            SubmitError::Store(e) if e.is_full() => ApiError::InsufficientStorage(format!(
-                "the job store has no room for the job, so it was not accepted ({e}); free disk space or raise \
-                 --store-max-bytes"
-            )),
-            SubmitError::Store(e) => store_error(e),
-        })
+        Ok(jobs.submit(&id, spec)?)
     })
     .await?;
     crate::telemetry::job_submitted();
-    let location = format!("/v1/jobs/{}", record.id);
+    let location = job_url(&record.id);
     let body = view(&state, record, false);
     Ok((StatusCode::ACCEPTED, [(header::LOCATION, location)], Json(body)).into_response())
 }
@@ -236,24 +237,17 @@ async fn list_jobs(
     }
     let store = state.jobs.store.clone();
     let before = params.before;
-    let records = blocking(move || store.list(limit + 1, before).map_err(store_error)).await?;
-    let more = records.len() > limit;
+    let records = blocking(move || Ok(store.list(limit + 1, before)?)).await?;
+    // The cursor is the last shown job's insertion number.
+    let next_before = if records.len() > limit { records.get(limit - 1).map(|r| r.seq) } else { None };
     let jobs: Vec<JobView> = records.into_iter().take(limit).map(|r| view(&state, r, false)).collect();
-    let next_before = if more { jobs.last().map(|_| 0) } else { None };
-    let next_before = next_before.and_then(|_| {
-        // The cursor is the last shown job's insertion number.
-        let store = &state.jobs.store;
-        jobs.last().and_then(|j| store.get(&j.id).ok().flatten()).map(|r| r.seq)
-    });
     Ok(Json(JobList { jobs, next_before }))
 }
 
 async fn load(state: &AppState, id: String) -> Result<JobRecord, ApiError> {
     let store = state.jobs.store.clone();
     let key = id.clone();
-    blocking(move || store.get(&key).map_err(store_error))
-        .await?
-        .ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
+    blocking(move || Ok(store.get(&key)?)).await?.ok_or_else(|| ApiError::NotFound(format!("no job {id}")))
 }
 
 /// A job's status, progress and (once done) result.
@@ -292,7 +286,7 @@ async fn delete_job(State(state): State<AppState>, Path(id): Path<String>) -> Re
     }
     let store = state.jobs.store.clone();
     let key = id.clone();
-    if blocking(move || store.delete_finished(&key).map_err(store_error)).await? {
+    if blocking(move || Ok(store.delete_finished(&key)?)).await? {
         Ok(StatusCode::NO_CONTENT.into_response())
     } else {
         Err(ApiError::NotFound(format!("no job {id}")))
@@ -322,7 +316,7 @@ async fn cancel_job(State(state): State<AppState>, Path(id): Path<String>) -> Re
 async fn cancel(state: AppState, id: String) -> Result<Response, ApiError> {
     let jobs = state.jobs.clone();
     let key = id.clone();
-    blocking(move || jobs.cancel(&key).map_err(store_error)).await?;
+    blocking(move || Ok(jobs.cancel(&key)?)).await?;
     let record = load(&state, id).await?;
     Ok((StatusCode::ACCEPTED, Json(view(&state, record, false))).into_response())
 }
@@ -406,7 +400,7 @@ async fn watch_job(mut socket: WebSocket, state: AppState, record: JobRecord) {
             changed = rx.changed() => {
                 if changed.is_err() {
                     // The job left this process (ended): report what the store says.
-                    if let Ok(Some(r)) = state.jobs.store.get(&record.id) {
+                    if let Ok(r) = load(&state, record.id.clone()).await {
                         let _ = send_event(&mut socket, &JobEvent::from_record(&r)).await;
                     }
                     return close(&mut socket, 1000, "job ended").await;

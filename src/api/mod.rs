@@ -8,6 +8,7 @@ mod examples;
 pub mod extract;
 mod health;
 mod jobs;
+pub use jobs::job_url;
 pub mod middleware;
 mod predictions;
 pub mod stream;

@@ -2,12 +2,15 @@
 //! store that makes them survive restarts.
 //!
 //! A job's life: `POST /v1/jobs` validates the request into a [`JobSpec`], stores it `queued`
-//! and puts its id on the queue. A worker loads it, runs the engine block by block on a blocking
-//! thread, checkpoints the merged partial sums after every chunk, and stores the result. Every
-//! live job has a [`LiveJob`] whose `watch` channel carries its latest [`JobEvent`] to any
-//! number of WebSocket watchers. After a restart, `queued` and `running` jobs are put back on
-//! the queue and resume from their checkpoints, so their results are bit-identical.
+//! and puts it — the parsed spec itself, with its [`LiveJob`] — on the queue. A worker runs the
+//! engine block by block on a blocking thread, checkpoints the merged partial sums after every
+//! chunk, and stores the result. The job's state lives in memory: its `LiveJob`, whose `watch`
+//! channel carries the latest [`JobEvent`] to any number of WebSocket watchers, is the source of
+//! every event; the store is written, never read back, while the process runs. After a restart,
+//! `queued` and `running` jobs are read from the store once, put back on the queue, and resume
+//! from their checkpoints, so their results are bit-identical.
 
+mod callback;
 pub mod request;
 mod runner;
 pub mod store;
@@ -19,9 +22,40 @@ use std::sync::{Arc, Mutex};
 use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
-pub use request::{JobLimits, JobRequest, JobResult, JobSpec};
-pub use runner::assemble_result;
-pub use store::{JobRecord, JobStatus, JobStore, StoreError};
+pub use callback::CallbackPolicy;
+pub use request::{JobLimits, JobRequest, JobSpec};
+pub use store::{JobRecord, JobStatus, JobStore};
+
+/// What the jobs layer fails with; the API turns it into a problem once, at its edge.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    #[error("the job queue is full ({0} jobs waiting)")]
+    QueueFull(usize),
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    #[error("job store: {0}")]
+    Sqlite(#[from] rusqlite::Error),
+    #[error("job store: cannot create {path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    /// Found damaged (or emptied) at start; the message says what to do.
+    #[error("job store {path} is damaged: {what}. {todo}")]
+    Damaged { path: String, what: String, todo: &'static str },
+    /// The blocking thread of a store call panicked.
+    #[error("job store: {0}")]
+    Aborted(String),
+}
+
+impl JobError {
+    /// Did a write fail for want of space (`SQLITE_FULL`: the disk, or the page limit)?
+    pub fn is_full(&self) -> bool {
+        matches!(self, Self::Sqlite(rusqlite::Error::SqliteFailure(e, _)) if e.code == rusqlite::ErrorCode::DiskFull)
+    }
+}
+
+/// Run store calls on a blocking thread: rusqlite blocks, the async runtime must not.
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, JobError> + Send + 'static) -> Result<T, JobError> {
+    tokio::task::spawn_blocking(f).await.unwrap_or_else(|e| Err(JobError::Aborted(e.to_string())))
+}
 
 /// Progress as the API shows it.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, utoipa::ToSchema)]
@@ -81,9 +115,9 @@ impl JobEvent {
         self.status.is_final()
     }
 
-    /// The event a record stands for (for watchers of jobs not live in this process).
-    pub fn from_record(record: &JobRecord) -> Self {
-        let kind = match record.status {
+    /// A job with no live measurement: a snapshot while it waits, else its end.
+    pub fn at_rest(id: &str, status: JobStatus, runs_done: u64, runs_total: u64, error: Option<String>) -> Self {
+        let kind = match status {
             JobStatus::Succeeded => JobEventKind::Succeeded,
             JobStatus::Failed => JobEventKind::Failed,
             JobStatus::Cancelled => JobEventKind::Cancelled,
@@ -91,64 +125,115 @@ impl JobEvent {
         };
         Self {
             kind,
-            id: record.id.clone(),
-            status: record.status,
-            progress: JobProgress {
-                runs_done: record.runs_done,
-                runs_total: record.runs_total,
-                sample_steps_per_s: 0.0,
-                eta_s: None,
-            },
+            id: id.to_owned(),
+            status,
+            progress: JobProgress { runs_done, runs_total, sample_steps_per_s: 0.0, eta_s: None },
             partial: None,
-            error: record.error.clone(),
-            result_url: (record.status == JobStatus::Succeeded).then(|| format!("/v1/jobs/{}", record.id)),
+            error,
+            result_url: None,
         }
     }
 }
 
-/// A job queued or running in this process.
+/// A job queued or running in this process: its state in memory.
 pub struct LiveJob {
     /// Set by `DELETE /v1/jobs/{id}`.
     pub cancelled: AtomicBool,
     /// Set on user cancel or server shutdown: the engine stops at the next segment.
     pub halt: AtomicBool,
     pub events: watch::Sender<JobEvent>,
+    /// Queued, running or ended. A worker taking the job up and a cancel of the queued job both
+    /// decide under this lock, so exactly one of them wins.
+    status: Mutex<JobStatus>,
 }
 
-/// Why a job could not be accepted.
-#[derive(Debug, thiserror::Error)]
-pub enum SubmitError {
-    #[error("the job queue is full ({0} jobs waiting)")]
-    QueueFull(usize),
-    #[error("the server is shutting down")]
-    ShuttingDown,
-    #[error(transparent)]
-    Store(#[from] StoreError),
+impl LiveJob {
+    fn status(&self) -> std::sync::MutexGuard<'_, JobStatus> {
+        self.status.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// A worker takes the job up; `false` if it ended while queued.
+    fn take_up(&self) -> bool {
+        let mut status = self.status();
+        let open = !status.is_final();
+        if open {
+            *status = JobStatus::Running;
+        }
+        open
+    }
+
+    /// The job has ended (and the store says so): publish its final event.
+    fn end(
+        &self,
+        status: JobStatus,
+        runs_done: u64,
+        error: Option<String>,
+        result_url: Option<String>,
+        partial: Option<PartialMoments>,
+    ) -> JobEvent {
+        let mut guard = self.status();
+        *guard = status;
+        let (id, runs_total) = {
+            let now = self.events.borrow();
+            (now.id.clone(), now.progress.runs_total)
+        };
+        let event = JobEvent { partial, result_url, ..JobEvent::at_rest(&id, status, runs_done, runs_total, error) };
+        self.events.send_replace(event.clone());
+        event
+    }
+}
+
+/// What a worker needs to run a job: everything is in memory.
+struct Queued {
+    live: Arc<LiveJob>,
+    id: String,
+    spec: JobSpec,
+    /// The engine's partial sums stored before a restart (JSON), to resume from.
+    checkpoint: Option<String>,
 }
 
 /// The queue, the workers and the live jobs.
 pub struct JobManager {
     pub store: Arc<JobStore>,
     live: Mutex<HashMap<String, Arc<LiveJob>>>,
-    queue: mpsc::Sender<String>,
+    queue: mpsc::Sender<Queued>,
     queue_capacity: usize,
     stopping: AtomicBool,
     callbacks: CallbackPolicy,
+    /// Where a job's result is: the API's URL for it.
+    result_url: fn(&str) -> String,
     /// Jobs a worker is executing now.
     running: AtomicUsize,
 }
 
 impl JobManager {
-    /// Open the store, start `concurrency` workers, and requeue unfinished jobs.
-    pub fn start(
+    /// Start `concurrency` workers and requeue the store's unfinished jobs (a job whose stored
+    /// request cannot be read fails here). `result_url` names a job's result in its events.
+    pub async fn start(
         store: JobStore,
         queue_capacity: usize,
         concurrency: usize,
-        max_steps: usize,
         callbacks: CallbackPolicy,
-    ) -> Result<Arc<Self>, StoreError> {
+        result_url: fn(&str) -> String,
+    ) -> Result<Arc<Self>, JobError> {
         let store = Arc::new(store);
-        let unfinished = store.unfinished()?;
+        let reader = store.clone();
+        let unfinished = blocking(move || {
+            let mut jobs = Vec::new();
+            for record in reader.unfinished()? {
+                match serde_json::from_str::<JobSpec>(&record.request) {
+                    Ok(spec) => jobs.push((record, spec)),
+                    Err(e) => {
+                        let message = format!("stored request unreadable: {e}");
+                        tracing::error!(job = %record.id, error = %message, "job failed");
+                        reader.finish(&record.id, JobStatus::Failed, 0, None, Some(&message))?;
+                        crate::telemetry::job_finished(JobStatus::Failed.as_str());
+                    }
+                }
+            }
+            Ok(jobs)
+        })
+        .await?;
         // Room for the requeued jobs on top of the configured capacity, so a restart never drops any.
         let (tx, rx) = mpsc::channel(queue_capacity.max(1) + unfinished.len());
         let manager = Arc::new(Self {
@@ -158,47 +243,74 @@ impl JobManager {
             queue_capacity: queue_capacity.max(1),
             stopping: AtomicBool::new(false),
             callbacks,
+            result_url,
             running: AtomicUsize::new(0),
         });
-        for record in unfinished {
+        for (record, spec) in unfinished {
             tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
-            manager.register(&record);
-            let _ = manager.queue.try_send(record.id);
+            let live = manager.register(&record.id, record.status, record.runs_done, record.runs_total);
+            let job = Queued { live, id: record.id, spec, checkpoint: record.checkpoint };
+            let _ = manager.queue.try_send(job);
         }
         let rx = Arc::new(tokio::sync::Mutex::new(rx));
         for _ in 0..concurrency.max(1) {
             let (manager, rx) = (manager.clone(), rx.clone());
             tokio::spawn(async move {
                 loop {
-                    let Some(id) = rx.lock().await.recv().await else { break };
-                    let m = manager.clone();
-                    let job = id.clone();
-                    crate::telemetry::set_jobs_running(manager.running.fetch_add(1, Ordering::SeqCst) + 1);
-                    let result = tokio::task::spawn_blocking(move || runner::execute(&m, &job, max_steps)).await;
-                    let now_running = manager.running.fetch_sub(1, Ordering::SeqCst) - 1;
-                    crate::telemetry::set_jobs_running(now_running);
-                    if now_running == 0 {
-                        crate::telemetry::set_mc_rate(0.0);
-                    }
-                    if let Err(e) = result {
-                        tracing::error!(job = %id, error = %e, "job worker panicked");
-                        let _ = manager.store.finish(&id, JobStatus::Failed, 0, None, Some("internal error"));
-                    }
-                    manager.after_job(&id).await;
+                    let Some(job) = rx.lock().await.recv().await else { break };
+                    manager.work(job).await;
                 }
             });
         }
         Ok(manager)
     }
 
+    /// Run one job on a blocking thread, then drop its live entry and send its callback.
+    async fn work(self: &Arc<Self>, job: Queued) {
+        let (id, live) = (job.id.clone(), job.live.clone());
+        let callback_url = job.spec.callback_url.clone();
+        crate::telemetry::set_jobs_running(self.running.fetch_add(1, Ordering::SeqCst) + 1);
+        let (store, result_url) = (self.store.clone(), self.result_url);
+        let outcome = tokio::task::spawn_blocking(move || runner::execute(&store, &job, result_url)).await;
+        let now_running = self.running.fetch_sub(1, Ordering::SeqCst) - 1;
+        crate::telemetry::set_jobs_running(now_running);
+        if now_running == 0 {
+            crate::telemetry::set_mc_rate(0.0);
+        }
+        let ended = match outcome {
+            Ok(ended) => ended,
+            Err(e) => {
+                tracing::error!(job = %id, error = %e, "job worker panicked");
+                let (store, key) = (self.store.clone(), id.clone());
+                let _ = blocking(move || store.finish(&key, JobStatus::Failed, 0, None, Some("internal error"))).await;
+                Some(live.end(JobStatus::Failed, 0, Some("internal error".into()), None, None))
+            }
+        };
+        // None: halted by shutdown, it stays live until the process exits.
+        let Some(event) = ended else { return };
+        self.lock_live().remove(&id);
+        crate::telemetry::job_finished(event.status.as_str());
+        if let Some(url) = callback_url {
+            // The callback carries the job's end, not its last partial moments.
+            let body = JobEvent { partial: None, ..event };
+            let policy = self.callbacks.clone();
+            tokio::spawn(async move { callback::deliver(&policy, &url, &body).await });
+        }
+    }
+
     fn lock_live(&self) -> std::sync::MutexGuard<'_, HashMap<String, Arc<LiveJob>>> {
         self.live.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn register(&self, record: &JobRecord) -> Arc<LiveJob> {
-        let (events, _) = watch::channel(JobEvent::from_record(record));
-        let live = Arc::new(LiveJob { cancelled: AtomicBool::new(false), halt: AtomicBool::new(false), events });
-        self.lock_live().insert(record.id.clone(), live.clone());
+    fn register(&self, id: &str, status: JobStatus, runs_done: u64, runs_total: u64) -> Arc<LiveJob> {
+        let (events, _) = watch::channel(JobEvent::at_rest(id, status, runs_done, runs_total, None));
+        let live = Arc::new(LiveJob {
+            cancelled: AtomicBool::new(false),
+            halt: AtomicBool::new(false),
+            events,
+            status: Mutex::new(status),
+        });
+        self.lock_live().insert(id.to_owned(), live.clone());
         live
     }
 
@@ -235,42 +347,47 @@ impl JobManager {
         self.queue.max_capacity() - self.queue.capacity()
     }
 
-    /// Store and enqueue a validated job.
-    pub fn submit(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, SubmitError> {
+    /// Store and enqueue a validated job (call it off the async runtime: it writes the store).
+    pub fn submit(&self, id: &str, spec: JobSpec) -> Result<JobRecord, JobError> {
         if self.stopping.load(Ordering::SeqCst) {
-            return Err(SubmitError::ShuttingDown);
+            return Err(JobError::ShuttingDown);
         }
         // The queue slot is reserved before the row is written, so that a refused job leaves no
         // row (checking the length first and sending after the insert raced: concurrent
         // submitters could all pass the check and then find the queue full).
         let Ok(slot) = self.queue.try_reserve() else {
-            return Err(SubmitError::QueueFull(self.queued()));
+            return Err(JobError::QueueFull(self.queued()));
         };
         // The reservation counts itself; the channel has room for requeued jobs beyond it.
         let waiting = self.queued();
         if waiting > self.queue_capacity {
-            return Err(SubmitError::QueueFull(waiting - 1));
+            return Err(JobError::QueueFull(waiting - 1));
         }
-        let json = serde_json::to_string(spec)
-            .map_err(|e| StoreError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
+        let json = serde_json::to_string(&spec)
+            .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
         let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
-        self.register(&record);
-        slot.send(id.to_owned());
+        let live = self.register(id, JobStatus::Queued, 0, spec.runs);
+        slot.send(Queued { live, id: id.to_owned(), spec, checkpoint: None });
         Ok(record)
     }
 
-    /// Cancel a queued or running job; `Ok(false)` if it had already ended.
-    pub fn cancel(&self, id: &str) -> Result<bool, StoreError> {
+    /// Cancel a queued or running job; `Ok(false)` if it had already ended. Call it off the
+    /// async runtime: ending a queued job writes the store.
+    pub fn cancel(&self, id: &str) -> Result<bool, JobError> {
         let Some(live) = self.live(id) else { return Ok(false) };
         live.cancelled.store(true, Ordering::SeqCst);
         live.halt.store(true, Ordering::SeqCst);
-        let record = self.store.get(id)?;
-        if let Some(record) = record.filter(|r| r.status == JobStatus::Queued) {
-            // Not started: end it now; the worker will skip it.
-            self.store.finish(id, JobStatus::Cancelled, record.runs_done, None, None)?;
-            if let Some(r) = self.store.get(id)? {
-                live.events.send_replace(JobEvent::from_record(&r));
-            }
+        let mut status = live.status();
+        if *status == JobStatus::Queued {
+            // Not started: end it now. A worker taking it up waits for this lock, then skips it;
+            // if the store write fails, it stays queued and the worker ends it (halt is set).
+            let (runs_done, runs_total) = {
+                let now = live.events.borrow();
+                (now.progress.runs_done, now.progress.runs_total)
+            };
+            self.store.finish(id, JobStatus::Cancelled, runs_done, None, None)?;
+            *status = JobStatus::Cancelled;
+            live.events.send_replace(JobEvent::at_rest(id, JobStatus::Cancelled, runs_done, runs_total, None));
         }
         Ok(true)
     }
@@ -284,10 +401,6 @@ impl JobManager {
         }
     }
 
-    pub fn is_stopping(&self) -> bool {
-        self.stopping.load(Ordering::SeqCst)
-    }
-
     /// Jobs a worker is executing now.
     pub fn running(&self) -> usize {
         self.running.load(Ordering::SeqCst)
@@ -299,159 +412,5 @@ impl JobManager {
         while self.running() > 0 {
             tokio::time::sleep(std::time::Duration::from_millis(20)).await;
         }
-    }
-
-    /// Drop the live entry of an ended job and send its callback.
-    async fn after_job(&self, id: &str) {
-        let record = match self.store.get(id) {
-            Ok(Some(r)) => r,
-            _ => return,
-        };
-        if !record.status.is_final() {
-            return; // halted by shutdown: it stays live until the process exits
-        }
-        self.lock_live().remove(id);
-        crate::telemetry::job_finished(record.status.as_str());
-        let spec: Option<JobSpec> = serde_json::from_str(&record.request).ok();
-        if let Some(url) = spec.and_then(|s| s.callback_url) {
-            let body = JobEvent::from_record(&record);
-            let policy = self.callbacks.clone();
-            tokio::spawn(async move { deliver_callback(&policy, &url, &body).await });
-        }
-    }
-}
-
-/// POST the final event, retrying with exponential backoff (0.5 s, 1 s, 2 s, 4 s).
-///
-/// The host was on the allow-list when the job was accepted; here it is resolved once per
-/// attempt, every address is checked ([`callback_address_allowed`]) and the request goes to
-/// the checked address only (no second lookup to rebind), and redirects are not followed: a
-/// 3xx from an allowed host must not send the job's event anywhere else.
-async fn deliver_callback(allow: &CallbackPolicy, url: &str, body: &JobEvent) {
-    let mut delay = std::time::Duration::from_millis(500);
-    for attempt in 1..=5 {
-        match callback_client(allow, url).await {
-            Err(reason) => {
-                tracing::warn!(%url, reason, "job callback not sent");
-                return;
-            }
-            Ok(http) => match http.post(url).json(body).send().await {
-                Ok(res) if res.status().is_success() => return,
-                Ok(res) if res.status().is_redirection() => {
-                    tracing::warn!(%url, status = %res.status(), "job callback redirected; redirects are not followed");
-                    return;
-                }
-                Ok(res) => tracing::warn!(%url, attempt, status = %res.status(), "job callback refused"),
-                Err(e) => tracing::warn!(%url, attempt, error = %e, "job callback failed"),
-            },
-        }
-        if attempt < 5 {
-            tokio::time::sleep(delay).await;
-            delay *= 2;
-        }
-    }
-}
-
-/// Which callback addresses may be reached.
-#[derive(Debug, Clone, Default)]
-pub struct CallbackPolicy {
-    /// The allow-listed hosts (names or IP literals).
-    pub allow_hosts: Vec<String>,
-    /// Whether names may resolve to private, loopback or link-local addresses.
-    pub allow_private: bool,
-}
-
-/// A client bound to the callback host's checked addresses, with redirects off.
-async fn callback_client(policy: &CallbackPolicy, url: &str) -> Result<reqwest::Client, String> {
-    let parsed = reqwest::Url::parse(url).map_err(|e| format!("not a URL: {e}"))?;
-    let host = parsed.host_str().ok_or("no host")?.to_owned();
-    if !policy.allow_hosts.iter().any(|h| h.eq_ignore_ascii_case(&host)) {
-        return Err(format!("host {host:?} is not on the allow-list"));
-    }
-    let port = parsed.port_or_known_default().ok_or("no port")?;
-    let builder = reqwest::Client::builder()
-        .timeout(std::time::Duration::from_secs(5))
-        .redirect(reqwest::redirect::Policy::none())
-        .no_proxy();
-    // An IP literal is connected to as written: allow-listing it is the explicit consent.
-    if host.trim_start_matches('[').trim_end_matches(']').parse::<std::net::IpAddr>().is_ok() {
-        return builder.build().map_err(|e| e.to_string());
-    }
-    let addrs: Vec<std::net::SocketAddr> = tokio::net::lookup_host((host.as_str(), port))
-        .await
-        .map_err(|e| format!("cannot resolve {host}: {e}"))?
-        .collect();
-    if addrs.is_empty() {
-        return Err(format!("{host} has no address"));
-    }
-    if let Some(bad) = addrs.iter().find(|a| !callback_address_allowed(a.ip(), policy.allow_private)) {
-        return Err(format!(
-            "{host} resolves to {}, a private, loopback or link-local address \
-             (allow with --callback-allow-private-addresses)",
-            bad.ip()
-        ));
-    }
-    builder.resolve_to_addrs(&host, &addrs).build().map_err(|e| e.to_string())
-}
-
-/// Is `ip` a public address (or are private ones allowed)? Loopback, private (RFC 1918, ULA),
-/// link-local, unspecified, CGNAT, broadcast and multicast addresses are not public.
-pub fn callback_address_allowed(ip: std::net::IpAddr, allow_private: bool) -> bool {
-    use std::net::IpAddr;
-    if allow_private {
-        return !ip.is_unspecified() && !ip.is_multicast();
-    }
-    match ip {
-        IpAddr::V4(v4) => {
-            let o = v4.octets();
-            !(v4.is_loopback()
-                || v4.is_private()
-                || v4.is_link_local()
-                || v4.is_unspecified()
-                || v4.is_broadcast()
-                || v4.is_multicast()
-                || v4.is_documentation()
-                || o[0] == 0
-                || (o[0] == 100 && (o[1] & 0xc0) == 64))
-        }
-        IpAddr::V6(v6) => {
-            if let Some(v4) = v6.to_ipv4_mapped() {
-                return callback_address_allowed(IpAddr::V4(v4), false);
-            }
-            let first = v6.segments()[0];
-            !(v6.is_loopback()
-                || v6.is_unspecified()
-                || v6.is_multicast()
-                || (first & 0xfe00) == 0xfc00
-                || (first & 0xffc0) == 0xfe80)
-        }
-    }
-}
-
-#[cfg(test)]
-mod callback_tests {
-    use super::callback_address_allowed as ok;
-
-    #[test]
-    fn only_public_addresses_unless_private_is_allowed() {
-        for private in [
-            "127.0.0.1",
-            "10.1.2.3",
-            "172.16.0.1",
-            "192.168.1.1",
-            "169.254.169.254",
-            "0.0.0.0",
-            "100.64.0.1",
-            "::1",
-            "fe80::1",
-            "fd00::1",
-            "::ffff:127.0.0.1",
-        ] {
-            assert!(!ok(private.parse().unwrap(), false), "{private}");
-        }
-        for public in ["93.184.216.34", "2606:4700::1111"] {
-            assert!(ok(public.parse().unwrap(), false), "{public}");
-        }
-        assert!(ok("127.0.0.1".parse().unwrap(), true));
     }
 }

@@ -1,16 +1,11 @@
 //! What a Monte Carlo job is asked to do, and what it answers.
 
-use std::collections::BTreeMap;
-
 use serde::{Deserialize, Serialize};
 
-use crate::compare::{Comparison, McSeries};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::Trajectory;
 use crate::model::{InputKind, ModelKind};
-use crate::predict::{
-    default_confidence, default_every, options_from_fields, ModelSeries, NoiseSpec, PredictionOptions,
-};
+use crate::predict::{default_confidence, default_every, options_from_fields, NoiseSpec, PredictionOptions};
 
 /// The body of `POST /v1/jobs`: a prediction request's fields plus the Monte Carlo set-up.
 /// The trajectory is the true path; each run adds noise to it and dead-reckons.
@@ -154,7 +149,7 @@ impl JobRequest {
             ));
         }
         if let Some(url) = &self.callback_url {
-            check_callback_url(url, &limits.callback_allow_hosts)?;
+            super::callback::check_url(url, &limits.callback_allow_hosts)?;
         }
         let t = self.trajectory.into_trajectory(limits.max_steps).map_err(|e| e.under("/trajectory"))?;
         crate::predict::resolve_noise(&options.noise, &t).map_err(|e| e.under("/noise"))?;
@@ -191,47 +186,4 @@ impl JobRequest {
             callback_url: self.callback_url,
         })
     }
-}
-
-fn check_callback_url(url: &str, allow: &[String]) -> Result<(), FieldError> {
-    let pointer = "/callback_url";
-    let parsed = reqwest::Url::parse(url).map_err(|e| FieldError::new(pointer, format!("not a URL: {e}")))?;
-    if !matches!(parsed.scheme(), "http" | "https") {
-        return Err(FieldError::new(pointer, "only http and https callbacks"));
-    }
-    let host = parsed.host_str().unwrap_or_default();
-    if !allow.iter().any(|h| h.eq_ignore_ascii_case(host)) {
-        return Err(FieldError::new(pointer, format!("host {host:?} is not on the server's callback allow-list")));
-    }
-    Ok(())
-}
-
-/// The result of a finished job, columnar like `/v1/predictions`.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct JobResult {
-    /// Reported 1-based steps.
-    pub step: Vec<usize>,
-    pub runs: u64,
-    pub seed: u64,
-    /// Simulated moments of the error at each reported step.
-    pub monte_carlo: McSeries,
-    /// The models' predictions, as `/v1/predictions` gives them.
-    pub models: BTreeMap<ModelKind, ModelSeries>,
-    /// Each model against the simulation.
-    pub comparison: BTreeMap<ModelKind, Comparison>,
-    /// With `evaluate_measured`: the mean over runs of each model fed that run's measurements.
-    pub measured: Option<BTreeMap<ModelKind, MeasuredEvaluationSeries>>,
-    /// Runs × steps simulated.
-    pub sample_steps: u64,
-}
-
-/// A model's predictions averaged over runs of measured input, and how they compare.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct MeasuredEvaluationSeries {
-    pub mean_x: Vec<f64>,
-    pub mean_y: Vec<f64>,
-    pub var_x: Vec<f64>,
-    pub var_y: Vec<f64>,
-    pub cov_xy: Option<Vec<f64>>,
-    pub comparison: Comparison,
 }

@@ -1,16 +1,16 @@
-//! Running one job on a blocking thread: engine, checkpoints, progress, result.
+//! Running one job on a blocking thread, in three parts: [`setup`] (the engine, resumed from
+//! its checkpoint), [`Run::simulate`] (chunks of blocks, each checkpointed and published, then
+//! the optional measured-input evaluation) and [`finish`] (the result assembled and stored).
+//! The final event is built from memory: the store is written, never read back.
 
-use std::collections::BTreeMap;
 use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::request::{JobResult, JobSpec, MeasuredEvaluationSeries};
-use super::{JobEvent, JobEventKind, JobManager, JobProgress, JobStatus, LiveJob, PartialMoments};
-use crate::compare::{compare, McSeries};
+use super::{JobEvent, JobEventKind, JobProgress, JobStatus, JobStore, LiveJob, PartialMoments, Queued};
+use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
-use crate::predict::{predict, EllipseSeries, ModelSeries, PredictionOptions};
 use crate::sim::{
     McAccumulator, McResult, McSetup, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl, Sampler,
 };
@@ -19,23 +19,52 @@ use crate::sim::{
 /// takes this long, so a job is checkpointed early and then about once a second.
 const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(750);
 
-pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
-    let Some(live) = manager.live(id) else { return };
-    let record = match manager.store.get(id) {
-        Ok(Some(r)) if !r.status.is_final() => r,
-        _ => return,
-    };
+/// Run a queued job to its end; the final event, or `None` when halted for shutdown (the job
+/// stays `running` in the store, with its checkpoint).
+pub(super) fn execute(store: &JobStore, job: &Queued, result_url: fn(&str) -> String) -> Option<JobEvent> {
+    let live = &job.live;
+    if !live.take_up() {
+        return Some(live.events.borrow().clone()); // cancelled while queued
+    }
     let fail = |message: String| {
-        tracing::error!(job = %id, error = %message, "job failed");
-        let _ = manager.store.finish(id, JobStatus::Failed, 0, None, Some(&message));
-        if let Ok(Some(r)) = manager.store.get(id) {
-            live.events.send_replace(JobEvent::from_record(&r));
-        }
+        tracing::error!(job = %job.id, error = %message, "job failed");
+        let _ = store.finish(&job.id, JobStatus::Failed, 0, None, Some(&message));
+        Some(live.end(JobStatus::Failed, 0, Some(message), None, None))
     };
-    let spec: JobSpec = match serde_json::from_str(&record.request) {
-        Ok(s) => s,
-        Err(e) => return fail(format!("stored request unreadable: {e}")),
+    let mut run = match setup(store, job) {
+        Ok(run) => run,
+        Err(message) => return fail(message),
     };
+    match run.simulate(store, job) {
+        Err(message) => fail(message),
+        Ok(Simulated::Halted(runs_done)) => halted(store, job, runs_done),
+        Ok(Simulated::Done { mc, measured, partial }) => match finish(store, job, &run.trajectory, &mc, measured) {
+            Ok(()) => Some(live.end(JobStatus::Succeeded, mc.runs, None, Some(result_url(&job.id)), partial)),
+            Err(message) => fail(message),
+        },
+    }
+}
+
+/// A job ready to simulate.
+struct Run {
+    trajectory: Trajectory,
+    engine: MonteCarloEngine,
+    acc: McAccumulator,
+}
+
+enum Simulated {
+    /// Stopped early (cancel or shutdown) after this many runs.
+    Halted(u64),
+    Done {
+        mc: McResult,
+        measured: Option<MeasuredEvaluation>,
+        partial: Option<PartialMoments>,
+    },
+}
+
+/// Build the engine from the spec and resume from the checkpoint when it belongs to this job.
+fn setup(store: &JobStore, job: &Queued) -> Result<Run, String> {
+    let spec = &job.spec;
     let trajectory = spec.trajectory();
     let setup = McSetup {
         distribution: spec.noise.distribution,
@@ -48,138 +77,102 @@ pub(super) fn execute(manager: &JobManager, id: &str, _max_steps: usize) {
     };
     // The full noise model (densities, corrections, one k and one b per run: docs/math.md §6.3),
     // so the simulation samples what the models predict; white noise gives the same bits as before.
-    let noise = match crate::predict::resolve_noise(&spec.noise, &trajectory) {
-        Ok(n) => n,
-        Err(e) => return fail(format!("noise: {} ({})", e.message, e.pointer)),
-    };
-    let engine = match MonteCarloEngine::with_noise(&trajectory, &noise, setup) {
-        Ok(e) => e,
-        Err(e) => return fail(e.to_string()),
-    };
-    // Resume from the checkpoint when it belongs to this job; else start over.
-    let mut acc = record
+    let noise = crate::predict::resolve_noise(&spec.noise, &trajectory)
+        .map_err(|e| format!("noise: {} ({})", e.message, e.pointer))?;
+    let engine = MonteCarloEngine::with_noise(&trajectory, &noise, setup).map_err(|e| e.to_string())?;
+    let acc = job
         .checkpoint
         .as_deref()
         .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
         .filter(|a| a.fingerprint == engine.start().fingerprint)
         .unwrap_or_else(|| engine.start());
-    if let Err(e) = manager.store.set_status(id, JobStatus::Running) {
-        return fail(e.to_string());
-    }
-
-    let steps = trajectory.len() as u64;
-    let total_blocks = engine.total_blocks();
-    let mut chunk_blocks = 1u64;
-    let last_slot = engine.reported_steps().len() - 1;
-    let rate = RateMeter::new(acc.runs_done * steps);
-    // The whole job's work: the simulation, then (when asked) as much again for the
-    // measured-input evaluation, so that progress only goes forward across the two phases.
-    let phases = if spec.evaluate_measured { 2 } else { 1 };
-    let publisher = Publisher {
-        live: &live,
-        id,
-        runs_total: spec.runs,
-        work_total: phases * spec.runs * steps,
-        rate: &rate,
-        partial: Mutex::new(None),
-    };
-    let observer = |p: Progress| publisher.progress(p.runs_done, p.sample_steps_done);
-    let control = RunControl { cancel: Some(&live.halt), observer: Some(&observer), blocks_per_task: 0 };
-
-    while acc.blocks_done < total_blocks {
-        let until = acc.blocks_done + chunk_blocks;
-        let started = Instant::now();
-        let finished_chunk = match engine.advance(&mut acc, until, control) {
-            Ok(done) => done,
-            Err(e) => return fail(e.to_string()),
-        };
-        if let Ok(json) = serde_json::to_string(&acc) {
-            if let Err(e) = manager.store.checkpoint(id, acc.runs_done, &json) {
-                return fail(e.to_string());
-            }
-        }
-        *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
-            Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
-        publisher.progress(acc.runs_done, acc.runs_done * steps);
-        if !finished_chunk {
-            return halted(manager, &live, id, acc.runs_done);
-        }
-        if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
-            chunk_blocks *= 2;
-        }
-    }
-
-    let mc = engine.finish(&acc);
-    let measured = if spec.evaluate_measured {
-        // Its own progress counts from zero: report it after the simulation's, runs at the total.
-        let simulated = spec.runs * steps;
-        let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated + p.sample_steps_done);
-        let control = RunControl { observer: Some(&measured_observer), ..control };
-        match engine.evaluate_measured(&spec.models, control) {
-            Ok(Some(eval)) => Some(eval),
-            Ok(None) => return halted(manager, &live, id, acc.runs_done),
-            Err(e) => return fail(e.to_string()),
-        }
-    } else {
-        None
-    };
-    let result = assemble_result(&trajectory, &spec.options(), spec.seed, &mc, measured.as_ref());
-    let json = match serde_json::to_string(&result) {
-        Ok(j) => j,
-        Err(e) => return fail(e.to_string()),
-    };
-    if let Err(e) = manager.store.finish(id, JobStatus::Succeeded, mc.runs, Some(&json), None) {
-        return fail(e.to_string());
-    }
-    if let Ok(Some(r)) = manager.store.get(id) {
-        let mut event = JobEvent::from_record(&r);
-        event.partial = *publisher.partial.lock().unwrap_or_else(|p| p.into_inner());
-        live.events.send_replace(event);
-    }
-    tracing::info!(job = %id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
+    store.set_status(&job.id, JobStatus::Running).map_err(|e| e.to_string())?;
+    Ok(Run { trajectory, engine, acc })
 }
 
-/// The job's answer from the simulation: the models' predictions at the same steps, each
-/// compared with the Monte Carlo moments (and, when evaluated, with measured input).
-pub fn assemble_result(
-    trajectory: &Trajectory,
-    options: &PredictionOptions,
-    seed: u64,
-    mc: &McResult,
-    measured: Option<&MeasuredEvaluation>,
-) -> JobResult {
-    let mc_series = mc_series(&mc.moments);
-    let prediction = predict(trajectory, options);
-    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(s, &mc_series, mc.runs))).collect();
-    let measured = measured.map(|eval| {
-        eval.models
-            .iter()
-            .zip(&eval.mean)
-            .map(|(kind, per_step)| (*kind, measured_series(per_step, &mc_series, mc.runs)))
-            .collect::<BTreeMap<_, _>>()
-    });
-    JobResult {
-        step: mc.steps.clone(),
-        runs: mc.runs,
-        seed,
-        monte_carlo: mc_series,
-        models: prediction.models,
-        comparison,
-        measured,
-        sample_steps: mc.sample_steps,
+impl Run {
+    /// The simulation in chunks of blocks (each checkpointed, then published), then — when
+    /// asked — the measured-input evaluation.
+    fn simulate(&mut self, store: &JobStore, job: &Queued) -> Result<Simulated, String> {
+        let (spec, live, engine, acc) = (&job.spec, &*job.live, &self.engine, &mut self.acc);
+        let steps = self.trajectory.len() as u64;
+        let last_slot = engine.reported_steps().len() - 1;
+        let rate = RateMeter::new(acc.runs_done * steps);
+        // The whole job's work: the simulation, then (when asked) as much again for the
+        // measured-input evaluation, so that progress only goes forward across the two phases.
+        let phases = if spec.evaluate_measured { 2 } else { 1 };
+        let publisher = Publisher {
+            live,
+            id: &job.id,
+            runs_total: spec.runs,
+            work_total: phases * spec.runs * steps,
+            rate: &rate,
+            partial: Mutex::new(None),
+        };
+        let observer = |p: Progress| publisher.progress(p.runs_done, p.sample_steps_done);
+        let control = RunControl { cancel: Some(&live.halt), observer: Some(&observer), blocks_per_task: 0 };
+        let mut chunk_blocks = 1u64;
+        while acc.blocks_done < engine.total_blocks() {
+            let until = acc.blocks_done + chunk_blocks;
+            let started = Instant::now();
+            let finished_chunk = engine.advance(acc, until, control).map_err(|e| e.to_string())?;
+            if let Ok(json) = serde_json::to_string(&*acc) {
+                store.checkpoint(&job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
+            }
+            *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
+                Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
+            publisher.progress(acc.runs_done, acc.runs_done * steps);
+            if !finished_chunk {
+                return Ok(Simulated::Halted(acc.runs_done));
+            }
+            if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
+                chunk_blocks *= 2;
+            }
+        }
+        let mc = engine.finish(acc);
+        let measured = if spec.evaluate_measured {
+            // Its own progress counts from zero: report it after the simulation's, runs at the total.
+            let simulated = spec.runs * steps;
+            let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated + p.sample_steps_done);
+            let control = RunControl { observer: Some(&measured_observer), ..control };
+            match engine.evaluate_measured(&spec.models, control).map_err(|e| e.to_string())? {
+                Some(eval) => Some(eval),
+                None => return Ok(Simulated::Halted(acc.runs_done)),
+            }
+        } else {
+            None
+        };
+        let partial = *publisher.partial.lock().unwrap_or_else(|p| p.into_inner());
+        Ok(Simulated::Done { mc, measured, partial })
     }
+}
+
+/// Compare with the models and store the result.
+fn finish(
+    store: &JobStore,
+    job: &Queued,
+    trajectory: &Trajectory,
+    mc: &McResult,
+    measured: Option<MeasuredEvaluation>,
+) -> Result<(), String> {
+    let spec = &job.spec;
+    let result = assemble_result(trajectory, &spec.options(), spec.seed, mc, measured.as_ref());
+    let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
+    store.finish(&job.id, JobStatus::Succeeded, mc.runs, Some(&json), None).map_err(|e| e.to_string())?;
+    tracing::info!(job = %job.id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
+    Ok(())
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.
-fn halted(manager: &JobManager, live: &LiveJob, id: &str, runs_done: u64) {
-    if live.cancelled.load(Ordering::SeqCst) {
-        let _ = manager.store.finish(id, JobStatus::Cancelled, runs_done, None, None);
-        if let Ok(Some(r)) = manager.store.get(id) {
-            live.events.send_replace(JobEvent::from_record(&r));
-        }
+fn halted(store: &JobStore, job: &Queued, runs_done: u64) -> Option<JobEvent> {
+    let id = &job.id;
+    if job.live.cancelled.load(Ordering::SeqCst) {
+        let _ = store.finish(id, JobStatus::Cancelled, runs_done, None, None);
         tracing::info!(job = %id, runs_done, "job cancelled");
+        Some(job.live.end(JobStatus::Cancelled, runs_done, None, None, None))
     } else {
         tracing::info!(job = %id, runs_done, "job checkpointed for shutdown");
+        None
     }
 }
 
@@ -192,38 +185,6 @@ fn partial(m: &Moments, step: usize, runs: u64) -> PartialMoments {
         var_x: m.var_x,
         var_y: m.var_y,
         cov_xy: m.cov_xy.unwrap_or(0.0),
-    }
-}
-
-fn mc_series(moments: &[Moments]) -> McSeries {
-    McSeries {
-        mean_x: moments.iter().map(|m| m.mean_x).collect(),
-        mean_y: moments.iter().map(|m| m.mean_y).collect(),
-        var_x: moments.iter().map(|m| m.var_x).collect(),
-        var_y: moments.iter().map(|m| m.var_y).collect(),
-        cov_xy: moments.iter().map(|m| m.cov_xy.unwrap_or(0.0)).collect(),
-    }
-}
-
-fn measured_series(per_step: &[Moments], mc: &McSeries, runs: u64) -> MeasuredEvaluationSeries {
-    let has_cov = per_step.first().is_some_and(|m| m.cov_xy.is_some());
-    let series = ModelSeries {
-        mean_x: per_step.iter().map(|m| m.mean_x).collect(),
-        mean_y: per_step.iter().map(|m| m.mean_y).collect(),
-        var_x: per_step.iter().map(|m| m.var_x).collect(),
-        var_y: per_step.iter().map(|m| m.var_y).collect(),
-        cov_xy: has_cov.then(|| per_step.iter().map(|m| m.cov_xy.unwrap_or(0.0)).collect()),
-        ellipse: EllipseSeries::default(),
-        localization: Default::default(),
-    };
-    let comparison = compare(&series, mc, runs);
-    MeasuredEvaluationSeries {
-        mean_x: series.mean_x,
-        mean_y: series.mean_y,
-        var_x: series.var_x,
-        var_y: series.var_y,
-        cov_xy: series.cov_xy,
-        comparison,
     }
 }
 

@@ -2,12 +2,14 @@
 //! checkpoint and result, so jobs survive restarts (kill -9 included).
 //!
 //! `rusqlite::Connection` is not `Sync`; one connection behind a mutex is plenty for a store
-//! written a few times a second. Callers on the async runtime go through `spawn_blocking`.
+//! written a few times a second. Every call blocks: callers on the async runtime go through `spawn_blocking`.
 
 use std::path::Path;
 use std::sync::Mutex;
 
 use rusqlite::{params, Connection, OptionalExtension};
+
+use super::JobError;
 
 /// Where a job is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
@@ -66,24 +68,6 @@ pub struct JobRecord {
     /// The final result, as JSON.
     pub result: Option<String>,
     pub error: Option<String>,
-}
-
-#[derive(Debug, thiserror::Error)]
-pub enum StoreError {
-    #[error("job store: {0}")]
-    Sqlite(#[from] rusqlite::Error),
-    #[error("job store: cannot create {path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    /// Found damaged (or emptied) at start; the message says what to do.
-    #[error("job store {path} is damaged: {what}. {todo}")]
-    Damaged { path: String, what: String, todo: &'static str },
-}
-
-impl StoreError {
-    /// Did a write fail for want of space (`SQLITE_FULL`: the disk, or the page limit)?
-    pub fn is_full(&self) -> bool {
-        matches!(self, Self::Sqlite(rusqlite::Error::SqliteFailure(e, _)) if e.code == rusqlite::ErrorCode::DiskFull)
-    }
 }
 
 /// The `user_version` of the schema this build writes; a newer one is refused.
@@ -156,10 +140,10 @@ impl JobStore {
     /// Open (or create) `dir/jobs.sqlite3`, refusing a damaged one: it must pass
     /// `PRAGMA quick_check`, have a known schema version, and — when the folder's marker says
     /// a store was here — still hold the jobs table.
-    pub fn open(dir: &Path) -> Result<Self, StoreError> {
-        std::fs::create_dir_all(dir).map_err(|source| StoreError::Io { path: dir.display().to_string(), source })?;
+    pub fn open(dir: &Path) -> Result<Self, JobError> {
+        std::fs::create_dir_all(dir).map_err(|source| JobError::Io { path: dir.display().to_string(), source })?;
         let path = dir.join("jobs.sqlite3");
-        let damaged = |what: String| StoreError::Damaged { path: path.display().to_string(), what, todo: DAMAGED_TODO };
+        let damaged = |what: String| JobError::Damaged { path: path.display().to_string(), what, todo: DAMAGED_TODO };
         let held = dir.join(MARKER).exists();
         let conn = Connection::open(&path)?;
         conn.busy_timeout(std::time::Duration::from_secs(5))?;
@@ -197,13 +181,13 @@ impl JobStore {
         conn.pragma_update(None, "user_version", SCHEMA_VERSION)?;
         if !held {
             std::fs::write(dir.join(MARKER), "this folder holds a driftcast job store (jobs.sqlite3)\n")
-                .map_err(|source| StoreError::Io { path: dir.join(MARKER).display().to_string(), source })?;
+                .map_err(|source| JobError::Io { path: dir.join(MARKER).display().to_string(), source })?;
         }
         Ok(Self { conn: Mutex::new(conn), write_failure: Mutex::new(None) })
     }
 
     /// Note a write's outcome: a failure is kept (readiness reports it) until a write succeeds.
-    fn noted<T>(&self, result: Result<T, rusqlite::Error>) -> Result<T, StoreError> {
+    fn noted<T>(&self, result: Result<T, rusqlite::Error>) -> Result<T, JobError> {
         let mut failure = self.write_failure.lock().unwrap_or_else(|p| p.into_inner());
         match result {
             Ok(v) => {
@@ -219,7 +203,7 @@ impl JobStore {
 
     /// Limit the file to about `bytes` (SQLite's `max_page_count`): past it, writes fail as
     /// on a full disk.
-    pub fn set_max_bytes(&self, bytes: u64) -> Result<(), StoreError> {
+    pub fn set_max_bytes(&self, bytes: u64) -> Result<(), JobError> {
         let conn = self.conn();
         let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
         let pages = (bytes / page.max(512) as u64).max(1);
@@ -228,7 +212,7 @@ impl JobStore {
     }
 
     /// The store's size in bytes (pages in use × page size).
-    pub fn size_bytes(&self) -> Result<u64, StoreError> {
+    pub fn size_bytes(&self) -> Result<u64, JobError> {
         let conn = self.conn();
         let pages: i64 = conn.query_row("PRAGMA page_count", [], |r| r.get(0))?;
         let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
@@ -248,7 +232,7 @@ impl JobStore {
         seed: u64,
         runs_total: u64,
         steps: u64,
-    ) -> Result<JobRecord, StoreError> {
+    ) -> Result<JobRecord, JobError> {
         let now = now_ms();
         let conn = self.conn();
         self.noted(conn.execute(
@@ -256,18 +240,32 @@ impl JobStore {
              VALUES (?1, ?2, ?2, 'queued', ?3, ?4, ?5, 0, ?6)",
             params![id, now, request, seed as i64, runs_total as i64, steps as i64],
         ))?;
-        let record = conn.query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row)?;
-        Ok(record)
+        // The row as written (`seq` is the rowid), not read back.
+        Ok(JobRecord {
+            id: id.to_owned(),
+            seq: conn.last_insert_rowid(),
+            created_at_ms: now,
+            updated_at_ms: now,
+            status: JobStatus::Queued,
+            request: request.to_owned(),
+            seed,
+            runs_total,
+            runs_done: 0,
+            steps,
+            checkpoint: None,
+            result: None,
+            error: None,
+        })
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, StoreError> {
+    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         Ok(self.conn().query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row).optional()?)
     }
 
     /// Newest first; `before` is the `seq` cursor of the previous page's last job. Summary
     /// columns only: `request`, `checkpoint` and `result` (megabytes for a long trajectory)
     /// come back empty, so a listing reads a few hundred bytes per job.
-    pub fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, StoreError> {
+    pub fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
         let conn = self.conn();
         let mut stmt =
             conn.prepare(&format!("SELECT {SUMMARY_COLUMNS} FROM jobs WHERE seq < ?1 ORDER BY seq DESC LIMIT ?2"))?;
@@ -276,7 +274,7 @@ impl JobStore {
     }
 
     /// Jobs to pick up again after a restart, oldest first.
-    pub fn unfinished(&self) -> Result<Vec<JobRecord>, StoreError> {
+    pub fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
         let conn = self.conn();
         let mut stmt = conn
             .prepare(&format!("SELECT {COLUMNS} FROM jobs WHERE status IN ('queued', 'running') ORDER BY seq ASC"))?;
@@ -284,7 +282,7 @@ impl JobStore {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
-    pub fn set_status(&self, id: &str, status: JobStatus) -> Result<(), StoreError> {
+    pub fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
         let result = self.conn().execute(
             "UPDATE jobs SET status = ?2, updated_at_ms = ?3 WHERE id = ?1",
             params![id, status.as_str(), now_ms()],
@@ -294,7 +292,7 @@ impl JobStore {
     }
 
     /// Record merged progress; the checkpoint and the count change together, in one statement.
-    pub fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), StoreError> {
+    pub fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
         let result = self.conn().execute(
             "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, updated_at_ms = ?4 WHERE id = ?1",
             params![id, runs_done as i64, checkpoint, now_ms()],
@@ -311,7 +309,7 @@ impl JobStore {
         runs_done: u64,
         result: Option<&str>,
         error: Option<&str>,
-    ) -> Result<(), StoreError> {
+    ) -> Result<(), JobError> {
         let outcome = self.conn().execute(
             "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6 WHERE id = ?1",
             params![id, status.as_str(), runs_done as i64, result, error, now_ms()],
@@ -321,7 +319,7 @@ impl JobStore {
     }
 
     /// Remove an ended job; `Ok(false)` if there is no such ended job.
-    pub fn delete_finished(&self, id: &str) -> Result<bool, StoreError> {
+    pub fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
         let result = self
             .conn()
             .execute("DELETE FROM jobs WHERE id = ?1 AND status IN ('succeeded', 'failed', 'cancelled')", [id]);
@@ -329,7 +327,7 @@ impl JobStore {
     }
 
     /// Remove the jobs that ended before `cutoff_ms`; returns how many.
-    pub fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, StoreError> {
+    pub fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError> {
         let result = self.conn().execute(
             "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND updated_at_ms < ?1",
             [cutoff_ms],
@@ -363,7 +361,7 @@ impl JobStore {
     }
 
     /// `PRAGMA integrity_check` == "ok".
-    pub fn integrity_ok(&self) -> Result<bool, StoreError> {
+    pub fn integrity_ok(&self) -> Result<bool, JobError> {
         let s: String = self.conn().query_row("PRAGMA integrity_check", [], |r| r.get(0))?;
         Ok(s == "ok")
     }
