@@ -21,6 +21,7 @@
 //! * [`sim`] — the Monte Carlo engine (docs/math.md §6): seeded, parallel, deterministic, resumable.
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
 //! * [`honesty`] — outage windows, NEES and coverage, noise calibration (docs/math.md §7).
+//! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
 //!
 //! Edges:
 //!
@@ -28,13 +29,12 @@
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
 //! * [`stream`] — live drift over a WebSocket: sessions, sequence numbers, the fleet view.
-//! * [`validate`] — the paper's experiment on KITTI drives (`driftcast validate`).
 //! * [`config`] — the service configuration (flags with environment variables).
 //! * [`cli`] — the command line (`serve`, `predict`, `replay`, `calibrate`, `openapi`, …).
 //! * [`telemetry`] — the Prometheus recorder and the helpers that feed it.
 
 // The pure core, re-exported so that `driftcast::model` and `crate::model` name the same thing.
-pub use driftcast_core::{compare, formats, honesty, model, predict, sim};
+pub use driftcast_core::{compare, formats, honesty, model, predict, sim, validate};
 
 pub mod api;
 pub mod cli;
@@ -43,4 +43,3 @@ pub mod jobs;
 pub mod server;
 pub mod stream;
 pub mod telemetry;
-pub mod validate;

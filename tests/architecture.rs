@@ -7,20 +7,18 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 /// The core modules the service re-exports from `driftcast-core`: any edge module may use them.
-const CORE: [&str; 6] = ["compare", "formats", "honesty", "model", "predict", "sim"];
+const CORE: [&str; 7] = ["compare", "formats", "honesty", "model", "predict", "sim", "validate"];
 
 /// What each edge module may import besides the core, lowest layer first. Keep in step with the
 /// table in docs/architecture.md.
-const EDGE: [(&str, &[&str]); 10] = [
+const EDGE: [(&str, &[&str]); 9] = [
     ("telemetry", &[]),
     ("config", &[]),
-    // Until `assemble_result` leaves the job queue (issue 10, the jobs step); then `validate` moves to the core.
-    ("validate", &["jobs"]),
     ("stream", &["telemetry"]),
     ("jobs", &["telemetry"]),
     ("api", &["config", "jobs", "stream", "telemetry"]),
     ("server", &["api", "config", "jobs", "telemetry"]),
-    ("cli", &["config", "server", "validate", "stream", "telemetry"]),
+    ("cli", &["config", "server", "stream", "telemetry"]),
     ("lib", &[]),
     ("main", &[]),
 ];

@@ -20,6 +20,7 @@
 //! * [`sim`] — the Monte Carlo engine (docs/math.md §6): seeded, parallel, deterministic, resumable.
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
 //! * [`honesty`] — GPS-outage windows, NEES and coverage, and noise calibration (docs/math.md §7).
+//! * [`validate`] — the paper's experiment on KITTI drives: simulate, predict, compare.
 //!
 //! ## Features
 //!
@@ -48,3 +49,4 @@ pub(crate) mod math;
 pub mod model;
 pub mod predict;
 pub mod sim;
+pub mod validate;

@@ -9,6 +9,7 @@ pub mod extract;
 mod health;
 mod jobs;
 mod metrics;
+pub use jobs::job_url;
 pub mod middleware;
 mod predictions;
 pub mod stream;
