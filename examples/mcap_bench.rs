@@ -124,7 +124,8 @@ fn main() {
         mb / cpu,
         rss_before / 1024,
         peak_rss_kb() / 1024,
-        (trajectory.len() * 8 * 3 + trajectory.reference.as_ref().map_or(0, |r| r.x.len() * 8 * 3 + r.x.len())) / 1_000_000,
+        // v, theta, beta and t per step; x, y, sd, heading, t and the fix quality per reference point.
+        (trajectory.len() * 8 * 4 + trajectory.reference.as_ref().map_or(0, |r| r.x.len() * (8 * 5 + 1))) / 1_000_000,
         trajectory.len()
     );
 }

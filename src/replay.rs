@@ -86,8 +86,8 @@ pub struct ReplayArgs {
     pub url: String,
     #[arg(long, default_value = "replay-1")]
     pub vehicle_id: String,
-    /// Steps per second at --speed 1 (a trajectory has no clock; 10 Hz is KITTI's and most
-    /// wheel odometry's).
+    /// Steps per second at --speed 1 for a file without times (a bag, KITTI OXTS, TUM and
+    /// EuRoC are paced by their own stamps; 10 Hz is most wheel odometry's).
     #[arg(long, default_value_t = 10.0)]
     pub rate: f64,
     /// Time factor: 1 real time, 10 ten times faster, 0 as fast as the server takes them.
@@ -121,8 +121,21 @@ pub struct ReplayArgs {
 /// One thing the logger sends: a step or a fix; item i has seq i + 1.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Item {
-    Step { v: f64, theta: f64, beta: f64, sigmas: [Option<f64>; 3] },
-    Fix { x: f64, y: f64, heading: f64, var: f64 },
+    /// `dt`: the step's duration (s) when the trajectory has times (a bag's stamps), sent so
+    /// that the stream's time-based noise terms apply.
+    Step {
+        v: f64,
+        theta: f64,
+        beta: f64,
+        sigmas: [Option<f64>; 3],
+        dt: Option<f64>,
+    },
+    Fix {
+        x: f64,
+        y: f64,
+        heading: f64,
+        var: f64,
+    },
 }
 
 /// The steps of `t` with a fix from its reference after every `fix_every` steps. The fix's
@@ -138,6 +151,7 @@ pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item
             theta: t.theta[i],
             beta: t.beta[i],
             sigmas: [sd(&t.sigmas.sigma_v, i), sd(&t.sigmas.sigma_theta, i), sd(&t.sigmas.sigma_beta, i)],
+            dt: t.t.as_ref().map(|t| t[i + 1] - t[i]),
         });
         if let (Some(r), true) = (&t.reference, fix_every > 0 && (i + 1) % fix_every == 0 && i + 1 < t.len()) {
             let var = r.sd.as_ref().map_or(0.0, |s| s[i + 1] * s[i + 1]);
@@ -145,6 +159,22 @@ pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item
         }
     }
     out
+}
+
+/// When each item is due (s after the start): step i at `(t[i+1] − t[0]) / speed`, a fix with
+/// the step it follows.
+pub fn schedule(items: &[Item], t: &[f64], speed: f64) -> Vec<f64> {
+    let mut step = 0;
+    items
+        .iter()
+        .map(|item| match item {
+            Item::Step { .. } => {
+                step += 1;
+                (t[step] - t[0]) / speed
+            }
+            Item::Fix { .. } => (t[step] - t[0]) / speed,
+        })
+        .collect()
 }
 
 /// How a replay went.
@@ -169,8 +199,10 @@ pub struct ReplayConfig {
     pub noise: NoiseSpec,
     pub models: Vec<ModelKind>,
     pub initial_heading: f64,
-    /// Items per second (0: unpaced).
+    /// Items per second (0: unpaced), when there is no `schedule`.
     pub items_per_second: f64,
+    /// When each item is due (s after the start, non-decreasing): a bag's stamps over --speed.
+    pub schedule: Option<Vec<f64>>,
     pub batch: usize,
     pub max_reconnects: u32,
     /// Testing: drop the connection without a close after this many items, once.
@@ -191,7 +223,7 @@ fn message(items: &[Item], from: usize, to: usize) -> String {
             let steps: Vec<_> = items[from..to]
                 .iter()
                 .map(|i| match *i {
-                    Item::Step { v, theta, beta, sigmas } => (v, theta, beta, sigmas),
+                    Item::Step { v, theta, beta, sigmas, dt } => (v, theta, beta, sigmas, dt),
                     Item::Fix { .. } => unreachable!("batches stop at fixes"),
                 })
                 .collect();
@@ -205,6 +237,9 @@ fn message(items: &[Item], from: usize, to: usize) -> String {
                 if steps.iter().all(|s| s.3[k].is_some()) {
                     m[name] = json!(steps.iter().map(|s| s.3[k]).collect::<Vec<_>>());
                 }
+            }
+            if steps.iter().all(|s| s.4.is_some()) {
+                m["dt"] = json!(steps.iter().map(|s| s.4).collect::<Vec<_>>());
             }
             m.to_string()
         }
@@ -292,17 +327,19 @@ pub async fn replay(
                 summary.reconnects += 1;
                 continue 'connection;
             }
+            let elapsed = started.elapsed().as_secs_f64();
             let pace = (config.items_per_second > 0.0).then_some(config.items_per_second);
-            let due_until = match pace {
-                Some(rate) => (started.elapsed().as_secs_f64() * rate) as usize + 1,
-                None => usize::MAX,
+            let due_until = match (&config.schedule, pace) {
+                (Some(due), _) => due.partition_point(|&d| d <= elapsed),
+                (None, Some(rate)) => (elapsed * rate) as usize + 1,
+                (None, None) => usize::MAX,
             };
             let sendable = at < total && at < due_until;
-            let wait = match pace {
-                Some(rate) if !sendable && at < total => {
-                    Duration::from_secs_f64(((at as f64) / rate - started.elapsed().as_secs_f64()).max(0.0))
-                }
-                _ => Duration::from_secs(30),
+            let wait = match (&config.schedule, pace) {
+                _ if sendable || at >= total => Duration::from_secs(30),
+                (Some(due), _) => Duration::from_secs_f64((due[at] - elapsed).max(0.0)),
+                (None, Some(rate)) => Duration::from_secs_f64(((at as f64) / rate - elapsed).max(0.0)),
+                (None, None) => Duration::from_secs(30),
             };
             tokio::select! {
                 biased;
@@ -384,7 +421,12 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     };
     let initial_heading = trajectory.initial_heading.unwrap_or(0.0);
     let items = items(&trajectory, initial_heading, args.fix_every);
-    // Fixes take no time: pace the items at the step rate, close enough at one fix per k steps.
+    // A bag (or any file with times) is paced by its own clock: a step is due at its end time
+    // over --speed, a fix with the step before it. Without times, at --rate; fixes take no time.
+    let schedule = match (&trajectory.t, args.speed > 0.0) {
+        (Some(t), true) => Some(schedule(&items, t, args.speed)),
+        _ => None,
+    };
     let config = ReplayConfig {
         url: args.url.clone(),
         vehicle_id: args.vehicle_id.clone(),
@@ -392,6 +434,7 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
         models: args.models.clone(),
         initial_heading,
         items_per_second: args.rate * args.speed,
+        schedule,
         batch: args.batch,
         max_reconnects: args.max_reconnects,
         drop_after: None,

@@ -166,3 +166,23 @@ fn ambiguous_unknown_and_unsupported_topics_are_named() {
     }
     assert!(matches!(read_bag(&b"not a bag at all"[..], &auto), Err(BagError::Mcap(_))));
 }
+
+#[test]
+fn bag_trajectories_carry_the_stamps_and_the_reference_heading() {
+    let k = kitti();
+    let (t, _) = read_bag(&bag("kitti-0001.mcap")[..], &options("/odom", Some("/gps/fix"))).unwrap();
+    // The stamps are the KITTI timestamps in integer ns; KITTI's reader takes them as decimals.
+    let (times, kt) = (t.t.as_ref().expect("bag times"), k.t.as_ref().unwrap());
+    assert_close("t", times, kt, 1e-9);
+    assert_eq!(times[0], 0.0);
+    let (r, kr) = (t.reference.as_ref().unwrap(), k.reference.as_ref().unwrap());
+    // A fix has no heading: the odometry orientation (the OXTS yaw the writer put there).
+    assert_close("reference heading", r.heading.as_ref().expect("heading"), kr.heading.as_ref().unwrap(), 1e-12);
+    assert_eq!(r.t.as_ref(), Some(times));
+
+    // A pose reference gives its own orientation: /odom as the reference of the twist.
+    let (t, _) = read_bag(&bag("kitti-0001.mcap")[..], &options("/wheel/twist", Some("/odom"))).unwrap();
+    let r = t.reference.unwrap();
+    assert_close("pose reference heading", r.heading.as_ref().unwrap(), kr.heading.as_ref().unwrap(), 1e-12);
+    assert_close("twist t", t.t.as_ref().unwrap(), kt, 1e-9);
+}

@@ -1,28 +1,47 @@
-//! A ROS 2 bag (MCAP) as the body of `POST /v1/predictions`: `Content-Type:
-//! application/octet-stream` (or `application/x-mcap`), the options as query parameters with the
-//! names of the JSON request's fields (`sigma_v`, `models=exact,paper`, `every`, …) plus the
-//! bag's own (`odometry_topic`, `reference_topic`, `imu_topic`, `noise_from_bag`).
+//! A ROS 2 bag (MCAP) as the body of the routes that take trajectories — predictions, jobs,
+//! calibrations, evaluations — through one extractor, [`TrajectoryBody`]:
 //!
-//! The bag's rules are those of [`crate::formats::mcap`]; a topic that cannot be resolved is a
-//! 422 naming the query parameter and listing the bag's topics, types and message counts.
+//! * `Content-Type: application/octet-stream` (or `application/x-mcap`): the bag is the body,
+//!   the options are query parameters named as the JSON request's fields, flat (`sigma_v` for
+//!   `noise.sigma_v`, `stride_s` for `windows.stride_s`, `scale` for `localization.scale`;
+//!   lists comma-separated: `models=exact,paper`, `window_lengths_s=10,30`);
+//! * `multipart/form-data`: a part `bag` (the file) and an optional part `options`, a JSON
+//!   object that is the JSON request without its `trajectory`/`trajectories` (errors point into
+//!   it as into the JSON request);
+//! * anything else is the JSON request itself.
+//!
+//! Either way the bag's own options are `odometry_topic`, `reference_topic`, `imu_topic` and
+//! `noise_from_bag`, and the bag becomes the request's trajectory (the only one, for the routes
+//! that take several). The bag's rules are those of [`crate::formats::mcap`]; a topic that cannot
+//! be resolved is a 422 naming the parameter and listing the bag's topics, types and message
+//! counts, which `POST /v1/bags/topics` also lists.
 
 use axum::body::Bytes;
-use axum::extract::{FromRequest, Request};
+use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
+use axum::Json;
 use serde::de::DeserializeOwned;
+use serde::Serialize;
+use serde_json::{Map, Value};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::error::ApiError;
+use super::error::{ApiError, Problem};
+use super::extract::{parse_json, JsonBody};
 use super::AppState;
-use crate::formats::json::FieldError;
-use crate::formats::mcap::{read_bag, BagError, BagOptions, TopicInfo};
+use crate::formats::json::{FieldError, TrajectoryInput};
+use crate::formats::mcap::{read_bag, scan_topics, BagError, BagOptions, TopicInfo};
 use crate::formats::Trajectory;
-use crate::model::ModelKind;
-use crate::predict::{options_from_fields, NoiseSpec, PredictionOptions};
 
-/// The query parameters of a bag request (documented in the OpenAPI document).
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(bag_topics))
+}
+
+/// The query parameters of a bag request (documented in the OpenAPI document). Each route
+/// takes those of its JSON request's fields; these are the bag's own and the common ones.
 #[derive(Debug, Default, utoipa::IntoParams)]
 #[into_params(parameter_in = Query)]
-#[allow(dead_code)] // The fields document the parameters; they are parsed by `parse_query`.
+#[allow(dead_code)] // The fields document the parameters; they are parsed by `query_to_json`.
 pub struct BagParams {
     /// Topic with the odometry (`nav_msgs/msg/Odometry`, `geometry_msgs/msg/TwistWithCovarianceStamped`
     /// or a pose type); optional when the bag has one such topic.
@@ -33,6 +52,7 @@ pub struct BagParams {
     imu_topic: Option<String>,
     /// Per-step sds from the message covariances.
     noise_from_bag: Option<bool>,
+    /// `noise.sigma_v` (and likewise every field of `noise`, `windows` and `localization`).
     sigma_v: Option<f64>,
     sigma_theta: Option<f64>,
     sigma_beta: Option<f64>,
@@ -40,21 +60,132 @@ pub struct BagParams {
     distribution: Option<String>,
     /// Comma-separated: `exact,paper,linearized`.
     models: Option<String>,
-    /// `reference` or `measured`.
-    input: Option<String>,
-    initial_heading: Option<f64>,
-    initial_heading_sd: Option<f64>,
     every: Option<usize>,
     confidence: Option<f64>,
 }
 
-/// Whether the request carries a bag rather than JSON.
-pub fn is_bag(headers: &HeaderMap) -> bool {
+/// A request whose trajectory may come from a bag.
+pub trait BagRequest: DeserializeOwned {
+    /// The field holding the trajectory (`trajectory`) or trajectories (`trajectories`).
+    const TRAJECTORY_FIELD: &'static str;
+    /// The nested objects whose fields are flat query parameters.
+    const GROUPS: &'static [Group];
+    /// Put the bag's trajectory in the (placeholder) trajectory field.
+    fn put_trajectory(&mut self, t: Trajectory);
+}
+
+/// A nested object of a request and its fields.
+pub struct Group {
+    pub field: &'static str,
+    pub members: &'static [&'static str],
+}
+
+pub const NOISE: Group = Group {
+    field: "noise",
+    members: &[
+        "sigma_v",
+        "sigma_theta",
+        "sigma_beta",
+        "distribution",
+        "speed_noise_density",
+        "yaw_rate_noise_density",
+        "sigma_v_per_m",
+        "speed_scale_sd",
+        "yaw_rate_bias_sd",
+        "speed_scale",
+        "yaw_rate_bias",
+    ],
+};
+pub const WINDOWS: Group =
+    Group { field: "windows", members: &["stride_s", "max_reference_sd_m", "min_distance_m", "rate_hz"] };
+pub const LOCALIZATION: Group = Group {
+    field: "localization",
+    members: &["scale", "warn_long_radius_m", "error_long_radius_m", "warn_lateral_m", "error_lateral_m"],
+};
+
+/// Query parameters whose JSON field is a list (comma-separated in the query).
+const LISTS: [&str; 3] = ["models", "fit", "window_lengths_s"];
+/// The bag's own options, not fields of the JSON request.
+const BAG_FIELDS: [&str; 4] = ["odometry_topic", "reference_topic", "imu_topic", "noise_from_bag"];
+
+/// The body of a route that takes trajectories: its JSON request, or a bag with options.
+pub enum TrajectoryBody {
+    Json(Bytes),
+    Bag { bag: Bytes, options: BagOptionsSource },
+}
+
+/// Where a bag request's options are.
+pub enum BagOptionsSource {
+    /// The raw query string (flat names).
+    Query(String),
+    /// The multipart `options` part (the JSON request without its trajectory), and the query.
+    Json(Bytes, String),
+}
+
+impl FromRequest<AppState> for TrajectoryBody {
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &AppState) -> Result<Self, Self::Rejection> {
+        let query = req.uri().query().unwrap_or("").to_owned();
+        match body_kind(req.headers()) {
+            BodyKind::Bag => Ok(Self::Bag { bag: body(req, state).await?, options: BagOptionsSource::Query(query) }),
+            BodyKind::Multipart => multipart(req, state, query).await,
+            BodyKind::Json => Ok(Self::Json(JsonBody::from_request(req, state).await?.0)),
+        }
+    }
+}
+
+enum BodyKind {
+    Json,
+    Bag,
+    Multipart,
+}
+
+fn body_kind(headers: &HeaderMap) -> BodyKind {
     let Some(value) = headers.get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()) else {
-        return false;
+        return BodyKind::Json;
     };
-    let essence = value.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
-    essence == "application/octet-stream" || essence == "application/x-mcap"
+    match value.split(';').next().unwrap_or("").trim().to_ascii_lowercase().as_str() {
+        "application/octet-stream" | "application/x-mcap" => BodyKind::Bag,
+        "multipart/form-data" => BodyKind::Multipart,
+        _ => BodyKind::Json,
+    }
+}
+
+/// The parts `bag` and `options` of a multipart body (the body limit holds for the whole body).
+async fn multipart(req: Request, state: &AppState, query: String) -> Result<TrajectoryBody, ApiError> {
+    let limit = state.config.max_body_bytes;
+    let failed = |e: axum::extract::multipart::MultipartError| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::PayloadTooLarge { limit }
+        } else {
+            ApiError::invalid("", format!("the multipart body cannot be read: {}", e.body_text()))
+        }
+    };
+    let mut parts = Multipart::from_request(req, state)
+        .await
+        .map_err(|e| ApiError::invalid("", format!("the multipart body cannot be read: {}", e.body_text())))?;
+    let (mut bag, mut options) = (None, None);
+    while let Some(field) = parts.next_field().await.map_err(failed)? {
+        let name = field.name().unwrap_or("").to_owned();
+        let slot = match name.as_str() {
+            "bag" => &mut bag,
+            "options" => &mut options,
+            other => {
+                return Err(ApiError::invalid(
+                    format!("/{other}"),
+                    format!("unknown multipart part {other:?}: give a part `bag` and optionally `options`"),
+                ))
+            }
+        };
+        if slot.is_some() {
+            return Err(ApiError::invalid(format!("/{name}"), "this multipart part is given twice"));
+        }
+        *slot = Some(field.bytes().await.map_err(failed)?);
+    }
+    let bag = bag.ok_or_else(|| ApiError::invalid("/bag", "the multipart body has no part `bag` (the MCAP file)"))?;
+    let options = options.unwrap_or_else(|| Bytes::from_static(b"{}"));
+    Ok(TrajectoryBody::Bag { bag, options: BagOptionsSource::Json(options, query) })
 }
 
 /// The body's bytes, with the body limit as a 413.
@@ -69,15 +200,144 @@ pub async fn body(req: Request, state: &AppState) -> Result<Bytes, ApiError> {
     }
 }
 
-/// Read the bag and the options (CPU work: call on a blocking thread).
-pub fn trajectory_and_options(
-    query: Option<&str>,
-    bag: &[u8],
-    max_steps: usize,
-) -> Result<(Trajectory, PredictionOptions), ApiError> {
-    let (bag_options, options) = parse_query(query.unwrap_or(""), max_steps).map_err(ApiError::InvalidField)?;
-    let (trajectory, _info) = read_bag(bag, &bag_options).map_err(bag_error)?;
-    Ok((trajectory, options))
+impl TrajectoryBody {
+    /// Parse the request (CPU work: call on a blocking thread) and hand it to `then`, whose
+    /// field errors are reported against the query parameters when the options came from
+    /// the query (`/noise/sigma_v` is `/sigma_v`, `/models/1` is `/models`).
+    pub fn handle<T: BagRequest, R>(
+        self,
+        max_steps: usize,
+        then: impl FnOnce(T) -> Result<R, ApiError>,
+    ) -> Result<R, ApiError> {
+        let (bag, source) = match self {
+            Self::Json(bytes) => return then(parse_json(&bytes)?),
+            Self::Bag { bag, options } => (bag, options),
+        };
+        let from_query = matches!(source, BagOptionsSource::Query(_));
+        let flat = |e: ApiError| if from_query { flatten_error::<T>(e) } else { e };
+        let mut options = match source {
+            BagOptionsSource::Query(q) => query_to_json(&q, T::GROUPS).map_err(ApiError::InvalidField)?,
+            BagOptionsSource::Json(json, q) => {
+                if !q.is_empty() {
+                    return Err(ApiError::invalid(
+                        "",
+                        "with a multipart body the options go in its `options` part, not the query",
+                    ));
+                }
+                parse_json::<Map<String, Value>>(&json)?
+            }
+        };
+        let bag_options = take_bag_options(&mut options, max_steps)?;
+        if options.contains_key(T::TRAJECTORY_FIELD) {
+            return Err(ApiError::invalid(
+                format!("/{}", T::TRAJECTORY_FIELD),
+                "the bag is the trajectory: leave this out of the options",
+            ));
+        }
+        let (trajectory, _info) = read_bag(&bag[..], &bag_options).map_err(bag_error)?;
+        drop(bag);
+        let placeholder = Value::Object(Map::new());
+        let placeholder =
+            if T::TRAJECTORY_FIELD == "trajectories" { Value::Array(vec![placeholder]) } else { placeholder };
+        options.insert(T::TRAJECTORY_FIELD.to_owned(), placeholder);
+        let json = serde_json::to_vec(&options).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let mut request: T = parse_json(&json).map_err(flat)?;
+        request.put_trajectory(trajectory);
+        then(request).map_err(flat)
+    }
+}
+
+/// A trajectory input that is the bag's trajectory.
+pub fn decoded(t: Trajectory) -> TrajectoryInput {
+    TrajectoryInput { decoded: Some(Box::new(t)), ..Default::default() }
+}
+
+/// Remove the bag's own options from the request's.
+fn take_bag_options(options: &mut Map<String, Value>, max_steps: usize) -> Result<BagOptions, ApiError> {
+    let mut bag = BagOptions { max_steps, ..Default::default() };
+    for field in BAG_FIELDS {
+        let Some(value) = options.remove(field) else { continue };
+        let pointer = format!("/{field}");
+        if field == "noise_from_bag" {
+            bag.noise_from_bag = value.as_bool().ok_or_else(|| ApiError::invalid(&pointer, "must be true or false"))?;
+            continue;
+        }
+        let Value::String(topic) = value else { return Err(ApiError::invalid(pointer, "must be a topic name")) };
+        match field {
+            "odometry_topic" => bag.odometry_topic = Some(topic),
+            "reference_topic" => bag.reference_topic = Some(topic),
+            _ => bag.imu_topic = Some(topic),
+        }
+    }
+    Ok(bag)
+}
+
+/// The query parameter of a request pointer: the group is dropped, and so is what is inside
+/// a list or below a field (`/noise/sigma_v` → `/sigma_v`, `/window_lengths_s/2` →
+/// `/window_lengths_s`); the trajectory's own pointers are the body's.
+fn flatten_error<T: BagRequest>(e: ApiError) -> ApiError {
+    let flatten = |f: FieldError| {
+        let mut segments = f.pointer.split('/').skip(1);
+        let first = segments.next().unwrap_or("");
+        let pointer = if first == T::TRAJECTORY_FIELD || first.is_empty() {
+            String::new()
+        } else if T::GROUPS.iter().any(|g| g.field == first) {
+            segments.next().map_or_else(|| format!("/{first}"), |s| format!("/{s}"))
+        } else {
+            format!("/{first}")
+        };
+        FieldError { pointer, message: f.message }
+    };
+    match e {
+        ApiError::InvalidField(f) => ApiError::InvalidField(flatten(f)),
+        ApiError::MalformedJson(f) => ApiError::InvalidField(flatten(f)),
+        other => other,
+    }
+}
+
+/// Query parameters as the JSON request's options: `a=b&c=d` percent-decoded, a parameter of a
+/// group put under it, numbers and `true`/`false` as such, lists split at commas, the bag's
+/// own options kept as given (`noise_from_bag` alone is `true`).
+pub fn query_to_json(query: &str, groups: &[Group]) -> Result<Map<String, Value>, FieldError> {
+    let mut out = Map::new();
+    let mut seen: Vec<String> = Vec::new();
+    for pair in query.split('&').filter(|p| !p.is_empty()) {
+        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+        let key = percent_decode(key).map_err(|e| FieldError::new("", e))?;
+        let value = percent_decode(value).map_err(|e| FieldError::new(format!("/{key}"), e))?;
+        if seen.contains(&key) {
+            return Err(FieldError::new(format!("/{key}"), "is given twice"));
+        }
+        seen.push(key.clone());
+        let json = if BAG_FIELDS[..3].contains(&key.as_str()) {
+            Value::String(value)
+        } else if key == "noise_from_bag" && value.is_empty() {
+            Value::Bool(true)
+        } else if LISTS.contains(&key.as_str()) {
+            Value::Array(value.split(',').map(|v| scalar(v.trim())).collect())
+        } else {
+            scalar(&value)
+        };
+        match groups.iter().find(|g| g.members.contains(&key.as_str())) {
+            Some(g) => {
+                let group = out.entry(g.field).or_insert_with(|| Value::Object(Map::new()));
+                group.as_object_mut().expect("groups are objects").insert(key, json);
+            }
+            None => {
+                out.insert(key, json);
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A query value as JSON: a number or boolean when it reads as one, else a string (serde then
+/// says what the field expected).
+fn scalar(value: &str) -> Value {
+    match serde_json::from_str::<Value>(value) {
+        Ok(v @ (Value::Number(_) | Value::Bool(_))) => v,
+        _ => Value::String(value.to_owned()),
+    }
 }
 
 /// A bag error as a 422 naming the query parameter (or the body) at fault.
@@ -98,79 +358,69 @@ pub fn describe(topics: &[TopicInfo]) -> String {
     crate::formats::mcap::describe_topics(topics)
 }
 
-/// Parse `a=b&c=d` (percent-decoded) into the bag's and the prediction's options; pointers are
-/// the parameter names (`/sigma_v`).
-pub fn parse_query(query: &str, max_steps: usize) -> Result<(BagOptions, PredictionOptions), FieldError> {
-    let mut bag = BagOptions { max_steps, ..Default::default() };
-    let mut noise = NoiseSpec::default();
-    let mut models = vec![ModelKind::Exact];
-    let mut input = crate::model::InputKind::default();
-    let (mut initial_heading, mut initial_heading_sd, mut every, mut confidence) = (None, 0.0, 1, 0.95);
-    let mut seen: Vec<String> = Vec::new();
-    for pair in query.split('&').filter(|p| !p.is_empty()) {
-        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
-        let key = percent_decode(key).map_err(|e| FieldError::new("", e))?;
-        let value = percent_decode(value).map_err(|e| FieldError::new(format!("/{key}"), e))?;
-        let pointer = format!("/{key}");
-        if seen.contains(&key) {
-            return Err(FieldError::new(pointer, "is given twice"));
-        }
-        seen.push(key.clone());
-        let number = |v: &str| -> Result<f64, FieldError> {
-            v.parse::<f64>().map_err(|_| FieldError::new(&pointer, format!("{v:?} is not a number")))
-        };
-        match key.as_str() {
-            "odometry_topic" => bag.odometry_topic = Some(value),
-            "reference_topic" => bag.reference_topic = Some(value),
-            "imu_topic" => bag.imu_topic = Some(value),
-            "noise_from_bag" => {
-                bag.noise_from_bag = match value.as_str() {
-                    "true" | "1" | "" => true,
-                    "false" | "0" => false,
-                    v => return Err(FieldError::new(pointer, format!("{v:?} is not true or false"))),
-                }
-            }
-            "sigma_v" => noise.sigma_v = number(&value)?,
-            "sigma_theta" => noise.sigma_theta = number(&value)?,
-            "sigma_beta" => noise.sigma_beta = number(&value)?,
-            "distribution" => noise.distribution = enum_value(&pointer, &value)?,
-            "input" => input = enum_value(&pointer, &value)?,
-            "models" => {
-                models = value.split(',').map(|m| enum_value(&pointer, m.trim())).collect::<Result<_, _>>()?;
-            }
-            "initial_heading" => initial_heading = Some(number(&value)?),
-            "initial_heading_sd" => initial_heading_sd = number(&value)?,
-            "every" => {
-                every =
-                    value.parse().map_err(|_| FieldError::new(&pointer, format!("{value:?} is not a whole number")))?
-            }
-            "confidence" => confidence = number(&value)?,
-            other => {
-                return Err(FieldError::new(pointer, format!("unknown query parameter {other:?} for a bag request")))
-            }
-        }
-    }
-    let options = options_from_fields(noise, models, input, initial_heading, initial_heading_sd, every, confidence)
-        .map_err(|mut e| {
-            // Query parameters are flat: `/noise/sigma_v` is `sigma_v`, `/models/1` is `models`.
-            e.pointer = flat_pointer(&e.pointer);
-            e
-        })?;
-    Ok((bag, options))
+/// The topics of a bag, as `POST /v1/bags/topics` lists them.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct BagTopics {
+    /// Every topic (channel) of the bag, by name.
+    pub topics: Vec<BagTopic>,
+    /// The file ended before its end magic (a recorder that crashed); what was whole was read.
+    pub truncated: bool,
 }
 
-fn flat_pointer(pointer: &str) -> String {
-    match pointer.strip_prefix("/noise") {
-        Some(rest) if !rest.is_empty() => rest.to_owned(),
-        _ if pointer.starts_with("/models") => "/models".to_owned(),
-        _ => pointer.to_owned(),
-    }
+/// One topic of a bag.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct BagTopic {
+    #[schema(example = "/odom")]
+    pub topic: String,
+    /// The schema name (message type) as in the bag; empty without a schema.
+    #[schema(example = "nav_msgs/msg/Odometry")]
+    pub message_type: String,
+    #[schema(example = "cdr")]
+    pub message_encoding: String,
+    pub message_count: u64,
+    /// Whether driftcast reads this type (as odometry, reference or IMU).
+    pub supported: bool,
 }
 
-/// A serde enum from its wire name, with the JSON request's error text.
-fn enum_value<T: DeserializeOwned>(pointer: &str, value: &str) -> Result<T, FieldError> {
-    serde_json::from_value(serde_json::Value::String(value.to_owned()))
-        .map_err(|e| FieldError::new(pointer, e.to_string()))
+/// List a ROS 2 bag's topics.
+///
+/// The topics of the bag in the body (MCAP, `application/octet-stream`), with their message
+/// types and counts, and whether driftcast reads them: what to pass as `odometry_topic`,
+/// `reference_topic` and `imu_topic` to the routes that take a bag.
+#[utoipa::path(
+    post,
+    path = "/v1/bags/topics",
+    tag = "predictions",
+    request_body(description = "A ROS 2 bag (MCAP)", content(("application/octet-stream"))),
+    responses(
+        (status = 200, description = "The bag's topics", body = BagTopics),
+        (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
+        (status = 415, description = "Not an octet-stream", body = Problem, content_type = "application/problem+json"),
+        (status = 422, description = "Not a readable MCAP file", body = Problem, content_type = "application/problem+json"),
+    )
+)]
+async fn bag_topics(State(state): State<AppState>, req: Request) -> Result<Json<BagTopics>, ApiError> {
+    if !matches!(body_kind(req.headers()), BodyKind::Bag) {
+        return Err(ApiError::UnsupportedMediaType);
+    }
+    let bag = body(req, &state).await?;
+    let (topics, truncated) = tokio::task::spawn_blocking(move || scan_topics(&bag[..]))
+        .await
+        .map_err(|e| ApiError::Internal(e.to_string()))?
+        .map_err(bag_error)?;
+    Ok(Json(BagTopics {
+        truncated,
+        topics: topics
+            .into_iter()
+            .map(|t| BagTopic {
+                topic: t.topic,
+                message_type: t.message_type,
+                message_encoding: t.message_encoding,
+                message_count: t.message_count,
+                supported: t.supported,
+            })
+            .collect(),
+    }))
 }
 
 /// `application/x-www-form-urlencoded` decoding: `+` is a space, `%XX` a byte, UTF-8 required.
@@ -200,18 +450,66 @@ mod tests {
 
     #[test]
     fn query_parameters_have_the_json_names() {
-        let (bag, o) =
-            parse_query("odometry_topic=%2Fodom&models=exact,paper&sigma_v=0.02&every=5&noise_from_bag", 9).unwrap();
-        assert_eq!(bag.odometry_topic.as_deref(), Some("/odom"));
-        assert!(bag.noise_from_bag);
-        assert_eq!(o.models, vec![ModelKind::Exact, ModelKind::Paper]);
-        assert_eq!((o.noise.sigma_v, o.every), (0.02, 5));
-        assert_eq!(parse_query("sigma_v=-1", 9).unwrap_err().pointer, "/sigma_v");
-        assert_eq!(parse_query("models=exact,exact", 9).unwrap_err().pointer, "/models");
-        assert_eq!(parse_query("sigma_v=x", 9).unwrap_err().pointer, "/sigma_v");
-        assert_eq!(parse_query("distribution=cauchy", 9).unwrap_err().pointer, "/distribution");
-        assert_eq!(parse_query("colour=red", 9).unwrap_err().pointer, "/colour");
-        assert_eq!(parse_query("every=1&every=2", 9).unwrap_err().pointer, "/every");
-        assert_eq!(parse_query("every=0", 9).unwrap_err().pointer, "/every");
+        let q = query_to_json(
+            "odometry_topic=%2Fodom&models=exact,paper&sigma_v=0.02&every=5&noise_from_bag&stride_s=3&callback_url=x",
+            &[NOISE, LOCALIZATION],
+        )
+        .unwrap();
+        assert_eq!(
+            Value::Object(q),
+            serde_json::json!({
+                "odometry_topic": "/odom", "models": ["exact", "paper"], "noise": {"sigma_v": 0.02},
+                "every": 5, "noise_from_bag": true, "stride_s": 3, "callback_url": "x"
+            })
+        );
+        let q = query_to_json("stride_s=3&window_lengths_s=10,30", &[NOISE, WINDOWS]).unwrap();
+        assert_eq!(Value::Object(q), serde_json::json!({"windows": {"stride_s": 3}, "window_lengths_s": [10, 30]}));
+        assert_eq!(query_to_json("every=1&every=2", &[]).unwrap_err().pointer, "/every");
+        assert_eq!(query_to_json("sigma_v=%zz", &[]).unwrap_err().pointer, "/sigma_v");
     }
+}
+
+impl BagRequest for crate::predict::PredictionRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectory";
+    const GROUPS: &'static [Group] = &[NOISE, LOCALIZATION];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectory = decoded(t);
+    }
+}
+
+impl BagRequest for crate::jobs::JobRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectory";
+    const GROUPS: &'static [Group] = &[NOISE];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectory = decoded(t);
+    }
+}
+
+impl BagRequest for super::calibrations::CalibrationRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectories";
+    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectories = vec![decoded(t)];
+    }
+}
+
+impl BagRequest for super::evaluations::EvaluationRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectories";
+    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectories = vec![decoded(t)];
+    }
+}
+
+/// A bag as `multipart/form-data` (the OpenAPI document's schema of it).
+#[derive(utoipa::ToSchema)]
+#[allow(dead_code)] // Documents the parts; they are read by `multipart`.
+pub struct BagUpload {
+    /// The ROS 2 bag (MCAP file).
+    #[schema(value_type = String, format = Binary)]
+    bag: Vec<u8>,
+    /// `application/json`: the route's JSON request without its trajectory, plus the bag's
+    /// options (`odometry_topic`, `reference_topic`, `imu_topic`, `noise_from_bag`).
+    #[schema(value_type = Option<Object>)]
+    options: Option<Value>,
 }

@@ -9,8 +9,8 @@ use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::bag::{BagRequest, TrajectoryBody};
 use super::error::{ApiError, Problem};
-use super::extract::{parse_json, JsonBody};
 use super::AppState;
 use crate::formats::json::TrajectoryInput;
 use crate::honesty::{self, Drive, HonestyError, WindowOptions};
@@ -140,7 +140,18 @@ impl WindowFields {
     post,
     path = "/v1/calibrations",
     tag = "honesty",
-    request_body(content = CalibrationRequest),
+    request_body(
+        description = "A JSON request, or one ROS 2 bag (MCAP) with a reference topic as \
+            `application/octet-stream` with the options as query parameters named as the JSON fields (flat: \
+            `sigma_v`, `stride_s`, `window_lengths_s=5,10`, `fit=sigma_v,sigma_theta`), or as \
+            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`)",
+        content(
+            (CalibrationRequest = "application/json"),
+            ("application/octet-stream"),
+            (super::bag::BagUpload = "multipart/form-data"),
+        )
+    ),
+    params(super::bag::BagParams),
     responses(
         (status = 200, description = "The fitted noise, with intervals", body = Object),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
@@ -149,11 +160,8 @@ impl WindowFields {
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_calibration(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
-    let max_steps = state.config.max_steps;
-    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let request: CalibrationRequest = parse_json(&body)?;
-        drop(body);
+async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
+    honesty_route(&state, body, |request: CalibrationRequest, max_steps| {
         let drives = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
         let defaults = honesty::CalibrationOptions::default();
         let options = honesty::CalibrationOptions {
@@ -162,7 +170,26 @@ async fn create_calibration(State(state): State<AppState>, JsonBody(body): JsonB
             start: request.noise,
             start_reference_sd_m: defaults.start_reference_sd_m,
         };
-        let result = honesty::calibrate(&drives, &options).map_err(field_error)?;
+        honesty::calibrate(&drives, &options).map_err(field_error)
+    })
+    .await
+}
+
+/// The frame shared by calibrations and evaluations: the body (JSON or a bag, see
+/// `super::bag`) parsed on a blocking thread — the fit is CPU work — then `run`, and the answer
+/// as JSON.
+pub async fn honesty_route<T, R>(
+    state: &AppState,
+    body: TrajectoryBody,
+    run: fn(T, usize) -> Result<R, ApiError>,
+) -> Result<Response, ApiError>
+where
+    T: BagRequest + Send + 'static,
+    R: serde::Serialize + Send + 'static,
+{
+    let max_steps = state.config.max_steps;
+    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+        let result = body.handle(max_steps, |request: T| run(request, max_steps))?;
         serde_json::to_vec(&result).map_err(|e| ApiError::Internal(e.to_string()))
     })
     .await

@@ -2,15 +2,14 @@
 //! reference track (see `crate::honesty::evaluate`).
 
 use axum::extract::State;
-use axum::http::header;
-use axum::response::{IntoResponse, Response};
+use axum::response::Response;
 use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::bag::TrajectoryBody;
 use super::calibrations::{field_error, read_drives, WindowFields};
 use super::error::{ApiError, Problem};
-use super::extract::{parse_json, JsonBody};
 use super::AppState;
 use crate::formats::json::TrajectoryInput;
 use crate::model::ModelKind;
@@ -63,7 +62,17 @@ fn default_lengths() -> Vec<f64> {
     post,
     path = "/v1/evaluations",
     tag = "honesty",
-    request_body(content = EvaluationRequest),
+    request_body(
+        description = "A JSON request, or one ROS 2 bag (MCAP) with a reference topic as \
+            `application/octet-stream` with the options as query parameters named as the JSON fields, or as \
+            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/calibrations`)",
+        content(
+            (EvaluationRequest = "application/json"),
+            ("application/octet-stream"),
+            (super::bag::BagUpload = "multipart/form-data"),
+        )
+    ),
+    params(super::bag::BagParams),
     responses(
         (status = 200, description = "The honesty report", body = Object),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
@@ -72,11 +81,8 @@ fn default_lengths() -> Vec<f64> {
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_evaluation(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
-    let max_steps = state.config.max_steps;
-    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let request: EvaluationRequest = parse_json(&body)?;
-        drop(body);
+async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
+    super::calibrations::honesty_route(&state, body, |request: EvaluationRequest, max_steps| {
         request.noise.validate().map_err(|e| ApiError::InvalidField(e.under("/noise")))?;
         validate_models(&request.models).map_err(|e| ApiError::InvalidField(e.under("/models")))?;
         if !(request.reference_sd_m.is_finite() && request.reference_sd_m >= 0.0) {
@@ -86,10 +92,7 @@ async fn create_evaluation(State(state): State<AppState>, JsonBody(body): JsonBo
         options.validate().map_err(field_error)?;
         let drives = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
         let set = crate::honesty::cut_windows(&drives, &options).map_err(field_error)?;
-        let report = crate::honesty::evaluate(&drives, &set, &request.models, &request.noise);
-        serde_json::to_vec(&report).map_err(|e| ApiError::Internal(e.to_string()))
+        Ok(crate::honesty::evaluate(&drives, &set, &request.models, &request.noise))
     })
     .await
-    .map_err(|e| ApiError::Internal(e.to_string()))??;
-    Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
 }

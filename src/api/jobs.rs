@@ -13,8 +13,9 @@ use serde_json::value::RawValue;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::bag::TrajectoryBody;
 use super::error::{ApiError, Problem};
-use super::extract::{parse_json, JsonBody, WsUpgrade};
+use super::extract::WsUpgrade;
 use super::AppState;
 use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus, SubmitError};
 
@@ -149,7 +150,17 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
     post,
     path = "/v1/jobs",
     tag = "jobs",
-    request_body(content = JobRequest, example = json!(super::examples::job_request())),
+    request_body(
+        description = "A JSON request, or a ROS 2 bag (MCAP) as `application/octet-stream` with the options \
+            as query parameters named as the JSON fields (flat: `sigma_v`, `runs`, `seed`, `models=exact,paper`), \
+            or as `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`)",
+        content(
+            (JobRequest = "application/json", example = json!(super::examples::job_request())),
+            ("application/octet-stream"),
+            (super::bag::BagUpload = "multipart/form-data"),
+        )
+    ),
+    params(super::bag::BagParams),
     responses(
         (status = 202, description = "Accepted; see Location", body = JobView,
             headers(("Location" = String, description = "The job's URL")),
@@ -172,7 +183,7 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
         (status = 507, description = "The job store is full: the job was not stored", body = Problem, content_type = "application/problem+json"),
     )
 )]
-async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> Result<Response, ApiError> {
+async fn create_job(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
     let config = state.config.clone();
     let limits = JobLimits {
         max_steps: config.max_steps,
@@ -182,9 +193,11 @@ async fn create_job(State(state): State<AppState>, JsonBody(body): JsonBody) -> 
     };
     let jobs = state.jobs.clone();
     let record = blocking(move || {
-        let request: JobRequest = parse_json(&body)?;
-        let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
-        check_magnitudes(&spec)?;
+        // JSON, or a ROS 2 bag with the options in the query or a multipart part (api/bag.rs).
+        let spec = body.handle(limits.max_steps, |request: JobRequest| {
+            let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
+            check_magnitudes(&spec).map(|()| spec)
+        })?;
         let id = uuid::Uuid::new_v4().to_string();
         jobs.submit(&id, &spec).map_err(|e| match e {
             SubmitError::QueueFull(_) => ApiError::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },

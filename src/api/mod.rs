@@ -1,6 +1,6 @@
 //! The HTTP edge: one shared state, one error type, one router per resource, merged here.
 
-mod bag;
+pub mod bag;
 mod calibrations;
 pub mod error;
 mod evaluations;
@@ -108,6 +108,7 @@ fn resources() -> OpenApiRouter<AppState> {
         .merge(predictions::router())
         .merge(calibrations::router())
         .merge(evaluations::router())
+        .merge(bag::router())
         .merge(jobs::router())
         .merge(stream::router())
         .merge(vehicles::router())

@@ -1,13 +1,14 @@
 //! `POST /v1/predictions`: a trajectory in, the models' error moments out.
 
-use axum::extract::{FromRequest, Request, State};
+use axum::extract::State;
 use axum::http::header;
+use axum::http::HeaderMap;
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
+use super::bag::TrajectoryBody;
 use super::error::{ApiError, Problem};
-use super::extract::{parse_json, JsonBody};
 use super::AppState;
 use crate::predict::{predict, Prediction, PredictionRequest};
 
@@ -27,10 +28,12 @@ pub fn router() -> OpenApiRouter<AppState> {
     tag = "predictions",
     request_body(
         description = "A JSON request, or a ROS 2 bag (MCAP) as `application/octet-stream` with the options \
-            as query parameters (the parameters below; ignored for JSON)",
+            as query parameters (the parameters below, flat: `sigma_v` for `noise.sigma_v`), or as \
+            `multipart/form-data` with parts `bag` and `options` (src/api/bag.rs)",
         content(
             (PredictionRequest = "application/json", example = json!(super::examples::prediction_request())),
             ("application/octet-stream"),
+            (super::bag::BagUpload = "multipart/form-data"),
         )
     ),
     params(super::bag::BagParams),
@@ -45,22 +48,18 @@ pub fn router() -> OpenApiRouter<AppState> {
             content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
-async fn create_prediction(State(state): State<AppState>, req: Request) -> Result<Response, ApiError> {
+async fn create_prediction(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    body: TrajectoryBody,
+) -> Result<Response, ApiError> {
     let max_steps = state.config.max_steps;
-    let gzip = super::middleware::accepts_gzip(req.headers());
-    // A ROS 2 bag as the body, options in the query (src/api/bag.rs); else JSON.
-    let query = super::bag::is_bag(req.headers()).then(|| req.uri().query().unwrap_or("").to_owned());
-    let body = match query {
-        Some(_) => super::bag::body(req, &state).await?,
-        None => JsonBody::from_request(req, &state).await?.0,
-    };
+    let gzip = super::middleware::accepts_gzip(&headers);
     // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
     let json = tokio::task::spawn_blocking(move || -> Result<(Vec<u8>, bool), ApiError> {
-        let (trajectory, options) = match &query {
-            Some(query) => super::bag::trajectory_and_options(Some(query), &body, max_steps)?,
-            None => parse_json::<PredictionRequest>(&body)?.into_parts(max_steps).map_err(ApiError::InvalidField)?,
-        };
-        drop(body);
+        let (trajectory, options) = body.handle(max_steps, |request: PredictionRequest| {
+            request.into_parts(max_steps).map_err(ApiError::InvalidField)
+        })?;
         crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
         let prediction = predict(&trajectory, &options);
         if let Some(pointer) = non_finite(&prediction) {

@@ -50,6 +50,10 @@ pub struct TrajectoryInput {
     /// A constant step rate (steps per second), for a logger sampling at a fixed rate.
     #[schema(exclusive_minimum = 0.0, example = 10.0)]
     pub rate_hz: Option<f64>,
+    /// A trajectory already read from a non-JSON body (a ROS 2 bag, `src/api/bag.rs`); never
+    /// in the JSON.
+    #[serde(skip)]
+    pub decoded: Option<Box<Trajectory>>,
 }
 
 /// One step in the row form.
@@ -97,6 +101,10 @@ impl From<FormatError> for FieldError {
 impl TrajectoryInput {
     /// Validate and convert; `max_steps` bounds the trajectory length.
     pub fn into_trajectory(self, max_steps: usize) -> Result<Trajectory, FieldError> {
+        if let Some(trajectory) = self.decoded {
+            validate(&trajectory, max_steps)?;
+            return Ok(*trajectory);
+        }
         let time = TimeInput { t: self.t.clone(), dt: self.dt.clone(), rate_hz: self.rate_hz };
         let mut trajectory = self.into_untimed()?;
         validate(&trajectory, max_steps)?;

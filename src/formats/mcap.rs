@@ -40,7 +40,15 @@
 //! Mercator, scale `cos lat` of the first fix); its status gives the fix quality (−1 → 0 no
 //! fix, 0 → 1 single, 1/2 → 2 augmented), and its covariance the reference sd
 //! `sqrt((var_e + var_n)/2)` (absent when a fix's covariance type is 0, unknown). A pose
-//! reference gives `sqrt((var_x + var_y)/2)` when it has a covariance.
+//! reference gives `sqrt((var_x + var_y)/2)` when it has a covariance. The reference heading
+//! (from which an outage window dead-reckons, `docs/accuracy.md`) is a pose reference's
+//! orientation (interpolated the shorter way round); a fix has none, so it is the odometry's
+//! orientation when every message has one — which assumes the odometry frame is aligned with
+//! east-north-up (REP 105's `map`/`odom` as fused with GPS, KITTI's INS yaw); with another
+//! frame, give a pose reference. The reference's times are the odometry stamps it is taken at.
+//!
+//! **Time.** `Trajectory::t` is the odometry stamps (s from the first), so the time-based noise
+//! terms (densities, yaw-rate bias) apply to bags.
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -222,9 +230,14 @@ pub fn read_bag(source: impl Read, options: &BagOptions) -> Result<(Trajectory, 
 
 /// List a bag's topics with their message counts (reads the whole bag, decoding nothing).
 pub fn list_topics(source: impl Read) -> Result<Vec<TopicInfo>, BagError> {
+    scan_topics(source).map(|(topics, _)| topics)
+}
+
+/// The topics and whether the bag is truncated (reads the whole bag, decoding nothing).
+pub fn scan_topics(source: impl Read) -> Result<(Vec<TopicInfo>, bool), BagError> {
     let options = BagOptions { odometry_topic: Some(String::new()), ..Default::default() };
-    let (channels, _) = scan_with(source, &|_: &ChannelState| false, &options)?;
-    Ok(topic_list(&channels))
+    let (channels, truncated) = scan_with(source, &|_: &ChannelState| false, &options)?;
+    Ok((topic_list(&channels), truncated))
 }
 
 /// `/odom (nav_msgs/msg/Odometry, 108 messages), …` for error messages.
@@ -706,15 +719,15 @@ fn convert(
         trajectory.sigmas = bag_sigmas(&odom, &times, from_poses, with_orientation && imu.is_none(), imu.is_some())
             .map_err(|(i, m)| message_error(i, m))?;
     }
+    // Every format with a clock gives the pose times, so the time-based noise terms apply.
+    trajectory.t = Some(times.clone());
     if let Some(reference) = reference {
         let field = "reference_topic";
         let topic = info.reference_topic.clone().unwrap_or_default();
-        let track = reference_track(reference, &odom).map_err(|(index, message)| BagError::Message {
-            field,
-            topic: topic.clone(),
-            index,
-            message,
-        })?;
+        // A fix has no heading: the odometry's orientation gives it (module docs).
+        let odom_headings = with_orientation.then(|| odom.iter().map(|s| s.yaw.expect("checked")).collect());
+        let track = reference_track(reference, &odom, &times, odom_headings)
+            .map_err(|(index, message)| BagError::Message { field, topic: topic.clone(), index, message })?;
         trajectory.reference = Some(track);
     }
     Ok((trajectory, info))
@@ -815,11 +828,18 @@ fn bag_sigmas(
     Ok(StepSigmas { sigma_v: Some(sv), sigma_theta: Some(st), sigma_beta: Some(sb) })
 }
 
-/// One reference point: position (m), fix quality, horizontal variance.
-type RefPoint = (i64, f64, f64, Option<u8>, Option<f64>);
+/// One reference point: stamp (ns), position (m), fix quality, horizontal variance, yaw.
+type RefPoint = (i64, f64, f64, Option<u8>, Option<f64>, Option<f64>);
 
-/// The reference at each odometry stamp (module docs).
-fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceTrack, (usize, String)> {
+/// The reference at each odometry stamp (module docs); `odom_headings` are the odometry's
+/// orientations, used when the reference has none (a fix).
+fn reference_track(
+    reference: Samples,
+    odom: &[OdomSample],
+    times: &[f64],
+    odom_headings: Option<Vec<f64>>,
+) -> Result<ReferenceTrack, (usize, String)> {
+    let is_fix = matches!(reference, Samples::Fix(_));
     let mut points: Vec<RefPoint> = match reference {
         Samples::Fix(fixes) => {
             let Some(first) = fixes.first() else { return Err((0, "the reference topic has no messages".into())) };
@@ -832,11 +852,11 @@ fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceT
                 .map(|f| {
                     let x = scale * EARTH_RADIUS_M * f.lon.to_radians();
                     let y = scale * EARTH_RADIUS_M * (std::f64::consts::PI * (90.0 + f.lat) / 360.0).tan().ln();
-                    (f.stamp.nanos(), x, y, Some(f.quality), f.var_h)
+                    (f.stamp.nanos(), x, y, Some(f.quality), f.var_h, None)
                 })
                 .collect()
         }
-        Samples::Odom(poses) => poses.iter().map(|p| (p.stamp.nanos(), p.x, p.y, None, p.var_xy)).collect(),
+        Samples::Odom(poses) => poses.iter().map(|p| (p.stamp.nanos(), p.x, p.y, None, p.var_xy, p.yaw)).collect(),
         Samples::Imu(_) => unreachable!("an IMU is never a reference"),
     };
     if points.is_empty() {
@@ -848,6 +868,8 @@ fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceT
     points.sort_by_key(|p| p.0);
     let has_sd = points.iter().all(|p| p.4.is_some_and(|v| v.is_finite() && v >= 0.0));
     let has_quality = points.iter().all(|p| p.3.is_some());
+    let has_yaw = !is_fix && points.iter().all(|p| p.5.is_some());
+    let mut heading = Vec::with_capacity(if has_yaw { odom.len() } else { 0 });
     let (mut x, mut y) = (Vec::with_capacity(odom.len()), Vec::with_capacity(odom.len()));
     let mut quality = Vec::with_capacity(if has_quality { odom.len() } else { 0 });
     let mut sd = Vec::with_capacity(if has_sd { odom.len() } else { 0 });
@@ -858,21 +880,26 @@ fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceT
             j += 1;
         }
         // points[j] is the first at or after t.
-        let (px, py, q, var) = match (j.checked_sub(1).map(|k| &points[k]), points.get(j)) {
-            (_, Some(b)) if b.0 == t => (b.1, b.2, b.3, b.4),
+        let (px, py, q, var, yaw) = match (j.checked_sub(1).map(|k| &points[k]), points.get(j)) {
+            (_, Some(b)) if b.0 == t => (b.1, b.2, b.3, b.4, b.5),
             (Some(a), Some(b)) => {
                 let w = (t - a.0) as f64 / (b.0 - a.0) as f64;
                 let lerp = |u: f64, v: f64| u + (v - u) * w;
                 let var = a.4.zip(b.4).map(|(u, v)| lerp(u, v));
+                // The shorter way round between the two orientations.
+                let yaw = a.5.zip(b.5).map(|(u, v)| wrap_angle(u + wrap_angle(v - u) * w));
                 // The worse of the two fixes.
-                (lerp(a.1, b.1), lerp(a.2, b.2), a.3.zip(b.3).map(|(u, v)| u.min(v)), var)
+                (lerp(a.1, b.1), lerp(a.2, b.2), a.3.zip(b.3).map(|(u, v)| u.min(v)), var, yaw)
             }
-            (Some(a), None) => (a.1, a.2, a.3, a.4),
-            (None, Some(b)) => (b.1, b.2, b.3, b.4),
+            (Some(a), None) => (a.1, a.2, a.3, a.4, a.5),
+            (None, Some(b)) => (b.1, b.2, b.3, b.4, b.5),
             (None, None) => unreachable!("points is not empty"),
         };
         x.push(px);
         y.push(py);
+        if has_yaw {
+            heading.push(yaw.expect("checked"));
+        }
         if has_quality {
             quality.push(q.unwrap_or(0));
         }
@@ -888,7 +915,7 @@ fn reference_track(reference: Samples, odom: &[OdomSample]) -> Result<ReferenceT
         y,
         fix_quality: has_quality.then_some(quality),
         sd: has_sd.then_some(sd),
-        heading: None,
-        t: None,
+        heading: if has_yaw { Some(heading) } else { odom_headings },
+        t: Some(times.to_vec()),
     })
 }

@@ -32,6 +32,7 @@ async fn replay_resumes_after_a_disconnect_without_losing_or_repeating_steps() {
         models: vec![driftcast::model::ModelKind::Exact],
         initial_heading: heading,
         items_per_second: 0.0,
+        schedule: None,
         batch: 10,
         max_reconnects: 5,
         drop_after,
@@ -74,6 +75,7 @@ async fn paced_replay_takes_the_time_it_should() {
         models: vec![driftcast::model::ModelKind::Exact],
         initial_heading: 0.0,
         items_per_second: 40.0,
+        schedule: None,
         batch: 100,
         max_reconnects: 0,
         drop_after: None,
@@ -82,5 +84,46 @@ async fn paced_replay_takes_the_time_it_should() {
     // 20 items at 40 per second: the last is due after 0.475 s.
     assert!(s.seconds >= 0.45, "{}", s.seconds);
     assert_eq!(s.steps, 20);
+    app.stop().await;
+}
+
+#[tokio::test]
+async fn a_bag_replays_on_its_own_clock_and_sends_its_step_durations() {
+    let app = spawn_app().await;
+    let bag = std::fs::read(test_data("kitti-0001.mcap")).unwrap();
+    let options = BagOptions { odometry_topic: Some("/odom".into()), max_steps: 10_000, ..Default::default() };
+    let (mut t, _) = read_bag(&bag[..], &options).unwrap();
+    // The first 12 steps of the drive (about 1.2 s of stamps) at 4× speed.
+    let n = 12;
+    t.v.truncate(n);
+    t.theta.truncate(n);
+    t.beta.truncate(n);
+    let times = t.t.as_mut().unwrap();
+    times.truncate(n + 1);
+    let span = times[n] - times[0];
+    assert!(span > 1.0 && span < 1.3, "{span}");
+    let list = items(&t, 0.0, 0);
+    assert!(list.iter().all(|i| matches!(i, Item::Step { dt: Some(dt), .. } if *dt > 0.05 && *dt < 0.2)), "{list:?}");
+    let due = driftcast::replay::schedule(&list, t.t.as_ref().unwrap(), 4.0);
+    assert!((due[n - 1] - span / 4.0).abs() < 1e-12);
+    let config = ReplayConfig {
+        url: format!("ws://{}/v1/stream", app.addr),
+        vehicle_id: "clocked".into(),
+        // A speed noise density needs the step durations: the server has them or refuses.
+        noise: NoiseSpec { speed_noise_density: 0.05, ..Default::default() },
+        models: vec![driftcast::model::ModelKind::Exact],
+        initial_heading: 0.0,
+        items_per_second: 0.0,
+        schedule: Some(due),
+        batch: 100,
+        max_reconnects: 0,
+        drop_after: None,
+    };
+    let s = replay(&list, &config, |_, _| {}).await.unwrap();
+    assert!(s.seconds >= span / 4.0 - 0.01 && s.seconds < span, "{} s for {span} s at 4×", s.seconds);
+    assert_eq!(s.steps, n as u64);
+    // The server's variance grew by the density over the stamps' time: var_x > 0 with no other noise.
+    let m = s.last_moments.unwrap();
+    assert!(m["models"]["exact"]["var_x"].as_f64().unwrap() > 0.0, "{m}");
     app.stop().await;
 }
