@@ -350,6 +350,9 @@ pub struct HonestyArgs {
     pub min_distance: f64,
     #[arg(long, default_value_t = 5_000_000)]
     pub max_steps: usize,
+    /// For ROS 2 bags (MCAP, recognised by their magic; --format is then ignored).
+    #[command(flatten)]
+    pub bag: crate::replay::BagArgs,
 }
 
 impl HonestyArgs {
@@ -357,7 +360,11 @@ impl HonestyArgs {
         self.files
             .iter()
             .map(|path| {
-                let trajectory = read_trajectory(path, self.format, None, self.max_steps)?;
+                let trajectory = if crate::replay::is_mcap_file(path) {
+                    self.bag.read(path, self.max_steps)?
+                } else {
+                    read_trajectory(path, self.format, None, self.max_steps)?
+                };
                 let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
                 crate::honesty::Drive::from_trajectory(name, trajectory, self.rate_hz, "")
                     .map_err(|e| format!("{}: {}", path.display(), e.message))

@@ -141,3 +141,27 @@ fn calibrate_writes_noise_that_evaluate_reads_back() {
         String::from_utf8_lossy(&out.stderr)
     );
 }
+
+#[test]
+fn calibrate_reads_a_bag_like_its_kitti_drive() {
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let bag = test_data("kitti-0001.mcap");
+    let kitti = driftcast(&["calibrate", drive.to_str().unwrap(), "--window-lengths", "2,5"]);
+    let topics = ["--odometry-topic", "/odom", "--reference-topic", "/gps/fix"];
+    let mut args = vec!["calibrate", bag.to_str().unwrap(), "--window-lengths", "2,5"];
+    args.extend(topics);
+    let out = driftcast(&args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let (a, b): (serde_json::Value, serde_json::Value) =
+        (serde_json::from_slice(&out.stdout).unwrap(), serde_json::from_slice(&kitti.stdout).unwrap());
+    assert_eq!(a["windows"], b["windows"]);
+    for (name, x) in a["noise"].as_object().unwrap() {
+        let (x, y) = (x.as_f64().unwrap_or(0.0), b["noise"][name].as_f64().unwrap_or(0.0));
+        assert!((x - y).abs() <= 1e-6 * (1.0 + y.abs()), "{name}: {x} vs {y}");
+    }
+    // An unresolvable topic names the flag and lists the bag.
+    let out = driftcast(&["evaluate", bag.to_str().unwrap(), "--odometry-topic", "/nope"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--odometry-topic") && err.contains("/wheel/twist"), "{err}");
+}
