@@ -2,7 +2,10 @@
 //!
 //! The file is read in one streaming pass over its records with the `mcap` crate's sans-io
 //! [`LinearReader`](::mcap::sans_io::LinearReader): chunks (uncompressed, zstd or lz4) are
-//! decompressed one at a time, so the reader holds one chunk, not the file. Messages are CDR
+//! decompressed one at a time, so the reader holds one chunk, not the file (the CLI streams
+//! the file from disk; a request body is bounded by the body limit). What grows with the bag is
+//! only the reduced samples of the topics in use (about 100 bytes per odometry message, the
+//! size of the trajectory made from them); other topics are counted, not kept. Messages are CDR
 //! (see [`super::cdr`]) and are reduced on the fly to the few numbers a step needs. The summary
 //! and indexes are not needed: a bag written without them, or cut short by a crash, is read up to
 //! its last whole record (and reported as `truncated`).
