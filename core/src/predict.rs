@@ -369,55 +369,66 @@ pub fn default_confidence() -> f64 {
     0.95
 }
 
-/// The options fields of a request, validated; pointers are relative to the request body.
-#[allow(clippy::too_many_arguments)]
-pub fn options_from_fields(
-    noise: NoiseSpec,
-    models: Vec<ModelKind>,
-    input: InputKind,
-    initial_heading: Option<f64>,
-    initial_heading_sd: f64,
-    every: usize,
-    confidence: f64,
-) -> Result<PredictionOptions, FieldError> {
-    noise.validate().map_err(|e| e.under("/noise"))?;
-    validate_models(&models).map_err(|e| e.under("/models"))?;
-    if let Some(h) = initial_heading {
-        if !h.is_finite() {
-            return Err(FieldError::new("/initial_heading", "must be a finite number"));
+/// The options a request states besides its trajectory, as sent: the same fields in a
+/// prediction, a job, the stream's `start` and on the command line. They become
+/// [`PredictionOptions`] only through `TryFrom`, which validates each field once (pointers are
+/// relative to the request body), so every entry point refuses the same values the same way.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RequestedOptions {
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub input: InputKind,
+    pub initial_heading: Option<f64>,
+    pub initial_heading_sd: f64,
+    pub every: usize,
+    pub confidence: f64,
+}
+
+impl TryFrom<RequestedOptions> for PredictionOptions {
+    type Error = FieldError;
+
+    fn try_from(requested: RequestedOptions) -> Result<Self, FieldError> {
+        let RequestedOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence } =
+            requested;
+        noise.validate().map_err(|e| e.under("/noise"))?;
+        validate_models(&models).map_err(|e| e.under("/models"))?;
+        if let Some(h) = initial_heading {
+            if !h.is_finite() {
+                return Err(FieldError::new("/initial_heading", "must be a finite number"));
+            }
         }
+        check_sd("/initial_heading_sd", initial_heading_sd)?;
+        if every == 0 {
+            return Err(FieldError::new("/every", "must be at least 1"));
+        }
+        if !(confidence > 0.0 && confidence < 1.0) {
+            return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
+        }
+        Ok(PredictionOptions {
+            noise,
+            models,
+            input,
+            initial_heading,
+            initial_heading_sd,
+            every,
+            confidence,
+            localization: LocalizationThresholds::default(),
+        })
     }
-    check_sd("/initial_heading_sd", initial_heading_sd)?;
-    if every == 0 {
-        return Err(FieldError::new("/every", "must be at least 1"));
-    }
-    if !(confidence > 0.0 && confidence < 1.0) {
-        return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
-    }
-    Ok(PredictionOptions {
-        noise,
-        models,
-        input,
-        initial_heading,
-        initial_heading_sd,
-        every,
-        confidence,
-        localization: LocalizationThresholds::default(),
-    })
 }
 
 impl PredictionRequest {
     /// Validate everything; `max_steps` bounds the trajectory.
     pub fn into_parts(self, max_steps: usize) -> Result<(Trajectory, PredictionOptions), FieldError> {
-        let options = options_from_fields(
-            self.noise,
-            self.models,
-            self.input,
-            self.initial_heading,
-            self.initial_heading_sd,
-            self.every,
-            self.confidence,
-        )?;
+        let options = PredictionOptions::try_from(RequestedOptions {
+            noise: self.noise,
+            models: self.models,
+            input: self.input,
+            initial_heading: self.initial_heading,
+            initial_heading_sd: self.initial_heading_sd,
+            every: self.every,
+            confidence: self.confidence,
+        })?;
         let localization = self.localization.thresholds().map_err(|e| e.under("/localization"))?;
         let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
         resolve_noise(&options.noise, &trajectory).map_err(|e| e.under("/noise"))?;

@@ -10,7 +10,7 @@ pub mod replay;
 use crate::config::ServeConfig;
 use crate::formats::{self, Format};
 use crate::model::{Distribution, InputKind, ModelKind};
-use crate::predict::{self, options_from_fields, predict, NoiseSpec, Prediction};
+use crate::predict::{self, predict, NoiseSpec, Prediction, PredictionOptions, RequestedOptions};
 
 /// driftcast — exact dead-reckoning error moments.
 #[derive(Debug, Parser)]
@@ -237,15 +237,15 @@ pub fn run_healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
 /// `driftcast predict`.
 pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
     let noise = args.noise.spec(args.distribution);
-    let options = options_from_fields(
+    let options = PredictionOptions::try_from(RequestedOptions {
         noise,
-        args.models,
-        args.input,
-        args.initial_heading,
-        args.initial_heading_sd,
-        args.every,
-        args.confidence,
-    )
+        models: args.models,
+        input: args.input,
+        initial_heading: args.initial_heading,
+        initial_heading_sd: args.initial_heading_sd,
+        every: args.every,
+        confidence: args.confidence,
+    })
     .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
     let trajectory = if crate::cli::replay::is_mcap_file(&args.file) {
         args.bag.read(&args.file, args.max_steps)?

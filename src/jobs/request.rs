@@ -5,7 +5,7 @@ use serde::{Deserialize, Serialize};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::Trajectory;
 use crate::model::{InputKind, ModelKind};
-use crate::predict::{default_confidence, default_every, options_from_fields, NoiseSpec, PredictionOptions};
+use crate::predict::{default_confidence, default_every, NoiseSpec, PredictionOptions, RequestedOptions};
 
 /// The body of `POST /v1/jobs`: a prediction request's fields plus the Monte Carlo set-up.
 /// The trajectory is the true path; each run adds noise to it and dead-reckons.
@@ -130,15 +130,15 @@ pub struct JobLimits {
 impl JobRequest {
     /// Validate and resolve defaults (a missing seed is drawn here, so it can be returned).
     pub fn into_spec(self, limits: &JobLimits) -> Result<JobSpec, FieldError> {
-        let options = options_from_fields(
-            self.noise,
-            self.models,
-            InputKind::Reference,
-            self.initial_heading,
-            self.initial_heading_sd,
-            self.every,
-            self.confidence,
-        )?;
+        let options = PredictionOptions::try_from(RequestedOptions {
+            noise: self.noise,
+            models: self.models,
+            input: InputKind::Reference,
+            initial_heading: self.initial_heading,
+            initial_heading_sd: self.initial_heading_sd,
+            every: self.every,
+            confidence: self.confidence,
+        })?;
         if self.runs < 2 {
             return Err(FieldError::new("/runs", "at least 2 runs are needed for a variance"));
         }

@@ -14,7 +14,7 @@ use crate::model::{
     DeadReckoner, InputKind, Level, LocalizationThresholds, ModelConfig, ModelKind, MomentModel, Moments, Origin,
     Propagator, Step, StepNoise,
 };
-use crate::predict::{check_sd, localization_check, options_from_fields, NoiseSpec};
+use crate::predict::{check_sd, localization_check, NoiseSpec, PredictionOptions, RequestedOptions};
 
 use super::protocol::{
     AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixMessage, LocalizationAlertMessage, ModelMoments,
@@ -50,15 +50,15 @@ impl SessionConfig {
     /// relative to the message.
     pub fn from_start(start: &StartMessage) -> Result<Self, FieldError> {
         validate_vehicle_id(&start.vehicle_id)?;
-        let options = options_from_fields(
-            start.noise,
-            start.models.clone(),
-            start.input,
-            start.initial_heading,
-            start.initial_heading_sd,
-            start.report_every,
-            start.confidence,
-        )
+        let options = PredictionOptions::try_from(RequestedOptions {
+            noise: start.noise,
+            models: start.models.clone(),
+            input: start.input,
+            initial_heading: start.initial_heading,
+            initial_heading_sd: start.initial_heading_sd,
+            every: start.report_every,
+            confidence: start.confidence,
+        })
         .map_err(|mut e| {
             // The prediction request calls it `every`; the stream says what it reports.
             if e.pointer == "/every" {
