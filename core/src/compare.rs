@@ -147,7 +147,8 @@ fn times(x: f64) -> String {
 }
 
 /// The result of a finished job, columnar like `/v1/predictions`.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct JobResult {
     /// Reported 1-based steps.
     pub step: Vec<usize>,
@@ -166,7 +167,8 @@ pub struct JobResult {
 }
 
 /// A model's predictions averaged over runs of measured input, and how they compare.
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct MeasuredEvaluationSeries {
     pub mean_x: Vec<f64>,
     pub mean_y: Vec<f64>,
