@@ -380,7 +380,7 @@ pub struct ModelMoments {
     pub var_y: f64,
     /// null for the paper's model, which has no cross term.
     pub cov_xy: Option<f64>,
-    pub ellipse: EllipseAxes,
+    pub ellipse: Ellipse,
     /// Autoware-style sizes at the nominal heading.
     pub localization: LocalizationMoments,
 }
@@ -393,26 +393,9 @@ impl ModelMoments {
             var_x: m.var_x,
             var_y: m.var_y,
             cov_xy: m.cov_xy,
-            ellipse: m.ellipse(confidence).into(),
+            ellipse: m.ellipse(confidence),
             localization: LocalizationMoments::new(m, heading, localization),
         }
-    }
-}
-
-/// The error ellipse at the session's confidence.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
-pub struct EllipseAxes {
-    /// Semi-major axis (m).
-    pub semi_major: f64,
-    /// Semi-minor axis (m).
-    pub semi_minor: f64,
-    /// Angle of the major axis from +x (rad).
-    pub orientation: f64,
-}
-
-impl From<Ellipse> for EllipseAxes {
-    fn from(e: Ellipse) -> Self {
-        Self { semi_major: e.semi_major, semi_minor: e.semi_minor, orientation: e.orientation }
     }
 }
 

@@ -13,11 +13,20 @@
 
 use serde::Serialize;
 
-/// Semi-axes (m) and orientation (rad, of the major axis from +x, in (−π/2, π/2]).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// Semi-axes (m) and orientation (rad, of the major axis from +x, in (−π/2, π/2]). The one
+/// ellipse type from the model to the stream's wire (named `EllipseAxes` there).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize)]
+#[cfg_attr(
+    feature = "openapi",
+    derive(utoipa::ToSchema),
+    schema(as = EllipseAxes, description = "The error ellipse at the session's confidence.")
+)]
 pub struct Ellipse {
+    /// Semi-major axis (m).
     pub semi_major: f64,
+    /// Semi-minor axis (m).
     pub semi_minor: f64,
+    /// Angle of the major axis from +x (rad).
     pub orientation: f64,
 }
 
