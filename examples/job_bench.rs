@@ -12,47 +12,12 @@
 
 use std::time::{Duration, Instant};
 
-use driftcast::formats::Trajectory;
 use driftcast::model::StepNoise;
 use driftcast::sim::{McOutcome, McSetup, MonteCarloEngine, RunControl};
 use serde_json::{json, Value};
 
 const DEFAULT_OXTS: &str = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
 const SEED: u64 = 2027;
-
-/// `mc_bench`'s reader (v = |(vf, vl)|·dt, theta = wrapped yaw difference, beta = atan2(vl, vf)),
-/// so that both benches see the same steps.
-fn read_kitti_steps(dir: &str) -> Trajectory {
-    let seconds_of_day = |line: &str| {
-        let time = line.split_whitespace().nth(1).expect("date and time");
-        let mut parts = time.split(':').map(|p| p.parse::<f64>().expect("number"));
-        let (h, m, s) = (parts.next().unwrap(), parts.next().unwrap(), parts.next().unwrap());
-        3600.0 * h + 60.0 * m + s
-    };
-    let stamps: Vec<f64> = std::fs::read_to_string(format!("{dir}/timestamps.txt"))
-        .expect("timestamps.txt")
-        .lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(seconds_of_day)
-        .collect();
-    let frames: Vec<Vec<f64>> = (0..stamps.len())
-        .map(|i| {
-            let text = std::fs::read_to_string(format!("{dir}/data/{i:010}.txt")).expect("frame");
-            text.split_whitespace().map(|x| x.parse().expect("number")).collect()
-        })
-        .collect();
-    let (yaw, vf, vl) = (5, 8, 9);
-    let mut traj = Trajectory { initial_heading: Some(frames[0][yaw]), ..Default::default() };
-    for i in 1..frames.len() {
-        let dt = stamps[i] - stamps[i - 1];
-        let (f, prev) = (&frames[i], &frames[i - 1]);
-        let dyaw = f[yaw] - prev[yaw];
-        traj.v.push(f[vf].hypot(f[vl]) * dt);
-        traj.theta.push(dyaw.sin().atan2(dyaw.cos()));
-        traj.beta.push(f[vl].atan2(f[vf]));
-    }
-    traj
-}
 
 /// CPU seconds (user + system) of this process so far, from /proc/self/stat (1/100 s ticks).
 fn cpu_seconds() -> f64 {
@@ -77,7 +42,8 @@ async fn main() {
     let args: Vec<String> = std::env::args().collect();
     let runs: u64 = args.get(1).map_or(1_000_000, |s| s.parse().expect("runs"));
     let dir = args.get(2).map_or(DEFAULT_OXTS, String::as_str);
-    let traj = read_kitti_steps(dir);
+    // The project's own KITTI reader (formats::kitti_oxts), as the API would read the drive.
+    let traj = driftcast::formats::kitti_oxts::read_drive_dir(std::path::Path::new(dir)).expect("a KITTI drive folder");
     let noise = StepNoise { sigma_v: 0.01, sigma_theta: 0.0005, sigma_beta: 0.005 };
     println!("KITTI {dir}: {} steps; paper sigmas; {runs} runs; seed {SEED}; every step reported", traj.len());
 
