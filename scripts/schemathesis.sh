@@ -14,7 +14,7 @@
 # The WebSocket endpoints stay included: a plain GET on them must get the documented 426 problem.
 #
 # Knobs: VENV, ST_MAX_EXAMPLES (per operation and phase, default 100), ST_SEED (default 1),
-# ST_WORKERS (default 2), CARGO_TARGET_DIR.
+# ST_WORKERS (default 1, see below), CARGO_TARGET_DIR.
 set -euo pipefail
 
 cd "$(dirname "$0")/.."
@@ -22,7 +22,11 @@ ST_VERSION=4.32.5
 VENV=${VENV:-.venv-schemathesis}
 MAX_EXAMPLES=${ST_MAX_EXAMPLES:-100}
 SEED=${ST_SEED:-1}
-WORKERS=${ST_WORKERS:-2}
+# One worker: schemathesis runs its workers as threads, and CPython 3.11 before 3.11.8 keeps the
+# AST builder's recursion depth in interpreter-wide state (python/cpython#106905), so two threads
+# compiling lambda sources at once (hypothesis describes strategies that way) can crash the run
+# with "SystemError: AST constructor recursion depth mismatch", as a CI run on 3.11.7 did.
+WORKERS=${ST_WORKERS:-1}
 TARGET=${CARGO_TARGET_DIR:-target}
 
 if ! "$VENV/bin/schemathesis" --version 2>/dev/null | grep -qF "$ST_VERSION"; then
