@@ -33,6 +33,13 @@ channels:
       within the session TTL resumes; a second connection for a connected vehicle takes it over
       (the old one closes with 4000). Close codes: 1001 idle or shutting down, 1003 binary frame,
       1007 invalid UTF-8, 1008 slow reader, 1009 message too big, 1013 too many sessions.
+      Live honesty (docs/math.md §8): every `fix` is answered by a `fix_ack` before the moments
+      that restart from it. From the second fix on (the first places the nominal pose) and when
+      steps came since the last fix, it scores the dead-reckoned error the fix reveals against
+      each model's covariance plus the fix's own `cov`, and carries each model's running coverage
+      of the vehicle's fixes at the session's `confidence`; a `miscalibrated` alert is sent when
+      the lead model's count of fixes inside leaves the band an honest model stays in with 95 %
+      probability (exact binomial), and again when it returns.
     messages:
       start: {$ref: '#/components/messages/start'}
       step: {$ref: '#/components/messages/step'}
@@ -43,6 +50,8 @@ channels:
       ack: {$ref: '#/components/messages/ack'}
       alert: {$ref: '#/components/messages/alert'}
       localization_alert: {$ref: '#/components/messages/localization_alert'}
+      fix_ack: {$ref: '#/components/messages/fix_ack'}
+      miscalibrated: {$ref: '#/components/messages/miscalibrated'}
       error: {$ref: '#/components/messages/error'}
   jobEvents:
     address: /v1/jobs/{id}/events
@@ -88,6 +97,7 @@ operations:
         - {$ref: '#/channels/stream/messages/started'}
         - {$ref: '#/channels/stream/messages/moments'}
         - {$ref: '#/channels/stream/messages/ack'}
+        - {$ref: '#/channels/stream/messages/fix_ack'}
         - {$ref: '#/channels/stream/messages/error'}
   sendStreamAlert:
     action: send
@@ -105,6 +115,16 @@ operations:
     channel: {$ref: '#/channels/stream'}
     messages:
       - {$ref: '#/channels/stream/messages/localization_alert'}
+  sendStreamMiscalibrated:
+    action: send
+    title: The server warns that a vehicle's noise model no longer holds its fixes
+    description: |
+      Sent at a fix when the lead model's coverage of the scored fixes leaves its honest band
+      (`miscalibrated: true`), and at the fix where it comes back (`false`). The test is repeated
+      at every fix, so over a long session an honest model crosses the band now and then.
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/miscalibrated'}
   sendJobEvents:
     action: send
     title: The server pushes a job's progress
@@ -242,6 +262,32 @@ components:
             properties:
               type:
                 const: localization_alert
+    fix_ack:
+      name: fix_ack
+      title: Fix acknowledgement
+      summary: What a fix revealed - the dead-reckoned error and each model's score and coverage.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/FixAckMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: fix_ack
+    miscalibrated:
+      name: miscalibrated
+      title: Miscalibrated
+      summary: The lead model's coverage of the fixes left (or re-entered) its honest band.
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/MiscalibratedMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: miscalibrated
     error:
       name: error
       title: Error

@@ -13,6 +13,8 @@
 //! | `driftcast_jobs_queued`, `driftcast_jobs_running` | gauge | |
 //! | `driftcast_mc_sample_steps_per_second` | gauge | |
 //! | `driftcast_job_store_bytes` | gauge | |
+//! | `driftcast_stream_fixes_scored_total` | counter | `inside` (`true`, `false`): the lead model's ellipse held the fix |
+//! | `driftcast_stream_miscalibrated_total` | counter | `state` (`raised`, `cleared`) |
 //! | `driftcast_build_info` | gauge (1) | `version` |
 
 use std::sync::OnceLock;
@@ -35,6 +37,8 @@ const JOBS_RUNNING: &str = "driftcast_jobs_running";
 const MC_RATE: &str = "driftcast_mc_sample_steps_per_second";
 const BUILD_INFO: &str = "driftcast_build_info";
 const STORE_BYTES: &str = "driftcast_job_store_bytes";
+const FIXES_SCORED: &str = "driftcast_stream_fixes_scored_total";
+const MISCALIBRATED: &str = "driftcast_stream_miscalibrated_total";
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
@@ -80,7 +84,19 @@ fn describe() {
     describe_gauge!(JOBS_RUNNING, "Jobs running now");
     describe_gauge!(MC_RATE, "Monte Carlo speed of the latest running job, in sample-steps per second");
     describe_gauge!(BUILD_INFO, "Always 1; the labels tell the build");
+    describe_counter!(FIXES_SCORED, "Stream fixes scored against the lead model's ellipse, by whether it held the fix");
+    describe_counter!(MISCALIBRATED, "Stream miscalibrated alerts, raised and cleared");
     describe_gauge!(STORE_BYTES, Unit::Bytes, "Size of the job store (SQLite pages in use)");
+}
+
+/// A stream fix scored against the lead model (docs/math.md §8).
+pub fn fix_scored(inside: bool) {
+    counter!(FIXES_SCORED, "inside" => if inside { "true" } else { "false" }).increment(1);
+}
+
+/// A vehicle's lead model became miscalibrated (`true`) or honest again.
+pub fn miscalibration(miscalibrated: bool) {
+    counter!(MISCALIBRATED, "state" => if miscalibrated { "raised" } else { "cleared" }).increment(1);
 }
 
 /// Trajectory steps taken in by `source` (`"predictions"`, `"stream"`).

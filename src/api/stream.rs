@@ -244,7 +244,23 @@ impl Connection {
         let steps = match message {
             ClientMessage::Step(m) => s.step(&m, &mut self.out).map(|()| true)?,
             ClientMessage::Steps(m) => s.steps(m, self.config.stream_max_batch, &mut self.out).map(|()| true)?,
-            ClientMessage::Fix(m) => s.fix(&m, &mut self.out).map(|()| false)?,
+            ClientMessage::Fix(m) => {
+                let replies = self.out.len();
+                s.fix(&m, &mut self.out)?;
+                for reply in &self.out[replies..] {
+                    match reply {
+                        ServerMessage::FixAck(ack) => {
+                            let lead = s.lead_moments().0;
+                            if let Some(score) = ack.models.get(&lead).and_then(|m| m.score) {
+                                crate::telemetry::fix_scored(score.inside);
+                            }
+                        }
+                        ServerMessage::Miscalibrated(m) => crate::telemetry::miscalibration(m.miscalibrated),
+                        _ => {}
+                    }
+                }
+                false
+            }
             ClientMessage::Start(_) => false, // answered above
         };
         if steps {

@@ -188,6 +188,8 @@ pub struct ReplaySummary {
     pub alerts: u64,
     /// The server's last moments message.
     pub last_moments: Option<Value>,
+    /// The server's last `fix_ack`: each model's coverage of the fixes (docs/math.md §8).
+    pub last_fix_ack: Option<Value>,
     pub seconds: f64,
 }
 
@@ -357,7 +359,8 @@ pub async fn replay(
                                     summary.duplicates += 1;
                                 }
                             }
-                            Some("alert") | Some("localization_alert") => summary.alerts += 1,
+                            Some("alert") | Some("localization_alert") | Some("miscalibrated") => summary.alerts += 1,
+                            Some("fix_ack") => summary.last_fix_ack = Some(v),
                             Some("error") if v["code"] == "seq_gap" => {
                                 // Resume where the server says.
                                 at = v["expected"].as_u64().map_or(at, |s| (s - 1) as usize);
@@ -474,6 +477,22 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
                 mm["localization"]["lateral"],
                 mm["localization"]["long_radius_level"],
                 mm["localization"]["lateral_level"]
+            );
+        }
+    }
+    if let Some(ack) = &summary.last_fix_ack {
+        for (model, score) in ack["models"].as_object().into_iter().flatten() {
+            let c = &score["coverage"];
+            println!(
+                "  {model}: {} of {} scored fixes inside the {} ellipse (an honest model: {:.2}–{:.2} of them), \
+                 mean NEES {} (honest: 2){}",
+                c["inside"],
+                c["fixes"],
+                c["confidence"],
+                c["honest_band"][0].as_f64().unwrap_or(0.0),
+                c["honest_band"][1].as_f64().unwrap_or(1.0),
+                c["mean_nees"],
+                if c["miscalibrated"] == true { "; MISCALIBRATED" } else { "" }
             );
         }
     }

@@ -11,6 +11,7 @@ use serde::de::value::MapAccessDeserializer;
 use serde::de::{DeserializeSeed, Deserializer, IgnoredAny, MapAccess, Visitor};
 use serde::{Deserialize, Serialize};
 
+use crate::honesty::{CoverageSummary, FixScore};
 use crate::model::{Ellipse, InputKind, LocalizationThresholds, ModelKind, Moments};
 use crate::predict::{
     default_confidence, default_every, default_models, DiagnosticLevel, LocalizationMoments, LocalizationSpec,
@@ -29,6 +30,8 @@ pub enum ClientMessage {
 }
 
 /// A client message read by its `type` tag, or why its tag is refused.
+// One lives per message on the hot path: boxing the large variant would cost an allocation each.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Parsed {
     Message(ClientMessage),
@@ -156,6 +159,8 @@ pub enum ServerMessage {
     Ack(AckMessage),
     Alert(AlertMessage),
     LocalizationAlert(LocalizationAlertMessage),
+    FixAck(FixAckMessage),
+    Miscalibrated(MiscalibratedMessage),
     Error(ErrorMessage),
 }
 
@@ -208,6 +213,12 @@ pub struct StartMessage {
     #[serde(default)]
     #[schema(exclusive_minimum = 0.0, example = 10.0)]
     pub rate_hz: Option<f64>,
+    /// Longest time (s) expected between fixes (or from the start to the first): the exact
+    /// model sizes its quadrature of the yaw-rate bias for it (docs/math.md §7.4). Default one
+    /// hour; a shorter horizon makes each step cheaper when `yaw_rate_bias_sd` is set.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0, maximum = 604800.0, example = 60.0)]
+    pub horizon_s: Option<f64>,
 }
 
 /// The schema of a client message's `type` tag: the one value it may have. The struct's schema
@@ -444,6 +455,38 @@ pub struct LocalizationAlertMessage {
     /// Size lateral to the nominal heading (m) and its level.
     pub lateral: f64,
     pub lateral_level: DiagnosticLevel,
+}
+
+/// What a fix revealed, sent before the moments that restart from it: a fix measures the truth,
+/// so the dead-reckoned error it shows scores the prediction each model made (docs/math.md §8).
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct FixAckMessage {
+    /// The fix's seq.
+    pub seq: u64,
+    /// Dead-reckoned minus fixed position (m). Null, and nothing scored, for the session's first
+    /// fix (it places the nominal pose, which starts at an arbitrary origin) and for a fix with
+    /// no step since the last one.
+    pub error: Option<[f64; 2]>,
+    pub models: BTreeMap<ModelKind, FixModelScore>,
+}
+
+/// One model's score at a fix and its running coverage over the vehicle's fixes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct FixModelScore {
+    /// Null when the fix was not scored (see `error`).
+    pub score: Option<FixScore>,
+    pub coverage: CoverageSummary,
+}
+
+/// The lead model's coverage of the fixes left the band an honest model stays in with 95 %
+/// probability (`miscalibrated: true`), or came back into it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct MiscalibratedMessage {
+    /// The fix at which it changed.
+    pub seq: u64,
+    pub model: ModelKind,
+    pub miscalibrated: bool,
+    pub coverage: CoverageSummary,
 }
 
 /// A message was refused; nothing of it was applied and the session goes on.

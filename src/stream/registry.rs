@@ -18,6 +18,7 @@ use serde::Serialize;
 use tokio::sync::{oneshot, watch};
 
 use super::session::{SessionConfig, StreamSession};
+use crate::honesty::CoverageSummary;
 use crate::model::ModelKind;
 use crate::predict::LocalizationMoments;
 
@@ -238,6 +239,8 @@ pub struct VehicleView {
     /// Present when the session has an alert: whether the radius is exceeded.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub alert_exceeded: Option<bool>,
+    /// The lead model's coverage of the vehicle's fixes (docs/math.md §8).
+    pub honesty: CoverageSummary,
 }
 
 /// The lead model's moments (exact, or the first model listed).
@@ -276,11 +279,14 @@ impl VehicleView {
                 localization: LocalizationMoments::new(&m, s.nominal().heading, &s.config().localization),
             },
             alert_exceeded: s.alert_exceeded(),
+            honesty: s.lead_coverage(),
         }
     }
 }
 
 /// What `GET /v1/vehicles/events` pushes.
+// Nearly every event is a `Vehicle` update, so boxing it would allocate for the common case.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum FleetEvent {

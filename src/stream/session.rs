@@ -10,6 +10,7 @@ use std::collections::BTreeMap;
 
 use crate::formats::json::{validate as validate_columns, FieldError};
 use crate::formats::{StepSigmas, Trajectory};
+use crate::honesty::{CoverageSummary, FixCoverage};
 use crate::model::{
     DeadReckoner, InputKind, Level, LocalizationThresholds, ModelConfig, ModelKind, MomentModel, Moments, Origin,
     Propagator, Step, StepNoise,
@@ -17,14 +18,18 @@ use crate::model::{
 use crate::predict::{check_sd, localization_check, NoiseSpec, PredictionOptions, RequestedOptions};
 
 use super::protocol::{
-    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixMessage, LocalizationAlertMessage, ModelMoments,
-    MomentsMessage, NominalPose, ServerMessage, StartMessage, StepMessage, StepsMessage,
+    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixAckMessage, FixMessage, FixModelScore,
+    LocalizationAlertMessage, MiscalibratedMessage, ModelMoments, MomentsMessage, NominalPose, ServerMessage,
+    StartMessage, StepMessage, StepsMessage,
 };
 
 /// Longest accepted `vehicle_id`, in characters.
 pub const MAX_VEHICLE_ID_CHARS: usize = 128;
 /// Longest accepted alert forecast horizon, in steps.
 pub const MAX_FORECAST_HORIZON: u64 = 100_000;
+/// Longest accepted `horizon_s` (a week): past it the exact model's quadrature bound is void
+/// for any yaw-rate bias sd worth modelling (docs/math.md §7.4).
+pub const MAX_HORIZON_S: f64 = 7.0 * 24.0 * 3600.0;
 
 /// A session's configuration: the validated fields of its `start` message.
 #[derive(Debug, Clone, PartialEq)]
@@ -43,6 +48,8 @@ pub struct SessionConfig {
     pub localization_alert: bool,
     /// Duration of steps that carry no time of their own (1 / `rate_hz`).
     pub rate_hz: Option<f64>,
+    /// Longest expected time between fixes (s); 0: one hour (docs/math.md §7.4).
+    pub horizon_s: f64,
 }
 
 impl SessionConfig {
@@ -76,6 +83,16 @@ impl SessionConfig {
         if let Some(rate) = start.rate_hz {
             crate::formats::times_from_rate(rate, 0).map_err(|m| FieldError::new("/rate_hz", m))?;
         }
+        let horizon_s = match start.horizon_s {
+            None => 0.0,
+            Some(h) if h > 0.0 && h <= MAX_HORIZON_S => h,
+            Some(_) => {
+                return Err(FieldError::new(
+                    "/horizon_s",
+                    format!("must be above 0 and at most {MAX_HORIZON_S} s (a week)"),
+                ))
+            }
+        };
         Ok(Self {
             noise: options.noise,
             models: options.models,
@@ -88,6 +105,7 @@ impl SessionConfig {
             localization,
             localization_alert: start.localization.is_some(),
             rate_hz: start.rate_hz,
+            horizon_s,
         })
     }
 
@@ -100,7 +118,7 @@ impl SessionConfig {
                 heading_sd: self.initial_heading_sd,
                 position_cov: [[0.0; 2]; 2],
             },
-            systematic: self.noise.systematic(),
+            systematic: crate::model::Systematic { horizon_s: self.horizon_s, ..self.noise.systematic() },
         }
     }
 
@@ -214,6 +232,17 @@ pub struct StreamSession {
     in_batch: bool,
     /// The lead model's last localization levels (long radius, lateral).
     localization_levels: (Level, Level),
+    /// Live honesty (docs/math.md §8): each model's coverage of the fixes, aligned with
+    /// `propagators`.
+    coverage: Vec<FixCoverage>,
+    /// Whether a fix has placed the nominal pose in the fixes' frame: before the first, the
+    /// nominal starts at an arbitrary (0, 0), so a fix measures nothing.
+    anchored: bool,
+    /// Steps applied since the last origin (start or fix): a fix right after another has
+    /// nothing dead-reckoned to score.
+    steps_since_origin: u64,
+    /// The lead model's last announced miscalibration.
+    miscalibrated: bool,
     /// Set by the owner of the clock (the connection), read by the fleet view.
     pub updated_unix_ms: u64,
     /// Fleet-wide change counter at this session's last change (see the registry).
@@ -225,6 +254,7 @@ impl StreamSession {
         let model_config = config.model_config();
         let propagators = config.models.iter().map(|&kind| Propagator::new(kind, &model_config)).collect();
         let nominal = DeadReckoner::new(0.0, 0.0, config.initial_heading);
+        let coverage = vec![FixCoverage::new(config.confidence); config.models.len()];
         Self {
             id,
             vehicle_id,
@@ -236,6 +266,10 @@ impl StreamSession {
             alert: AlertState::default(),
             in_batch: false,
             localization_levels: (Level::Ok, Level::Ok),
+            coverage,
+            anchored: false,
+            steps_since_origin: 0,
+            miscalibrated: false,
             updated_unix_ms: 0,
             version: 0,
         }
@@ -255,6 +289,11 @@ impl StreamSession {
 
     pub fn last_seq(&self) -> u64 {
         self.last_seq
+    }
+
+    /// The lead model's coverage of the fixes so far (docs/math.md §8).
+    pub fn lead_coverage(&self) -> CoverageSummary {
+        self.coverage[self.config.lead_model()].summary()
     }
 
     pub fn alert_exceeded(&self) -> Option<bool> {
@@ -412,11 +451,15 @@ impl StreamSession {
             self.duplicate(out);
             return Ok(());
         }
+        out.push(self.score_fix(m));
+        self.check_miscalibration(m.seq, out);
         let origin = Origin { heading: m.heading, heading_sd: m.heading_sd, position_cov: m.cov };
         for p in &mut self.propagators {
             p.reset(&origin);
         }
         self.nominal = DeadReckoner::new(m.x, m.y, m.heading);
+        self.anchored = true;
+        self.steps_since_origin = 0;
         self.last_seq = m.seq;
         self.alert.forecast = None;
         self.check_alert(out);
@@ -427,6 +470,41 @@ impl StreamSession {
         Ok(())
     }
 
+    /// The fix as a measurement of the truth, before it resets anything: the dead-reckoned
+    /// error it reveals, scored against each model's moments plus the fix's own covariance
+    /// (docs/math.md §8). Unscored before the first fix and right after another.
+    fn score_fix(&mut self, m: &FixMessage) -> ServerMessage {
+        let scored = self.anchored && self.steps_since_origin > 0;
+        let error = scored.then_some([self.nominal.x - m.x, self.nominal.y - m.y]);
+        let models = self
+            .propagators
+            .iter()
+            .zip(&mut self.coverage)
+            .map(|(p, coverage)| {
+                let score = error.map(|e| coverage.record(e, &p.moments(), &m.cov));
+                (p.kind(), FixModelScore { score, coverage: coverage.summary() })
+            })
+            .collect();
+        ServerMessage::FixAck(FixAckMessage { seq: m.seq, error, models })
+    }
+
+    /// Emit a `miscalibrated` alert when the lead model's coverage leaves its honest band, or
+    /// comes back into it.
+    fn check_miscalibration(&mut self, seq: u64, out: &mut Vec<ServerMessage>) {
+        let lead = self.config.lead_model();
+        let coverage = self.coverage[lead].summary();
+        if coverage.miscalibrated == self.miscalibrated {
+            return;
+        }
+        self.miscalibrated = coverage.miscalibrated;
+        out.push(ServerMessage::Miscalibrated(MiscalibratedMessage {
+            seq,
+            model: self.propagators[lead].kind(),
+            miscalibrated: coverage.miscalibrated,
+            coverage,
+        }));
+    }
+
     /// Apply one admitted step; returns whether a moments reply was pushed for it.
     #[inline]
     fn advance(&mut self, step: &Step, noise: &StepNoise, out: &mut Vec<ServerMessage>) -> bool {
@@ -435,6 +513,7 @@ impl StreamSession {
             p.push(step, noise);
         }
         self.last_seq += 1;
+        self.steps_since_origin += 1;
         self.last_step = Some((*step, *noise));
         if let Some(cached) = &self.alert.forecast {
             if cached.step != *step || cached.noise != *noise {
@@ -628,5 +707,115 @@ mod tests {
             }
         }
         assert_eq!(fired, Some(forecast));
+    }
+
+    fn fix(seq: u64, x: f64, y: f64, heading: f64, var: f64) -> FixMessage {
+        serde_json::from_value(json!({"seq": seq, "x": x, "y": y, "heading": heading, "cov": [[var, 0.0], [0.0, var]]}))
+            .unwrap()
+    }
+
+    fn fix_ack(out: &[ServerMessage]) -> &FixAckMessage {
+        out.iter()
+            .find_map(|m| match m {
+                ServerMessage::FixAck(a) => Some(a),
+                _ => None,
+            })
+            .expect("a fix_ack")
+    }
+
+    #[test]
+    fn the_first_fix_anchors_and_later_ones_score_the_dead_reckoned_error() {
+        let mut s = session(json!({"models": ["exact", "paper"]}));
+        let mut out = Vec::new();
+        s.fix(&fix(1, 10.0, 5.0, 0.0, 0.01), &mut out).unwrap();
+        assert_eq!(fix_ack(&out).error, None, "nothing dead-reckoned yet: the fix places the nominal");
+        assert!(fix_ack(&out).models.values().all(|m| m.score.is_none() && m.coverage.fixes == 0));
+        for seq in 2..=11 {
+            s.step(&step(seq, 1.0, 0.0), &mut out).unwrap();
+        }
+        out.clear();
+        // Dead-reckoned to (20, 5); the fix says (19.9, 5.05).
+        s.fix(&fix(12, 19.9, 5.05, 0.0, 0.01), &mut out).unwrap();
+        let ack = fix_ack(&out);
+        let e = ack.error.expect("scored");
+        assert!((e[0] - 0.1).abs() < 1e-9 && (e[1] + 0.05).abs() < 1e-9, "{e:?}");
+        for (kind, m) in &ack.models {
+            assert_eq!(m.coverage.fixes, 1, "{kind:?}");
+            assert!(m.score.is_some(), "{kind:?}");
+        }
+        // The fix_ack comes before the moments that restart from the fix.
+        assert!(matches!(out.last(), Some(ServerMessage::Moments(_))));
+        // A fix right after a fix has nothing to score.
+        out.clear();
+        s.fix(&fix(13, 19.9, 5.05, 0.0, 0.01), &mut out).unwrap();
+        assert_eq!(fix_ack(&out).error, None);
+        assert_eq!(s.lead_coverage().fixes, 1);
+    }
+
+    /// Drive `intervals` stretches of 20 steps with measured steps `truth + N(0, noise_scale·σ)`,
+    /// a fix at the true position (plus its own N(0, 0.05²) error) after each; returns the lead
+    /// coverage and the miscalibrated alerts.
+    fn drive_with_fixes(noise_scale: f64, intervals: u64, seed: u64) -> (CoverageSummary, Vec<MiscalibratedMessage>) {
+        use rand::SeedableRng;
+        use rand_distr::{Distribution, Normal};
+        let (sigma_v, sigma_theta, fix_sd) = (0.02, 0.002, 0.05);
+        let mut s = session(json!({"noise": {"sigma_v": sigma_v, "sigma_theta": sigma_theta, "sigma_beta": 0.0}}));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let (mut out, mut alerts) = (Vec::new(), Vec::new());
+        let mut truth = DeadReckoner::new(0.0, 0.0, 0.0);
+        let mut seq = 0;
+        let send_fix = |s: &mut StreamSession, truth: &DeadReckoner, seq: &mut u64, rng: &mut rand::rngs::StdRng| {
+            *seq += 1;
+            let (fx, fy) = (truth.x + fix_sd * n01.sample(rng), truth.y + fix_sd * n01.sample(rng));
+            let mut out = Vec::new();
+            s.fix(&fix(*seq, fx, fy, truth.heading, fix_sd * fix_sd), &mut out).unwrap();
+            out
+        };
+        out.extend(send_fix(&mut s, &truth, &mut seq, &mut rng));
+        for _ in 0..intervals {
+            for _ in 0..20 {
+                let (v, theta) = (1.0, 0.01);
+                truth.push(&Step { v, theta, beta: 0.0, dt: 0.0 });
+                seq += 1;
+                let measured = step(
+                    seq,
+                    v + noise_scale * sigma_v * n01.sample(&mut rng),
+                    theta + noise_scale * sigma_theta * n01.sample(&mut rng),
+                );
+                s.step(&measured, &mut out).unwrap();
+            }
+            out.extend(send_fix(&mut s, &truth, &mut seq, &mut rng));
+            alerts.extend(out.drain(..).filter_map(|m| match m {
+                ServerMessage::Miscalibrated(m) => Some(m),
+                _ => None,
+            }));
+        }
+        (s.lead_coverage(), alerts)
+    }
+
+    #[test]
+    fn honest_noise_stays_calibrated_over_many_fixes() {
+        let (c, alerts) = drive_with_fixes(1.0, 300, 7);
+        assert_eq!(c.fixes, 300);
+        let [lo, hi] = c.honest_band;
+        let fraction = c.fraction.unwrap();
+        assert!(!c.miscalibrated && fraction >= lo && fraction <= hi, "{c:?}");
+        // The mean NEES of an honest 2-D model is 2 within its χ² bounds for 300 fixes.
+        let [nlo, nhi] = crate::honesty::stats::mean_nees_bounds(300);
+        let mean = c.mean_nees.unwrap();
+        assert!(mean > nlo && mean < nhi, "mean NEES {mean} outside [{nlo}, {nhi}]");
+        // A run that is honest at its end may still have crossed a band on the way (the test
+        // is repeated at every fix); each such crossing comes with its clearing.
+        assert!(alerts.len() % 2 == 0, "{alerts:?}");
+    }
+
+    #[test]
+    fn noise_three_times_the_declared_raises_the_miscalibrated_alert() {
+        let (c, alerts) = drive_with_fixes(3.0, 60, 7);
+        assert!(c.miscalibrated, "{c:?}");
+        let first = alerts.first().expect("an alert");
+        assert!(first.miscalibrated && first.model == ModelKind::Exact);
+        assert!(first.coverage.fraction.unwrap() < first.coverage.honest_band[0], "{first:?}");
     }
 }

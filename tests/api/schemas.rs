@@ -143,6 +143,8 @@ fn every_asyncapi_reference_resolves_and_every_message_type_is_a_named_schema() 
         "MomentsMessage",
         "AckMessage",
         "AlertMessage",
+        "FixAckMessage",
+        "MiscalibratedMessage",
         "ErrorMessage",
         "JobEvent",
         "JobEventKind",
@@ -285,8 +287,68 @@ async fn a_stream_session_speaks_its_published_schemas() {
         }
     }
     let expected: BTreeSet<String> =
-        ["started", "moments", "ack", "alert", "error"].into_iter().map(String::from).collect();
+        ["started", "moments", "ack", "alert", "fix_ack", "error"].into_iter().map(String::from).collect();
     assert_eq!(seen, expected);
+    app.stop().await;
+}
+
+/// Live honesty over the wire (docs/math.md §8): a vehicle whose odometry is three times
+/// noisier than its declared noise gets scored `fix_ack`s and a `miscalibrated` alert, all in
+/// their published schemas, and the fleet view and `/metrics` show it.
+#[tokio::test]
+async fn fixes_score_the_prediction_and_an_overconfident_vehicle_is_flagged() {
+    use driftcast::model::{DeadReckoner, Step};
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let s = Schemas::new();
+    let app = spawn_app().await;
+    let mut c = WsClient::stream(&app).await;
+    let (sigma_v, sigma_theta, fix_sd) = (0.02, 0.002, 0.05);
+    let noise = json!({"sigma_v": sigma_v, "sigma_theta": sigma_theta, "sigma_beta": 0.0});
+    c.start("honesty-1", json!({"noise": noise, "report_every": 1000})).await;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let n01 = Normal::new(0.0, 1.0).unwrap();
+    let mut truth = DeadReckoner::new(0.0, 0.0, 0.0);
+    let (mut seq, mut seen, mut last_ack) = (0u64, BTreeSet::new(), Value::Null);
+    for interval in 0..40 {
+        seq += 1;
+        let (fx, fy) = (truth.x + fix_sd * n01.sample(&mut rng), truth.y + fix_sd * n01.sample(&mut rng));
+        let var = fix_sd * fix_sd;
+        send(
+            &s,
+            &mut c,
+            json!({"type": "fix", "seq": seq, "x": fx, "y": fy, "heading": truth.heading,
+                                "cov": [[var, 0.0], [0.0, var]]}),
+        )
+        .await;
+        loop {
+            let m = recv(&s, &mut c, &mut seen).await;
+            if m["type"] == "fix_ack" {
+                assert_eq!(m["seq"], seq);
+                assert_eq!(m["error"].is_null(), interval == 0, "{m}");
+                last_ack = m;
+            } else if m["type"] == "moments" {
+                break;
+            }
+        }
+        let (mut v, mut theta) = (Vec::new(), Vec::new());
+        for _ in 0..20 {
+            truth.push(&Step { v: 1.0, theta: 0.01, beta: 0.0, dt: 0.0 });
+            v.push(1.0 + 3.0 * sigma_v * n01.sample(&mut rng));
+            theta.push(0.01 + 3.0 * sigma_theta * n01.sample(&mut rng));
+        }
+        send(&s, &mut c, json!({"type": "steps", "first_seq": seq + 1, "v": v, "theta": theta})).await;
+        seq += 20;
+        assert_eq!(recv(&s, &mut c, &mut seen).await["seq"], seq);
+    }
+    assert!(seen.contains("miscalibrated"), "{seen:?}");
+    let coverage = &last_ack["models"]["exact"]["coverage"];
+    assert_eq!((coverage["fixes"].as_u64(), coverage["miscalibrated"].as_bool()), (Some(39), Some(true)), "{last_ack}");
+    let view: Value = app.client.get(app.url("/v1/vehicles/honesty-1")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(view["honesty"], *coverage, "{view}");
+    let metrics = app.client.get(app.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    assert!(metrics.contains("driftcast_stream_fixes_scored_total{inside=\"false\"}"), "{metrics}");
+    assert!(metrics.contains("driftcast_stream_miscalibrated_total{state=\"raised\"}"), "{metrics}");
     app.stop().await;
 }
 

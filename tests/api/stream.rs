@@ -166,6 +166,10 @@ async fn a_fix_restarts_the_error_from_its_covariance_exactly() {
     c.send(&json!({"type": "fix", "seq": 101, "x": 10.0, "y": -3.0, "heading": 0.7,
                    "cov": cov, "heading_sd": 0.01}))
         .await;
+    // The session's first fix places the nominal pose: acknowledged, nothing scored.
+    let ack = c.recv().await;
+    assert_eq!((ack["type"].as_str(), ack["seq"].as_u64()), (Some("fix_ack"), Some(101)));
+    assert!(ack["error"].is_null() && ack["models"]["exact"]["score"].is_null(), "{ack}");
     let at_fix = c.recv().await;
     assert_eq!(at_fix["seq"], 101);
     let e = &at_fix["models"]["exact"];
@@ -193,7 +197,18 @@ async fn a_fix_restarts_the_error_from_its_covariance_exactly() {
 
     // A perfect fix (zero covariance and heading sd) is a fresh prediction from its heading.
     c.send(&json!({"type": "fix", "seq": 301, "x": 0.0, "y": 0.0, "heading": -0.4})).await;
-    c.recv().await;
+    // This fix measures the truth: its ack scores the dead-reckoned error against the moments.
+    let ack = c.recv().await;
+    assert_eq!(ack["type"], "fix_ack");
+    let error = [10.0 + nominal.x, -3.0 + nominal.y];
+    close_to(&ack["error"][0], &json!(error[0]), "error x");
+    close_to(&ack["error"][1], &json!(error[1]), "error y");
+    let nees = driftcast::honesty::evaluate::nees_with_covariance(error, &want, &[[0.0; 2]; 2]);
+    let score = &ack["models"]["exact"]["score"];
+    close_to(&score["nees"], &json!(nees), "nees");
+    assert_eq!(score["inside"], nees <= -2.0 * (-0.95f64).ln_1p());
+    assert_eq!(ack["models"]["exact"]["coverage"]["fixes"], 1);
+    assert_eq!(c.recv().await["type"], "moments");
     steps_after = batch(&path, 1, 200);
     steps_after["first_seq"] = json!(302);
     c.send(&steps_after).await;
@@ -512,6 +527,7 @@ async fn the_alert_fires_once_and_clears_after_a_fix() {
 
     c.send(&json!({"type": "fix", "seq": 401, "x": 0.0, "y": 0.0, "heading": 0.0, "cov": [[0.01, 0.0], [0.0, 0.01]]}))
         .await;
+    assert_eq!(c.recv().await["type"], "fix_ack");
     let cleared = c.recv().await;
     assert_eq!((cleared["type"].as_str(), cleared["exceeded"].as_bool()), (Some("alert"), Some(false)));
     assert!(cleared["forecast_step"].as_u64().unwrap() > 401);

@@ -60,9 +60,15 @@ pub fn window_moments(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise:
 /// NEES of `error` against the moments plus `reference_var` on each axis; infinite when the
 /// covariance is singular and the error is not at its mean.
 pub fn nees(error: [f64; 2], m: &Moments, reference_var: f64) -> f64 {
+    nees_with_covariance(error, m, &[[reference_var, 0.0], [0.0, reference_var]])
+}
+
+/// NEES of `error` against the moments plus an independent covariance `extra` (a reference's
+/// or a fix's own error); infinite when the sum is singular and the error is not at its mean.
+pub fn nees_with_covariance(error: [f64; 2], m: &Moments, extra: &[[f64; 2]; 2]) -> f64 {
     let (dx, dy) = (error[0] - m.mean_x, error[1] - m.mean_y);
-    let (a, c) = (m.var_x + reference_var, m.var_y + reference_var);
-    let b = m.cov_xy.unwrap_or(0.0);
+    let (a, c) = (m.var_x + extra[0][0], m.var_y + extra[1][1]);
+    let b = m.cov_xy.unwrap_or(0.0) + extra[0][1];
     let det = a * c - b * b;
     if !(det > 0.0) {
         return if dx == 0.0 && dy == 0.0 { 0.0 } else { f64::INFINITY };

@@ -6,6 +6,7 @@
 //! * [`evaluate`] — the honesty report: coverage of the 50/95/99 % ellipses with binomial
 //!   bounds, NEES with χ² bounds, per model and window length.
 //! * [`calibrate`] — maximum-likelihood noise from the windows, with cluster-robust intervals.
+//! * [`live`] — the running coverage of a streaming vehicle's fixes, and its binomial test.
 //!
 //! Pure: no HTTP, no async, no CLI types. The steps of a drive are what its sensors gave, so the
 //! models run with measured input (docs/math.md, measured input).
@@ -13,11 +14,13 @@
 pub mod accuracy;
 pub mod calibrate;
 pub mod evaluate;
+pub mod live;
 pub mod stats;
 pub mod windows;
 
 pub use calibrate::{calibrate, CalibrationOptions, CalibrationResult, Estimate};
 pub use evaluate::{evaluate, EvaluationReport, LengthReport};
+pub use live::{CoverageSummary, FixCoverage, FixScore};
 pub use windows::{cut_windows, Drive, SkipReason, Window, WindowOptions, WindowSet};
 
 /// A request the honesty code cannot serve, naming the offending field (a JSON pointer relative
