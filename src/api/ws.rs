@@ -11,6 +11,11 @@
 //! count to reach zero. Pings go out every `stream_ping_interval_ms`; a peer silent (not even a
 //! pong) for `stream_idle_timeout_ms` is closed with 1001. Protocol violations close with their
 //! RFC 6455 code: invalid UTF-8 1007, message over the limit 1009, others 1002.
+//!
+//! The reader takes the next client frame only once the writer has sent every reply queued so
+//! far: a socket that has read the client's close can send nothing but its own close (RFC 6455
+//! §5.5.1, and tungstenite refuses), so replies still queued then would be lost. Waiting for
+//! that flush is bounded by the same lag limit (1008).
 
 use std::future::{pending, Future};
 use std::time::Duration;
@@ -132,17 +137,19 @@ pub trait Handler: Send + 'static {
 pub struct Outbox {
     queue: mpsc::Sender<Message>,
     lag: Duration,
+    /// Messages queued so far (the writer counts those it has sent).
+    queued: u64,
 }
 
 impl Outbox {
     /// Queue a text message, waiting at most the lag limit for room.
     pub async fn send(&mut self, text: String) -> Flow {
         match self.queue.send_timeout(Message::Text(text.into()), self.lag).await {
-            Ok(()) => Ok(()),
-            Err(mpsc::error::SendTimeoutError::Timeout(_)) => Err(End::Abort(CloseFrame {
-                code: close_code::POLICY,
-                reason: "slow reader: the outgoing queue stayed full past the lag limit".into(),
-            })),
+            Ok(()) => {
+                self.queued += 1;
+                Ok(())
+            }
+            Err(mpsc::error::SendTimeoutError::Timeout(_)) => Err(slow_reader()),
             Err(mpsc::error::SendTimeoutError::Closed(_)) => Err(End::Gone),
         }
     }
@@ -151,6 +158,13 @@ impl Outbox {
     pub async fn send_json(&mut self, message: &impl Serialize) -> Flow {
         self.send(serde_json::to_string(message).unwrap_or_default()).await
     }
+}
+
+fn slow_reader() -> End {
+    End::Abort(CloseFrame {
+        code: close_code::POLICY,
+        reason: "slow reader: the outgoing queue stayed full past the lag limit".into(),
+    })
 }
 
 /// The per-socket limits, from the configuration.
@@ -192,10 +206,11 @@ async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler:
     let (sink, mut source) = socket.split();
     let (queue, rx) = mpsc::channel(limits.queue);
     let (abort, abort_rx) = oneshot::channel();
-    let writer = tokio::spawn(write_loop(sink, rx, abort_rx));
-    let mut out = Outbox { queue, lag: limits.lag };
+    let (written_tx, written) = watch::channel(0);
+    let writer = tokio::spawn(write_loop(sink, rx, abort_rx, written_tx));
+    let mut out = Outbox { queue, lag: limits.lag, queued: 0 };
     let end = match handler.open(&mut out).await {
-        Ok(()) => read_loop(&mut handler, &mut source, &mut out, &sockets, &limits).await,
+        Ok(()) => read_loop(&mut handler, &mut source, &mut out, written, &sockets, &limits).await,
         Err(end) => end,
     };
     handler.closed();
@@ -245,6 +260,7 @@ async fn read_loop(
     handler: &mut impl Handler,
     source: &mut SplitStream<WebSocket>,
     out: &mut Outbox,
+    mut written: watch::Receiver<u64>,
     sockets: &Sockets,
     limits: &Limits,
 ) -> End {
@@ -255,22 +271,44 @@ async fn read_loop(
     tokio::pin!(shutdown);
     let mut next_ping = Instant::now() + limits.ping_every;
     let mut last_heard = Instant::now();
+    // Since when the reader waits for the writer to send what is queued.
+    let mut flushing_since: Option<Instant> = None;
     loop {
+        let flushed = *written.borrow_and_update() >= out.queued;
+        if flushed {
+            // The idle clock runs only while the reader listens.
+            if let Some(since) = flushing_since.take() {
+                last_heard += since.elapsed();
+            }
+        } else {
+            flushing_since.get_or_insert_with(Instant::now);
+        }
         let idle_at = last_heard + limits.idle_after;
+        let flush_by = flushing_since.map(|since| since + limits.lag);
+        let deadline = flush_by.unwrap_or(idle_at).min(next_ping);
         let flow = tokio::select! {
             biased;
             () = &mut shutdown => return End::close(close_code::AWAY, "server shutting down"),
             () = handler.ready() => handler.wake(out).await,
-            () = sleep_until(idle_at.min(next_ping)) => {
-                if next_ping >= idle_at {
+            () = sleep_until(deadline) => {
+                if flush_by.is_some_and(|by| by <= Instant::now()) {
+                    return slow_reader();
+                }
+                if flush_by.is_none() && next_ping >= idle_at {
                     return End::close(close_code::AWAY, "idle timeout");
                 }
                 next_ping = Instant::now() + limits.ping_every;
                 // A full queue already means traffic; skipping the ping is fine.
-                let _ = out.queue.try_send(Message::Ping(Default::default()));
+                if out.queue.try_send(Message::Ping(Default::default())).is_ok() {
+                    out.queued += 1;
+                }
                 Ok(())
             }
-            frame = source.next() => {
+            sent = written.changed(), if !flushed => match sent {
+                Ok(()) => Ok(()),
+                Err(_) => return End::Gone, // the writer ended: the peer is gone
+            },
+            frame = source.next(), if flushed => {
                 last_heard = Instant::now();
                 match frame {
                     None | Some(Ok(Message::Close(_))) => return End::Gone,
@@ -292,6 +330,7 @@ async fn write_loop(
     mut sink: SplitSink<WebSocket, Message>,
     mut rx: mpsc::Receiver<Message>,
     mut abort: oneshot::Receiver<CloseFrame>,
+    written: watch::Sender<u64>,
 ) {
     let aborted = loop {
         let message = tokio::select! {
@@ -308,6 +347,8 @@ async fn write_loop(
             frame = &mut abort => break frame.ok(),
             sent = sink.send(message) => if sent.is_err() { return },
         }
+        // `send` flushed it to the socket.
+        written.send_modify(|n| *n += 1);
         if is_close {
             break None;
         }

@@ -944,3 +944,31 @@ async fn a_vehicle_named_events_can_be_fetched() {
     assert_eq!(v["vehicle_id"], "events", "{v}");
     app.stop().await;
 }
+
+/// Finding 15: replies were lost when a client sent close right after its last message: the
+/// reader took the close while the writer still had replies queued, and a socket that has
+/// received a close can send nothing but its own. Every reply to a message read before the
+/// close now goes out before the close.
+#[tokio::test]
+async fn replies_are_flushed_before_a_client_close() {
+    let app = spawn_app_with(|_| {}).await;
+    for round in 0..3 {
+        let mut c = crate::ws::WsClient::stream(&app).await;
+        c.start(&format!("flush-{round}"), json!({"report_every": 1})).await;
+        let n = 2_000;
+        c.send(&json!({"type": "steps", "first_seq": 1, "v": vec![1.0; n], "theta": vec![0.001; n]})).await;
+        futures_util::SinkExt::close(&mut c.ws).await.expect("send close");
+        let mut last = 0;
+        let end = loop {
+            match c.next_event().await {
+                crate::ws::Event::Json(m) => {
+                    assert_eq!(m["type"], "moments", "{m}");
+                    last = m["seq"].as_u64().unwrap();
+                }
+                other => break other,
+            }
+        };
+        assert_eq!(last, n as u64, "round {round}: replies lost before {end:?}");
+    }
+    app.stop().await;
+}
