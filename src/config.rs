@@ -97,6 +97,13 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_CALLBACK_ALLOW_PRIVATE_ADDRESSES")]
     pub callback_allow_private_addresses: bool,
 
+    /// WebSockets open at once, of every kind together (`/v1/stream`, `/v1/vehicles/events`,
+    /// `/v1/jobs/{id}/events`); an upgrade beyond it gets 503 with `Retry-After: 1`. Each takes
+    /// a file descriptor (and about 40 KiB): keep `ulimit -n` above this plus
+    /// `--max-connections`.
+    #[arg(long, env = "DRIFTCAST_MAX_SOCKETS", default_value_t = 4096)]
+    pub max_sockets: usize,
+
     /// WebSocket streams: largest message (and frame) accepted, in bytes; larger closes 1009.
     #[arg(long, env = "DRIFTCAST_STREAM_MAX_MESSAGE_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub stream_max_message_bytes: usize,

@@ -351,6 +351,8 @@ const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
         (status = 101, description = "Switching to the WebSocket protocol; messages are JobEvent"),
         (status = 404, description = "No such job", body = Problem, content_type = "application/problem+json"),
         (status = 426, description = "Not a WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The server holds its maximum of WebSockets (`--max-sockets`); retry after Retry-After",
+            body = Problem, content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 async fn job_events(

@@ -95,6 +95,8 @@ pub(super) fn unix_ms() -> u64 {
     responses(
         (status = 101, description = "Switching to the WebSocket protocol"),
         (status = 426, description = "Not a WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The server holds its maximum of WebSockets (`--max-sockets`); retry after Retry-After",
+            body = Problem, content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 async fn open_stream(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) -> Response {

@@ -82,6 +82,8 @@ async fn get_vehicle(State(state): State<AppState>, Path(id): Path<String>) -> R
         (status = 101, description = "Switching to the WebSocket protocol; messages are FleetEvent"),
         (status = 200, description = "Not an upgrade: the vehicle named `events`, when one has a session", body = VehicleView),
         (status = 426, description = "Not a WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The server holds its maximum of WebSockets (`--max-sockets`); retry after Retry-After",
+            body = Problem, content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 async fn fleet_events(State(state): State<AppState>, ws: Result<WsUpgrade, ApiError>) -> Response {

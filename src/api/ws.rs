@@ -64,9 +64,16 @@ impl Sockets {
         let _ = timeout(limit, rx.wait_for(|n| *n == 0)).await;
     }
 
-    fn track(&self) -> Tracked {
-        self.open.send_modify(|n| *n += 1);
-        Tracked(self.open.clone(), crate::telemetry::WsSession::open())
+    /// Count a socket as open, unless `max` are open already.
+    fn reserve(&self, max: usize) -> Option<Tracked> {
+        let reserved = self.open.send_if_modified(|n| {
+            let room = *n < max;
+            if room {
+                *n += 1;
+            }
+            room
+        });
+        reserved.then(|| Tracked(self.open.clone(), crate::telemetry::WsSession::open()))
     }
 }
 
@@ -178,7 +185,11 @@ struct Limits {
 
 /// Upgrade to a socket run by `handler`, accepting messages (and frames) up to `max_message`
 /// bytes. The buffers are small so that a thousand idle sockets stay cheap (tungstenite's
-/// default is 128 KiB each way); large messages still arrive.
+/// default is 128 KiB each way); large messages still arrive. Every kind of socket gets the
+/// same buffers, queue, keep-alive and idle timeout, and counts against one cap
+/// (`max_sockets`): beyond it the upgrade is answered 503 with `Retry-After`, before any
+/// socket exists. The count is taken here, so a socket being upgraded already counts (an
+/// upgrade that never completes drops it with the closure).
 pub fn upgrade(
     ws: WebSocketUpgrade,
     sockets: &Sockets,
@@ -193,16 +204,31 @@ pub fn upgrade(
         ping_every: Duration::from_millis(config.stream_ping_interval_ms.max(1)),
         idle_after: Duration::from_millis(config.stream_idle_timeout_ms.max(1)),
     };
+    let Some(tracked) = sockets.reserve(config.max_sockets) else {
+        return too_many_sockets(config.max_sockets);
+    };
     let sockets = sockets.clone();
     ws.max_message_size(max_message)
         .max_frame_size(max_message)
         .read_buffer_size(16 * 1024)
         .write_buffer_size(16 * 1024)
-        .on_upgrade(move |socket| serve(socket, sockets, limits, handler))
+        .on_upgrade(move |socket| serve(socket, sockets, limits, handler, tracked))
 }
 
-async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler: impl Handler) {
-    let _tracked = sockets.track();
+/// 503 for an upgrade beyond `max_sockets`.
+fn too_many_sockets(max: usize) -> Response {
+    use axum::response::IntoResponse;
+    tracing::warn!(max_sockets = max, "WebSocket refused: at the socket cap");
+    let mut response = crate::api::error::ApiError::Unavailable(format!(
+        "the server holds its maximum of {max} WebSockets; try again later"
+    ))
+    .into_response();
+    response.headers_mut().insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from_static("1"));
+    response
+}
+
+async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler: impl Handler, tracked: Tracked) {
+    let _tracked = tracked;
     let (sink, mut source) = socket.split();
     let (queue, rx) = mpsc::channel(limits.queue);
     let (abort, abort_rx) = oneshot::channel();

@@ -120,3 +120,42 @@ async fn the_tag_may_come_anywhere_in_a_stream_message() {
     }
     app.stop().await;
 }
+
+/// Finding 7: the fleet and job-event sockets had no cap (5,000 idle ones held 565 MB). Every
+/// kind of socket counts against one `--max-sockets`; an upgrade beyond it is a 503 with
+/// `Retry-After` (no socket is made), and a closed socket frees its place.
+#[tokio::test]
+async fn every_kind_of_socket_counts_against_one_cap() {
+    let app = spawn_app_with(|c| c.max_sockets = 2).await;
+    let mut fleet = WsClient::connect(&app, "/v1/vehicles/events").await;
+    assert_eq!(fleet.recv().await["type"], "snapshot");
+    let mut stream = WsClient::stream(&app).await;
+    stream.start("capped", json!({})).await;
+    let job: Value = app.post_json("/v1/jobs", &long_job()).await.json().await.unwrap();
+    let job_events = format!("/v1/jobs/{}/events", job["id"].as_str().unwrap());
+    for path in ["/v1/vehicles/events", "/v1/stream", job_events.as_str()] {
+        let url = format!("ws://{}{path}", app.addr);
+        match tokio_tungstenite::connect_async(url).await {
+            Err(tokio_tungstenite::tungstenite::Error::Http(res)) => {
+                assert_eq!(res.status(), 503, "{path}");
+                assert_eq!(res.headers()["retry-after"], "1", "{path}");
+                let body: Value = serde_json::from_slice(res.body().as_deref().unwrap_or_default()).unwrap();
+                assert!(body["detail"].as_str().unwrap().contains("maximum of 2 WebSockets"), "{body}");
+            }
+            other => panic!("{path}: an upgrade beyond the cap was not refused: {:?}", other.map(|_| ())),
+        }
+    }
+    futures_util::SinkExt::close(&mut fleet.ws).await.unwrap();
+    let _ = fleet.next_event().await;
+    // Its place is free once the server has closed it.
+    let deadline = std::time::Instant::now() + Duration::from_secs(5);
+    let mut watcher = loop {
+        match tokio_tungstenite::connect_async(format!("ws://{}{job_events}", app.addr)).await {
+            Ok((ws, _)) => break WsClient { ws },
+            Err(e) => assert!(std::time::Instant::now() < deadline, "the freed place was not reused: {e}"),
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    assert_eq!(watcher.recv().await["type"], "snapshot");
+    app.stop().await;
+}
