@@ -11,6 +11,11 @@
 //! count to reach zero. Pings go out every `stream_ping_interval_ms`; a peer silent (not even a
 //! pong) for `stream_idle_timeout_ms` is closed with 1001. Protocol violations close with their
 //! RFC 6455 code: invalid UTF-8 1007, message over the limit 1009, others 1002.
+//!
+//! The reader takes the next client frame only once the writer has sent every reply queued so
+//! far: a socket that has read the client's close can send nothing but its own close (RFC 6455
+//! §5.5.1, and tungstenite refuses), so replies still queued then would be lost. Waiting for
+//! that flush is bounded by the same lag limit (1008).
 
 use std::future::{pending, Future};
 use std::time::Duration;
@@ -59,9 +64,16 @@ impl Sockets {
         let _ = timeout(limit, rx.wait_for(|n| *n == 0)).await;
     }
 
-    fn track(&self) -> Tracked {
-        self.open.send_modify(|n| *n += 1);
-        Tracked(self.open.clone(), crate::telemetry::WsSession::open())
+    /// Count a socket as open, unless `max` are open already.
+    fn reserve(&self, max: usize) -> Option<Tracked> {
+        let reserved = self.open.send_if_modified(|n| {
+            let room = *n < max;
+            if room {
+                *n += 1;
+            }
+            room
+        });
+        reserved.then(|| Tracked(self.open.clone(), crate::telemetry::WsSession::open()))
     }
 }
 
@@ -132,17 +144,19 @@ pub trait Handler: Send + 'static {
 pub struct Outbox {
     queue: mpsc::Sender<Message>,
     lag: Duration,
+    /// Messages queued so far (the writer counts those it has sent).
+    queued: u64,
 }
 
 impl Outbox {
     /// Queue a text message, waiting at most the lag limit for room.
     pub async fn send(&mut self, text: String) -> Flow {
         match self.queue.send_timeout(Message::Text(text.into()), self.lag).await {
-            Ok(()) => Ok(()),
-            Err(mpsc::error::SendTimeoutError::Timeout(_)) => Err(End::Abort(CloseFrame {
-                code: close_code::POLICY,
-                reason: "slow reader: the outgoing queue stayed full past the lag limit".into(),
-            })),
+            Ok(()) => {
+                self.queued += 1;
+                Ok(())
+            }
+            Err(mpsc::error::SendTimeoutError::Timeout(_)) => Err(slow_reader()),
             Err(mpsc::error::SendTimeoutError::Closed(_)) => Err(End::Gone),
         }
     }
@@ -151,6 +165,13 @@ impl Outbox {
     pub async fn send_json(&mut self, message: &impl Serialize) -> Flow {
         self.send(serde_json::to_string(message).unwrap_or_default()).await
     }
+}
+
+fn slow_reader() -> End {
+    End::Abort(CloseFrame {
+        code: close_code::POLICY,
+        reason: "slow reader: the outgoing queue stayed full past the lag limit".into(),
+    })
 }
 
 /// The per-socket limits, from the configuration.
@@ -164,7 +185,11 @@ struct Limits {
 
 /// Upgrade to a socket run by `handler`, accepting messages (and frames) up to `max_message`
 /// bytes. The buffers are small so that a thousand idle sockets stay cheap (tungstenite's
-/// default is 128 KiB each way); large messages still arrive.
+/// default is 128 KiB each way); large messages still arrive. Every kind of socket gets the
+/// same buffers, queue, keep-alive and idle timeout, and counts against one cap
+/// (`max_sockets`): beyond it the upgrade is answered 503 with `Retry-After`, before any
+/// socket exists. The count is taken here, so a socket being upgraded already counts (an
+/// upgrade that never completes drops it with the closure).
 pub fn upgrade(
     ws: WebSocketUpgrade,
     sockets: &Sockets,
@@ -179,23 +204,39 @@ pub fn upgrade(
         ping_every: Duration::from_millis(config.stream_ping_interval_ms.max(1)),
         idle_after: Duration::from_millis(config.stream_idle_timeout_ms.max(1)),
     };
+    let Some(tracked) = sockets.reserve(config.max_sockets) else {
+        return too_many_sockets(config.max_sockets);
+    };
     let sockets = sockets.clone();
     ws.max_message_size(max_message)
         .max_frame_size(max_message)
         .read_buffer_size(16 * 1024)
         .write_buffer_size(16 * 1024)
-        .on_upgrade(move |socket| serve(socket, sockets, limits, handler))
+        .on_upgrade(move |socket| serve(socket, sockets, limits, handler, tracked))
 }
 
-async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler: impl Handler) {
-    let _tracked = sockets.track();
+/// 503 for an upgrade beyond `max_sockets`.
+fn too_many_sockets(max: usize) -> Response {
+    use axum::response::IntoResponse;
+    tracing::warn!(max_sockets = max, "WebSocket refused: at the socket cap");
+    let mut response = crate::api::error::ApiError::Unavailable(format!(
+        "the server holds its maximum of {max} WebSockets; try again later"
+    ))
+    .into_response();
+    response.headers_mut().insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from_static("1"));
+    response
+}
+
+async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler: impl Handler, tracked: Tracked) {
+    let _tracked = tracked;
     let (sink, mut source) = socket.split();
     let (queue, rx) = mpsc::channel(limits.queue);
     let (abort, abort_rx) = oneshot::channel();
-    let writer = tokio::spawn(write_loop(sink, rx, abort_rx));
-    let mut out = Outbox { queue, lag: limits.lag };
+    let (written_tx, written) = watch::channel(0);
+    let writer = tokio::spawn(write_loop(sink, rx, abort_rx, written_tx));
+    let mut out = Outbox { queue, lag: limits.lag, queued: 0 };
     let end = match handler.open(&mut out).await {
-        Ok(()) => read_loop(&mut handler, &mut source, &mut out, &sockets, &limits).await,
+        Ok(()) => read_loop(&mut handler, &mut source, &mut out, written, &sockets, &limits).await,
         Err(end) => end,
     };
     handler.closed();
@@ -245,6 +286,7 @@ async fn read_loop(
     handler: &mut impl Handler,
     source: &mut SplitStream<WebSocket>,
     out: &mut Outbox,
+    mut written: watch::Receiver<u64>,
     sockets: &Sockets,
     limits: &Limits,
 ) -> End {
@@ -255,22 +297,44 @@ async fn read_loop(
     tokio::pin!(shutdown);
     let mut next_ping = Instant::now() + limits.ping_every;
     let mut last_heard = Instant::now();
+    // Since when the reader waits for the writer to send what is queued.
+    let mut flushing_since: Option<Instant> = None;
     loop {
+        let flushed = *written.borrow_and_update() >= out.queued;
+        if flushed {
+            // The idle clock runs only while the reader listens.
+            if let Some(since) = flushing_since.take() {
+                last_heard += since.elapsed();
+            }
+        } else {
+            flushing_since.get_or_insert_with(Instant::now);
+        }
         let idle_at = last_heard + limits.idle_after;
+        let flush_by = flushing_since.map(|since| since + limits.lag);
+        let deadline = flush_by.unwrap_or(idle_at).min(next_ping);
         let flow = tokio::select! {
             biased;
             () = &mut shutdown => return End::close(close_code::AWAY, "server shutting down"),
             () = handler.ready() => handler.wake(out).await,
-            () = sleep_until(idle_at.min(next_ping)) => {
-                if next_ping >= idle_at {
+            () = sleep_until(deadline) => {
+                if flush_by.is_some_and(|by| by <= Instant::now()) {
+                    return slow_reader();
+                }
+                if flush_by.is_none() && next_ping >= idle_at {
                     return End::close(close_code::AWAY, "idle timeout");
                 }
                 next_ping = Instant::now() + limits.ping_every;
                 // A full queue already means traffic; skipping the ping is fine.
-                let _ = out.queue.try_send(Message::Ping(Default::default()));
+                if out.queue.try_send(Message::Ping(Default::default())).is_ok() {
+                    out.queued += 1;
+                }
                 Ok(())
             }
-            frame = source.next() => {
+            sent = written.changed(), if !flushed => match sent {
+                Ok(()) => Ok(()),
+                Err(_) => return End::Gone, // the writer ended: the peer is gone
+            },
+            frame = source.next(), if flushed => {
                 last_heard = Instant::now();
                 match frame {
                     None | Some(Ok(Message::Close(_))) => return End::Gone,
@@ -292,6 +356,7 @@ async fn write_loop(
     mut sink: SplitSink<WebSocket, Message>,
     mut rx: mpsc::Receiver<Message>,
     mut abort: oneshot::Receiver<CloseFrame>,
+    written: watch::Sender<u64>,
 ) {
     let aborted = loop {
         let message = tokio::select! {
@@ -308,6 +373,8 @@ async fn write_loop(
             frame = &mut abort => break frame.ok(),
             sent = sink.send(message) => if sent.is_err() { return },
         }
+        // `send` flushed it to the socket.
+        written.send_modify(|n| *n += 1);
         if is_close {
             break None;
         }
