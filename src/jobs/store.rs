@@ -84,7 +84,22 @@ const DAMAGED_TODO: &str = "The server will not start on it, so that no job is l
 pub struct JobStore {
     conn: Mutex<Connection>,
     /// The last write's failure, while writes fail (readiness reports it).
-    write_failure: Mutex<Option<String>>,
+    write_failure: Mutex<Option<WriteFailure>>,
+}
+
+/// Smallest readiness probe: a run of pages about the size of a small job.
+const PROBE_MIN_BYTES: usize = 64 * 1024;
+/// Largest readiness probe: a refused write bigger than this (a huge trajectory) does not keep
+/// the service unready while ordinary jobs still fit.
+const PROBE_MAX_BYTES: usize = 8 * 1024 * 1024;
+
+/// Why writes are failing, kept until a write shows they no longer do.
+#[derive(Debug)]
+struct WriteFailure {
+    /// For a failure for want of space: how many bytes the refused write needed (capped), so
+    /// only a write at least that large shows that space is back. A small checkpoint update
+    /// fitting in a nearly full file proves nothing for the job that was refused.
+    needed: Option<usize>,
 }
 
 const SCHEMA: &str = "
@@ -188,14 +203,25 @@ impl JobStore {
 
     /// Note a write's outcome: a failure is kept (readiness reports it) until a write succeeds.
     fn noted<T>(&self, result: Result<T, rusqlite::Error>) -> Result<T, JobError> {
+        self.noted_sized(result, 0)
+    }
+
+    /// [`Self::noted`] for a write of about `bytes`: a failure for want of space is cleared
+    /// only by a write at least as large as the one refused.
+    fn noted_sized<T>(&self, result: Result<T, rusqlite::Error>, bytes: usize) -> Result<T, JobError> {
         let mut failure = self.write_failure.lock().unwrap_or_else(|p| p.into_inner());
         match result {
             Ok(v) => {
-                *failure = None;
+                if failure.as_ref().is_some_and(|f| f.needed.is_none_or(|needed| bytes >= needed)) {
+                    *failure = None;
+                }
                 Ok(v)
             }
             Err(e) => {
-                *failure = Some(e.to_string());
+                let full =
+                    matches!(&e, rusqlite::Error::SqliteFailure(f, _) if f.code == rusqlite::ErrorCode::DiskFull);
+                let needed = full.then(|| bytes.clamp(PROBE_MIN_BYTES, PROBE_MAX_BYTES));
+                *failure = Some(WriteFailure { needed });
                 Err(e.into())
             }
         }
@@ -235,11 +261,11 @@ impl JobStore {
     ) -> Result<JobRecord, JobError> {
         let now = now_ms();
         let conn = self.conn();
-        self.noted(conn.execute(
+        self.noted_sized(conn.execute(
             "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
              VALUES (?1, ?2, ?2, 'queued', ?3, ?4, ?5, 0, ?6)",
             params![id, now, request, seed as i64, runs_total as i64, steps as i64],
-        ))?;
+        ), request.len())?;
         // The row as written (`seq` is the rowid), not read back.
         Ok(JobRecord {
             id: id.to_owned(),
@@ -343,18 +369,24 @@ impl JobStore {
     /// The readiness probe: the store must pass a committed write of a job-sized page run
     /// (so a full disk or page limit shows) and answer a read of its table.
     pub fn health(&self) -> Result<(), String> {
+        // After a refusal for want of space the probe is as large as the refused write, so
+        // readiness comes back only when that job would fit.
+        let bytes = {
+            let failure = self.write_failure.lock().unwrap_or_else(|p| p.into_inner());
+            failure.as_ref().and_then(|f| f.needed).unwrap_or(PROBE_MIN_BYTES)
+        };
         let conn = self.conn();
         let probe = conn
-            .execute_batch(
-                "BEGIN IMMEDIATE; UPDATE probe SET v = zeroblob(65536) WHERE k = 1; COMMIT;
-                 UPDATE probe SET v = NULL WHERE k = 1;",
-            )
+            .execute_batch(&format!(
+                "BEGIN IMMEDIATE; UPDATE probe SET v = zeroblob({bytes}) WHERE k = 1; COMMIT;
+                 UPDATE probe SET v = NULL WHERE k = 1;"
+            ))
             .and_then(|()| conn.query_row("SELECT count(*) FROM jobs", [], |r| r.get::<_, i64>(0)));
         if probe.is_err() {
             let _ = conn.execute_batch("ROLLBACK;");
         }
         drop(conn);
-        match self.noted(probe) {
+        match self.noted_sized(probe, bytes) {
             Ok(_) => Ok(()),
             Err(e) => Err(e.to_string()),
         }

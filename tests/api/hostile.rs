@@ -679,9 +679,19 @@ async fn a_full_store_answers_507_and_turns_unready() {
     let app = spawn_app_with(|c| {
         c.store_max_bytes = Some(600 * 1024);
         c.job_queue = 64;
+        c.job_concurrency = 1;
     })
     .await;
     assert_eq!(app.client.get(app.url("/readyz")).send().await.unwrap().status(), 200);
+    // One long job holds the only worker, so the accepted jobs stay queued: a job finishing
+    // would drop its checkpoint and free pages, and readiness would rightly come back.
+    let blocker = json!({
+        "trajectory": {"v": vec![1.0; 10_000], "theta": vec![0.001; 10_000]},
+        "runs": 1_000_000, "seed": 7, "every": 1000
+    });
+    let blocker = app.post_json("/v1/jobs", &blocker).await;
+    assert_eq!(blocker.status(), 202);
+    let blocker = blocker.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
     let mut accepted = Vec::new();
     let mut full = None;
     for _ in 0..40 {
@@ -702,11 +712,12 @@ async fn a_full_store_answers_507_and_turns_unready() {
     assert_eq!(ready.status(), 503, "readiness while writes fail");
     // Every accepted job is there, and the refused one left nothing.
     let page: Value = app.client.get(app.url("/v1/jobs?limit=100")).send().await.unwrap().json().await.unwrap();
-    assert_eq!(page["jobs"].as_array().unwrap().len(), accepted.len());
+    assert_eq!(page["jobs"].as_array().unwrap().len(), accepted.len() + 1);
     for id in &accepted {
         let r = app.client.get(app.url(&format!("/v1/jobs/{id}"))).send().await.unwrap();
         assert_eq!(r.status(), 200);
     }
+    app.client.post(app.url(&format!("/v1/jobs/{blocker}/cancel"))).send().await.unwrap();
     app.stop().await;
 }
 
