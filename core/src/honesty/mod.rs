@@ -16,6 +16,7 @@ pub mod calibrate;
 pub mod evaluate;
 pub mod live;
 pub mod stats;
+pub mod synthetic;
 pub mod windows;
 
 pub use calibrate::{calibrate, CalibrationOptions, CalibrationResult, Estimate};

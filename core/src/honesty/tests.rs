@@ -2,49 +2,14 @@
 //! its interval, and the intervals must cover at about their nominal rate over seeds.
 
 use rand::rngs::StdRng;
-use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution as _, Normal};
+use rand::SeedableRng;
 
 use super::calibrate::{calibrate, CalibrationOptions};
 use super::evaluate::evaluate;
+use super::synthetic::sampled_drive;
 use super::windows::{cut_windows, Drive, WindowOptions};
-use crate::formats::{ReferenceTrack, Trajectory};
 use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
-
-/// A 10 Hz drive of `seconds` with a wandering true path; the steps carry Gaussian noise of
-/// `noise` (per step), the reference is the true path plus N(0, ref_sd²) per coordinate, with
-/// the true heading.
-pub(crate) fn sampled_drive(rng: &mut StdRng, name: &str, seconds: f64, noise: &NoiseSpec, ref_sd: f64) -> Drive {
-    let n = (seconds * 10.0).round() as usize;
-    let gauss = |rng: &mut StdRng, sd: f64| if sd > 0.0 { Normal::new(0.0, sd).unwrap().sample(rng) } else { 0.0 };
-    let (phase, speed) = (rng.random::<f64>() * 6.0, 5.0 + 10.0 * rng.random::<f64>());
-    let (mut x, mut y, mut psi) = (0.0, 0.0, rng.random::<f64>() * 6.0);
-    let mut reference = ReferenceTrack {
-        x: vec![gauss(rng, ref_sd)],
-        y: vec![gauss(rng, ref_sd)],
-        sd: Some(vec![ref_sd; n + 1]),
-        heading: Some(vec![psi]),
-        ..Default::default()
-    };
-    let mut t = Trajectory::default();
-    for i in 0..n {
-        let v = speed * 0.1;
-        let theta = 0.03 * (phase + 0.02 * i as f64).sin();
-        let beta = 0.01 * (phase + 0.05 * i as f64).cos();
-        psi += theta;
-        x += v * (psi + beta).cos();
-        y += v * (psi + beta).sin();
-        reference.x.push(x + gauss(rng, ref_sd));
-        reference.y.push(y + gauss(rng, ref_sd));
-        reference.heading.as_mut().unwrap().push(psi);
-        t.v.push(v + gauss(rng, noise.sigma_v));
-        t.theta.push(theta + gauss(rng, noise.sigma_theta));
-        t.beta.push(beta + gauss(rng, noise.sigma_beta));
-    }
-    t.reference = Some(reference);
-    Drive::new(name, t, (0..=n).map(|i| 0.1 * i as f64).collect(), "").unwrap()
-}
 
 fn truth() -> NoiseSpec {
     NoiseSpec { sigma_v: 0.02, sigma_theta: 0.001, sigma_beta: 0.01, ..Default::default() }
