@@ -69,7 +69,7 @@ pub struct CalibrationRequest {
     /// its `pos_accuracy`; the pose formats carry ground truth, and then a reference sd is fitted).
     #[schema(min_items = 1)]
     pub trajectories: Vec<TrajectoryInput>,
-    /// Terms to fit (default: every fittable term).
+    /// Terms to fit (default: `sigma_v`, `sigma_theta`, `sigma_beta`).
     #[serde(default)]
     pub fit: Option<Vec<String>>,
     /// Window lengths (s) to fit on.
@@ -82,6 +82,10 @@ pub struct CalibrationRequest {
     /// How windows are cut and which are kept.
     #[serde(default)]
     pub windows: WindowFields,
+    /// Estimate each trajectory's speed scale and yaw-rate bias from its reference first, fit
+    /// the noise on the corrected steps, and report them in `corrections` (docs/math.md §7.7).
+    #[serde(default)]
+    pub estimate_corrections: bool,
 }
 
 fn default_fit_lengths() -> Vec<f64> {
@@ -169,6 +173,7 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
             windows: request.windows.options(request.window_lengths_s, 0.0),
             start: request.noise,
             start_reference_sd_m: defaults.start_reference_sd_m,
+            estimate_corrections: request.estimate_corrections,
         };
         honesty::calibrate(&drives, &options).map_err(field_error)
     })

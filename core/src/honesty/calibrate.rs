@@ -20,6 +20,7 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
+use super::corrections::{corrected, estimate as estimate_corrections, Corrections};
 use super::evaluate::window_moments;
 use super::stats::Z95;
 use super::windows::{cut_windows, Drive, WindowOptions, WindowSet};
@@ -67,6 +68,9 @@ pub struct CalibrationOptions {
     pub start: NoiseSpec,
     /// Starting reference sd (m) for drives without one.
     pub start_reference_sd_m: f64,
+    /// Estimate each drive's speed scale and yaw-rate bias from its reference first and fit the
+    /// noise on the corrected steps (`corrections`, docs/math.md §7.7).
+    pub estimate_corrections: bool,
 }
 
 impl Default for CalibrationOptions {
@@ -76,6 +80,7 @@ impl Default for CalibrationOptions {
             windows: WindowOptions { lengths_s: vec![5.0, 10.0, 30.0, 60.0], ..Default::default() },
             start: NoiseSpec::default(),
             start_reference_sd_m: 0.05,
+            estimate_corrections: false,
         }
     }
 }
@@ -93,7 +98,9 @@ pub struct Estimate {
 pub struct CalibrationResult {
     pub noise: NoiseSpec,
     pub estimates: BTreeMap<String, Estimate>,
-    /// Deterministic corrections estimated per trajectory (by drive name).
+    /// Deterministic corrections estimated per trajectory (by drive name): `speed_scale` and
+    /// `yaw_rate_bias`, to put in that trajectory's `noise` when predicting for it. Empty unless
+    /// asked for.
     pub corrections: BTreeMap<String, BTreeMap<String, f64>>,
     /// Windows used.
     pub windows: usize,
@@ -243,6 +250,23 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
         }
         terms.push(ti);
     }
+    // The corrected drives replace the given ones for the whole fit.
+    let corrected_drives: Vec<Drive>;
+    let mut corrections = BTreeMap::new();
+    let drives = if options.estimate_corrections {
+        let estimated: Vec<Corrections> = drives.iter().map(estimate_corrections).collect();
+        for (d, c) in drives.iter().zip(&estimated) {
+            let terms = BTreeMap::from([
+                ("speed_scale".to_string(), c.speed_scale),
+                ("yaw_rate_bias".to_string(), c.yaw_rate_bias),
+            ]);
+            corrections.insert(d.name.clone(), terms);
+        }
+        corrected_drives = drives.iter().zip(&estimated).map(|(d, c)| corrected(d, c)).collect();
+        &corrected_drives[..]
+    } else {
+        drives
+    };
     let set = cut_windows(drives, &options.windows)?;
     if set.windows.is_empty() {
         return Err(HonestyError::new(
@@ -310,7 +334,7 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
     Ok(CalibrationResult {
         noise,
         estimates,
-        corrections: BTreeMap::new(),
+        corrections,
         windows: problem.set.windows.len(),
         log_likelihood: -ll_neg,
         clusters: n_clusters,

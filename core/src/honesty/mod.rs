@@ -13,6 +13,7 @@
 
 pub mod accuracy;
 pub mod calibrate;
+pub mod corrections;
 pub mod evaluate;
 pub mod live;
 pub mod stats;

@@ -76,3 +76,42 @@ fn docs_accuracy_excerpt_regenerates_from_the_shipped_drives() {
     let regenerated = test_excerpt(&root.join("tests/data/kitti-oxts")).unwrap();
     assert_eq!(&doc[start..end], regenerated, "docs/accuracy.md is stale: rerun the command at its top");
 }
+
+/// Drives whose odometry carries a per-drive speed scale and yaw-rate bias (different on each
+/// drive, as on different vehicles or days): fitting white noise on the raw steps absorbs the
+/// systematic errors into inflated sigmas whose intervals miss the truth; with `estimate_corrections` the corrections are
+/// recovered per drive and the white noise is fitted where it is.
+#[test]
+fn per_drive_corrections_are_estimated_and_leave_the_white_noise_to_the_fit() {
+    use super::synthetic::{sampled_drive_with_errors, SensorErrors};
+    let noise = truth();
+    let mut rng = StdRng::seed_from_u64(77);
+    let errors: Vec<SensorErrors> = (0..12)
+        .map(|d| SensorErrors {
+            speed_scale: 0.02 * ((d % 5) as f64 - 2.0),
+            yaw_rate_bias: 0.002 * ((d % 3) as f64 - 1.0),
+        })
+        .collect();
+    let drives: Vec<Drive> = errors
+        .iter()
+        .enumerate()
+        .map(|(d, e)| sampled_drive_with_errors(&mut rng, &format!("d{d}"), 120.0, &noise, 0.02, *e))
+        .collect();
+    let raw = calibrate(&drives, &CalibrationOptions::default()).unwrap();
+    assert!(raw.corrections.is_empty(), "not asked for");
+    let options = CalibrationOptions { estimate_corrections: true, ..Default::default() };
+    let fixed = calibrate(&drives, &options).unwrap();
+    for (d, e) in errors.iter().enumerate() {
+        let c = &fixed.corrections[&format!("d{d}")];
+        // Standard errors on a 120 s drive (see corrections.rs): 4.5e-4 rad/s and about 1e-3.
+        assert!((c["yaw_rate_bias"] - e.yaw_rate_bias).abs() < 5.0 * 4.5e-4, "d{d}: {c:?} vs {e:?}");
+        assert!((c["speed_scale"] - e.speed_scale).abs() < 5.0e-3, "d{d}: {c:?} vs {e:?}");
+    }
+    for (name, truth) in [("sigma_v", noise.sigma_v), ("sigma_theta", noise.sigma_theta)] {
+        let e = &fixed.estimates[name];
+        assert!(e.ci95[0] <= truth && truth <= e.ci95[1], "corrected {name}: {e:?}");
+        // Uncorrected, the scale and bias pass for larger white noise: the interval misses it.
+        assert!(raw.estimates[name].ci95[0] > truth, "raw {name}: {:?}", raw.estimates[name]);
+    }
+    assert!(fixed.log_likelihood > raw.log_likelihood);
+}
