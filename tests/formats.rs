@@ -10,7 +10,7 @@ use std::f64::consts::PI;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use driftcast::formats::{self, kitti_oxts, poses::wrap_angle, Format, Trajectory};
+use driftcast::formats::{self, kitti_oxts, poses::wrap_angle, Format, Plane, ReadOptions, Trajectory};
 
 fn data_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data")
@@ -342,12 +342,18 @@ fn tum_and_euroc_slices_parse() {
 /// ```
 #[test]
 fn path_length_and_final_yaw_agree_with_evo() {
+    // evo's numbers are on x–y for TUM, as driftcast's `plane: xy` (`auto` takes x–z for this
+    // handheld slice, which spreads least along y), and on the camera's x–z for KITTI, which
+    // `auto` finds.
     let cases = [
-        (Format::Tum, "tum-freiburg1_xyz-groundtruth-head.txt", 0.628985056956, 1.439569023639),
-        (Format::KittiPoses, "kitti-poses-00-head.txt", 144.779581405784, -1.344825960605),
+        (Format::Tum, Plane::Xy, "tum-freiburg1_xyz-groundtruth-head.txt", 0.628985056956, 1.439569023639),
+        (Format::KittiPoses, Plane::Auto, "kitti-poses-00-head.txt", 144.779581405784, -1.344825960605),
     ];
-    for (format, file, evo_length, evo_final_yaw) in cases {
-        let t = formats::parse_text(format, &read(&data_dir().join(file)), None).unwrap();
+    for (format, plane, file, evo_length, evo_final_yaw) in cases {
+        let options = ReadOptions { plane, ..Default::default() };
+        let (t, report) = formats::parse_text_with(format, &read(&data_dir().join(file)), None, &options).unwrap();
+        let want = if format == Format::Tum { Plane::Xy } else { Plane::Xz };
+        assert_eq!(report.plane, Some(want), "{file}: the plane used is named");
         let length: f64 = t.v.iter().sum();
         let final_yaw = wrap_angle(t.initial_heading.unwrap() + t.theta.iter().sum::<f64>());
         assert!((length - evo_length).abs() < 1e-9, "{file}: path {length} vs evo {evo_length}");

@@ -9,7 +9,7 @@ use std::collections::BTreeMap;
 use serde::{Deserialize, Serialize};
 
 use crate::formats::json::{FieldError, TrajectoryInput};
-use crate::formats::Trajectory;
+use crate::formats::{OnBadTime, Plane, ReadOptions, ReadReport, Trajectory};
 use crate::model::{
     DeadReckoner, Distribution, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig, ModelKind,
     MomentModel, Moments, NoiseModel, Origin, Propagator, Step, StepNoise, Systematic,
@@ -355,6 +355,33 @@ pub struct PredictionRequest {
     /// Scale and thresholds of the localization sizes; default Autoware's.
     #[serde(default)]
     pub localization: LocalizationSpec,
+    /// tum and euroc: what to do with a record whose time is not after the previous one.
+    #[serde(default)]
+    pub on_bad_time: OnBadTime,
+    /// Pose formats (tum, euroc, kitti_poses): the ground plane; `auto` takes the plane of
+    /// largest extent and `settings.source.plane` says which.
+    #[serde(default)]
+    pub plane: Plane,
+}
+
+impl PredictionRequest {
+    /// A request for `trajectory` with every option at its default (what a command line starts
+    /// from when its input is a bare trajectory).
+    pub fn new(trajectory: TrajectoryInput) -> Self {
+        Self {
+            trajectory,
+            initial_heading: None,
+            initial_heading_sd: 0.0,
+            noise: NoiseSpec::default(),
+            models: default_models(),
+            input: InputKind::default(),
+            every: default_every(),
+            confidence: default_confidence(),
+            localization: LocalizationSpec::default(),
+            on_bad_time: OnBadTime::default(),
+            plane: Plane::default(),
+        }
+    }
 }
 
 pub fn default_models() -> Vec<ModelKind> {
@@ -382,13 +409,15 @@ pub struct RequestedOptions {
     pub initial_heading_sd: f64,
     pub every: usize,
     pub confidence: f64,
+    /// How to read a file input (`on_bad_time`, `plane`).
+    pub read: ReadOptions,
 }
 
 impl TryFrom<RequestedOptions> for PredictionOptions {
     type Error = FieldError;
 
     fn try_from(requested: RequestedOptions) -> Result<Self, FieldError> {
-        let RequestedOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence } =
+        let RequestedOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence, read } =
             requested;
         noise.validate().map_err(|e| e.under("/noise"))?;
         validate_models(&models).map_err(|e| e.under("/models"))?;
@@ -413,6 +442,8 @@ impl TryFrom<RequestedOptions> for PredictionOptions {
             every,
             confidence,
             localization: LocalizationThresholds::default(),
+            read,
+            source: ReadReport::default(),
         })
     }
 }
@@ -428,11 +459,13 @@ impl PredictionRequest {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
+            read: ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
         })?;
         let localization = self.localization.thresholds().map_err(|e| e.under("/localization"))?;
-        let trajectory = self.trajectory.into_trajectory(max_steps).map_err(|e| e.under("/trajectory"))?;
+        let (trajectory, source) =
+            self.trajectory.into_trajectory_with(max_steps, &options.read).map_err(FieldError::under_trajectory)?;
         resolve_noise(&options.noise, &trajectory).map_err(|e| e.under("/noise"))?;
-        Ok((trajectory, PredictionOptions { localization, ..options }))
+        Ok((trajectory, PredictionOptions { localization, source, ..options }))
     }
 }
 
@@ -452,6 +485,10 @@ pub struct PredictionOptions {
     pub confidence: f64,
     /// Scale and thresholds of the localization sizes.
     pub localization: LocalizationThresholds,
+    /// How a file input is read.
+    pub read: ReadOptions,
+    /// What reading the input did (format, plane, dropped records), echoed in the response.
+    pub source: ReadReport,
 }
 
 impl Default for PredictionOptions {
@@ -465,6 +502,8 @@ impl Default for PredictionOptions {
             every: 1,
             confidence: 0.95,
             localization: LocalizationThresholds::default(),
+            read: ReadOptions::default(),
+            source: ReadReport::default(),
         }
     }
 }
@@ -566,6 +605,25 @@ pub struct Prediction {
     /// terms (it is kept as published, docs/math.md §3). Absent when there is nothing to say.
     #[serde(skip_serializing_if = "Vec::is_empty")]
     pub notes: Vec<String>,
+    /// The settings used, defaults and detections resolved.
+    pub settings: Settings,
+}
+
+/// The settings a prediction was made with, every default filled in: what to quote with a result.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Settings {
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub input: InputKind,
+    /// The initial heading used (rad): the request's, else the file's, else 0.
+    pub initial_heading: f64,
+    /// sd of the initial heading error (rad).
+    pub initial_heading_sd: f64,
+    pub every: usize,
+    pub confidence: f64,
+    /// What reading the trajectory did: format, plane, dropped or merged records.
+    pub source: ReadReport,
 }
 
 impl ModelSeries {
@@ -674,6 +732,16 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     });
     out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
     out.notes = model_notes(&options.models, &options.noise);
+    out.settings = Settings {
+        noise: options.noise,
+        models: options.models.clone(),
+        input: options.input,
+        initial_heading: config.origin.heading,
+        initial_heading_sd: options.initial_heading_sd,
+        every,
+        confidence: options.confidence,
+        source: options.source,
+    };
     out
 }
 

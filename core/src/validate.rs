@@ -19,7 +19,7 @@ pub struct DriveReport {
     pub seconds: f64,
 }
 
-/// Simulate `runs` runs of `trajectory` under `noise` and compare all three models.
+/// Simulate `runs` runs of `trajectory` under `noise` and compare `models` with them.
 pub fn validate_drive(
     name: &str,
     trajectory: &Trajectory,
@@ -27,6 +27,7 @@ pub fn validate_drive(
     runs: u64,
     seed: u64,
     every: usize,
+    models: &[ModelKind],
 ) -> Result<DriveReport, String> {
     let started = std::time::Instant::now();
     let setup = McSetup {
@@ -43,7 +44,7 @@ pub fn validate_drive(
         McOutcome::Finished(mc) => mc,
         McOutcome::Cancelled(_) => return Err("cancelled".into()),
     };
-    let options = PredictionOptions { noise, models: ModelKind::ALL.to_vec(), every, ..Default::default() };
+    let options = PredictionOptions { noise, models: models.to_vec(), every, ..Default::default() };
     let result = assemble_result(trajectory, &options, seed, &mc, None);
     Ok(DriveReport {
         name: name.to_owned(),

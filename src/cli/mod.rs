@@ -3,14 +3,16 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use clap::builder::TypedValueParser as _;
 use clap::{Args, Parser, Subcommand};
 
 pub mod replay;
 
 use crate::config::ServeConfig;
-use crate::formats::{self, Format};
+use crate::formats::json::TrajectoryInput;
+use crate::formats::{self, Format, OnBadTime, Plane};
 use crate::model::{Distribution, InputKind, ModelKind};
-use crate::predict::{self, predict, NoiseSpec, Prediction, PredictionOptions, RequestedOptions};
+use crate::predict::{self, predict, NoiseSpec, Prediction, PredictionRequest};
 
 /// driftcast — exact dead-reckoning error moments.
 #[derive(Debug, Parser)]
@@ -30,13 +32,14 @@ pub struct Cli {
 pub enum Command {
     /// Run the HTTP/WebSocket service (the default).
     Serve(ServeConfig),
-    /// Predict the error moments of a trajectory file; CSV to stdout.
+    /// Predict the error moments of a trajectory file, drive folder, bag or request JSON; CSV
+    /// (or JSON) to stdout.
     Predict(PredictArgs),
     /// Print the OpenAPI document.
     Openapi,
     /// Stream a bag or trajectory file to a running server's /v1/stream, as a fleet logger.
     Replay(crate::cli::replay::ReplayArgs),
-    /// Reproduce the paper's experiment: Monte Carlo vs the three models on KITTI OXTS drives.
+    /// Reproduce the paper's experiment: Monte Carlo vs the models on drives or any trajectory.
     Validate(ValidateArgs),
     /// Fit the noise to drives with a reference track (maximum likelihood over outage windows);
     /// JSON to stdout, whose `noise` is accepted by `predict`/`evaluate --noise`.
@@ -48,74 +51,204 @@ pub enum Command {
     Healthcheck(HealthcheckArgs),
 }
 
-/// The sensor noise sds, shared by `predict` and `validate` (defaults: the paper's Table 2).
+/// The sensor noise, shared by `predict`, `validate` and `evaluate`; an option left out keeps
+/// the request file's value, else the default (the paper's Table 2, no other term).
 #[derive(Debug, Args)]
 pub struct NoiseArgs {
-    /// sd of the distance error per step (m).
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_v)]
-    pub sigma_v: f64,
-    /// sd of the heading-increment error per step (rad).
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_theta)]
-    pub sigma_theta: f64,
-    /// sd of the slip-angle error per step (rad).
-    #[arg(long, default_value_t = NoiseSpec::default().sigma_beta)]
-    pub sigma_beta: f64,
-    /// White speed-noise density (m/√s): σ_v = N·√dt per step (needs time).
-    #[arg(long, default_value_t = 0.0)]
-    pub speed_noise_density: f64,
-    /// White yaw-rate noise density (rad/√s): σ_θ = N·√dt per step (needs time).
-    #[arg(long, default_value_t = 0.0)]
-    pub yaw_rate_noise_density: f64,
-    /// Distance-proportional speed noise: σ_v = k·|v| per step (sd per metre).
-    #[arg(long, default_value_t = 0.0)]
-    pub sigma_v_per_m: f64,
-    /// sd of the per-run speed scale factor k (measured distance (1 + k)·v).
-    #[arg(long, default_value_t = 0.0)]
-    pub speed_scale_sd: f64,
-    /// sd of the per-run yaw-rate bias b (rad/s; heading drifts by b·t; needs time).
-    #[arg(long, default_value_t = 0.0)]
-    pub yaw_rate_bias_sd: f64,
-    /// Known speed scale error s: distances are divided by 1 + s.
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub speed_scale: f64,
-    /// Known yaw-rate bias c (rad/s): c·dt is subtracted from each heading increment (needs time).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
-    pub yaw_rate_bias: f64,
+    /// sd of the distance error per step (m) [default: 0.01].
+    #[arg(long)]
+    pub sigma_v: Option<f64>,
+    /// sd of the heading-increment error per step (rad) [default: 0.0005].
+    #[arg(long)]
+    pub sigma_theta: Option<f64>,
+    /// sd of the slip-angle error per step (rad) [default: 0.005].
+    #[arg(long)]
+    pub sigma_beta: Option<f64>,
+    /// White speed-noise density (m/√s): σ_v = N·√dt per step (needs time) [default: 0].
+    #[arg(long)]
+    pub speed_noise_density: Option<f64>,
+    /// White yaw-rate noise density (rad/√s): σ_θ = N·√dt per step (needs time) [default: 0].
+    #[arg(long)]
+    pub yaw_rate_noise_density: Option<f64>,
+    /// Distance-proportional speed noise: σ_v = k·|v| per step (sd per metre) [default: 0].
+    #[arg(long)]
+    pub sigma_v_per_m: Option<f64>,
+    /// sd of the per-run speed scale factor k (measured distance (1 + k)·v) [default: 0].
+    #[arg(long)]
+    pub speed_scale_sd: Option<f64>,
+    /// sd of the per-run yaw-rate bias b (rad/s; heading drifts by b·t; needs time) [default: 0].
+    #[arg(long)]
+    pub yaw_rate_bias_sd: Option<f64>,
+    /// Known speed scale error s: distances are divided by 1 + s [default: 0].
+    #[arg(long, allow_negative_numbers = true)]
+    pub speed_scale: Option<f64>,
+    /// Known yaw-rate bias c (rad/s): c·dt is subtracted from each heading increment (needs
+    /// time) [default: 0].
+    #[arg(long, allow_negative_numbers = true)]
+    pub yaw_rate_bias: Option<f64>,
 }
 
 impl NoiseArgs {
+    /// The defaults with the given options over them.
     pub fn spec(&self, distribution: Distribution) -> NoiseSpec {
+        self.over(NoiseSpec { distribution, ..NoiseSpec::default() })
+    }
+
+    /// `base` (a request file's noise) with the given options over it.
+    pub fn over(&self, base: NoiseSpec) -> NoiseSpec {
         NoiseSpec {
-            sigma_v: self.sigma_v,
-            sigma_theta: self.sigma_theta,
-            sigma_beta: self.sigma_beta,
-            distribution,
-            speed_noise_density: self.speed_noise_density,
-            yaw_rate_noise_density: self.yaw_rate_noise_density,
-            sigma_v_per_m: self.sigma_v_per_m,
-            speed_scale_sd: self.speed_scale_sd,
-            yaw_rate_bias_sd: self.yaw_rate_bias_sd,
-            speed_scale: self.speed_scale,
-            yaw_rate_bias: self.yaw_rate_bias,
+            sigma_v: self.sigma_v.unwrap_or(base.sigma_v),
+            sigma_theta: self.sigma_theta.unwrap_or(base.sigma_theta),
+            sigma_beta: self.sigma_beta.unwrap_or(base.sigma_beta),
+            distribution: base.distribution,
+            speed_noise_density: self.speed_noise_density.unwrap_or(base.speed_noise_density),
+            yaw_rate_noise_density: self.yaw_rate_noise_density.unwrap_or(base.yaw_rate_noise_density),
+            sigma_v_per_m: self.sigma_v_per_m.unwrap_or(base.sigma_v_per_m),
+            speed_scale_sd: self.speed_scale_sd.unwrap_or(base.speed_scale_sd),
+            yaw_rate_bias_sd: self.yaw_rate_bias_sd.unwrap_or(base.yaw_rate_bias_sd),
+            speed_scale: self.speed_scale.unwrap_or(base.speed_scale),
+            yaw_rate_bias: self.yaw_rate_bias.unwrap_or(base.yaw_rate_bias),
         }
     }
 }
 
+/// How to read an input: what `POST /v1/predictions` takes, from disk. FILE is a trajectory
+/// file in any format, a KITTI drive folder, a ROS 2 bag (MCAP), or a JSON request exactly as
+/// the API takes it (an object with `trajectory`), or just its trajectory.
 #[derive(Debug, Args)]
-#[command(allow_negative_numbers = true)]
+pub struct ReadArgs {
+    /// The input's format; detected from the content when left out (a folder is a KITTI OXTS
+    /// drive; a file starting with { is JSON; otherwise by its columns).
+    #[arg(long, value_parser = format_parser())]
+    pub format: Option<Format>,
+    /// kitti_oxts: the drive's timestamps.txt, when FILE is the concatenated frame lines;
+    /// kitti_poses: the sequence's times.txt (optional).
+    #[arg(long)]
+    pub timestamps: Option<PathBuf>,
+    /// tum, euroc: a record whose time is not after the previous one is an error (default),
+    /// dropped, or merged with a record of the same time; the count is reported.
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["error", "drop", "merge"])
+        .try_map(|s| s.parse::<OnBadTime>()))]
+    pub on_bad_time: Option<OnBadTime>,
+    /// tum, euroc, kitti_poses: the ground plane; auto (default) takes the plane of largest
+    /// extent and reports it.
+    #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["auto", "xy", "xz", "yz"])
+        .try_map(|s| s.parse::<Plane>()))]
+    pub plane: Option<Plane>,
+    /// Refuse inputs with more steps than this.
+    #[arg(long, default_value_t = 5_000_000)]
+    pub max_steps: usize,
+    /// For a ROS 2 bag (MCAP, recognised by its magic; --format is then ignored).
+    #[command(flatten)]
+    pub bag: crate::cli::replay::BagArgs,
+}
+
+impl ReadArgs {
+    /// `path` as the request `POST /v1/predictions` would get: a request file as it is, any
+    /// other input as its `trajectory` with the defaults. The read options given here override
+    /// the file's.
+    pub fn request(&self, path: &Path) -> Result<PredictionRequest, String> {
+        let at = |e: String| format!("{}: {e}", path.display());
+        let mut request = if crate::cli::replay::is_mcap_file(path) {
+            let t = self.bag.read(path, self.max_steps)?;
+            PredictionRequest::new(TrajectoryInput { decoded: Some(Box::new(t)), ..Default::default() })
+        } else if path.is_dir() {
+            if self.format.is_some_and(|f| f != Format::KittiOxts) {
+                return Err(at("a folder is read as a KITTI OXTS drive; --format must be kitti_oxts or left out".into()));
+            }
+            let t = formats::kitti_oxts::read_drive_dir(path).map_err(|e| e.to_string())?;
+            PredictionRequest::new(TrajectoryInput {
+                decoded: Some(Box::new(t)),
+                decoded_format: Some(Format::KittiOxts),
+                ..Default::default()
+            })
+        } else {
+            let text = std::fs::read_to_string(path).map_err(|e| at(e.to_string()))?;
+            let format = match self.format {
+                Some(f) => f,
+                None => formats::detect(&text).map_err(|e| at(format!("{e} (--format)")))?,
+            };
+            if format == Format::Json {
+                let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| at(e.to_string()))?;
+                if value.get("trajectory").is_some() {
+                    serde_json::from_value(value).map_err(|e| at(format!("as a request for POST /v1/predictions: {e}")))?
+                } else {
+                    let t: TrajectoryInput =
+                        serde_json::from_value(value).map_err(|e| at(format!("as a trajectory: {e}")))?;
+                    PredictionRequest::new(t)
+                }
+            } else {
+                let companion = self
+                    .timestamps
+                    .as_deref()
+                    .map(|p| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display())))
+                    .transpose()?;
+                if format == Format::KittiOxts && companion.is_none() {
+                    return Err(at("kitti_oxts frame lines need --timestamps (or give the drive folder)".into()));
+                }
+                let (timestamps, times) =
+                    if format == Format::KittiPoses { (None, companion) } else { (companion, None) };
+                PredictionRequest::new(TrajectoryInput {
+                    format: Some(format),
+                    data: Some(text),
+                    timestamps,
+                    times,
+                    ..Default::default()
+                })
+            }
+        };
+        if let Some(on_bad_time) = self.on_bad_time {
+            request.on_bad_time = on_bad_time;
+        }
+        if let Some(plane) = self.plane {
+            request.plane = plane;
+        }
+        Ok(request)
+    }
+}
+
+/// A request's error as a command line says it: the input's, or an option's.
+fn request_error(path: &Path, e: &crate::formats::json::FieldError) -> String {
+    if e.pointer.starts_with("/trajectory") || e.pointer.is_empty() {
+        format!("{}: {}", path.display(), e.message)
+    } else {
+        format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message)
+    }
+}
+
+#[derive(Debug, Args)]
+#[command(
+    allow_negative_numbers = true,
+    after_help = "Examples:\n  \
+        driftcast validate ../shared/data/kitti-oxts/2011_10_03_drive_0027_sync --runs 100000 --seed 1\n  \
+        driftcast validate tests/data/tum-freiburg1_xyz-groundtruth-head.txt --runs 20000 --every 1\n  \
+        driftcast validate examples/requests/kitti-2011_09_26_drive_0001.json --models exact,paper --distribution uniform"
+)]
 pub struct ValidateArgs {
-    /// KITTI OXTS drive folders.
+    /// Inputs, each read like the FILE of predict: a drive folder, a trajectory file in any format
+    /// or a request JSON.
     #[arg(required = true)]
     pub drives: Vec<PathBuf>,
+    /// Monte Carlo runs per input.
     #[arg(long, default_value_t = 100_000)]
     pub runs: u64,
+    /// Seed of the Monte Carlo (the engine is deterministic for a seed).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Report every k-th step (and the last).
     #[arg(long, default_value_t = 10)]
     pub every: usize,
+    /// Noise distribution of the simulated errors: gaussian or uniform [default: the request
+    /// file's, else gaussian].
+    #[arg(long)]
+    pub distribution: Option<Distribution>,
+    /// Comma-separated models to compare: exact, paper, linearized.
+    #[arg(long, value_delimiter = ',', default_value = "exact,paper,linearized")]
+    pub models: Vec<ModelKind>,
     #[command(flatten)]
     pub noise: NoiseArgs,
+    #[command(flatten)]
+    pub read: ReadArgs,
     /// Folder for one CSV per drive (step-by-step moments); none when absent.
     #[arg(long)]
     pub csv_dir: Option<PathBuf>,
@@ -123,16 +256,31 @@ pub struct ValidateArgs {
 
 /// `driftcast validate`: prints the Markdown table to stdout.
 pub fn run_validate(args: ValidateArgs, out: &mut impl Write) -> Result<(), String> {
-    let noise = args.noise.spec(Distribution::Gaussian);
-    noise.validate().map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/'), e.message))?;
     if args.runs < 2 || args.every == 0 {
         return Err("--runs must be at least 2 and --every at least 1".into());
     }
+    predict::validate_models(&args.models).map_err(|e| format!("option models: {}", e.message))?;
     let mut reports = Vec::new();
     for drive in &args.drives {
-        let trajectory = formats::kitti_oxts::read_drive_dir(drive).map_err(|e| e.to_string())?;
+        let mut request = args.read.request(drive)?;
+        request.noise = args.noise.over(request.noise);
+        if let Some(d) = args.distribution {
+            request.noise.distribution = d;
+        }
+        let (trajectory, options) = request.into_parts(args.read.max_steps).map_err(|e| request_error(drive, &e))?;
         let name = drive.file_name().map_or_else(|| drive.display().to_string(), |n| n.to_string_lossy().into_owned());
-        let report = crate::validate::validate_drive(&name, &trajectory, noise, args.runs, args.seed, args.every)?;
+        if let Some(line) = read_summary(&options.source) {
+            eprintln!("{name}: {line}");
+        }
+        let report = crate::validate::validate_drive(
+            &name,
+            &trajectory,
+            options.noise,
+            args.runs,
+            args.seed,
+            args.every,
+            &args.models,
+        )?;
         eprintln!("{name}: {} steps × {} runs in {:.1} s", report.steps, args.runs, report.seconds);
         if let Some(dir) = &args.csv_dir {
             std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
@@ -156,47 +304,62 @@ pub struct HealthcheckArgs {
     pub timeout_s: f64,
 }
 
+/// What `predict` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutputFormat {
+    /// One row per reported step: the nominal pose, the reference and each model's moments.
+    Csv,
+    /// The response body of POST /v1/predictions.
+    Json,
+}
+
 #[derive(Debug, Args)]
 // Headings and corrections are signed: `--initial-heading -1.57` is a value, not a flag.
-#[command(allow_negative_numbers = true)]
+#[command(
+    allow_negative_numbers = true,
+    after_help = "Examples:\n  \
+        driftcast predict examples/requests/kitti-2011_09_26_drive_0001.json --every 10\n  \
+        driftcast predict ../shared/data/kitti-oxts/2011_09_26_drive_0001_sync --models exact,paper --output-format json\n  \
+        driftcast predict groundtruth.txt --on-bad-time drop --plane xy --sigma-theta 0.001"
+)]
 pub struct PredictArgs {
-    /// The trajectory file (for kitti_oxts: a drive folder, or its frame lines with --timestamps).
+    /// The input: a trajectory file in any format (detected from its content), a KITTI drive
+    /// folder, a ROS 2 bag, or a request JSON as `POST /v1/predictions` takes it (the options
+    /// given here override the request's).
     pub file: PathBuf,
-    /// The file's format.
-    #[arg(long, default_value = "json", value_parser = format_parser())]
-    pub format: Format,
-    /// kitti_oxts: `timestamps.txt`, when FILE is the concatenated frame lines; kitti_poses:
-    /// the sequence's `times.txt` (optional).
-    #[arg(long)]
-    pub timestamps: Option<PathBuf>,
+    #[command(flatten)]
+    pub read: ReadArgs,
     #[command(flatten)]
     pub noise: NoiseArgs,
-    #[arg(long, default_value = "gaussian")]
-    pub distribution: Distribution,
-    /// Comma-separated: exact, paper, linearized.
-    #[arg(long, value_delimiter = ',', default_value = "exact")]
-    pub models: Vec<ModelKind>,
-    #[arg(long, default_value = "reference")]
-    pub input: InputKind,
+    /// Noise distribution: gaussian or uniform [default: gaussian].
+    #[arg(long)]
+    pub distribution: Option<Distribution>,
+    /// Comma-separated models: exact, paper, linearized [default: exact].
+    #[arg(long, value_delimiter = ',')]
+    pub models: Option<Vec<ModelKind>>,
+    /// Whether the steps are the true path (reference) or the noisy measurements (measured)
+    /// [default: reference].
+    #[arg(long)]
+    pub input: Option<InputKind>,
+    /// Initial heading (rad) [default: the file's own (KITTI yaw, first pose), else 0].
     #[arg(long)]
     pub initial_heading: Option<f64>,
-    #[arg(long, default_value_t = 0.0)]
-    pub initial_heading_sd: f64,
-    /// Report every k-th step (and the last).
-    #[arg(long, default_value_t = 1)]
-    pub every: usize,
-    #[arg(long, default_value_t = 0.95)]
-    pub confidence: f64,
-    #[arg(long, default_value_t = 5_000_000)]
-    pub max_steps: usize,
-    /// For a ROS 2 bag (MCAP, recognised by its magic; --format is then ignored).
-    #[command(flatten)]
-    pub bag: crate::cli::replay::BagArgs,
+    /// sd of the initial heading error (rad, Gaussian) [default: 0].
+    #[arg(long)]
+    pub initial_heading_sd: Option<f64>,
+    /// Report every k-th step (and the last) [default: 1].
+    #[arg(long)]
+    pub every: Option<usize>,
+    /// Confidence of the error ellipses, in (0, 1) [default: 0.95].
+    #[arg(long)]
+    pub confidence: Option<f64>,
+    /// What to write to stdout.
+    #[arg(long, value_enum, default_value_t = OutputFormat::Csv)]
+    pub output_format: OutputFormat,
 }
 
 /// `--format` takes the formats' own names; the core stays free of clap (docs/architecture.md).
 fn format_parser() -> impl clap::builder::TypedValueParser<Value = Format> {
-    use clap::builder::TypedValueParser as _;
     clap::builder::PossibleValuesParser::new(Format::ALL.map(Format::name)).try_map(|name| name.parse::<Format>())
 }
 
@@ -234,28 +397,63 @@ pub fn run_healthcheck(args: &HealthcheckArgs) -> Result<(), String> {
     }
 }
 
-/// `driftcast predict`.
+/// `driftcast predict`: the request the input makes, with the options over it, through the
+/// same validation as `POST /v1/predictions`.
 pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String> {
-    let noise = args.noise.spec(args.distribution);
-    let options = PredictionOptions::try_from(RequestedOptions {
-        noise,
-        models: args.models,
-        input: args.input,
-        initial_heading: args.initial_heading,
-        initial_heading_sd: args.initial_heading_sd,
-        every: args.every,
-        confidence: args.confidence,
-    })
-    .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message))?;
-    let trajectory = if crate::cli::replay::is_mcap_file(&args.file) {
-        args.bag.read(&args.file, args.max_steps)?
-    } else {
-        formats::read_path(&args.file, args.format, args.timestamps.as_deref(), args.max_steps)?
-    };
-    crate::predict::resolve_noise(&options.noise, &trajectory)
-        .map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/').replace('_', "-"), e.message))?;
+    let mut request = args.read.request(&args.file)?;
+    request.noise = args.noise.over(request.noise);
+    if let Some(d) = args.distribution {
+        request.noise.distribution = d;
+    }
+    if let Some(models) = args.models {
+        request.models = models;
+    }
+    if let Some(input) = args.input {
+        request.input = input;
+    }
+    if args.initial_heading.is_some() {
+        request.initial_heading = args.initial_heading;
+    }
+    if let Some(sd) = args.initial_heading_sd {
+        request.initial_heading_sd = sd;
+    }
+    if let Some(every) = args.every {
+        request.every = every;
+    }
+    if let Some(confidence) = args.confidence {
+        request.confidence = confidence;
+    }
+    let (trajectory, options) = request.into_parts(args.read.max_steps).map_err(|e| request_error(&args.file, &e))?;
+    if let Some(line) = read_summary(&options.source) {
+        eprintln!("{}: {line}", args.file.display());
+    }
     let prediction = predict(&trajectory, &options);
-    write_csv(&prediction, out).map_err(|e| e.to_string())
+    match args.output_format {
+        OutputFormat::Csv => write_csv(&prediction, out).map_err(|e| e.to_string()),
+        OutputFormat::Json => {
+            serde_json::to_writer(&mut *out, &prediction).map_err(|e| e.to_string())?;
+            writeln!(out).map_err(|e| e.to_string())
+        }
+    }
+}
+
+/// What reading an input did, for stderr (the CSV has no room for it): the format, the plane
+/// and the records dropped or merged. `None` when there is nothing to say.
+fn read_summary(source: &formats::ReadReport) -> Option<String> {
+    let mut parts = Vec::new();
+    if let Some(format) = source.format {
+        parts.push(format!("read as {}", format.name()));
+    }
+    if let Some(plane) = source.plane {
+        parts.push(format!("ground plane {}", plane.name()));
+    }
+    if source.dropped_records > 0 {
+        parts.push(format!("{} record(s) dropped (on_bad_time drop)", source.dropped_records));
+    }
+    if source.merged_records > 0 {
+        parts.push(format!("{} record(s) merged (on_bad_time merge)", source.merged_records));
+    }
+    (!parts.is_empty()).then(|| parts.join(", "))
 }
 
 /// One row per reported step: step, nominal pose, reference (when known), then per model its

@@ -413,12 +413,7 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     if !(args.rate > 0.0 && args.rate.is_finite() && args.speed >= 0.0 && args.speed.is_finite()) {
         return Err("--rate must be above 0 and --speed at least 0".into());
     }
-    let noise = NoiseSpec {
-        sigma_v: args.noise.sigma_v,
-        sigma_theta: args.noise.sigma_theta,
-        sigma_beta: args.noise.sigma_beta,
-        ..Default::default()
-    };
+    let noise = args.noise.spec(NoiseSpec::default().distribution);
     let initial_heading = trajectory.initial_heading.unwrap_or(0.0);
     let items = items(&trajectory, initial_heading, args.fix_every);
     // A bag (or any file with times) is paced by its own clock: a step is due at its end time

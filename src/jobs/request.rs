@@ -49,6 +49,12 @@ pub struct JobRequest {
     /// POSTed the final status when the job ends (host must be on the server's allow-list).
     #[serde(default)]
     pub callback_url: Option<String>,
+    /// tum and euroc: what to do with a record whose time is not after the previous one.
+    #[serde(default)]
+    pub on_bad_time: crate::formats::OnBadTime,
+    /// Pose formats: the ground plane (`auto`: of largest extent).
+    #[serde(default)]
+    pub plane: crate::formats::Plane,
 }
 
 fn all_models() -> Vec<ModelKind> {
@@ -138,6 +144,7 @@ impl JobRequest {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
+            read: crate::formats::ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
         })?;
         if self.runs < 2 {
             return Err(FieldError::new("/runs", "at least 2 runs are needed for a variance"));
@@ -151,7 +158,8 @@ impl JobRequest {
         if let Some(url) = &self.callback_url {
             super::callback::check_url(url, &limits.callback_allow_hosts)?;
         }
-        let t = self.trajectory.into_trajectory(limits.max_steps).map_err(|e| e.under("/trajectory"))?;
+        let (t, _) =
+            self.trajectory.into_trajectory_with(limits.max_steps, &options.read).map_err(crate::formats::json::FieldError::under_trajectory)?;
         crate::predict::resolve_noise(&options.noise, &t).map_err(|e| e.under("/noise"))?;
         let sample_steps = self.runs.saturating_mul(t.len() as u64);
         if sample_steps > limits.max_sample_steps {

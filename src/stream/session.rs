@@ -58,6 +58,7 @@ impl SessionConfig {
             initial_heading_sd: start.initial_heading_sd,
             every: start.report_every,
             confidence: start.confidence,
+            read: Default::default(),
         })
         .map_err(|mut e| {
             // The prediction request calls it `every`; the stream says what it reports.

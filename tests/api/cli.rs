@@ -165,3 +165,169 @@ fn calibrate_reads_a_bag_like_its_kitti_drive() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--odometry-topic") && err.contains("/wheel/twist"), "{err}");
 }
+
+/// The `--output-format json` body of `predict`.
+fn predict_json(args: &[&str]) -> serde_json::Value {
+    let mut all = vec!["predict"];
+    all.extend(args);
+    all.extend(["--output-format", "json"]);
+    let out = driftcast(&all);
+    assert!(out.status.success(), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn predict_takes_the_repositorys_example_request_as_the_api_does() {
+    let request = concat!(env!("CARGO_MANIFEST_DIR"), "/examples/requests/kitti-2011_09_26_drive_0001.json");
+    let body: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(request).unwrap()).unwrap();
+    let p = predict_json(&[request]);
+    // The request's own options are used, and echoed.
+    assert_eq!(p["settings"]["models"], body["models"], "{}", p["settings"]);
+    assert_eq!(p["settings"]["source"]["format"], "kitti_oxts");
+    assert_eq!(p["steps"], 107);
+    // An option on the command line overrides the request's.
+    let p = predict_json(&[request, "--models", "paper", "--every", "50", "--sigma-v", "0.02"]);
+    assert_eq!(p["settings"]["models"], serde_json::json!(["paper"]));
+    assert_eq!(p["step"], serde_json::json!([50, 100, 107]));
+    assert_eq!(p["settings"]["noise"]["sigma_v"], 0.02);
+    assert_eq!(p["settings"]["noise"]["sigma_theta"], body["noise"]["sigma_theta"]);
+}
+
+#[test]
+fn predict_detects_every_format_from_the_content() {
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let oxts = test_data("kitti-oxts/2011_09_26_drive_0017_sync.oxts.txt");
+    let stamps = test_data("kitti-oxts/2011_09_26_drive_0017_sync.timestamps.txt");
+    let cases: [(Vec<&str>, &str); 5] = [
+        (vec![drive.to_str().unwrap()], "kitti_oxts"),
+        (vec![oxts.to_str().unwrap(), "--timestamps", stamps.to_str().unwrap()], "kitti_oxts"),
+        (vec![test_data("tum-freiburg1_xyz-groundtruth-head.txt").to_str().unwrap().to_owned().leak()], "tum"),
+        (vec![test_data("kitti-poses-00-head.txt").to_str().unwrap().to_owned().leak()], "kitti_poses"),
+        (vec![test_data("euroc-V102_groundtruth-head.csv").to_str().unwrap().to_owned().leak()], "euroc"),
+    ];
+    for (args, format) in cases {
+        let p = predict_json(&args);
+        assert_eq!(p["settings"]["source"]["format"], format, "{args:?}");
+    }
+    // A file of no format: the message names what each format looks like and the option.
+    let dir = tempfile::tempdir().unwrap();
+    let odd = dir.path().join("odd.txt");
+    std::fs::write(&odd, "# three columns\n1 2 3\n4 5 6\n").unwrap();
+    let out = driftcast(&["predict", odd.to_str().unwrap()]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    for word in ["cannot tell the format", "line 2", "tum 8", "kitti_poses 12", "euroc", "--format"] {
+        assert!(err.contains(word), "{word}: {err}");
+    }
+    // Frame lines without their time file say which option is missing.
+    let out = driftcast(&["predict", oxts.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--timestamps"));
+}
+
+#[test]
+fn a_repeated_timestamp_is_refused_by_name_then_dropped_or_merged_on_request() {
+    // Lines 10843–10882 of TUM fr2_desk's ground truth (tests/data/README.md): line 24 here
+    // repeats the time of line 23.
+    let file = test_data("tum-fr2_desk-groundtruth-repeated-time.txt");
+    let file = file.to_str().unwrap();
+    let out = driftcast(&["predict", file]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("line 24") && err.contains("on_bad_time") && err.contains("drop"), "{err}");
+    let dropped = predict_json(&[file, "--on-bad-time", "drop"]);
+    assert_eq!(dropped["settings"]["source"]["dropped_records"], 1);
+    assert_eq!(dropped["steps"], 38, "40 poses, one dropped: 38 steps");
+    let merged = predict_json(&[file, "--on-bad-time", "merge"]);
+    assert_eq!(merged["settings"]["source"]["merged_records"], 1);
+    assert_eq!(merged["steps"], 38);
+    // Merging averages the two poses (x 1.4054 and 1.4044): the paths differ.
+    assert_ne!(dropped["reference"], merged["reference"]);
+    // With the CSV, the count is reported on stderr.
+    let out = driftcast(&["predict", file, "--on-bad-time", "drop"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("read as tum") && err.contains("1 record(s) dropped"), "{err}");
+    assert_eq!(String::from_utf8(out.stdout).unwrap().lines().count(), 1 + 38, "a header and one row per step");
+}
+
+#[test]
+fn the_ground_plane_is_chosen_by_extent_and_can_be_named() {
+    // The freiburg1_xyz head moves 0.34 m in x, 0.03 m in y and 0.44 m in z: auto takes x–z.
+    let file = test_data("tum-freiburg1_xyz-groundtruth-head.txt");
+    let file = file.to_str().unwrap();
+    let auto = predict_json(&[file]);
+    assert_eq!(auto["settings"]["source"]["plane"], "xz");
+    let xy = predict_json(&[file, "--plane", "xy"]);
+    assert_eq!(xy["settings"]["source"]["plane"], "xy");
+    // evo's x–y path length of the same file (tests/formats.rs), from the reference track
+    // (relative to the first pose; every step reported).
+    let (rx, ry) = (xy["reference"]["x"].as_array().unwrap(), xy["reference"]["y"].as_array().unwrap());
+    let mut previous = (0.0, 0.0);
+    let mut length = 0.0;
+    for (x, y) in rx.iter().zip(ry) {
+        let point = (x.as_f64().unwrap(), y.as_f64().unwrap());
+        length += (point.0 - previous.0).hypot(point.1 - previous.1);
+        previous = point;
+    }
+    assert!((length - 0.628985056956).abs() < 1e-9, "{length}");
+    // On x–z the same file is another path.
+    assert_ne!(auto["reference"], xy["reference"]);
+    // The KITTI camera poses lie in x–z.
+    let kitti = predict_json(&[test_data("kitti-poses-00-head.txt").to_str().unwrap()]);
+    assert_eq!(kitti["settings"]["source"]["plane"], "xz");
+    // A plane for a format without one is refused by name.
+    let out = driftcast(&["predict", examples_request(), "--plane", "xy"]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("plane applies to the pose formats"), "{err}");
+}
+
+fn examples_request() -> &'static str {
+    concat!(env!("CARGO_MANIFEST_DIR"), "/examples/requests/kitti-2011_09_26_drive_0001.json")
+}
+
+#[test]
+fn validate_reads_any_format_with_its_distribution_and_models() {
+    let file = test_data("tum-freiburg1_xyz-groundtruth-head.txt");
+    let out = driftcast(&[
+        "validate",
+        file.to_str().unwrap(),
+        "--format",
+        "tum",
+        "--runs",
+        "300",
+        "--every",
+        "100",
+        "--models",
+        "exact,paper",
+        "--distribution",
+        "uniform",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8(out.stdout).unwrap();
+    assert_eq!(table.lines().filter(|l| l.contains("| exact |")).count(), 1, "{table}");
+    assert_eq!(table.lines().filter(|l| l.contains("| paper |")).count(), 1, "{table}");
+    assert!(!table.contains("| linearized |"), "{table}");
+    // The request file and a drive folder are inputs too.
+    let out = driftcast(&["validate", examples_request(), "--runs", "100", "--every", "50", "--models", "exact"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8(out.stdout).unwrap().contains("| kitti-2011_09_26_drive_0001.json | 107 |"));
+}
+
+#[test]
+fn every_option_has_help_and_each_command_ends_with_examples() {
+    for command in ["predict", "validate"] {
+        let out = driftcast(&[command, "-h"]);
+        let help = String::from_utf8(out.stdout).unwrap();
+        let options = help.lines().filter(|l| l.trim_start().starts_with('-'));
+        for line in options {
+            // `-h` prints the first sentence of the help beside the flag.
+            let described = line.trim_start().split("  ").filter(|s| !s.trim().is_empty()).count() >= 2;
+            assert!(described, "{command}: no help for {line:?}");
+            assert!(!line.contains('`') || line.contains("POST"), "{command}: rustdoc markup in {line:?}");
+        }
+        let tail: Vec<&str> = help.trim_end().lines().rev().take_while(|l| !l.starts_with("Examples:")).collect();
+        assert!((2..=3).contains(&tail.len()), "{command}: {tail:?}");
+        assert!(tail.iter().all(|l| l.trim_start().starts_with("driftcast ")), "{command}: {tail:?}");
+    }
+}

@@ -156,3 +156,41 @@ async fn timed_trajectory_with_systematic_noise() {
     assert!(w.get("notes").is_none());
     app.stop().await;
 }
+
+#[tokio::test]
+async fn read_options_are_applied_and_echoed_in_the_settings() {
+    let app = spawn_app().await;
+    // Lines 10843–10882 of TUM fr2_desk's ground truth: one time repeated (tests/data/README.md).
+    let data = std::fs::read_to_string(crate::helpers::test_data("tum-fr2_desk-groundtruth-repeated-time.txt")).unwrap();
+    let res = app.post_json("/v1/predictions", &json!({"trajectory": {"format": "tum", "data": data}})).await;
+    assert_eq!(res.status(), 422);
+    let problem: Value = res.json().await.unwrap();
+    assert_eq!(problem["errors"][0]["pointer"], "/trajectory/data", "{problem}");
+    assert!(problem["detail"].as_str().unwrap().contains("on_bad_time"), "{problem}");
+
+    // Dropped, with the format detected from the content and the plane chosen and named: this
+    // 0.13 s slice spreads least along x (0.010 m, against 0.029 in y and 0.016 in z).
+    let body = json!({"trajectory": {"data": data}, "on_bad_time": "drop", "models": ["exact", "paper"], "every": 5});
+    let res = app.post_json("/v1/predictions", &body).await;
+    assert_eq!(res.status(), 200);
+    let got: Value = res.json().await.unwrap();
+    let settings = &got["settings"];
+    assert_eq!(settings["source"], json!({"format": "tum", "plane": "yz", "dropped_records": 1, "merged_records": 0}));
+    assert_eq!(settings["models"], json!(["exact", "paper"]));
+    assert_eq!(settings["every"], 5);
+    assert_eq!(settings["noise"]["sigma_v"], 0.01, "the default noise, resolved");
+    assert_eq!(got["steps"], 38);
+
+    // A named plane is used as given; merging counts what it merged.
+    let body = json!({"trajectory": {"format": "tum", "data": data}, "on_bad_time": "merge", "plane": "xy"});
+    let got: Value = app.post_json("/v1/predictions", &body).await.json().await.unwrap();
+    assert_eq!(got["settings"]["source"]["plane"], "xy", "{got}");
+    assert_eq!(got["settings"]["source"]["merged_records"], 1);
+    assert_eq!(got["steps"], 38);
+
+    // Columnar input has no format or plane to echo.
+    let got: Value =
+        app.post_json("/v1/predictions", &json!({"trajectory": {"v": [1, 1], "theta": [0, 0]}})).await.json().await.unwrap();
+    assert_eq!(got["settings"]["source"], json!({"dropped_records": 0, "merged_records": 0}));
+    app.stop().await;
+}

@@ -195,6 +195,37 @@ fn cases() -> Vec<Case> {
             422,
             Some("/trajectory/data"),
         ),
+        // Reading options (on_bad_time, plane) and format detection.
+        ("unknown plane", with(r#""plane":"diagonal""#), JSON, 422, Some("/plane")),
+        ("unknown on_bad_time", with(r#""on_bad_time":"ignore""#), JSON, 422, Some("/on_bad_time")),
+        ("plane on columnar steps", with(r#""plane":"xy""#), JSON, 422, Some("/plane")),
+        (
+            "on_bad_time on kitti_poses",
+            r#"{"trajectory":{"format":"kitti_poses","data":"1 0 0 0 0 1 0 0 0 0 1 0
+1 0 0 0 0 1 0 0 0 0 1 2
+"},"on_bad_time":"drop"}"#.into(),
+            JSON,
+            422,
+            Some("/on_bad_time"),
+        ),
+        (
+            "plane on kitti_oxts",
+            r#"{"trajectory":{"format":"kitti_oxts","data":"1 2 3","timestamps":"x"},"plane":"xz"}"#.into(),
+            JSON,
+            422,
+            Some("/plane"),
+        ),
+        (
+            "repeated tum time",
+            r#"{"trajectory":{"format":"tum","data":"0 0 0 0 0 0 0 1
+0 1 0 0 0 0 0 1
+"}}"#.into(),
+            JSON,
+            422,
+            Some("/trajectory/data"),
+        ),
+        ("undetectable data", r#"{"trajectory":{"data":"1 2 3
+"}}"#.into(), JSON, 422, Some("/trajectory/format")),
         ("deep nesting at the top", format!("{}{}", "[".repeat(10_000), "]".repeat(10_000)), JSON, 422, Some("")),
         (
             "deep nesting in a field",

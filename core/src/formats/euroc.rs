@@ -2,49 +2,57 @@
 //! `timestamp_ns, px, py, pz, qw, qx, qy, qz, vx, vy, vz, …` — note the quaternion is w first.
 //!
 //! Only the pose columns are read (the velocity and bias columns may be present or not); the
-//! ground plane is the world x–y plane (z is up in EuRoC's Vicon/Leica frame) and the heading is
+//! ground plane is the request's `plane` (default: of largest extent; z is up in EuRoC's Vicon/Leica frame) and the heading is
 //! the body quaternion's yaw. Conversion to steps is [`super::poses`]'.
 
-use super::poses::{steps_from_poses, yaw_from_quaternion, PlanarPose};
-use super::text::{parse_record, record_lines, require_increasing, Separator};
-use super::{Format, FormatError, Trajectory};
+use super::poses::{body_x, steps_on_plane, Frame, Kept, SpatialPose, TimedPoses};
+use super::text::{parse_record, record_lines, Separator};
+use super::{Format, FormatError, ReadOptions, ReadReport, Trajectory};
 
 const FIELDS: [&str; 8] = ["timestamp", "px", "py", "pz", "qw", "qx", "qy", "qz"];
 
-/// Parse a EuRoC ground-truth CSV file.
+/// Parse a EuRoC ground-truth CSV file (default options).
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
-    let mut poses = Vec::new();
+    parse_with(data, &ReadOptions::default()).map(|(t, _)| t)
+}
+
+/// Parse a EuRoC ground-truth CSV file under `options` (`on_bad_time`, `plane`).
+pub fn parse_with(data: &str, options: &ReadOptions) -> Result<(Trajectory, ReadReport), FormatError> {
+    let mut timed = TimedPoses::new(options.on_bad_time);
     let mut stamps: Vec<Option<i64>> = Vec::new();
-    let mut float_stamps: Vec<f64> = Vec::new();
-    let mut previous_t = None;
+    let mut lines = Vec::new();
     for (line_no, line) in record_lines(data) {
-        let [t, x, y, _z, qw, qx, qy, qz] =
+        let [t, x, y, z, qw, qx, qy, qz] =
             parse_record(Format::Euroc, line_no, line, Separator::Comma, &FIELDS, true)?;
-        // The pose times come from the integer nanoseconds where the file has them (an f64 holds
-        // 1.4e18 ns only to 256 ns, 5e-5 of a 5 ms step), else from the parsed number.
-        let first = line.split(',').next().unwrap_or("").trim();
-        stamps.push(first.parse::<i64>().ok());
-        float_stamps.push(t);
-        // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
-        require_increasing(Format::Euroc, line_no, "timestamp", previous_t, t)?;
-        previous_t = Some(t);
-        let yaw = yaw_from_quaternion(qw, qx, qy, qz)
+        let forward = body_x(qw, qx, qy, qz)
             .ok_or_else(|| FormatError::new(Format::Euroc, Some(line_no), "qw", "the quaternion is zero"))?;
-        poses.push(PlanarPose { x, y, yaw });
+        // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
+        if timed.push(Format::Euroc, line_no, "timestamp", t, SpatialPose { p: [x, y, z], forward })? == Kept::New {
+            // The pose times come from the integer nanoseconds where the file has them (an f64
+            // holds 1.4e18 ns only to 256 ns, 5e-5 of a 5 ms step), else from the parsed number.
+            let first = line.split(',').next().unwrap_or("").trim();
+            stamps.push(first.parse::<i64>().ok());
+            lines.push(line_no);
+        }
     }
-    let mut trajectory = steps_from_poses(Format::Euroc, &poses)?;
+    let (poses, float_stamps, dropped, merged) = timed.finish();
+    let (mut trajectory, plane) =
+        steps_on_plane(Format::Euroc, Frame::ZUp, &poses, options.plane, |i| lines.get(i).copied())?;
     trajectory.t = Some(match stamps.iter().copied().collect::<Option<Vec<i64>>>() {
         // i64 differences taken in i128 cannot overflow.
         Some(ints) => ints.iter().map(|&s| (i128::from(s) - i128::from(ints[0])) as f64 * 1e-9).collect(),
         None => float_stamps.iter().map(|&s| (s - float_stamps[0]) * 1e-9).collect(),
     });
-    Ok(trajectory)
+    let report =
+        ReadReport { format: Some(Format::Euroc), plane: Some(plane), dropped_records: dropped, merged_records: merged };
+    Ok((trajectory, report))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::formats::poses::tests::{assert_steps_match, poses_from_steps, synthetic_steps};
+    use crate::formats::poses::PlanarPose;
 
     /// Write poses as a EuRoC CSV with all 17 columns; the attitude is a yaw plus a small roll,
     /// which must not change the yaw read back.

@@ -14,7 +14,7 @@
 
 use serde::Deserialize;
 
-use super::{Format, FormatError, StepSigmas, Trajectory};
+use super::{Format, FormatError, ReadOptions, ReadReport, StepSigmas, Trajectory};
 
 /// The JSON trajectory document (see the module docs for its three forms).
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -36,7 +36,8 @@ pub struct TrajectoryInput {
     pub sigma_theta: Option<Vec<f64>>,
     /// Per-step sd of the slip error (rad).
     pub sigma_beta: Option<Vec<f64>>,
-    /// A text file in another format, carried in `data`.
+    /// A text file in another format, carried in `data`; detected from the content when `data`
+    /// comes without it.
     pub format: Option<Format>,
     /// The file's content (for `kitti_oxts`: the frame lines, one per frame, in order).
     pub data: Option<String>,
@@ -55,6 +56,10 @@ pub struct TrajectoryInput {
     /// in the JSON.
     #[serde(skip)]
     pub decoded: Option<Box<Trajectory>>,
+    /// The format `decoded` was read from, when it has one (a KITTI drive folder); never in the
+    /// JSON.
+    #[serde(skip)]
+    pub decoded_format: Option<Format>,
 }
 
 /// One step in the row form.
@@ -81,6 +86,16 @@ impl FieldError {
         Self { pointer: pointer.into(), message: message.into() }
     }
 
+    /// An error of [`TrajectoryInput::into_trajectory_with`] seen from the request: under
+    /// `/trajectory`, except `/plane` and `/on_bad_time`, which are the request's own fields.
+    pub fn under_trajectory(self) -> Self {
+        if matches!(self.pointer.as_str(), "/plane" | "/on_bad_time") {
+            self
+        } else {
+            self.under("/trajectory")
+        }
+    }
+
     /// The same error seen from a parent document: `/v/3` under `/trajectory`.
     pub fn under(mut self, parent: &str) -> Self {
         self.pointer = format!("{parent}{}", self.pointer);
@@ -94,6 +109,10 @@ impl From<FormatError> for FieldError {
             "timestamps" if e.format == Format::KittiPoses => "/times",
             "timestamps" => "/timestamps",
             "times" => "/times",
+            "format" => "/format",
+            // The request's own options, not the trajectory's (see `under_trajectory`).
+            "plane" => "/plane",
+            "on_bad_time" => "/on_bad_time",
             _ => "/data",
         };
         FieldError::new(pointer, e.to_string())
@@ -103,12 +122,25 @@ impl From<FormatError> for FieldError {
 impl TrajectoryInput {
     /// Validate and convert; `max_steps` bounds the trajectory length.
     pub fn into_trajectory(self, max_steps: usize) -> Result<Trajectory, FieldError> {
+        self.into_trajectory_with(max_steps, &ReadOptions::default()).map(|(t, _)| t)
+    }
+
+    /// [`Self::into_trajectory`] with the request's read options; also says what reading did
+    /// (the format, detected when only `data` is given, the plane, dropped records).
+    pub fn into_trajectory_with(
+        self,
+        max_steps: usize,
+        read: &ReadOptions,
+    ) -> Result<(Trajectory, ReadReport), FieldError> {
         if let Some(trajectory) = self.decoded {
+            if let Some((field, why)) = read.misfit(self.decoded_format) {
+                return Err(FieldError::new(format!("/{field}"), why));
+            }
             validate(&trajectory, max_steps)?;
-            return Ok(*trajectory);
+            return Ok((*trajectory, ReadReport { format: self.decoded_format, ..Default::default() }));
         }
         let time = TimeInput { t: self.t.clone(), dt: self.dt.clone(), rate_hz: self.rate_hz };
-        let mut trajectory = self.into_untimed()?;
+        let (mut trajectory, report) = self.into_untimed(read)?;
         validate(&trajectory, max_steps)?;
         if let Some(t) = time.resolve(trajectory.len())? {
             if trajectory.has_time() {
@@ -116,11 +148,18 @@ impl TrajectoryInput {
             }
             trajectory.t = Some(t);
         }
-        Ok(trajectory)
+        Ok((trajectory, report))
     }
 
-    fn into_untimed(self) -> Result<Trajectory, FieldError> {
+    fn into_untimed(mut self, read: &ReadOptions) -> Result<(Trajectory, ReadReport), FieldError> {
         let columnar = self.v.is_some() || self.theta.is_some() || self.beta.is_some();
+        // `data` alone: the format from the content, by the same function as the command line.
+        if self.format.is_none() && !columnar && self.steps.is_none() {
+            if let Some(data) = &self.data {
+                let format = super::detect(data).map_err(|m| FieldError::new("/format", m))?;
+                self.format = Some(format);
+            }
+        }
         let forms = [columnar, self.steps.is_some(), self.format.is_some()];
         match forms.iter().filter(|f| **f).count() {
             0 => {
@@ -135,6 +174,11 @@ impl TrajectoryInput {
                     "",
                     "give only one of: columnar v/theta/beta arrays, steps rows, or format + data",
                 ))
+            }
+        }
+        if self.format.is_none() {
+            if let Some((field, why)) = read.misfit(None) {
+                return Err(FieldError::new(format!("/{field}"), why));
             }
         }
         let trajectory = if let Some(format) = self.format {
@@ -166,7 +210,7 @@ impl TrajectoryInput {
                     "only the kitti_oxts format takes timestamps (kitti_poses: times)",
                 ));
             }
-            super::parse_text(format, &data, self.timestamps.as_deref().or(self.times.as_deref()))?
+            return Ok(super::parse_text_with(format, &data, self.timestamps.as_deref().or(self.times.as_deref()), read)?);
         } else {
             for (name, present) in [
                 ("data", self.data.is_some()),
@@ -208,7 +252,7 @@ impl TrajectoryInput {
                 t: None,
             }
         };
-        Ok(trajectory)
+        Ok((trajectory, ReadReport::default()))
     }
 }
 

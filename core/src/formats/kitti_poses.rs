@@ -1,7 +1,8 @@
 //! KITTI odometry poses: 12 numbers a line, the row-major 3×4 pose `[R | t]` of the left camera
 //! in the first camera's frame (camera axes: x right, y down, z forward).
 //!
-//! **Ground plane.** The vehicle drives in the camera's x–z plane. Driftcast's plane is
+//! **Ground plane.** The vehicle drives in the camera's x–z plane (what `plane: auto` finds for a
+//! drive; `xy` and `yz` are there for other rigs). Driftcast's plane is
 //! right-handed with z up, forward motion at zero rotation along +X and left turns positive, so
 //! `X = t_z` (forward), `Y = −t_x` (left); up is `−y`, and `X × Y = z × (−x) = −y` checks the
 //! handedness. The heading is the direction of the camera's optical axis, the third column of
@@ -9,21 +10,31 @@
 //! (A yaw ψ to the left is a rotation by −ψ about the camera's y axis, whose third column is
 //! `(−sin ψ, 0, cos ψ)`, giving back ψ.) Conversion to steps is [`super::poses`]'.
 
-use super::poses::{steps_from_poses, PlanarPose};
+use super::poses::{steps_on_plane, Frame, SpatialPose};
 use super::text::{parse_record, record_lines, require_increasing, Separator};
-use super::{Format, FormatError, Trajectory};
+use super::{Format, FormatError, Plane, ReadOptions, ReadReport, Trajectory};
 
 const FIELDS: [&str; 12] = ["r00", "r01", "r02", "tx", "r10", "r11", "r12", "ty", "r20", "r21", "r22", "tz"];
 
-/// Parse a KITTI odometry pose file.
+/// Parse a KITTI odometry pose file (default options).
 pub fn parse(data: &str) -> Result<Trajectory, FormatError> {
     parse_with_times(data, None)
 }
 
-/// Parse a poses file with, optionally, the sequence's `times.txt` (KITTI odometry: one time in
-/// seconds a line, one line per pose). The times must increase and match the poses one to one.
+/// Parse a poses file with, optionally, the sequence's `times.txt` (default options).
 pub fn parse_with_times(data: &str, times: Option<&str>) -> Result<Trajectory, FormatError> {
-    let mut trajectory = parse_poses(data)?;
+    parse_with(data, times, &ReadOptions::default()).map(|(t, _)| t)
+}
+
+/// Parse a poses file with, optionally, the sequence's `times.txt` (KITTI odometry: one time in
+/// seconds a line, one line per pose), on `options.plane`. The times must increase and match the
+/// poses one to one.
+pub fn parse_with(
+    data: &str,
+    times: Option<&str>,
+    options: &ReadOptions,
+) -> Result<(Trajectory, ReadReport), FormatError> {
+    let (mut trajectory, plane) = parse_poses(data, options.plane)?;
     if let Some(times) = times {
         let mut t = Vec::new();
         let mut previous = None;
@@ -44,32 +55,27 @@ pub fn parse_with_times(data: &str, times: Option<&str>) -> Result<Trajectory, F
         let origin = t[0];
         trajectory.t = Some(t.iter().map(|x| x - origin).collect());
     }
-    Ok(trajectory)
+    Ok((trajectory, ReadReport { format: Some(Format::KittiPoses), plane: Some(plane), ..Default::default() }))
 }
 
-fn parse_poses(data: &str) -> Result<Trajectory, FormatError> {
+fn parse_poses(data: &str, plane: Plane) -> Result<(Trajectory, Plane), FormatError> {
     let mut poses = Vec::new();
+    let mut lines = Vec::new();
     for (line_no, line) in record_lines(data) {
-        let [_, _, r02, tx, _, _, _, _, _, _, r22, tz] =
+        let [_, _, r02, tx, _, _, r12, ty, _, _, r22, tz] =
             parse_record(Format::KittiPoses, line_no, line, Separator::Whitespace, &FIELDS, false)?;
-        // The optical axis is (nearly) vertical only for a broken rotation; no yaw then.
-        if r02.hypot(r22) < 1e-6 {
-            return Err(FormatError::new(
-                Format::KittiPoses,
-                Some(line_no),
-                "r22",
-                "the optical axis has no horizontal component, so the pose has no heading",
-            ));
-        }
-        poses.push(PlanarPose { x: tz, y: -tx, yaw: (-r02).atan2(r22) });
+        // The heading is the optical axis, the rotation's third column.
+        poses.push(SpatialPose { p: [tx, ty, tz], forward: [r02, r12, r22] });
+        lines.push(line_no);
     }
-    steps_from_poses(Format::KittiPoses, &poses)
+    steps_on_plane(Format::KittiPoses, Frame::CameraYDown, &poses, plane, |i| lines.get(i).copied())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::formats::poses::tests::{assert_steps_match, poses_from_steps, synthetic_steps};
+    use crate::formats::poses::PlanarPose;
 
     /// Write planar poses as KITTI camera poses: rotation by −yaw about camera y, a small height
     /// change in y (which must be ignored), `t = (−Y, y, X)`.
@@ -119,7 +125,8 @@ mod tests {
             (format!("{good}1 0 0 0 0 1 0 0 0 0 1 0 0\n"), 2, "line"),
             (format!("{good}1 0 0 x 0 1 0 0 0 0 1 0\n"), 2, "tx"),
             (format!("{good}1 0 0 0 0 1 0 0 0 0 1 -inf\n"), 2, "tz"),
-            (format!("{good}1 0 0 0 0 0 1 0 0 -1 0 0\n"), 2, "r22"),
+            // The optical axis along y, the normal of the x–z plane: no heading there.
+            (format!("{good}1 0 0 0 0 0 1 0 0 -1 0 0\n"), 2, "plane"),
         ];
         for (text, line, field) in cases {
             let e = parse(&text).unwrap_err();

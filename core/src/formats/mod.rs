@@ -197,6 +197,161 @@ impl std::str::FromStr for Format {
     }
 }
 
+/// What to do with a record whose time is not after the previous one (tum and euroc; a real
+/// TUM ground-truth file, fr2_desk, repeats one stamp).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum OnBadTime {
+    /// Refuse the file, naming the line.
+    #[default]
+    Error,
+    /// Skip such records (the count is reported as `dropped_records`).
+    Drop,
+    /// Average records with the same time into one pose (counted as `merged_records`); a time
+    /// going backwards is still an error.
+    Merge,
+}
+
+/// The ground plane a pose file's 3-D positions are put on.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+#[serde(rename_all = "snake_case")]
+pub enum Plane {
+    /// The plane of largest extent (the axis the positions spread least along is the normal).
+    #[default]
+    Auto,
+    Xy,
+    Xz,
+    Yz,
+}
+
+impl Plane {
+    pub const ALL: [Plane; 4] = [Self::Auto, Self::Xy, Self::Xz, Self::Yz];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Auto => "auto",
+            Self::Xy => "xy",
+            Self::Xz => "xz",
+            Self::Yz => "yz",
+        }
+    }
+}
+
+impl std::str::FromStr for Plane {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        Self::ALL.into_iter().find(|p| p.name() == name).ok_or_else(|| format!("unknown plane `{name}`; one of auto, xy, xz, yz"))
+    }
+}
+
+impl std::str::FromStr for OnBadTime {
+    type Err = String;
+
+    fn from_str(name: &str) -> Result<Self, Self::Err> {
+        match name {
+            "error" => Ok(Self::Error),
+            "drop" => Ok(Self::Drop),
+            "merge" => Ok(Self::Merge),
+            _ => Err(format!("unknown on_bad_time `{name}`; one of error, drop, merge")),
+        }
+    }
+}
+
+/// How to read a text file beyond its format: the request's `on_bad_time` and `plane`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ReadOptions {
+    pub on_bad_time: OnBadTime,
+    pub plane: Plane,
+}
+
+impl ReadOptions {
+    /// Why these options do not fit an input of `format` (`None`: the columnar or row form, a
+    /// drive folder or a bag), as the option's name and a message; `None` when they fit.
+    pub fn misfit(&self, format: Option<Format>) -> Option<(&'static str, &'static str)> {
+        if self.on_bad_time != OnBadTime::Error && !matches!(format, Some(Format::Tum | Format::Euroc)) {
+            return Some(("on_bad_time", "on_bad_time applies to the formats with a time on each record: tum and euroc"));
+        }
+        if self.plane != Plane::Auto && !matches!(format, Some(Format::Tum | Format::Euroc | Format::KittiPoses)) {
+            return Some(("plane", "plane applies to the pose formats: tum, euroc and kitti_poses"));
+        }
+        None
+    }
+}
+
+/// What reading did besides parsing, echoed in the response's `settings`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct ReadReport {
+    /// The format read (detected when the request named none); absent for the columnar and
+    /// row forms.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub format: Option<Format>,
+    /// The ground plane used for a pose file (`auto` resolved).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plane: Option<Plane>,
+    /// Records skipped under `on_bad_time: drop`.
+    pub dropped_records: usize,
+    /// Records averaged into the previous one under `on_bad_time: merge`.
+    pub merged_records: usize,
+}
+
+/// The format of a text or JSON file from its content: JSON when it starts with `{`; a EuRoC
+/// header (`#timestamp…p_RS_R_x`) or comma-separated records of at least 8 numbers: euroc;
+/// otherwise by the count of whitespace-separated numbers in the first record: 8 tum, 12
+/// kitti_poses, 30 kitti_oxts. One function for the command line and the API (a `data` without
+/// `format`). The error names the candidates and what was seen.
+pub fn detect(text: &str) -> Result<Format, String> {
+    // The first 64 KiB say enough (a EuRoC header, the first record), at a character boundary.
+    let mut end = text.len().min(64 * 1024);
+    while !text.is_char_boundary(end) {
+        end -= 1;
+    }
+    let head = &text[..end];
+    let trimmed = head.trim_start();
+    if trimmed.starts_with('{') {
+        return Ok(Format::Json);
+    }
+    let euroc_header = head.lines().any(|l| l.trim_start().starts_with('#') && l.contains("p_RS_R_x"));
+    let Some((line_no, line)) = text::record_lines(head).next() else {
+        return Err("cannot tell the format: no data line (blank lines and # comments only)".into());
+    };
+    let numbers = |fields: &[&str]| fields.iter().all(|f| f.trim().parse::<f64>().is_ok());
+    let comma: Vec<&str> = line.split(',').collect();
+    let spaced: Vec<&str> = line.split_whitespace().collect();
+    let mut candidates = Vec::new();
+    if comma.len() >= 8 && numbers(&comma) {
+        candidates.push(Format::Euroc);
+    }
+    if comma.len() == 1 && numbers(&spaced) {
+        match spaced.len() {
+            8 => candidates.push(Format::Tum),
+            12 => candidates.push(Format::KittiPoses),
+            30 => candidates.push(Format::KittiOxts),
+            _ => {}
+        }
+    }
+    if euroc_header && !candidates.contains(&Format::Euroc) {
+        candidates.push(Format::Euroc);
+    }
+    match candidates[..] {
+        [format] => Ok(format),
+        [] => Err(format!(
+            "cannot tell the format from line {line_no} ({} comma-separated, {} whitespace-separated fields): \
+             json starts with {{, euroc has at least 8 comma-separated numbers, tum 8, kitti_poses 12 and \
+             kitti_oxts 30 whitespace-separated numbers; name the format",
+            comma.len(),
+            spaced.len()
+        )),
+        _ => Err(format!(
+            "the format is ambiguous: line {line_no} could be {}; name the format",
+            candidates.iter().map(|f| f.name()).collect::<Vec<_>>().join(" or ")
+        )),
+    }
+}
+
 /// A file that could not be read, naming where and what.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub struct FormatError {
@@ -224,10 +379,21 @@ impl fmt::Display for FormatError {
     }
 }
 
+/// Parse a text file of `format` with the default [`ReadOptions`] (see [`parse_text_with`]).
+pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Result<Trajectory, FormatError> {
+    parse_text_with(format, data, timestamps, &ReadOptions::default()).map(|(t, _)| t)
+}
+
 /// Parse a text file of `format`. `timestamps` is the format's companion time file: KITTI OXTS's
 /// `timestamps.txt` (required), or the KITTI odometry `times.txt` of a poses file (optional, one
 /// time in seconds a line, one line per pose). TUM and EuRoC carry their own times and refuse it.
-pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Result<Trajectory, FormatError> {
+/// `options.on_bad_time` applies to tum and euroc, `options.plane` to the pose formats.
+pub fn parse_text_with(
+    format: Format,
+    data: &str,
+    timestamps: Option<&str>,
+    options: &ReadOptions,
+) -> Result<(Trajectory, ReadReport), FormatError> {
     let error = |field: &str, message: &str| FormatError::new(format, None, field, message);
     if !matches!(format, Format::KittiOxts | Format::KittiPoses) && timestamps.is_some() {
         return Err(error(
@@ -235,16 +401,20 @@ pub fn parse_text(format: Format, data: &str, timestamps: Option<&str>) -> Resul
             "only kitti_oxts (timestamps.txt) and kitti_poses (times.txt) take a time file",
         ));
     }
+    if let Some((field, why)) = options.misfit(Some(format)) {
+        return Err(error(field, why));
+    }
+    let plain = |t: Trajectory| (t, ReadReport { format: Some(format), ..Default::default() });
     match format {
         Format::Json => Err(error("format", "JSON trajectories are read by formats::json")),
         Format::KittiOxts => {
             let timestamps =
                 timestamps.ok_or_else(|| error("timestamps", "kitti_oxts needs the drive's timestamps.txt"))?;
-            kitti_oxts::parse(data, timestamps)
+            kitti_oxts::parse(data, timestamps).map(plain)
         }
-        Format::KittiPoses => kitti_poses::parse_with_times(data, timestamps),
-        Format::Tum => tum::parse(data),
-        Format::Euroc => euroc::parse(data),
+        Format::KittiPoses => kitti_poses::parse_with(data, timestamps, options),
+        Format::Tum => tum::parse_with(data, options),
+        Format::Euroc => euroc::parse_with(data, options),
     }
 }
 
@@ -320,6 +490,40 @@ mod tests {
         assert_eq!(check_times(&[0.0, f64::NAN], 1).unwrap_err().0, Some(1));
         assert_eq!(times_from_dt(&[0.1, 0.0]).unwrap_err().0, 1);
         assert!(times_from_rate(f64::INFINITY, 3).is_err());
+    }
+
+    #[test]
+    fn detect_tells_the_formats_apart_and_says_why_not() {
+        assert_eq!(detect("  {\"v\": [1]}"), Ok(Format::Json));
+        assert_eq!(detect("# t x y z qx qy qz qw\n0 0 0 0 0 0 0 1\n"), Ok(Format::Tum));
+        assert_eq!(detect("1 0 0 0 0 1 0 0 0 0 1 0\n"), Ok(Format::KittiPoses));
+        assert_eq!(detect(&format!("{}\n", ["0.5"; 30].join(" "))), Ok(Format::KittiOxts));
+        assert_eq!(detect("#timestamp, p_RS_R_x [m]\n1,0,0,0,1,0,0,0\n"), Ok(Format::Euroc));
+        assert_eq!(detect("1,0,0,0,1,0,0,0,0,0,0\n"), Ok(Format::Euroc));
+        let e = detect("# c\n1 2 3\n").unwrap_err();
+        assert!(e.contains("line 2") && e.contains("3 whitespace-separated") && e.contains("name the format"), "{e}");
+        assert!(detect("# only a comment\n\n").unwrap_err().contains("no data line"));
+        // A EuRoC header over TUM-like records could be either.
+        let e = detect("#timestamp, p_RS_R_x\n1 0 0 0 0 0 0 1\n").unwrap_err();
+        assert!(e.contains("ambiguous") && e.contains("tum or euroc"), "{e}");
+    }
+
+    #[test]
+    fn read_options_fit_only_their_formats() {
+        let drop = ReadOptions { on_bad_time: OnBadTime::Drop, ..Default::default() };
+        assert_eq!(drop.misfit(Some(Format::Tum)), None);
+        assert_eq!(drop.misfit(Some(Format::Euroc)), None);
+        assert_eq!(drop.misfit(Some(Format::KittiPoses)).unwrap().0, "on_bad_time");
+        assert_eq!(drop.misfit(None).unwrap().0, "on_bad_time");
+        let xz = ReadOptions { plane: Plane::Xz, ..Default::default() };
+        assert_eq!(xz.misfit(Some(Format::KittiPoses)), None);
+        assert_eq!(xz.misfit(Some(Format::KittiOxts)).unwrap().0, "plane");
+        assert_eq!(ReadOptions::default().misfit(None), None);
+        assert_eq!(parse_text_with(Format::KittiOxts, "", Some(""), &xz).unwrap_err().field, "plane");
+        assert_eq!("yz".parse::<Plane>(), Ok(Plane::Yz));
+        assert!("diagonal".parse::<Plane>().unwrap_err().contains("auto, xy, xz, yz"));
+        assert_eq!("merge".parse::<OnBadTime>(), Ok(OnBadTime::Merge));
+        assert!("ignore".parse::<OnBadTime>().is_err());
     }
 
     #[test]

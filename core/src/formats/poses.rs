@@ -18,7 +18,7 @@
 //! the motion model allows any slip and the positions stay exact. A consumer that treats
 //! `beta` as a small slip angle should look for `|beta| > π/2`.
 
-use super::{Format, FormatError, ReferenceTrack, Trajectory};
+use super::{Format, FormatError, OnBadTime, Plane, ReferenceTrack, Trajectory};
 
 /// Steps shorter than this (m) get `beta = 0` (see the module docs).
 pub const MIN_COURSE_STEP_M: f64 = 1e-4;
@@ -48,6 +48,198 @@ pub fn wrap_angle(a: f64) -> f64 {
 pub fn yaw_from_quaternion(w: f64, x: f64, y: f64, z: f64) -> Option<f64> {
     let norm2 = w * w + x * x + y * y + z * z;
     (norm2 > 1e-12).then(|| (2.0 * (w * z + x * y)).atan2(w * w + x * x - y * y - z * z))
+}
+
+/// A pose in 3-D before it is put on a ground plane: position (m) and the direction the body
+/// faces (any length; TUM and EuRoC: the body's x axis, KITTI: the camera's optical axis).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SpatialPose {
+    pub p: [f64; 3],
+    pub forward: [f64; 3],
+}
+
+/// How a format's frame is oriented, which fixes the sign of each plane's normal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Frame {
+    /// z up (TUM, EuRoC): native plane x–y.
+    ZUp,
+    /// KITTI's camera frame, y down: native plane x–z, seen from above (−y).
+    CameraYDown,
+}
+
+impl Frame {
+    fn native(self) -> Plane {
+        match self {
+            Self::ZUp => Plane::Xy,
+            Self::CameraYDown => Plane::Xz,
+        }
+    }
+
+    /// The plane's axes (X, Y) as 3-D unit vectors. Each pair is right-handed about the plane's
+    /// normal; the normal points up where the frame's up axis is the normal (KITTI x–z: X = z
+    /// forward, Y = −x left, normal −y), and along the positive remaining axis otherwise.
+    fn basis(self, plane: Plane) -> ([f64; 3], [f64; 3]) {
+        match (self, plane) {
+            (Self::CameraYDown, Plane::Xz) => ([0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]),
+            (_, Plane::Xz) => ([0.0, 0.0, 1.0], [1.0, 0.0, 0.0]),
+            (_, Plane::Yz) => ([0.0, 1.0, 0.0], [0.0, 0.0, 1.0]),
+            (_, Plane::Xy | Plane::Auto) => ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0]),
+        }
+    }
+}
+
+/// The plane of largest extent: the axis along which the positions spread least is its
+/// normal (ties go to the format's native plane).
+pub fn auto_plane(frame: Frame, poses: &[SpatialPose]) -> Plane {
+    let extent = |k: usize| {
+        let (lo, hi) = poses.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.p[k]), hi.max(p.p[k])));
+        if poses.is_empty() {
+            0.0
+        } else {
+            hi - lo
+        }
+    };
+    let normal_of = |plane: Plane| match plane {
+        Plane::Xz => 1,
+        Plane::Yz => 0,
+        _ => 2,
+    };
+    let native = frame.native();
+    let mut best = native;
+    for plane in [Plane::Xy, Plane::Xz, Plane::Yz] {
+        if extent(normal_of(plane)) < extent(normal_of(best)) {
+            best = plane;
+        }
+    }
+    best
+}
+
+/// Put 3-D poses on `plane` (auto: [`auto_plane`]); returns the planar poses and the plane used.
+/// A pose facing along the plane's normal has no heading on it: an error naming its index.
+pub fn project(frame: Frame, poses: &[SpatialPose], plane: Plane) -> Result<(Vec<PlanarPose>, Plane), usize> {
+    let plane = if plane == Plane::Auto { auto_plane(frame, poses) } else { plane };
+    let (u, w) = frame.basis(plane);
+    let dot = |a: &[f64; 3], b: &[f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let mut out = Vec::with_capacity(poses.len());
+    for (i, pose) in poses.iter().enumerate() {
+        let norm = dot(&pose.forward, &pose.forward).sqrt();
+        let (fu, fw) = (dot(&pose.forward, &u), dot(&pose.forward, &w));
+        if fu.hypot(fw) <= 1e-6 * norm {
+            return Err(i);
+        }
+        out.push(PlanarPose { x: dot(&pose.p, &u), y: dot(&pose.p, &w), yaw: fw.atan2(fu) });
+    }
+    Ok((out, plane))
+}
+
+/// Poses read with their times under an [`OnBadTime`] policy: a record whose time is not after
+/// the previous kept one is an error, dropped, or (same time only) averaged into it.
+pub(crate) struct TimedPoses {
+    policy: OnBadTime,
+    pub poses: Vec<SpatialPose>,
+    pub times: Vec<f64>,
+    counts: Vec<u32>,
+    pub dropped: usize,
+    pub merged: usize,
+}
+
+/// What [`TimedPoses::push`] did with a record.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Kept {
+    New,
+    Dropped,
+    Merged,
+}
+
+impl TimedPoses {
+    pub fn new(policy: OnBadTime) -> Self {
+        Self { policy, poses: Vec::new(), times: Vec::new(), counts: Vec::new(), dropped: 0, merged: 0 }
+    }
+
+    pub fn push(
+        &mut self,
+        format: Format,
+        line_no: usize,
+        field: &str,
+        t: f64,
+        pose: SpatialPose,
+    ) -> Result<Kept, FormatError> {
+        if let Some(&prev) = self.times.last() {
+            if t <= prev {
+                let error = |why: String| Err(FormatError::new(format, Some(line_no), field, why));
+                return match self.policy {
+                    OnBadTime::Error => error(format!(
+                        "time {t} is not after the previous record's {prev}; set on_bad_time to drop (skip such \
+                         records) or merge (average records with the same time) to read through it"
+                    )),
+                    OnBadTime::Drop => {
+                        self.dropped += 1;
+                        Ok(Kept::Dropped)
+                    }
+                    OnBadTime::Merge if t == prev => {
+                        // Running sums; divided by the count in `finish`.
+                        let (last, n) = (self.poses.last_mut().expect("a previous pose"), self.counts.last_mut().expect("a count"));
+                        for k in 0..3 {
+                            last.p[k] += pose.p[k];
+                            last.forward[k] += pose.forward[k];
+                        }
+                        *n += 1;
+                        self.merged += 1;
+                        Ok(Kept::Merged)
+                    }
+                    OnBadTime::Merge => error(format!(
+                        "time {t} goes back from the previous record's {prev}; merge joins only records with \
+                         the same time: set on_bad_time to drop"
+                    )),
+                };
+            }
+        }
+        self.poses.push(pose);
+        self.times.push(t);
+        self.counts.push(1);
+        Ok(Kept::New)
+    }
+
+    /// The poses, merged ones averaged (the forward directions are summed, which averages the
+    /// heading of nearly equal directions).
+    pub fn finish(mut self) -> (Vec<SpatialPose>, Vec<f64>, usize, usize) {
+        for (pose, &n) in self.poses.iter_mut().zip(&self.counts) {
+            if n > 1 {
+                for k in 0..3 {
+                    pose.p[k] /= f64::from(n);
+                }
+            }
+        }
+        (self.poses, self.times, self.dropped, self.merged)
+    }
+}
+
+/// Project, then convert: the end of every pose parser. `index_line` maps a pose index to its
+/// line for an error.
+pub(crate) fn steps_on_plane(
+    format: Format,
+    frame: Frame,
+    poses: &[SpatialPose],
+    plane: Plane,
+    index_line: impl Fn(usize) -> Option<usize>,
+) -> Result<(Trajectory, Plane), FormatError> {
+    let (planar, plane) = project(frame, poses, plane).map_err(|i| {
+        FormatError::new(
+            format,
+            index_line(i),
+            "plane",
+            format!("the pose faces along the normal of the {} plane, so it has no heading on it", plane.name()),
+        )
+    })?;
+    Ok((steps_from_poses(format, &planar)?, plane))
+}
+
+/// The body's x axis in the world frame, `R·(1, 0, 0)` of the quaternion, its norm kept (any
+/// scale is fine for a direction). Its yaw on the x–y plane is [`yaw_from_quaternion`]'s.
+/// `None` for a (near-)zero quaternion.
+pub fn body_x(w: f64, x: f64, y: f64, z: f64) -> Option<[f64; 3]> {
+    let norm2 = w * w + x * x + y * y + z * z;
+    (norm2 > 1e-12).then(|| [w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)])
 }
 
 /// Convert a pose sequence to steps plus the reference track (positions relative to the first).
