@@ -154,7 +154,9 @@ impl ReadArgs {
             PredictionRequest::new(TrajectoryInput { decoded: Some(Box::new(t)), ..Default::default() })
         } else if path.is_dir() {
             if self.format.is_some_and(|f| f != Format::KittiOxts) {
-                return Err(at("a folder is read as a KITTI OXTS drive; --format must be kitti_oxts or left out".into()));
+                return Err(at(
+                    "a folder is read as a KITTI OXTS drive; --format must be kitti_oxts or left out".into()
+                ));
             }
             let t = formats::kitti_oxts::read_drive_dir(path).map_err(|e| e.to_string())?;
             PredictionRequest::new(TrajectoryInput {
@@ -171,7 +173,8 @@ impl ReadArgs {
             if format == Format::Json {
                 let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| at(e.to_string()))?;
                 if value.get("trajectory").is_some() {
-                    serde_json::from_value(value).map_err(|e| at(format!("as a request for POST /v1/predictions: {e}")))?
+                    serde_json::from_value(value)
+                        .map_err(|e| at(format!("as a request for POST /v1/predictions: {e}")))?
                 } else {
                     let t: TrajectoryInput =
                         serde_json::from_value(value).map_err(|e| at(format!("as a trajectory: {e}")))?;
@@ -238,8 +241,8 @@ pub struct ValidateArgs {
     /// Report every k-th step (and the last).
     #[arg(long, default_value_t = 10)]
     pub every: usize,
-    /// Noise distribution of the simulated errors: gaussian or uniform [default: the request
-    /// file's, else gaussian].
+    /// Noise distribution of the simulated errors: gaussian, uniform or laplace [default: the
+    /// request file's, else gaussian].
     #[arg(long)]
     pub distribution: Option<Distribution>,
     /// Comma-separated models to compare: exact, paper, linearized.
@@ -324,14 +327,14 @@ pub enum OutputFormat {
 )]
 pub struct PredictArgs {
     /// The input: a trajectory file in any format (detected from its content), a KITTI drive
-    /// folder, a ROS 2 bag, or a request JSON as `POST /v1/predictions` takes it (the options
+    /// folder, a ROS 2 bag, or a request JSON as POST /v1/predictions takes it (the options
     /// given here override the request's).
     pub file: PathBuf,
     #[command(flatten)]
     pub read: ReadArgs,
     #[command(flatten)]
     pub noise: NoiseArgs,
-    /// Noise distribution: gaussian or uniform [default: gaussian].
+    /// Noise distribution: gaussian, uniform or laplace [default: gaussian].
     #[arg(long)]
     pub distribution: Option<Distribution>,
     /// Comma-separated models: exact, paper, linearized [default: exact].

@@ -158,8 +158,10 @@ impl JobRequest {
         if let Some(url) = &self.callback_url {
             super::callback::check_url(url, &limits.callback_allow_hosts)?;
         }
-        let (t, _) =
-            self.trajectory.into_trajectory_with(limits.max_steps, &options.read).map_err(crate::formats::json::FieldError::under_trajectory)?;
+        let (t, _) = self
+            .trajectory
+            .into_trajectory_with(limits.max_steps, &options.read)
+            .map_err(crate::formats::json::FieldError::under_trajectory)?;
         crate::predict::resolve_noise(&options.noise, &t).map_err(|e| e.under("/noise"))?;
         let sample_steps = self.runs.saturating_mul(t.len() as u64);
         if sample_steps > limits.max_sample_steps {

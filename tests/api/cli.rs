@@ -319,12 +319,18 @@ fn every_option_has_help_and_each_command_ends_with_examples() {
     for command in ["predict", "validate"] {
         let out = driftcast(&[command, "-h"]);
         let help = String::from_utf8(out.stdout).unwrap();
-        let options = help.lines().filter(|l| l.trim_start().starts_with('-'));
-        for line in options {
-            // `-h` prints the first sentence of the help beside the flag.
-            let described = line.trim_start().split("  ").filter(|s| !s.trim().is_empty()).count() >= 2;
-            assert!(described, "{command}: no help for {line:?}");
-            assert!(!line.contains('`') || line.contains("POST"), "{command}: rustdoc markup in {line:?}");
+        let lines: Vec<&str> = help.lines().collect();
+        for (i, line) in lines.iter().enumerate().filter(|(_, l)| l.trim_start().starts_with('-')) {
+            // The help is beside the flag, or on the next line, indented deeper (when the
+            // flags are too wide for the two to share a line).
+            let beside = line.trim_start().split("  ").filter(|s| !s.trim().is_empty()).count() >= 2;
+            let next = lines.get(i + 1).copied().unwrap_or("");
+            let below = !next.trim_start().starts_with('-')
+                && !next.trim().is_empty()
+                && next.len() - next.trim_start().len() > line.len() - line.trim_start().len();
+            assert!(beside || below, "{command}: no help for {line:?}");
+            let text = if beside { *line } else { next };
+            assert!(!text.contains('`'), "{command}: rustdoc markup in {text:?}");
         }
         let tail: Vec<&str> = help.trim_end().lines().rev().take_while(|l| !l.starts_with("Examples:")).collect();
         assert!((2..=3).contains(&tail.len()), "{command}: {tail:?}");

@@ -161,7 +161,8 @@ async fn timed_trajectory_with_systematic_noise() {
 async fn read_options_are_applied_and_echoed_in_the_settings() {
     let app = spawn_app().await;
     // Lines 10843–10882 of TUM fr2_desk's ground truth: one time repeated (tests/data/README.md).
-    let data = std::fs::read_to_string(crate::helpers::test_data("tum-fr2_desk-groundtruth-repeated-time.txt")).unwrap();
+    let data =
+        std::fs::read_to_string(crate::helpers::test_data("tum-fr2_desk-groundtruth-repeated-time.txt")).unwrap();
     let res = app.post_json("/v1/predictions", &json!({"trajectory": {"format": "tum", "data": data}})).await;
     assert_eq!(res.status(), 422);
     let problem: Value = res.json().await.unwrap();
@@ -189,8 +190,12 @@ async fn read_options_are_applied_and_echoed_in_the_settings() {
     assert_eq!(got["steps"], 38);
 
     // Columnar input has no format or plane to echo.
-    let got: Value =
-        app.post_json("/v1/predictions", &json!({"trajectory": {"v": [1, 1], "theta": [0, 0]}})).await.json().await.unwrap();
+    let got: Value = app
+        .post_json("/v1/predictions", &json!({"trajectory": {"v": [1, 1], "theta": [0, 0]}}))
+        .await
+        .json()
+        .await
+        .unwrap();
     assert_eq!(got["settings"]["source"], json!({"dropped_records": 0, "merged_records": 0}));
     app.stop().await;
 }

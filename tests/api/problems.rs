@@ -201,9 +201,7 @@ fn cases() -> Vec<Case> {
         ("plane on columnar steps", with(r#""plane":"xy""#), JSON, 422, Some("/plane")),
         (
             "on_bad_time on kitti_poses",
-            r#"{"trajectory":{"format":"kitti_poses","data":"1 0 0 0 0 1 0 0 0 0 1 0
-1 0 0 0 0 1 0 0 0 0 1 2
-"},"on_bad_time":"drop"}"#.into(),
+            r#"{"trajectory":{"format":"kitti_poses","data":"1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 0 0 1 0 0 0 0 1 2\n"},"on_bad_time":"drop"}"#.into(),
             JSON,
             422,
             Some("/on_bad_time"),
@@ -217,15 +215,12 @@ fn cases() -> Vec<Case> {
         ),
         (
             "repeated tum time",
-            r#"{"trajectory":{"format":"tum","data":"0 0 0 0 0 0 0 1
-0 1 0 0 0 0 0 1
-"}}"#.into(),
+            r#"{"trajectory":{"format":"tum","data":"0 0 0 0 0 0 0 1\n0 1 0 0 0 0 0 1\n"}}"#.into(),
             JSON,
             422,
             Some("/trajectory/data"),
         ),
-        ("undetectable data", r#"{"trajectory":{"data":"1 2 3
-"}}"#.into(), JSON, 422, Some("/trajectory/format")),
+        ("undetectable data", r#"{"trajectory":{"data":"1 2 3\n"}}"#.into(), JSON, 422, Some("/trajectory/format")),
         ("deep nesting at the top", format!("{}{}", "[".repeat(10_000), "]".repeat(10_000)), JSON, 422, Some("")),
         (
             "deep nesting in a field",

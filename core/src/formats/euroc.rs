@@ -22,8 +22,7 @@ pub fn parse_with(data: &str, options: &ReadOptions) -> Result<(Trajectory, Read
     let mut stamps: Vec<Option<i64>> = Vec::new();
     let mut lines = Vec::new();
     for (line_no, line) in record_lines(data) {
-        let [t, x, y, z, qw, qx, qy, qz] =
-            parse_record(Format::Euroc, line_no, line, Separator::Comma, &FIELDS, true)?;
+        let [t, x, y, z, qw, qx, qy, qz] = parse_record(Format::Euroc, line_no, line, Separator::Comma, &FIELDS, true)?;
         let forward = body_x(qw, qx, qy, qz)
             .ok_or_else(|| FormatError::new(Format::Euroc, Some(line_no), "qw", "the quaternion is zero"))?;
         // Nanosecond stamps (~1.4e18) are exact to 256 ns in an f64: plenty to check ordering.
@@ -43,8 +42,12 @@ pub fn parse_with(data: &str, options: &ReadOptions) -> Result<(Trajectory, Read
         Some(ints) => ints.iter().map(|&s| (i128::from(s) - i128::from(ints[0])) as f64 * 1e-9).collect(),
         None => float_stamps.iter().map(|&s| (s - float_stamps[0]) * 1e-9).collect(),
     });
-    let report =
-        ReadReport { format: Some(Format::Euroc), plane: Some(plane), dropped_records: dropped, merged_records: merged };
+    let report = ReadReport {
+        format: Some(Format::Euroc),
+        plane: Some(plane),
+        dropped_records: dropped,
+        merged_records: merged,
+    };
     Ok((trajectory, report))
 }
 

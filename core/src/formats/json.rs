@@ -210,7 +210,12 @@ impl TrajectoryInput {
                     "only the kitti_oxts format takes timestamps (kitti_poses: times)",
                 ));
             }
-            return Ok(super::parse_text_with(format, &data, self.timestamps.as_deref().or(self.times.as_deref()), read)?);
+            return Ok(super::parse_text_with(
+                format,
+                &data,
+                self.timestamps.as_deref().or(self.times.as_deref()),
+                read,
+            )?);
         } else {
             for (name, present) in [
                 ("data", self.data.is_some()),

@@ -243,7 +243,10 @@ impl std::str::FromStr for Plane {
     type Err = String;
 
     fn from_str(name: &str) -> Result<Self, Self::Err> {
-        Self::ALL.into_iter().find(|p| p.name() == name).ok_or_else(|| format!("unknown plane `{name}`; one of auto, xy, xz, yz"))
+        Self::ALL
+            .into_iter()
+            .find(|p| p.name() == name)
+            .ok_or_else(|| format!("unknown plane `{name}`; one of auto, xy, xz, yz"))
     }
 }
 
@@ -272,7 +275,10 @@ impl ReadOptions {
     /// drive folder or a bag), as the option's name and a message; `None` when they fit.
     pub fn misfit(&self, format: Option<Format>) -> Option<(&'static str, &'static str)> {
         if self.on_bad_time != OnBadTime::Error && !matches!(format, Some(Format::Tum | Format::Euroc)) {
-            return Some(("on_bad_time", "on_bad_time applies to the formats with a time on each record: tum and euroc"));
+            return Some((
+                "on_bad_time",
+                "on_bad_time applies to the formats with a time on each record: tum and euroc",
+            ));
         }
         if self.plane != Plane::Auto && !matches!(format, Some(Format::Tum | Format::Euroc | Format::KittiPoses)) {
             return Some(("plane", "plane applies to the pose formats: tum, euroc and kitti_poses"));

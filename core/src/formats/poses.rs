@@ -92,7 +92,8 @@ impl Frame {
 /// normal (ties go to the format's native plane).
 pub fn auto_plane(frame: Frame, poses: &[SpatialPose]) -> Plane {
     let extent = |k: usize| {
-        let (lo, hi) = poses.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.p[k]), hi.max(p.p[k])));
+        let (lo, hi) =
+            poses.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p.p[k]), hi.max(p.p[k])));
         if poses.is_empty() {
             0.0
         } else {
@@ -178,7 +179,8 @@ impl TimedPoses {
                     }
                     OnBadTime::Merge if t == prev => {
                         // Running sums; divided by the count in `finish`.
-                        let (last, n) = (self.poses.last_mut().expect("a previous pose"), self.counts.last_mut().expect("a count"));
+                        let (last, n) =
+                            (self.poses.last_mut().expect("a previous pose"), self.counts.last_mut().expect("a count"));
                         for k in 0..3 {
                             last.p[k] += pose.p[k];
                             last.forward[k] += pose.forward[k];

@@ -34,7 +34,8 @@ pub fn parse_with(data: &str, options: &ReadOptions) -> Result<(Trajectory, Read
         steps_on_plane(Format::Tum, Frame::ZUp, &poses, options.plane, |i| lines.get(i).copied())?;
     let origin = times.first().copied().unwrap_or(0.0);
     trajectory.t = Some(times.iter().map(|&t| t - origin).collect());
-    let report = ReadReport { format: Some(Format::Tum), plane: Some(plane), dropped_records: dropped, merged_records: merged };
+    let report =
+        ReadReport { format: Some(Format::Tum), plane: Some(plane), dropped_records: dropped, merged_records: merged };
     Ok((trajectory, report))
 }
 
@@ -83,7 +84,8 @@ mod tests {
         let back = "0 0 0 0 0 0 0 1\n2 1 0 0 0 0 0 1\n1 3 0 0 0 0 0 1\n3 2 0 0 0 0 0 1\n";
         let merge = ReadOptions { on_bad_time: OnBadTime::Merge, ..Default::default() };
         assert_eq!(parse_with(back, &merge).unwrap_err().line, Some(3));
-        let (t, report) = parse_with(back, &ReadOptions { on_bad_time: OnBadTime::Drop, ..Default::default() }).unwrap();
+        let (t, report) =
+            parse_with(back, &ReadOptions { on_bad_time: OnBadTime::Drop, ..Default::default() }).unwrap();
         assert_eq!((t.v.clone(), report.dropped_records), (vec![1.0, 1.0], 1));
     }
 
