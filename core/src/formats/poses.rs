@@ -241,7 +241,7 @@ pub(crate) fn steps_on_plane(
 /// `None` for a (near-)zero quaternion.
 pub fn body_x(w: f64, x: f64, y: f64, z: f64) -> Option<[f64; 3]> {
     let norm2 = w * w + x * x + y * y + z * z;
-    (norm2 > 1e-12).then(|| [w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)])
+    (norm2 > 1e-12).then_some([w * w + x * x - y * y - z * z, 2.0 * (x * y + w * z), 2.0 * (x * z - w * y)])
 }
 
 /// Convert a pose sequence to steps plus the reference track (positions relative to the first).
