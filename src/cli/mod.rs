@@ -213,7 +213,9 @@ impl ReadArgs {
 /// A request's error as a command line says it: the input's, or an option's.
 fn request_error(path: &Path, e: &crate::formats::json::FieldError) -> String {
     if e.pointer.starts_with("/trajectory") || e.pointer.is_empty() {
-        format!("{}: {}", path.display(), e.message)
+        // The core names the request field; on the command line it is an option.
+        let message = e.message.replace("set on_bad_time to", "set on_bad_time (--on-bad-time) to");
+        format!("{}: {message}", path.display())
     } else {
         format!("option {}: {}", e.pointer.trim_start_matches('/').replace('/', "."), e.message)
     }

@@ -233,7 +233,7 @@ fn a_repeated_timestamp_is_refused_by_name_then_dropped_or_merged_on_request() {
     let out = driftcast(&["predict", file]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(err.contains("line 24") && err.contains("on_bad_time") && err.contains("drop"), "{err}");
+    assert!(err.contains("line 24") && err.contains("--on-bad-time") && err.contains("drop"), "{err}");
     let dropped = predict_json(&[file, "--on-bad-time", "drop"]);
     assert_eq!(dropped["settings"]["source"]["dropped_records"], 1);
     assert_eq!(dropped["steps"], 38, "40 poses, one dropped: 38 steps");
