@@ -181,6 +181,10 @@ async fn queue_and_budget_limits_answer_429_and_422() {
         (json!({"trajectory": {"v": [1], "theta": [0]}, "callback_url": "http://example.com/x"}), "/callback_url"),
         (json!({"trajectory": {"v": [1], "theta": [0]}, "input": "measured"}), "/input"),
         (json!({"runs": 10}), ""),
+        // The reading options, as for predictions.
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "plane": "xz"}), "/plane"),
+        (json!({"trajectory": {"v": [1], "theta": [0]}, "on_bad_time": "skip"}), "/on_bad_time"),
+        (json!({"trajectory": {"format": "tum", "data": "0 0 0 0 0 0 0 1\n0 1 0 0 0 0 0 1\n"}}), "/trajectory/data"),
     ] {
         let res = app.post_json("/v1/jobs", &body).await;
         assert_eq!(res.status(), 422, "{body}");
