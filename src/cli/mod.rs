@@ -325,7 +325,7 @@ pub enum OutputFormat {
     after_help = "Examples:\n  \
         driftcast predict examples/requests/kitti-2011_09_26_drive_0001.json --every 10\n  \
         driftcast predict ../shared/data/kitti-oxts/2011_09_26_drive_0001_sync --models exact,paper --output-format json\n  \
-        driftcast predict groundtruth.txt --on-bad-time drop --plane xy --sigma-theta 0.001"
+        driftcast predict tests/data/tum-fr2_desk-groundtruth-repeated-time.txt --on-bad-time drop --plane xy --sigma-theta 0.001"
 )]
 pub struct PredictArgs {
     /// The input: a trajectory file in any format (detected from its content), a KITTI drive
