@@ -573,9 +573,14 @@ pub struct CalibrateArgs {
     /// Comma-separated window lengths (s) to fit on.
     #[arg(long, value_delimiter = ',', default_values_t = [5.0, 10.0, 30.0, 60.0])]
     pub window_lengths: Vec<f64>,
-    /// Comma-separated terms to fit (default: every fittable term).
+    /// Comma-separated terms to fit (default: sigma_v,sigma_theta,sigma_beta; also
+    /// speed_noise_density, yaw_rate_noise_density, sigma_v_per_m, speed_scale_sd, yaw_rate_bias_sd).
     #[arg(long, value_delimiter = ',')]
     pub fit: Vec<String>,
+    /// Estimate each drive's speed scale and yaw-rate bias from its reference first, fit the
+    /// noise on the corrected steps, and list them under `corrections` (docs/math.md §7.7).
+    #[arg(long)]
+    pub estimate_corrections: bool,
 }
 
 /// `driftcast calibrate`: the calibration JSON to stdout.
@@ -585,6 +590,7 @@ pub fn run_calibrate(args: CalibrateArgs, out: &mut impl Write) -> Result<(), St
     let options = crate::honesty::CalibrationOptions {
         fit: if args.fit.is_empty() { defaults.fit.clone() } else { args.fit },
         windows: args.drives.windows(args.window_lengths, 0.0),
+        estimate_corrections: args.estimate_corrections,
         ..defaults
     };
     let result = crate::honesty::calibrate(&drives, &options).map_err(|e| honesty_option_error(&e))?;

@@ -80,3 +80,37 @@ async fn bad_honesty_requests_are_422_naming_the_field() {
     assert_eq!(response.status(), 422);
     app.stop().await;
 }
+
+/// `estimate_corrections`: the drive's speed scale and yaw-rate bias come back by drive, small
+/// for an OXTS drive (its yaw increments and speeds come from the same INS as its reference),
+/// and they go into that trajectory's `noise` for a prediction as they are.
+#[tokio::test]
+async fn calibration_reports_per_drive_corrections_on_request() {
+    let app = spawn_app().await;
+    let drive = kitti_trajectory("2011_09_30_drive_0033_sync");
+    let body = json!({"trajectories": [drive.clone()], "window_lengths_s": [10.0, 30.0]});
+    let plain: Value = app.post_json("/v1/calibrations", &body).await.json().await.unwrap();
+    assert_eq!(plain["corrections"], json!({}), "not asked for: {plain}");
+    let mut asked = body.clone();
+    asked["estimate_corrections"] = json!(true);
+    let response = app.post_json("/v1/calibrations", &asked).await;
+    assert_eq!(response.status(), 200);
+    let fit: Value = response.json().await.unwrap();
+    let corrections = fit["corrections"].as_object().unwrap();
+    assert_eq!(corrections.len(), 1, "{fit}");
+    let c = corrections.values().next().unwrap();
+    let (scale, bias) = (c["speed_scale"].as_f64().unwrap(), c["yaw_rate_bias"].as_f64().unwrap());
+    assert!(scale.abs() < 0.05 && bias.abs() < 0.01, "{c}");
+    let mut noise = fit["noise"].clone();
+    noise["speed_scale"] = json!(scale);
+    noise["yaw_rate_bias"] = json!(bias);
+    let prediction = app.post_json("/v1/predictions", &json!({"trajectory": drive, "noise": noise})).await;
+    assert_eq!(prediction.status(), 200, "{}", prediction.text().await.unwrap());
+    let mut bad = body;
+    bad["estimate_corrections"] = json!("yes");
+    let response = app.post_json("/v1/calibrations", &bad).await;
+    assert_eq!(response.status(), 422);
+    let problem: Value = response.json().await.unwrap();
+    assert_eq!(problem["errors"][0]["pointer"], "/estimate_corrections", "{problem}");
+    app.stop().await;
+}
