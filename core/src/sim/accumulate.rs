@@ -15,9 +15,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::model::Moments;
 
-/// Centred statistics of one block of runs at every reported step.
-#[derive(Debug, Clone)]
-pub(crate) struct BlockStats {
+/// Centred statistics of one block of runs at every reported step. It serialises (every f64
+/// as its bits, like the checkpoint), so that a block simulated by one process can be merged
+/// by another: the merge order, not the place of simulation, fixes the result's bits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BlockStats {
     runs: u64,
     stats: StepStats,
 }
@@ -56,7 +58,7 @@ impl StepStats {
 }
 
 impl BlockStats {
-    pub fn new(runs: usize, slots: usize) -> Self {
+    pub(crate) fn new(runs: usize, slots: usize) -> Self {
         Self { runs: runs as u64, stats: StepStats::zeros(slots) }
     }
 
@@ -68,7 +70,7 @@ impl BlockStats {
     /// result is still the same on every machine. Always inlined, so that it is compiled into
     /// each copy of the kernel (AVX2 or portable) rather than once for the baseline target.
     #[inline(always)]
-    pub fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
+    pub(crate) fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
         let n = self.runs as usize;
         let (x, y) = (&x[..n], &y[..n]);
         // One reduction per loop: with two accumulators in one loop LLVM's SLP vectoriser packs
@@ -132,6 +134,19 @@ impl McAccumulator {
 
     pub(crate) fn slots(&self) -> usize {
         self.stats.len()
+    }
+
+    /// Merge `block` as the next block (`blocks_done`), as [`MonteCarloEngine::advance`] does:
+    /// merging a job's blocks in block order gives the same bits wherever they were simulated.
+    /// Refuses a block of another shape (the number of reported steps).
+    ///
+    /// [`MonteCarloEngine::advance`]: super::MonteCarloEngine::advance
+    pub fn merge_block(&mut self, block: &BlockStats) -> Result<(), super::McError> {
+        if block.stats.len() != self.stats.len() {
+            return Err(super::McError::CheckpointMismatch);
+        }
+        self.merge_next(block);
+        Ok(())
     }
 
     /// Merge the next block (Chan, Golub & LeVeque's pairwise update, per reported step).

@@ -28,7 +28,7 @@ mod rng;
 #[cfg(test)]
 mod tests;
 
-pub use accumulate::McAccumulator;
+pub use accumulate::{BlockStats, McAccumulator};
 pub use kernel::KernelPath;
 pub use measured::MeasuredEvaluation;
 
@@ -531,6 +531,27 @@ impl MonteCarloEngine {
                 progress.runs_merged(acc.runs_done);
             });
         Ok(done)
+    }
+
+    /// Simulate blocks `first..last` (clamped to the job's blocks) without merging them, for a
+    /// merge elsewhere with [`McAccumulator::merge_block`] in block order (how replicas share a
+    /// job). `Ok(None)` if cancelled part-way.
+    pub fn simulate_blocks(&self, first: u64, last: u64, control: RunControl) -> Option<Vec<BlockStats>> {
+        let last = last.min(self.total_blocks());
+        let first = first.min(last);
+        let progress = Progressor::new(control, 0, self.setup.runs, self.path.len());
+        let (seed, dist, kernel, path) = (self.setup.seed, self.setup.distribution, self.kernel, &self.path);
+        let simulate = |block: u64| {
+            let runs = self.runs_in_block(block);
+            match self.setup.sampler {
+                Sampler::Fast => kernel::simulate_block(kernel, dist, path, seed, block, runs, &progress),
+                Sampler::Reference => reference::simulate_block_reference(dist, path, seed, block, runs, &progress),
+            }
+        };
+        let mut blocks = Vec::with_capacity((last - first) as usize);
+        let values = 5 * path.reported.len();
+        for_blocks_in_order(first, last, control.blocks_per_task, values, &progress, simulate, |b| blocks.push(b))
+            .then_some(blocks)
     }
 
     /// Run the whole job.

@@ -118,6 +118,39 @@ fn resume_from_a_json_checkpoint_is_bit_identical() {
     assert_eq!(b.resume(a.start(), RunControl::default()), Err(McError::CheckpointMismatch));
 }
 
+#[test]
+fn blocks_simulated_apart_and_merged_in_order_give_the_same_bits() {
+    // How replicas share a job: uneven ranges of blocks, simulated separately (in any order),
+    // carried as JSON, then merged in block order, give the single-process result.
+    let traj = curvy_path(80);
+    let engine = MonteCarloEngine::new(&traj, &NOISE, setup(Distribution::Gaussian, 2000, 9)).unwrap();
+    let whole = bits(&finished(engine.run(RunControl::default())));
+    let ranges = [(5, 8), (0, 1), (1, 5)];
+    let mut pieces: Vec<(u64, String)> = ranges
+        .iter()
+        .map(|&(a, b)| {
+            let blocks = engine.simulate_blocks(a, b, RunControl::default()).unwrap();
+            assert_eq!(blocks.len() as u64, b - a);
+            (a, serde_json::to_string(&blocks).unwrap())
+        })
+        .collect();
+    pieces.sort();
+    let mut acc = engine.start();
+    for (_, json) in &pieces {
+        for block in serde_json::from_str::<Vec<BlockStats>>(json).unwrap() {
+            acc.merge_block(&block).unwrap();
+        }
+    }
+    assert_eq!((acc.blocks_done, acc.runs_done), (8, 2000));
+    assert_eq!(bits(&engine.finish(&acc)), whole);
+    // A block of another shape is refused, and a cancelled range gives nothing.
+    let other = MonteCarloEngine::new(&curvy_path(40), &NOISE, setup(Distribution::Gaussian, 2000, 9)).unwrap();
+    let foreign = other.simulate_blocks(0, 1, RunControl::default()).unwrap();
+    assert_eq!(acc.merge_block(&foreign[0]), Err(McError::CheckpointMismatch));
+    let stop = AtomicBool::new(true);
+    assert!(engine.simulate_blocks(0, 8, RunControl { cancel: Some(&stop), ..RunControl::default() }).is_none());
+}
+
 /// Monte Carlo against the exact moments, every reported step.
 ///
 /// Means: within 4 standard errors sqrt(var/R). Variances: within 5 standard errors, taking the
