@@ -25,6 +25,17 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_DATA_DIR", default_value = "./driftcast-data")]
     pub data_dir: PathBuf,
 
+    /// Keep jobs in PostgreSQL instead of the embedded SQLite file (`postgres://user@host/db`):
+    /// replicas given the same database share the jobs (any replica's workers take any job's
+    /// blocks). Unset by default: the SQLite file in `--data-dir`, nothing else needed.
+    #[arg(long, env = "DRIFTCAST_DATABASE_URL", hide_env_values = true)]
+    pub database_url: Option<String>,
+
+    /// With `--database-url`: how long a replica's claim on a chunk of a job's blocks lasts
+    /// without a heartbeat, in milliseconds; a dead replica's chunks are claimed again after it.
+    #[arg(long, env = "DRIFTCAST_JOB_LEASE_MS", default_value_t = 3_000)]
+    pub job_lease_ms: u64,
+
     /// Largest request body accepted, in bytes.
     #[arg(long, env = "DRIFTCAST_MAX_BODY_BYTES", default_value_t = 256 * 1024 * 1024)]
     pub max_body_bytes: usize,

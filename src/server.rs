@@ -12,7 +12,7 @@ use tokio::net::TcpListener;
 
 use crate::api::{app, AppState};
 use crate::config::ServeConfig;
-use crate::jobs::{CallbackPolicy, JobManager, JobStore};
+use crate::jobs::{CallbackPolicy, JobManager, PgStore, SqliteStore, StoreBackend};
 
 /// Serve on `listener` until `shutdown` completes, then drain: readiness turns 503, the
 /// listener closes, in-flight requests finish and running jobs checkpoint — all within the
@@ -25,23 +25,36 @@ pub async fn run(
 ) -> std::io::Result<()> {
     config.api_keys = config.load_api_keys()?;
     let drain_budget = drain_budget(config.shutdown_deadline_s);
-    let (dir, max_bytes) = (config.data_dir.clone(), config.store_max_bytes);
-    // Opening checks the whole file (quick_check): a blocking thread's work.
-    let store = tokio::task::spawn_blocking(move || {
-        let store = JobStore::open(&dir)?;
-        if let Some(bytes) = max_bytes {
-            store.set_max_bytes(bytes)?;
+    let backend = match config.database_url.clone() {
+        Some(url) if url.starts_with("postgres://") || url.starts_with("postgresql://") => {
+            let store = PgStore::connect(&url, Duration::from_secs(30)).await.map_err(std::io::Error::other)?;
+            tracing::info!("jobs shared through PostgreSQL");
+            StoreBackend::Postgres { store, lease: Duration::from_millis(config.job_lease_ms) }
         }
-        Ok::<_, crate::jobs::JobError>(store)
-    })
-    .await
-    .map_err(std::io::Error::other)?
-    .map_err(std::io::Error::other)?;
+        Some(_) => {
+            return Err(std::io::Error::other("--database-url must be a postgres:// or postgresql:// URL"));
+        }
+        None => {
+            let (dir, max_bytes) = (config.data_dir.clone(), config.store_max_bytes);
+            // Opening checks the whole file (quick_check): a blocking thread's work.
+            let store = tokio::task::spawn_blocking(move || {
+                let store = SqliteStore::open(&dir)?;
+                if let Some(bytes) = max_bytes {
+                    store.set_max_bytes(bytes)?;
+                }
+                Ok::<_, crate::jobs::JobError>(store)
+            })
+            .await
+            .map_err(std::io::Error::other)?
+            .map_err(std::io::Error::other)?;
+            StoreBackend::Sqlite(store)
+        }
+    };
     let callbacks = CallbackPolicy {
         allow_hosts: config.callback_allow_hosts.clone(),
         allow_private: config.callback_allow_private_addresses,
     };
-    let jobs = JobManager::start(store, config.job_queue, config.job_concurrency, callbacks, crate::api::job_url)
+    let jobs = JobManager::start(backend, config.job_queue, config.job_concurrency, callbacks, crate::api::job_url)
         .await
         .map_err(std::io::Error::other)?;
     if config.job_retention_s > 0 {

@@ -390,12 +390,11 @@ fn job_ended() -> End {
 
 impl Handler for JobWatcher {
     async fn open(&mut self, out: &mut Outbox) -> Flow {
-        let Some(live) = self.jobs.live(&self.record.id) else {
+        let Some(mut rx) = self.jobs.watch(&self.record) else {
             // Not live here: it has ended (or is about to be picked up after a restart).
             out.send_json(&JobEvent::from_record(&self.record)).await?;
             return Err(job_ended());
         };
-        let mut rx = live.events.subscribe();
         let mut first = rx.borrow_and_update().clone();
         self.rx = Some(rx);
         if !first.is_final() {

@@ -11,8 +11,10 @@
 //! from their checkpoints, so their results are bit-identical.
 
 mod callback;
+pub mod postgres;
 pub mod request;
 mod runner;
+mod shared;
 pub mod store;
 
 use std::collections::HashMap;
@@ -23,8 +25,9 @@ use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
 pub use callback::CallbackPolicy;
+pub use postgres::PgStore;
 pub use request::{JobLimits, JobRequest, JobSpec};
-pub use store::{JobRecord, JobStatus, JobStore};
+pub use store::{JobRecord, JobStatus, JobStore, SqliteStore};
 
 /// What the jobs layer fails with; the API turns it into a problem once, at its edge.
 #[derive(Debug, thiserror::Error)]
@@ -35,6 +38,11 @@ pub enum JobError {
     ShuttingDown,
     #[error("job store: {0}")]
     Sqlite(#[from] rusqlite::Error),
+    #[error("job store (PostgreSQL): {0}")]
+    Postgres(String),
+    /// PostgreSQL answered `disk_full` (SQLSTATE 53100).
+    #[error("job store (PostgreSQL): {0}")]
+    PostgresFull(String),
     #[error("job store: cannot create {path}: {source}")]
     Io { path: String, source: std::io::Error },
     /// Found damaged (or emptied) at start; the message says what to do.
@@ -49,7 +57,31 @@ impl JobError {
     /// Did a write fail for want of space (`SQLITE_FULL`: the disk, or the page limit)?
     pub fn is_full(&self) -> bool {
         matches!(self, Self::Sqlite(rusqlite::Error::SqliteFailure(e, _)) if e.code == rusqlite::ErrorCode::DiskFull)
+            || matches!(self, Self::PostgresFull(_))
     }
+}
+
+impl From<tokio_postgres::Error> for JobError {
+    fn from(e: tokio_postgres::Error) -> Self {
+        // The server's message, not only "db error".
+        let text = match e.as_db_error() {
+            Some(db) => format!("{db}"),
+            None => e.to_string(),
+        };
+        if e.code() == Some(&tokio_postgres::error::SqlState::DISK_FULL) {
+            Self::PostgresFull(text)
+        } else {
+            Self::Postgres(text)
+        }
+    }
+}
+
+/// Which store the jobs live in.
+pub enum StoreBackend {
+    /// The embedded file: this process runs its own jobs.
+    Sqlite(SqliteStore),
+    /// PostgreSQL: jobs shared by every replica, chunks leased for `lease`.
+    Postgres { store: PgStore, lease: std::time::Duration },
 }
 
 /// Run store calls on a blocking thread: rusqlite blocks, the async runtime must not.
@@ -69,7 +101,7 @@ pub struct JobProgress {
 }
 
 /// The Monte Carlo moments at the last step so far, so a watcher sees them converge.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize, utoipa::ToSchema)]
 pub struct PartialMoments {
     pub step: usize,
     pub runs: u64,
@@ -194,7 +226,10 @@ struct Queued {
 
 /// The queue, the workers and the live jobs.
 pub struct JobManager {
-    pub store: Arc<JobStore>,
+    pub store: Arc<dyn JobStore>,
+    /// Set with the PostgreSQL store: jobs are shared with the other replicas (`shared.rs`)
+    /// instead of run from this process's queue.
+    shared: Option<shared::Shared>,
     live: Mutex<HashMap<String, Arc<LiveJob>>>,
     queue: mpsc::Sender<Queued>,
     queue_capacity: usize,
@@ -209,17 +244,29 @@ pub struct JobManager {
 impl JobManager {
     /// Start `concurrency` workers and requeue the store's unfinished jobs (a job whose stored
     /// request cannot be read fails here). `result_url` names a job's result in its events.
+    /// With the PostgreSQL store, the workers share every replica's jobs instead (nothing to
+    /// requeue: unfinished jobs' chunks are claimed again once their leases run out).
     pub async fn start(
-        store: JobStore,
+        backend: StoreBackend,
         queue_capacity: usize,
         concurrency: usize,
         callbacks: CallbackPolicy,
         result_url: fn(&str) -> String,
     ) -> Result<Arc<Self>, JobError> {
-        let store = Arc::new(store);
+        let (store, shared): (Arc<dyn JobStore>, _) = match backend {
+            StoreBackend::Sqlite(store) => (Arc::new(store), None),
+            StoreBackend::Postgres { store, lease } => {
+                let store = Arc::new(store);
+                (store.clone() as Arc<dyn JobStore>, Some(shared::Shared::new(store, lease)))
+            }
+        };
         let reader = store.clone();
+        let is_shared = shared.is_some();
         let unfinished = blocking(move || {
             let mut jobs = Vec::new();
+            if is_shared {
+                return Ok(jobs);
+            }
             for record in reader.unfinished()? {
                 match serde_json::from_str::<JobSpec>(&record.request) {
                     Ok(spec) => jobs.push((record, spec)),
@@ -238,6 +285,7 @@ impl JobManager {
         let (tx, rx) = mpsc::channel(queue_capacity.max(1) + unfinished.len());
         let manager = Arc::new(Self {
             store,
+            shared,
             live: Mutex::new(HashMap::new()),
             queue: tx,
             queue_capacity: queue_capacity.max(1),
@@ -246,6 +294,12 @@ impl JobManager {
             result_url,
             running: AtomicUsize::new(0),
         });
+        if is_shared {
+            for _ in 0..concurrency.max(1) {
+                tokio::spawn(manager.clone().shared_worker());
+            }
+            return Ok(manager);
+        }
         for (record, spec) in unfinished {
             tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
             let live = manager.register(&record.id, record.status, record.runs_done, record.runs_total);
@@ -265,13 +319,27 @@ impl JobManager {
         Ok(manager)
     }
 
+    /// A job's events for a watcher: the live job's channel in this process, or (shared store)
+    /// a mirror of the job's row, wherever it runs. `None` if it has ended.
+    pub fn watch(self: &Arc<Self>, record: &JobRecord) -> Option<watch::Receiver<JobEvent>> {
+        if self.shared.is_some() {
+            return self.mirror(record);
+        }
+        self.live(&record.id).map(|live| live.events.subscribe())
+    }
+
+    /// Whether jobs are shared with other replicas (the PostgreSQL store).
+    pub fn is_shared(&self) -> bool {
+        self.shared.is_some()
+    }
+
     /// Run one job on a blocking thread, then drop its live entry and send its callback.
     async fn work(self: &Arc<Self>, job: Queued) {
         let (id, live) = (job.id.clone(), job.live.clone());
         let callback_url = job.spec.callback_url.clone();
         crate::telemetry::set_jobs_running(self.running.fetch_add(1, Ordering::SeqCst) + 1);
         let (store, result_url) = (self.store.clone(), self.result_url);
-        let outcome = tokio::task::spawn_blocking(move || runner::execute(&store, &job, result_url)).await;
+        let outcome = tokio::task::spawn_blocking(move || runner::execute(&*store, &job, result_url)).await;
         let now_running = self.running.fetch_sub(1, Ordering::SeqCst) - 1;
         crate::telemetry::set_jobs_running(now_running);
         if now_running == 0 {
@@ -355,6 +423,16 @@ impl JobManager {
         // The queue slot is reserved before the row is written, so that a refused job leaves no
         // row (checking the length first and sending after the insert raced: concurrent
         // submitters could all pass the check and then find the queue full).
+        if let Some(sh) = &self.shared {
+            // The queue is the cluster's: jobs no worker has started yet.
+            let waiting = sh.store.queued_count()? as usize;
+            if waiting >= self.queue_capacity {
+                return Err(JobError::QueueFull(waiting));
+            }
+            let json = serde_json::to_string(&spec)
+                .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
+            return self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64);
+        }
         let Ok(slot) = self.queue.try_reserve() else {
             return Err(JobError::QueueFull(self.queued()));
         };
@@ -374,6 +452,9 @@ impl JobManager {
     /// Cancel a queued or running job; `Ok(false)` if it had already ended. Call it off the
     /// async runtime: ending a queued job writes the store.
     pub fn cancel(&self, id: &str) -> Result<bool, JobError> {
+        if self.shared.is_some() {
+            return self.cancel_shared(id);
+        }
         let Some(live) = self.live(id) else { return Ok(false) };
         live.cancelled.store(true, Ordering::SeqCst);
         live.halt.store(true, Ordering::SeqCst);

@@ -21,7 +21,7 @@ const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_milli
 
 /// Run a queued job to its end; the final event, or `None` when halted for shutdown (the job
 /// stays `running` in the store, with its checkpoint).
-pub(super) fn execute(store: &JobStore, job: &Queued, result_url: fn(&str) -> String) -> Option<JobEvent> {
+pub(super) fn execute(store: &dyn JobStore, job: &Queued, result_url: fn(&str) -> String) -> Option<JobEvent> {
     let live = &job.live;
     if !live.take_up() {
         return Some(live.events.borrow().clone()); // cancelled while queued
@@ -63,8 +63,20 @@ enum Simulated {
 }
 
 /// Build the engine from the spec and resume from the checkpoint when it belongs to this job.
-fn setup(store: &JobStore, job: &Queued) -> Result<Run, String> {
-    let spec = &job.spec;
+fn setup(store: &dyn JobStore, job: &Queued) -> Result<Run, String> {
+    let (trajectory, engine) = engine_for(&job.spec)?;
+    let acc = job
+        .checkpoint
+        .as_deref()
+        .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
+        .filter(|a| a.fingerprint == engine.start().fingerprint)
+        .unwrap_or_else(|| engine.start());
+    store.set_status(&job.id, JobStatus::Running).map_err(|e| e.to_string())?;
+    Ok(Run { trajectory, engine, acc })
+}
+
+/// The job's trajectory and engine (the same on every replica: the spec fixes the bits).
+pub(super) fn engine_for(spec: &super::JobSpec) -> Result<(Trajectory, MonteCarloEngine), String> {
     let trajectory = spec.trajectory();
     let setup = McSetup {
         distribution: spec.noise.distribution,
@@ -80,20 +92,13 @@ fn setup(store: &JobStore, job: &Queued) -> Result<Run, String> {
     let noise = crate::predict::resolve_noise(&spec.noise, &trajectory)
         .map_err(|e| format!("noise: {} ({})", e.message, e.pointer))?;
     let engine = MonteCarloEngine::with_noise(&trajectory, &noise, setup).map_err(|e| e.to_string())?;
-    let acc = job
-        .checkpoint
-        .as_deref()
-        .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
-        .filter(|a| a.fingerprint == engine.start().fingerprint)
-        .unwrap_or_else(|| engine.start());
-    store.set_status(&job.id, JobStatus::Running).map_err(|e| e.to_string())?;
-    Ok(Run { trajectory, engine, acc })
+    Ok((trajectory, engine))
 }
 
 impl Run {
     /// The simulation in chunks of blocks (each checkpointed, then published), then — when
     /// asked — the measured-input evaluation.
-    fn simulate(&mut self, store: &JobStore, job: &Queued) -> Result<Simulated, String> {
+    fn simulate(&mut self, store: &dyn JobStore, job: &Queued) -> Result<Simulated, String> {
         let (spec, live, engine, acc) = (&job.spec, &*job.live, &self.engine, &mut self.acc);
         let steps = self.trajectory.len() as u64;
         let last_slot = engine.reported_steps().len() - 1;
@@ -149,7 +154,7 @@ impl Run {
 
 /// Compare with the models and store the result.
 fn finish(
-    store: &JobStore,
+    store: &dyn JobStore,
     job: &Queued,
     trajectory: &Trajectory,
     mc: &McResult,
@@ -164,7 +169,7 @@ fn finish(
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.
-fn halted(store: &JobStore, job: &Queued, runs_done: u64) -> Option<JobEvent> {
+fn halted(store: &dyn JobStore, job: &Queued, runs_done: u64) -> Option<JobEvent> {
     let id = &job.id;
     if job.live.cancelled.load(Ordering::SeqCst) {
         let _ = store.finish(id, JobStatus::Cancelled, runs_done, None, None);
@@ -176,7 +181,7 @@ fn halted(store: &JobStore, job: &Queued, runs_done: u64) -> Option<JobEvent> {
     }
 }
 
-fn partial(m: &Moments, step: usize, runs: u64) -> PartialMoments {
+pub(super) fn partial(m: &Moments, step: usize, runs: u64) -> PartialMoments {
     PartialMoments {
         step,
         runs,

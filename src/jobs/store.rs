@@ -1,5 +1,7 @@
-//! The job store: an embedded SQLite file (WAL mode) holding every job's request, status,
-//! checkpoint and result, so jobs survive restarts (kill -9 included).
+//! The job store: the [`JobStore`] interface both backends give, and the default backend, an
+//! embedded SQLite file (WAL mode) holding every job's request, status, checkpoint and result,
+//! so jobs survive restarts (kill -9 included). The PostgreSQL backend, shared by replicas, is
+//! in `postgres.rs`.
 //!
 //! `rusqlite::Connection` is not `Sync`; one connection behind a mutex is plenty for a store
 //! written a few times a second. Every call blocks: callers on the async runtime go through `spawn_blocking`.
@@ -33,7 +35,7 @@ impl JobStatus {
         }
     }
 
-    fn parse(s: &str) -> Self {
+    pub(crate) fn parse(s: &str) -> Self {
         match s {
             "queued" => Self::Queued,
             "running" => Self::Running,
@@ -81,7 +83,83 @@ const DAMAGED_TODO: &str = "The server will not start on it, so that no job is l
      keep a copy of the folder, then restore jobs.sqlite3 from a backup (or try `sqlite3 jobs.sqlite3 .recover`); \
      to start over with an empty store instead, move jobs.sqlite3* and jobs.sqlite3.held away";
 
-pub struct JobStore {
+/// What the job manager and the API need of a store, whichever backend. Every call blocks:
+/// callers on the async runtime go through `spawn_blocking`.
+pub trait JobStore: Send + Sync {
+    /// Store a new `queued` job.
+    fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError>;
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError>;
+    /// Newest first, summary columns only; `before` is the previous page's last `seq`.
+    fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError>;
+    /// Queued and running jobs, oldest first.
+    fn unfinished(&self) -> Result<Vec<JobRecord>, JobError>;
+    fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError>;
+    /// Record merged progress: the checkpoint and the count together.
+    fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError>;
+    /// The end of a job: its final status with the result or the error.
+    fn finish(
+        &self,
+        id: &str,
+        status: JobStatus,
+        runs_done: u64,
+        result: Option<&str>,
+        error: Option<&str>,
+    ) -> Result<(), JobError>;
+    /// Remove an ended job; `Ok(false)` if there is no such ended job.
+    fn delete_finished(&self, id: &str) -> Result<bool, JobError>;
+    /// Remove the jobs that ended before `cutoff_ms`; returns how many.
+    fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError>;
+    /// The readiness probe: a committed write and a read of the jobs table.
+    fn health(&self) -> Result<(), String>;
+    /// The store's size in bytes.
+    fn size_bytes(&self) -> Result<u64, JobError>;
+}
+
+impl JobStore for SqliteStore {
+    fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError> {
+        SqliteStore::insert(self, id, request, seed, runs_total, steps)
+    }
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+        SqliteStore::get(self, id)
+    }
+    fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
+        SqliteStore::list(self, limit, before)
+    }
+    fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
+        SqliteStore::unfinished(self)
+    }
+    fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
+        SqliteStore::set_status(self, id, status)
+    }
+    fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
+        SqliteStore::checkpoint(self, id, runs_done, checkpoint)
+    }
+    fn finish(
+        &self,
+        id: &str,
+        status: JobStatus,
+        runs_done: u64,
+        result: Option<&str>,
+        error: Option<&str>,
+    ) -> Result<(), JobError> {
+        SqliteStore::finish(self, id, status, runs_done, result, error)
+    }
+    fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
+        SqliteStore::delete_finished(self, id)
+    }
+    fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError> {
+        SqliteStore::delete_finished_before(self, cutoff_ms)
+    }
+    fn health(&self) -> Result<(), String> {
+        SqliteStore::health(self)
+    }
+    fn size_bytes(&self) -> Result<u64, JobError> {
+        SqliteStore::size_bytes(self)
+    }
+}
+
+/// The embedded SQLite backend (the default).
+pub struct SqliteStore {
     conn: Mutex<Connection>,
     /// The last write's failure, while writes fail (readiness reports it).
     write_failure: Mutex<Option<String>>,
@@ -113,7 +191,7 @@ const COLUMNS: &str =
 const SUMMARY_COLUMNS: &str =
     "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, NULL, NULL, error";
 
-fn now_ms() -> i64 {
+pub(crate) fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
 }
 
@@ -136,7 +214,7 @@ fn from_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<JobRecord> {
     })
 }
 
-impl JobStore {
+impl SqliteStore {
     /// Open (or create) `dir/jobs.sqlite3`, refusing a damaged one: it must pass
     /// `PRAGMA quick_check`, have a known schema version, and — when the folder's marker says
     /// a store was here — still hold the jobs table.
@@ -375,13 +453,13 @@ mod tests {
     fn jobs_survive_reopening_the_file() {
         let dir = tempfile::tempdir().unwrap();
         {
-            let store = JobStore::open(dir.path()).unwrap();
+            let store = SqliteStore::open(dir.path()).unwrap();
             store.insert("a", "{}", u64::MAX, 100, 10).unwrap();
             store.insert("b", "{}", 7, 100, 10).unwrap();
             store.checkpoint("a", 50, "{\"x\":1}").unwrap();
             store.finish("b", JobStatus::Succeeded, 100, Some("{}"), None).unwrap();
         }
-        let store = JobStore::open(dir.path()).unwrap();
+        let store = SqliteStore::open(dir.path()).unwrap();
         let a = store.get("a").unwrap().unwrap();
         assert_eq!(a.seed, u64::MAX, "all 64 bits of the seed");
         assert_eq!((a.runs_done, a.checkpoint.as_deref()), (50, Some("{\"x\":1}")));

@@ -59,6 +59,30 @@ pub async fn spawn_app_with(adjust: impl FnOnce(&mut ServeConfig)) -> TestApp {
     TestApp { addr, client: reqwest::Client::new(), _data_dir: data_dir, shutdown: Some(tx), server: Some(server) }
 }
 
+/// Which job store an app runs on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Backend {
+    Sqlite,
+    /// A fresh database on the tests' throw-away PostgreSQL cluster (see `pg.rs`).
+    Postgres,
+}
+
+/// Spawn the app on `backend`; `None` when that is PostgreSQL and none is installed (and
+/// `DRIFTCAST_REQUIRE_POSTGRES` is not set).
+pub async fn spawn_app_on(backend: Backend, adjust: impl FnOnce(&mut ServeConfig)) -> Option<TestApp> {
+    let url = match backend {
+        Backend::Sqlite => None,
+        Backend::Postgres => Some(tokio::task::spawn_blocking(crate::pg::fresh_database).await.unwrap()?),
+    };
+    Some(
+        spawn_app_with(|c| {
+            c.database_url = url;
+            adjust(c);
+        })
+        .await,
+    )
+}
+
 /// The repository's test data folder.
 pub fn test_data(path: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data").join(path)

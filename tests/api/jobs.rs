@@ -1,10 +1,42 @@
-//! `/v1/jobs` against the real server: results, progress over WebSocket, cancel, limits.
+//! `/v1/jobs` against the real server: results, progress over WebSocket, cancel, limits — on
+//! the SQLite store and on PostgreSQL — and jobs shared by two replicas of one database.
 
 use futures_util::StreamExt;
 use serde_json::{json, Value};
 use tokio_tungstenite::tungstenite::Message;
 
-use crate::helpers::{kitti_trajectory, spawn_app, spawn_app_with, wait_for_job};
+use crate::helpers::{kitti_trajectory, spawn_app_on, spawn_app_with, wait_for_job, Backend};
+
+/// Every test here runs against both job stores: the embedded SQLite file and PostgreSQL.
+macro_rules! on_both_stores {
+    ($($name:ident),* $(,)?) => {
+        mod sqlite {
+            use crate::helpers::Backend;
+            $(#[tokio::test]
+            async fn $name() {
+                super::$name(Backend::Sqlite).await
+            })*
+        }
+        mod postgres {
+            use crate::helpers::Backend;
+            $(#[tokio::test]
+            async fn $name() {
+                super::$name(Backend::Postgres).await
+            })*
+        }
+    };
+}
+
+on_both_stores!(
+    a_job_reproduces_the_exact_model_on_a_real_drive,
+    the_same_seed_gives_the_same_bits_and_a_missing_seed_is_returned,
+    progress_streams_over_websocket_and_a_late_watcher_gets_the_end,
+    cancelling_stops_a_running_job_within_a_second,
+    queue_and_budget_limits_answer_429_and_422,
+    listing_is_newest_first_and_paginated,
+    a_callback_is_posted_to_an_allowed_host_when_the_job_ends,
+    a_job_with_systematic_errors_simulates_them_too,
+);
 
 fn job(runs: u64, seed: u64) -> Value {
     json!({
@@ -16,9 +48,8 @@ fn job(runs: u64, seed: u64) -> Value {
     })
 }
 
-#[tokio::test]
-async fn a_job_reproduces_the_exact_model_on_a_real_drive() {
-    let app = spawn_app().await;
+async fn a_job_reproduces_the_exact_model_on_a_real_drive(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let res = app.post_json("/v1/jobs", &job(20_000, 7)).await;
     assert_eq!(res.status(), 202);
     let location = res.headers()["location"].to_str().unwrap().to_owned();
@@ -45,9 +76,8 @@ async fn a_job_reproduces_the_exact_model_on_a_real_drive() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn the_same_seed_gives_the_same_bits_and_a_missing_seed_is_returned() {
-    let app = spawn_app().await;
+async fn the_same_seed_gives_the_same_bits_and_a_missing_seed_is_returned(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let mut results = Vec::new();
     for _ in 0..2 {
         let res: Value = app.post_json("/v1/jobs", &job(3_000, 99)).await.json().await.unwrap();
@@ -79,9 +109,8 @@ async fn next_json(
     }
 }
 
-#[tokio::test]
-async fn progress_streams_over_websocket_and_a_late_watcher_gets_the_end() {
-    let app = spawn_app().await;
+async fn progress_streams_over_websocket_and_a_late_watcher_gets_the_end(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let res: Value = app.post_json("/v1/jobs", &job(400_000, 3)).await.json().await.unwrap();
     let id = res["id"].as_str().unwrap().to_owned();
     let ws_url = format!("ws://{}/v1/jobs/{id}/events", app.addr);
@@ -113,9 +142,8 @@ async fn progress_streams_over_websocket_and_a_late_watcher_gets_the_end() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn cancelling_stops_a_running_job_within_a_second() {
-    let app = spawn_app().await;
+async fn cancelling_stops_a_running_job_within_a_second(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let body = json!({
         "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
         "runs": 1_000_000, "seed": 1, "every": 100
@@ -144,14 +172,16 @@ async fn cancelling_stops_a_running_job_within_a_second() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn queue_and_budget_limits_answer_429_and_422() {
-    let app = spawn_app_with(|c| {
+async fn queue_and_budget_limits_answer_429_and_422(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |c| {
         c.job_queue = 1;
         c.max_runs = 2_000_000;
         c.max_sample_steps = 2_000_000_000;
     })
-    .await;
+    .await
+    else {
+        return;
+    };
     let long = json!({"trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"), "runs": 1_000_000, "seed": 1});
     let mut statuses = Vec::new();
     let mut retry_after = None;
@@ -198,9 +228,8 @@ async fn queue_and_budget_limits_answer_429_and_422() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn listing_is_newest_first_and_paginated() {
-    let app = spawn_app().await;
+async fn listing_is_newest_first_and_paginated(backend: Backend) {
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let mut ids = Vec::new();
     for seed in 0..3 {
         let res: Value = app.post_json("/v1/jobs", &job(10, seed)).await.json().await.unwrap();
@@ -224,8 +253,7 @@ async fn listing_is_newest_first_and_paginated() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends() {
+async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends(backend: Backend) {
     use axum::routing::post;
     let (tx, mut rx) = tokio::sync::mpsc::channel::<Value>(4);
     let receiver = axum::Router::new().route(
@@ -242,7 +270,9 @@ async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends() {
     let hook = format!("http://{}/hook", listener.local_addr().unwrap());
     tokio::spawn(async move { axum::serve(listener, receiver).await });
 
-    let app = spawn_app_with(|c| c.callback_allow_hosts = vec!["127.0.0.1".into()]).await;
+    let Some(app) = spawn_app_on(backend, |c| c.callback_allow_hosts = vec!["127.0.0.1".into()]).await else {
+        return;
+    };
     let mut body = job(100, 5);
     body["callback_url"] = json!(hook);
     let res: Value = app.post_json("/v1/jobs", &body).await.json().await.unwrap();
@@ -253,12 +283,11 @@ async fn a_callback_is_posted_to_an_allowed_host_when_the_job_ends() {
     app.stop().await;
 }
 
-#[tokio::test]
-async fn a_job_with_systematic_errors_simulates_them_too() {
+async fn a_job_with_systematic_errors_simulates_them_too(backend: Backend) {
     // A per-run speed scale and yaw-rate bias (docs/math.md §7) on the timed KITTI drive: the
     // exact model includes them, so the Monte Carlo must draw one k and one b per run as well,
     // or the comparison would find the model's variance hundreds of times too large.
-    let app = spawn_app().await;
+    let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
     let mut body = job(20_000, 11);
     body["noise"] = json!({"sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005,
                            "speed_scale_sd": 0.02, "yaw_rate_bias_sd": 0.005});
@@ -277,4 +306,75 @@ async fn a_job_with_systematic_errors_simulates_them_too() {
     let white_var = white["result"]["monte_carlo"]["var_x"].as_array().unwrap().last().unwrap().as_f64().unwrap();
     assert!(mc_var > 10.0 * white_var, "systematic {mc_var} vs white {white_var}");
     app.stop().await;
+}
+
+/// Two replicas on one PostgreSQL database (`None` when PostgreSQL is not available).
+async fn two_replicas() -> Option<(crate::helpers::TestApp, crate::helpers::TestApp)> {
+    let url = tokio::task::spawn_blocking(crate::pg::fresh_database).await.unwrap()?;
+    let a = spawn_app_with(|c| c.database_url = Some(url.clone())).await;
+    let b = spawn_app_with(|c| c.database_url = Some(url.clone())).await;
+    Some((a, b))
+}
+
+#[tokio::test]
+async fn two_replicas_share_a_job_and_its_result_is_the_single_process_bits() {
+    let Some((a, b)) = two_replicas().await else { return };
+    // 60 000 runs are 235 blocks: several chunks, claimed by both replicas' workers.
+    let body = job(60_000, 4242);
+    let res = a.post_json("/v1/jobs", &body).await;
+    assert_eq!(res.status(), 202);
+    let location = res.headers()["location"].to_str().unwrap().to_owned();
+    let shared = wait_for_job(&b.client, &b.url(&location), 120).await;
+    assert_eq!(shared["status"], "succeeded", "{shared}");
+
+    let single = crate::helpers::spawn_app().await;
+    let res = single.post_json("/v1/jobs", &body).await;
+    let location = res.headers()["location"].to_str().unwrap().to_owned();
+    let alone = wait_for_job(&single.client, &single.url(&location), 120).await;
+    assert_eq!(alone["status"], "succeeded", "{alone}");
+    assert_eq!(shared["result"], alone["result"], "bit-identical to one process with the SQLite store");
+    single.stop().await;
+    a.stop().await;
+    b.stop().await;
+}
+
+#[tokio::test]
+async fn a_job_submitted_on_one_replica_is_watched_and_cancelled_on_another() {
+    let Some((a, b)) = two_replicas().await else { return };
+    let body = json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
+        "runs": 1_000_000, "seed": 8, "every": 100
+    });
+    let res: Value = a.post_json("/v1/jobs", &body).await.json().await.unwrap();
+    let id = res["id"].as_str().unwrap().to_owned();
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{}/v1/jobs/{id}/events", b.addr)).await.unwrap();
+    let first = next_json(&mut ws).await.unwrap();
+    assert_eq!(first["type"], "snapshot", "{first}");
+    // Progress made by either replica's workers reaches the watcher on b.
+    let mut progress = None;
+    while progress.is_none() {
+        let msg = tokio::time::timeout(std::time::Duration::from_secs(30), next_json(&mut ws)).await.unwrap().unwrap();
+        if msg["type"] == "progress" && msg["runs_done"].as_u64().unwrap() > 0 {
+            progress = Some(msg);
+        }
+    }
+    let res = b.client.post(b.url(&format!("/v1/jobs/{id}/cancel"))).send().await.unwrap();
+    assert_eq!(res.status(), 202);
+    let asked = std::time::Instant::now();
+    let mut last = progress.unwrap();
+    while let Some(msg) = next_json(&mut ws).await {
+        last = msg;
+    }
+    assert_eq!(last["type"], "cancelled", "{last}");
+    assert!(asked.elapsed() < std::time::Duration::from_secs(2), "the final event took {:?}", asked.elapsed());
+    // Both replicas' workers stop: the job's runs stay where the cancel left them.
+    let on_a = wait_for_job(&a.client, &a.url(&format!("/v1/jobs/{id}")), 5).await;
+    assert_eq!(on_a["status"], "cancelled");
+    let runs = on_a["progress"]["runs_done"].as_u64().unwrap();
+    assert!(runs < 1_000_000);
+    tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
+    let later: Value = a.client.get(a.url(&format!("/v1/jobs/{id}"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!((later["status"].clone(), later["progress"]["runs_done"].as_u64().unwrap()), (json!("cancelled"), runs));
+    a.stop().await;
+    b.stop().await;
 }

@@ -9,6 +9,7 @@ mod honesty;
 mod hostile;
 mod jobs;
 mod openapi;
+mod pg;
 mod predictions;
 mod problems;
 mod replay;

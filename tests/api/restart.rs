@@ -1,5 +1,7 @@
 //! Persistence with the real binary: a job killed with SIGKILL mid-run resumes from its
-//! checkpoint, and its result is bit-identical to an uninterrupted run with the same seed.
+//! checkpoint, and its result is bit-identical to an uninterrupted run with the same seed — on
+//! the SQLite store, and on PostgreSQL (where the restarted process re-claims the dead one's
+//! chunks once their leases run out).
 
 use serde_json::{json, Value};
 
@@ -7,6 +9,18 @@ use crate::helpers::{kitti_trajectory, wait_for_job, ServerProcess};
 
 #[tokio::test]
 async fn a_job_survives_kill_9_and_finishes_bit_identical() {
+    survives_kill_9(None).await;
+}
+
+#[tokio::test]
+async fn a_job_survives_kill_9_and_finishes_bit_identical_on_postgres() {
+    let Some(url) = tokio::task::spawn_blocking(crate::pg::fresh_database).await.unwrap() else { return };
+    survives_kill_9(Some(url)).await;
+}
+
+/// The reference always runs uninterrupted on SQLite; the interrupted run on `database_url`.
+async fn survives_kill_9(database_url: Option<String>) {
+    let env: Vec<(&str, &str)> = database_url.as_deref().map(|u| ("DRIFTCAST_DATABASE_URL", u)).into_iter().collect();
     let client = reqwest::Client::new();
     let body = json!({
         "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
@@ -26,7 +40,7 @@ async fn a_job_survives_kill_9_and_finishes_bit_identical() {
 
     // Interrupted run: kill -9 once a checkpoint is stored, then restart on the same data dir.
     let dir = tempfile::tempdir().unwrap();
-    let mut server = ServerProcess::start(dir.path(), &[]).await;
+    let mut server = ServerProcess::start(dir.path(), &env).await;
     let res: Value = client.post(server.url("/v1/jobs")).json(&body).send().await.unwrap().json().await.unwrap();
     let path = format!("/v1/jobs/{}", res["id"].as_str().unwrap());
     let mut killed_at = 0;
@@ -43,7 +57,7 @@ async fn a_job_survives_kill_9_and_finishes_bit_identical() {
     assert!(killed_at > 0, "no checkpoint seen");
     server.kill();
 
-    let server = ServerProcess::start(dir.path(), &[]).await;
+    let server = ServerProcess::start(dir.path(), &env).await;
     let got = wait_for_job(&client, &server.url(&path), 240).await;
     assert_eq!(got["status"], "succeeded", "{got}");
     assert!(killed_at < 120_000, "killed mid-run at {killed_at} runs");
