@@ -3,7 +3,7 @@
 # binary sharing it, and nginx in front with deploy/nginx.conf, all on 127.0.0.1. Then:
 #   1. a Monte Carlo job through the gateway while replicas are killed with SIGKILL one after
 #      another (one always left): it completes with the bits of a single-node run (SQLite) of
-#      the same seed, and the time from each kill to its chunks being re-claimed is reported;
+#      the same seed, and the time from each kill to the dead replica's chunk being re-claimed is measured;
 #   2. a job submitted on one replica is watched (WebSocket) on a second and cancelled on a third.
 # Needs initdb/postgres/psql (PATH or /usr/lib/postgresql/*/bin), nginx (PATH or /usr/sbin),
 # curl and python3. As root, PostgreSQL runs as the `postgres` user (initdb refuses root).
@@ -40,6 +40,7 @@ PIDS=()
 cleanup() {
     local p
     for p in "${PIDS[@]}"; do kill -9 "$p" 2>/dev/null || true; done
+    for p in "${PIDS[@]}"; do wait "$p" 2>/dev/null || true; done
     if [ -f "$WORK/pg/data/postmaster.pid" ]; then
         kill -INT "$(head -1 "$WORK/pg/data/postmaster.pid")" 2>/dev/null || true
         sleep 0.5
@@ -117,17 +118,17 @@ GW="http://127.0.0.1:$GW_PORT"
 wait_up "$GW"
 echo "cluster-test: PostgreSQL :$PG_PORT, replicas :${REPLICA_PORT[1]} :${REPLICA_PORT[2]} :${REPLICA_PORT[3]}, nginx :$GW_PORT"
 
-# The job: the long KITTI drive (1594 steps), 200 000 runs = 782 blocks in 16 chunks.
+# The job: the long KITTI drive (1594 steps), 300 000 runs = 1172 blocks in 16 chunks of 74.
 python3 - "$WORK/job.json" <<'PY'
 import json, sys
 d = "tests/data/kitti-oxts/2011_09_30_drive_0033_sync"
 body = {"trajectory": {"format": "kitti_oxts", "data": open(d + ".oxts.txt").read(),
                        "timestamps": open(d + ".timestamps.txt").read()},
-        "runs": int(__import__("os").environ.get("CLUSTER_RUNS", "200000")), "seed": 1313, "every": 50,
+        "runs": int(__import__("os").environ.get("CLUSTER_RUNS", "300000")), "seed": 1313, "every": 50,
         "models": ["exact"]}
 json.dump(body, open(sys.argv[1], "w"))
 PY
-job_field() { python3 -c 'import json,sys; j=json.load(sys.stdin); print(eval(sys.argv[1], {"j": j}))' "$1"; }
+job_field() { python3 -c 'import json,sys; j=json.load(sys.stdin); print(eval(sys.argv[1], {"j": j, "json": json}))' "$1"; }
 wait_job() {
     local url=$1 limit=$2 start status
     start=$(date +%s)
@@ -155,25 +156,50 @@ echo "cluster-test: single-node reference took $(( $(now_ms) - t0 )) ms"
 curl -fsS "http://127.0.0.1:$REF_PORT/v1/jobs/$ref_id" | job_field 'json.dumps(j["result"], sort_keys=True)' >"$WORK/ref.result"
 kill -TERM "$REF_PID"; wait "$REF_PID" 2>/dev/null || true
 
-# 1. Through the gateway, killing replicas 1 then 2 while the job runs.
+# 1. Through the gateway, killing replicas 1 then 2 while the job runs. Each is killed while it
+# holds the lease of a chunk (read from PostgreSQL), and the time from the kill to that chunk's
+# re-claim by a surviving replica is measured on the database's rows (polled every 50 ms).
+sql() { "$PSQL" -X -qAt -h 127.0.0.1 -p "$PG_PORT" -U postgres -d driftcast -c "$1"; }
+DB_NOW="(extract(epoch from clock_timestamp()) * 1000)::bigint"
 t0=$(now_ms)
 id=$(curl -fsS -H 'content-type: application/json' --data-binary @"$WORK/job.json" "$GW/v1/jobs" | job_field 'j["id"]')
-runs_now() { curl -fsS "$GW/v1/jobs/$id" | job_field 'str(j["progress"]["runs_done"]) + " " + j["status"]'; }
-KILLS=()
-last=0
+read -r blocks per_chunk <<<"$(sql "SELECT j.blocks_total || ' ' || max(c.last_block - c.first_block)
+    FROM jobs j JOIN job_chunks c ON c.job_id = j.id WHERE j.id = '$id' GROUP BY j.blocks_total")"
+echo "cluster-test: job $id through the gateway: $blocks blocks in chunks of $per_chunk, lease $LEASE_MS ms"
 for victim in 1 2; do
-    # Wait for progress past the last kill, so each kill lands mid-run.
+    pid=${REPLICA_PID[$victim]}
+    held=""
     for _ in $(seq 1 600); do
-        read -r done status < <(runs_now)
-        [ "$status" = succeeded ] && fail "the job ended before replica $victim could be killed; make it longer"
-        [ "$done" -gt "$last" ] && break
-        sleep 0.1
+        held=$(sql "SELECT first_block || ' ' || claims FROM job_chunks WHERE job_id = '$id' AND state = 'open'
+                    AND lease_owner LIKE '%-$pid-%' AND lease_until_ms > $DB_NOW LIMIT 1")
+        [ -n "$held" ] && break
+        case $(sql "SELECT status FROM jobs WHERE id = '$id'") in
+            queued|running) ;;
+            *) fail "the job ended before replica $victim could be killed; make it longer (CLUSTER_RUNS)";;
+        esac
+        sleep 0.05
     done
-    last=$done
-    kill -9 "${REPLICA_PID[$victim]}"
-    KILLS+=("$victim:$(now_ms)")
-    echo "cluster-test: kill -9 replica $victim at $done runs merged"
-    sleep 1
+    [ -n "$held" ] || fail "replica $victim never held a chunk of the job"
+    read -r block claims <<<"$held"
+    done_runs=$(sql "SELECT runs_done FROM jobs WHERE id = '$id'")
+    kill -9 "$pid"
+    killed=$(now_ms)
+    wait "$pid" 2>/dev/null || true
+    # Re-claimed: claimed once more, or already simulated again (done), or even merged (gone).
+    by=""
+    for _ in $(seq 1 400); do
+        now=$(sql "SELECT claims || ' ' || state || ' ' || coalesce(lease_owner, '-') FROM job_chunks
+                   WHERE job_id = '$id' AND first_block = $block")
+        read -r c state owner <<<"${now:-gone gone -}"
+        if [ "$c" = gone ] || [ "$state" = done ] || [ "$c" -gt "$claims" ]; then by=$owner; break; fi
+        sleep 0.05
+    done
+    [ -n "$by" ] || fail "replica $victim's chunk at block $block was not re-claimed within 20 s"
+    took=$(( $(now_ms) - killed ))
+    who=""
+    for i in 1 2 3; do case $by in *-${REPLICA_PID[$i]}-*) who=" by replica $i";; esac; done
+    echo "cluster-test: kill -9 replica $victim (holding the chunk at block $block, $done_runs runs merged):" \
+        "re-claimed$who ${took} ms after the kill (lease $LEASE_MS ms)"
 done
 status=$(wait_job "$GW/v1/jobs/$id" 600)
 [ "$status" = succeeded ] || fail "the job through the gateway ended $status"
@@ -181,28 +207,7 @@ echo "cluster-test: job through the gateway with two replicas killed took $(( $(
 curl -fsS "$GW/v1/jobs/$id" | job_field 'json.dumps(j["result"], sort_keys=True)' >"$WORK/cluster.result"
 cmp -s "$WORK/ref.result" "$WORK/cluster.result" \
     || fail "the result differs from the single-node run ($(wc -c <"$WORK/ref.result") vs $(wc -c <"$WORK/cluster.result") bytes)"
-echo "cluster-test: result bit-identical to the single-node run (seed 1313)"
-# Time from each kill to the first re-claim of a chunk by a surviving replica (from its log).
-python3 - "$WORK" "${KILLS[@]}" <<'PY'
-import datetime, json, sys
-work, kills = sys.argv[1], [k.split(":") for k in sys.argv[2:]]
-claims = []
-for i in (1, 2, 3):
-    for line in open(f"{work}/r{i}.log"):
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        if "re-claimed" in rec.get("fields", {}).get("message", ""):
-            t = datetime.datetime.fromisoformat(rec["timestamp"].replace("Z", "+00:00")).timestamp() * 1000
-            claims.append((t, i))
-for victim, at in kills:
-    after = [t for t, i in claims if t >= int(at) and i != int(victim)]
-    if after:
-        print(f"cluster-test: replica {victim}'s chunk re-claimed {min(after) - int(at):.0f} ms after its kill")
-    else:
-        print(f"cluster-test: replica {victim} held no chunk when killed (nothing to re-claim)")
-PY
+echo "cluster-test: result bit-identical to the single-node run (seed 1313, $(wc -c <"$WORK/ref.result") bytes of JSON)"
 
 # 2. Submitted on replica 3, watched on replica 1, cancelled on replica 2 (both restarted).
 start_replica 1
