@@ -78,6 +78,12 @@ pub fn chunk_blocks(steps: u64, blocks: u64) -> u64 {
     by_time.min(by_bytes).min(blocks.div_ceil(16)).clamp(1, 256)
 }
 
+/// PostgreSQL text cannot hold NUL: an id from a URL with one names no job (and must not reach
+/// the database, which would refuse the parameter with an error).
+fn storable(id: &str) -> bool {
+    !id.contains('\0')
+}
+
 fn from_row(row: &Row) -> JobRecord {
     JobRecord {
         id: row.get(0),
@@ -183,7 +189,7 @@ impl PgStore {
     }
 
     fn client(&self) -> Result<Object, JobError> {
-        self.rt.block_on(self.pool.get()).map_err(|e| JobError::Postgres(e.to_string()))
+        self.rt.block_on(self.pool.get()).map_err(|e| JobError::StoreUnavailable(e.to_string()))
     }
 
     fn noted<T>(&self, result: Result<T, JobError>) -> Result<T, JobError> {
@@ -355,6 +361,9 @@ impl PgStore {
     /// dropped, and the workers simulating them stop at their next heartbeat. `Ok(false)` if it
     /// had already ended.
     pub fn cancel(&self, id: &str) -> Result<bool, JobError> {
+        if !storable(id) {
+            return Ok(false);
+        }
         let tx = self.begin()?;
         let n = self.run(tx.client().execute(
             "UPDATE jobs SET status = 'cancelled', updated_at_ms = $2, checkpoint = NULL
@@ -372,6 +381,9 @@ impl PgStore {
 
     /// A job's stored request (JSON).
     pub fn get_request(&self, id: &str) -> Result<Option<String>, JobError> {
+        if !storable(id) {
+            return Ok(None);
+        }
         let c = self.client()?;
         Ok(self.run(c.query_opt("SELECT request FROM jobs WHERE id = $1", &[&id]))?.map(|r| r.get(0)))
     }
@@ -389,6 +401,9 @@ impl PgStore {
 
     /// A job's record and its last merge's progress (JSON), for watchers on any replica.
     pub fn get_with_progress(&self, id: &str) -> Result<Option<(JobRecord, Option<String>)>, JobError> {
+        if !storable(id) {
+            return Ok(None);
+        }
         let c = self.client()?;
         let sql = format!(
             "SELECT id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps,
@@ -443,7 +458,7 @@ impl JobStore for PgStore {
             // All the chunks in one statement.
             self.run(tx.client().execute(
                 "INSERT INTO job_chunks (job_id, first_block, last_block)
-                 SELECT $1, b, LEAST(b + $2, $3) FROM generate_series(0::bigint, $3 - 1, $2) AS b",
+                 SELECT $1, b, LEAST(b + $2::bigint, $3::bigint) FROM generate_series(0::bigint, $3::bigint - 1, $2::bigint) AS b",
                 &[&id, &(per_chunk as i64), &(blocks as i64)],
             ))?;
             tx.commit()?;
@@ -468,6 +483,9 @@ impl JobStore for PgStore {
     }
 
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+        if !storable(id) {
+            return Ok(None); // no stored id has a NUL: no such job, not a database error
+        }
         let c = self.client()?;
         let row = self.run(c.query_opt(&format!("SELECT {COLUMNS} FROM jobs WHERE id = $1"), &[&id]))?;
         Ok(row.as_ref().map(from_row))
@@ -527,6 +545,9 @@ impl JobStore for PgStore {
     }
 
     fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
+        if !storable(id) {
+            return Ok(false);
+        }
         let result = self.client().and_then(|c| {
             self.run(
                 c.execute("DELETE FROM jobs WHERE id = $1 AND status IN ('succeeded', 'failed', 'cancelled')", &[&id]),
