@@ -163,6 +163,7 @@ impl From<crate::jobs::JobError> for ApiError {
         match e {
             JobError::QueueFull(_) => Self::TooManyRequests { detail: e.to_string(), retry_after_s: 10 },
             JobError::ShuttingDown => Self::Unavailable(e.to_string()),
+            JobError::StoreUnavailable(_) => Self::Unavailable(e.to_string()),
             e if e.is_full() => Self::InsufficientStorage(format!(
                 "the job store has no room, so nothing was stored ({e}); free disk space or raise --store-max-bytes"
             )),

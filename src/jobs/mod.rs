@@ -40,6 +40,9 @@ pub enum JobError {
     Sqlite(#[from] rusqlite::Error),
     #[error("job store (PostgreSQL): {0}")]
     Postgres(String),
+    /// PostgreSQL cannot be reached (no connection, or it closed): a 503, not a 500.
+    #[error("job store (PostgreSQL) unavailable: {0}")]
+    StoreUnavailable(String),
     /// PostgreSQL answered `disk_full` (SQLSTATE 53100).
     #[error("job store (PostgreSQL): {0}")]
     PostgresFull(String),
@@ -70,10 +73,20 @@ impl From<tokio_postgres::Error> for JobError {
         };
         if e.code() == Some(&tokio_postgres::error::SqlState::DISK_FULL) {
             Self::PostgresFull(text)
+        } else if connection_lost(&e) {
+            Self::StoreUnavailable(text)
         } else {
             Self::Postgres(text)
         }
     }
+}
+
+/// Did the connection, not the statement, fail: closed, an I/O error, or SQLSTATE class 08
+/// (connection exception) or 57P (the server is shutting down or starting)?
+fn connection_lost(e: &tokio_postgres::Error) -> bool {
+    let io = std::error::Error::source(e).is_some_and(|s| s.is::<std::io::Error>());
+    let code = e.code().map(|c| c.code()).unwrap_or_default();
+    e.is_closed() || io || code.starts_with("08") || code.starts_with("57P")
 }
 
 /// Which store the jobs live in.
