@@ -176,7 +176,19 @@ fn corpus() -> Vec<Case> {
 
 #[tokio::test]
 async fn malformed_job_requests_get_4xx_problems_never_5xx() {
-    let app = spawn_app_with(|c| c.max_body_bytes = 32 * 1024 * 1024).await;
+    malformed_job_requests(crate::helpers::Backend::Sqlite).await;
+}
+
+/// The same corpus on the PostgreSQL store, whose text cannot hold the NUL of `/v1/jobs/%00`.
+#[tokio::test]
+async fn malformed_job_requests_get_4xx_problems_never_5xx_on_postgres() {
+    malformed_job_requests(crate::helpers::Backend::Postgres).await;
+}
+
+async fn malformed_job_requests(backend: crate::helpers::Backend) {
+    let Some(app) = crate::helpers::spawn_app_on(backend, |c| c.max_body_bytes = 32 * 1024 * 1024).await else {
+        return;
+    };
     let cases = corpus();
     assert!(cases.len() >= 100, "{} cases", cases.len());
     let mut failures = Vec::new();
