@@ -405,10 +405,7 @@ impl PgStore {
             return Ok(None);
         }
         let c = self.client()?;
-        let sql = format!(
-            "SELECT id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps,
-                    NULL::text, NULL::text, error, progress FROM jobs WHERE id = $1"
-        );
+        let sql = format!("SELECT {SUMMARY_COLUMNS}, progress FROM jobs WHERE id = $1");
         let row = self.run(c.query_opt(&sql, &[&id]))?;
         Ok(row.map(|r| (from_row(&r), r.get(13))))
     }
