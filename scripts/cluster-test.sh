@@ -156,11 +156,11 @@ echo "cluster-test: single-node reference took $(( $(now_ms) - t0 )) ms"
 curl -fsS "http://127.0.0.1:$REF_PORT/v1/jobs/$ref_id" | job_field 'json.dumps(j["result"], sort_keys=True)' >"$WORK/ref.result"
 kill -TERM "$REF_PID"; wait "$REF_PID" 2>/dev/null || true
 
-# 1. Through the gateway, killing replicas 1 then 2 while the job runs. Each is killed while it
-# holds the lease of a chunk (read from PostgreSQL), and the time from the kill to that chunk's
-# re-claim by a surviving replica is measured on the database's rows (polled every 50 ms).
+# 1. Through the gateway, killing replicas 1 then 2 while the job runs. Each is frozen (SIGSTOP)
+# while it holds the lease of a chunk, the chunk it holds is read from PostgreSQL, and it is
+# killed (SIGKILL); the time from the kill to that chunk's re-claim by a surviving replica is
+# measured on the database's rows (polled every 50 ms).
 sql() { "$PSQL" -X -qAt -h 127.0.0.1 -p "$PG_PORT" -U postgres -d driftcast -c "$1"; }
-DB_NOW="(extract(epoch from clock_timestamp()) * 1000)::bigint"
 t0=$(now_ms)
 id=$(curl -fsS -H 'content-type: application/json' --data-binary @"$WORK/job.json" "$GW/v1/jobs" | job_field 'j["id"]')
 read -r blocks per_chunk <<<"$(sql "SELECT j.blocks_total || ' ' || max(c.last_block - c.first_block)
@@ -170,9 +170,17 @@ for victim in 1 2; do
     pid=${REPLICA_PID[$victim]}
     held=""
     for _ in $(seq 1 600); do
-        held=$(sql "SELECT first_block || ' ' || claims FROM job_chunks WHERE job_id = '$id' AND state = 'open'
-                    AND lease_owner LIKE '%-$pid-%' AND lease_until_ms > $DB_NOW LIMIT 1")
-        [ -n "$held" ] && break
+        if [ -n "$(sql "SELECT 1 FROM job_chunks WHERE job_id = '$id' AND state = 'open' AND lease_owner LIKE '%-$pid-%'")" ]; then
+            # Freeze it, then read what it holds: a frozen replica can neither store nor renew, so
+            # the chunk read is the one it dies holding (unless a write of it was already in flight).
+            kill -STOP "$pid"
+            stopped=$(now_ms)
+            sleep 0.1
+            held=$(sql "SELECT first_block || ' ' || claims FROM job_chunks WHERE job_id = '$id' AND state = 'open'
+                        AND lease_owner LIKE '%-$pid-%' LIMIT 1")
+            [ -n "$held" ] && break
+            kill -CONT "$pid"
+        fi
         case $(sql "SELECT status FROM jobs WHERE id = '$id'") in
             queued|running) ;;
             *) fail "the job ended before replica $victim could be killed; make it longer (CLUSTER_RUNS)";;
@@ -182,24 +190,32 @@ for victim in 1 2; do
     [ -n "$held" ] || fail "replica $victim never held a chunk of the job"
     read -r block claims <<<"$held"
     done_runs=$(sql "SELECT runs_done FROM jobs WHERE id = '$id'")
-    kill -9 "$pid"
+    { kill -9 "$pid"; wait "$pid"; } 2>/dev/null || true
     killed=$(now_ms)
-    wait "$pid" 2>/dev/null || true
-    # Re-claimed: claimed once more, or already simulated again (done), or even merged (gone).
-    by=""
+    # Re-claimed: claimed once more (then maybe simulated again, done, or even merged: gone).
+    outcome=""
     for _ in $(seq 1 400); do
         now=$(sql "SELECT claims || ' ' || state || ' ' || coalesce(lease_owner, '-') FROM job_chunks
                    WHERE job_id = '$id' AND first_block = $block")
         read -r c state owner <<<"${now:-gone gone -}"
-        if [ "$c" = gone ] || [ "$state" = done ] || [ "$c" -gt "$claims" ]; then by=$owner; break; fi
+        if [ "$c" = gone ]; then outcome=merged; break; fi
+        if [ "$c" -gt "$claims" ]; then outcome=reclaimed; break; fi
+        if [ "$state" = done ]; then outcome=stored-by-victim; break; fi
         sleep 0.05
     done
-    [ -n "$by" ] || fail "replica $victim's chunk at block $block was not re-claimed within 20 s"
     took=$(( $(now_ms) - killed ))
-    who=""
-    for i in 1 2 3; do case $by in *-${REPLICA_PID[$i]}-*) who=" by replica $i";; esac; done
-    echo "cluster-test: kill -9 replica $victim (holding the chunk at block $block, $done_runs runs merged):" \
-        "re-claimed$who ${took} ms after the kill (lease $LEASE_MS ms)"
+    since_stop=$(( $(now_ms) - stopped ))
+    case $outcome in
+        reclaimed)
+            who=""
+            for i in 1 2 3; do case $owner in *-${REPLICA_PID[$i]}-*) who=" by replica $i";; esac; done
+            echo "cluster-test: kill -9 replica $victim (holding the chunk at block $block, $done_runs runs merged):" \
+                "re-claimed$who ${took} ms after the kill, ${since_stop} ms after it froze (lease $LEASE_MS ms)";;
+        stored-by-victim|merged)
+            echo "cluster-test: kill -9 replica $victim: its chunk at block $block was stored just before it froze" \
+                "(no re-claim to time)";;
+        *) fail "replica $victim's chunk at block $block was not re-claimed within 20 s";;
+    esac
 done
 status=$(wait_job "$GW/v1/jobs/$id" 600)
 [ "$status" = succeeded ] || fail "the job through the gateway ended $status"
