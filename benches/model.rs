@@ -7,8 +7,8 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion, Throughput};
 use driftcast::model::{
-    DeadReckoner, ExactPropagator, LinearizedPropagator, ModelConfig, ModelKind, MomentModel, PaperPropagator,
-    Propagator, Step, StepNoise,
+    DeadReckoner, ExactPropagator, LinearizedPropagator, ModelConfig, ModelKind, MomentModel, NoiseModel,
+    PaperPropagator, Propagator, Step, StepNoise, Systematic,
 };
 
 const STEPS: usize = 1_000_000;
@@ -96,6 +96,36 @@ fn bench_models(c: &mut Criterion) {
     case!("exact_via_propagator_enum/constant_sigmas", Propagator::new(ModelKind::Exact, &config), &curvy, &constant);
     case!("paper/constant_sigmas", PaperPropagator::new(&config), &curvy, &constant);
     case!("linearized/constant_sigmas", LinearizedPropagator::new(&config), &curvy, &constant);
+
+    // Every noise term of docs/math.md §7 at 10 Hz (densities, σ per metre, a 1 % speed scale
+    // sd, a yaw-rate bias sd giving σ_b·T = 1 rad over the path), each step resolved by
+    // `NoiseModel::step` as predictions do; the goal is ≥ 3 M steps/s.
+    let dt = 0.1;
+    let timed: Vec<Step> = curvy.iter().map(|s| Step { dt, ..*s }).collect();
+    let horizon = STEPS as f64 * dt;
+    let systematic = Systematic { speed_scale_sd: 0.01, yaw_rate_bias_sd: 1.0 / horizon, horizon_s: horizon };
+    let noise_model = NoiseModel {
+        base: PAPER,
+        speed_noise_density: 0.02,
+        yaw_rate_noise_density: 0.001,
+        sigma_v_per_m: 0.005,
+        systematic,
+        ..Default::default()
+    };
+    let all_terms = ModelConfig { systematic, ..Default::default() };
+    group.bench_function("exact/all_terms_sigma_b_t_1rad", |b| {
+        b.iter_batched(
+            || ExactPropagator::new(&all_terms),
+            |mut m| {
+                for s in black_box(&timed) {
+                    let (step, sd) = noise_model.step(s, &noise_model.base);
+                    m.push(&step, &sd);
+                }
+                black_box(m.moments())
+            },
+            BatchSize::SmallInput,
+        )
+    });
 
     // The floor: dead reckoning alone (heading sum and one sin_cos per step), no error model.
     group.bench_function("baseline/dead_reckoning_only", |b| {

@@ -118,13 +118,15 @@ GW="http://127.0.0.1:$GW_PORT"
 wait_up "$GW"
 echo "cluster-test: PostgreSQL :$PG_PORT, replicas :${REPLICA_PORT[1]} :${REPLICA_PORT[2]} :${REPLICA_PORT[3]}, nginx :$GW_PORT"
 
-# The job: the long KITTI drive (1594 steps), 300 000 runs = 1172 blocks in 16 chunks of 74.
+# The job: the long KITTI drive (1594 steps), 1 000 000 runs (the job limit; about 6 s of one node's work on 2
+# cores, so that it still runs when the second victim is chosen: at 300 000 runs an idle CI
+# machine finished it during the first re-claim).
 python3 - "$WORK/job.json" <<'PY'
 import json, sys
 d = "tests/data/kitti-oxts/2011_09_30_drive_0033_sync"
 body = {"trajectory": {"format": "kitti_oxts", "data": open(d + ".oxts.txt").read(),
                        "timestamps": open(d + ".timestamps.txt").read()},
-        "runs": int(__import__("os").environ.get("CLUSTER_RUNS", "300000")), "seed": 1313, "every": 50,
+        "runs": int(__import__("os").environ.get("CLUSTER_RUNS", "1000000")), "seed": 1313, "every": 50,
         "models": ["exact"]}
 json.dump(body, open(sys.argv[1], "w"))
 PY
