@@ -462,21 +462,7 @@ impl JobStore for PgStore {
             Ok(row.get::<_, i64>(0))
         })();
         let seq = self.noted(result)?;
-        Ok(JobRecord {
-            id: id.to_owned(),
-            seq,
-            created_at_ms: now,
-            updated_at_ms: now,
-            status: JobStatus::Queued,
-            request: request.to_owned(),
-            seed,
-            runs_total,
-            runs_done: 0,
-            steps,
-            checkpoint: None,
-            result: None,
-            error: None,
-        })
+        Ok(JobRecord::inserted(id, seq, now, request, seed, runs_total, steps))
     }
 
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {

@@ -72,6 +72,27 @@ pub struct JobRecord {
     pub error: Option<String>,
 }
 
+impl JobRecord {
+    /// The row a store has just inserted: queued, nothing run yet (built, not read back).
+    pub fn inserted(id: &str, seq: i64, now_ms: i64, request: &str, seed: u64, runs_total: u64, steps: u64) -> Self {
+        Self {
+            id: id.to_owned(),
+            seq,
+            created_at_ms: now_ms,
+            updated_at_ms: now_ms,
+            status: JobStatus::Queued,
+            request: request.to_owned(),
+            seed,
+            runs_total,
+            runs_done: 0,
+            steps,
+            checkpoint: None,
+            result: None,
+            error: None,
+        }
+    }
+}
+
 /// The `user_version` of the schema this build writes; a newer one is refused.
 pub const SCHEMA_VERSION: i64 = 1;
 
@@ -345,21 +366,7 @@ impl SqliteStore {
             params![id, now, request, seed as i64, runs_total as i64, steps as i64],
         ), request.len())?;
         // The row as written (`seq` is the rowid), not read back.
-        Ok(JobRecord {
-            id: id.to_owned(),
-            seq: conn.last_insert_rowid(),
-            created_at_ms: now,
-            updated_at_ms: now,
-            status: JobStatus::Queued,
-            request: request.to_owned(),
-            seed,
-            runs_total,
-            runs_done: 0,
-            steps,
-            checkpoint: None,
-            result: None,
-            error: None,
-        })
+        Ok(JobRecord::inserted(id, conn.last_insert_rowid(), now, request, seed, runs_total, steps))
     }
 
     pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
