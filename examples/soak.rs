@@ -1,6 +1,8 @@
-//! Soak: steady prediction and job traffic (plus WebSocket job watchers, and a hook for stream
-//! sessions once `/v1/stream` lands) against a driftcast server for a fixed time, with the
-//! server's RSS sampled throughout. Fails (exit 1) on any error or unbounded memory growth.
+//! Soak (issue 12's goal): steady predictions, jobs watched on their sockets, stream sessions
+//! that disconnect and resume, and the hostile requests of issue 12 at a bounded rate, against
+//! a driftcast server for a fixed time, with the server's RSS sampled and `/healthz` probed
+//! throughout. Fails (exit 1) on any error, a lost or duplicated stream step, a job that does
+//! not succeed, a `/healthz` p99 of 100 ms or more, or RSS still growing after warm-up.
 //!
 //! Against a separately started server (so RSS is the server's alone):
 //!
@@ -10,13 +12,14 @@
 //! ```
 //!
 //! Without `SOAK_URL` it starts the server in this process (RSS then includes the clients).
-//! Knobs: `SOAK_SECS` (60), `SOAK_PREDICTORS` (4), `SOAK_JOBBERS` (2), `SOAK_STREAMS` (0).
+//! Knobs: `SOAK_SECS` (60), `SOAK_PREDICTORS` (4), `SOAK_JOBBERS` (2), `SOAK_STREAMS` (20
+//! vehicles at 10 Hz), `SOAK_ATTACK` (1; 0 turns the attacks off).
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use futures_util::StreamExt;
+use futures_util::{SinkExt, StreamExt};
 use serde_json::{json, Value};
 
 fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
@@ -29,6 +32,11 @@ struct Counts {
     jobs: AtomicU64,
     ws_messages: AtomicU64,
     stream_sessions: AtomicU64,
+    stream_steps: AtomicU64,
+    stream_resumes: AtomicU64,
+    stream_lost: AtomicU64,
+    stream_duplicated: AtomicU64,
+    attacks: AtomicU64,
     busy: AtomicU64,
     errors: AtomicU64,
 }
@@ -120,12 +128,168 @@ async fn jobber(client: reqwest::Client, base: String, seed: u64, until: Instant
     }
 }
 
-/// HOOK for the stream endpoint (lands on another branch): one vehicle's session — connect to
-/// `/v1/stream`, send steps at a steady rate until `until`, read the moments, close with 1000.
-/// Until then it only counts itself; `SOAK_STREAMS` sessions are started.
-async fn stream_session(_base: String, _vehicle: usize, until: Instant, counts: Arc<Counts>) {
+/// One vehicle's session on `/v1/stream`: a step every 100 ms (10 Hz), a reply awaited for
+/// each, and every 20 s a disconnect and a reconnect that resumes the session. Each reply must
+/// carry the next seq (a gap is a lost step, a repeat a duplicate), and on resume the server's
+/// `started.seq` must be the last seq it acknowledged.
+async fn stream_session(base: String, vehicle: usize, until: Instant, counts: Arc<Counts>) {
+    use tokio_tungstenite::tungstenite::Message;
+    let url = format!("{}/v1/stream", base.replace("http://", "ws://"));
+    let vehicle_id = format!("soak-{vehicle}");
+    // The last seq the server acknowledged, and the last one sent: a step sent but not yet
+    // acknowledged when the connection closed may or may not have been applied, and the
+    // server's `started.seq` on resume says which (the logger resends from `seq + 1`).
+    let (mut acked, mut sent) = (0u64, 0u64);
+    let mut first = true;
+    while Instant::now() < until {
+        let Ok((mut ws, _)) = tokio_tungstenite::connect_async(&url).await else {
+            error(&counts, "stream: no upgrade");
+            tokio::time::sleep(Duration::from_millis(500)).await;
+            continue;
+        };
+        let start = json!({"type": "start", "vehicle_id": vehicle_id, "report_every": 1});
+        if ws.send(Message::text(start.to_string())).await.is_err() {
+            continue;
+        }
+        let started = match ws.next().await {
+            Some(Ok(Message::Text(t))) => serde_json::from_str::<Value>(&t).unwrap_or_default(),
+            _ => continue,
+        };
+        let resumed_at = started["seq"].as_u64().unwrap_or(u64::MAX);
+        let consistent = (acked..=sent).contains(&resumed_at);
+        if started["type"] != "started" || !consistent || (!first && started["resumed"] != true) {
+            counts.stream_lost.fetch_add(1, Ordering::Relaxed);
+            error(&counts, format!("stream {vehicle_id}: acknowledged {acked}, resumed as {started}"));
+            return;
+        }
+        if !first {
+            counts.stream_resumes.fetch_add(1, Ordering::Relaxed);
+            counts.stream_steps.fetch_add(resumed_at - acked, Ordering::Relaxed);
+        }
+        acked = resumed_at;
+        first = false;
+        let leg_end = (Instant::now() + Duration::from_secs(20)).min(until);
+        let mut tick = tokio::time::interval(Duration::from_millis(100));
+        while Instant::now() < leg_end {
+            tick.tick().await;
+            let seq = acked + 1;
+            let step = json!({"type": "step", "seq": seq, "v": 1.0, "theta": 0.001 * (seq % 7) as f64});
+            if ws.send(Message::text(step.to_string())).await.is_err() {
+                break;
+            }
+            sent = seq;
+            let reply = loop {
+                match tokio::time::timeout(Duration::from_secs(5), ws.next()).await {
+                    Ok(Some(Ok(Message::Text(t)))) => {
+                        break Some(serde_json::from_str::<Value>(&t).unwrap_or_default())
+                    }
+                    // Keep-alive pings (answered by the library) and pongs are not replies.
+                    Ok(Some(Ok(Message::Ping(_) | Message::Pong(_)))) => continue,
+                    other => {
+                        error(&counts, format!("stream {vehicle_id}: no reply to seq {seq}: {other:?}"));
+                        break None;
+                    }
+                }
+            };
+            let Some(reply) = reply else { break };
+            match reply["seq"].as_u64() {
+                Some(s) if reply["type"] == "moments" && s == seq => {
+                    acked = seq;
+                    counts.stream_steps.fetch_add(1, Ordering::Relaxed);
+                }
+                Some(s) if s < seq => {
+                    counts.stream_duplicated.fetch_add(1, Ordering::Relaxed);
+                    error(&counts, format!("stream {vehicle_id}: seq {s} repeated after {acked}"));
+                }
+                _ => {
+                    counts.stream_lost.fetch_add(1, Ordering::Relaxed);
+                    error(&counts, format!("stream {vehicle_id}: sent {seq}, got {reply}"));
+                }
+            }
+        }
+        let _ = ws.close(None).await;
+        while let Some(Ok(_)) = ws.next().await {}
+    }
     counts.stream_sessions.fetch_add(1, Ordering::Relaxed);
-    tokio::time::sleep_until(until.into()).await;
+}
+
+/// The attacks of issue 12 at a bounded rate, once a second: held partial request heads
+/// (slowloris), requests with random 1,000-character methods, an over-limit `Content-Length`
+/// (413 before the body), a positional-array `noise` (422) and a stream socket sending garbage
+/// (an error message, not a hang). Each must get its refusal; anything else counts as an error.
+async fn attacker(client: reqwest::Client, base: String, until: Instant, counts: Arc<Counts>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let addr = base.trim_start_matches("http://").to_owned();
+    let mut held = std::collections::VecDeque::new();
+    let mut round = 0u64;
+    while Instant::now() < until {
+        round += 1;
+        for _ in 0..20 {
+            if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+                let _ = s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ").await;
+                held.push_back(s);
+            }
+        }
+        while held.len() > 400 {
+            held.pop_front();
+        }
+        for i in 0..20u64 {
+            let method: String = (0..1000).map(|k| (b'A' + ((round * 31 + i * 7 + k) % 26) as u8) as char).collect();
+            if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+                let head = format!("{method} /v1/jobs HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
+                let _ = s.write_all(head.as_bytes()).await;
+                let mut reply = Vec::new();
+                let _ = tokio::time::timeout(Duration::from_secs(5), s.read_to_end(&mut reply)).await;
+                if !reply.starts_with(b"HTTP/1.1 4") {
+                    error(
+                        &counts,
+                        format!("random method: {}", String::from_utf8_lossy(&reply[..reply.len().min(40)])),
+                    );
+                }
+            }
+        }
+        if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+            let head = "POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
+                        Content-Length: 999999999999\r\nConnection: close\r\n\r\n{";
+            let _ = s.write_all(head.as_bytes()).await;
+            let mut reply = Vec::new();
+            let _ = tokio::time::timeout(Duration::from_secs(5), s.read_to_end(&mut reply)).await;
+            if !reply.starts_with(b"HTTP/1.1 413") {
+                error(&counts, format!("over-limit body: {}", String::from_utf8_lossy(&reply[..reply.len().min(40)])));
+            }
+        }
+        let positional = json!({"trajectory": {"v": [1.0], "theta": [0.0]}, "noise": [0.5, 0.1]});
+        match client.post(format!("{base}/v1/predictions")).json(&positional).send().await {
+            Ok(r) if r.status() == 422 => {}
+            other => error(&counts, format!("positional noise: {other:?}")),
+        }
+        let url = format!("{}/v1/stream", base.replace("http://", "ws://"));
+        if let Ok((mut ws, _)) = tokio_tungstenite::connect_async(&url).await {
+            let _ = ws.send(Message::text(r#"{"type":"start","vehicle_id":"x","alert":[5]}"#)).await;
+            match tokio::time::timeout(Duration::from_secs(5), ws.next()).await {
+                Ok(Some(Ok(Message::Text(t)))) if t.contains("\"error\"") => {}
+                other => error(&counts, format!("garbage stream start: {other:?}")),
+            }
+            let _ = ws.close(None).await;
+        }
+        counts.attacks.fetch_add(1, Ordering::Relaxed);
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}
+
+/// `/healthz` every 100 ms; its latencies in microseconds.
+async fn prober(client: reqwest::Client, base: String, until: Instant, counts: Arc<Counts>) -> Vec<u64> {
+    let mut latencies = Vec::new();
+    while Instant::now() < until {
+        let sent = Instant::now();
+        match client.get(format!("{base}/healthz")).send().await {
+            Ok(r) if r.status() == 200 => latencies.push(sent.elapsed().as_micros() as u64),
+            other => error(&counts, format!("healthz: {other:?}")),
+        }
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    latencies
 }
 
 #[tokio::main]
@@ -133,7 +297,8 @@ async fn main() -> std::process::ExitCode {
     let secs: u64 = env("SOAK_SECS", 60);
     let predictors: usize = env("SOAK_PREDICTORS", 4);
     let jobbers: usize = env("SOAK_JOBBERS", 2);
-    let streams: usize = env("SOAK_STREAMS", 0);
+    let streams: usize = env("SOAK_STREAMS", 20);
+    let attack = env("SOAK_ATTACK", 1) != 0;
     let (base, pid) = match std::env::var("SOAK_URL") {
         Ok(url) => (url.trim_end_matches('/').to_owned(), env("SOAK_PID", std::process::id())),
         Err(_) => {
@@ -169,6 +334,10 @@ async fn main() -> std::process::ExitCode {
     for v in 0..streams {
         tasks.push(tokio::spawn(stream_session(base.clone(), v, until, counts.clone())));
     }
+    if attack {
+        tasks.push(tokio::spawn(attacker(client.clone(), base.clone(), until, counts.clone())));
+    }
+    let probe = tokio::spawn(prober(reqwest::Client::new(), base.clone(), until, counts.clone()));
     let mut samples = Vec::new();
     while Instant::now() < until {
         tokio::time::sleep(Duration::from_secs(5)).await;
@@ -187,6 +356,11 @@ async fn main() -> std::process::ExitCode {
     for t in tasks {
         let _ = tokio::time::timeout(Duration::from_secs(60), t).await;
     }
+    let mut healthz = probe.await.unwrap_or_default();
+    healthz.sort_unstable();
+    let quantile =
+        |q: f64| healthz.get(((healthz.len() as f64 * q) as usize).min(healthz.len().saturating_sub(1))).copied();
+    let (p50, p99) = (quantile(0.5).unwrap_or(0), quantile(0.99).unwrap_or(u64::MAX));
     let metrics = client.get(format!("{base}/metrics")).send().await.ok();
     let metrics_ok = match metrics {
         Some(r) => r.text().await.unwrap_or_default().contains("driftcast_http_requests_total"),
@@ -198,18 +372,33 @@ async fn main() -> std::process::ExitCode {
     let peak = samples.iter().copied().max().unwrap_or(0);
     let last = samples.last().copied().unwrap_or(0);
     let bounded = warm == 0 || (peak as f64) < warm as f64 * 1.5 + 32_768.0;
+    let load = |c: &AtomicU64| c.load(Ordering::Relaxed);
     println!(
-        "soak {secs}s: {} predictions ({:.1}/s), {} jobs, {} ws messages, {} stream sessions, {} queue-full, {errors} errors; \
+        "soak {secs}s: {} predictions ({:.1}/s), {} jobs, {} ws messages, {} queue-full; \
+         stream: {} vehicles, {} steps acknowledged, {} resumes, {} lost, {} duplicated; {} attack rounds; \
+         healthz p50 {:.1} ms, p99 {:.1} ms over {} probes; {errors} errors; \
          rss warm {warm} KiB, peak {peak} KiB, last {last} KiB; metrics {}",
-        counts.predictions.load(Ordering::Relaxed),
-        counts.predictions.load(Ordering::Relaxed) as f64 / secs as f64,
-        counts.jobs.load(Ordering::Relaxed),
-        counts.ws_messages.load(Ordering::Relaxed),
-        counts.stream_sessions.load(Ordering::Relaxed),
-        counts.busy.load(Ordering::Relaxed),
+        load(&counts.predictions),
+        load(&counts.predictions) as f64 / secs as f64,
+        load(&counts.jobs),
+        load(&counts.ws_messages),
+        load(&counts.busy),
+        load(&counts.stream_sessions),
+        load(&counts.stream_steps),
+        load(&counts.stream_resumes),
+        load(&counts.stream_lost),
+        load(&counts.stream_duplicated),
+        load(&counts.attacks),
+        p50 as f64 / 1000.0,
+        p99 as f64 / 1000.0,
+        healthz.len(),
         if metrics_ok { "ok" } else { "MISSING" },
     );
-    if errors == 0 && bounded && metrics_ok {
+    let streams_whole = load(&counts.stream_sessions) == streams as u64
+        && load(&counts.stream_lost) == 0
+        && load(&counts.stream_duplicated) == 0;
+    let responsive = p99 < 100_000;
+    if errors == 0 && bounded && metrics_ok && streams_whole && responsive {
         std::process::ExitCode::SUCCESS
     } else {
         std::process::ExitCode::FAILURE

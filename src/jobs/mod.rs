@@ -228,13 +228,12 @@ impl LiveJob {
     }
 }
 
-/// What a worker needs to run a job: everything is in memory.
+/// A job on the queue: only its id and live state. The spec (the whole trajectory: about
+/// 280 MB parsed for 5 M steps) stays in the store until a worker takes the job up, so a full
+/// queue holds a few hundred bytes per job, not gigabytes.
 struct Queued {
     live: Arc<LiveJob>,
     id: String,
-    spec: JobSpec,
-    /// The engine's partial sums stored before a restart (JSON), to resume from.
-    checkpoint: Option<String>,
 }
 
 /// The queue, the workers and the live jobs.
@@ -275,23 +274,17 @@ impl JobManager {
         };
         let reader = store.clone();
         let is_shared = shared.is_some();
+        // Only the ids and progress stay in memory; a stored request that cannot be read fails
+        // when a worker takes its job up.
         let unfinished = blocking(move || {
-            let mut jobs = Vec::new();
             if is_shared {
-                return Ok(jobs);
+                return Ok(Vec::new());
             }
-            for record in reader.unfinished()? {
-                match serde_json::from_str::<JobSpec>(&record.request) {
-                    Ok(spec) => jobs.push((record, spec)),
-                    Err(e) => {
-                        let message = format!("stored request unreadable: {e}");
-                        tracing::error!(job = %record.id, error = %message, "job failed");
-                        reader.finish(&record.id, JobStatus::Failed, 0, None, Some(&message))?;
-                        crate::telemetry::job_finished(JobStatus::Failed.as_str());
-                    }
-                }
-            }
-            Ok(jobs)
+            Ok(reader
+                .unfinished()?
+                .into_iter()
+                .map(|r| (r.id, r.status, r.runs_done, r.runs_total))
+                .collect::<Vec<_>>())
         })
         .await?;
         // Room for the requeued jobs on top of the configured capacity, so a restart never drops any.
@@ -313,11 +306,10 @@ impl JobManager {
             }
             return Ok(manager);
         }
-        for (record, spec) in unfinished {
-            tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
-            let live = manager.register(&record.id, record.status, record.runs_done, record.runs_total);
-            let job = Queued { live, id: record.id, spec, checkpoint: record.checkpoint };
-            let _ = manager.queue.try_send(job);
+        for (id, status, runs_done, runs_total) in unfinished {
+            tracing::info!(job = %id, runs_done, "requeueing unfinished job");
+            let live = manager.register(&id, status, runs_done, runs_total);
+            let _ = manager.queue.try_send(Queued { live, id });
         }
         let rx = Arc::new(tokio::sync::Mutex::new(rx));
         for _ in 0..concurrency.max(1) {
@@ -349,7 +341,6 @@ impl JobManager {
     /// Run one job on a blocking thread, then drop its live entry and send its callback.
     async fn work(self: &Arc<Self>, job: Queued) {
         let (id, live) = (job.id.clone(), job.live.clone());
-        let callback_url = job.spec.callback_url.clone();
         crate::telemetry::set_jobs_running(self.running.fetch_add(1, Ordering::SeqCst) + 1);
         let (store, result_url) = (self.store.clone(), self.result_url);
         let outcome = tokio::task::spawn_blocking(move || runner::execute(&*store, &job, result_url)).await;
@@ -358,13 +349,13 @@ impl JobManager {
         if now_running == 0 {
             crate::telemetry::set_mc_rate(0.0);
         }
-        let ended = match outcome {
+        let (ended, callback_url) = match outcome {
             Ok(ended) => ended,
             Err(e) => {
                 tracing::error!(job = %id, error = %e, "job worker panicked");
                 let (store, key) = (self.store.clone(), id.clone());
                 let _ = blocking(move || store.finish(&key, JobStatus::Failed, 0, None, Some("internal error"))).await;
-                Some(live.end(JobStatus::Failed, 0, Some("internal error".into()), None, None))
+                (Some(live.end(JobStatus::Failed, 0, Some("internal error".into()), None, None)), None)
             }
         };
         // None: halted by shutdown, it stays live until the process exits.
@@ -429,6 +420,7 @@ impl JobManager {
     }
 
     /// Store and enqueue a validated job (call it off the async runtime: it writes the store).
+    /// The queue gets the id only; the worker reads the spec back from the store.
     pub fn submit(&self, id: &str, spec: JobSpec) -> Result<JobRecord, JobError> {
         if self.stopping.load(Ordering::SeqCst) {
             return Err(JobError::ShuttingDown);
@@ -458,7 +450,8 @@ impl JobManager {
             .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
         let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
         let live = self.register(id, JobStatus::Queued, 0, spec.runs);
-        slot.send(Queued { live, id: id.to_owned(), spec, checkpoint: None });
+        drop(spec);
+        slot.send(Queued { live, id: id.to_owned() });
         Ok(record)
     }
 

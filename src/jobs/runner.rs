@@ -1,13 +1,15 @@
 //! Running one job on a blocking thread, in three parts: [`setup`] (the engine, resumed from
 //! its checkpoint), [`Run::simulate`] (chunks of blocks, each checkpointed and published, then
 //! the optional measured-input evaluation) and [`finish`] (the result assembled and stored).
-//! The final event is built from memory: the store is written, never read back.
+//! The job's spec and checkpoint are read from the store when the job is taken up (the queue
+//! holds ids only); after that the store is written, never read back, and the final event is
+//! built from memory.
 
 use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{JobEvent, JobEventKind, JobProgress, JobStatus, JobStore, LiveJob, PartialMoments, Queued};
+use super::{JobEvent, JobEventKind, JobProgress, JobSpec, JobStatus, JobStore, LiveJob, PartialMoments, Queued};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
@@ -19,30 +21,60 @@ use crate::sim::{
 /// takes this long, so a job is checkpointed early and then about once a second.
 const CHECKPOINT_INTERVAL: std::time::Duration = std::time::Duration::from_millis(750);
 
-/// Run a queued job to its end; the final event, or `None` when halted for shutdown (the job
-/// stays `running` in the store, with its checkpoint).
-pub(super) fn execute(store: &dyn JobStore, job: &Queued, result_url: fn(&str) -> String) -> Option<JobEvent> {
-    let live = &job.live;
+/// A job taken up: its id, live state, and what the store holds for it.
+struct Taken<'a> {
+    live: &'a LiveJob,
+    id: &'a str,
+    spec: JobSpec,
+    /// The engine's partial sums stored before a restart (JSON), to resume from.
+    checkpoint: Option<String>,
+}
+
+/// Run a queued job to its end: the final event, or `None` when halted for shutdown (the job
+/// stays `running` in the store, with its checkpoint), and the job's callback URL.
+pub(super) fn execute(
+    store: &dyn JobStore,
+    queued: &Queued,
+    result_url: fn(&str) -> String,
+) -> (Option<JobEvent>, Option<String>) {
+    let live = &*queued.live;
     if !live.take_up() {
-        return Some(live.events.borrow().clone()); // cancelled while queued
+        return (Some(live.events.borrow().clone()), None); // cancelled while queued
     }
     let fail = |message: String| {
-        tracing::error!(job = %job.id, error = %message, "job failed");
-        let _ = store.finish(&job.id, JobStatus::Failed, 0, None, Some(&message));
+        tracing::error!(job = %queued.id, error = %message, "job failed");
+        let _ = store.finish(&queued.id, JobStatus::Failed, 0, None, Some(&message));
         Some(live.end(JobStatus::Failed, 0, Some(message), None, None))
     };
-    let mut run = match setup(store, job) {
-        Ok(run) => run,
-        Err(message) => return fail(message),
+    let job = match take_up(store, live, &queued.id) {
+        Ok(job) => job,
+        Err(message) => return (fail(message), None),
     };
-    match run.simulate(store, job) {
+    let callback_url = job.spec.callback_url.clone();
+    let mut run = match setup(store, &job) {
+        Ok(run) => run,
+        Err(message) => return (fail(message), callback_url),
+    };
+    let ended = match run.simulate(store, &job) {
         Err(message) => fail(message),
-        Ok(Simulated::Halted(runs_done)) => halted(store, job, runs_done),
-        Ok(Simulated::Done { mc, measured, partial }) => match finish(store, job, &run.trajectory, &mc, measured) {
-            Ok(()) => Some(live.end(JobStatus::Succeeded, mc.runs, None, Some(result_url(&job.id)), partial)),
+        Ok(Simulated::Halted(runs_done)) => halted(store, &job, runs_done),
+        Ok(Simulated::Done { mc, measured, partial }) => match finish(store, &job, &run.trajectory, &mc, measured) {
+            Ok(()) => Some(live.end(JobStatus::Succeeded, mc.runs, None, Some(result_url(job.id)), partial)),
             Err(message) => fail(message),
         },
-    }
+    };
+    (ended, callback_url)
+}
+
+/// Read the job's spec and checkpoint back from the store.
+fn take_up<'a>(store: &dyn JobStore, live: &'a LiveJob, id: &'a str) -> Result<Taken<'a>, String> {
+    let record = store
+        .get(id)
+        .map_err(|e| format!("stored request unreadable: {e}"))?
+        .ok_or_else(|| "the job's row is gone from the store".to_owned())?;
+    let spec =
+        serde_json::from_str::<JobSpec>(&record.request).map_err(|e| format!("stored request unreadable: {e}"))?;
+    Ok(Taken { live, id, spec, checkpoint: record.checkpoint })
 }
 
 /// A job ready to simulate.
@@ -63,7 +95,7 @@ enum Simulated {
 }
 
 /// Build the engine from the spec and resume from the checkpoint when it belongs to this job.
-fn setup(store: &dyn JobStore, job: &Queued) -> Result<Run, String> {
+fn setup(store: &dyn JobStore, job: &Taken<'_>) -> Result<Run, String> {
     let (trajectory, engine) = engine_for(&job.spec)?;
     let acc = job
         .checkpoint
@@ -71,7 +103,7 @@ fn setup(store: &dyn JobStore, job: &Queued) -> Result<Run, String> {
         .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
         .filter(|a| a.fingerprint == engine.start().fingerprint)
         .unwrap_or_else(|| engine.start());
-    store.set_status(&job.id, JobStatus::Running).map_err(|e| e.to_string())?;
+    store.set_status(job.id, JobStatus::Running).map_err(|e| e.to_string())?;
     Ok(Run { trajectory, engine, acc })
 }
 
@@ -98,8 +130,8 @@ pub(super) fn engine_for(spec: &super::JobSpec) -> Result<(Trajectory, MonteCarl
 impl Run {
     /// The simulation in chunks of blocks (each checkpointed, then published), then — when
     /// asked — the measured-input evaluation.
-    fn simulate(&mut self, store: &dyn JobStore, job: &Queued) -> Result<Simulated, String> {
-        let (spec, live, engine, acc) = (&job.spec, &*job.live, &self.engine, &mut self.acc);
+    fn simulate(&mut self, store: &dyn JobStore, job: &Taken<'_>) -> Result<Simulated, String> {
+        let (spec, live, engine, acc) = (&job.spec, job.live, &self.engine, &mut self.acc);
         let steps = self.trajectory.len() as u64;
         let last_slot = engine.reported_steps().len() - 1;
         let rate = RateMeter::new(acc.runs_done * steps);
@@ -108,7 +140,7 @@ impl Run {
         let phases = if spec.evaluate_measured { 2 } else { 1 };
         let publisher = Publisher {
             live,
-            id: &job.id,
+            id: job.id,
             runs_total: spec.runs,
             work_total: phases * spec.runs * steps,
             rate: &rate,
@@ -122,7 +154,7 @@ impl Run {
             let started = Instant::now();
             let finished_chunk = engine.advance(acc, until, control).map_err(|e| e.to_string())?;
             if let Ok(json) = serde_json::to_string(&*acc) {
-                store.checkpoint(&job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
+                store.checkpoint(job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
             }
             *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
                 Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
@@ -155,7 +187,7 @@ impl Run {
 /// Compare with the models and store the result.
 fn finish(
     store: &dyn JobStore,
-    job: &Queued,
+    job: &Taken<'_>,
     trajectory: &Trajectory,
     mc: &McResult,
     measured: Option<MeasuredEvaluation>,
@@ -163,14 +195,14 @@ fn finish(
     let spec = &job.spec;
     let result = assemble_result(trajectory, &spec.options(), spec.seed, mc, measured.as_ref());
     let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
-    store.finish(&job.id, JobStatus::Succeeded, mc.runs, Some(&json), None).map_err(|e| e.to_string())?;
+    store.finish(job.id, JobStatus::Succeeded, mc.runs, Some(&json), None).map_err(|e| e.to_string())?;
     tracing::info!(job = %job.id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
     Ok(())
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.
-fn halted(store: &dyn JobStore, job: &Queued, runs_done: u64) -> Option<JobEvent> {
-    let id = &job.id;
+fn halted(store: &dyn JobStore, job: &Taken<'_>, runs_done: u64) -> Option<JobEvent> {
+    let id = job.id;
     if job.live.cancelled.load(Ordering::SeqCst) {
         let _ = store.finish(id, JobStatus::Cancelled, runs_done, None, None);
         tracing::info!(job = %id, runs_done, "job cancelled");

@@ -995,3 +995,59 @@ async fn replies_are_flushed_before_a_client_close() {
     }
     app.stop().await;
 }
+
+/// This process's resident memory, in bytes (Linux).
+fn rss_bytes() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").unwrap();
+    let line = status.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
+    line.split_whitespace().nth(1).unwrap().parse::<u64>().unwrap() * 1024
+}
+
+/// A job request of `steps` steps, written as text (a `serde_json::Value` of millions of
+/// numbers would itself take hundreds of MB in the test).
+fn big_job_body(steps: usize) -> String {
+    let ones = vec!["1.0"; steps].join(",");
+    let turns = vec!["0.001"; steps].join(",");
+    format!(
+        r#"{{"trajectory":{{"v":[{ones}],"theta":[{turns}]}},"noise":{{"sigma_v":0.01,"sigma_theta":0.0005}},"runs":2,"seed":1,"every":100000}}"#
+    )
+}
+
+/// Issue 12, job queue memory: each waiting job held its whole parsed spec in memory (a
+/// 2 M-step job is 48 MB of vectors; a queue of 16 at 5 M steps is GBs). The queue holds ids
+/// now and a worker reads the spec from the store when it takes the job up: queueing six
+/// 2 M-step jobs (288 MB of specs) behind a running one leaves the process's memory about
+/// where it was, and they still run.
+#[tokio::test]
+async fn queued_jobs_do_not_hold_their_specs_in_memory() {
+    let app = spawn_app_with(|_| {}).await;
+    let v = vec![1.0; 10_000];
+    let blocker = json!({
+        "trajectory": {"v": v, "theta": vec![0.001; 10_000]},
+        "noise": {"sigma_v": 0.01, "sigma_theta": 0.0005},
+        "runs": 1_000_000, "seed": 7, "every": 1000
+    });
+    let blocker: Value = app.post_json("/v1/jobs", &blocker).await.json().await.unwrap();
+    let body = big_job_body(2_000_000);
+    let post = |body: String| {
+        app.client.post(app.url("/v1/jobs")).header("content-type", "application/json").body(body).send()
+    };
+    // Warm up the allocator with one submission of the same size, then measure.
+    let warm: Value = post(body.clone()).await.unwrap().json().await.unwrap();
+    let before = rss_bytes();
+    let mut ids = vec![warm["id"].as_str().unwrap().to_owned()];
+    for _ in 0..6 {
+        let r = post(body.clone()).await.unwrap();
+        assert_eq!(r.status(), 202);
+        let v: Value = r.json().await.unwrap();
+        ids.push(v["id"].as_str().unwrap().to_owned());
+    }
+    let grown = rss_bytes().saturating_sub(before);
+    assert!(grown < 120 << 20, "six queued 2 M-step jobs grew the process by {} MB", grown >> 20);
+    // Still runnable: stop the blocker, and the queued jobs run from what the store holds.
+    let id = blocker["id"].as_str().unwrap();
+    app.client.post(app.url(&format!("/v1/jobs/{id}/cancel"))).send().await.unwrap();
+    let done = wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{}", ids[0])), 120).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    app.stop().await;
+}
