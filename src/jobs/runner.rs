@@ -14,7 +14,8 @@ use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
 use crate::sim::{
-    McAccumulator, McResult, McSetup, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl, Sampler,
+    McAccumulator, McResult, McSetup, MeasuredAccumulator, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl,
+    Sampler,
 };
 
 /// Aim for a checkpoint about this often: chunks of blocks grow from one block until a chunk
@@ -82,6 +83,27 @@ struct Run {
     trajectory: Trajectory,
     engine: MonteCarloEngine,
     acc: McAccumulator,
+    /// The measured-input evaluation's merged blocks, when a checkpoint taken in that phase
+    /// was resumed.
+    measured: Option<MeasuredAccumulator>,
+}
+
+/// What a job's stored checkpoint holds: the simulation's merged blocks, and once the
+/// simulation is done and the measured-input evaluation has begun, that evaluation's merged
+/// blocks too, so a restart in either phase resumes where it was (issue 12, finding 11).
+/// Untagged: a checkpoint written before the second phase existed reads as `Simulating`.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(untagged)]
+enum Checkpoint {
+    Measuring { simulated: McAccumulator, measured: MeasuredAccumulator },
+    Simulating(McAccumulator),
+}
+
+/// [`Checkpoint::Measuring`] as it is written, borrowed (the same JSON).
+#[derive(serde::Serialize)]
+struct MeasuringCheckpoint<'a> {
+    simulated: &'a McAccumulator,
+    measured: &'a MeasuredAccumulator,
 }
 
 enum Simulated {
@@ -97,14 +119,20 @@ enum Simulated {
 /// Build the engine from the spec and resume from the checkpoint when it belongs to this job.
 fn setup(store: &dyn JobStore, job: &Taken<'_>) -> Result<Run, String> {
     let (trajectory, engine) = engine_for(&job.spec)?;
-    let acc = job
-        .checkpoint
-        .as_deref()
-        .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
-        .filter(|a| a.fingerprint == engine.start().fingerprint)
-        .unwrap_or_else(|| engine.start());
+    let fresh = engine.start();
+    let (acc, measured) = match job.checkpoint.as_deref().and_then(|c| serde_json::from_str::<Checkpoint>(c).ok()) {
+        Some(Checkpoint::Simulating(acc)) if acc.fingerprint == fresh.fingerprint => (acc, None),
+        Some(Checkpoint::Measuring { simulated, measured })
+            if simulated.fingerprint == fresh.fingerprint
+                && measured.fingerprint == fresh.fingerprint
+                && measured.models == job.spec.models =>
+        {
+            (simulated, Some(measured))
+        }
+        _ => (fresh, None),
+    };
     store.set_status(job.id, JobStatus::Running).map_err(|e| e.to_string())?;
-    Ok(Run { trajectory, engine, acc })
+    Ok(Run { trajectory, engine, acc, measured })
 }
 
 /// The job's trajectory and engine (the same on every replica: the spec fixes the bits).
@@ -134,7 +162,8 @@ impl Run {
         let (spec, live, engine, acc) = (&job.spec, job.live, &self.engine, &mut self.acc);
         let steps = self.trajectory.len() as u64;
         let last_slot = engine.reported_steps().len() - 1;
-        let rate = RateMeter::new(acc.runs_done * steps);
+        let measured_done = self.measured.as_ref().map_or(0, |m| m.runs_done);
+        let rate = RateMeter::new((acc.runs_done + measured_done) * steps);
         // The whole job's work: the simulation, then (when asked) as much again for the
         // measured-input evaluation, so that progress only goes forward across the two phases.
         let phases = if spec.evaluate_measured { 2 } else { 1 };
@@ -167,15 +196,33 @@ impl Run {
             }
         }
         let mc = engine.finish(acc);
+        // Also when a restart resumed after the simulation: the final event carries its moments.
+        *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
+            Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
         let measured = if spec.evaluate_measured {
             // Its own progress counts from zero: report it after the simulation's, runs at the total.
             let simulated = spec.runs * steps;
             let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated + p.sample_steps_done);
             let control = RunControl { observer: Some(&measured_observer), ..control };
-            match engine.evaluate_measured(&spec.models, control).map_err(|e| e.to_string())? {
-                Some(eval) => Some(eval),
-                None => return Ok(Simulated::Halted(acc.runs_done)),
+            let mut measuring = self.measured.take().unwrap_or_else(|| engine.start_measured(&spec.models));
+            // Chunked and checkpointed like the simulation, the finished simulation alongside.
+            let mut chunk_blocks = 1u64;
+            while measuring.blocks_done < engine.total_blocks() {
+                let started = Instant::now();
+                let until = measuring.blocks_done + chunk_blocks;
+                let finished_chunk =
+                    engine.advance_measured(&mut measuring, until, control).map_err(|e| e.to_string())?;
+                if let Ok(json) = serde_json::to_string(&MeasuringCheckpoint { simulated: acc, measured: &measuring }) {
+                    store.checkpoint(job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
+                }
+                if !finished_chunk {
+                    return Ok(Simulated::Halted(acc.runs_done));
+                }
+                if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
+                    chunk_blocks *= 2;
+                }
             }
+            Some(engine.finish_measured(&measuring))
         } else {
             None
         };

@@ -67,3 +67,83 @@ async fn survives_kill_9(database_url: Option<String>) {
     );
     assert_eq!(got["result"]["comparison"], want["result"]["comparison"]);
 }
+
+/// The job's stored checkpoint, read from the real SQLite file beside the server.
+fn stored_checkpoint(dir: &std::path::Path, id: &str) -> Option<Value> {
+    let conn = rusqlite::Connection::open_with_flags(
+        dir.join("jobs.sqlite3"),
+        rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX,
+    )
+    .ok()?;
+    let text: Option<String> =
+        conn.query_row("SELECT checkpoint FROM jobs WHERE id = ?1", [id], |row| row.get(0)).ok()?;
+    serde_json::from_str(&text?).ok()
+}
+
+/// Issue 12, finding 11: the measured-input evaluation (a job's second phase) was never
+/// checkpointed, so a restart in it started that phase from zero. Now a checkpoint taken in
+/// that phase carries its merged blocks: killed there with SIGKILL, the restarted server goes
+/// on from them (no checkpoint after the restart holds fewer measured blocks, or none), and
+/// the result is bit-identical to an uninterrupted run.
+#[tokio::test]
+async fn a_restart_in_the_measured_input_phase_resumes_it() {
+    let client = reqwest::Client::new();
+    let body = json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
+        "runs": 64 * 256,
+        "seed": 77,
+        "every": 50,
+        "models": ["exact"],
+        "evaluate_measured": true
+    });
+    let ref_dir = tempfile::tempdir().unwrap();
+    let reference = ServerProcess::start(ref_dir.path(), &[]).await;
+    let res: Value = client.post(reference.url("/v1/jobs")).json(&body).send().await.unwrap().json().await.unwrap();
+    let want = wait_for_job(&client, &reference.url(&format!("/v1/jobs/{}", res["id"].as_str().unwrap())), 600).await;
+    drop(reference);
+    assert_eq!(want["status"], "succeeded", "{want}");
+    assert!(want["result"]["measured"].is_object(), "{want}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = ServerProcess::start(dir.path(), &[]).await;
+    let res: Value = client.post(server.url("/v1/jobs")).json(&body).send().await.unwrap().json().await.unwrap();
+    let id = res["id"].as_str().unwrap().to_owned();
+    let mut killed_at = None;
+    for _ in 0..30_000 {
+        if let Some(blocks) = stored_checkpoint(dir.path(), &id).and_then(|c| c["measured"]["blocks_done"].as_u64()) {
+            if blocks > 0 {
+                killed_at = Some(blocks);
+                break;
+            }
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    let killed_at = killed_at.expect("no checkpoint of the measured-input phase was seen");
+    server.kill();
+    assert!(killed_at < 64, "the phase ended before the kill ({killed_at} of 64 blocks); make the job longer");
+
+    let server = ServerProcess::start(dir.path(), &[]).await;
+    let path = format!("/v1/jobs/{id}");
+    let mut fewest_after = u64::MAX;
+    loop {
+        let checkpoint = stored_checkpoint(dir.path(), &id);
+        let job: Value = client.get(server.url(&path)).send().await.unwrap().json().await.unwrap();
+        if let Some(c) = checkpoint {
+            let blocks = c["measured"]["blocks_done"].as_u64();
+            assert!(blocks.is_some(), "after the restart, a checkpoint without the measured phase: started over");
+            fewest_after = fewest_after.min(blocks.unwrap());
+        }
+        if job["status"] != "running" && job["status"] != "queued" {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(5)).await;
+    }
+    let got = wait_for_job(&client, &server.url(&path), 60).await;
+    assert_eq!(got["status"], "succeeded", "{got}");
+    assert!(fewest_after >= killed_at, "measured blocks went from {killed_at} back to {fewest_after}");
+    assert_eq!(
+        got["result"]["measured"], want["result"]["measured"],
+        "bit-identical after the kill at {killed_at} blocks"
+    );
+    assert_eq!(got["result"]["monte_carlo"], want["result"]["monte_carlo"]);
+}

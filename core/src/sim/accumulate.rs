@@ -184,7 +184,7 @@ impl McAccumulator {
 }
 
 /// Serialise `Vec<f64>` as the IEEE bit patterns, so a JSON round trip is exact.
-mod f64_bits {
+pub(super) mod f64_bits {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
 
     pub fn serialize<S: Serializer>(values: &[f64], s: S) -> Result<S::Ok, S::Error> {

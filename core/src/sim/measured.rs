@@ -7,6 +7,8 @@
 //! This is a scalar path (the models dominate the cost), built on the reference sampler, with the
 //! same block-ordered merge as the main engine so it is deterministic too.
 
+use serde::{Deserialize, Serialize};
+
 use super::kernel::SEGMENT_STEPS;
 use super::reference::RunNoise;
 use super::{for_blocks_in_order, McError, MonteCarloEngine, Progressor, RunControl, BLOCK_RUNS};
@@ -23,23 +25,46 @@ pub struct MeasuredEvaluation {
     pub mean: Vec<Vec<Moments>>,
 }
 
-/// Running sums of moments, `[model][slot]`, and the number of runs in them.
+/// The merged state of blocks `0..blocks_done` of a job's measured-input evaluation: its
+/// resumable checkpoint, as [`super::McAccumulator`] is the simulation's. Every f64 serialises
+/// as its bits, and blocks merge in block order, so a resumed evaluation gives the same bits as
+/// an uninterrupted one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct MeasuredAccumulator {
+    /// The job's engine fingerprint; resuming checks it.
+    pub fingerprint: u64,
+    pub models: Vec<ModelKind>,
+    /// Blocks merged so far; always a prefix `0..blocks_done`.
+    pub blocks_done: u64,
+    /// Runs merged so far.
+    pub runs_done: u64,
+    sums: MomentSums,
+}
+
+/// Running sums of moments, `[model][slot][mean_x, mean_y, var_x, var_y, cov_xy]` flattened,
+/// and the number of runs in them.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 struct MomentSums {
     runs: u64,
-    sums: Vec<Vec<[f64; 5]>>,
+    slots: usize,
+    #[serde(with = "super::accumulate::f64_bits")]
+    sums: Vec<f64>,
 }
 
 impl MomentSums {
     fn zeros(models: usize, slots: usize) -> Self {
-        Self { runs: 0, sums: vec![vec![[0.0; 5]; slots]; models] }
+        Self { runs: 0, slots, sums: vec![0.0; models * slots * 5] }
+    }
+
+    fn at(&mut self, model: usize, slot: usize) -> &mut [f64] {
+        let at = (model * self.slots + slot) * 5;
+        &mut self.sums[at..at + 5]
     }
 
     fn add(&mut self, other: &Self) {
         self.runs += other.runs;
-        for (a, b) in self.sums.iter_mut().flatten().zip(other.sums.iter().flatten()) {
-            for k in 0..5 {
-                a[k] += b[k];
-            }
+        for (a, b) in self.sums.iter_mut().zip(&other.sums) {
+            *a += b;
         }
     }
 }
@@ -53,33 +78,70 @@ impl MonteCarloEngine {
         models: &[ModelKind],
         control: RunControl,
     ) -> Result<Option<MeasuredEvaluation>, McError> {
-        let path = &self.path;
-        let slots = path.reported.len();
-        let progress = Progressor::new(control, 0, self.setup.runs, path.len());
+        let mut acc = self.start_measured(models);
+        if !self.advance_measured(&mut acc, u64::MAX, control)? {
+            return Ok(None);
+        }
+        Ok(Some(self.finish_measured(&acc)))
+    }
+
+    /// An empty measured-input checkpoint for this job and these models.
+    pub fn start_measured(&self, models: &[ModelKind]) -> MeasuredAccumulator {
+        MeasuredAccumulator {
+            fingerprint: self.fingerprint,
+            models: models.to_vec(),
+            blocks_done: 0,
+            runs_done: 0,
+            sums: MomentSums::zeros(models.len(), self.path.reported.len()),
+        }
+    }
+
+    /// Merge blocks `acc.blocks_done..until_block` of the measured-input evaluation into `acc`
+    /// (clamped to the job's blocks). `Ok(false)` if cancelled part-way; `acc` then holds every
+    /// block merged before the stop. A checkpoint of another job is refused.
+    pub fn advance_measured(
+        &self,
+        acc: &mut MeasuredAccumulator,
+        until_block: u64,
+        control: RunControl,
+    ) -> Result<bool, McError> {
+        let slots = self.path.reported.len();
+        let shape = acc.models.len() * slots * 5;
+        if acc.fingerprint != self.fingerprint || acc.sums.slots != slots || acc.sums.sums.len() != shape {
+            return Err(McError::CheckpointMismatch);
+        }
+        let models = acc.models.clone();
+        let until = until_block.min(self.total_blocks());
+        let progress = Progressor::new(control, acc.runs_done, self.setup.runs, self.path.len());
         let simulate = |block: u64| -> Option<MomentSums> {
             let mut sums = MomentSums::zeros(models.len(), slots);
             for lane in 0..self.runs_in_block(block) {
-                self.accumulate_measured_run(models, block, lane, &mut sums, &progress)?;
+                self.accumulate_measured_run(&models, block, lane, &mut sums, &progress)?;
             }
             Some(sums)
         };
-        let mut total = MomentSums::zeros(models.len(), slots);
         let values = 5 * slots * models.len();
         let done =
-            for_blocks_in_order(0, self.total_blocks(), control.blocks_per_task, values, &progress, simulate, |b| {
-                total.add(&b);
-                progress.runs_merged(total.runs);
+            for_blocks_in_order(acc.blocks_done, until, control.blocks_per_task, values, &progress, simulate, |b| {
+                acc.sums.add(&b);
+                acc.blocks_done += 1;
+                acc.runs_done = acc.sums.runs;
+                progress.runs_merged(acc.runs_done);
             });
-        if !done {
-            return Ok(None);
-        }
-        let inv = 1.0 / total.runs as f64;
-        let mean = models
+        Ok(done)
+    }
+
+    /// The evaluation of the runs merged into `acc` so far.
+    pub fn finish_measured(&self, acc: &MeasuredAccumulator) -> MeasuredEvaluation {
+        let inv = 1.0 / acc.runs_done.max(1) as f64;
+        let per_model = acc.sums.slots * 5;
+        let mean = acc
+            .models
             .iter()
-            .zip(&total.sums)
+            .zip(acc.sums.sums.chunks(per_model.max(1)))
             .map(|(kind, per_slot)| {
                 per_slot
-                    .iter()
+                    .chunks(5)
                     .map(|s| Moments {
                         mean_x: s[0] * inv,
                         mean_y: s[1] * inv,
@@ -90,7 +152,7 @@ impl MonteCarloEngine {
                     .collect()
             })
             .collect();
-        Ok(Some(MeasuredEvaluation { models: models.to_vec(), runs: total.runs, steps: path.reported.clone(), mean }))
+        MeasuredEvaluation { models: acc.models.clone(), runs: acc.runs_done, steps: self.path.reported.clone(), mean }
     }
 
     /// One run: draw its measurements, push them through fresh models, add their moments.
@@ -130,9 +192,9 @@ impl MonteCarloEngine {
                 p.push(&step, &sd);
             }
             if path.reported.get(slot) == Some(&(i + 1)) {
-                for (p, per_slot) in props.iter().zip(&mut sums.sums) {
+                for (model, p) in props.iter().enumerate() {
                     let m = p.moments();
-                    let s = &mut per_slot[slot];
+                    let s = sums.at(model, slot);
                     s[0] += m.mean_x;
                     s[1] += m.mean_y;
                     s[2] += m.var_x;

@@ -382,6 +382,30 @@ fn measured_evaluation_tracks_the_monte_carlo_moments() {
     assert!(eval.mean[1].iter().all(|m| m.cov_xy.is_none()));
 }
 
+/// Issue 12, finding 11: the measured-input evaluation resumes from a serialised checkpoint
+/// (taken part-way, as a job does before a restart) to the same bits as an uninterrupted run,
+/// and a checkpoint of another job is refused.
+#[test]
+fn measured_evaluation_resumes_from_its_checkpoint_bit_identical() {
+    let traj = curvy_path(80);
+    let engine = MonteCarloEngine::new(&traj, &NOISE, setup(Distribution::Gaussian, 5 * BLOCK_RUNS as u64, 5)).unwrap();
+    let kinds = [ModelKind::Exact, ModelKind::Paper, ModelKind::Linearized];
+    let whole = engine.evaluate_measured(&kinds, RunControl::default()).unwrap().expect("not cancelled");
+    let mut acc = engine.start_measured(&kinds);
+    assert!(engine.advance_measured(&mut acc, 2, RunControl::default()).unwrap());
+    assert_eq!((acc.blocks_done, acc.runs_done), (2, 2 * BLOCK_RUNS as u64));
+    let json = serde_json::to_string(&acc).unwrap();
+    let mut resumed: super::MeasuredAccumulator = serde_json::from_str(&json).unwrap();
+    assert_eq!(resumed, acc);
+    assert!(engine.advance_measured(&mut resumed, u64::MAX, RunControl::default()).unwrap());
+    assert_eq!(engine.finish_measured(&resumed), whole);
+    let other = MonteCarloEngine::new(&traj, &NOISE, setup(Distribution::Gaussian, 5 * BLOCK_RUNS as u64, 6)).unwrap();
+    assert!(matches!(
+        other.advance_measured(&mut acc, u64::MAX, RunControl::default()),
+        Err(McError::CheckpointMismatch)
+    ));
+}
+
 /// Golden digest of one small job, so that kernel rewrites that should not change the streams
 /// (e.g. loop fusion) are checked to give the same bits.
 #[test]
