@@ -53,9 +53,12 @@ pub fn fittable() -> &'static [(&'static str, fn(&NoiseSpec) -> f64, fn(&mut Noi
     ]
 }
 
-/// The default terms to fit.
+/// The default terms to fit: white noise in sensor units (densities, so a fit on one rate
+/// holds at another), the slip, and the two systematic terms (docs/math.md §7).
 pub fn default_fit() -> Vec<String> {
-    ["sigma_v", "sigma_theta", "sigma_beta"].map(String::from).to_vec()
+    ["speed_noise_density", "yaw_rate_noise_density", "sigma_beta", "speed_scale_sd", "yaw_rate_bias_sd"]
+        .map(String::from)
+        .to_vec()
 }
 
 /// What to fit and on which windows.
