@@ -5,7 +5,7 @@ use std::future::Future;
 use std::sync::Arc;
 use std::time::Duration;
 
-use tokio::sync::{watch, Semaphore};
+use tokio::sync::watch;
 use tokio::time::Instant;
 
 use tokio::net::TcpListener;
@@ -13,6 +13,8 @@ use tokio::net::TcpListener;
 use crate::api::{app, AppState};
 use crate::config::ServeConfig;
 use crate::jobs::{CallbackPolicy, JobManager, PgStore, SqliteStore, StoreBackend};
+
+mod admission;
 
 /// Serve on `listener` until `shutdown` completes, then drain: readiness turns 503, the
 /// listener closes, in-flight requests finish and running jobs checkpoint — all within the
@@ -115,9 +117,11 @@ struct ConnectionLimits {
 ///
 /// Instead of `axum::serve` (no timer, so a partial or never-sent request head holds its
 /// connection forever, and no cap): hyper's header-read timeout bounds the request head and,
-/// since hyper waits for the next head the same way, the keep-alive idle time; a semaphore
-/// caps the connections, and a connection beyond the cap gets a bare 503 and is closed
-/// rather than left in the accept backlog, where it would hide the overload from the client.
+/// since hyper waits for the next head the same way, the keep-alive idle time; the
+/// connections are capped, a new one at the cap evicts the oldest that has not yet sent a
+/// request (`admission.rs`: held partial heads cannot lock real clients out), and one that
+/// finds every slot serving requests gets a bare 503 and is closed rather than left in the
+/// accept backlog, where it would hide the overload from the client.
 async fn serve_connections(
     listener: TcpListener,
     router: axum::Router,
@@ -129,7 +133,7 @@ async fn serve_connections(
 
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new()).header_read_timeout(limits.header_read_timeout).keep_alive(true);
-    let permits = Arc::new(Semaphore::new(limits.max_connections));
+    let admission = admission::Admission::new(limits.max_connections);
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::pin!(shutdown);
     loop {
@@ -146,20 +150,21 @@ async fn serve_connections(
                 }
             },
         };
-        let Ok(permit) = permits.clone().try_acquire_owned() else {
-            tokio::spawn(refuse_over_capacity(stream, limits.max_connections));
-            continue;
-        };
-        let _ = stream.set_nodelay(true);
-        let router = router.clone();
-        let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
-            req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
-            router.clone().oneshot(req.map(axum::body::Body::new))
-        });
-        let conn = http.serve_connection(TokioIo::new(stream), service).with_upgrades();
-        let mut stop = stop_rx.clone();
+        let (router, http, admission, mut stop) = (router.clone(), http.clone(), admission.clone(), stop_rx.clone());
+        // Admission may wait for an evicted connection's slot: not on the accept loop.
         tokio::spawn(async move {
-            let _permit = permit;
+            let Some(admitted) = admission.admit().await else {
+                return refuse_over_capacity(stream, limits.max_connections).await;
+            };
+            let admitted = Arc::new(admitted);
+            let _ = stream.set_nodelay(true);
+            let proven = admitted.clone();
+            let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+                proven.proven();
+                req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+                router.clone().oneshot(req.map(axum::body::Body::new))
+            });
+            let conn = http.serve_connection(TokioIo::new(stream), service).with_upgrades();
             tokio::pin!(conn);
             tokio::select! {
                 result = conn.as_mut() => {
@@ -168,6 +173,8 @@ async fn serve_connections(
                     }
                     return;
                 }
+                // Evicted before its first request: close it now.
+                () = admitted.evicted.notified() => return,
                 _ = stop.wait_for(|s| *s) => {}
             }
             // Idle: closes now. Busy: finishes its request, then closes.
@@ -177,8 +184,8 @@ async fn serve_connections(
     }
     drop(listener);
     stop_tx.send_replace(true);
-    // Every connection holds a permit until it ends.
-    let _all = permits.acquire_many(limits.max_connections as u32).await;
+    // Every connection holds its slot until it ends.
+    admission.wait_all_closed(limits.max_connections).await;
     Ok(())
 }
 

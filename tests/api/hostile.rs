@@ -788,8 +788,9 @@ async fn smaller_refusals_are_the_right_4xx() {
 }
 
 /// Finding 2: a connection that never completes its request head, or idles after a request,
-/// was held forever. Both are closed after the header-read timeout now; and past the
-/// connection cap a new connection is told 503 instead of waiting in the backlog.
+/// was held forever. Both are closed after the header-read timeout now. At the connection cap
+/// a new connection evicts the oldest one that has not sent a request (slowloris), and when
+/// every slot has served a request it is told 503 instead of waiting in the backlog.
 #[tokio::test]
 async fn slow_or_idle_connections_are_closed_and_connections_capped() {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
@@ -811,16 +812,37 @@ async fn slow_or_idle_connections_are_closed_and_connections_capped() {
     let read = tokio::time::timeout(std::time::Duration::from_secs(5), idle.read_to_end(&mut buf)).await;
     assert!(read.is_ok(), "an idle keep-alive connection was held open");
     assert!(String::from_utf8_lossy(&buf).starts_with("HTTP/1.1 200"));
-    // The cap: 4 silent connections hold every slot; the fifth is told 503 at once.
-    let mut held = Vec::new();
+    // The cap: 4 silent connections hold every slot. A fifth evicts the oldest of them (held
+    // partial heads must not lock real clients out: the slowloris attack) and is served.
+    let mut silent = Vec::new();
     for _ in 0..4 {
-        held.push(tokio::net::TcpStream::connect(app.addr).await.unwrap());
+        silent.push(tokio::net::TcpStream::connect(app.addr).await.unwrap());
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
     }
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
     let reply =
         raw_exchange(app.addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n", std::time::Duration::from_secs(3)).await;
+    assert!(reply.starts_with("HTTP/1.1 200"), "a newcomer at the cap of silent connections: {reply:?}");
+    let mut buf = Vec::new();
+    let closed = tokio::time::timeout(std::time::Duration::from_millis(500), silent[0].read_to_end(&mut buf)).await;
+    assert!(closed.is_ok(), "the oldest silent connection was not the one evicted");
+    drop(silent);
+    tokio::time::sleep(std::time::Duration::from_millis(200)).await;
+    // 4 connections that have each been served a request and stay open are not evicted: a
+    // fifth is told 503 at once.
+    let mut served = Vec::new();
+    for _ in 0..4 {
+        let mut c = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+        c.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n").await.unwrap();
+        let mut head = [0u8; 12];
+        c.read_exact(&mut head).await.unwrap();
+        assert_eq!(&head, b"HTTP/1.1 200");
+        served.push(c);
+    }
+    let reply =
+        raw_exchange(app.addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n", std::time::Duration::from_secs(3)).await;
     assert!(reply.starts_with("HTTP/1.1 503"), "{reply:?}");
-    drop(held);
+    drop(served);
     // Freed by the timeout, the server serves again.
     tokio::time::sleep(std::time::Duration::from_millis(1500)).await;
     assert_eq!(app.client.get(app.url("/healthz")).send().await.unwrap().status(), 200);
