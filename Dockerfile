@@ -8,13 +8,17 @@ ARG RUST_IMAGE=rust:1.95-bookworm
 ARG RUNTIME_IMAGE=debian:bookworm-slim
 
 FROM ${RUST_IMAGE} AS build
+# Cargo features of the build. Empty by default: the page's samples are then all permissively
+# licensed. `--build-arg FEATURES=kitti-sample` adds the KITTI sample drive, which is
+# CC BY-NC-SA 3.0 (non-commercial use only; see docs/deploy.md).
+ARG FEATURES=""
 WORKDIR /src
 COPY . .
 # The registry and target caches speed up rebuilds; the binary is copied out of the cached
 # target folder within the same step. The web page (static/) is compiled into the binary.
 RUN --mount=type=cache,target=/usr/local/cargo/registry \
     --mount=type=cache,target=/src/target \
-    cargo build --release --locked --bin driftcast \
+    cargo build --release --locked --bin driftcast --features "${FEATURES}" \
     && install -D -m 0755 target/release/driftcast /out/driftcast
 
 FROM ${RUNTIME_IMAGE}

@@ -6,9 +6,10 @@
 import { postJson } from './js/api.js';
 import { clearErrors, showProblem } from './js/errors.js';
 import {
-  PRESETS, PRESET_NOTES, SAMPLES, applyRequestToForm, jsonTrajectorySteps, loadSample, optionsFromForm,
-  suggestEvery, trajectoryFromFiles,
+  PRESETS, PRESET_NOTES, SAMPLES, applyRequestToForm, jsonTrajectorySteps, loadSample, offerAvailableSamples,
+  optionsFromForm, suggestEvery, trajectoryFromFiles,
 } from './js/request.js';
+import { HonestyPanel } from './js/honesty.js';
 import { TrajectoryPlot } from './js/trajectory.js';
 import { drawMoments } from './js/moments.js';
 import { MonteCarloPanel } from './js/montecarlo.js';
@@ -20,7 +21,9 @@ const driftcast = (window.driftcast = {
   lastRequest: null,
   lastPrediction: null,
   lastJob: null,
+  lastEvaluation: null,
   predictions: 0,
+  evaluations: 0,
   charts: {},
 });
 
@@ -101,6 +104,7 @@ const trajectoryControl = () => (SAMPLES[$('source').value] ? 'source' : 'file')
 // ───────────── panels ─────────────
 
 const plot = new TrajectoryPlot($('trajectory-canvas'), $('trajectory-legend'));
+driftcast.plot = plot;
 const chartEls = { mean: $('chart-mean'), sd: $('chart-sd'), cov: $('chart-cov') };
 
 function renderPrediction() {
@@ -131,11 +135,43 @@ async function predict(event) {
     driftcast.predictions += 1;
     renderPrediction();
     status.textContent = `${prediction.steps} steps, ${prediction.step.length} reported, in ${Math.round(performance.now() - t0)} ms.`;
+    evaluate().catch(() => {}); // reported in its own panel
   } catch (err) {
     status.textContent = 'Failed; see the messages.';
     showProblem(err, $('form-error'), { trajectoryControl: trajectoryControl() });
   } finally {
     button.disabled = false;
+  }
+}
+
+// ───────────── honesty report ─────────────
+
+const honesty = new HonestyPanel($);
+
+/** The honesty report of the last prediction's trajectory, noise and models (needs a reference). */
+async function evaluate(event) {
+  event?.preventDefault();
+  const request = driftcast.lastRequest;
+  const prediction = driftcast.lastPrediction;
+  if (!request || !prediction) return;
+  clearErrors($('honesty-form'));
+  if (!prediction.reference) {
+    honesty.unavailable('This trajectory has no reference track (GPS or ground truth): nothing to check the models against.');
+    return;
+  }
+  try {
+    const report = await honesty.evaluate({ trajectory: request.trajectory, noise: request.noise, models: request.models });
+    if (report) {
+      driftcast.lastEvaluation = { request: honesty.body, report };
+      driftcast.evaluations += 1;
+    }
+  } catch (err) {
+    $('honesty-status').textContent = 'Failed; see the message.';
+    // The report's own fields are the panel's; the rest of the body is the form's above.
+    const fields = err.problem?.errors ?? [];
+    for (const f of fields) if (f.pointer?.startsWith('/window_lengths_s')) f.pointer = '/honesty_lengths';
+    showProblem(err, $('honesty-error'), { trajectoryControl: trajectoryControl() });
+    throw err;
   }
 }
 
@@ -174,6 +210,7 @@ $('file').addEventListener('change', () => { files.data = $('file').files[0] || 
 $('timestamps').addEventListener('change', () => { files.timestamps = $('timestamps').files[0] || null; onFilesChanged(); });
 $('predict-form').addEventListener('submit', predict);
 $('mc-form').addEventListener('submit', launchJob);
+$('honesty-form').addEventListener('submit', (e) => evaluate(e).catch(() => {}));
 $('log-scale').addEventListener('change', renderPrediction);
 $('ellipse-model').addEventListener('change', renderPrediction);
 $('ellipse-scale').addEventListener('change', renderPrediction);
@@ -182,5 +219,8 @@ applyPreset();
 
 new FleetPanel($).start();
 
-// Show something on first load: the bundled KITTI drive, predicted once.
-driftcast.ready = onSourceChange().then(() => predict()).catch((e) => showProblem(e, $('form-error')));
+// Show something on first load: the first bundled sample this server has, predicted once.
+driftcast.ready = offerAvailableSamples($('source'))
+  .then(() => onSourceChange())
+  .then(() => predict())
+  .catch((e) => showProblem(e, $('form-error')));

@@ -20,6 +20,7 @@ const POINTER_TO_CONTROL = [
   ['/trajectory/format', 'format'],
   ['/trajectory', 'file'], // replaced by 'source' when the trajectory is a bundled sample
   ['/runs', 'runs'],
+  ['/honesty_lengths', 'honesty-lengths'],
   ['/seed', 'seed'],
 ];
 

@@ -4,6 +4,7 @@
 // and unknown message types are ignored, so a newer server does not break the page.
 
 import { getJson, wsUrl } from './api.js';
+import { labelCells } from './tables.js';
 
 const MAX_BACKOFF_MS = 30000;
 
@@ -165,5 +166,6 @@ export class FleetPanel {
       }
       return tr;
     }));
+    labelCells(this.$('fleet'));
   }
 }

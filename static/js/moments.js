@@ -24,8 +24,8 @@ export function drawMoments(prediction, { log, els }) {
   }
   const signed = log ? 'symlog' : 'linear';
   return {
-    mean: lineChart(els.mean, { title: 'Mean error', x, series: mean, scale: signed, yLabel: 'm' }),
-    sd: lineChart(els.sd, { title: 'Standard deviation of the error', x, series: sd, scale: log ? 'log' : 'linear', yLabel: 'm' }),
-    cov: cov.length ? lineChart(els.cov, { title: 'Covariance of x and y errors', x, series: cov, scale: signed, yLabel: 'm²' }) : null,
+    mean: lineChart(els.mean, { title: 'Mean error', x, series: mean, scale: signed, yLabel: 'm', name: 'mean-error' }),
+    sd: lineChart(els.sd, { title: 'Standard deviation of the error', x, series: sd, scale: log ? 'log' : 'linear', yLabel: 'm', name: 'error-sd' }),
+    cov: cov.length ? lineChart(els.cov, { title: 'Covariance of x and y errors', x, series: cov, scale: signed, yLabel: 'm²', name: 'error-covariance' }) : null,
   };
 }

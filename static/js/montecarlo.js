@@ -3,6 +3,7 @@
 import { deleteJson, getJson, postJson, wsUrl } from './api.js';
 import { clearChart, lineChart, sqrtAll } from './charts.js';
 import { MC_COLOR, modelColor } from './colors.js';
+import { labelCells } from './tables.js';
 
 const Z95 = 1.96;
 const fmtInt = new Intl.NumberFormat('en');
@@ -188,6 +189,7 @@ export class MonteCarloPanel {
       scale: this.$('mc-log-scale').checked ? 'log' : 'linear',
       yLabel: 'm',
       xLabel: 'runs',
+      name: 'monte-carlo-live',
     });
   }
 
@@ -228,8 +230,8 @@ export class MonteCarloPanel {
     // Log by default: the paper's bound is tens of times the exact sd and would flatten it.
     const log = this.$('mc-log-scale').checked;
     this.charts = {
-      mean: lineChart(this.$('chart-mc-mean'), { title: `Mean ${axis} error: models vs Monte Carlo`, x, series: mean, bands: [[k + 1, k + 2, band]], scale: log ? 'symlog' : 'linear', yLabel: 'm' }),
-      sd: lineChart(this.$('chart-mc-sd'), { title: `sd of the ${axis} error: models vs Monte Carlo`, x, series: sd, bands: [[k + 1, k + 2, band]], scale: log ? 'log' : 'linear', yLabel: 'm' }),
+      mean: lineChart(this.$('chart-mc-mean'), { title: `Mean ${axis} error: models vs Monte Carlo`, x, series: mean, bands: [[k + 1, k + 2, band]], scale: log ? 'symlog' : 'linear', yLabel: 'm', name: 'monte-carlo-mean' }),
+      sd: lineChart(this.$('chart-mc-sd'), { title: `sd of the ${axis} error: models vs Monte Carlo`, x, series: sd, bands: [[k + 1, k + 2, band]], scale: log ? 'log' : 'linear', yLabel: 'm', name: 'monte-carlo-sd' }),
     };
   }
 
@@ -260,5 +262,6 @@ export class MonteCarloPanel {
       return tr;
     });
     tbody.replaceChildren(...rows);
+    labelCells(this.$('verdicts'));
   }
 }

@@ -17,7 +17,12 @@ export const PRESET_NOTES = {
   custom: 'Your own sds per step.',
 };
 
+/**
+ * The bundled samples, by the source menu's value. The server says which it has
+ * (`samples/index.json`): the KITTI drive is non-commercial and only in a `kitti-sample` build.
+ */
 export const SAMPLES = {
+  'sample-synthetic': { url: 'samples/synthetic-route.json', kind: 'request', label: 'Synthetic route' },
   'sample-kitti': { url: 'samples/kitti-2011_09_26_drive_0001.json', kind: 'request', label: 'KITTI 2011_09_26 drive 0001' },
   'sample-tum': { url: 'samples/tum-freiburg1_xyz-groundtruth-head.txt', kind: 'tum', label: 'TUM freiburg1_xyz (head)' },
 };
@@ -66,6 +71,27 @@ export function jsonTrajectorySteps(t) {
   if (Array.isArray(t?.steps)) return t.steps.length;
   if (typeof t?.data === 'string') return countDataLines(t.data);
   return 0;
+}
+
+/** Keep only the source menu's samples that this server has; the first left is selected. */
+export async function offerAvailableSamples(select) {
+  const res = await fetch(apiUrl('samples/index.json'), { headers: { accept: 'application/json' } });
+  const have = new Set(res.ok ? (await res.json()).samples : []);
+  for (const [key, sample] of Object.entries(SAMPLES)) {
+    if (!have.has(sample.url)) select.querySelector(`option[value="${key}"]`)?.remove();
+  }
+  select.selectedIndex = 0;
+}
+
+/**
+ * What the reference track is, from the format the server read (`settings.source.format`):
+ * the KITTI raw OXTS track is the GPS position; the pose formats' poses are ground truth.
+ */
+export function referenceKind(prediction) {
+  const format = prediction?.settings?.source?.format;
+  if (format === 'kitti_oxts') return 'GPS';
+  if (['tum', 'euroc', 'kitti_poses'].includes(format)) return 'ground truth';
+  return 'reference';
 }
 
 const sampleCache = new Map();

@@ -5,10 +5,16 @@
 // ellipses to at most MAX_ELLIPSES, so drawing stays fast at 10⁶ reported steps.
 
 import { modelColor, NOMINAL_COLOR, REFERENCE_COLOR } from './colors.js';
+import { downloadBar } from './download.js';
+import { tableCsv } from './charts.js';
+import { referenceKind } from './request.js';
 
 const MAX_ELLIPSES = 40;
 const MAX_VERTICES = 20000;
 const PAD = 36; // px around the data, room for tick labels
+const TICK_FONT = '11px system-ui, sans-serif';
+const TICK_GAP_PX = 12; // free pixels between two grid labels
+const X_LABEL_STRIP_PX = 18; // the bottom strip holds the x labels: no y label there
 
 /** Indices 0..n-1 thinned to at most `max`, always keeping the last. */
 export function strideIndices(n, max) {
@@ -48,10 +54,20 @@ function niceStep(range, target) {
   return (f < 1.5 ? 1 : f < 3.5 ? 2 : f < 7.5 ? 5 : 10) * pow;
 }
 
+/** The 1-2-5 number after `step` (1 → 2 → 5 → 10). */
+function nextNice(step) {
+  const pow = 10 ** Math.floor(Math.log10(step) + 1e-9);
+  const f = Math.round(step / pow);
+  return (f < 2 ? 2 : f < 5 ? 5 : 10) * pow;
+}
+
 export class TrajectoryPlot {
   constructor(canvas, legend) {
     this.canvas = canvas;
     this.legend = legend;
+    /** The grid labels last drawn, as boxes in CSS pixels ({text, x, y, w, h}). */
+    this.tickBoxes = [];
+    legend.after(downloadBar({ name: 'trajectory', label: 'trajectory and error ellipses', csv: () => this.csv(), canvas: () => canvas }));
     this.prediction = null;
     this.model = null;
     this.scale = 1;
@@ -148,13 +164,17 @@ export class TrajectoryPlot {
     ctx.fillStyle = color + '22';
     ctx.lineWidth = 1.25;
     ctx.setLineDash([]);
+    let largestPx = 0;
     for (const e of ells) {
+      largestPx = Math.max(largestPx, e.a * scale);
       ctx.beginPath();
       // Canvas y points down, so the angle from +x turns the other way.
       ctx.ellipse(px(e.cx), py(e.cy), Math.max(e.a * scale, 0.5), Math.max(e.b * scale, 0.5), -e.angle, 0, 2 * Math.PI);
       ctx.fill();
       ctx.stroke();
     }
+    // The drawn semi-major axis of the largest ellipse, in CSS pixels (the page test reads it).
+    this.canvas.dataset.largestEllipsePx = largestPx.toFixed(1);
     this.updateLegend(ref, ells);
   }
 
@@ -171,7 +191,6 @@ export class TrajectoryPlot {
   }
 
   drawGrid(ctx, w, h, scale, cxm, cym, px, py) {
-    const step = niceStep(Math.max(w, h) / scale, 8);
     const xmin = cxm - w / 2 / scale;
     const xmax = cxm + w / 2 / scale;
     const ymin = cym - h / 2 / scale;
@@ -179,32 +198,65 @@ export class TrajectoryPlot {
     ctx.strokeStyle = '#e6e8ec';
     ctx.fillStyle = '#555d68';
     ctx.lineWidth = 1;
-    ctx.font = '11px system-ui, sans-serif';
+    ctx.font = TICK_FONT;
+    let step = niceStep(Math.max(w, h) / scale, 8);
     const label = (v) => (Math.abs(v) < step / 2 ? '0' : +v.toPrecision(6)) + ' m';
+    // Widen the grid until the widest x label fits between two lines (phones, long numbers).
+    const widest = () => Math.max(...[xmin, xmax, (xmin + xmax) / 2].map((v) => ctx.measureText(label(Math.round(v / step) * step)).width));
+    for (let i = 0; i < 10 && step * scale < widest() + TICK_GAP_PX; i++) step = nextNice(step);
+    const boxes = [];
+    const text = (t, x, y) => {
+      ctx.fillText(t, x, y);
+      boxes.push({ text: t, x, y: y - 11, w: ctx.measureText(t).width, h: 11 });
+    };
     for (let x = Math.ceil(xmin / step) * step; x <= xmax; x += step) {
       ctx.beginPath(); ctx.moveTo(px(x), 0); ctx.lineTo(px(x), h); ctx.stroke();
-      ctx.fillText(label(x), px(x) + 2, h - 4);
+      text(label(x), px(x) + 2, h - 4);
     }
     for (let y = Math.ceil(ymin / step) * step; y <= ymax; y += step) {
       ctx.beginPath(); ctx.moveTo(0, py(y)); ctx.lineTo(w, py(y)); ctx.stroke();
-      ctx.fillText(label(y), 2, py(y) - 2);
+      if (py(y) - 2 < h - X_LABEL_STRIP_PX) text(label(y), 2, py(y) - 2);
     }
+    this.tickBoxes = boxes;
+  }
+
+  /** The plotted numbers: the nominal path, the reference and the ellipses at true size. */
+  csv() {
+    const p = this.prediction;
+    if (!p) return tableCsv({ header: ['step'], columns: [[]] });
+    const kind = referenceKind(p);
+    const m = p.models?.[this.model];
+    const e = m?.ellipse;
+    const header = ['step', 'nominal_x (m)', 'nominal_y (m)'];
+    const columns = [p.step, p.nominal.x, p.nominal.y];
+    if (p.reference) {
+      header.push(`${kind}_x (m)`, `${kind}_y (m)`);
+      columns.push(p.reference.x, p.reference.y);
+    }
+    if (e) {
+      const conf = Math.round(e.confidence * 100);
+      header.push(`${this.model}_mean_x (m)`, `${this.model}_mean_y (m)`, `${this.model}_ellipse${conf}_semi_major (m)`,
+        `${this.model}_ellipse${conf}_semi_minor (m)`, `${this.model}_ellipse${conf}_orientation (rad)`);
+      columns.push(m.mean_x, m.mean_y, e.semi_major, e.semi_minor, e.orientation);
+    }
+    return tableCsv({ header, columns });
   }
 
   updateLegend(ref, ells) {
-    const items = [[NOMINAL_COLOR, 'nominal dead-reckoned path']];
-    if (ref) items.push([REFERENCE_COLOR, 'reference (GPS) track, dashed']);
+    const items = [[NOMINAL_COLOR, 'nominal dead-reckoned path', false]];
+    if (ref) items.push([REFERENCE_COLOR, `reference track (${referenceKind(this.prediction)}), dashed`, true]);
     if (ells.length) {
       const conf = this.prediction.models[this.model].ellipse.confidence;
       const auto = Number.isFinite(this.requestedMagnify) ? '' : ' (auto)';
-      const mag = this.magnify === 1 ? `, true size${auto}` : `, magnified ×${this.magnify}${auto}`;
+      const mag = this.magnify === 1 ? `, ×1: true size${auto}` : `, magnified ×${this.magnify}${auto}`;
       items.push([modelColor(this.model), `${Math.round(conf * 100)} % error ellipses, ${this.model} model (${ells.length} shown${mag})`]);
     }
-    this.legend.replaceChildren(...items.map(([c, text]) => {
+    this.legend.replaceChildren(...items.map(([c, text, dashed]) => {
       const li = document.createElement('li');
       const sw = document.createElement('span');
+      // The swatch is a line in the plot's own style: solid, or dashed like the reference.
       sw.className = 'swatch';
-      sw.style.background = c;
+      sw.style.borderTop = `3px ${dashed ? 'dashed' : 'solid'} ${c}`;
       li.append(sw, text);
       return li;
     }));

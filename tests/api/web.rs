@@ -25,11 +25,9 @@ async fn the_page_and_its_files_are_served_with_types_and_caching() {
     assert_eq!(header(&res, "cache-control"), "no-cache");
     assert!(res.text().await.unwrap().contains("driftcast"));
 
-    for (path, kind) in [
-        ("/app.js", "javascript"),
-        ("/style.css", "text/css"),
-        ("/samples/kitti-2011_09_26_drive_0001.json", "application/json"),
-    ] {
+    for (path, kind) in
+        [("/app.js", "javascript"), ("/style.css", "text/css"), ("/samples/synthetic-route.json", "application/json")]
+    {
         let res = app.client.get(app.url(path)).send().await.unwrap();
         assert_eq!(res.status(), 200, "{path}");
         assert!(header(&res, "content-type").contains(kind), "{path}: {:?}", res.headers());
@@ -89,4 +87,60 @@ async fn the_binary_serves_its_built_in_page_from_any_folder() {
     assert!(header(&res, "cache-control").contains("immutable"));
     problem_404(client.get(server.url("/no-such-file.js")).send().await.unwrap()).await;
     server.kill();
+}
+
+const KITTI_SAMPLE: &str = "samples/kitti-2011_09_26_drive_0001.json";
+
+/// `/samples/index.json` lists what the build has: the permissive samples always, the
+/// non-commercial KITTI drive only with `--features kitti-sample` (and then serves it).
+#[tokio::test]
+async fn the_sample_index_lists_the_builds_samples_and_kitti_only_with_its_feature() {
+    let app = spawn_app().await;
+    let res = app.client.get(app.url("/samples/index.json")).send().await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert!(header(&res, "content-type").starts_with("application/json"));
+    let index: Value = res.json().await.unwrap();
+    let names: Vec<&str> = index["samples"].as_array().unwrap().iter().map(|v| v.as_str().unwrap()).collect();
+    let kitti = cfg!(feature = "kitti-sample");
+    let mut want = vec!["samples/synthetic-route.json", "samples/tum-freiburg1_xyz-groundtruth-head.txt"];
+    if kitti {
+        want.insert(0, KITTI_SAMPLE);
+    }
+    assert_eq!(names, want);
+    for name in &names {
+        let res = app.client.get(app.url(&format!("/{name}"))).send().await.unwrap();
+        assert_eq!(res.status(), 200, "{name}");
+    }
+    let res = app.client.get(app.url(&format!("/{KITTI_SAMPLE}"))).send().await.unwrap();
+    if kitti {
+        assert_eq!(res.status(), 200);
+        let etag = header(&res, "etag").to_owned();
+        let body = res.bytes().await.unwrap();
+        let shipped =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/examples/requests/kitti-2011_09_26_drive_0001.json"));
+        assert_eq!(body.as_ref(), shipped.unwrap().as_slice());
+        let again = app.client.get(app.url(&format!("/{KITTI_SAMPLE}"))).header("if-none-match", &etag).send();
+        assert_eq!(again.await.unwrap().status(), 304);
+    } else {
+        problem_404(res).await;
+    }
+    app.stop().await;
+}
+
+/// With `--static-dir` the index lists that folder's samples.
+#[tokio::test]
+async fn the_sample_index_follows_the_static_dir() {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::create_dir(dir.path().join("samples")).unwrap();
+    std::fs::write(dir.path().join("samples/mine.txt"), "0 0 0 0 0 0 0 1\n").unwrap();
+    std::fs::write(dir.path().join("samples/README.md"), "notes").unwrap();
+    let path = dir.path().to_owned();
+    let app = spawn_app_with(move |c| c.static_dir = Some(path)).await;
+    let index: Value = app.client.get(app.url("/samples/index.json")).send().await.unwrap().json().await.unwrap();
+    let mut want = vec![serde_json::json!("samples/mine.txt")];
+    if cfg!(feature = "kitti-sample") {
+        want.insert(0, serde_json::json!(KITTI_SAMPLE));
+    }
+    assert_eq!(index["samples"], Value::Array(want));
+    app.stop().await;
 }
