@@ -46,5 +46,11 @@ NEES of 2 ln 2 = 1.39.
 likelihood over 5, 10, 30 and 60 s windows, `driftcast calibrate`) on the drives of the *other*
 days, and the held-out day's windows are scored with it; the table pools all held-out days.
 *Paper sigmas* are 0.01 m, 0.0005 rad and 0.005 rad per step (Zhang et al. 2022, Table 2).
+*Calibrated* fits the per-step white noise (σ_v, σ_θ, σ_β: the default of `driftcast
+calibrate`); *with systematic terms* fits speed and yaw-rate noise densities, σ_β, and the
+run-to-run speed scale sd and yaw-rate bias sd (docs/math.md §7). On these drives the
+systematic fit drives the two systematic sds to about zero on most held-out days and leaves
+the model pessimistic at 30 and 60 s (median NEES below the honest band), so white noise stays
+the default; the systematic terms are for odometry whose scale or gyro bias does vary.
 
 ";

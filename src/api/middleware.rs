@@ -153,7 +153,9 @@ pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Nex
 /// working set are about [`PREDICTION_AMPLIFICATION`] times its body (measured: a 6.5 MB body
 /// peaked at 344 MB RSS), so each request reserves that much of the budget before it is read,
 /// holds it until its response body is sent, and gets a 503 with `Retry-After` when the
-/// budget is spent. One request larger than the whole budget runs alone.
+/// budget is spent. A large request (one needing more than [`SMALL_RESERVE`] of the budget)
+/// takes at most the rest, so that heavy requests cannot lock out the small ones: one larger
+/// than the whole budget runs alone among the large.
 pub struct MemoryBudget {
     permits: Arc<tokio::sync::Semaphore>,
     total_mib: u32,
@@ -163,10 +165,23 @@ pub struct MemoryBudget {
 /// Bytes of memory per byte of prediction request body (see [`MemoryBudget`]).
 pub const PREDICTION_AMPLIFICATION: u64 = 64;
 
+/// The share of the budget only small requests can use (1/8; 128 MiB of the default 1 GiB,
+/// enough for twenty 100 kB trajectories at once).
+pub const SMALL_RESERVE: u32 = 8;
+
 impl MemoryBudget {
     pub fn new(budget_bytes: u64, max_body: usize) -> Arc<Self> {
         let total_mib = (budget_bytes >> 20).clamp(1, u64::from(u32::MAX >> 4)) as u32;
         Arc::new(Self { permits: Arc::new(tokio::sync::Semaphore::new(total_mib as usize)), total_mib, max_body })
+    }
+
+    /// MiB to reserve for a body of `body_bytes`: a small request what it needs, a large one at
+    /// most the budget less the small requests' reserve.
+    fn reservation_mib(&self, body_bytes: u64) -> u32 {
+        let need = (body_bytes.saturating_mul(PREDICTION_AMPLIFICATION) >> 20).max(1);
+        let reserve = u64::from((self.total_mib / SMALL_RESERVE).max(1));
+        let cap = if need <= reserve { u64::from(self.total_mib) } else { u64::from(self.total_mib) - reserve };
+        need.min(cap.max(1)) as u32
     }
 }
 
@@ -181,7 +196,7 @@ pub async fn prediction_budget(State(budget): State<Arc<MemoryBudget>>, req: Req
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(budget.max_body as u64);
-    let need = (declared.saturating_mul(PREDICTION_AMPLIFICATION) >> 20).clamp(1, u64::from(budget.total_mib)) as u32;
+    let need = budget.reservation_mib(declared);
     let Ok(permit) = budget.permits.clone().try_acquire_many_owned(need) else {
         tracing::warn!(need_mib = need, "prediction refused: the memory budget is in use");
         let mut response = ApiError::Unavailable(

@@ -948,18 +948,41 @@ async fn ended_jobs_can_be_deleted_and_expire() {
 async fn predictions_reserve_memory_and_compress_off_the_runtime() {
     use tokio::io::AsyncWriteExt;
     let app = spawn_app_with(|c| c.prediction_memory_budget_bytes = 64 << 20).await;
-    // A trickled 1 MiB body reserves the whole 64 MiB budget while it is in flight.
-    let mut slow = tokio::net::TcpStream::connect(app.addr).await.unwrap();
-    slow.write_all(b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1048576\r\n\r\n{\"trajectory\":").await.unwrap();
+    // A trickled 1 MiB body reserves the 64 MiB budget less the small requests' eighth while
+    // it is in flight: a second large request is refused, a small one is not (the attack run
+    // had 72 of 100 small predictions refused beside four heavy ones).
+    let trickle = || async {
+        let mut slow = tokio::net::TcpStream::connect(app.addr).await.unwrap();
+        slow.write_all(b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1048576\r\n\r\n{\"trajectory\":").await.unwrap();
+        slow
+    };
+    let slow = trickle().await;
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
     let small = json!({"trajectory": {"v": [1.0, 1.0], "theta": [0.0, 0.1]}});
     let r = app.post_json("/v1/predictions", &small).await;
-    assert_eq!(r.status(), 503, "the budget is spent");
+    assert_eq!(r.status(), 200, "a small prediction beside a heavy one");
+    let large = "x".repeat(600 << 10);
+    let r = app
+        .client
+        .post(app.url("/v1/predictions"))
+        .header("content-type", "application/json")
+        .body(large.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503, "the budget for large requests is spent");
     assert_eq!(r.headers()["retry-after"], "1");
     drop(slow);
     tokio::time::sleep(std::time::Duration::from_millis(300)).await;
-    let r = app.post_json("/v1/predictions", &small).await;
-    assert_eq!(r.status(), 200, "released when the request ended");
+    let r = app
+        .client
+        .post(app.url("/v1/predictions"))
+        .header("content-type", "application/json")
+        .body(large)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 422, "released when the request ended: read (and refused as not a trajectory)");
     // A large response comes gzipped (by the handler), and decodes to the prediction.
     let n = 20_000;
     let big = json!({"trajectory": {"v": vec![1.0; n], "theta": vec![0.001; n]}});

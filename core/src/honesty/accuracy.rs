@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
-use super::calibrate::{calibrate, default_fit, CalibrationOptions, CalibrationResult};
+use super::calibrate::{calibrate, default_fit, systematic_fit, CalibrationOptions, CalibrationResult};
 use super::evaluate::{length_report, window_scores, LengthReport};
 use super::windows::{cut_windows, Drive, SkipReason, WindowOptions};
 use crate::formats::{self, Format};
@@ -58,14 +58,13 @@ pub struct Variant {
     pub fit: Vec<String>,
 }
 
-/// The variants reported: the default fit (and, where it differs, the plain white-noise fit).
+/// The variants reported: the default fit (white noise per step) and the fit with the
+/// systematic terms, so the report shows where they change the honesty.
 pub fn variants() -> Vec<Variant> {
-    let white: Vec<String> = ["sigma_v", "sigma_theta", "sigma_beta"].map(String::from).to_vec();
-    let mut out = vec![Variant { name: "calibrated".into(), fit: default_fit() }];
-    if default_fit() != white {
-        out.push(Variant { name: "calibrated, white noise only".into(), fit: white });
-    }
-    out
+    vec![
+        Variant { name: "calibrated".into(), fit: default_fit() },
+        Variant { name: "calibrated, with systematic terms".into(), fit: systematic_fit() },
+    ]
 }
 
 /// The leave-one-day-out result.
