@@ -59,8 +59,9 @@ channels:
     description: |
       A `snapshot` on connect, `progress` at most every 250 ms, then one final `succeeded`,
       `failed` or `cancelled` and a normal close (1000); 1001 when the server shuts down.
-      A watcher of an ended job gets the final message at once. Messages sent to the server
-      are ignored.
+      A watcher of a job that has already ended gets only its final message, then the close.
+      The final message carries the job's `duration_s` and its mean `sample_steps_per_s`.
+      Messages sent to the server are ignored.
     parameters:
       id:
         description: The job id (from `POST /v1/jobs`).
@@ -330,7 +331,7 @@ components:
     jobSucceeded:
       name: succeeded
       title: Job succeeded
-      summary: Final; the result is at result_url.
+      summary: Final; the result is at result_url; duration_s and the mean sample_steps_per_s.
       contentType: application/json
       payload:
         allOf:

@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 /// How logs are written.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
 pub enum LogFormat {
-    /// Human-readable lines.
+    /// Human-readable text lines, coloured only when stdout is a terminal (plain in a file or pipe).
     Pretty,
     /// One JSON object per line, for log shippers.
     Json,
@@ -77,7 +77,7 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 1 << 30)]
     pub prediction_memory_budget_bytes: u64,
 
-    /// Log format.
+    /// Log format: text lines (coloured only on a terminal) or JSON.
     #[arg(long, env = "DRIFTCAST_LOG_FORMAT", value_enum, default_value = "pretty")]
     pub log_format: LogFormat,
 

@@ -84,18 +84,17 @@ impl JobEvent {
     /// The event a stored record stands for (for watchers of jobs not live in this process).
     pub fn from_record(record: &JobRecord) -> Self {
         let event = Self::at_rest(&record.id, record.status, record.runs_done, record.runs_total, record.error.clone());
-        Self { result_url: (record.status == JobStatus::Succeeded).then(|| job_url(&record.id)), ..event }
+        Self {
+            result_url: (record.status == JobStatus::Succeeded).then(|| job_url(&record.id)),
+            progress: record.progress_at_rest(),
+            ..event
+        }
     }
 }
 
 fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
     let live = state.jobs.live(&record.id).map(|l| l.events.borrow().progress);
-    let progress = live.unwrap_or(JobProgress {
-        runs_done: record.runs_done,
-        runs_total: record.runs_total,
-        sample_steps_per_s: 0.0,
-        eta_s: None,
-    });
+    let progress = live.unwrap_or_else(|| record.progress_at_rest());
     let result = if with_result { record.result.and_then(|r| RawValue::from_string(r).ok()) } else { None };
     JobView {
         links: JobLinks { this: job_url(&record.id), events: format!("{}/events", job_url(&record.id)) },
@@ -341,7 +340,8 @@ const PROGRESS_INTERVAL: Duration = Duration::from_millis(250);
 ///
 /// Sends a `snapshot` on connect, `progress` messages at most every 250 ms (with the partial
 /// Monte Carlo moments at the last step), and a final `succeeded`, `failed` or `cancelled`
-/// message, then closes normally (1000). A watcher of an ended job gets the final message at once.
+/// message (with the job's `duration_s` and mean `sample_steps_per_s`), then closes normally
+/// (1000). A watcher of a job that has already ended gets only its final message.
 #[utoipa::path(
     get,
     path = "/v1/jobs/{id}/events",

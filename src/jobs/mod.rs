@@ -107,10 +107,27 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, JobError> + S
 pub struct JobProgress {
     pub runs_done: u64,
     pub runs_total: u64,
-    /// Recent simulation speed; 0 until measured.
+    /// While the job runs, its recent simulation speed (0 until measured); once it has ended,
+    /// the mean over its duration: runs done × steps / `duration_s` (0 if it never started).
     pub sample_steps_per_s: f64,
     /// Estimated seconds to go; null until measured.
     pub eta_s: Option<f64>,
+    /// Once the job has ended: the wall-clock seconds from its first start to its end (a job
+    /// resumed after a restart counts the time the server was down); null before, and for a job
+    /// cancelled before it started.
+    pub duration_s: Option<f64>,
+}
+
+impl JobProgress {
+    /// An ended job's progress: its duration and mean speed from when it started and ended.
+    pub fn ended(runs_done: u64, runs_total: u64, steps: u64, started_at_ms: Option<i64>, ended_at_ms: i64) -> Self {
+        let duration_s = started_at_ms.map(|start| (ended_at_ms - start).max(0) as f64 / 1000.0);
+        let sample_steps_per_s = match duration_s {
+            Some(d) if d > 0.0 => (runs_done * steps) as f64 / d,
+            _ => 0.0,
+        };
+        Self { runs_done, runs_total, sample_steps_per_s, eta_s: None, duration_s }
+    }
 }
 
 /// The Monte Carlo moments at the last step so far, so a watcher sees them converge.
@@ -172,7 +189,7 @@ impl JobEvent {
             kind,
             id: id.to_owned(),
             status,
-            progress: JobProgress { runs_done, runs_total, sample_steps_per_s: 0.0, eta_s: None },
+            progress: JobProgress { runs_done, runs_total, ..JobProgress::default() },
             partial: None,
             error,
             result_url: None,
@@ -187,6 +204,10 @@ pub struct LiveJob {
     /// Set on user cancel or server shutdown: the engine stops at the next segment.
     pub halt: AtomicBool,
     pub events: watch::Sender<JobEvent>,
+    /// The job's steps, for its mean speed at the end.
+    steps: u64,
+    /// When a worker first took it up (from the store after a restart), for its duration.
+    started_at_ms: Mutex<Option<i64>>,
     /// Queued, running or ended. A worker taking the job up and a cancel of the queued job both
     /// decide under this lock, so exactly one of them wins.
     status: Mutex<JobStatus>,
@@ -203,8 +224,31 @@ impl LiveJob {
         let open = !status.is_final();
         if open {
             *status = JobStatus::Running;
+            self.started_at_ms.lock().unwrap_or_else(|p| p.into_inner()).get_or_insert_with(store::now_ms);
         }
         open
+    }
+
+    /// The event of the job's end now, with its duration and mean speed.
+    fn final_event(
+        &self,
+        status: JobStatus,
+        runs_done: u64,
+        error: Option<String>,
+        result_url: Option<String>,
+        partial: Option<PartialMoments>,
+    ) -> JobEvent {
+        let (id, runs_total) = {
+            let now = self.events.borrow();
+            (now.id.clone(), now.progress.runs_total)
+        };
+        let started = *self.started_at_ms.lock().unwrap_or_else(|p| p.into_inner());
+        JobEvent {
+            partial,
+            result_url,
+            progress: JobProgress::ended(runs_done, runs_total, self.steps, started, store::now_ms()),
+            ..JobEvent::at_rest(&id, status, runs_done, runs_total, error)
+        }
     }
 
     /// The job has ended (and the store says so): publish its final event.
@@ -218,11 +262,7 @@ impl LiveJob {
     ) -> JobEvent {
         let mut guard = self.status();
         *guard = status;
-        let (id, runs_total) = {
-            let now = self.events.borrow();
-            (now.id.clone(), now.progress.runs_total)
-        };
-        let event = JobEvent { partial, result_url, ..JobEvent::at_rest(&id, status, runs_done, runs_total, error) };
+        let event = self.final_event(status, runs_done, error, result_url, partial);
         self.events.send_replace(event.clone());
         event
     }
@@ -315,7 +355,7 @@ impl JobManager {
         }
         for (record, spec) in unfinished {
             tracing::info!(job = %record.id, runs_done = record.runs_done, "requeueing unfinished job");
-            let live = manager.register(&record.id, record.status, record.runs_done, record.runs_total);
+            let live = manager.register(&record, record.runs_done);
             let job = Queued { live, id: record.id, spec, checkpoint: record.checkpoint };
             let _ = manager.queue.try_send(job);
         }
@@ -383,12 +423,15 @@ impl JobManager {
         self.live.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    fn register(&self, id: &str, status: JobStatus, runs_done: u64, runs_total: u64) -> Arc<LiveJob> {
-        let (events, _) = watch::channel(JobEvent::at_rest(id, status, runs_done, runs_total, None));
+    fn register(&self, record: &JobRecord, runs_done: u64) -> Arc<LiveJob> {
+        let (id, status) = (&record.id, record.status);
+        let (events, _) = watch::channel(JobEvent::at_rest(id, status, runs_done, record.runs_total, None));
         let live = Arc::new(LiveJob {
             cancelled: AtomicBool::new(false),
             halt: AtomicBool::new(false),
             events,
+            steps: record.steps,
+            started_at_ms: Mutex::new(record.started_at_ms),
             status: Mutex::new(status),
         });
         self.lock_live().insert(id.to_owned(), live.clone());
@@ -457,7 +500,7 @@ impl JobManager {
         let json = serde_json::to_string(&spec)
             .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
         let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
-        let live = self.register(id, JobStatus::Queued, 0, spec.runs);
+        let live = self.register(&record, 0);
         slot.send(Queued { live, id: id.to_owned(), spec, checkpoint: None });
         Ok(record)
     }
@@ -475,13 +518,10 @@ impl JobManager {
         if *status == JobStatus::Queued {
             // Not started: end it now. A worker taking it up waits for this lock, then skips it;
             // if the store write fails, it stays queued and the worker ends it (halt is set).
-            let (runs_done, runs_total) = {
-                let now = live.events.borrow();
-                (now.progress.runs_done, now.progress.runs_total)
-            };
+            let runs_done = live.events.borrow().progress.runs_done;
             self.store.finish(id, JobStatus::Cancelled, runs_done, None, None)?;
             *status = JobStatus::Cancelled;
-            live.events.send_replace(JobEvent::at_rest(id, JobStatus::Cancelled, runs_done, runs_total, None));
+            live.events.send_replace(live.final_event(JobStatus::Cancelled, runs_done, None, None, None));
         }
         Ok(true)
     }

@@ -62,10 +62,10 @@ INSERT INTO driftcast_probe VALUES (1, 0);
 /// The database's clock in ms: leases are compared on one clock, whatever the replicas' clocks say.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
 
-const COLUMNS: &str =
-    "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, checkpoint, result, error";
-const SUMMARY_COLUMNS: &str =
-    "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, NULL::text, NULL::text, error";
+const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, \
+     checkpoint, result, error, started_at_ms";
+const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
+     NULL::text, NULL::text, error, started_at_ms";
 
 /// Engine blocks per chunk: about 5·10⁷ sample-steps (a fraction of a second of one replica),
 /// at most ~16 MB of block statistics (5 f64 per reported step per block; the reported steps
@@ -100,6 +100,7 @@ fn from_row(row: &Row) -> JobRecord {
         checkpoint: row.get(10),
         result: row.get(11),
         error: row.get(12),
+        started_at_ms: row.get(13),
     }
 }
 
@@ -407,7 +408,7 @@ impl PgStore {
         let c = self.client()?;
         let sql = format!("SELECT {SUMMARY_COLUMNS}, progress FROM jobs WHERE id = $1");
         let row = self.run(c.query_opt(&sql, &[&id]))?;
-        Ok(row.map(|r| (from_row(&r), r.get(13))))
+        Ok(row.map(|r| (from_row(&r), r.get(14))))
     }
 }
 
@@ -495,7 +496,9 @@ impl JobStore for PgStore {
     fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
         let result = self.client().and_then(|c| {
             self.run(c.execute(
-                "UPDATE jobs SET status = $2, updated_at_ms = $3 WHERE id = $1",
+                "UPDATE jobs SET status = $2, updated_at_ms = $3,
+                     started_at_ms = CASE WHEN $2 = 'running' THEN COALESCE(started_at_ms, $3) ELSE started_at_ms END
+                 WHERE id = $1",
                 &[&id, &status.as_str(), &now_ms()],
             ))
         });

@@ -239,6 +239,7 @@ impl Publisher<'_> {
                 runs_total: self.runs_total,
                 sample_steps_per_s: rate,
                 eta_s: (rate > 0.0).then(|| remaining / rate),
+                duration_s: None,
             },
             partial: *self.partial.lock().unwrap_or_else(|p| p.into_inner()),
             error: None,

@@ -256,7 +256,7 @@ impl JobManager {
             }
         }
         if acc.blocks_done >= state.blocks_total {
-            self.finish_shared(tx, id, &prepared, &acc)?;
+            self.finish_shared(tx, id, &prepared, &acc, state.started_at_ms)?;
             return Ok(true);
         }
         if acc.blocks_done == before {
@@ -287,6 +287,7 @@ impl JobManager {
         id: &str,
         prepared: &Prepared,
         acc: &McAccumulator,
+        started_at_ms: Option<i64>,
     ) -> Result<(), JobError> {
         let store = &self.shared().store;
         let (spec, engine) = (&prepared.spec, &prepared.engine);
@@ -308,6 +309,13 @@ impl JobManager {
         if let Some(url) = spec.callback_url.clone() {
             let event = JobEvent {
                 result_url: Some((self.result_url)(id)),
+                progress: JobProgress::ended(
+                    mc.runs,
+                    spec.runs,
+                    spec.steps() as u64,
+                    started_at_ms,
+                    super::store::now_ms(),
+                ),
                 ..JobEvent::at_rest(id, JobStatus::Succeeded, mc.runs, spec.runs, None)
             };
             let policy = self.callbacks.clone();
@@ -387,6 +395,7 @@ fn event_of(record: &super::JobRecord, progress: Option<&str>, result_url: fn(&s
                 runs_total: record.runs_total,
                 sample_steps_per_s: m.sample_steps_per_s,
                 eta_s: m.eta_s,
+                duration_s: None,
             },
             partial,
             error: None,
@@ -395,6 +404,7 @@ fn event_of(record: &super::JobRecord, progress: Option<&str>, result_url: fn(&s
     }
     let event = JobEvent::at_rest(&record.id, record.status, record.runs_done, record.runs_total, record.error.clone());
     JobEvent {
+        progress: record.progress_at_rest(),
         partial: if record.status.is_final() { partial } else { None },
         result_url: (record.status == JobStatus::Succeeded).then(|| result_url(&record.id)),
         ..event

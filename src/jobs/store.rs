@@ -57,6 +57,9 @@ pub struct JobRecord {
     /// Insertion order, for newest-first listing and cursors.
     pub seq: i64,
     pub created_at_ms: i64,
+    /// When a worker first took the job up (kept across restarts); none while it waits.
+    pub started_at_ms: Option<i64>,
+    /// The last change; once the job has ended, when it ended.
     pub updated_at_ms: i64,
     pub status: JobStatus,
     /// The validated request, as JSON.
@@ -79,6 +82,7 @@ impl JobRecord {
             id: id.to_owned(),
             seq,
             created_at_ms: now_ms,
+            started_at_ms: None,
             updated_at_ms: now_ms,
             status: JobStatus::Queued,
             request: request.to_owned(),
@@ -91,10 +95,26 @@ impl JobRecord {
             error: None,
         }
     }
+
+    /// Its progress as stored: for an ended job, with its duration and mean speed.
+    pub fn progress_at_rest(&self) -> super::JobProgress {
+        if self.status.is_final() {
+            super::JobProgress::ended(
+                self.runs_done,
+                self.runs_total,
+                self.steps,
+                self.started_at_ms,
+                self.updated_at_ms,
+            )
+        } else {
+            super::JobProgress { runs_done: self.runs_done, runs_total: self.runs_total, ..Default::default() }
+        }
+    }
 }
 
 /// The `user_version` of the schema this build writes; a newer one is refused.
-pub const SCHEMA_VERSION: i64 = 1;
+/// 2 added `started_at_ms` (a version-1 file gains the column on open).
+pub const SCHEMA_VERSION: i64 = 2;
 
 /// A file next to the store saying it once held a store: an emptied or missing store file is
 /// then damage (lost jobs), not a first start.
@@ -215,17 +235,18 @@ CREATE TABLE IF NOT EXISTS jobs (
     steps         INTEGER NOT NULL,
     checkpoint    TEXT,
     result        TEXT,
-    error         TEXT
+    error         TEXT,
+    started_at_ms INTEGER
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 ";
 
-const COLUMNS: &str =
-    "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, checkpoint, result, error";
+const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, \
+     checkpoint, result, error, started_at_ms";
 
 /// [`COLUMNS`] with the large ones left empty.
-const SUMMARY_COLUMNS: &str =
-    "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, NULL, NULL, error";
+const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
+     NULL, NULL, error, started_at_ms";
 
 pub(crate) fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
@@ -247,6 +268,7 @@ fn from_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<JobRecord> {
         checkpoint: row.get(10)?,
         result: row.get(11)?,
         error: row.get(12)?,
+        started_at_ms: row.get(13)?,
     })
 }
 
@@ -289,6 +311,10 @@ impl SqliteStore {
         // FULL: a checkpoint that was acknowledged survives a power cut, not only a kill -9.
         conn.pragma_update(None, "synchronous", "FULL")?;
         conn.execute_batch(SCHEMA)?;
+        // Version 1 had no start time: add the column (its jobs report no duration).
+        if conn.prepare("SELECT started_at_ms FROM jobs LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN started_at_ms INTEGER")?;
+        }
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS probe (k INTEGER PRIMARY KEY, v BLOB); INSERT OR IGNORE INTO probe VALUES (1, NULL);",
         )?;
@@ -395,7 +421,9 @@ impl SqliteStore {
 
     pub fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
         let result = self.conn().execute(
-            "UPDATE jobs SET status = ?2, updated_at_ms = ?3 WHERE id = ?1",
+            "UPDATE jobs SET status = ?2, updated_at_ms = ?3,
+                 started_at_ms = CASE WHEN ?2 = 'running' THEN COALESCE(started_at_ms, ?3) ELSE started_at_ms END
+             WHERE id = ?1",
             params![id, status.as_str(), now_ms()],
         );
         self.noted(result)?;
@@ -487,6 +515,40 @@ impl SqliteStore {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A version-1 file (no `started_at_ms`) opens, gains the column, and its jobs keep
+    /// working: an old ended job has no duration, a job started now has one.
+    #[test]
+    fn a_version_1_store_gains_the_start_time() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
+            let v1 = SCHEMA.replace(",\n    started_at_ms INTEGER", "");
+            assert_ne!(v1, SCHEMA);
+            conn.execute_batch(&v1).unwrap();
+            conn.execute(
+                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
+                 VALUES ('old', 1, 2, 'succeeded', '{}', 1, 10, 10, 5)",
+                [],
+            )
+            .unwrap();
+            conn.pragma_update(None, "user_version", 1).unwrap();
+        }
+        let store = SqliteStore::open(dir.path()).unwrap();
+        let old = store.get("old").unwrap().unwrap();
+        assert_eq!(old.started_at_ms, None);
+        assert_eq!(old.progress_at_rest().duration_s, None);
+        store.insert("new", "{}", 1, 10, 5).unwrap();
+        store.set_status("new", JobStatus::Running).unwrap();
+        let started = store.get("new").unwrap().unwrap().started_at_ms.expect("a start time");
+        // A second `running` (a resume after a restart) keeps the first start.
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        store.set_status("new", JobStatus::Running).unwrap();
+        assert_eq!(store.get("new").unwrap().unwrap().started_at_ms, Some(started));
+        store.finish("new", JobStatus::Succeeded, 10, Some("{}"), None).unwrap();
+        let done = store.get("new").unwrap().unwrap().progress_at_rest();
+        assert!(done.duration_s.is_some_and(|d| d >= 0.005), "{done:?}");
+    }
 
     #[test]
     fn jobs_survive_reopening_the_file() {

@@ -60,25 +60,51 @@ fn predict_reads_the_other_formats_and_reports_bad_input_by_line() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("sigma_v"));
 }
 
-#[test]
-fn the_log_written_to_a_pipe_has_no_colour_codes() {
+/// The first log line of `driftcast serve` with `args`, its stdout going to `stdout`.
+fn first_log_line(args: &[&str], stdout: impl FnOnce(&std::path::Path) -> std::process::Stdio) -> String {
     use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("driftcast.log");
     let mut child = Command::new(env!("CARGO_BIN_EXE_driftcast"))
-        .args(["serve", "--log-format", "pretty"])
+        .arg("serve")
+        .args(args)
         .current_dir(dir.path())
         .env("DRIFTCAST_ADDR", "127.0.0.1:0")
         .env("DRIFTCAST_DATA_DIR", dir.path())
         .env("RUST_LOG", "info")
-        .stdout(std::process::Stdio::piped())
+        .env_remove("DRIFTCAST_LOG_FORMAT")
+        .stdout(stdout(&log))
         .spawn()
         .expect("start driftcast");
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    if let Some(pipe) = child.stdout.take() {
+        BufReader::new(pipe).read_line(&mut line).unwrap();
+    } else {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while !line.contains('\n') && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            line = std::fs::read_to_string(&log).unwrap_or_default();
+        }
+    }
     let _ = child.kill();
     let _ = child.wait();
-    assert!(line.contains("driftcast listening"), "{line:?}");
-    assert!(!line.contains('\u{1b}'), "ANSI escape in a piped log: {line:?}");
+    line.lines().next().unwrap_or_default().to_owned()
+}
+
+#[test]
+fn the_log_written_to_a_pipe_or_a_file_is_plain_text_by_default() {
+    let to_file = |log: &std::path::Path| std::fs::File::create(log).unwrap().into();
+    let piped = |_: &std::path::Path| std::process::Stdio::piped();
+    for (args, line) in [
+        (&[][..], first_log_line(&[], to_file)),
+        (&[][..], first_log_line(&[], piped)),
+        (&["--log-format", "pretty"][..], first_log_line(&["--log-format", "pretty"], piped)),
+    ] {
+        assert!(line.contains("driftcast listening"), "{args:?}: {line:?}");
+        assert!(!line.contains('\u{1b}'), "ANSI escape in the log ({args:?}): {line:?}");
+        // Text, not JSON: the default is for people reading it.
+        assert!(!line.starts_with('{') && line.contains(" INFO "), "{args:?}: {line:?}");
+    }
 }
 
 #[test]

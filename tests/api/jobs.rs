@@ -109,36 +109,57 @@ async fn next_json(
     }
 }
 
+/// The sequence asyncapi.yaml and the README give: `snapshot`, `progress`…, one final message,
+/// a normal close — and a watcher of an ended job gets only the final message. Ended jobs
+/// report their duration and mean speed (runs × steps / duration) in the event and in GET.
 async fn progress_streams_over_websocket_and_a_late_watcher_gets_the_end(backend: Backend) {
     let Some(app) = spawn_app_on(backend, |_| {}).await else { return };
-    let res: Value = app.post_json("/v1/jobs", &job(400_000, 3)).await.json().await.unwrap();
+    // 1594 steps × 100 000 runs: seconds of work, so the watcher connects while it runs.
+    let body = json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"),
+        "noise": {"sigma_v": 0.01, "sigma_theta": 0.0005, "sigma_beta": 0.005},
+        "runs": 100_000, "seed": 3, "every": 100
+    });
+    let res: Value = app.post_json("/v1/jobs", &body).await.json().await.unwrap();
     let id = res["id"].as_str().unwrap().to_owned();
+    let steps = res["steps"].as_u64().unwrap();
     let ws_url = format!("ws://{}/v1/jobs/{id}/events", app.addr);
     let (mut ws, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
-    let first = next_json(&mut ws).await.unwrap();
-    assert!(matches!(first["type"].as_str(), Some("snapshot" | "succeeded")), "{first}");
-    let mut last_runs = first["runs_done"].as_u64().unwrap();
-    let mut messages = vec![first];
+    let mut messages = Vec::new();
     while let Some(msg) = next_json(&mut ws).await {
-        let runs = msg["runs_done"].as_u64().unwrap();
-        assert!(runs >= last_runs, "progress is monotone: {runs} after {last_runs}");
-        last_runs = runs;
         messages.push(msg);
     }
+    let kinds: Vec<&str> = messages.iter().map(|m| m["type"].as_str().unwrap()).collect();
+    assert_eq!(kinds.first(), Some(&"snapshot"), "{kinds:?}");
+    assert_eq!(kinds.last(), Some(&"succeeded"), "{kinds:?}");
+    assert!(kinds.len() >= 3 && kinds[1..kinds.len() - 1].iter().all(|k| *k == "progress"), "{kinds:?}");
+    let runs: Vec<u64> = messages.iter().map(|m| m["runs_done"].as_u64().unwrap()).collect();
+    assert!(runs.windows(2).all(|w| w[0] <= w[1]), "progress is monotone: {runs:?}");
+    let progress = &messages[1];
+    assert!(progress["runs_total"] == 100_000 && progress["duration_s"].is_null(), "{progress}");
     let last = messages.last().unwrap();
-    assert_eq!(last["type"], "succeeded", "{last}");
-    assert_eq!(last["runs_done"], 400_000);
+    assert_eq!(last["runs_done"], 100_000);
     assert_eq!(last["result_url"], format!("/v1/jobs/{id}"));
-    if messages.len() > 2 {
-        let progress = messages.iter().find(|m| m["type"] == "progress").unwrap();
-        assert!(progress["runs_total"] == 400_000 && progress["sample_steps_per_s"].is_number());
-    }
+    let ended_with_timing = |m: &Value| {
+        let duration = m["duration_s"].as_f64().unwrap_or_else(|| panic!("no duration: {m}"));
+        let rate = m["sample_steps_per_s"].as_f64().unwrap();
+        assert!(duration > 0.0, "{m}");
+        // The mean speed is the job's work over its duration (within the ms rounding of both).
+        let expected = (100_000 * steps) as f64 / duration;
+        assert!((rate / expected - 1.0).abs() < 1e-9, "{rate} against {expected}: {m}");
+        duration
+    };
+    let live_duration = ended_with_timing(last);
 
-    // After the end: the final message at once, then a normal close.
+    // After the end: only the final message, with the stored duration, then a normal close.
     let (mut late, _) = tokio_tungstenite::connect_async(&ws_url).await.unwrap();
     let msg = next_json(&mut late).await.unwrap();
     assert_eq!(msg["type"], "succeeded");
+    let stored_duration = ended_with_timing(&msg);
+    assert!((stored_duration - live_duration).abs() < 1.0, "{stored_duration} against {live_duration}");
     assert!(next_json(&mut late).await.is_none());
+    let job: Value = app.client.get(app.url(&format!("/v1/jobs/{id}"))).send().await.unwrap().json().await.unwrap();
+    assert_eq!(ended_with_timing(&job["progress"]), stored_duration);
     app.stop().await;
 }
 

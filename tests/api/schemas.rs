@@ -408,7 +408,8 @@ async fn job_events_speak_their_published_schema() {
                 runs_done: 4096,
                 runs_total: 10_000,
                 sample_steps_per_s: 3.1e7,
-                eta_s: Some(0.2),
+                eta_s: if failed { None } else { Some(0.2) },
+                duration_s: failed.then_some(1.3),
             },
             partial: Some(driftcast::jobs::PartialMoments {
                 step: 107,
