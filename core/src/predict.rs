@@ -598,6 +598,13 @@ pub struct Prediction {
     pub steps: usize,
     /// The reported 1-based step numbers.
     pub step: Vec<usize>,
+    /// Time (s) at the end of each reported step, from the trajectory's start; absent when the
+    /// input knows no time.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub t: Option<Vec<f64>>,
+    /// Distance travelled (m) up to the end of each reported step: the sum of the step lengths |v|
+    /// (after a known `speed_scale` correction).
+    pub distance: Vec<f64>,
     pub nominal: NominalSeries,
     pub reference: Option<ReferenceSeries>,
     pub models: BTreeMap<ModelKind, ModelSeries>,
@@ -696,9 +703,11 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         })
         .collect();
     let mut nominal = DeadReckoner::new(0.0, 0.0, config.origin.heading);
+    let mut travelled = 0.0;
     let mut out = Prediction {
         steps: n,
         step: Vec::with_capacity(reported),
+        distance: Vec::with_capacity(reported),
         nominal: NominalSeries {
             x: Vec::with_capacity(reported),
             y: Vec::with_capacity(reported),
@@ -710,12 +719,14 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     for i in 0..n {
         let (step, noise) = resolved_step(trajectory, i, &noise_model);
         nominal.push(&step);
+        travelled += step.v.abs();
         for (model, _) in &mut propagators {
             model.push(&step, &noise);
         }
         let number = i + 1;
         if is_reported(number, n, every) {
             out.step.push(number);
+            out.distance.push(travelled);
             out.nominal.x.push(nominal.x);
             out.nominal.y.push(nominal.y);
             out.nominal.heading.push(nominal.heading);
@@ -725,6 +736,7 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         }
     }
 
+    out.t = trajectory.t.as_ref().map(|t| out.step.iter().map(|&s| t[s] - t[0]).collect());
     out.reference = trajectory.reference.as_ref().map(|r| ReferenceSeries {
         x: out.step.iter().map(|&s| r.x[s]).collect(),
         y: out.step.iter().map(|&s| r.y[s]).collect(),
@@ -743,6 +755,72 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
         source: options.source,
     };
     out
+}
+
+/// The CSV of a prediction, one row per reported step, shared by `POST /v1/predictions`
+/// (`Accept: text/csv`) and `driftcast predict`. The header names carry the units:
+/// `step`, `t_s` (when the input has time), `distance_m`, the nominal pose `x_m, y_m,
+/// heading_rad`, the reference `ref_x_m, ref_y_m` (when the input has one), then per model
+/// (`exact_`, `paper_`, `linearized_`) `mean_x_m, mean_y_m, var_x_m2, var_y_m2, cov_xy_m2`
+/// (empty for the paper's model, which has none), the ellipse at the prediction's confidence
+/// `ellipse95_semi_major_m, ellipse95_semi_minor_m, ellipse95_orientation_rad` (95 for 0.95),
+/// and the localization sizes `long_radius_m, lateral_m`. Numbers are written in full
+/// (shortest round-trip form).
+pub fn write_csv(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Result<()> {
+    // The confidence in percent, to 4 decimals (0.9973 → 99_73: '.' would read as a separator).
+    let percent = (p.settings.confidence * 1e6).round() / 1e4;
+    let level = format!("ellipse{percent}").replace('.', "_");
+    let mut header = vec!["step".to_owned()];
+    if p.t.is_some() {
+        header.push("t_s".into());
+    }
+    header.extend(["distance_m", "x_m", "y_m", "heading_rad"].map(String::from));
+    if p.reference.is_some() {
+        header.extend(["ref_x_m".into(), "ref_y_m".into()]);
+    }
+    for kind in p.models.keys() {
+        let name = kind.name();
+        for col in ["mean_x_m", "mean_y_m", "var_x_m2", "var_y_m2", "cov_xy_m2"] {
+            header.push(format!("{name}_{col}"));
+        }
+        for col in ["semi_major_m", "semi_minor_m", "orientation_rad"] {
+            header.push(format!("{name}_{level}_{col}"));
+        }
+        header.extend([format!("{name}_long_radius_m"), format!("{name}_lateral_m")]);
+    }
+    writeln!(out, "{}", header.join(","))?;
+    let mut row = String::new();
+    for j in 0..p.step.len() {
+        use std::fmt::Write as _;
+        row.clear();
+        let _ = write!(row, "{}", p.step[j]);
+        if let Some(t) = &p.t {
+            let _ = write!(row, ",{}", t[j]);
+        }
+        let _ = write!(row, ",{},{},{},{}", p.distance[j], p.nominal.x[j], p.nominal.y[j], p.nominal.heading[j]);
+        if let Some(r) = &p.reference {
+            let _ = write!(row, ",{},{}", r.x[j], r.y[j]);
+        }
+        for s in p.models.values() {
+            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
+            let e = &s.ellipse;
+            let _ = write!(
+                row,
+                ",{},{},{},{},{cov},{},{},{},{},{}",
+                s.mean_x[j],
+                s.mean_y[j],
+                s.var_x[j],
+                s.var_y[j],
+                e.semi_major[j],
+                e.semi_minor[j],
+                e.orientation[j],
+                s.localization.long_radius[j],
+                s.localization.lateral[j]
+            );
+        }
+        writeln!(out, "{row}")?;
+    }
+    Ok(())
 }
 
 /// The caveats of a model list for a noise spec (shared with jobs and the stream).
@@ -780,5 +858,35 @@ mod tests {
             assert_eq!(s.cov_xy.is_some(), *kind != ModelKind::Paper);
         }
         assert!((p.nominal.heading[2] - 1.0).abs() < 1e-12);
+        assert_eq!(p.distance, vec![4.0, 8.0, 10.0]);
+        assert_eq!(p.t, None);
+    }
+
+    #[test]
+    fn the_csv_has_units_time_distance_and_a_column_per_model_quantity() {
+        let t = Trajectory {
+            v: vec![1.0, -2.0, 1.5],
+            theta: vec![0.1; 3],
+            beta: vec![0.0; 3],
+            t: Some(vec![10.0, 10.5, 11.0, 11.25]),
+            ..Default::default()
+        };
+        let options = PredictionOptions { models: vec![ModelKind::Exact, ModelKind::Paper], ..Default::default() };
+        let p = predict(&t, &options);
+        let mut csv = Vec::new();
+        write_csv(&p, &mut csv).unwrap();
+        let csv = String::from_utf8(csv).unwrap();
+        let lines: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+        let header = &lines[0];
+        assert_eq!(header[..6], ["step", "t_s", "distance_m", "x_m", "y_m", "heading_rad"]);
+        assert!(header.contains(&"exact_var_x_m2") && header.contains(&"paper_ellipse95_semi_major_m"), "{header:?}");
+        assert_eq!(lines.len(), 4);
+        assert!(lines.iter().all(|l| l.len() == header.len()));
+        let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        let last = &lines[3];
+        assert_eq!(last[column("t_s")], "1.25");
+        assert_eq!(last[column("distance_m")], "4.5");
+        assert_eq!(last[column("paper_cov_xy_m2")], "");
+        assert_eq!(last[column("exact_var_y_m2")], p.models[&ModelKind::Exact].var_y[2].to_string());
     }
 }

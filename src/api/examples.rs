@@ -20,6 +20,11 @@ macro_rules! example {
 
 example!(prediction_request, "prediction-request.json");
 example!(prediction, "prediction.json");
+
+/// The CSV answer to the same request (`Accept: text/csv`).
+pub fn prediction_csv() -> Value {
+    Value::String(include_str!("../../openapi/examples/prediction.csv").to_owned())
+}
 example!(job_request, "job-request.json");
 example!(job_accepted, "job-accepted.json");
 example!(job, "job.json");

@@ -2,7 +2,7 @@
 
 use axum::extract::State;
 use axum::http::header;
-use axum::http::HeaderMap;
+use axum::http::{HeaderMap, HeaderName, HeaderValue};
 use axum::response::{IntoResponse, Response};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -38,9 +38,24 @@ pub fn router() -> OpenApiRouter<AppState> {
     ),
     params(super::bag::BagParams),
     responses(
-        (status = 200, description = "Moments per reported step", body = Prediction,
-            example = json!(super::examples::prediction())),
+        (status = 200, description = "Moments per reported step, as JSON (the default) or, when `Accept` prefers \
+            `text/csv`, as CSV: one row per reported step, the units in the header's names (`step`, `t_s` when the \
+            input has time, `distance_m`, `x_m`, `y_m`, `heading_rad`, `ref_x_m`, `ref_y_m` when it has a reference, \
+            then per model `<model>_mean_x_m`, `_mean_y_m`, `_var_x_m2`, `_var_y_m2`, `_cov_xy_m2` (empty for the \
+            paper's model), `_ellipse95_semi_major_m`, `_ellipse95_semi_minor_m`, `_ellipse95_orientation_rad` (95: \
+            the confidence in %), `_long_radius_m`, `_lateral_m`). The CSV's `Driftcast-Settings` header holds the \
+            JSON's `settings`.",
+            content(
+                (Prediction = "application/json", example = json!(super::examples::prediction())),
+                (String = "text/csv", example = json!(super::examples::prediction_csv())),
+            ),
+            headers(
+                ("Driftcast-Settings" = String, description = "With `text/csv`: the settings used (the JSON's `settings`), as JSON"),
+                ("Vary" = String, description = "`accept` (and `accept-encoding` when compressed)"),
+            )),
         (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 406, description = "`Accept` allows neither `application/json` nor `text/csv`", body = Problem,
+            content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON, or a compressed body", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
@@ -54,9 +69,10 @@ async fn create_prediction(
     body: TrajectoryBody,
 ) -> Result<Response, ApiError> {
     let max_steps = state.config.max_steps;
+    let representation = negotiate(&headers)?;
     let gzip = super::middleware::accepts_gzip(&headers);
     // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
-    let json = tokio::task::spawn_blocking(move || -> Result<(Vec<u8>, bool), ApiError> {
+    let answer = tokio::task::spawn_blocking(move || -> Result<(Vec<u8>, bool, Option<String>), ApiError> {
         let (trajectory, options) = body.handle(max_steps, |request: PredictionRequest| {
             request.into_parts(max_steps).map_err(ApiError::InvalidField)
         })?;
@@ -69,19 +85,132 @@ async fn create_prediction(
                 format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
             ));
         }
-        let json = serde_json::to_vec(&prediction).map_err(|e| ApiError::Internal(e.to_string()))?;
+        let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
+        let (body, settings) = match representation {
+            Representation::Json => (serde_json::to_vec(&prediction).map_err(|e| internal(&e))?, None),
+            Representation::Csv => {
+                let mut csv = Vec::new();
+                crate::predict::write_csv(&prediction, &mut csv).map_err(|e| internal(&e))?;
+                (csv, Some(serde_json::to_string(&prediction.settings).map_err(|e| internal(&e))?))
+            }
+        };
         drop(prediction);
         // Compress here, on the blocking thread: the compression layer would do it on the runtime.
-        Ok(super::middleware::gzip_if_large(json, gzip))
+        let (body, compressed) = super::middleware::gzip_if_large(body, gzip);
+        Ok((body, compressed, settings))
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))??;
-    let mut response = ([(header::CONTENT_TYPE, "application/json")], json.0).into_response();
-    if json.1 {
-        response.headers_mut().insert(header::CONTENT_ENCODING, axum::http::HeaderValue::from_static("gzip"));
-        response.headers_mut().insert(header::VARY, axum::http::HeaderValue::from_static("accept-encoding"));
+    let (body, compressed, settings) = answer;
+    let mut response = ([(header::CONTENT_TYPE, representation.content_type())], body).into_response();
+    let headers = response.headers_mut();
+    if let Some(settings) = settings {
+        // serde_json writes the settings (numbers and ASCII names) as visible ASCII, which a header can hold.
+        let value = HeaderValue::from_str(&settings).map_err(|e| ApiError::Internal(e.to_string()))?;
+        headers.insert(HeaderName::from_static("driftcast-settings"), value);
+    }
+    if compressed {
+        headers.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
+        headers.insert(header::VARY, HeaderValue::from_static("accept, accept-encoding"));
+    } else {
+        headers.insert(header::VARY, HeaderValue::from_static("accept"));
     }
     Ok(response)
+}
+
+/// The representations of a prediction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Representation {
+    Json,
+    Csv,
+}
+
+impl Representation {
+    fn content_type(self) -> &'static str {
+        match self {
+            Self::Json => "application/json",
+            Self::Csv => "text/csv; charset=utf-8; header=present",
+        }
+    }
+}
+
+/// Content negotiation on `Accept` (RFC 9110 §12.5.1): each representation gets the quality of
+/// the most specific media range that matches it (`text/csv` over `text/*` over `*/*`); the
+/// higher quality wins, then the more specific match (`text/csv, */*` is CSV), then JSON (also
+/// when there is no `Accept`). Ranges that do not parse are ignored. A 406 when both qualities are 0.
+fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
+    let ranges: Vec<mime::Mime> = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .filter_map(|range| range.trim().parse().ok())
+        .collect();
+    if ranges.is_empty() {
+        return Ok(Representation::Json);
+    }
+    let quality = |target: &mime::Mime| {
+        ranges
+            .iter()
+            .filter_map(|range| {
+                let specificity = if range.type_() == mime::STAR {
+                    0
+                } else if range.type_() != target.type_() {
+                    return None;
+                } else if range.subtype() == mime::STAR {
+                    1
+                } else if range.subtype() == target.subtype() {
+                    2
+                } else {
+                    return None;
+                };
+                let q = range.get_param("q").map_or(Some(1.0), |q| q.as_str().parse::<f64>().ok())?;
+                Some((specificity, q.clamp(0.0, 1.0)))
+            })
+            .max_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
+            .map_or((0.0, 0), |(specificity, q)| (q, specificity))
+    };
+    let (json, csv) = (quality(&mime::APPLICATION_JSON), quality(&mime::TEXT_CSV));
+    if json.0 == 0.0 && csv.0 == 0.0 {
+        let asked: Vec<String> = ranges.iter().map(ToString::to_string).collect();
+        return Err(ApiError::NotAcceptable(format!(
+            "Accept: {} allows neither application/json nor text/csv",
+            asked.join(", ")
+        )));
+    }
+    let csv_first = csv.0.total_cmp(&json.0).then(csv.1.cmp(&json.1)).is_gt();
+    Ok(if csv_first { Representation::Csv } else { Representation::Json })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn negotiated(accept: &[&str]) -> Option<Representation> {
+        let mut headers = HeaderMap::new();
+        for a in accept {
+            headers.append(header::ACCEPT, HeaderValue::from_str(a).unwrap());
+        }
+        negotiate(&headers).ok()
+    }
+
+    #[test]
+    fn accept_picks_the_representation_json_by_default() {
+        use Representation::{Csv, Json};
+        assert_eq!(negotiated(&[]), Some(Json));
+        assert_eq!(negotiated(&["*/*"]), Some(Json));
+        assert_eq!(negotiated(&["text/csv"]), Some(Csv));
+        assert_eq!(negotiated(&["text/*"]), Some(Csv));
+        assert_eq!(negotiated(&["application/json;q=0.5, text/csv"]), Some(Csv));
+        assert_eq!(negotiated(&["text/csv;q=0.2", "application/json"]), Some(Json));
+        assert_eq!(negotiated(&["text/csv, */*"]), Some(Csv), "the more specific match");
+        assert_eq!(negotiated(&["text/csv, application/json"]), Some(Json), "a tie goes to JSON");
+        assert_eq!(negotiated(&["*/*;q=0.1, text/csv;q=0"]), Some(Json));
+        assert_eq!(negotiated(&["not a range"]), Some(Json));
+        assert_eq!(negotiated(&["image/png"]), None);
+        assert_eq!(negotiated(&["application/problem+json"]), None);
+        assert_eq!(negotiated(&["text/csv;q=0, application/json;q=0"]), None);
+    }
 }
 
 /// The JSON pointer (into the response) of the first non-finite number of a prediction.

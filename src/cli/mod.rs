@@ -12,7 +12,7 @@ use crate::config::ServeConfig;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{self, Format, OnBadTime, Plane};
 use crate::model::{Distribution, InputKind, ModelKind};
-use crate::predict::{self, predict, NoiseSpec, Prediction, PredictionRequest};
+use crate::predict::{self, predict, NoiseSpec, PredictionRequest};
 
 /// driftcast — exact dead-reckoning error moments.
 #[derive(Debug, Parser)]
@@ -261,6 +261,13 @@ pub struct ValidateArgs {
 
 /// `driftcast validate`: prints the Markdown table to stdout.
 pub fn run_validate(args: ValidateArgs, out: &mut impl Write) -> Result<(), String> {
+    let reports = validate_reports(&args)?;
+    write!(out, "{}", crate::validate::markdown_table(&reports)).map_err(|e| e.to_string())
+}
+
+/// What `driftcast validate` computes: one report per input (also what `docs/validation.md` is
+/// made of, `cli::validation_doc`).
+pub fn validate_reports(args: &ValidateArgs) -> Result<Vec<crate::validate::DriveReport>, String> {
     if args.runs < 2 || args.every == 0 {
         return Err("--runs must be at least 2 and --every at least 1".into());
     }
@@ -293,7 +300,7 @@ pub fn run_validate(args: ValidateArgs, out: &mut impl Write) -> Result<(), Stri
         }
         reports.push(report);
     }
-    write!(out, "{}", crate::validate::markdown_table(&reports)).map_err(|e| e.to_string())
+    Ok(reports)
 }
 
 #[derive(Debug, Args)]
@@ -312,7 +319,9 @@ pub struct HealthcheckArgs {
 /// What `predict` writes.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum OutputFormat {
-    /// One row per reported step: the nominal pose, the reference and each model's moments.
+    /// One row per reported step, the CSV of `POST /v1/predictions` with `Accept: text/csv`:
+    /// time, distance, nominal pose, reference and each model's moments and ellipse, units in
+    /// the header (README, "CSV columns").
     Csv,
     /// The response body of POST /v1/predictions.
     Json,
@@ -434,7 +443,7 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
     }
     let prediction = predict(&trajectory, &options);
     match args.output_format {
-        OutputFormat::Csv => write_csv(&prediction, out).map_err(|e| e.to_string()),
+        OutputFormat::Csv => crate::predict::write_csv(&prediction, out).map_err(|e| e.to_string()),
         OutputFormat::Json => {
             serde_json::to_writer(&mut *out, &prediction).map_err(|e| e.to_string())?;
             writeln!(out).map_err(|e| e.to_string())
@@ -459,55 +468,6 @@ fn read_summary(source: &formats::ReadReport) -> Option<String> {
         parts.push(format!("{} record(s) merged (on_bad_time merge)", source.merged_records));
     }
     (!parts.is_empty()).then(|| parts.join(", "))
-}
-
-/// One row per reported step: step, nominal pose, reference (when known), then per model its
-/// moments and ellipse.
-pub fn write_csv(p: &Prediction, out: &mut impl Write) -> std::io::Result<()> {
-    let mut header = vec!["step".to_owned(), "x".into(), "y".into(), "heading".into()];
-    if p.reference.is_some() {
-        header.extend(["ref_x".into(), "ref_y".into()]);
-    }
-    for kind in p.models.keys() {
-        for col in [
-            "mean_x",
-            "mean_y",
-            "var_x",
-            "var_y",
-            "cov_xy",
-            "semi_major",
-            "semi_minor",
-            "orientation",
-            "long_radius",
-            "lateral",
-        ] {
-            header.push(format!("{}_{col}", kind.name()));
-        }
-    }
-    writeln!(out, "{}", header.join(","))?;
-    for j in 0..p.step.len() {
-        let mut row = format!("{},{},{},{}", p.step[j], p.nominal.x[j], p.nominal.y[j], p.nominal.heading[j]);
-        if let Some(r) = &p.reference {
-            row.push_str(&format!(",{},{}", r.x[j], r.y[j]));
-        }
-        for s in p.models.values() {
-            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
-            row.push_str(&format!(
-                ",{},{},{},{},{cov},{},{},{},{},{}",
-                s.mean_x[j],
-                s.mean_y[j],
-                s.var_x[j],
-                s.var_y[j],
-                s.ellipse.semi_major[j],
-                s.ellipse.semi_minor[j],
-                s.ellipse.orientation[j],
-                s.localization.long_radius[j],
-                s.localization.lateral[j]
-            ));
-        }
-        writeln!(out, "{row}")?;
-    }
-    Ok(())
 }
 
 /// The drives and window cutting shared by `calibrate` and `evaluate`.

@@ -25,17 +25,26 @@ fn predict_prints_one_csv_row_per_reported_step_from_a_kitti_drive_folder() {
     let text = String::from_utf8(out.stdout).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(&header[..6], ["step", "x", "y", "heading", "ref_x", "ref_y"]);
-    assert!(header.contains(&"exact_var_x") && header.contains(&"paper_var_x"));
+    // KITTI OXTS has time: t_s, then the distance travelled, the pose and the reference.
+    assert_eq!(&header[..8], ["step", "t_s", "distance_m", "x_m", "y_m", "heading_rad", "ref_x_m", "ref_y_m"]);
+    assert!(header.contains(&"exact_var_x_m2") && header.contains(&"paper_var_x_m2"));
+    assert!(header.contains(&"exact_ellipse95_semi_major_m") && header.contains(&"exact_ellipse95_orientation_rad"));
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     // 108 frames → 107 steps, reported at 10, 20, …, 100 and 107.
     assert_eq!(rows.len(), 11);
     assert_eq!(rows.last().unwrap()[0], "107");
     assert!(rows.iter().all(|r| r.len() == header.len()));
-    let paper_cov = header.iter().position(|h| *h == "paper_cov_xy").unwrap();
+    let paper_cov = header.iter().position(|h| *h == "paper_cov_xy_m2").unwrap();
     assert_eq!(rows[0][paper_cov], "", "the paper's model has no covariance");
-    let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x").unwrap()].parse().unwrap();
+    let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x_m2").unwrap()].parse().unwrap();
     assert!(exact_var > 0.0 && exact_var.is_finite());
+    // Time and distance only grow; the drive lasts about 10 s at 10 Hz.
+    let numbers = |col: usize| rows.iter().map(|r| r[col].parse::<f64>().unwrap()).collect::<Vec<_>>();
+    for col in [1, 2] {
+        assert!(numbers(col).windows(2).all(|w| w[0] < w[1]), "{}", header[col]);
+    }
+    let t_end = numbers(1)[10];
+    assert!((9.0..12.0).contains(&t_end), "{t_end}");
 }
 
 #[test]
@@ -126,7 +135,7 @@ fn negative_numbers_are_values_not_flags() {
     };
     let spaced = run("-1.57");
     let header: Vec<&str> = spaced.lines().next().unwrap().split(',').collect();
-    let heading = header.iter().position(|h| *h == "heading").unwrap();
+    let heading = header.iter().position(|h| *h == "heading_rad").unwrap();
     let first_heading: f64 = spaced.lines().nth(1).unwrap().split(',').nth(heading).unwrap().parse().unwrap();
     // The drive turns by a few degrees only: the heading stays near the given start.
     assert!((first_heading + 1.57).abs() < 0.5, "{first_heading}");

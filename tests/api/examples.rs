@@ -60,6 +60,25 @@ async fn the_examples_are_a_real_drive_and_the_servers_answers() {
     assert_eq!(res.status(), 200);
     let prediction: Value = res.json().await.unwrap();
     compare("prediction.json", &prediction, &[""]);
+    let res = app
+        .client
+        .post(app.url("/v1/predictions"))
+        .header("accept", "text/csv")
+        .json(&prediction_request)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 200);
+    let csv = res.text().await.unwrap();
+    if bless() {
+        std::fs::write(path("prediction.csv"), &csv).unwrap();
+    } else {
+        let committed = std::fs::read_to_string(path("prediction.csv")).unwrap();
+        assert_eq!(
+            committed, csv,
+            "openapi/examples/prediction.csv is out of date; regenerate with DRIFTCAST_BLESS=1 cargo test --test api examples"
+        );
+    }
 
     let mut job_request = excerpt();
     job_request["runs"] = json!(10_000);
@@ -87,6 +106,8 @@ fn the_examples_are_in_the_openapi_document() {
     let op = &doc["paths"]["/v1/predictions"]["post"];
     assert_eq!(op["requestBody"]["content"]["application/json"]["example"], read("prediction-request.json"));
     assert_eq!(op["responses"]["200"]["content"]["application/json"]["example"], read("prediction.json"));
+    let csv = std::fs::read_to_string(path("prediction.csv")).unwrap();
+    assert_eq!(op["responses"]["200"]["content"]["text/csv"]["example"], Value::String(csv));
     let op = &doc["paths"]["/v1/jobs"]["post"];
     assert_eq!(op["requestBody"]["content"]["application/json"]["example"], read("job-request.json"));
     assert_eq!(op["responses"]["202"]["content"]["application/json"]["example"], read("job-accepted.json"));

@@ -199,3 +199,77 @@ async fn read_options_are_applied_and_echoed_in_the_settings() {
     assert_eq!(got["settings"]["source"], json!({"dropped_records": 0, "merged_records": 0}));
     app.stop().await;
 }
+
+/// `Accept: text/csv` answers the CSV `driftcast predict` writes for the same request, byte for
+/// byte, with the settings in a header; JSON stays the default; an `Accept` allowing neither is
+/// a 406 problem.
+#[tokio::test]
+async fn accept_text_csv_answers_the_clis_csv_with_units_and_settings() {
+    let app = spawn_app().await;
+    let file =
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/requests/kitti-2011_09_26_drive_0001.json");
+    let body: Value = serde_json::from_str(&std::fs::read_to_string(&file).unwrap()).unwrap();
+    let post = |accept: Option<&str>| {
+        let mut request = app.client.post(app.url("/v1/predictions")).json(&body);
+        if let Some(accept) = accept {
+            request = request.header("accept", accept);
+        }
+        request.send()
+    };
+
+    let res = post(Some("text/csv")).await.unwrap();
+    assert_eq!(res.status(), 200);
+    assert_eq!(res.headers()["content-type"], "text/csv; charset=utf-8; header=present");
+    assert_eq!(res.headers()["vary"], "accept");
+    let settings: Value = serde_json::from_str(res.headers()["driftcast-settings"].to_str().unwrap()).unwrap();
+    let csv = res.text().await.unwrap();
+
+    let cli = std::process::Command::new(env!("CARGO_BIN_EXE_driftcast"))
+        .args(["predict", file.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(cli.status.success(), "{}", String::from_utf8_lossy(&cli.stderr));
+    assert_eq!(String::from_utf8(cli.stdout).unwrap(), csv, "the server's CSV is the CLI's");
+
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    assert_eq!(header[..8], ["step", "t_s", "distance_m", "x_m", "y_m", "heading_rad", "ref_x_m", "ref_y_m"]);
+    for model in ["exact", "paper", "linearized"] {
+        for col in ["mean_x_m", "var_y_m2", "cov_xy_m2", "ellipse95_semi_major_m", "ellipse95_orientation_rad"] {
+            assert!(header.contains(&format!("{model}_{col}").as_str()), "{model}_{col} in {header:?}");
+        }
+    }
+
+    // The JSON default carries the same numbers and settings, and the new time and distance.
+    for accept in [None, Some("*/*"), Some("application/json, text/csv;q=0.5")] {
+        let res = post(accept).await.unwrap();
+        assert_eq!(res.status(), 200);
+        assert_eq!(res.headers()["content-type"], "application/json", "{accept:?}");
+        let json: Value = res.json().await.unwrap();
+        assert_eq!(json["settings"], settings);
+        assert_eq!(json["settings"]["source"]["format"], "kitti_oxts");
+        let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+        assert_eq!(rows.len(), json["step"].as_array().unwrap().len());
+        let last = rows.last().unwrap();
+        let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+        for (name, pointer) in [
+            ("t_s", "/t"),
+            ("distance_m", "/distance"),
+            ("x_m", "/nominal/x"),
+            ("exact_var_x_m2", "/models/exact/var_x"),
+            ("linearized_ellipse95_semi_minor_m", "/models/linearized/ellipse/semi_minor"),
+        ] {
+            let values = json.pointer(pointer).unwrap().as_array().unwrap();
+            let from_json = values.last().unwrap().as_f64().unwrap();
+            assert_eq!(last[column(name)].parse::<f64>().unwrap(), from_json, "{name}");
+        }
+    }
+
+    for accept in ["image/png", "text/csv;q=0, application/json;q=0"] {
+        let res = post(Some(accept)).await.unwrap();
+        assert_eq!(res.status(), 406, "{accept}");
+        assert_eq!(res.headers()["content-type"], "application/problem+json");
+        let problem: Value = res.json().await.unwrap();
+        assert!(problem["detail"].as_str().unwrap().contains("text/csv"), "{problem}");
+    }
+    app.stop().await;
+}
