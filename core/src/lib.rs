@@ -43,6 +43,7 @@
 //! ```
 
 pub mod compare;
+pub mod excerpt;
 pub mod formats;
 pub mod honesty;
 pub(crate) mod math;

@@ -7,6 +7,7 @@ use clap::builder::TypedValueParser as _;
 use clap::{Args, Parser, Subcommand};
 
 pub mod replay;
+pub mod validation_doc;
 
 use crate::config::ServeConfig;
 use crate::formats::json::TrajectoryInput;

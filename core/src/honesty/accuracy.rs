@@ -197,6 +197,5 @@ pub fn test_excerpt(test_data_kitti: &Path) -> Result<String, String> {
     Ok(markdown(&leave_one_day_out(&drives, &[10.0, 30.0])?))
 }
 
-/// Markers around the excerpt in `docs/accuracy.md`.
-pub const EXCERPT_START: &str = "<!-- test-excerpt:start -->\n";
-pub const EXCERPT_END: &str = "<!-- test-excerpt:end -->\n";
+/// Markers around the excerpt in `docs/accuracy.md` (the same as every generated document's).
+pub use crate::excerpt::{EXCERPT_END, EXCERPT_START};

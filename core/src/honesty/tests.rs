@@ -68,13 +68,15 @@ fn the_true_noise_is_honest_and_the_paper_sigmas_are_not() {
 
 #[test]
 fn docs_accuracy_excerpt_regenerates_from_the_shipped_drives() {
-    use super::accuracy::{test_excerpt, EXCERPT_END, EXCERPT_START};
+    use super::accuracy::test_excerpt;
     let root = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
     let doc = std::fs::read_to_string(root.join("docs/accuracy.md")).expect("docs/accuracy.md");
-    let start = doc.find(EXCERPT_START).expect("excerpt start marker") + EXCERPT_START.len();
-    let end = doc.find(EXCERPT_END).expect("excerpt end marker");
     let regenerated = test_excerpt(&root.join("tests/data/kitti-oxts")).unwrap();
-    assert_eq!(&doc[start..end], regenerated, "docs/accuracy.md is stale: rerun the command at its top");
+    assert_eq!(
+        crate::excerpt::committed(&doc).expect("excerpt markers"),
+        regenerated,
+        "docs/accuracy.md is stale: rerun the command at its top"
+    );
 }
 
 /// Drives whose odometry carries a per-drive speed scale and yaw-rate bias (different on each
