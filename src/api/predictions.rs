@@ -182,6 +182,31 @@ fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
     Ok(if csv_first { Representation::Csv } else { Representation::Json })
 }
 
+/// The JSON pointer (into the response) of the first non-finite number of a prediction.
+fn non_finite(p: &Prediction) -> Option<String> {
+    fn first(name: &str, values: &[f64]) -> Option<String> {
+        values.iter().position(|x| !x.is_finite()).map(|i| format!("{name}/{i}"))
+    }
+    let n = &p.nominal;
+    first("/nominal/x", &n.x)
+        .or_else(|| first("/nominal/y", &n.y))
+        .or_else(|| first("/nominal/heading", &n.heading))
+        .or_else(|| {
+            p.models.iter().find_map(|(kind, s)| {
+                let at = format!("/models/{}", kind.name());
+                let e = &s.ellipse;
+                first(&format!("{at}/mean_x"), &s.mean_x)
+                    .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
+                    .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
+                    .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
+                    .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
+                    .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
+                    .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
+                    .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
+            })
+        })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -211,29 +236,4 @@ mod tests {
         assert_eq!(negotiated(&["application/problem+json"]), None);
         assert_eq!(negotiated(&["text/csv;q=0, application/json;q=0"]), None);
     }
-}
-
-/// The JSON pointer (into the response) of the first non-finite number of a prediction.
-fn non_finite(p: &Prediction) -> Option<String> {
-    fn first(name: &str, values: &[f64]) -> Option<String> {
-        values.iter().position(|x| !x.is_finite()).map(|i| format!("{name}/{i}"))
-    }
-    let n = &p.nominal;
-    first("/nominal/x", &n.x)
-        .or_else(|| first("/nominal/y", &n.y))
-        .or_else(|| first("/nominal/heading", &n.heading))
-        .or_else(|| {
-            p.models.iter().find_map(|(kind, s)| {
-                let at = format!("/models/{}", kind.name());
-                let e = &s.ellipse;
-                first(&format!("{at}/mean_x"), &s.mean_x)
-                    .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
-                    .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
-                    .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
-                    .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
-                    .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
-                    .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
-                    .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
-            })
-        })
 }
