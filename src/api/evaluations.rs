@@ -31,6 +31,7 @@ pub struct EvaluationRequest {
     pub noise: NoiseSpec,
     /// Models to judge, each at most once.
     #[serde(default = "all_models")]
+    #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// Window lengths (s).
     #[serde(default = "default_lengths")]

@@ -32,7 +32,8 @@ pub fn router() -> OpenApiRouter<AppState> {
 pub struct JobView {
     pub id: String,
     pub status: JobStatus,
-    /// The RNG seed (returned even when the server chose it).
+    /// The RNG seed (returned even when the server chose it): 0 to 2⁶⁴ − 1.
+    #[schema(format = "uint64", minimum = 0, maximum = 18446744073709551615_u64)]
     pub seed: u64,
     pub runs: u64,
     pub steps: u64,

@@ -113,12 +113,38 @@ fn resources() -> OpenApiRouter<AppState> {
 
 /// The OpenAPI document the code describes (what `driftcast openapi` prints).
 pub fn openapi() -> utoipa::openapi::OpenApi {
-    resources().into_openapi()
+    with_trajectory_forms(resources().into_openapi())
+}
+
+/// The trajectory document has three forms, exactly one per request (`formats::json`): columnar
+/// (`v` and `theta`), rows (`steps`) or a file (`data`, its `format` given or detected). The
+/// derived schema lists the fields; this adds the one-of that `{}` or two forms at once fail.
+fn with_trajectory_forms(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
+    use utoipa::openapi::schema::{AllOfBuilder, ObjectBuilder, OneOfBuilder, Schema};
+    use utoipa::openapi::RefOr;
+    let Some(components) = api.components.as_mut() else { return api };
+    let Some(fields) = components.schemas.remove("TrajectoryInput") else { return api };
+    let form = |title: &str, required: &[&str]| {
+        required.iter().fold(ObjectBuilder::new().title(Some(title)), |o, name| o.required(*name)).build()
+    };
+    let forms = OneOfBuilder::new()
+        .item(form("columnar", &["v", "theta"]))
+        .item(form("rows", &["steps"]))
+        .item(form("file", &["data"]))
+        .build();
+    let schema = AllOfBuilder::new()
+        .description(Some("The JSON trajectory document: exactly one of its three forms, columnar (`v`, `theta`), rows (`steps`) or a file (`data`)."))
+        .item(fields)
+        .item(Schema::OneOf(forms))
+        .build();
+    components.schemas.insert("TrajectoryInput".to_owned(), RefOr::T(Schema::AllOf(schema)));
+    api
 }
 
 /// The whole application: routes, docs and middleware.
 pub fn app(state: AppState) -> Router {
     let (routes, api) = resources().split_for_parts();
+    let api = with_trajectory_forms(api);
     let body_limit = state.config.max_body_bytes;
     let config = state.config.clone();
     let timeout = std::time::Duration::from_secs(config.request_timeout_s.max(1));

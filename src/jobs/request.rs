@@ -39,8 +39,10 @@ pub struct JobRequest {
     #[serde(default = "default_runs")]
     #[schema(minimum = 2, example = 10000)]
     pub runs: u64,
-    /// RNG seed; chosen and returned when absent. The same seed gives the same bits.
+    /// RNG seed, any 64-bit unsigned integer (0 to 2⁶⁴ − 1); chosen and returned when absent.
+    /// The same seed gives the same bits.
     #[serde(default)]
+    #[schema(format = "uint64", minimum = 0, maximum = 18446744073709551615_u64)]
     pub seed: Option<u64>,
     /// Also feed each run's noisy measurements to the models (input "measured", docs/math.md §4) and
     /// report the mean over runs of their predictions.

@@ -464,3 +464,46 @@ async fn fleet_events_speak_their_published_schema() {
     s.assert_valid(&json!({"$ref": "#/components/schemas/VehicleList"}), &list, "GET /v1/vehicles");
     app.stop().await;
 }
+
+/// The published request schemas refuse what the server refuses and take what it takes: the
+/// trajectory is exactly one of its three forms (issue 14: `"trajectory": {}` was valid by the
+/// schema), and a seed is any u64 (the schema said int64).
+#[tokio::test]
+async fn the_trajectory_and_seed_schemas_say_what_the_server_does() {
+    let s = Schemas::new();
+    let app = crate::helpers::spawn_app().await;
+    let trajectory = json!({"$ref": "#/components/schemas/TrajectoryInput"});
+    for (instance, accepted) in [
+        (json!({}), false),
+        (json!({"beta": [0.0]}), false),
+        (json!({"v": [1.0]}), false),
+        (json!({"v": [1.0], "theta": [0.0], "steps": [{"v": 1.0, "theta": 0.0}]}), false),
+        (json!({"v": [1.0], "theta": [0.0], "data": "0 0 0 0 0 0 0 1\n"}), false),
+        (json!({"v": [1.0], "theta": [0.0]}), true),
+        (json!({"steps": [{"v": 1.0, "theta": 0.0}]}), true),
+    ] {
+        if accepted {
+            s.assert_valid(&trajectory, &instance, "trajectory");
+        } else {
+            s.assert_invalid(&trajectory, &instance, "trajectory");
+        }
+        let res = app.post_json("/v1/predictions", &json!({"trajectory": instance})).await;
+        assert_eq!(res.status().is_success(), accepted, "{instance}: {}", res.text().await.unwrap());
+    }
+
+    let seed = &s.openapi["components"]["schemas"]["JobRequest"]["properties"]["seed"];
+    assert_eq!(seed["maximum"], json!(u64::MAX), "{seed}");
+    assert_eq!(seed["format"], "uint64", "{seed}");
+    let job = |seed: &str| format!(r#"{{"trajectory": {{"v": [1, 1], "theta": [0, 0]}}, "runs": 10, "seed": {seed}}}"#);
+    let post = |body: String| {
+        app.client.post(app.url("/v1/jobs")).header("content-type", "application/json").body(body).send()
+    };
+    let res = post(job(&u64::MAX.to_string())).await.unwrap();
+    assert_eq!(res.status(), 202);
+    assert_eq!(res.json::<Value>().await.unwrap()["seed"], json!(u64::MAX));
+    let res = post(job("18446744073709551616")).await.unwrap();
+    assert!(res.status().is_client_error(), "{}", res.status());
+    let problem: Value = res.json().await.unwrap();
+    assert!(problem.to_string().contains("/seed"), "{problem}");
+    app.stop().await;
+}
