@@ -25,17 +25,26 @@ fn predict_prints_one_csv_row_per_reported_step_from_a_kitti_drive_folder() {
     let text = String::from_utf8(out.stdout).unwrap();
     let mut lines = text.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(&header[..6], ["step", "x", "y", "heading", "ref_x", "ref_y"]);
-    assert!(header.contains(&"exact_var_x") && header.contains(&"paper_var_x"));
+    // KITTI OXTS has time: t_s, then the distance travelled, the pose and the reference.
+    assert_eq!(&header[..8], ["step", "t_s", "distance_m", "x_m", "y_m", "heading_rad", "ref_x_m", "ref_y_m"]);
+    assert!(header.contains(&"exact_var_x_m2") && header.contains(&"paper_var_x_m2"));
+    assert!(header.contains(&"exact_ellipse95_semi_major_m") && header.contains(&"exact_ellipse95_orientation_rad"));
     let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
     // 108 frames → 107 steps, reported at 10, 20, …, 100 and 107.
     assert_eq!(rows.len(), 11);
     assert_eq!(rows.last().unwrap()[0], "107");
     assert!(rows.iter().all(|r| r.len() == header.len()));
-    let paper_cov = header.iter().position(|h| *h == "paper_cov_xy").unwrap();
+    let paper_cov = header.iter().position(|h| *h == "paper_cov_xy_m2").unwrap();
     assert_eq!(rows[0][paper_cov], "", "the paper's model has no covariance");
-    let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x").unwrap()].parse().unwrap();
+    let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x_m2").unwrap()].parse().unwrap();
     assert!(exact_var > 0.0 && exact_var.is_finite());
+    // Time and distance only grow; the drive lasts about 10 s at 10 Hz.
+    let numbers = |col: usize| rows.iter().map(|r| r[col].parse::<f64>().unwrap()).collect::<Vec<_>>();
+    for col in [1, 2] {
+        assert!(numbers(col).windows(2).all(|w| w[0] < w[1]), "{}", header[col]);
+    }
+    let t_end = numbers(1)[10];
+    assert!((9.0..12.0).contains(&t_end), "{t_end}");
 }
 
 #[test]
@@ -60,25 +69,51 @@ fn predict_reads_the_other_formats_and_reports_bad_input_by_line() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("sigma_v"));
 }
 
-#[test]
-fn the_log_written_to_a_pipe_has_no_colour_codes() {
+/// The first log line of `driftcast serve` with `args`, its stdout going to `stdout`.
+fn first_log_line(args: &[&str], stdout: impl FnOnce(&std::path::Path) -> std::process::Stdio) -> String {
     use std::io::{BufRead, BufReader};
     let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("driftcast.log");
     let mut child = Command::new(env!("CARGO_BIN_EXE_driftcast"))
-        .args(["serve", "--log-format", "pretty"])
+        .arg("serve")
+        .args(args)
         .current_dir(dir.path())
         .env("DRIFTCAST_ADDR", "127.0.0.1:0")
         .env("DRIFTCAST_DATA_DIR", dir.path())
         .env("RUST_LOG", "info")
-        .stdout(std::process::Stdio::piped())
+        .env_remove("DRIFTCAST_LOG_FORMAT")
+        .stdout(stdout(&log))
         .spawn()
         .expect("start driftcast");
     let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+    if let Some(pipe) = child.stdout.take() {
+        BufReader::new(pipe).read_line(&mut line).unwrap();
+    } else {
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+        while !line.contains('\n') && std::time::Instant::now() < deadline {
+            std::thread::sleep(std::time::Duration::from_millis(50));
+            line = std::fs::read_to_string(&log).unwrap_or_default();
+        }
+    }
     let _ = child.kill();
     let _ = child.wait();
-    assert!(line.contains("driftcast listening"), "{line:?}");
-    assert!(!line.contains('\u{1b}'), "ANSI escape in a piped log: {line:?}");
+    line.lines().next().unwrap_or_default().to_owned()
+}
+
+#[test]
+fn the_log_written_to_a_pipe_or_a_file_is_plain_text_by_default() {
+    let to_file = |log: &std::path::Path| std::fs::File::create(log).unwrap().into();
+    let piped = |_: &std::path::Path| std::process::Stdio::piped();
+    for (args, line) in [
+        (&[][..], first_log_line(&[], to_file)),
+        (&[][..], first_log_line(&[], piped)),
+        (&["--log-format", "pretty"][..], first_log_line(&["--log-format", "pretty"], piped)),
+    ] {
+        assert!(line.contains("driftcast listening"), "{args:?}: {line:?}");
+        assert!(!line.contains('\u{1b}'), "ANSI escape in the log ({args:?}): {line:?}");
+        // Text, not JSON: the default is for people reading it.
+        assert!(!line.starts_with('{') && line.contains(" INFO "), "{args:?}: {line:?}");
+    }
 }
 
 #[test]
@@ -100,7 +135,7 @@ fn negative_numbers_are_values_not_flags() {
     };
     let spaced = run("-1.57");
     let header: Vec<&str> = spaced.lines().next().unwrap().split(',').collect();
-    let heading = header.iter().position(|h| *h == "heading").unwrap();
+    let heading = header.iter().position(|h| *h == "heading_rad").unwrap();
     let first_heading: f64 = spaced.lines().nth(1).unwrap().split(',').nth(heading).unwrap().parse().unwrap();
     // The drive turns by a few degrees only: the heading stays near the given start.
     assert!((first_heading + 1.57).abs() < 0.5, "{first_heading}");
@@ -336,4 +371,21 @@ fn every_option_has_help_and_each_command_ends_with_examples() {
         assert!((2..=3).contains(&tail.len()), "{command}: {tail:?}");
         assert!(tail.iter().all(|l| l.trim_start().starts_with("driftcast ")), "{command}: {tail:?}");
     }
+}
+
+/// docs/validation.md is what its first line's command writes: its test excerpt, regenerated
+/// here from the drive in tests/data through the same `driftcast validate` command lines, is
+/// the committed one, byte for byte.
+#[test]
+fn docs_validation_excerpt_regenerates_from_the_shipped_drive() {
+    use driftcast::cli::validation_doc::{test_excerpt, COMMAND};
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+    let doc = std::fs::read_to_string(root.join("docs/validation.md")).unwrap();
+    assert!(doc.starts_with(&format!("<!-- Generated by: {COMMAND} -->\n")), "the command is the first line");
+    let regenerated = test_excerpt(&root.join("tests/data/kitti-oxts")).unwrap();
+    assert_eq!(
+        driftcast::excerpt::committed(&doc).expect("excerpt markers"),
+        regenerated,
+        "docs/validation.md is stale: rerun the command at its top"
+    );
 }
