@@ -467,14 +467,18 @@ await check('a running Monte Carlo job draws its partial moments live, before it
   await page.waitForFunction((b) => window.driftcast.predictions > b, before, { timeout: 60000 });
   await page.fill('#runs', '1000000');
   await page.fill('#seed', '3');
+  const previous = await page.evaluate(() => window.driftcast.lastJob?.id);
   const t0 = Date.now();
   await page.click('#launch');
-  await page.waitForFunction(() => (document.getElementById('chart-mc-live')._uplot?.data[0].length ?? 0) >= 3, null, { timeout: 120000 });
-  const firstMs = Date.now() - t0;
-  const live = await page.evaluate(() => {
+  // The new job's chart only, read in the same poll that sees it (the previous job's chart
+  // may still hold points until the launch clears it).
+  const handle = await page.waitForFunction((prev) => {
     const u = document.getElementById('chart-mc-live')._uplot;
+    if (window.driftcast.lastJob?.id === prev || !u || u.data[0].length < 3) return null;
     return { labels: u.series.map((s) => s.label), data: u.data, distr: u.scales.y.distr, text: document.getElementById('mc-progress-text').textContent };
-  });
+  }, previous, { timeout: 120000 });
+  const firstMs = Date.now() - t0;
+  const live = await handle.jsonValue();
   assert(!/^Done/.test(live.text), `the job ended before the check: ${live.text}`);
   const jobId = await page.evaluate(() => window.driftcast.lastJob.id);
   const status = (await api(`/v1/jobs/${jobId}`)).body.status;
