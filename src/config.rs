@@ -132,6 +132,13 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_STREAM_SESSION_TTL_S", default_value_t = 600)]
     pub stream_session_ttl_s: u64,
 
+    /// WebSocket streams with `--database-url`: how often each replica checkpoints its changed
+    /// vehicle sessions to PostgreSQL, in milliseconds; a logger keeps what it sent since the
+    /// last `checkpointed` message (docs/deploy.md, "Vehicle sessions").
+    #[arg(long, env = "DRIFTCAST_STREAM_CHECKPOINT_MS", default_value_t = 500,
+          value_parser = clap::value_parser!(u64).range(10..=60_000))]
+    pub stream_checkpoint_ms: u64,
+
     /// WebSocket streams: outgoing messages queued per connection.
     #[arg(long, env = "DRIFTCAST_STREAM_QUEUE_CAPACITY", default_value_t = 256)]
     pub stream_queue_capacity: usize,

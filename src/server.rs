@@ -13,6 +13,7 @@ use tokio::net::TcpListener;
 use crate::api::{app, AppState};
 use crate::config::ServeConfig;
 use crate::jobs::{CallbackPolicy, JobManager, PgStore, SqliteStore, StoreBackend};
+use crate::stream::shared::SharedSessions;
 
 mod admission;
 
@@ -27,10 +28,13 @@ pub async fn run(
 ) -> std::io::Result<()> {
     config.api_keys = config.load_api_keys()?;
     let drain_budget = drain_budget(config.shutdown_deadline_s);
+    let mut shared_sessions = None;
     let backend = match config.database_url.clone() {
         Some(url) if url.starts_with("postgres://") || url.starts_with("postgresql://") => {
             let store = PgStore::connect(&url, Duration::from_secs(30)).await.map_err(std::io::Error::other)?;
             tracing::info!("jobs shared through PostgreSQL");
+            let sessions = SharedSessions::new(store.pool(), Duration::from_secs(config.stream_session_ttl_s));
+            shared_sessions = Some(sessions);
             StoreBackend::Postgres { store, lease: Duration::from_millis(config.job_lease_ms) }
         }
         Some(_) => {
@@ -62,7 +66,7 @@ pub async fn run(
     if config.job_retention_s > 0 {
         jobs.start_retention(Duration::from_secs(config.job_retention_s));
     }
-    let state = AppState::new(config, jobs);
+    let state = AppState::new(config, jobs, shared_sessions);
     let router = app(state.clone());
     let drain_state = state.clone();
     let (began, mut began_rx) = watch::channel(None::<Instant>);

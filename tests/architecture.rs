@@ -17,7 +17,7 @@ const EDGE: [(&str, &[&str]); 9] = [
     ("stream", &["telemetry"]),
     ("jobs", &["telemetry"]),
     ("api", &["config", "jobs", "stream", "telemetry"]),
-    ("server", &["api", "config", "jobs", "telemetry"]),
+    ("server", &["api", "config", "jobs", "stream", "telemetry"]),
     ("cli", &["config", "server", "stream", "telemetry"]),
     ("lib", &[]),
     ("main", &[]),

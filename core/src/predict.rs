@@ -255,7 +255,7 @@ impl LocalizationSpec {
 }
 
 /// A diagnostic level of a localization size (Autoware's OK / WARN / ERROR).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 #[serde(rename_all = "snake_case")]
 pub enum DiagnosticLevel {
@@ -275,7 +275,7 @@ impl From<Level> for DiagnosticLevel {
 }
 
 /// The localization sizes of one model at one step (stream moments, fleet view).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct LocalizationMoments {
     /// Standard deviations the sizes are taken at.

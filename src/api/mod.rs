@@ -48,9 +48,10 @@ pub struct AppState {
 }
 
 impl AppState {
-    pub fn new(config: ServeConfig, jobs: Arc<JobManager>) -> Self {
+    /// `shared` holds the vehicle sessions in PostgreSQL, for replicas behind a gateway.
+    pub fn new(config: ServeConfig, jobs: Arc<JobManager>, shared: Option<crate::stream::shared::SharedSessions>) -> Self {
         Self {
-            stream: stream::StreamState::new(&config),
+            stream: stream::StreamState::new(&config, shared),
             config: Arc::new(config),
             jobs,
             draining: Arc::new(AtomicBool::new(false)),

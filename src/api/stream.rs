@@ -11,9 +11,11 @@ use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use axum::extract::ws::{CloseFrame, Utf8Bytes};
-use axum::extract::State;
+use axum::extract::rejection::QueryRejection;
+use axum::extract::{Query, State};
 use axum::response::Response;
-use tokio::sync::oneshot;
+use serde::Deserialize;
+use tokio::sync::{oneshot, watch};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
@@ -24,25 +26,36 @@ use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::config::ServeConfig;
 use crate::stream::protocol::{ClientSeed, ErrorMessage, Parsed, StartMessage, StartedMessage};
-use crate::stream::registry::{lock, ClaimError, SharedSession};
+use crate::stream::protocol::CheckpointedMessage;
+use crate::stream::registry::{lock, Claim, ClaimError, SharedSession};
+use crate::stream::shared::{SharedClaim, SharedSessions};
 use crate::stream::{ClientMessage, ServerMessage, SessionConfig, SessionRegistry};
 
 /// The stream's share of the application state.
 #[derive(Clone)]
 pub struct StreamState {
     pub registry: Arc<SessionRegistry>,
+    /// Sessions shared with the other replicas (`--database-url`), checkpointed by a sync task.
+    shared: Option<SharedSessions>,
     sweeper_started: Arc<AtomicBool>,
     /// Heavy stream messages handled at once (one per core).
     heavy: Arc<tokio::sync::Semaphore>,
 }
 
 impl StreamState {
-    pub fn new(config: &ServeConfig) -> Self {
+    pub fn new(config: &ServeConfig, shared: Option<SharedSessions>) -> Self {
+        let registry =
+            Arc::new(SessionRegistry::new(config.stream_max_sessions, Duration::from_secs(config.stream_session_ttl_s)));
+        if let Some(store) = &shared {
+            crate::stream::shared::spawn_sync(
+                registry.clone(),
+                store.clone(),
+                Duration::from_millis(config.stream_checkpoint_ms),
+            );
+        }
         Self {
-            registry: Arc::new(SessionRegistry::new(
-                config.stream_max_sessions,
-                Duration::from_secs(config.stream_session_ttl_s),
-            )),
+            registry,
+            shared,
             sweeper_started: Arc::new(AtomicBool::new(false)),
             heavy: Arc::new(tokio::sync::Semaphore::new(std::thread::available_parallelism().map_or(2, |n| n.get()))),
         }
@@ -92,14 +105,26 @@ pub(super) fn unix_ms() -> u64 {
     get,
     path = "/v1/stream",
     tag = "stream",
+    params(StreamParams),
     responses(
         (status = 101, description = "Switching to the WebSocket protocol"),
+        (status = 400, description = "Bad query parameter (unknown, or an invalid `vehicle_id`)", body = Problem,
+            content_type = "application/problem+json"),
         (status = 426, description = "Not a WebSocket upgrade request", body = Problem, content_type = "application/problem+json"),
         (status = 503, description = "The server holds its maximum of WebSockets (`--max-sockets`); retry after Retry-After",
             body = Problem, content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
-async fn open_stream(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) -> Response {
+async fn open_stream(
+    State(state): State<AppState>,
+    params: Result<Query<StreamParams>, QueryRejection>,
+    WsUpgrade(ws): WsUpgrade,
+) -> Result<Response, ApiError> {
+    let Query(params) = params.map_err(|e| super::extract::query_problem(&e, &["vehicle_id"]))?;
+    if let Some(id) = &params.vehicle_id {
+        crate::stream::session::validate_vehicle_id(id)
+            .map_err(|e| ApiError::BadQuery(crate::formats::json::FieldError::new("/vehicle_id", e.message)))?;
+    }
     let config = state.config.clone();
     state.stream.start_sweeper(Duration::from_secs(config.stream_session_ttl_s));
     let registry = state.stream.registry.clone();
@@ -109,10 +134,25 @@ async fn open_stream(State(state): State<AppState>, WsUpgrade(ws): WsUpgrade) ->
         config: config.clone(),
         vehicle: None,
         takeover: None,
+        durable: None,
+        shared: state.stream.shared.clone(),
         out: Vec::new(),
         heavy: state.stream.heavy.clone(),
+        taken_over: false,
+        routed_as: params.vehicle_id,
     };
-    super::ws::upgrade(ws, &state.sockets, &config, config.stream_max_message_bytes, connection)
+    Ok(super::ws::upgrade(ws, &state.sockets, &config, config.stream_max_message_bytes, connection))
+}
+
+/// The query of `GET /v1/stream`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct StreamParams {
+    /// The vehicle this connection will start, for a gateway that routes each vehicle to one
+    /// replica by it (deploy/nginx.conf hashes on it). When given, the `start` message's
+    /// `vehicle_id` must equal it.
+    pub vehicle_id: Option<String>,
 }
 
 fn close_frame(code: u16, reason: &str) -> CloseFrame {
@@ -127,10 +167,17 @@ struct Connection {
     vehicle: Option<(String, SharedSession)>,
     /// Fires when a newer connection takes the vehicle over.
     takeover: Option<oneshot::Receiver<()>>,
+    /// The session's last durable seq (shared store only), announced as `checkpointed`.
+    durable: Option<watch::Receiver<u64>>,
+    shared: Option<SharedSessions>,
     /// Replies of the message being handled (reused).
     out: Vec<ServerMessage>,
     /// Permits for heavy messages, shared by every connection.
     heavy: Arc<tokio::sync::Semaphore>,
+    /// Set by `ready` when a newer connection took the vehicle over.
+    taken_over: bool,
+    /// The `vehicle_id` query parameter: the vehicle the gateway routed this connection for.
+    routed_as: Option<String>,
 }
 
 /// Messages larger than this are handled off the async workers.
@@ -150,20 +197,42 @@ fn off_runtime<T>(f: impl FnOnce() -> T) -> T {
 enum Then {
     Continue,
     Close(CloseFrame),
+    /// A `start` to claim in the shared store (an await, so outside the message's lock).
+    Claim(Box<(StartMessage, SessionConfig)>),
 }
 
 impl Handler for Connection {
     async fn ready(&mut self) {
-        match self.takeover.as_mut() {
-            // A dropped sender (the session is gone) ends the connection's claim all the same.
-            Some(rx) => {
-                let _ = rx.await;
+        let takeover = async {
+            match self.takeover.as_mut() {
+                // A dropped sender (the session is gone) ends the connection's claim all the same.
+                Some(rx) => {
+                    let _ = rx.await;
+                }
+                None => pending().await,
             }
-            None => pending().await,
+        };
+        let durable = async {
+            match self.durable.as_mut() {
+                Some(rx) => {
+                    if rx.changed().await.is_err() {
+                        pending::<()>().await; // the session is gone: the takeover says so
+                    }
+                }
+                None => pending().await,
+            }
+        };
+        tokio::select! {
+            () = takeover => self.taken_over = true,
+            () = durable => {}
         }
     }
 
-    async fn wake(&mut self, _out: &mut Outbox) -> Flow {
+    async fn wake(&mut self, out: &mut Outbox) -> Flow {
+        if !self.taken_over {
+            let seq = self.durable.as_mut().map_or(0, |rx| *rx.borrow_and_update());
+            return out.send(ServerMessage::Checkpointed(CheckpointedMessage { seq }).to_json()).await;
+        }
         // The newer connection owns the session now; do not release it.
         self.vehicle = None;
         Err(End::close(super::ws::TAKEN_OVER, "taken over by a newer connection for this vehicle"))
@@ -178,6 +247,10 @@ impl Handler for Connection {
         } else {
             self.handle_text(&text)
         };
+        let then = match then {
+            Then::Claim(start) => self.claim_shared(*start).await,
+            other => other,
+        };
         // Replies first, then the close (if any) behind them.
         let replies = std::mem::take(&mut self.out);
         for reply in &replies {
@@ -186,7 +259,7 @@ impl Handler for Connection {
         self.out = replies;
         self.out.clear();
         match then {
-            Then::Continue => Ok(()),
+            Then::Continue | Then::Claim(_) => Ok(()),
             Then::Close(frame) => Err(End::Close(frame)),
         }
     }
@@ -283,36 +356,98 @@ impl Connection {
         }
         let config =
             SessionConfig::from_start(&start).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
-        match self.registry.claim(&start.vehicle_id, config, self.id, now) {
-            Ok(claim) => {
-                let s = lock(&claim.session);
-                self.out.push(ServerMessage::Started(StartedMessage {
-                    session: s.id().to_owned(),
-                    vehicle_id: start.vehicle_id.clone(),
-                    seq: s.last_seq(),
-                    resumed: claim.resumed,
-                }));
-                drop(s);
-                self.takeover = Some(claim.takeover);
-                self.vehicle = Some((start.vehicle_id, claim.session));
-                Ok(Then::Continue)
-            }
-            Err(ClaimError::ConfigMismatch) => Err(ErrorMessage::new(
-                "config_mismatch",
-                "",
-                "this vehicle has a session with a different configuration; resume it with the \
-                 same start fields, or use another vehicle_id",
-            )
-            .into()),
-            Err(ClaimError::Full { max }) => Err(Refusal::Close(Box::new((
-                ErrorMessage::new(
-                    "too_many_sessions",
-                    "",
-                    format!("the server holds its maximum of {max} sessions; try again later"),
+        if let Some(routed) = self.routed_as.as_deref().filter(|r| *r != start.vehicle_id) {
+            return Err(ErrorMessage::new(
+                "invalid_field",
+                "/vehicle_id",
+                format!(
+                    "the connection was opened for vehicle {routed:?} (its vehicle_id query parameter, which the \
+                     gateway routes by); start that vehicle, or reconnect with this one's id"
                 ),
-                close_frame(close_code::AGAIN, "too many sessions; try again later"),
-            )))),
+            )
+            .into());
         }
+        if self.shared.is_some() {
+            self.registry.has_room(&start.vehicle_id).map_err(refusal)?;
+            return Ok(Then::Claim(Box::new((start, config))));
+        }
+        let claim = self.registry.claim(&start.vehicle_id, config, self.id, now).map_err(refusal)?;
+        self.started(start.vehicle_id, claim);
+        Ok(Then::Continue)
+    }
+
+    /// Claim the vehicle in the shared store, then take its session (`stream/shared.rs`).
+    async fn claim_shared(&mut self, (start, config): (StartMessage, SessionConfig)) -> Then {
+        let Some(store) = self.shared.clone() else { return Then::Continue };
+        let vehicle_id = start.vehicle_id;
+        let claimed = store.claim(&vehicle_id, &config.fingerprint(), &self.registry.new_session_id()).await;
+        let result = match claimed {
+            Ok(SharedClaim::ConfigMismatch) => Err(refusal(ClaimError::ConfigMismatch)),
+            Ok(SharedClaim::Claimed { generation, previous }) => {
+                let ours = previous.as_ref().is_some_and(|p| p.owner == store.replica());
+                self.registry
+                    .claim_shared(&vehicle_id, config, self.id, unix_ms(), generation, previous, ours)
+                    .map_err(refusal)
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, vehicle_id, "cannot claim the vehicle in the shared store");
+                Err(Refusal::Close(Box::new((
+                    ErrorMessage::new("store_unavailable", "", "the shared session store cannot be reached; reconnect"),
+                    close_frame(close_code::AGAIN, "the shared session store cannot be reached; reconnect"),
+                ))))
+            }
+        };
+        match result {
+            Ok(claim) => {
+                self.started(vehicle_id, claim);
+                Then::Continue
+            }
+            Err(Refusal::Reply(e)) => {
+                self.out.push(ServerMessage::Error(e));
+                Then::Continue
+            }
+            Err(Refusal::Close(refused)) => {
+                let (e, frame) = *refused;
+                self.out.push(ServerMessage::Error(e));
+                Then::Close(frame)
+            }
+        }
+    }
+
+    /// The session is this connection's: say so.
+    fn started(&mut self, vehicle_id: String, claim: Claim) {
+        let s = lock(&claim.session);
+        self.out.push(ServerMessage::Started(StartedMessage {
+            session: s.id().to_owned(),
+            vehicle_id: vehicle_id.clone(),
+            seq: s.last_seq(),
+            resumed: claim.resumed,
+        }));
+        drop(s);
+        self.takeover = Some(claim.takeover);
+        self.durable = self.shared.is_some().then_some(claim.durable);
+        self.vehicle = Some((vehicle_id, claim.session));
+    }
+}
+
+/// A claim's refusal as the client hears it.
+fn refusal(e: ClaimError) -> Refusal {
+    match e {
+        ClaimError::ConfigMismatch => ErrorMessage::new(
+            "config_mismatch",
+            "",
+            "this vehicle has a session with a different configuration; resume it with the \
+             same start fields, or use another vehicle_id",
+        )
+        .into(),
+        ClaimError::Full { max } => Refusal::Close(Box::new((
+            ErrorMessage::new("too_many_sessions", "", format!("the server holds its maximum of {max} sessions; try again later")),
+            close_frame(close_code::AGAIN, "too many sessions; try again later"),
+        ))),
+        ClaimError::Restore(why) => Refusal::Close(Box::new((
+            ErrorMessage::new("store_unavailable", "", why),
+            close_frame(close_code::ERROR, "the vehicle's stored session cannot be restored"),
+        ))),
     }
 }
 

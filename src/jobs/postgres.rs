@@ -57,7 +57,26 @@ CREATE TABLE job_chunks (
 CREATE INDEX job_chunks_open ON job_chunks(state, lease_until_ms);
 CREATE TABLE driftcast_probe (k INTEGER PRIMARY KEY, at_ms BIGINT NOT NULL);
 INSERT INTO driftcast_probe VALUES (1, 0);
-"];
+", STREAM_SESSIONS];
+
+/// Migration 2: the vehicle sessions the replicas share (`src/stream/shared.rs` reads and writes
+/// them; the schema of the whole database lives here, in one list).
+const STREAM_SESSIONS: &str = "
+CREATE TABLE stream_sessions (
+    vehicle_id   TEXT PRIMARY KEY,
+    session      TEXT NOT NULL,
+    fingerprint  TEXT NOT NULL,
+    owner        TEXT NOT NULL,
+    generation   BIGINT NOT NULL,
+    last_seq     BIGINT NOT NULL DEFAULT 0,
+    state        BYTEA,
+    view         TEXT,
+    detached     BOOLEAN NOT NULL DEFAULT FALSE,
+    heartbeat_ms BIGINT NOT NULL,
+    updated_ms   BIGINT NOT NULL
+);
+CREATE INDEX stream_sessions_owner ON stream_sessions(owner);
+";
 
 /// The database's clock in ms: leases are compared on one clock, whatever the replicas' clocks say.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
@@ -182,6 +201,11 @@ impl PgStore {
         migrate(&mut client).await?;
         drop(client);
         Ok(Self { pool, rt: Handle::current(), write_failure: std::sync::Mutex::new(None) })
+    }
+
+    /// The connection pool, which the shared vehicle sessions use as well (`stream/shared.rs`).
+    pub fn pool(&self) -> Pool {
+        self.pool.clone()
     }
 
     /// Run one future to its end from a blocking thread.

@@ -23,6 +23,7 @@
 pub mod protocol;
 pub mod registry;
 pub mod session;
+pub mod shared;
 
 pub use protocol::{ClientMessage, ServerMessage};
 pub use registry::{FleetEvent, SessionRegistry, VehicleView};

@@ -161,6 +161,7 @@ pub enum ServerMessage {
     LocalizationAlert(LocalizationAlertMessage),
     FixAck(FixAckMessage),
     Miscalibrated(MiscalibratedMessage),
+    Checkpointed(CheckpointedMessage),
     Error(ErrorMessage),
 }
 
@@ -364,6 +365,16 @@ pub struct StartedMessage {
     pub seq: u64,
     /// Whether an earlier session of this vehicle was resumed.
     pub resumed: bool,
+}
+
+/// Everything up to `seq` is durable: it is in the shared session store (replicas behind a
+/// gateway, `--database-url`), so a replica's death loses none of it. A logger keeps the steps
+/// after the last `checkpointed` seq and, after a reconnect, resends from the `started` seq + 1.
+/// A single node (no shared store) never sends it: its sessions outlive connections, not the
+/// process.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct CheckpointedMessage {
+    pub seq: u64,
 }
 
 /// Moments after step (or fix) `seq`.

@@ -8,6 +8,8 @@
 
 use std::collections::BTreeMap;
 
+use serde::{Deserialize, Serialize};
+
 use crate::formats::json::{validate as validate_columns, FieldError};
 use crate::formats::{StepSigmas, Trajectory};
 use crate::honesty::{CoverageSummary, FixCoverage};
@@ -147,6 +149,14 @@ impl SessionConfig {
     }
 
     /// The model that alerts and the fleet view follow: exact if running, else the first.
+    /// A text that equals another's exactly when the configurations are equal: the shared
+    /// store compares it when a vehicle resumes on another replica. Debug prints every f64 in
+    /// its shortest exact form, so equal text means equal numbers (−0 and 0 aside, which no
+    /// validated field tells apart).
+    pub fn fingerprint(&self) -> String {
+        format!("{self:?}")
+    }
+
     pub fn lead_model(&self) -> usize {
         self.models.iter().position(|&m| m == ModelKind::Exact).unwrap_or(0)
     }
@@ -201,14 +211,14 @@ enum Admission {
 }
 
 /// The alert's state: whether the ellipse is past the radius, and the cached forecast.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 struct AlertState {
     exceeded: bool,
     /// The forecast computed for repeats of `step`; still exact while the steps repeat it.
     forecast: Option<CachedForecast>,
 }
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 struct CachedForecast {
     step: Step,
     noise: StepNoise,
@@ -250,6 +260,29 @@ pub struct StreamSession {
     pub version: u64,
 }
 
+/// Everything of a session that its steps and fixes change: what a checkpoint holds in the
+/// shared session store (`src/stream/shared.rs`), so that another replica resumes the vehicle
+/// with the same bits. The configuration is not in it: the resuming `start` message carries it
+/// and must match the stored fingerprint ([`SessionConfig::fingerprint`]).
+#[derive(Serialize, Deserialize)]
+struct SessionState {
+    propagators: Vec<Propagator>,
+    nominal: DeadReckoner,
+    last_seq: u64,
+    last_step: Option<(Step, StepNoise)>,
+    alert: AlertState,
+    localization_levels: (Level, Level),
+    coverage: Vec<FixCoverage>,
+    anchored: bool,
+    steps_since_origin: u64,
+    miscalibrated: bool,
+}
+
+/// A checkpoint that does not fit the session it is restored into.
+#[derive(Debug, thiserror::Error)]
+#[error("the stored session state cannot be restored: {0}")]
+pub struct RestoreError(String);
+
 impl StreamSession {
     pub fn new(id: String, vehicle_id: String, config: SessionConfig) -> Self {
         let model_config = config.model_config();
@@ -274,6 +307,50 @@ impl StreamSession {
             updated_unix_ms: 0,
             version: 0,
         }
+    }
+
+    /// The session's state as CBOR (RFC 8949; exact for every f64, non-finite ones included).
+    pub fn checkpoint(&self) -> Vec<u8> {
+        let state = SessionState {
+            propagators: self.propagators.clone(),
+            nominal: self.nominal,
+            last_seq: self.last_seq,
+            last_step: self.last_step,
+            alert: self.alert.clone(),
+            localization_levels: self.localization_levels,
+            coverage: self.coverage.clone(),
+            anchored: self.anchored,
+            steps_since_origin: self.steps_since_origin,
+            miscalibrated: self.miscalibrated,
+        };
+        let mut out = Vec::with_capacity(1024);
+        // Writing plain numbers into a Vec cannot fail.
+        ciborium::into_writer(&state, &mut out).expect("a session state serializes");
+        out
+    }
+
+    /// A session resumed from [`checkpoint`](Self::checkpoint) bytes, with `config` (which the
+    /// caller has matched against the checkpoint's fingerprint).
+    pub fn restore(id: String, vehicle_id: String, config: SessionConfig, bytes: &[u8]) -> Result<Self, RestoreError> {
+        let state: SessionState = ciborium::from_reader(bytes).map_err(|e| RestoreError(e.to_string()))?;
+        if state.propagators.len() != config.models.len()
+            || state.coverage.len() != config.models.len()
+            || state.propagators.iter().zip(&config.models).any(|(p, &kind)| p.kind() != kind)
+        {
+            return Err(RestoreError("its models differ from the configuration's".into()));
+        }
+        let mut session = Self::new(id, vehicle_id, config);
+        session.propagators = state.propagators;
+        session.nominal = state.nominal;
+        session.last_seq = state.last_seq;
+        session.last_step = state.last_step;
+        session.alert = state.alert;
+        session.localization_levels = state.localization_levels;
+        session.coverage = state.coverage;
+        session.anchored = state.anchored;
+        session.steps_since_origin = state.steps_since_origin;
+        session.miscalibrated = state.miscalibrated;
+        Ok(session)
     }
 
     pub fn id(&self) -> &str {
@@ -818,5 +895,72 @@ mod tests {
         let first = alerts.first().expect("an alert");
         assert!(first.miscalibrated && first.model == ModelKind::Exact);
         assert!(first.coverage.fraction.unwrap() < first.coverage.honest_band[0], "{first:?}");
+    }
+
+    /// A session checkpointed mid-stream and restored (as another replica does from the shared
+    /// store) continues with the bits of the uninterrupted one: every model, the systematic
+    /// terms' quadrature, the alert, the fixes' coverage and the nominal pose.
+    #[test]
+    fn a_restored_checkpoint_continues_bit_identically() {
+        let extra = json!({
+            "models": ["exact", "paper", "linearized"],
+            "noise": {"sigma_v": 0.05, "sigma_theta": 0.01, "speed_scale_sd": 0.01, "yaw_rate_bias_sd": 0.001},
+            "rate_hz": 10.0,
+            "alert": {"radius_m": 3.0},
+            "localization": {}
+        });
+        let messages: Vec<serde_json::Value> = (1..=400u64)
+            .map(|seq| {
+                if seq % 97 == 0 {
+                    json!({"seq": seq, "x": seq as f64 * 0.9, "y": 1.0, "heading": 0.1, "cov": [[0.5, 0.0], [0.0, 0.5]]})
+                } else {
+                    json!({"seq": seq, "v": 1.0 + (seq as f64 * 0.37).sin() * 0.2, "theta": (seq as f64 * 0.11).cos() * 0.01})
+                }
+            })
+            .collect();
+        let apply = |s: &mut StreamSession, m: &serde_json::Value, out: &mut Vec<ServerMessage>| {
+            if m.get("x").is_some() {
+                s.fix(&serde_json::from_value(m.clone()).unwrap(), out).unwrap();
+            } else {
+                s.step(&serde_json::from_value(m.clone()).unwrap(), out).unwrap();
+            }
+        };
+        let mut whole = session(extra.clone());
+        let mut whole_out = Vec::new();
+        for m in &messages {
+            apply(&mut whole, m, &mut whole_out);
+        }
+        let mut first = session(extra.clone());
+        let mut resumed_out = Vec::new();
+        for m in &messages[..250] {
+            apply(&mut first, m, &mut resumed_out);
+        }
+        let bytes = first.checkpoint();
+        let config = session(extra).config().clone();
+        let mut second = StreamSession::restore("s".into(), "v1".into(), config, &bytes).unwrap();
+        assert_eq!(second.last_seq(), 250);
+        // The logger resends from an earlier seq: the overlap is acknowledged as duplicates.
+        let mut overlap = Vec::new();
+        for m in &messages[240..250] {
+            apply(&mut second, m, &mut overlap);
+        }
+        assert!(overlap.iter().all(|r| matches!(r, ServerMessage::Ack(AckMessage { duplicate: true, .. }))));
+        for m in &messages[250..] {
+            apply(&mut second, m, &mut resumed_out);
+        }
+        assert_eq!(second.checkpoint(), whole.checkpoint(), "the state differs after the resume");
+        let json = |out: &[ServerMessage]| out.iter().map(ServerMessage::to_json).collect::<Vec<_>>();
+        assert_eq!(json(&resumed_out), json(&whole_out), "the replies differ after the resume");
+        assert!(whole_out.iter().any(|r| matches!(r, ServerMessage::FixAck(_))), "the drive scores fixes");
+    }
+
+    #[test]
+    fn a_checkpoint_for_other_models_is_refused() {
+        let bytes = session(json!({"models": ["exact"]})).checkpoint();
+        let config = session(json!({"models": ["paper"]})).config().clone();
+        let e = StreamSession::restore("s".into(), "v1".into(), config, &bytes).unwrap_err();
+        assert!(e.to_string().contains("models differ"), "{e}");
+        let config = session(json!({})).config().clone();
+        assert!(StreamSession::restore("s".into(), "v1".into(), config, b"not cbor").is_err());
     }
 }

@@ -24,7 +24,7 @@ pub struct FixScore {
 }
 
 /// A model's running coverage over a vehicle's scored fixes.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct CoverageSummary {
     /// The ellipse confidence the fixes are scored at.

@@ -83,7 +83,7 @@ impl LocalizationSize {
 }
 
 /// A diagnostic level, as in Autoware's diagnostics (OK, WARN, ERROR).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Default, Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Level {
     #[default]

@@ -23,7 +23,7 @@ use super::systematic::SystematicState;
 use super::{InputKind, ModelConfig, MomentModel, Moments, Origin, Step};
 
 /// Exact mean and covariance of the dead-reckoning error, streaming.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct ExactPropagator {
     distribution: Distribution,
     input: InputKind,

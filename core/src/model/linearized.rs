@@ -16,7 +16,7 @@ use super::noise::StepNoise;
 use super::{ModelConfig, MomentModel, Moments, Origin, Step};
 
 /// Linearised covariance propagation, streaming.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct LinearizedPropagator {
     heading: f64,
     p: Matrix3<f64>,

@@ -29,7 +29,7 @@ pub use systematic::{DEFAULT_HORIZON_S, MAX_NODES, NODE_TOLERANCE};
 use serde::{Deserialize, Serialize};
 
 /// One odometry step as measured (or as the true path, see [`InputKind`]).
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Step {
     /// Distance travelled in the step (m).
     pub v: f64,
@@ -160,7 +160,7 @@ pub trait MomentModel {
 }
 
 /// The three models as one statically dispatched type.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 pub enum Propagator {
     Exact(ExactPropagator),
     Paper(PaperPropagator),
@@ -213,7 +213,7 @@ impl MomentModel for Propagator {
 }
 
 /// The nominal dead-reckoned pose (docs/math.md §1): what the vehicle believes, no error model.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct DeadReckoner {
     pub x: f64,
     pub y: f64,

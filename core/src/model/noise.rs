@@ -77,7 +77,7 @@ fn one_minus_sinc(x: f64) -> f64 {
 }
 
 /// Sensor noise of one step: the standard deviations of the three measurement errors.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StepNoise {
     /// sd of the distance error (m).
     pub sigma_v: f64,
@@ -169,7 +169,7 @@ impl NoiseModel {
 }
 
 /// The four characteristic-function values of docs/math.md §2 for one step, with their deficits.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
 pub(crate) struct StepFactors {
     /// a = f_theta(1), and 1 − a.
     pub a: f64,

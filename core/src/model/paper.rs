@@ -29,7 +29,7 @@ use super::noise::StepNoise;
 use super::{ModelConfig, MomentModel, Moments, Origin, Step};
 
 /// The paper's mean and variance bound, streaming.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct PaperPropagator {
     heading: f64,
     /// Σ σθ_j² so far, including the origin's heading variance.

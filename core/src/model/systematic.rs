@@ -27,7 +27,7 @@ pub const MAX_NODES: usize = 64;
 pub const DEFAULT_HORIZON_S: f64 = 3600.0;
 
 /// The conditional (given b) state of one node: the white-noise recursion on a shifted course.
-#[derive(Debug, Clone, Copy, Default)]
+#[derive(Debug, Clone, Copy, Default, serde::Serialize, serde::Deserialize)]
 struct NodeState {
     gc: f64,
     gs: f64,
@@ -45,7 +45,7 @@ struct NodeState {
 }
 
 /// The systematic-error state of the exact model.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub(crate) struct SystematicState {
     input: InputKind,
     scale_var: f64,
