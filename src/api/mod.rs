@@ -49,7 +49,11 @@ pub struct AppState {
 
 impl AppState {
     /// `shared` holds the vehicle sessions in PostgreSQL, for replicas behind a gateway.
-    pub fn new(config: ServeConfig, jobs: Arc<JobManager>, shared: Option<crate::stream::shared::SharedSessions>) -> Self {
+    pub fn new(
+        config: ServeConfig,
+        jobs: Arc<JobManager>,
+        shared: Option<crate::stream::shared::SharedSessions>,
+    ) -> Self {
         Self {
             stream: stream::StreamState::new(&config, shared),
             config: Arc::new(config),

@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
-use axum::extract::ws::{CloseFrame, Utf8Bytes};
 use axum::extract::rejection::QueryRejection;
+use axum::extract::ws::{CloseFrame, Utf8Bytes};
 use axum::extract::{Query, State};
 use axum::response::Response;
 use serde::Deserialize;
@@ -25,8 +25,8 @@ use super::extract::{parse_json_seed, WsUpgrade};
 use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::config::ServeConfig;
-use crate::stream::protocol::{ClientSeed, ErrorMessage, Parsed, StartMessage, StartedMessage};
 use crate::stream::protocol::CheckpointedMessage;
+use crate::stream::protocol::{ClientSeed, ErrorMessage, Parsed, StartMessage, StartedMessage};
 use crate::stream::registry::{lock, Claim, ClaimError, SharedSession};
 use crate::stream::shared::{SharedClaim, SharedSessions};
 use crate::stream::{ClientMessage, ServerMessage, SessionConfig, SessionRegistry};
@@ -44,8 +44,10 @@ pub struct StreamState {
 
 impl StreamState {
     pub fn new(config: &ServeConfig, shared: Option<SharedSessions>) -> Self {
-        let registry =
-            Arc::new(SessionRegistry::new(config.stream_max_sessions, Duration::from_secs(config.stream_session_ttl_s)));
+        let registry = Arc::new(SessionRegistry::new(
+            config.stream_max_sessions,
+            Duration::from_secs(config.stream_session_ttl_s),
+        ));
         if let Some(store) = &shared {
             crate::stream::shared::spawn_sync(
                 registry.clone(),
@@ -441,7 +443,11 @@ fn refusal(e: ClaimError) -> Refusal {
         )
         .into(),
         ClaimError::Full { max } => Refusal::Close(Box::new((
-            ErrorMessage::new("too_many_sessions", "", format!("the server holds its maximum of {max} sessions; try again later")),
+            ErrorMessage::new(
+                "too_many_sessions",
+                "",
+                format!("the server holds its maximum of {max} sessions; try again later"),
+            ),
             close_frame(close_code::AGAIN, "too many sessions; try again later"),
         ))),
         ClaimError::Restore(why) => Refusal::Close(Box::new((

@@ -22,7 +22,8 @@ use super::JobError;
 
 /// The schema, one migration per entry; `driftcast_schema` records how many ran. Migrations run
 /// at start under an advisory lock, so replicas starting together run each once.
-const MIGRATIONS: &[&str] = &["
+const MIGRATIONS: &[&str] = &[
+    "
 CREATE TABLE jobs (
     seq           BIGSERIAL PRIMARY KEY,
     id            TEXT NOT NULL UNIQUE,
@@ -57,7 +58,9 @@ CREATE TABLE job_chunks (
 CREATE INDEX job_chunks_open ON job_chunks(state, lease_until_ms);
 CREATE TABLE driftcast_probe (k INTEGER PRIMARY KEY, at_ms BIGINT NOT NULL);
 INSERT INTO driftcast_probe VALUES (1, 0);
-", STREAM_SESSIONS];
+",
+    STREAM_SESSIONS,
+];
 
 /// Migration 2: the vehicle sessions the replicas share (`src/stream/shared.rs` reads and writes
 /// them; the schema of the whole database lives here, in one list).

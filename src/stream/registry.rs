@@ -271,10 +271,17 @@ impl SessionRegistry {
                 StreamSession::restore(session, vehicle_id.to_owned(), config, &state)
                     .map_err(|e| ClaimError::Restore(e.to_string()))?
             }
-            Some(PreviousOwner { session, state: None, .. }) => StreamSession::new(session, vehicle_id.to_owned(), config),
+            Some(PreviousOwner { session, state: None, .. }) => {
+                StreamSession::new(session, vehicle_id.to_owned(), config)
+            }
             None => StreamSession::new(self.new_session_id(), vehicle_id.to_owned(), config),
         };
         Ok(self.insert(&mut slots, session, owner, Some(generation), now_unix_ms, rx, resumed))
+    }
+
+    /// Every shared session this replica holds, with its generation.
+    pub fn held(&self) -> Vec<(String, i64)> {
+        self.slots().iter().filter_map(|(id, slot)| Some((id.clone(), slot.generation?))).collect()
     }
 
     /// The shared sessions changed since their last checkpoint, with `checkpoint(session)`.

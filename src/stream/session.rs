@@ -470,6 +470,7 @@ impl StreamSession {
         };
         validate_columns(&batch, max_batch).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
         let invalid = |e: FieldError| ErrorMessage::new("invalid_field", e.pointer, e.message);
+        let (has_t, given_dt) = (m.t.is_some(), m.dt.clone());
         let time = crate::formats::json::TimeInput { t: m.t, dt: m.dt, rate_hz: None };
         let mut batch = batch;
         batch.t = match time.resolve(n).map_err(invalid)? {
@@ -493,8 +494,22 @@ impl StreamSession {
         let mut reported = false;
         let (saved, replies) = (self.clone(), out.len());
         self.in_batch = true;
+        // A step's duration as a single `step` message would have it: times rebuilt from
+        // durations (or from the rate) and differenced again are off in the last bits, and by
+        // an amount that depends on where the batch was cut, so a logger's batching (or a
+        // resume after a failover) would change the moments.
+        let session_dt = self.config.step_dt(None, "/dt").unwrap_or(0.0);
+        let exact_dt = |i: usize| match (has_t, &given_dt) {
+            (false, Some(dt)) => Some(dt[i]),
+            (false, None) => Some(session_dt),
+            (true, _) => None,
+        };
         for i in skip..n {
-            let (step, noise) = crate::predict::resolved_step(&batch, i, &noise_model);
+            let mut raw = batch.step(i);
+            if let Some(dt) = exact_dt(i) {
+                raw.dt = dt;
+            }
+            let (step, noise) = noise_model.step(&raw, &batch.noise(i, &noise_model.base));
             reported = self.advance(&step, &noise, out);
             if self.overflowed() {
                 let seq = self.last_seq;
@@ -962,5 +977,43 @@ mod tests {
         assert!(e.to_string().contains("models differ"), "{e}");
         let config = session(json!({})).config().clone();
         assert!(StreamSession::restore("s".into(), "v1".into(), config, b"not cbor").is_err());
+    }
+
+    /// With time-based noise (a rate, or durations per step), how a logger cuts its steps into
+    /// batches changes nothing: each step has the duration a single `step` message gives it.
+    #[test]
+    fn batching_does_not_change_the_bits_of_time_based_noise() {
+        let extra = json!({"noise": {"speed_noise_density": 0.05, "yaw_rate_bias_sd": 0.001}, "rate_hz": 10.0,
+                           "models": ["exact", "linearized"]});
+        let n = 300u64;
+        let v = |k: u64| 1.0 + (k as f64 * 0.3).sin() * 0.1;
+        let batch = |first: u64, last: u64, with_dt: bool| -> StepsMessage {
+            let mut m = json!({"first_seq": first, "v": (first..=last).map(v).collect::<Vec<_>>(),
+                               "theta": vec![0.01; (last - first + 1) as usize]});
+            if with_dt {
+                m["dt"] = json!(vec![0.1; (last - first + 1) as usize]);
+            }
+            serde_json::from_value(m).unwrap()
+        };
+        for with_dt in [false, true] {
+            let mut single = session(extra.clone());
+            let mut out = Vec::new();
+            for k in 1..=n {
+                let mut m = json!({"seq": k, "v": v(k), "theta": 0.01});
+                if with_dt {
+                    m["dt"] = json!(0.1);
+                }
+                single.step(&serde_json::from_value(m).unwrap(), &mut out).unwrap();
+            }
+            for cuts in [vec![n], vec![1, 137, n], vec![99, 100, 250, n]] {
+                let mut batched = session(extra.clone());
+                let mut first = 1;
+                for last in cuts {
+                    batched.steps(batch(first, last, with_dt), 10_000, &mut out).unwrap();
+                    first = last + 1;
+                }
+                assert_eq!(batched.checkpoint(), single.checkpoint(), "with_dt {with_dt}");
+            }
+        }
     }
 }

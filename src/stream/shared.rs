@@ -19,6 +19,7 @@
 //! The registry stays free of SQL: the sync task here reads what changed from it and tells it
 //! what was written, lost, or changed elsewhere (the other replicas' vehicles for the fleet view).
 
+use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -29,7 +30,6 @@ use super::session::StreamSession;
 
 /// The database's clock in ms: heartbeats are compared on one clock.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
-
 
 /// The shared store is unreachable or refused a statement.
 #[derive(Debug, Clone, thiserror::Error)]
@@ -131,12 +131,8 @@ impl SharedSessions {
                 if row.get::<_, &str>(4) != fingerprint {
                     return Ok(SharedClaim::ConfigMismatch);
                 }
-                let previous = PreviousOwner {
-                    owner: row.get(0),
-                    generation: row.get(1),
-                    session: row.get(2),
-                    state: row.get(3),
-                };
+                let previous =
+                    PreviousOwner { owner: row.get(0), generation: row.get(1), session: row.get(2), state: row.get(3) };
                 let generation = previous.generation + 1;
                 tx.execute(
                     &format!(
@@ -169,11 +165,16 @@ impl SharedSessions {
         Ok(claim)
     }
 
-    /// Write `writes` (fenced by generation) and heartbeat every row this replica owns; returns
-    /// the vehicle ids whose write found a newer generation (lost to another replica).
-    pub async fn write(&self, writes: &[CheckpointWrite]) -> Result<Vec<String>, SharedStoreError> {
+    /// Write `writes` (fenced by generation) and heartbeat every row this replica owns. Returns
+    /// the vehicle ids written, and the sessions of `held` (vehicle id, generation) that this
+    /// replica no longer owns: another replica claimed them (or they expired).
+    pub async fn write(
+        &self,
+        writes: &[CheckpointWrite],
+        held: &[(String, i64)],
+    ) -> Result<(HashSet<String>, Vec<(String, i64)>), SharedStoreError> {
         let client = self.pool.get().await?;
-        let mut lost = Vec::new();
+        let mut written = HashSet::new();
         if !writes.is_empty() {
             let ids: Vec<&str> = writes.iter().map(|w| w.vehicle_id.as_str()).collect();
             let generations: Vec<i64> = writes.iter().map(|w| w.generation).collect();
@@ -181,7 +182,7 @@ impl SharedSessions {
             let seqs: Vec<i64> = writes.iter().map(|w| w.last_seq as i64).collect();
             let views: Vec<&str> = writes.iter().map(|w| w.view.as_str()).collect();
             let detached: Vec<bool> = writes.iter().map(|w| w.detached).collect();
-            let written = client
+            let rows = client
                 .query(
                     &format!(
                         "UPDATE stream_sessions AS s SET state = u.state, last_seq = u.last_seq, view = u.view, \
@@ -194,16 +195,25 @@ impl SharedSessions {
                     &[&ids, &generations, &states, &seqs, &views, &detached],
                 )
                 .await?;
-            let written: std::collections::HashSet<String> = written.iter().map(|r| r.get(0)).collect();
-            lost = writes.iter().filter(|w| !written.contains(&w.vehicle_id)).map(|w| w.vehicle_id.clone()).collect();
+            written = rows.iter().map(|r| r.get(0)).collect();
         }
-        client
-            .execute(
-                &format!("UPDATE stream_sessions SET heartbeat_ms = {DB_NOW_MS} WHERE owner = $1"),
+        let owned: HashSet<(String, i64)> = client
+            .query(
+                &format!(
+                    "UPDATE stream_sessions SET heartbeat_ms = {DB_NOW_MS} WHERE owner = $1 \
+                     RETURNING vehicle_id, generation"
+                ),
                 &[&&*self.replica],
             )
-            .await?;
-        Ok(lost)
+            .await?
+            .iter()
+            .map(|r| (r.get(0), r.get(1)))
+            .collect();
+        let mut lost: Vec<(String, i64)> = held.iter().filter(|h| !owned.contains(*h)).cloned().collect();
+        lost.extend(
+            writes.iter().filter(|w| !written.contains(&w.vehicle_id)).map(|w| (w.vehicle_id.clone(), w.generation)),
+        );
+        Ok((written, lost))
     }
 
     /// Delete this replica's expired sessions, and every row whose owner stopped heart-beating
@@ -290,23 +300,18 @@ pub async fn sync_once(
     store: &SharedSessions,
     period: Duration,
 ) -> Result<(), SharedStoreError> {
+    let held = registry.held();
     let writes = registry.pending_checkpoints(StreamSession::checkpoint);
-    let lost = store.write(&writes).await?;
-    for w in &writes {
-        if !lost.contains(&w.vehicle_id) {
-            registry.checkpointed(&w.vehicle_id, w.generation, w.version, w.last_seq);
-        }
+    let (written, lost) = store.write(&writes, &held).await?;
+    for w in writes.iter().filter(|w| written.contains(&w.vehicle_id)) {
+        registry.checkpointed(&w.vehicle_id, w.generation, w.version, w.last_seq);
     }
-    for vehicle_id in &lost {
+    for (vehicle_id, generation) in &lost {
         tracing::info!(vehicle_id, "vehicle taken over by another replica");
-        registry.lost(vehicle_id, generation_of(&writes, vehicle_id));
+        registry.lost(vehicle_id, *generation);
     }
     store.expire(&registry.take_expired()).await?;
     let remote = store.remote(&registry.remote_known(), period * 4).await?;
     registry.set_remote(remote);
     Ok(())
-}
-
-fn generation_of(writes: &[CheckpointWrite], vehicle_id: &str) -> i64 {
-    writes.iter().find(|w| w.vehicle_id == vehicle_id).map_or(0, |w| w.generation)
 }

@@ -4,6 +4,7 @@ mod bag;
 mod cli;
 mod deploy;
 mod examples;
+mod failover;
 mod helpers;
 mod honesty;
 mod hostile;

@@ -34,6 +34,12 @@ impl WsClient {
         Self { ws }
     }
 
+    /// Connect to a `ws://` URL (a server process, a gateway).
+    pub async fn connect_url(url: &str) -> Self {
+        let (ws, _) = tokio_tungstenite::connect_async(url).await.expect("connect");
+        Self { ws }
+    }
+
     pub async fn stream(app: &TestApp) -> Self {
         Self::connect(app, "/v1/stream").await
     }
