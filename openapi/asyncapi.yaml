@@ -40,6 +40,19 @@ channels:
       of the vehicle's fixes at the session's `confidence`; a `miscalibrated` alert is sent when
       the lead model's count of fixes inside leaves the band an honest model stays in with 95 %
       probability (exact binomial), and again when it returns.
+
+      What an acknowledgement promises. A reply (`moments`, `ack`, `fix_ack`) means the message
+      was applied, in memory, on the replica that answered: it outlives the connection (resume
+      within the TTL) but not that replica. With a shared store (`--database-url`, replicas
+      behind a gateway) each replica checkpoints its changed sessions every
+      `--stream-checkpoint-ms` (default 500 ms) and then sends `checkpointed` with the last seq
+      the checkpoint holds: that much is durable and survives the replica's death. A logger keeps
+      what it sent after the last `checkpointed` seq (on a single node, what it sent after the
+      last reply) and, after any reconnect — through the gateway to whichever replica — resends
+      from the `started` seq + 1; what the new replica already has is acknowledged as duplicate
+      and applied once. The session then ends with the bits of an uninterrupted one. Open the
+      connection as `/v1/stream?vehicle_id=ID` so that a gateway can route a vehicle to one
+      replica (deploy/nginx.conf); the `start` must then name the same vehicle.
     messages:
       start: {$ref: '#/components/messages/start'}
       step: {$ref: '#/components/messages/step'}
@@ -52,6 +65,7 @@ channels:
       localization_alert: {$ref: '#/components/messages/localization_alert'}
       fix_ack: {$ref: '#/components/messages/fix_ack'}
       miscalibrated: {$ref: '#/components/messages/miscalibrated'}
+      checkpointed: {$ref: '#/components/messages/checkpointed'}
       error: {$ref: '#/components/messages/error'}
   jobEvents:
     address: /v1/jobs/{id}/events
@@ -126,6 +140,15 @@ operations:
     channel: {$ref: '#/channels/stream'}
     messages:
       - {$ref: '#/channels/stream/messages/miscalibrated'}
+  sendStreamCheckpointed:
+    action: send
+    title: The server says how much of a vehicle's stream is durable
+    description: |
+      Only with a shared store (`--database-url`): after each checkpoint of the session that
+      holds new steps. Everything up to `seq` survives the death of the replica.
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/checkpointed'}
   sendJobEvents:
     action: send
     title: The server pushes a job's progress
@@ -289,6 +312,19 @@ components:
             properties:
               type:
                 const: miscalibrated
+    checkpointed:
+      name: checkpointed
+      title: Checkpointed
+      summary: Everything up to `seq` is in the shared store (durable).
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/CheckpointedMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: checkpointed
     error:
       name: error
       title: Error
