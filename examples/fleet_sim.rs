@@ -53,6 +53,12 @@ struct Args {
     /// Prefix of the vehicle ids (`<prefix>-<i>`).
     #[arg(long, default_value = "sim")]
     prefix: String,
+    /// After the run, resume every vehicle once more and check it: the server holds every
+    /// acknowledged step (none lost) and one more step gives the moments, bit for bit, of an
+    /// uninterrupted session of the same steps in this process (none applied twice). Exits 1 on
+    /// any difference.
+    #[arg(long)]
+    verify: bool,
     /// KITTI OXTS drive folders (`<drive>/oxts/data/*.txt`, `<drive>/oxts/timestamps.txt`).
     drives: Vec<PathBuf>,
 }
@@ -135,6 +141,10 @@ struct Totals {
 
 struct Shared {
     args: Args,
+    /// Per vehicle, the highest seq the server acknowledged.
+    acked: Vec<AtomicU64>,
+    /// Times from a broken connection to the `started` of the next one (ms).
+    resume_ms: Mutex<Vec<u64>>,
     drives: Vec<Drive>,
     totals: Totals,
     latency_us: Mutex<Histogram<u64>>,
@@ -167,8 +177,10 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
     // Batches repeat with the drive's period: cache their JSON bodies by start index.
     let mut cache: std::collections::HashMap<usize, String> = Default::default();
     let mut first_connect = true;
+    let mut broken_at: Option<Instant> = None;
+    let url = vehicle_url(&args.url, &vehicle_id);
     while Instant::now() < shared.stop_at {
-        let ws = match tokio_tungstenite::connect_async(args.url.as_str()).await {
+        let ws = match tokio_tungstenite::connect_async(url.as_str()).await {
             Ok((ws, _)) => ws,
             Err(_) => {
                 shared.totals.errors.fetch_add(1, Ordering::Relaxed);
@@ -181,7 +193,7 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
         }
         first_connect = false;
         let (mut sink, mut source) = ws.split();
-        let start = format!(r#"{{"type":"start","vehicle_id":"{vehicle_id}","report_every":{report_every}}}"#);
+        let start = start_message(&vehicle_id, report_every);
         if sink.send(Message::text(start)).await.is_err() {
             continue;
         }
@@ -189,7 +201,12 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
             Some(Ok(Message::Text(t))) => {
                 let v: serde_json::Value = serde_json::from_str(&t).unwrap_or_default();
                 match v["seq"].as_u64() {
-                    Some(s) if v["type"] == "started" => s + 1,
+                    Some(s) if v["type"] == "started" => {
+                        if let Some(at) = broken_at.take() {
+                            shared.resume_ms.lock().unwrap().push(at.elapsed().as_millis() as u64);
+                        }
+                        s + 1
+                    }
                     _ => {
                         shared.totals.errors.fetch_add(1, Ordering::Relaxed);
                         return;
@@ -233,7 +250,10 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
                                     }
                                 }
                                 shared.totals.replies.fetch_add(1, Ordering::Relaxed);
+                                shared.acked[index].fetch_max(seq, Ordering::Relaxed);
                             }
+                            // Durability notes (shared store) and alerts are not errors.
+                            Some("checkpointed") | Some("alert") => {}
                             _ => { shared.totals.errors.fetch_add(1, Ordering::Relaxed); }
                         }
                     }
@@ -270,7 +290,86 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
         if !broken {
             return;
         }
+        broken_at.get_or_insert_with(Instant::now);
     }
+}
+
+/// The next reply that is not a durability note or an alert, within 10 s.
+async fn next_reply(
+    source: &mut (impl StreamExt<Item = Result<Message, tokio_tungstenite::tungstenite::Error>> + Unpin),
+) -> Result<serde_json::Value, String> {
+    loop {
+        match tokio::time::timeout(Duration::from_secs(10), source.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                let v: serde_json::Value = serde_json::from_str(&t).map_err(|e| e.to_string())?;
+                if v["type"] != "checkpointed" && v["type"] != "alert" {
+                    return Ok(v);
+                }
+            }
+            Ok(Some(Ok(_))) => {}
+            other => return Err(format!("connection ended: {other:?}")),
+        }
+    }
+}
+
+fn vehicle_url(base: &str, vehicle_id: &str) -> String {
+    let sep = if base.contains('?') { '&' } else { '?' };
+    format!("{base}{sep}vehicle_id={vehicle_id}")
+}
+
+fn start_message(vehicle_id: &str, report_every: u64) -> String {
+    format!(r#"{{"type":"start","vehicle_id":"{vehicle_id}","report_every":{report_every}}}"#)
+}
+
+/// Resume vehicle `index` and check it (see `--verify`); `Err` says what differs.
+async fn verify_vehicle(shared: &Shared, index: usize) -> Result<(), String> {
+    use driftcast::stream::protocol::{StartMessage, StepMessage};
+    use driftcast::stream::{ServerMessage, SessionConfig, StreamSession};
+    let drive = &shared.drives[index % shared.drives.len()];
+    let vehicle_id = format!("{}-{index}", shared.args.prefix);
+    let report_every = if shared.args.batch.max(1) == 1 { 1 } else { 1_000_000_000 };
+    let start = start_message(&vehicle_id, report_every);
+    let (ws, _) = tokio_tungstenite::connect_async(vehicle_url(&shared.args.url, &vehicle_id))
+        .await
+        .map_err(|e| format!("connect: {e}"))?;
+    let (mut sink, mut source) = ws.split();
+    sink.send(Message::text(start.clone())).await.map_err(|e| e.to_string())?;
+    let started = next_reply(&mut source).await?;
+    let held = started["seq"].as_u64().ok_or_else(|| format!("not started: {started}"))?;
+    let acked = shared.acked[index].load(Ordering::Relaxed);
+    if held < acked {
+        return Err(format!("lost steps: the server holds seq {held}, {acked} was acknowledged"));
+    }
+    let probe = held + 1;
+    let at = (probe - 1) as usize % drive.v.len();
+    sink.send(Message::text(message(drive, at, probe, 1))).await.map_err(|e| e.to_string())?;
+    let server = loop {
+        let m = next_reply(&mut source).await?;
+        if m["type"] == "moments" && m["seq"] == probe {
+            break m;
+        }
+    };
+    let _ = sink.send(Message::Close(None)).await;
+    // The same steps, one session, uninterrupted.
+    let start: StartMessage = serde_json::from_str(&start).map_err(|e| e.to_string())?;
+    let config = SessionConfig::from_start(&start).map_err(|e| e.message)?;
+    let mut session = StreamSession::new("local".into(), vehicle_id, config);
+    let mut out = Vec::new();
+    for seq in 1..=probe {
+        let at = (seq - 1) as usize % drive.v.len();
+        let step: StepMessage = serde_json::from_str(&message(drive, at, seq, 1)).map_err(|e| e.to_string())?;
+        out.clear();
+        session.step(&step, &mut out).map_err(|e| e.detail)?;
+    }
+    let local = out.iter().rev().find_map(|m| match m {
+        ServerMessage::Moments(_) => serde_json::from_str::<serde_json::Value>(&m.to_json()).ok(),
+        _ => None,
+    });
+    let local = local.ok_or("no local moments")?;
+    if local["models"] != server["models"] || local["nominal"] != server["nominal"] {
+        return Err(format!("moments differ at seq {probe}: server {} local {}", server["models"], local["models"]));
+    }
+    Ok(())
 }
 
 async fn send(
@@ -319,6 +418,8 @@ async fn main() {
         stop_at: now + Duration::from_secs_f64(args.duration),
         latency_us: Mutex::new(Histogram::new_with_bounds(1, 60_000_000, 3).unwrap()),
         totals: Totals::default(),
+        acked: (0..args.vehicles).map(|_| AtomicU64::new(0)).collect(),
+        resume_ms: Mutex::new(Vec::new()),
         drives,
         args: args.clone(),
     });
@@ -341,6 +442,19 @@ async fn main() {
     let measured_s = (shared.stop_at - shared.record_from).as_secs_f64();
     let replies = shared.totals.replies.load(Ordering::Relaxed) - replies_at_warmup;
     let steps_acked = replies * args.batch.max(1) as u64;
+    let mut failures = Vec::new();
+    if args.verify {
+        for i in 0..args.vehicles {
+            if let Err(e) = verify_vehicle(&shared, i).await {
+                failures.push(format!("{}-{i}: {e}", args.prefix));
+            }
+        }
+        for f in failures.iter().take(10) {
+            eprintln!("fleet_sim: verify: {f}");
+        }
+    }
+    let mut resumes = shared.resume_ms.lock().unwrap().clone();
+    resumes.sort_unstable();
     let h = shared.latency_us.lock().unwrap();
     let ms = |us: u64| us as f64 / 1000.0;
     println!(
@@ -363,6 +477,18 @@ async fn main() {
             },
             "errors": shared.totals.errors.load(Ordering::Relaxed),
             "reconnects": shared.totals.reconnects.load(Ordering::Relaxed),
+            "resume_ms": {
+                "count": resumes.len(),
+                "p50": resumes.get(resumes.len() / 2),
+                "max": resumes.last(),
+            },
+            "verify": args.verify.then(|| serde_json::json!({
+                "vehicles": args.vehicles,
+                "failed": failures.len(),
+            })),
         })
     );
+    if !failures.is_empty() {
+        std::process::exit(1);
+    }
 }

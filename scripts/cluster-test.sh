@@ -4,7 +4,9 @@
 #   1. a Monte Carlo job through the gateway while replicas are killed with SIGKILL one after
 #      another (one always left): it completes with the bits of a single-node run (SQLite) of
 #      the same seed, and the time from each kill to the dead replica's chunk being re-claimed is measured;
-#   2. a job submitted on one replica is watched (WebSocket) on a second and cancelled on a third.
+#   2. a job submitted on one replica is watched (WebSocket) on a second and cancelled on a third;
+#   3. 200 vehicles stream through the gateway while a replica is killed: every one resumes on
+#      another with no lost or doubled step (checked bit for bit by the load generator).
 # Needs initdb/postgres/psql (PATH or /usr/lib/postgresql/*/bin), nginx (PATH or /usr/sbin),
 # curl and python3. As root, PostgreSQL runs as the `postgres` user (initdb refuses root).
 # DRIFTCAST_BIN picks another binary than target/release/driftcast (which it builds).
@@ -258,4 +260,33 @@ kill "$WS" 2>/dev/null || true
 grep -aq '"type":"cancelled"' "$WORK/ws.out" || fail "the watcher on replica 1 did not get the cancelled event"
 [ "$(curl -fsS "$R3/v1/jobs/$id" | job_field 'j["status"]')" = cancelled ] || fail "replica 3 does not see the cancel"
 echo "cluster-test: submitted on replica 3, watched on 1, cancelled on 2: the watcher got progress and the cancelled event"
+# 3. A fleet through the gateway: 200 vehicles at 10 Hz, each routed by its vehicle_id to one
+# replica; a replica holding vehicles is killed with SIGKILL a third of the way in. Every vehicle
+# must resume on another (from the last checkpoint in PostgreSQL) with no acknowledged step lost
+# and, checked by the load generator after the run, the bits of an uninterrupted session of the
+# same steps (so none was applied twice).
+FLEET_SIM="${FLEET_SIM_BIN:-$TARGET/release/examples/fleet_sim}"
+[ -x "$FLEET_SIM" ] || cargo build --release --locked --example fleet_sim
+VEHICLES=${CLUSTER_VEHICLES:-200}
+"$FLEET_SIM" --url "ws://127.0.0.1:$GW_PORT/v1/stream" --vehicles "$VEHICLES" --rate 10 --duration 15 \
+    --warmup 2 --prefix cluster --verify >"$WORK/fleet.json" 2>"$WORK/fleet.log" &
+FLEET=$!
+sleep 5
+victim_pid=${REPLICA_PID[1]}
+owned=$(sql "SELECT count(*) FROM stream_sessions WHERE owner LIKE '%-$victim_pid-%'")
+[ "$owned" -gt 0 ] || fail "replica 1 holds no vehicle to kill"
+kill -9 "$victim_pid"; wait "$victim_pid" 2>/dev/null || true
+echo "cluster-test: kill -9 replica 1 holding $owned of $VEHICLES vehicles"
+wait "$FLEET" || { cat "$WORK/fleet.log" >&2; cat "$WORK/fleet.json" >&2; fail "the fleet did not verify after the kill"; }
+cat "$WORK/fleet.json"
+python3 - "$WORK/fleet.json" "$owned" <<'PY' || fail "the fleet's vehicles did not all resume"
+import json, sys
+r = json.load(open(sys.argv[1])); owned = int(sys.argv[2])
+assert r["verify"]["failed"] == 0, r
+assert r["resume_ms"]["count"] >= owned, f'{r["resume_ms"]["count"]} resumes for {owned} vehicles on the dead replica'
+print(f'cluster-test: {r["vehicles"]} vehicles verified (no acknowledged step lost, moments bit-identical to an '
+      f'uninterrupted session); {r["resume_ms"]["count"]} resumed on another replica, '
+      f'{r["resume_ms"]["p50"]} ms median and {r["resume_ms"]["max"]} ms at most from the broken connection to '
+      f'`started`; {r["steps_per_s"]:.0f} steps/s acknowledged, p99 {r["latency_ms"]["p99"]} ms')
+PY
 echo "cluster-test: passed"
