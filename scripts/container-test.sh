@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Build the Dockerfile, unchanged, with no image registry: assemble the base images locally
 # and tag them with the names the Dockerfile's FROM lines default to, then run the image and
-# check it (healthz, a prediction, a job's WebSocket, SIGTERM shutdown within the deadline).
+# check it (healthz, a prediction, then behind nginx with deploy/nginx.conf: a job's WebSocket and a
+# vehicle stream; SIGTERM shutdown within the deadline). Needs nginx (PATH or /usr/sbin).
 #
 #   debian:bookworm-slim  <- debootstrap (minbase) from the Debian mirror apt uses here
 #   rust:1.95-bookworm    <- the same plus gcc/libc6-dev, with this machine's Rust toolchain
@@ -18,6 +19,7 @@ BUILD_ONLY=0
 
 CACHE=${CACHE:-/var/tmp/driftcast-container}
 PORT=${PORT:-18080}
+GW_PORT=${GW_PORT:-$((PORT + 1))}
 IMAGE=localhost/driftcast:test
 NAME=driftcast-ct-$$
 MIRROR=${DEBIAN_MIRROR:-$(grep -rhoE '^(deb|URIs:) +https?://[^ ]+/debian/?( |$)' /etc/apt/sources.list /etc/apt/sources.list.d/ 2>/dev/null \
@@ -133,10 +135,24 @@ curl -fsS -o "$CTX/prediction.json" -w '   HTTP %{http_code}, %{size_download} b
     "http://127.0.0.1:$PORT/v1/predictions"
 python3 -c 'import json,sys; p=json.load(open(sys.argv[1])); print("   steps reported:", len(p["step"]))' "$CTX/prediction.json"
 
-step "job + its events WebSocket"
+step "behind nginx (deploy/nginx.conf, every upstream the container) on 127.0.0.1:$GW_PORT"
+NGINX=$(command -v nginx || echo /usr/sbin/nginx)
+mkdir -p "$CTX/gw"
+sed -e "s/127.0.0.1:8080/127.0.0.1:$GW_PORT/" -e "s/127.0.0.1:808[123]/127.0.0.1:$PORT/" \
+    deploy/nginx.conf >"$CTX/gw/nginx.conf"
+"$NGINX" -p "$CTX/gw" -e "$CTX/gw/error.log" -c "$CTX/gw/nginx.conf" -g 'daemon off;' >"$CTX/gw/out.log" 2>&1 &
+GW_PID=$!
+trap 'kill "$GW_PID" 2>/dev/null || true; cleanup' EXIT
+for _ in $(seq 1 100); do
+    curl -fsS "http://127.0.0.1:$GW_PORT/readyz" >/dev/null 2>&1 && break
+    sleep 0.1
+done
+curl -fsS "http://127.0.0.1:$GW_PORT/readyz" && echo "   (through the gateway)"
+
+step "job + its events WebSocket, and a vehicle stream, through the gateway"
 PY=${PYTHON:-$CACHE/venv/bin/python}
 if [[ ! -x "$PY" ]]; then python3 -m venv "$CACHE/venv" && "$CACHE/venv/bin/pip" install -q websockets; fi
-"$PY" - "$PORT" <<'PYEOF'
+"$PY" - "$GW_PORT" <<'PYEOF'
 import asyncio, json, sys, urllib.request
 port = sys.argv[1]
 body = json.dumps({"trajectory": {"v": [1.0] * 200, "theta": [0.01] * 200}, "runs": 200000, "seed": 7}).encode()
@@ -150,6 +166,14 @@ async def main():
             kinds.append(json.loads(text)["type"])
     print("   events:", kinds)
     assert kinds[-1] == "succeeded", kinds
+    async with websockets.connect(f"ws://127.0.0.1:{port}/v1/stream?vehicle_id=van-1") as ws:
+        await ws.send(json.dumps({"type": "start", "vehicle_id": "van-1", "report_every": 1000}))
+        started = json.loads(await ws.recv())
+        assert started["type"] == "started", started
+        await ws.send(json.dumps({"type": "steps", "first_seq": 1, "v": [1.0] * 50, "theta": [0.01] * 50}))
+        moments = json.loads(await ws.recv())
+        assert moments["type"] == "moments" and moments["seq"] == 50, moments
+        print("   stream: started, 50 steps, moments at seq 50: var_x", moments["models"]["exact"]["var_x"])
 asyncio.run(asyncio.wait_for(main(), 60))
 PYEOF
 curl -fsS "http://127.0.0.1:$PORT/metrics" | grep -E '^driftcast_(build_info|jobs_finished_total|steps_ingested_total)' | sed 's/^/   /'
