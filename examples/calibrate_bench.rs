@@ -13,12 +13,10 @@ use driftcast::predict::NoiseSpec;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let f: Vec<f64> =
-        stat.rsplit(')').next().unwrap_or("").split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
-    f.get(11).zip(f.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
-}
+#[path = "support/cpu.rs"]
+mod cpu;
+use cpu::cpu_seconds;
+
 
 fn main() {
     let seconds: f64 = std::env::args().nth(1).map_or(3600.0, |s| s.parse().expect("seconds"));

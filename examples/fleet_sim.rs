@@ -26,6 +26,14 @@ use futures_util::{SinkExt, StreamExt};
 use hdrhistogram::Histogram;
 use tokio_tungstenite::tungstenite::Message;
 
+#[path = "support/cpu.rs"]
+mod cpu;
+
+/// CPU seconds of all of `pids` so far.
+fn servers_cpu(pids: &[u32]) -> f64 {
+    pids.iter().map(|p| cpu::cpu_seconds_of(&p.to_string())).sum()
+}
+
 #[derive(Parser, Debug, Clone)]
 #[command(about = "Replay drives as a fleet of WebSocket loggers")]
 struct Args {
@@ -59,6 +67,10 @@ struct Args {
     /// any difference.
     #[arg(long)]
     verify: bool,
+    /// Server processes (repeat for replicas) whose CPU time over the measured window is
+    /// reported per acknowledged message: the server's own cost, beside the load generator's.
+    #[arg(long = "server-pid")]
+    server_pids: Vec<u32>,
     /// KITTI OXTS drive folders (`<drive>/oxts/data/*.txt`, `<drive>/oxts/timestamps.txt`).
     drives: Vec<PathBuf>,
 }
@@ -436,9 +448,18 @@ async fn main() {
         shared.totals.replies.load(Ordering::Relaxed)
     };
     let connected_at_warmup = shared.totals.connected.load(Ordering::Relaxed);
+    let cpu_at_warmup = servers_cpu(&args.server_pids);
+    let server_cpu = tokio::spawn({
+        let (pids, stop_at) = (args.server_pids.clone(), shared.stop_at);
+        async move {
+            tokio::time::sleep_until(stop_at.into()).await;
+            servers_cpu(&pids)
+        }
+    });
     for t in tasks {
         let _ = t.await;
     }
+    let server_cpu_s = server_cpu.await.unwrap_or(0.0) - cpu_at_warmup;
     let measured_s = (shared.stop_at - shared.record_from).as_secs_f64();
     let replies = shared.totals.replies.load(Ordering::Relaxed) - replies_at_warmup;
     let steps_acked = replies * args.batch.max(1) as u64;
@@ -475,6 +496,12 @@ async fn main() {
                 "p999": ms(h.value_at_quantile(0.999)),
                 "max": ms(h.max()),
             },
+            "server_cpu": (!args.server_pids.is_empty()).then(|| serde_json::json!({
+                "seconds": server_cpu_s,
+                "cores_busy": server_cpu_s / measured_s,
+                "us_per_message": server_cpu_s * 1e6 / replies.max(1) as f64,
+                "us_per_step": server_cpu_s * 1e6 / steps_acked.max(1) as f64,
+            })),
             "errors": shared.totals.errors.load(Ordering::Relaxed),
             "reconnects": shared.totals.reconnects.load(Ordering::Relaxed),
             "resume_ms": {

@@ -16,16 +16,13 @@ use driftcast::model::StepNoise;
 use driftcast::sim::{McOutcome, McSetup, MonteCarloEngine, RunControl};
 use serde_json::{json, Value};
 
+#[path = "support/cpu.rs"]
+mod cpu;
+use cpu::cpu_seconds;
+
 const DEFAULT_OXTS: &str = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
 const SEED: u64 = 2027;
 
-/// CPU seconds (user + system) of this process so far, from /proc/self/stat (1/100 s ticks).
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after_name = stat.rsplit(')').next().unwrap_or("");
-    let fields: Vec<f64> = after_name.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
-    fields.get(11).zip(fields.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
-}
 
 fn report(label: &str, sample_steps: u64, wall: f64, cpu: f64) -> (f64, f64) {
     let (rate, cpu_rate) = (sample_steps as f64 / wall, sample_steps as f64 / cpu.max(1e-9));

@@ -14,6 +14,10 @@ use driftcast::formats::Trajectory;
 use driftcast::model::{Distribution, ExactPropagator, ModelConfig, MomentModel, Origin, StepNoise};
 use driftcast::sim::{KernelPath, McOutcome, McSetup, MonteCarloEngine, RunControl, Sampler};
 
+#[path = "support/cpu.rs"]
+mod cpu;
+use cpu::cpu_seconds;
+
 const DEFAULT_OXTS: &str = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
 
 fn seconds_of_day(line: &str) -> f64 {
@@ -49,15 +53,6 @@ fn read_kitti_steps(dir: &str) -> Trajectory {
     traj
 }
 
-/// CPU seconds (user + system) this process has used so far, from /proc/self/stat. The machine is
-/// shared, so wall-clock rates understate what the code does per core; both are printed.
-fn cpu_seconds() -> f64 {
-    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
-    let after_name = stat.rsplit(')').next().unwrap_or("");
-    let fields: Vec<f64> = after_name.split_whitespace().map(|x| x.parse().unwrap_or(0.0)).collect();
-    // utime, stime: fields 14, 15 of the line (12, 13 after the name), in 1/100 s ticks.
-    fields.get(11).zip(fields.get(12)).map_or(0.0, |(u, s)| (u + s) / 100.0)
-}
 
 /// Sample-steps per second of wall time and per CPU-second.
 fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> (f64, f64) {
