@@ -4,9 +4,13 @@
 #
 # Creates or reuses a venv (${VENV:-.venv-schemathesis}) with a pinned schemathesis, builds the
 # release binary, starts it on a free loopback port with a temporary data folder, runs every
-# phase (examples, coverage, fuzzing, stateful: POST /v1/jobs -> GET/DELETE /v1/jobs/{id} via the
-# 202 response's OpenAPI links) with the checks below, stops the server and exits non-zero on
-# any failure. Prints the number of generated test cases.
+# phase (examples, coverage, fuzzing, stateful: POST /v1/jobs -> GET/DELETE /v1/jobs/{id},
+# POST /v1/jobs/{id}/cancel and the events socket via the 202 response's OpenAPI links) with
+# every check (`--checks all`: also negative data rejected, schema-valid data accepted, response
+# headers, missing required headers, unsupported methods, Allow headers, use after free, resource
+# availability), stops the server and exits non-zero on any failure. Prints the number of
+# generated test cases. The per-operation exceptions, each a rule OpenAPI cannot state, are in
+# scripts/schemathesis.toml with the reason for each.
 #
 # The server runs with small job limits so that the jobs schemathesis submits stay short and the
 # queue bounded (a full queue answers the documented 429):
@@ -71,8 +75,8 @@ curl -fsS "$BASE/healthz" >/dev/null
 
 REPORT="$WORK/report"
 set +e
-"$VENV/bin/schemathesis" run "$BASE/openapi.json" \
-    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_schema_conformance \
+"$VENV/bin/schemathesis" --config-file scripts/schemathesis.toml run "$BASE/openapi.json" \
+    --checks all \
     --phases examples,coverage,fuzzing,stateful \
     --max-examples "$MAX_EXAMPLES" \
     --seed "$SEED" \

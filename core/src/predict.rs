@@ -356,10 +356,13 @@ pub struct PredictionRequest {
     #[serde(default)]
     pub localization: LocalizationSpec,
     /// tum and euroc: what to do with a record whose time is not after the previous one.
+    /// Any value but `error` (the default) is refused (422) for the other inputs, which it
+    /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
     #[serde(default)]
     pub on_bad_time: OnBadTime,
     /// Pose formats (tum, euroc, kitti_poses): the ground plane; `auto` takes the plane of
-    /// largest extent and `settings.source.plane` says which.
+    /// largest extent and `settings.source.plane` says which. Any value but `auto` (the
+    /// default) is refused (422) for the other inputs.
     #[serde(default)]
     pub plane: Plane,
 }

@@ -118,8 +118,8 @@ pub enum TrajectoryBody {
 pub enum BagOptionsSource {
     /// The raw query string (flat names).
     Query(String),
-    /// The multipart `options` part (the JSON request without its trajectory), and the query.
-    Json(Bytes, String),
+    /// The multipart `options` part (the JSON request without its trajectory).
+    Json(Bytes),
 }
 
 impl FromRequest<AppState> for TrajectoryBody {
@@ -129,10 +129,31 @@ impl FromRequest<AppState> for TrajectoryBody {
         let query = req.uri().query().unwrap_or("").to_owned();
         match body_kind(req.headers()) {
             BodyKind::Bag => Ok(Self::Bag { bag: body(req, state).await?, options: BagOptionsSource::Query(query) }),
-            BodyKind::Multipart => multipart(req, state, query).await,
-            BodyKind::Json => Ok(Self::Json(JsonBody::from_request(req, state).await?.0)),
+            BodyKind::Multipart => {
+                refuse_query(&query, "its `options` part")?;
+                multipart(req, state).await
+            }
+            BodyKind::Json => {
+                refuse_query(&query, "the JSON body")?;
+                Ok(Self::Json(JsonBody::from_request(req, state).await?.0))
+            }
         }
     }
+}
+
+/// The query carries the options of a bag body only: with any other body its parameters would
+/// be ignored, so the first one is refused (400, named), saying where the option goes instead.
+fn refuse_query(query: &str, options_go_in: &str) -> Result<(), ApiError> {
+    let Some(pair) = query.split('&').find(|p| !p.is_empty()) else { return Ok(()) };
+    let raw = pair.split_once('=').map_or(pair, |(name, _)| name);
+    let name = percent_decode(raw).unwrap_or_else(|_| raw.to_owned());
+    Err(ApiError::BadQuery(FieldError::new(
+        format!("/{name}"),
+        format!(
+            "query parameters are the options of a bag body (application/octet-stream); with this body give \
+             `{name}` in {options_go_in}"
+        ),
+    )))
 }
 
 enum BodyKind {
@@ -153,7 +174,7 @@ fn body_kind(headers: &HeaderMap) -> BodyKind {
 }
 
 /// The parts `bag` and `options` of a multipart body (the body limit holds for the whole body).
-async fn multipart(req: Request, state: &AppState, query: String) -> Result<TrajectoryBody, ApiError> {
+async fn multipart(req: Request, state: &AppState) -> Result<TrajectoryBody, ApiError> {
     let limit = state.config.max_body_bytes;
     let failed = |e: axum::extract::multipart::MultipartError| {
         if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
@@ -185,7 +206,7 @@ async fn multipart(req: Request, state: &AppState, query: String) -> Result<Traj
     }
     let bag = bag.ok_or_else(|| ApiError::invalid("/bag", "the multipart body has no part `bag` (the MCAP file)"))?;
     let options = options.unwrap_or_else(|| Bytes::from_static(b"{}"));
-    Ok(TrajectoryBody::Bag { bag, options: BagOptionsSource::Json(options, query) })
+    Ok(TrajectoryBody::Bag { bag, options: BagOptionsSource::Json(options) })
 }
 
 /// The body's bytes, with the body limit as a 413.
@@ -217,15 +238,7 @@ impl TrajectoryBody {
         let flat = |e: ApiError| if from_query { flatten_error::<T>(e) } else { e };
         let mut options = match source {
             BagOptionsSource::Query(q) => query_to_json(&q, T::GROUPS).map_err(ApiError::InvalidField)?,
-            BagOptionsSource::Json(json, q) => {
-                if !q.is_empty() {
-                    return Err(ApiError::invalid(
-                        "",
-                        "with a multipart body the options go in its `options` part, not the query",
-                    ));
-                }
-                parse_json::<Map<String, Value>>(&json)?
-            }
+            BagOptionsSource::Json(json) => parse_json::<Map<String, Value>>(&json)?,
         };
         let bag_options = take_bag_options(&mut options, max_steps)?;
         if options.contains_key(T::TRAJECTORY_FIELD) {
@@ -391,7 +404,7 @@ pub struct BagTopic {
     post,
     path = "/v1/bags/topics",
     tag = "predictions",
-    request_body(description = "A ROS 2 bag (MCAP)", content(("application/octet-stream"))),
+    request_body(description = "A ROS 2 bag (MCAP)", content((String = "application/octet-stream"))),
     responses(
         (status = 200, description = "The bag's topics", body = BagTopics),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
@@ -401,7 +414,7 @@ pub struct BagTopic {
 )]
 async fn bag_topics(State(state): State<AppState>, req: Request) -> Result<Json<BagTopics>, ApiError> {
     if !matches!(body_kind(req.headers()), BodyKind::Bag) {
-        return Err(ApiError::UnsupportedMediaType);
+        return Err(ApiError::UnsupportedMediaType("application/octet-stream (or application/x-mcap)"));
     }
     let bag = body(req, &state).await?;
     let (topics, truncated) = tokio::task::spawn_blocking(move || scan_topics(&bag[..]))

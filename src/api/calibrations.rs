@@ -148,7 +148,9 @@ impl WindowFields {
         description = "A JSON request, or one ROS 2 bag (MCAP) with a reference topic as \
             `application/octet-stream` with the options as query parameters named as the JSON fields (flat: \
             `sigma_v`, `stride_s`, `window_lengths_s=5,10`, `fit=sigma_v,sigma_theta`), or as \
-            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`)",
+            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`). \
+            Query parameters go with a bag body only: with a JSON or multipart body they are refused (400, \
+            naming the parameter)",
         content(
             (CalibrationRequest = "application/json"),
             ("application/octet-stream"),
@@ -158,7 +160,7 @@ impl WindowFields {
     params(super::bag::BagParams),
     responses(
         (status = 200, description = "The fitted noise, with intervals", body = Object),
-        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),

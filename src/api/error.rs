@@ -50,8 +50,9 @@ pub enum ApiError {
     /// Well-formed, but a field has the wrong type or value.
     #[error("{0}")]
     InvalidField(FieldError),
-    #[error("expected Content-Type: application/json")]
-    UnsupportedMediaType,
+    /// The body's `Content-Type` is not one the route reads (those it reads are named).
+    #[error("expected Content-Type: {0}")]
+    UnsupportedMediaType(&'static str),
     #[error("Content-Encoding {0:?} is not supported: send the body uncompressed")]
     UnsupportedEncoding(String),
     /// A query parameter is missing its type or value.
@@ -98,7 +99,7 @@ impl ApiError {
         match self {
             Self::MalformedJson(_) => StatusCode::BAD_REQUEST,
             Self::InvalidField(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            Self::UnsupportedMediaType | Self::UnsupportedEncoding(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            Self::UnsupportedMediaType(_) | Self::UnsupportedEncoding(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             Self::BadQuery(_) => StatusCode::BAD_REQUEST,
             Self::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Self::NotFound(_) => StatusCode::NOT_FOUND,
@@ -120,7 +121,7 @@ impl ApiError {
         match self {
             Self::MalformedJson(_) => ("malformed-json", "Malformed JSON"),
             Self::InvalidField(_) => ("invalid-field", "Invalid field"),
-            Self::UnsupportedMediaType => ("unsupported-media-type", "Unsupported media type"),
+            Self::UnsupportedMediaType(_) => ("unsupported-media-type", "Unsupported media type"),
             Self::UnsupportedEncoding(_) => ("unsupported-encoding", "Unsupported content encoding"),
             Self::BadQuery(_) => ("bad-query", "Bad query parameter"),
             Self::PayloadTooLarge { .. } => ("payload-too-large", "Payload too large"),

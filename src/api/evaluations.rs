@@ -66,7 +66,9 @@ fn default_lengths() -> Vec<f64> {
     request_body(
         description = "A JSON request, or one ROS 2 bag (MCAP) with a reference topic as \
             `application/octet-stream` with the options as query parameters named as the JSON fields, or as \
-            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/calibrations`)",
+            `multipart/form-data` with parts `bag` and `options` (see `POST /v1/calibrations`). \
+            Query parameters go with a bag body only: with a JSON or multipart body they are refused (400, \
+            naming the parameter)",
         content(
             (EvaluationRequest = "application/json"),
             ("application/octet-stream"),
@@ -76,7 +78,7 @@ fn default_lengths() -> Vec<f64> {
     params(super::bag::BagParams),
     responses(
         (status = 200, description = "The honesty report", body = Object),
-        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),

@@ -162,7 +162,9 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
     request_body(
         description = "A JSON request, or a ROS 2 bag (MCAP) as `application/octet-stream` with the options \
             as query parameters named as the JSON fields (flat: `sigma_v`, `runs`, `seed`, `models=exact,paper`), \
-            or as `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`)",
+            or as `multipart/form-data` with parts `bag` and `options` (see `POST /v1/predictions`). \
+            Query parameters go with a bag body only: with a JSON or multipart body they are refused (400, \
+            naming the parameter)",
         content(
             (JobRequest = "application/json", example = json!(super::examples::job_request())),
             ("application/octet-stream"),
@@ -182,7 +184,7 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
                     description = "Watch the job's progress (WebSocket)")),
             ),
             example = json!(super::examples::job_accepted())),
-        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "A field is invalid or the job is over budget", body = Problem, content_type = "application/problem+json"),

@@ -119,18 +119,25 @@ pub fn openapi() -> utoipa::openapi::OpenApi {
 /// The trajectory document has three forms, exactly one per request (`formats::json`): columnar
 /// (`v` and `theta`), rows (`steps`) or a file (`data`, its `format` given or detected). The
 /// derived schema lists the fields; this adds the one-of that `{}` or two forms at once fail.
+/// A form's fields are given with their type, not null: the server reads a null field as an
+/// absent one, so `{"data": null}` is no file.
 fn with_trajectory_forms(mut api: utoipa::openapi::OpenApi) -> utoipa::openapi::OpenApi {
-    use utoipa::openapi::schema::{AllOfBuilder, ObjectBuilder, OneOfBuilder, Schema};
+    use utoipa::openapi::schema::{AllOfBuilder, ObjectBuilder, OneOfBuilder, Schema, Type};
     use utoipa::openapi::RefOr;
     let Some(components) = api.components.as_mut() else { return api };
     let Some(fields) = components.schemas.remove("TrajectoryInput") else { return api };
-    let form = |title: &str, required: &[&str]| {
-        required.iter().fold(ObjectBuilder::new().title(Some(title)), |o, name| o.required(*name)).build()
+    let form = |title: &str, required: &[(&str, Type)]| {
+        required
+            .iter()
+            .fold(ObjectBuilder::new().title(Some(title)), |o, (name, kind)| {
+                o.required(*name).property(*name, ObjectBuilder::new().schema_type(kind.clone()))
+            })
+            .build()
     };
     let forms = OneOfBuilder::new()
-        .item(form("columnar", &["v", "theta"]))
-        .item(form("rows", &["steps"]))
-        .item(form("file", &["data"]))
+        .item(form("columnar", &[("v", Type::Array), ("theta", Type::Array)]))
+        .item(form("rows", &[("steps", Type::Array)]))
+        .item(form("file", &[("data", Type::String)]))
         .build();
     let schema = AllOfBuilder::new()
         .description(Some("The JSON trajectory document: exactly one of its three forms, columnar (`v`, `theta`), rows (`steps`) or a file (`data`)."))

@@ -29,7 +29,9 @@ pub fn router() -> OpenApiRouter<AppState> {
     request_body(
         description = "A JSON request, or a ROS 2 bag (MCAP) as `application/octet-stream` with the options \
             as query parameters (the parameters below, flat: `sigma_v` for `noise.sigma_v`), or as \
-            `multipart/form-data` with parts `bag` and `options` (src/api/bag.rs)",
+            `multipart/form-data` with parts `bag` and `options` (src/api/bag.rs). \
+            Query parameters go with a bag body only: with a JSON or multipart body they are refused (400, \
+            naming the parameter)",
         content(
             (PredictionRequest = "application/json", example = json!(super::examples::prediction_request())),
             ("application/octet-stream"),
@@ -53,7 +55,7 @@ pub fn router() -> OpenApiRouter<AppState> {
                 ("Driftcast-Settings" = String, description = "With `text/csv`: the settings used (the JSON's `settings`), as JSON"),
                 ("Vary" = String, description = "`accept` (and `accept-encoding` when compressed)"),
             )),
-        (status = 400, description = "Malformed JSON", body = Problem, content_type = "application/problem+json"),
+        (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 406, description = "`Accept` allows neither `application/json` nor `text/csv`", body = Problem,
             content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),

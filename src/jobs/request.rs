@@ -52,9 +52,12 @@ pub struct JobRequest {
     #[serde(default)]
     pub callback_url: Option<String>,
     /// tum and euroc: what to do with a record whose time is not after the previous one.
+    /// Any value but `error` (the default) is refused (422) for the other inputs, which it
+    /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
     #[serde(default)]
     pub on_bad_time: crate::formats::OnBadTime,
-    /// Pose formats: the ground plane (`auto`: of largest extent).
+    /// Pose formats (tum, euroc, kitti_poses): the ground plane (`auto`: of largest extent).
+    /// Any value but `auto` (the default) is refused (422) for the other inputs.
     #[serde(default)]
     pub plane: crate::formats::Plane,
 }

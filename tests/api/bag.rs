@@ -375,7 +375,57 @@ async fn the_topics_endpoint_lists_a_bag() {
         .await
         .unwrap();
     assert_eq!(res.status(), 422);
-    let res = app.post_json("/v1/bags/topics", &serde_json::json!({})).await;
-    assert_eq!(res.status(), 415);
+    let p: Value = res.json().await.unwrap();
+    assert!(p["detail"].as_str().unwrap().contains("not a readable MCAP file"), "{p}");
+    // Not a bag, or no body at all: the problem names the type the route reads.
+    for res in [
+        app.post_json("/v1/bags/topics", &serde_json::json!({})).await,
+        app.client.post(app.url("/v1/bags/topics")).send().await.unwrap(),
+    ] {
+        assert_eq!(res.status(), 415);
+        let p: Value = res.json().await.unwrap();
+        assert!(p["detail"].as_str().unwrap().contains("application/octet-stream"), "{p}");
+    }
+    app.stop().await;
+}
+
+/// The query carries a bag body's options only: with a JSON or multipart body a parameter
+/// would be ignored, so it is refused (400, naming it), on every route that takes a bag.
+#[tokio::test]
+async fn a_query_parameter_with_a_json_or_multipart_body_is_refused_by_name() {
+    let app = spawn_app().await;
+    let trajectory = serde_json::json!({"v": [1.0, 1.0], "theta": [0.0, 0.0]});
+    let routes = [
+        ("/v1/predictions", serde_json::json!({"trajectory": trajectory})),
+        ("/v1/jobs", serde_json::json!({"trajectory": trajectory, "runs": 10})),
+        ("/v1/calibrations", serde_json::json!({"trajectories": [trajectory]})),
+        ("/v1/evaluations", serde_json::json!({"trajectories": [trajectory]})),
+    ];
+    for (path, body) in &routes {
+        for (query, name) in [("sigma_v=null", "/sigma_v"), ("every=2", "/every"), ("odometry_topic=%2Fodom", "/odometry_topic")] {
+            let res = app.client.post(app.url(&format!("{path}?{query}"))).json(body).send().await.unwrap();
+            assert_eq!(res.status(), 400, "{path}?{query}");
+            assert_eq!(res.headers()["content-type"], "application/problem+json");
+            let p: Value = res.json().await.unwrap();
+            assert_eq!(p["errors"][0]["pointer"], name, "{p}");
+            assert!(p["detail"].as_str().unwrap().contains("in the JSON body"), "{p}");
+        }
+    }
+    // The same request without the query is served (predictions: at once).
+    assert_eq!(app.post_json(routes[0].0, &routes[0].1).await.status(), 200);
+    let bag = std::fs::read(test_data("kitti-0001.mcap")).unwrap();
+    let (content_type, body) = multipart(&[("bag", "application/octet-stream", &bag)]);
+    let res = app
+        .client
+        .post(app.url("/v1/predictions?every=2"))
+        .header("content-type", content_type)
+        .body(body)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 400);
+    let p: Value = res.json().await.unwrap();
+    assert_eq!(p["errors"][0]["pointer"], "/every", "{p}");
+    assert!(p["detail"].as_str().unwrap().contains("`options` part"), "{p}");
     app.stop().await;
 }

@@ -481,6 +481,11 @@ async fn the_trajectory_and_seed_schemas_say_what_the_server_does() {
         (json!({"v": [1.0], "theta": [0.0], "data": "0 0 0 0 0 0 0 1\n"}), false),
         (json!({"v": [1.0], "theta": [0.0]}), true),
         (json!({"steps": [{"v": 1.0, "theta": 0.0}]}), true),
+        // null is absent: it makes no form, and spoils none.
+        (json!({"data": null}), false),
+        (json!({"v": null, "theta": null}), false),
+        (json!({"v": [1.0], "theta": [0.0], "data": null, "format": null}), true),
+        (json!({"v": null, "steps": [{"v": 1.0, "theta": 0.0}]}), true),
     ] {
         if accepted {
             s.assert_valid(&trajectory, &instance, "trajectory");
@@ -505,5 +510,36 @@ async fn the_trajectory_and_seed_schemas_say_what_the_server_does() {
     assert!(res.status().is_client_error(), "{}", res.status());
     let problem: Value = res.json().await.unwrap();
     assert!(problem.to_string().contains("/seed"), "{problem}");
+    app.stop().await;
+}
+
+/// `on_bad_time` and `plane` change only the formats they apply to; given for another input
+/// they are refused, naming the field, and both request schemas say so.
+#[tokio::test]
+async fn read_options_for_an_input_they_do_not_apply_to_are_refused_as_documented() {
+    let s = Schemas::new();
+    for request in ["PredictionRequest", "JobRequest"] {
+        for (field, default) in [("on_bad_time", "`error`"), ("plane", "`auto`")] {
+            let doc = &s.openapi["components"]["schemas"][request]["properties"][field];
+            let text = doc.to_string();
+            assert!(text.contains(&format!("Any value but {default}")) && text.contains("refused (422)"), "{request}.{field}: {doc}");
+        }
+    }
+    let app = spawn_app().await;
+    let columnar = json!({"v": [1.0, 1.0], "theta": [0.0, 0.0]});
+    for (path, extra) in [("/v1/predictions", json!({})), ("/v1/jobs", json!({"runs": 10}))] {
+        for (field, value, default) in [("on_bad_time", "drop", "error"), ("plane", "xz", "auto")] {
+            let mut body = json!({"trajectory": columnar});
+            body.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
+            body[field] = json!(default);
+            let res = app.post_json(path, &body).await;
+            assert!(res.status().is_success(), "{path} {field}={default}: {}", res.status());
+            body[field] = json!(value);
+            let res = app.post_json(path, &body).await;
+            assert_eq!(res.status(), 422, "{path} {field}={value}");
+            let problem: Value = res.json().await.unwrap();
+            assert_eq!(problem["errors"][0]["pointer"], format!("/{field}"), "{problem}");
+        }
+    }
     app.stop().await;
 }
