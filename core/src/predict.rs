@@ -620,7 +620,8 @@ pub struct Prediction {
 }
 
 /// The settings a prediction was made with, every default filled in: what to quote with a result.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+/// Predictions and jobs echo this one type (built by [`Settings::resolved`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Settings {
     pub noise: NoiseSpec,
@@ -634,6 +635,23 @@ pub struct Settings {
     pub confidence: f64,
     /// What reading the trajectory did: format, plane, dropped or merged records.
     pub source: ReadReport,
+}
+
+impl Settings {
+    /// The settings of validated options, with the initial heading they resolved to (the
+    /// request's, else the trajectory's, else 0).
+    pub fn resolved(options: &PredictionOptions, initial_heading: f64) -> Self {
+        Self {
+            noise: options.noise,
+            models: options.models.clone(),
+            input: options.input,
+            initial_heading,
+            initial_heading_sd: options.initial_heading_sd,
+            every: options.every.max(1),
+            confidence: options.confidence,
+            source: options.source,
+        }
+    }
 }
 
 impl ModelSeries {
@@ -747,16 +765,7 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     });
     out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
     out.notes = model_notes(&options.models, &options.noise);
-    out.settings = Settings {
-        noise: options.noise,
-        models: options.models.clone(),
-        input: options.input,
-        initial_heading: config.origin.heading,
-        initial_heading_sd: options.initial_heading_sd,
-        every,
-        confidence: options.confidence,
-        source: options.source,
-    };
+    out.settings = Settings::resolved(options, config.origin.heading);
     out
 }
 

@@ -40,6 +40,10 @@ pub struct JobView {
     pub created_at_ms: i64,
     pub updated_at_ms: i64,
     pub progress: JobProgress,
+    /// The settings the job runs with, every default filled in, as a prediction echoes them
+    /// (`input` is `reference`: the trajectory is the simulation's true path). Absent in listings.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub settings: Option<crate::predict::Settings>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub error: Option<String>,
     /// The result, once the job has succeeded (absent in listings).
@@ -93,10 +97,21 @@ impl JobEvent {
     }
 }
 
-fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
+/// How much of a job a view shows.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Detail {
+    /// One job: its settings and (once it has succeeded) its result.
+    Full,
+    /// A page of jobs: neither.
+    Listing,
+}
+
+fn view(state: &AppState, record: JobRecord, detail: Detail) -> JobView {
     let live = state.jobs.live(&record.id).map(|l| l.events.borrow().progress);
     let progress = live.unwrap_or_else(|| record.progress_at_rest());
-    let result = if with_result { record.result.and_then(|r| RawValue::from_string(r).ok()) } else { None };
+    let full = detail == Detail::Full;
+    let settings = if full { crate::jobs::request::stored_settings(&record.request).ok() } else { None };
+    let result = if full { record.result.and_then(|r| RawValue::from_string(r).ok()) } else { None };
     JobView {
         links: JobLinks { this: job_url(&record.id), events: format!("{}/events", job_url(&record.id)) },
         id: record.id,
@@ -107,6 +122,7 @@ fn view(state: &AppState, record: JobRecord, with_result: bool) -> JobView {
         created_at_ms: record.created_at_ms,
         updated_at_ms: record.updated_at_ms,
         progress,
+        settings,
         error: record.error,
         result,
     }
@@ -215,7 +231,7 @@ async fn create_job(State(state): State<AppState>, body: TrajectoryBody) -> Resu
     .await?;
     crate::telemetry::job_submitted();
     let location = job_url(&record.id);
-    let body = view(&state, record, false);
+    let body = view(&state, record, Detail::Full);
     Ok((StatusCode::ACCEPTED, [(header::LOCATION, location)], Json(body)).into_response())
 }
 
@@ -255,7 +271,7 @@ async fn list_jobs(
     let records = blocking(move || Ok(store.list(limit + 1, before)?)).await?;
     // The cursor is the last shown job's insertion number.
     let next_before = if records.len() > limit { records.get(limit - 1).map(|r| r.seq) } else { None };
-    let jobs: Vec<JobView> = records.into_iter().take(limit).map(|r| view(&state, r, false)).collect();
+    let jobs: Vec<JobView> = records.into_iter().take(limit).map(|r| view(&state, r, Detail::Listing)).collect();
     Ok(Json(JobList { jobs, next_before }))
 }
 
@@ -278,7 +294,7 @@ async fn load(state: &AppState, id: String) -> Result<JobRecord, ApiError> {
 )]
 async fn get_job(State(state): State<AppState>, Path(id): Path<String>) -> Result<Json<JobView>, ApiError> {
     let record = load(&state, id).await?;
-    Ok(Json(view(&state, record, true)))
+    Ok(Json(view(&state, record, Detail::Full)))
 }
 
 /// Delete an ended job (204), or cancel a queued or running one (202, as
@@ -333,7 +349,7 @@ async fn cancel(state: AppState, id: String) -> Result<Response, ApiError> {
     let key = id.clone();
     blocking(move || Ok(jobs.cancel(&key)?)).await?;
     let record = load(&state, id).await?;
-    Ok((StatusCode::ACCEPTED, Json(view(&state, record, false))).into_response())
+    Ok((StatusCode::ACCEPTED, Json(view(&state, record, Detail::Full))).into_response())
 }
 
 /// Least time between two progress messages on a job's socket.

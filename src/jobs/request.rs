@@ -3,9 +3,10 @@
 use serde::{Deserialize, Serialize};
 
 use crate::formats::json::{FieldError, TrajectoryInput};
+use crate::formats::ReadReport;
 use crate::formats::Trajectory;
 use crate::model::{InputKind, ModelKind};
-use crate::predict::{default_confidence, default_every, NoiseSpec, PredictionOptions, RequestedOptions};
+use crate::predict::{default_confidence, default_every, NoiseSpec, PredictionOptions, RequestedOptions, Settings};
 
 /// The body of `POST /v1/jobs`: a prediction request's fields plus the Monte Carlo set-up.
 /// The trajectory is the true path; each run adds noise to it and dead-reckons.
@@ -92,6 +93,48 @@ pub struct JobSpec {
     pub seed: u64,
     pub evaluate_measured: bool,
     pub callback_url: Option<String>,
+    /// What reading the trajectory did (format, plane, dropped records); empty in the specs
+    /// of jobs stored before it was kept.
+    #[serde(default)]
+    pub source: ReadReport,
+}
+
+/// The fields of a stored [`JobSpec`] that its settings are made of, read without its columns
+/// (a job's trajectory can be millions of numbers; a job's view needs only these).
+#[derive(Deserialize)]
+struct StoredSettings {
+    initial_heading: f64,
+    initial_heading_sd: f64,
+    noise: NoiseSpec,
+    models: Vec<ModelKind>,
+    every: usize,
+    confidence: f64,
+    #[serde(default)]
+    source: ReadReport,
+}
+
+impl StoredSettings {
+    /// The options the models run with: the simulation's true path is their input.
+    fn options(self) -> PredictionOptions {
+        PredictionOptions {
+            noise: self.noise,
+            models: self.models,
+            input: InputKind::Reference,
+            initial_heading: Some(self.initial_heading),
+            initial_heading_sd: self.initial_heading_sd,
+            every: self.every,
+            confidence: self.confidence,
+            source: self.source,
+            ..Default::default()
+        }
+    }
+}
+
+/// The settings of the job whose stored spec (JSON) this is.
+pub fn stored_settings(spec_json: &str) -> Result<Settings, serde_json::Error> {
+    let stored: StoredSettings = serde_json::from_str(spec_json)?;
+    let initial_heading = stored.initial_heading;
+    Ok(Settings::resolved(&stored.options(), initial_heading))
 }
 
 impl JobSpec {
@@ -112,16 +155,21 @@ impl JobSpec {
     }
 
     pub fn options(&self) -> PredictionOptions {
-        PredictionOptions {
+        StoredSettings {
+            initial_heading: self.initial_heading,
+            initial_heading_sd: self.initial_heading_sd,
             noise: self.noise,
             models: self.models.clone(),
-            input: InputKind::Reference,
-            initial_heading: Some(self.initial_heading),
-            initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
-            ..Default::default()
+            source: self.source,
         }
+        .options()
+    }
+
+    /// The resolved settings, as a prediction echoes them.
+    pub fn settings(&self) -> Settings {
+        Settings::resolved(&self.options(), self.initial_heading)
     }
 
     pub fn steps(&self) -> usize {
@@ -163,7 +211,7 @@ impl JobRequest {
         if let Some(url) = &self.callback_url {
             super::callback::check_url(url, &limits.callback_allow_hosts)?;
         }
-        let (t, _) = self
+        let (t, source) = self
             .trajectory
             .into_trajectory_with(limits.max_steps, &options.read)
             .map_err(crate::formats::json::FieldError::under_trajectory)?;
@@ -199,6 +247,7 @@ impl JobRequest {
             seed: self.seed.unwrap_or_else(rand::random),
             evaluate_measured: self.evaluate_measured,
             callback_url: self.callback_url,
+            source,
         })
     }
 }

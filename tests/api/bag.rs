@@ -402,7 +402,9 @@ async fn a_query_parameter_with_a_json_or_multipart_body_is_refused_by_name() {
         ("/v1/evaluations", serde_json::json!({"trajectories": [trajectory]})),
     ];
     for (path, body) in &routes {
-        for (query, name) in [("sigma_v=null", "/sigma_v"), ("every=2", "/every"), ("odometry_topic=%2Fodom", "/odometry_topic")] {
+        for (query, name) in
+            [("sigma_v=null", "/sigma_v"), ("every=2", "/every"), ("odometry_topic=%2Fodom", "/odometry_topic")]
+        {
             let res = app.client.post(app.url(&format!("{path}?{query}"))).json(body).send().await.unwrap();
             assert_eq!(res.status(), 400, "{path}?{query}");
             assert_eq!(res.headers()["content-type"], "application/problem+json");

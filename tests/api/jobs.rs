@@ -403,3 +403,82 @@ async fn a_job_submitted_on_one_replica_is_watched_and_cancelled_on_another() {
     a.stop().await;
     b.stop().await;
 }
+
+/// A job echoes the settings it runs with as a prediction of the same request does (one type,
+/// one function): in its 202, its resource and the cancel answer, not in listings.
+#[tokio::test]
+async fn a_job_echoes_its_resolved_settings_as_a_prediction_does() {
+    let app = spawn_app_with(|_| {}).await;
+    // Lines 10843–10882 of TUM fr2_desk's ground truth: one time repeated (tests/data/README.md).
+    let data =
+        std::fs::read_to_string(crate::helpers::test_data("tum-fr2_desk-groundtruth-repeated-time.txt")).unwrap();
+    let common = json!({
+        "trajectory": {"data": data},
+        "on_bad_time": "drop",
+        "models": ["exact", "paper"],
+        "every": 5,
+        "confidence": 0.9,
+        "initial_heading_sd": 0.01,
+        "noise": {"sigma_v": 0.02},
+    });
+    let prediction: Value = app.post_json("/v1/predictions", &common).await.json().await.unwrap();
+    let expected = &prediction["settings"];
+    assert_eq!(expected["source"]["dropped_records"], 1, "{expected}");
+    assert_eq!(expected["input"], "reference", "the job's trajectory is the simulation's true path");
+
+    let mut job = common.clone();
+    job["runs"] = json!(20);
+    let res = app.post_json("/v1/jobs", &job).await;
+    assert_eq!(res.status(), 202);
+    let accepted: Value = res.json().await.unwrap();
+    assert_eq!(&accepted["settings"], expected, "the 202");
+    let url = app.url(accepted["links"]["self"].as_str().unwrap());
+    let done = wait_for_job(&app.client, &url, 60).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    assert_eq!(&done["settings"], expected, "GET /v1/jobs/{{id}}");
+    let list: Value = app.client.get(app.url("/v1/jobs")).send().await.unwrap().json().await.unwrap();
+    assert!(list["jobs"][0].get("settings").is_none(), "listings are light: {}", list["jobs"][0]);
+
+    // The defaults resolved, and the cancel answer of a job that has not run yet.
+    let long = json!({"trajectory": {"v": vec![1.0; 20_000], "theta": vec![0.0; 20_000]}, "runs": 500});
+    let accepted: Value = app.post_json("/v1/jobs", &long).await.json().await.unwrap();
+    let settings = &accepted["settings"];
+    assert_eq!(settings["models"], json!(["exact", "paper", "linearized"]), "{settings}");
+    assert_eq!((settings["every"].clone(), settings["confidence"].clone()), (json!(1), json!(0.95)));
+    assert_eq!(settings["noise"]["sigma_v"], 0.01);
+    assert_eq!(settings["source"], json!({"dropped_records": 0, "merged_records": 0}));
+    let id = accepted["id"].as_str().unwrap();
+    let res = app.client.post(app.url(&format!("/v1/jobs/{id}/cancel"))).send().await.unwrap();
+    if res.status() == 202 {
+        let cancelled: Value = res.json().await.unwrap();
+        assert_eq!(&cancelled["settings"], settings);
+    } else {
+        assert_eq!(res.status(), 409, "it may have ended already");
+    }
+    app.stop().await;
+}
+
+/// A job's view reads its settings from the stored spec without its columns; a spec stored
+/// before `source` was kept still gives them, with nothing reported for the reading.
+#[test]
+fn settings_are_read_from_a_stored_spec_old_or_new() {
+    use driftcast::jobs::request::stored_settings;
+    let request: driftcast::jobs::JobRequest = serde_json::from_value(json!({
+        "trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.1, 0.0]},
+        "runs": 10, "every": 2, "models": ["paper"], "initial_heading": 0.5,
+    }))
+    .unwrap();
+    let limits = driftcast::jobs::JobLimits {
+        max_steps: 10,
+        max_runs: 100,
+        max_sample_steps: 1000,
+        callback_allow_hosts: Vec::new(),
+    };
+    let spec = request.into_spec(&limits).unwrap();
+    let stored = serde_json::to_value(&spec).unwrap();
+    assert_eq!(stored_settings(&stored.to_string()).unwrap(), spec.settings());
+    assert_eq!(spec.settings().initial_heading, 0.5);
+    let mut old = stored;
+    old.as_object_mut().unwrap().remove("source");
+    assert_eq!(stored_settings(&old.to_string()).unwrap(), spec.settings(), "a columnar spec reports nothing");
+}

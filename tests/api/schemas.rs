@@ -522,7 +522,10 @@ async fn read_options_for_an_input_they_do_not_apply_to_are_refused_as_documente
         for (field, default) in [("on_bad_time", "`error`"), ("plane", "`auto`")] {
             let doc = &s.openapi["components"]["schemas"][request]["properties"][field];
             let text = doc.to_string();
-            assert!(text.contains(&format!("Any value but {default}")) && text.contains("refused (422)"), "{request}.{field}: {doc}");
+            assert!(
+                text.contains(&format!("Any value but {default}")) && text.contains("refused (422)"),
+                "{request}.{field}: {doc}"
+            );
         }
     }
     let app = spawn_app().await;

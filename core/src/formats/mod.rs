@@ -287,8 +287,8 @@ impl ReadOptions {
     }
 }
 
-/// What reading did besides parsing, echoed in the response's `settings`.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+/// What reading did besides parsing, echoed in the response's `settings` (and stored with a job).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ReadReport {
     /// The format read (detected when the request named none); absent for the columnar and
