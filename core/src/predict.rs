@@ -356,10 +356,13 @@ pub struct PredictionRequest {
     #[serde(default)]
     pub localization: LocalizationSpec,
     /// tum and euroc: what to do with a record whose time is not after the previous one.
+    /// Any value but `error` (the default) is refused (422) for the other inputs, which it
+    /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
     #[serde(default)]
     pub on_bad_time: OnBadTime,
     /// Pose formats (tum, euroc, kitti_poses): the ground plane; `auto` takes the plane of
-    /// largest extent and `settings.source.plane` says which.
+    /// largest extent and `settings.source.plane` says which. Any value but `auto` (the
+    /// default) is refused (422) for the other inputs.
     #[serde(default)]
     pub plane: Plane,
 }
@@ -617,7 +620,8 @@ pub struct Prediction {
 }
 
 /// The settings a prediction was made with, every default filled in: what to quote with a result.
-#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+/// Predictions and jobs echo this one type (built by [`Settings::resolved`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Settings {
     pub noise: NoiseSpec,
@@ -631,6 +635,23 @@ pub struct Settings {
     pub confidence: f64,
     /// What reading the trajectory did: format, plane, dropped or merged records.
     pub source: ReadReport,
+}
+
+impl Settings {
+    /// The settings of validated options, with the initial heading they resolved to (the
+    /// request's, else the trajectory's, else 0).
+    pub fn resolved(options: &PredictionOptions, initial_heading: f64) -> Self {
+        Self {
+            noise: options.noise,
+            models: options.models.clone(),
+            input: options.input,
+            initial_heading,
+            initial_heading_sd: options.initial_heading_sd,
+            every: options.every.max(1),
+            confidence: options.confidence,
+            source: options.source,
+        }
+    }
 }
 
 impl ModelSeries {
@@ -744,16 +765,7 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
     });
     out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
     out.notes = model_notes(&options.models, &options.noise);
-    out.settings = Settings {
-        noise: options.noise,
-        models: options.models.clone(),
-        input: options.input,
-        initial_heading: config.origin.heading,
-        initial_heading_sd: options.initial_heading_sd,
-        every,
-        confidence: options.confidence,
-        source: options.source,
-    };
+    out.settings = Settings::resolved(options, config.origin.heading);
     out
 }
 
