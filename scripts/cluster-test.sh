@@ -120,6 +120,43 @@ GW="http://127.0.0.1:$GW_PORT"
 wait_up "$GW"
 echo "cluster-test: PostgreSQL :$PG_PORT, replicas :${REPLICA_PORT[1]} :${REPLICA_PORT[2]} :${REPLICA_PORT[3]}, nginx :$GW_PORT"
 
+# CLUSTER_SCALE=1: measure instead of test. The same offered load (CLUSTER_VEHICLES, default
+# 1500, at 10 Hz) streams through nginx in front of 1, 2 and 3 of the replicas; steps/s, p99 and
+# the replicas' CPU per step are printed for each (docs/deploy.md, "Measured: scale").
+if [ "${CLUSTER_SCALE:-0}" = 1 ]; then
+    FLEET_SIM="${FLEET_SIM_BIN:-$TARGET/release/examples/fleet_sim}"
+    [ -x "$FLEET_SIM" ] || cargo build --release --locked --example fleet_sim
+    for n in 1 2 3; do
+        port=$(free_port)
+        mkdir -p "$WORK/gw$n"
+        drop=()
+        for i in 1 2 3; do [ "$i" -le "$n" ] || drop+=(-e "/127.0.0.1:808$i/d"); done
+        sed "${drop[@]}" -e "s/127.0.0.1:8080/127.0.0.1:$port/" \
+            -e "s/127.0.0.1:8081/127.0.0.1:${REPLICA_PORT[1]}/" \
+            -e "s/127.0.0.1:8082/127.0.0.1:${REPLICA_PORT[2]}/" \
+            -e "s/127.0.0.1:8083/127.0.0.1:${REPLICA_PORT[3]}/" deploy/nginx.conf >"$WORK/gw$n/nginx.conf"
+        "$NGINX" -p "$WORK/gw$n" -e "$WORK/gw$n/error.log" -c "$WORK/gw$n/nginx.conf" -g 'daemon off;' \
+            >"$WORK/gw$n.log" 2>&1 &
+        gw_pid=$!
+        PIDS+=($gw_pid)
+        wait_up "http://127.0.0.1:$port"
+        pids=()
+        for i in $(seq 1 "$n"); do pids+=(--server-pid "${REPLICA_PID[$i]}"); done
+        "$FLEET_SIM" --url "ws://127.0.0.1:$port/v1/stream" --vehicles "${CLUSTER_VEHICLES:-1500}" --rate 10 \
+            --duration "${CLUSTER_SCALE_S:-20}" --warmup 5 --prefix "scale$n" "${pids[@]}" >"$WORK/scale$n.json" \
+            2>/dev/null || fail "the load generator failed with $n replicas"
+        kill "$gw_pid"; wait "$gw_pid" 2>/dev/null || true
+        python3 - "$WORK/scale$n.json" "$n" <<'PY'
+import json, sys
+r = json.load(open(sys.argv[1])); c = r["server_cpu"]
+print(f'cluster-scale: {sys.argv[2]} replica(s): {r["vehicles"]} vehicles x {r["rate_hz"]:g} Hz offered, '
+      f'{r["steps_per_s"]:.0f} steps/s acknowledged, p50 {r["latency_ms"]["p50"]} ms, p99 {r["latency_ms"]["p99"]} ms, '
+      f'replicas {c["cores_busy"]:.2f} cores busy, {c["us_per_step"]:.1f} us CPU per step, errors {r["errors"]}')
+PY
+    done
+    exit 0
+fi
+
 # The job: the long KITTI drive (1594 steps), 1 000 000 runs (the job limit; about 6 s of one node's work on 2
 # cores, so that it still runs when the second victim is chosen: at 300 000 runs an idle CI
 # machine finished it during the first re-claim).
