@@ -71,7 +71,7 @@ pub struct ServeConfig {
     pub job_retention_s: u64,
 
     /// Memory that `POST /v1/predictions` requests in flight may take, in bytes: each reserves
-    /// 64 × its body size (what a prediction's response and working set take) before it is
+    /// 32 × its body size (at most what a prediction's working set takes) before it is
     /// read; a request that finds the budget spent gets 503 with `Retry-After: 1`. A single
     /// request larger than the whole budget runs alone.
     #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 1 << 30)]

@@ -681,80 +681,264 @@ impl ModelSeries {
 
 /// Run the requested models over the trajectory (already validated).
 pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Prediction {
-    let n = trajectory.len();
-    let every = options.every.max(1);
-    let reported = n / every + usize::from(!n.is_multiple_of(every));
-    let config = options.model_config(trajectory);
-    // Validated by `into_parts`; a caller that skipped it gets the white-noise terms it can have.
-    let noise_model =
-        resolve_noise(&options.noise, trajectory).unwrap_or_else(|_| NoiseModel::white(options.noise.step_noise()));
+    Predictor::new(trajectory, options, &options.models, true).next_rows(usize::MAX)
+}
 
-    let mut propagators: Vec<(Propagator, ModelSeries)> = options
-        .models
-        .iter()
-        .map(|&kind| {
-            let series = ModelSeries::with_capacity(
-                reported,
-                kind != ModelKind::Paper,
-                options.confidence,
-                options.localization.scale,
-            );
-            (Propagator::new(kind, &config), series)
-        })
-        .collect();
-    let mut nominal = DeadReckoner::new(0.0, 0.0, config.origin.heading);
-    let mut travelled = 0.0;
-    let mut out = Prediction {
-        steps: n,
-        step: Vec::with_capacity(reported),
-        distance: Vec::with_capacity(reported),
-        nominal: NominalSeries {
-            x: Vec::with_capacity(reported),
-            y: Vec::with_capacity(reported),
-            heading: Vec::with_capacity(reported),
-        },
-        ..Default::default()
-    };
-
-    for i in 0..n {
-        let (step, noise) = resolved_step(trajectory, i, &noise_model);
-        nominal.push(&step);
-        travelled += step.v.abs();
-        for (model, _) in &mut propagators {
-            model.push(&step, &noise);
-        }
-        let number = i + 1;
-        if is_reported(number, n, every) {
-            out.step.push(number);
-            out.distance.push(travelled);
-            out.nominal.x.push(nominal.x);
-            out.nominal.y.push(nominal.y);
-            out.nominal.heading.push(nominal.heading);
-            for (model, series) in &mut propagators {
-                series.record(model, options.confidence, nominal.heading, &options.localization);
-            }
-        }
-    }
-
-    out.t = trajectory.t.as_ref().map(|t| out.step.iter().map(|&s| t[s] - t[0]).collect());
-    out.reference = trajectory.reference.as_ref().map(|r| ReferenceSeries {
-        x: out.step.iter().map(|&s| r.x[s]).collect(),
-        y: out.step.iter().map(|&s| r.y[s]).collect(),
-        fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
-    });
-    out.models = propagators.into_iter().map(|(model, series)| (model.kind(), series)).collect();
-    out.notes = model_notes(&options.models, &options.noise);
-    out.settings = Settings {
+/// The settings a prediction of `trajectory` with `options` is made with.
+pub fn settings(trajectory: &Trajectory, options: &PredictionOptions) -> Settings {
+    Settings {
         noise: options.noise,
         models: options.models.clone(),
         input: options.input,
-        initial_heading: config.origin.heading,
+        initial_heading: options.model_config(trajectory).origin.heading,
         initial_heading_sd: options.initial_heading_sd,
-        every,
+        every: options.every.max(1),
         confidence: options.confidence,
         source: options.source,
-    };
-    out
+    }
+}
+
+/// A prediction computed a part at a time, so that a large one never has to be held whole:
+/// some of the models only, with or without the columns they share (step, time, distance,
+/// nominal pose, reference), and a block of reported rows at a time. The parts are the same
+/// numbers as [`predict`]'s: each model is propagated on its own, so leaving one out changes
+/// no other.
+pub struct Predictor<'a> {
+    trajectory: &'a Trajectory,
+    options: &'a PredictionOptions,
+    noise_model: NoiseModel,
+    models: Vec<Propagator>,
+    /// Whether the rows carry the shared columns.
+    shared: bool,
+    nominal: DeadReckoner,
+    travelled: f64,
+    /// 0-based index of the next step to run.
+    next: usize,
+    settings: Settings,
+}
+
+impl<'a> Predictor<'a> {
+    /// A run of `models` (a subset of the options', which the settings still name) over the
+    /// trajectory, with the shared columns when `shared`.
+    pub fn new(trajectory: &'a Trajectory, options: &'a PredictionOptions, models: &[ModelKind], shared: bool) -> Self {
+        let config = options.model_config(trajectory);
+        // Validated by `into_parts`; a caller that skipped it gets the white-noise terms it can have.
+        let noise_model =
+            resolve_noise(&options.noise, trajectory).unwrap_or_else(|_| NoiseModel::white(options.noise.step_noise()));
+        let settings = settings(trajectory, options);
+        Self {
+            trajectory,
+            options,
+            noise_model,
+            models: models.iter().map(|&kind| Propagator::new(kind, &config)).collect(),
+            shared,
+            nominal: DeadReckoner::new(0.0, 0.0, config.origin.heading),
+            travelled: 0.0,
+            next: 0,
+            settings,
+        }
+    }
+
+    /// The settings the prediction is made with (the same in every part).
+    pub fn settings(&self) -> &Settings {
+        &self.settings
+    }
+
+    /// Whether every step has run.
+    pub fn is_done(&self) -> bool {
+        self.next >= self.trajectory.len()
+    }
+
+    /// Reported rows among the first `steps` steps.
+    fn reported_up_to(&self, steps: usize) -> usize {
+        let (n, every) = (self.trajectory.len(), self.settings.every);
+        steps / every + usize::from(steps == n && !n.is_multiple_of(every))
+    }
+
+    /// Run on until `rows` more rows are reported (or the trajectory ends): those rows, with
+    /// the notes and settings of the whole prediction.
+    pub fn next_rows(&mut self, rows: usize) -> Prediction {
+        let n = self.trajectory.len();
+        let every = self.settings.every;
+        let capacity = (self.reported_up_to(n) - self.reported_up_to(self.next)).min(rows);
+        let options = self.options;
+        let mut series: Vec<ModelSeries> = self
+            .models
+            .iter()
+            .map(|m| {
+                let has_cov = m.kind() != ModelKind::Paper;
+                ModelSeries::with_capacity(capacity, has_cov, options.confidence, options.localization.scale)
+            })
+            .collect();
+        let columns = if self.shared { capacity } else { 0 };
+        let mut out = Prediction {
+            steps: n,
+            step: Vec::with_capacity(columns),
+            distance: Vec::with_capacity(columns),
+            nominal: NominalSeries {
+                x: Vec::with_capacity(columns),
+                y: Vec::with_capacity(columns),
+                heading: Vec::with_capacity(columns),
+            },
+            ..Default::default()
+        };
+        let mut reported = 0;
+        while reported < capacity && self.next < n {
+            let (step, noise) = resolved_step(self.trajectory, self.next, &self.noise_model);
+            self.nominal.push(&step);
+            self.travelled += step.v.abs();
+            for model in &mut self.models {
+                model.push(&step, &noise);
+            }
+            self.next += 1;
+            let number = self.next;
+            if is_reported(number, n, every) {
+                reported += 1;
+                if self.shared {
+                    out.step.push(number);
+                    out.distance.push(self.travelled);
+                    out.nominal.x.push(self.nominal.x);
+                    out.nominal.y.push(self.nominal.y);
+                    out.nominal.heading.push(self.nominal.heading);
+                }
+                for (model, s) in self.models.iter().zip(&mut series) {
+                    s.record(model, options.confidence, self.nominal.heading, &options.localization);
+                }
+            }
+        }
+        if self.shared {
+            let trajectory = self.trajectory;
+            out.t = trajectory.t.as_ref().map(|t| out.step.iter().map(|&s| t[s] - t[0]).collect());
+            out.reference = trajectory.reference.as_ref().map(|r| ReferenceSeries {
+                x: out.step.iter().map(|&s| r.x[s]).collect(),
+                y: out.step.iter().map(|&s| r.y[s]).collect(),
+                fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
+            });
+        }
+        out.models = self.models.iter().map(Propagator::kind).zip(series).collect();
+        out.notes = model_notes(&options.models, &options.noise);
+        out.settings = self.settings.clone();
+        out
+    }
+}
+
+impl Prediction {
+    /// The JSON pointer (into the response) of the first non-finite number, looking at the
+    /// nominal pose, then each model in turn, column by column.
+    pub fn non_finite(&self) -> Option<String> {
+        fn first(name: &str, values: &[f64]) -> Option<String> {
+            values.iter().position(|x| !x.is_finite()).map(|i| format!("{name}/{i}"))
+        }
+        let n = &self.nominal;
+        first("/nominal/x", &n.x)
+            .or_else(|| first("/nominal/y", &n.y))
+            .or_else(|| first("/nominal/heading", &n.heading))
+            .or_else(|| {
+                self.models.iter().find_map(|(kind, s)| {
+                    let at = format!("/models/{}", kind.name());
+                    let e = &s.ellipse;
+                    first(&format!("{at}/mean_x"), &s.mean_x)
+                        .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
+                        .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
+                        .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
+                        .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
+                        .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
+                        .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
+                        .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
+                })
+            })
+    }
+}
+
+/// The models of a request in the order a prediction's `models` map lists them.
+fn models_in_order(options: &PredictionOptions) -> std::collections::BTreeSet<ModelKind> {
+    options.models.iter().copied().collect()
+}
+
+/// [`Prediction::non_finite`] of the whole prediction, computed a part at a time (the shared
+/// columns, then one model at a time), so that at most one model's columns are held.
+pub fn first_non_finite(trajectory: &Trajectory, options: &PredictionOptions) -> Option<String> {
+    let shared = Predictor::new(trajectory, options, &[], true).next_rows(usize::MAX).non_finite();
+    shared.or_else(|| {
+        models_in_order(options)
+            .into_iter()
+            .find_map(|kind| Predictor::new(trajectory, options, &[kind], false).next_rows(usize::MAX).non_finite())
+    })
+}
+
+/// `serde_json::to_vec(&predict(trajectory, options))`, byte for byte, written a part at a time:
+/// the shared columns, then each model's, so that at most one model's columns are held (a
+/// whole prediction of 5 M steps and one model is about 600 MB; one part is at most 410 MB).
+pub fn write_json(
+    trajectory: &Trajectory,
+    options: &PredictionOptions,
+    out: &mut impl std::io::Write,
+) -> std::io::Result<()> {
+    let shared = Predictor::new(trajectory, options, &[], true).next_rows(usize::MAX);
+    let Prediction { steps, step, t, distance, nominal, reference, models: _, notes, settings } = shared;
+    out.write_all(b"{\"steps\":")?;
+    json(&mut *out, &steps)?;
+    out.write_all(b",\"step\":")?;
+    json(&mut *out, &step)?;
+    drop(step);
+    if let Some(t) = t {
+        out.write_all(b",\"t\":")?;
+        json(&mut *out, &t)?;
+    }
+    out.write_all(b",\"distance\":")?;
+    json(&mut *out, &distance)?;
+    drop(distance);
+    out.write_all(b",\"nominal\":")?;
+    json(&mut *out, &nominal)?;
+    drop(nominal);
+    out.write_all(b",\"reference\":")?;
+    json(&mut *out, &reference)?;
+    drop(reference);
+    out.write_all(b",\"models\":{")?;
+    for (i, kind) in models_in_order(options).into_iter().enumerate() {
+        if i > 0 {
+            out.write_all(b",")?;
+        }
+        json(&mut *out, &kind)?;
+        out.write_all(b":")?;
+        let mut part = Predictor::new(trajectory, options, &[kind], false).next_rows(usize::MAX);
+        let series = part.models.remove(&kind).unwrap_or_default();
+        drop(part);
+        json(&mut *out, &series)?;
+    }
+    out.write_all(b"}")?;
+    if !notes.is_empty() {
+        out.write_all(b",\"notes\":")?;
+        json(&mut *out, &notes)?;
+    }
+    out.write_all(b",\"settings\":")?;
+    json(&mut *out, &settings)?;
+    out.write_all(b"}")
+}
+
+/// Write `value` as JSON (what `serde_json::to_writer` writes).
+fn json(out: &mut impl std::io::Write, value: &impl Serialize) -> std::io::Result<()> {
+    serde_json::to_writer(out, value).map_err(std::io::Error::from)
+}
+
+/// Rows of a streamed CSV run at a time (a few MB of columns at most).
+const CSV_BLOCK_ROWS: usize = 4096;
+
+/// [`write_csv`] of the whole prediction, byte for byte, computed and written a block of rows
+/// at a time, so that nothing of its size is held.
+pub fn stream_csv(
+    trajectory: &Trajectory,
+    options: &PredictionOptions,
+    out: &mut impl std::io::Write,
+) -> std::io::Result<()> {
+    let mut run = Predictor::new(trajectory, options, &options.models, true);
+    let block = run.next_rows(CSV_BLOCK_ROWS);
+    write_csv_header(&block, out)?;
+    write_csv_rows(&block, out)?;
+    while !run.is_done() {
+        write_csv_rows(&run.next_rows(CSV_BLOCK_ROWS), out)?;
+    }
+    Ok(())
 }
 
 /// The CSV of a prediction, one row per reported step, shared by `POST /v1/predictions`
@@ -767,6 +951,12 @@ pub fn predict(trajectory: &Trajectory, options: &PredictionOptions) -> Predicti
 /// and the localization sizes `long_radius_m, lateral_m`. Numbers are written in full
 /// (shortest round-trip form).
 pub fn write_csv(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Result<()> {
+    write_csv_header(p, out)?;
+    write_csv_rows(p, out)
+}
+
+/// The header line of [`write_csv`].
+fn write_csv_header(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Result<()> {
     // The confidence in percent, to 4 decimals (0.9973 → 99_73: '.' would read as a separator).
     let percent = (p.settings.confidence * 1e6).round() / 1e4;
     let level = format!("ellipse{percent}").replace('.', "_");
@@ -788,7 +978,11 @@ pub fn write_csv(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Resu
         }
         header.extend([format!("{name}_long_radius_m"), format!("{name}_lateral_m")]);
     }
-    writeln!(out, "{}", header.join(","))?;
+    writeln!(out, "{}", header.join(","))
+}
+
+/// The rows of [`write_csv`].
+fn write_csv_rows(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Result<()> {
     let mut row = String::new();
     for j in 0..p.step.len() {
         use std::fmt::Write as _;
@@ -860,6 +1054,78 @@ mod tests {
         assert!((p.nominal.heading[2] - 1.0).abs() < 1e-12);
         assert_eq!(p.distance, vec![4.0, 8.0, 10.0]);
         assert_eq!(p.t, None);
+    }
+
+    /// Trajectories and options that exercise every optional part of a prediction: time, a
+    /// reference with fix quality, notes, each model alone and all three, `every` that does and
+    /// does not divide the steps.
+    fn cases() -> Vec<(Trajectory, PredictionOptions)> {
+        let n = 10_007;
+        let plain = Trajectory {
+            v: (0..n).map(|i| 1.0 + 0.01 * (i % 7) as f64).collect(),
+            theta: (0..n).map(|i| 1e-3 * ((i % 13) as f64 - 6.0)).collect(),
+            beta: vec![0.0; n],
+            ..Default::default()
+        };
+        let rich = Trajectory {
+            t: Some((0..=n).map(|i| 0.1 * i as f64).collect()),
+            reference: Some(crate::formats::ReferenceTrack {
+                x: (0..=n).map(|i| i as f64).collect(),
+                y: (0..=n).map(|i| 0.5 * i as f64).collect(),
+                fix_quality: Some((0..=n).map(|i| (i % 3) as u8).collect()),
+                ..Default::default()
+            }),
+            initial_heading: Some(0.3),
+            ..plain.clone()
+        };
+        let systematic = NoiseSpec { speed_scale_sd: 0.01, yaw_rate_bias_sd: 1e-4, ..Default::default() };
+        let mut cases = Vec::new();
+        for (trajectory, every) in [(&plain, 1), (&plain, 4096), (&rich, 3), (&rich, n)] {
+            for models in [vec![ModelKind::Exact], vec![ModelKind::Linearized, ModelKind::Paper, ModelKind::Exact]] {
+                let options = PredictionOptions { models, every, noise: systematic, ..Default::default() };
+                cases.push((trajectory.clone(), options));
+            }
+        }
+        cases.push((plain, PredictionOptions { models: vec![ModelKind::Paper], ..Default::default() }));
+        cases
+    }
+
+    #[test]
+    fn the_json_written_in_parts_is_the_whole_predictions_json_byte_for_byte() {
+        for (trajectory, options) in cases() {
+            let whole = serde_json::to_vec(&predict(&trajectory, &options)).unwrap();
+            let mut parts = Vec::new();
+            write_json(&trajectory, &options, &mut parts).unwrap();
+            assert!(parts == whole, "models {:?}, every {}", options.models, options.every);
+        }
+    }
+
+    #[test]
+    fn the_csv_written_in_blocks_is_the_whole_predictions_csv_byte_for_byte() {
+        for (trajectory, options) in cases() {
+            let mut whole = Vec::new();
+            write_csv(&predict(&trajectory, &options), &mut whole).unwrap();
+            let mut blocks = Vec::new();
+            stream_csv(&trajectory, &options, &mut blocks).unwrap();
+            assert!(blocks == whole, "models {:?}, every {}", options.models, options.every);
+        }
+    }
+
+    #[test]
+    fn the_first_non_finite_number_is_found_part_by_part_as_in_the_whole() {
+        let (mut trajectory, _) = cases().swap_remove(0);
+        let options = PredictionOptions { models: ModelKind::ALL.to_vec(), ..Default::default() };
+        assert_eq!(first_non_finite(&trajectory, &options), None);
+        // A step of 1e200 m overflows the variances (σ_v² ~ 1e398) but not the nominal pose.
+        trajectory.v[5000] = 1e200;
+        let found = first_non_finite(&trajectory, &options);
+        assert!(found.as_deref().is_some_and(|p| p.starts_with("/models/exact/")), "{found:?}");
+        assert_eq!(found, predict(&trajectory, &options).non_finite());
+        trajectory.v[7000] = 1e308;
+        trajectory.v[7001] = 1e308;
+        let found = first_non_finite(&trajectory, &options);
+        assert_eq!(found.as_deref(), Some("/nominal/x/7001"));
+        assert_eq!(found, predict(&trajectory, &options).non_finite());
     }
 
     #[test]

@@ -149,9 +149,9 @@ pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Nex
     next.run(req).await
 }
 
-/// Memory for `POST /v1/predictions` in flight, in MiB permits. A prediction's response and
-/// working set are about [`PREDICTION_AMPLIFICATION`] times its body (measured: a 6.5 MB body
-/// peaked at 344 MB RSS), so each request reserves that much of the budget before it is read,
+/// Memory for `POST /v1/predictions` in flight, in MiB permits. A prediction's working set is
+/// at most [`PREDICTION_AMPLIFICATION`] times its body, so each request reserves that much of
+/// the budget before it is read,
 /// holds it until its response body is sent, and gets a 503 with `Retry-After` when the
 /// budget is spent. A large request (one needing more than [`SMALL_RESERVE`] of the budget)
 /// takes at most the rest, so that heavy requests cannot lock out the small ones: one larger
@@ -162,8 +162,12 @@ pub struct MemoryBudget {
     max_body: usize,
 }
 
-/// Bytes of memory per byte of prediction request body (see [`MemoryBudget`]).
-pub const PREDICTION_AMPLIFICATION: u64 = 64;
+/// Bytes of memory per byte of prediction request body (see [`MemoryBudget`]). The response
+/// is streamed (its whole body is never held) and written a part at a time: at most the
+/// trajectory (v, θ, β: 24 B a step) beside one model's columns (10 f64 and 2 levels: 82 B a
+/// reported step), 106 B a step, where the tersest body (`"v":[1,1,…],"theta":[0,0,…]`)
+/// spends 4 B: 26.5×, rounded up for the allocator.
+pub const PREDICTION_AMPLIFICATION: u64 = 32;
 
 /// The share of the budget only small requests can use (1/8; 128 MiB of the default 1 GiB,
 /// enough for twenty 100 kB trajectories at once).
@@ -247,22 +251,9 @@ pub fn accepts_gzip(headers: &HeaderMap) -> bool {
     )
 }
 
-/// Bodies at least this large are compressed by their handler, on a blocking thread.
+/// Bodies at least this large are compressed by their handler, on a blocking thread (and
+/// streamed: `POST /v1/predictions`).
 pub const COMPRESS_IN_HANDLER_BYTES: usize = 64 * 1024;
-
-/// Gzip `body` (fast level) when the client takes it and it is large; returns the body and
-/// whether it is compressed. Blocking: call it off the runtime.
-pub fn gzip_if_large(body: Vec<u8>, gzip: bool) -> (Vec<u8>, bool) {
-    use std::io::Write;
-    if !gzip || body.len() < COMPRESS_IN_HANDLER_BYTES {
-        return (body, false);
-    }
-    let mut encoder = flate2::write::GzEncoder::new(Vec::with_capacity(body.len() / 4), flate2::Compression::fast());
-    match encoder.write_all(&body).and_then(|()| encoder.finish()) {
-        Ok(compressed) => (compressed, true),
-        Err(_) => (body, false),
-    }
-}
 
 /// The configured keys, kept only as SHA-256 digests and compared in constant time.
 #[derive(Clone, Default)]

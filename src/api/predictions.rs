@@ -4,13 +4,15 @@ use axum::extract::State;
 use axum::http::header;
 use axum::http::{HeaderMap, HeaderName, HeaderValue};
 use axum::response::{IntoResponse, Response};
+use std::io::Write as _;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
 use super::error::{ApiError, Problem};
+use super::middleware::COMPRESS_IN_HANDLER_BYTES;
 use super::AppState;
-use crate::predict::{predict, Prediction, PredictionRequest};
+use crate::predict::{first_non_finite, settings, stream_csv, write_json, Prediction, PredictionRequest};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(create_prediction))
@@ -71,51 +73,223 @@ async fn create_prediction(
     let max_steps = state.config.max_steps;
     let representation = negotiate(&headers)?;
     let gzip = super::middleware::accepts_gzip(&headers);
-    // Parsing a million-step body and running the models is CPU work: keep it off the runtime.
-    let answer = tokio::task::spawn_blocking(move || -> Result<(Vec<u8>, bool, Option<String>), ApiError> {
-        let (trajectory, options) = body.handle(max_steps, |request: PredictionRequest| {
-            request.into_parts(max_steps).map_err(ApiError::InvalidField)
-        })?;
-        crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
-        let prediction = predict(&trajectory, &options);
-        if let Some(pointer) = non_finite(&prediction) {
-            // JSON has no infinity: the moments of absurd inputs (e.g. 1e308 m steps) overflow.
-            return Err(ApiError::invalid(
-                "/trajectory",
-                format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
-            ));
-        }
-        let internal = |e: &dyn std::fmt::Display| ApiError::Internal(e.to_string());
-        let (body, settings) = match representation {
-            Representation::Json => (serde_json::to_vec(&prediction).map_err(|e| internal(&e))?, None),
-            Representation::Csv => {
-                let mut csv = Vec::new();
-                crate::predict::write_csv(&prediction, &mut csv).map_err(|e| internal(&e))?;
-                (csv, Some(serde_json::to_string(&prediction.settings).map_err(|e| internal(&e))?))
+    let (head_tx, head_rx) = tokio::sync::oneshot::channel();
+    let (chunks_tx, chunks_rx) = tokio::sync::mpsc::channel(CHUNKS_IN_FLIGHT);
+    // Parsing a million-step body, running the models, writing and compressing the answer is
+    // CPU work: all of it runs on a blocking thread, which hands the body over in chunks.
+    tokio::task::spawn_blocking(move || {
+        let prepared = (|| {
+            let (trajectory, options) = body.handle(max_steps, |request: PredictionRequest| {
+                request.into_parts(max_steps).map_err(ApiError::InvalidField)
+            })?;
+            crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
+            if let Some(pointer) = first_non_finite(&trajectory, &options) {
+                // JSON has no infinity: the moments of absurd inputs (e.g. 1e308 m steps) overflow.
+                return Err(ApiError::invalid(
+                    "/trajectory",
+                    format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
+                ));
+            }
+            let settings = match representation {
+                Representation::Json => None,
+                Representation::Csv => Some(
+                    serde_json::to_string(&settings(&trajectory, &options))
+                        .map_err(|e| ApiError::Internal(e.to_string()))?,
+                ),
+            };
+            Ok((trajectory, options, settings))
+        })();
+        let (trajectory, options, settings) = match prepared {
+            Ok(prepared) => prepared,
+            Err(e) => {
+                let _ = head_tx.send(Err(e));
+                return;
             }
         };
-        drop(prediction);
-        // Compress here, on the blocking thread: the compression layer would do it on the runtime.
-        let (body, compressed) = super::middleware::gzip_if_large(body, gzip);
-        Ok((body, compressed, settings))
-    })
-    .await
-    .map_err(|e| ApiError::Internal(e.to_string()))??;
-    let (body, compressed, settings) = answer;
-    let mut response = ([(header::CONTENT_TYPE, representation.content_type())], body).into_response();
+        let mut out = BodyWriter::Pending { start: Vec::new(), head: head_tx, settings, chunks: chunks_tx, gzip };
+        let written = match representation {
+            Representation::Json => write_json(&trajectory, &options, &mut out),
+            Representation::Csv => stream_csv(&trajectory, &options, &mut out),
+        };
+        if let Err(e) = written.and_then(|()| out.finish()) {
+            tracing::info!(error = %e, "the prediction's response was not sent whole");
+        }
+    });
+    let head = head_rx.await.map_err(|_| ApiError::Internal("the prediction stopped before its answer".into()))??;
+    let mut response = match head.body {
+        StartOfBody::Whole(body) => ([(header::CONTENT_TYPE, representation.content_type())], body).into_response(),
+        StartOfBody::Streamed => {
+            let mut chunks_rx = chunks_rx;
+            let chunks = futures_util::stream::poll_fn(move |cx| chunks_rx.poll_recv(cx));
+            ([(header::CONTENT_TYPE, representation.content_type())], axum::body::Body::from_stream(chunks))
+                .into_response()
+        }
+    };
     let headers = response.headers_mut();
-    if let Some(settings) = settings {
+    if let Some(settings) = head.settings {
         // serde_json writes the settings (numbers and ASCII names) as visible ASCII, which a header can hold.
         let value = HeaderValue::from_str(&settings).map_err(|e| ApiError::Internal(e.to_string()))?;
         headers.insert(HeaderName::from_static("driftcast-settings"), value);
     }
-    if compressed {
+    if head.compressed {
         headers.insert(header::CONTENT_ENCODING, HeaderValue::from_static("gzip"));
         headers.insert(header::VARY, HeaderValue::from_static("accept, accept-encoding"));
     } else {
         headers.insert(header::VARY, HeaderValue::from_static("accept"));
     }
     Ok(response)
+}
+
+/// Bytes handed from the writing thread to the socket at a time, and how many chunks may wait
+/// for it: at most 512 KiB of a response is buffered, whatever its size (a 5 M-step answer is
+/// 1.4 GB of JSON).
+const CHUNK_BYTES: usize = 64 * 1024;
+const CHUNKS_IN_FLIGHT: usize = 8;
+
+/// How a response starts: what the writing thread tells the handler once it knows.
+struct Head {
+    body: StartOfBody,
+    /// Gzip-encoded (by the writing thread).
+    compressed: bool,
+    /// `Driftcast-Settings`, for CSV.
+    settings: Option<String>,
+}
+
+enum StartOfBody {
+    /// The whole body: under [`COMPRESS_IN_HANDLER_BYTES`], sent as is (the compression layer
+    /// may still compress it).
+    Whole(Vec<u8>),
+    /// The body follows in chunks.
+    Streamed,
+}
+
+type Chunk = std::io::Result<axum::body::Bytes>;
+
+/// The response body as written: its start is held until it is known to be large, then it
+/// goes out in chunks (gzipped, at the fast level, when the client takes gzip), as the handler
+/// used to send the whole body.
+enum BodyWriter {
+    Pending {
+        start: Vec<u8>,
+        head: tokio::sync::oneshot::Sender<Result<Head, ApiError>>,
+        settings: Option<String>,
+        chunks: tokio::sync::mpsc::Sender<Chunk>,
+        gzip: bool,
+    },
+    Plain(ChunkSender),
+    Gzip(std::io::BufWriter<flate2::write::GzEncoder<ChunkSender>>),
+    /// Between states, and after an error.
+    Closed,
+}
+
+fn client_gone() -> std::io::Error {
+    std::io::Error::new(std::io::ErrorKind::BrokenPipe, "the client is gone")
+}
+
+impl BodyWriter {
+    /// Send the head and go on in chunks.
+    fn stream(&mut self) -> std::io::Result<()> {
+        let Self::Pending { start, head, settings, chunks, gzip } = std::mem::replace(self, Self::Closed) else {
+            return Ok(());
+        };
+        head.send(Ok(Head { body: StartOfBody::Streamed, compressed: gzip, settings })).map_err(|_| client_gone())?;
+        let sender = ChunkSender { chunks, buf: Vec::with_capacity(CHUNK_BYTES), finished: false };
+        let mut next = if gzip {
+            let encoder = flate2::write::GzEncoder::new(sender, flate2::Compression::fast());
+            // serde_json writes a number at a time: deflate works on whole buffers.
+            Self::Gzip(std::io::BufWriter::with_capacity(CHUNK_BYTES, encoder))
+        } else {
+            Self::Plain(sender)
+        };
+        next.write_all(&start)?;
+        *self = next;
+        Ok(())
+    }
+
+    /// End the body: a small one is sent whole; a streamed one is flushed (with the gzip trailer).
+    fn finish(self) -> std::io::Result<()> {
+        match self {
+            Self::Pending { start, head, settings, gzip: _, chunks: _ } => head
+                .send(Ok(Head { body: StartOfBody::Whole(start), compressed: false, settings }))
+                .map_err(|_| client_gone()),
+            Self::Plain(sender) => sender.finish(),
+            Self::Gzip(encoder) => encoder.into_inner().map_err(|e| e.into_error())?.finish()?.finish(),
+            Self::Closed => Err(client_gone()),
+        }
+    }
+}
+
+impl std::io::Write for BodyWriter {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        match self {
+            Self::Pending { start, .. } => {
+                start.extend_from_slice(data);
+                if start.len() >= COMPRESS_IN_HANDLER_BYTES {
+                    self.stream()?;
+                }
+                Ok(data.len())
+            }
+            Self::Plain(sender) => sender.write(data),
+            Self::Gzip(encoder) => encoder.write(data),
+            Self::Closed => Err(client_gone()),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            Self::Plain(sender) => sender.flush(),
+            Self::Gzip(encoder) => encoder.flush(),
+            Self::Pending { .. } | Self::Closed => Ok(()),
+        }
+    }
+}
+
+/// Sends what is written to the response body in chunks of [`CHUNK_BYTES`], waiting while
+/// [`CHUNKS_IN_FLIGHT`] are unsent; fails once the client is gone, which stops the writer.
+struct ChunkSender {
+    chunks: tokio::sync::mpsc::Sender<Chunk>,
+    buf: Vec<u8>,
+    finished: bool,
+}
+
+impl ChunkSender {
+    fn send(&mut self) -> std::io::Result<()> {
+        if self.buf.is_empty() {
+            return Ok(());
+        }
+        let chunk = std::mem::replace(&mut self.buf, Vec::with_capacity(CHUNK_BYTES));
+        self.chunks.blocking_send(Ok(chunk.into())).map_err(|_| client_gone())
+    }
+
+    fn finish(mut self) -> std::io::Result<()> {
+        self.send()?;
+        self.finished = true;
+        Ok(())
+    }
+}
+
+impl std::io::Write for ChunkSender {
+    fn write(&mut self, data: &[u8]) -> std::io::Result<usize> {
+        self.buf.extend_from_slice(data);
+        if self.buf.len() >= CHUNK_BYTES {
+            self.send()?;
+        }
+        Ok(data.len())
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.send()
+    }
+}
+
+impl Drop for ChunkSender {
+    /// A body that stops before its end (an error, a panic) must not look whole to the client:
+    /// end it with an error, which aborts the response instead of ending it cleanly.
+    fn drop(&mut self) {
+        if !self.finished {
+            let _ = self.chunks.blocking_send(Err(std::io::Error::other("the prediction stopped before its end")));
+        }
+    }
 }
 
 /// The representations of a prediction.
@@ -180,31 +354,6 @@ fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
     }
     let csv_first = csv.0.total_cmp(&json.0).then(csv.1.cmp(&json.1)).is_gt();
     Ok(if csv_first { Representation::Csv } else { Representation::Json })
-}
-
-/// The JSON pointer (into the response) of the first non-finite number of a prediction.
-fn non_finite(p: &Prediction) -> Option<String> {
-    fn first(name: &str, values: &[f64]) -> Option<String> {
-        values.iter().position(|x| !x.is_finite()).map(|i| format!("{name}/{i}"))
-    }
-    let n = &p.nominal;
-    first("/nominal/x", &n.x)
-        .or_else(|| first("/nominal/y", &n.y))
-        .or_else(|| first("/nominal/heading", &n.heading))
-        .or_else(|| {
-            p.models.iter().find_map(|(kind, s)| {
-                let at = format!("/models/{}", kind.name());
-                let e = &s.ellipse;
-                first(&format!("{at}/mean_x"), &s.mean_x)
-                    .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
-                    .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
-                    .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
-                    .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
-                    .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
-                    .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
-                    .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
-            })
-        })
 }
 
 #[cfg(test)]

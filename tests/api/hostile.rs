@@ -941,19 +941,19 @@ async fn ended_jobs_can_be_deleted_and_expire() {
 
 /// Finding 5: predictions amplify memory ~50× (a 6.5 MB body peaked at 344 MB) with no bound
 /// on how many run at once, and their responses were compressed on the runtime. Each now
-/// reserves 64 × its body from `--prediction-memory-budget-bytes` before its body is read
+/// reserves 32 × its body from `--prediction-memory-budget-bytes` before its body is read
 /// (503 + Retry-After when spent, released once the response is sent), and large responses
 /// are gzipped by the handler off the runtime.
 #[tokio::test]
 async fn predictions_reserve_memory_and_compress_off_the_runtime() {
     use tokio::io::AsyncWriteExt;
     let app = spawn_app_with(|c| c.prediction_memory_budget_bytes = 64 << 20).await;
-    // A trickled 1 MiB body reserves the 64 MiB budget less the small requests' eighth while
+    // A trickled 2 MiB body reserves the 64 MiB budget less the small requests' eighth while
     // it is in flight: a second large request is refused, a small one is not (the attack run
     // had 72 of 100 small predictions refused beside four heavy ones).
     let trickle = || async {
         let mut slow = tokio::net::TcpStream::connect(app.addr).await.unwrap();
-        slow.write_all(b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 1048576\r\n\r\n{\"trajectory\":").await.unwrap();
+        slow.write_all(b"POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: 2097152\r\n\r\n{\"trajectory\":").await.unwrap();
         slow
     };
     let slow = trickle().await;

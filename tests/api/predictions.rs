@@ -273,3 +273,51 @@ async fn accept_text_csv_answers_the_clis_csv_with_units_and_settings() {
     }
     app.stop().await;
 }
+
+/// A large prediction is written in parts and streamed (no `Content-Length`: the whole body is
+/// never held), and its bytes are still the library's, in JSON and CSV, plain and gzipped; a
+/// small one is sent whole as before.
+#[tokio::test]
+async fn a_large_prediction_is_streamed_byte_for_byte_as_the_library_writes_it() {
+    let app = spawn_app().await;
+    let n = 30_000;
+    let (v, theta, beta) = curvy_path(n);
+    let t: Vec<f64> = (0..=n).map(|i| 0.1 * i as f64).collect();
+    let body = json!({
+        "trajectory": {"v": v, "theta": theta, "beta": beta, "t": t},
+        "models": ["linearized", "exact", "paper"],
+        "noise": {"speed_scale_sd": 0.01},
+        "every": 3
+    });
+    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
+    let (trajectory, options) = request.into_parts(usize::MAX).unwrap();
+    let whole = driftcast::predict::predict(&trajectory, &options);
+    let want_json = serde_json::to_vec(&whole).unwrap();
+    let mut want_csv = Vec::new();
+    driftcast::predict::write_csv(&whole, &mut want_csv).unwrap();
+    for (accept, want) in [("application/json", &want_json), ("text/csv", &want_csv)] {
+        for gzip in [false, true] {
+            let mut request = app.client.post(app.url("/v1/predictions")).header("accept", accept).json(&body);
+            if gzip {
+                request = request.header("accept-encoding", "gzip");
+            }
+            let res = request.send().await.unwrap();
+            assert_eq!(res.status(), 200);
+            assert!(res.headers().get("content-length").is_none(), "{accept}, gzip {gzip}: streamed");
+            assert_eq!(res.headers().get("content-encoding").is_some(), gzip, "{accept}");
+            let bytes = res.bytes().await.unwrap();
+            let got = if gzip {
+                let mut out = Vec::new();
+                std::io::Read::read_to_end(&mut flate2::read::GzDecoder::new(&bytes[..]), &mut out).unwrap();
+                out
+            } else {
+                bytes.to_vec()
+            };
+            assert!(got == *want, "{accept}, gzip {gzip}: {} bytes, the library's {}", got.len(), want.len());
+        }
+    }
+    let small = app.post_json("/v1/predictions", &json!({"trajectory": {"v": [1.0], "theta": [0.0]}})).await;
+    assert_eq!(small.status(), 200);
+    assert!(small.headers().get("content-length").is_some(), "a small answer is sent whole");
+    app.stop().await;
+}
