@@ -54,6 +54,9 @@ pub enum JobError {
     /// The blocking thread of a store call panicked.
     #[error("job store: {0}")]
     Aborted(String),
+    /// A request could not be packed for the store.
+    #[error("job store: {0}")]
+    Encoding(String),
 }
 
 impl JobError {

@@ -17,12 +17,13 @@ use deadpool_postgres::{Manager, ManagerConfig, Object, Pool, RecyclingMethod};
 use tokio::runtime::Handle;
 use tokio_postgres::{NoTls, Row};
 
-use super::store::{now_ms, JobRecord, JobStatus, JobStore};
+use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStatus, JobStore};
 use super::JobError;
 
 /// The schema, one migration per entry; `driftcast_schema` records how many ran. Migrations run
 /// at start under an advisory lock, so replicas starting together run each once.
-const MIGRATIONS: &[&str] = &["
+const MIGRATIONS: &[&str] = &[
+    "
 CREATE TABLE jobs (
     seq           BIGSERIAL PRIMARY KEY,
     id            TEXT NOT NULL UNIQUE,
@@ -57,15 +58,20 @@ CREATE TABLE job_chunks (
 CREATE INDEX job_chunks_open ON job_chunks(state, lease_until_ms);
 CREATE TABLE driftcast_probe (k INTEGER PRIMARY KEY, at_ms BIGINT NOT NULL);
 INSERT INTO driftcast_probe VALUES (1, 0);
-"];
+",
+    "
+-- Requests are stored zstd-compressed (store::pack_request); older rows keep theirs in `request`.
+ALTER TABLE jobs ADD COLUMN request_zstd BYTEA;
+",
+];
 
 /// The database's clock in ms: leases are compared on one clock, whatever the replicas' clocks say.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
 
 const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, \
-     checkpoint, result, error, started_at_ms";
+     checkpoint, result, error, started_at_ms, request_zstd";
 const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
-     NULL::text, NULL::text, error, started_at_ms";
+     NULL::text, NULL::text, error, started_at_ms, NULL::bytea";
 
 /// Engine blocks per chunk: about 5·10⁷ sample-steps (a fraction of a second of one replica),
 /// at most ~16 MB of block statistics (5 f64 per reported step per block; the reported steps
@@ -84,14 +90,14 @@ fn storable(id: &str) -> bool {
     !id.contains('\0')
 }
 
-fn from_row(row: &Row) -> JobRecord {
-    JobRecord {
+fn from_row(row: &Row) -> Result<JobRecord, JobError> {
+    Ok(JobRecord {
         id: row.get(0),
         seq: row.get(1),
         created_at_ms: row.get(2),
         updated_at_ms: row.get(3),
         status: JobStatus::parse(row.get(4)),
-        request: row.get(5),
+        request: unpack_request(row.get(5), row.get(14)).map_err(JobError::Encoding)?,
         // BIGINT is i64; seeds use all 64 bits, so they are stored bit-cast (as in SQLite).
         seed: row.get::<_, i64>(6) as u64,
         runs_total: row.get::<_, i64>(7) as u64,
@@ -101,7 +107,7 @@ fn from_row(row: &Row) -> JobRecord {
         result: row.get(11),
         error: row.get(12),
         started_at_ms: row.get(13),
-    }
+    })
 }
 
 /// A chunk a worker holds the lease of.
@@ -292,18 +298,21 @@ impl PgStore {
     /// Lock a running job's row for a merge; `None` if another worker holds it or it is not running.
     pub fn lock_for_merge<'a>(&'a self, tx: &Tx<'a>, id: &str) -> Result<Option<MergeState>, JobError> {
         let row = self.run(tx.client().query_opt(
-            "SELECT status, request, checkpoint, blocks_done, blocks_total, started_at_ms FROM jobs
+            "SELECT status, request, checkpoint, blocks_done, blocks_total, started_at_ms, request_zstd FROM jobs
              WHERE id = $1 FOR UPDATE SKIP LOCKED",
             &[&id],
         ))?;
-        Ok(row.map(|r| MergeState {
-            status: JobStatus::parse(r.get(0)),
-            request: r.get(1),
-            checkpoint: r.get(2),
-            blocks_done: r.get::<_, i64>(3) as u64,
-            blocks_total: r.get::<_, i64>(4) as u64,
-            started_at_ms: r.get(5),
-        }))
+        row.map(|r| {
+            Ok(MergeState {
+                status: JobStatus::parse(r.get(0)),
+                request: unpack_request(r.get(1), r.get(6)).map_err(JobError::Encoding)?,
+                checkpoint: r.get(2),
+                blocks_done: r.get::<_, i64>(3) as u64,
+                blocks_total: r.get::<_, i64>(4) as u64,
+                started_at_ms: r.get(5),
+            })
+        })
+        .transpose()
     }
 
     /// The finished chunks from `from_block` on, in block order: (first, last, stats JSON).
@@ -386,7 +395,8 @@ impl PgStore {
             return Ok(None);
         }
         let c = self.client()?;
-        Ok(self.run(c.query_opt("SELECT request FROM jobs WHERE id = $1", &[&id]))?.map(|r| r.get(0)))
+        let row = self.run(c.query_opt("SELECT request, request_zstd FROM jobs WHERE id = $1", &[&id]))?;
+        row.map(|r| unpack_request(r.get(0), r.get(1)).map_err(JobError::Encoding)).transpose()
     }
 
     /// End a job that cannot run (its request or engine is unusable) as failed.
@@ -408,7 +418,7 @@ impl PgStore {
         let c = self.client()?;
         let sql = format!("SELECT {SUMMARY_COLUMNS}, progress FROM jobs WHERE id = $1");
         let row = self.run(c.query_opt(&sql, &[&id]))?;
-        Ok(row.map(|r| (from_row(&r), r.get(14))))
+        row.map(|r| Ok((from_row(&r)?, r.get(15)))).transpose()
     }
 }
 
@@ -444,14 +454,15 @@ async fn migrate(client: &mut Object) -> Result<(), JobError> {
 impl JobStore for PgStore {
     fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError> {
         let now = now_ms();
+        let packed = pack_request(request)?;
         let blocks = runs_total.div_ceil(crate::sim::BLOCK_RUNS as u64);
         let per_chunk = chunk_blocks(steps, blocks);
         let result = (|| {
             let tx = self.begin()?;
             let row = self.run(tx.client().query_one(
-                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, blocks_total)
-                 VALUES ($1, $2, $2, 'queued', $3, $4, $5, 0, $6, $7) RETURNING seq",
-                &[&id, &now, &request, &(seed as i64), &(runs_total as i64), &(steps as i64), &(blocks as i64)],
+                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps, blocks_total)
+                 VALUES ($1, $2, $2, 'queued', '', $3, $4, $5, 0, $6, $7) RETURNING seq",
+                &[&id, &now, &packed, &(seed as i64), &(runs_total as i64), &(steps as i64), &(blocks as i64)],
             ))?;
             // All the chunks in one statement.
             self.run(tx.client().execute(
@@ -472,7 +483,7 @@ impl JobStore for PgStore {
         }
         let c = self.client()?;
         let row = self.run(c.query_opt(&format!("SELECT {COLUMNS} FROM jobs WHERE id = $1"), &[&id]))?;
-        Ok(row.as_ref().map(from_row))
+        row.as_ref().map(from_row).transpose()
     }
 
     fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
@@ -481,7 +492,7 @@ impl JobStore for PgStore {
             &format!("SELECT {SUMMARY_COLUMNS} FROM jobs WHERE seq < $1 ORDER BY seq DESC LIMIT $2"),
             &[&before.unwrap_or(i64::MAX), &(limit as i64)],
         ))?;
-        Ok(rows.iter().map(from_row).collect())
+        rows.iter().map(from_row).collect()
     }
 
     fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
@@ -490,7 +501,7 @@ impl JobStore for PgStore {
             &format!("SELECT {COLUMNS} FROM jobs WHERE status IN ('queued', 'running') ORDER BY seq ASC"),
             &[],
         ))?;
-        Ok(rows.iter().map(from_row).collect())
+        rows.iter().map(from_row).collect()
     }
 
     fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {

@@ -113,8 +113,29 @@ impl JobRecord {
 }
 
 /// The `user_version` of the schema this build writes; a newer one is refused.
-/// 2 added `started_at_ms` (a version-1 file gains the column on open).
-pub const SCHEMA_VERSION: i64 = 2;
+/// 2 added `started_at_ms` (a version-1 file gains the column on open); 3 added
+/// `request_zstd`, where requests are now stored (older rows keep theirs in `request`).
+pub const SCHEMA_VERSION: i64 = 3;
+
+/// zstd level of stored requests: the default, fast to write (a 5 M-step request in about
+/// 0.1 s) and, on the JSON of float columns, several times smaller than the text.
+const REQUEST_ZSTD_LEVEL: i32 = 3;
+
+/// A request as a store keeps it (both stores): its JSON, zstd-compressed. The JSON of a
+/// validated request spells out every column in full precision (`beta` even when the client
+/// sent none), several times the body that was posted.
+pub(crate) fn pack_request(json: &str) -> Result<Vec<u8>, JobError> {
+    zstd::bulk::compress(json.as_bytes(), REQUEST_ZSTD_LEVEL)
+        .map_err(|e| JobError::Encoding(format!("the request could not be compressed: {e}")))
+}
+
+/// The JSON of a stored request: unpacked from `packed` when the row has it, else the
+/// plain `text` of a row written before requests were compressed.
+pub(crate) fn unpack_request(text: String, packed: Option<&[u8]>) -> Result<String, String> {
+    let Some(packed) = packed else { return Ok(text) };
+    let json = zstd::stream::decode_all(packed).map_err(|e| format!("the stored request does not decompress: {e}"))?;
+    String::from_utf8(json).map_err(|e| format!("the stored request is not text: {e}"))
+}
 
 /// A file next to the store saying it once held a store: an emptied or missing store file is
 /// then damage (lost jobs), not a first start.
@@ -236,17 +257,18 @@ CREATE TABLE IF NOT EXISTS jobs (
     checkpoint    TEXT,
     result        TEXT,
     error         TEXT,
-    started_at_ms INTEGER
+    started_at_ms INTEGER,
+    request_zstd  BLOB
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 ";
 
 const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, \
-     checkpoint, result, error, started_at_ms";
+     checkpoint, result, error, started_at_ms, request_zstd";
 
 /// [`COLUMNS`] with the large ones left empty.
 const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
-     NULL, NULL, error, started_at_ms";
+     NULL, NULL, error, started_at_ms, NULL";
 
 pub(crate) fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
@@ -259,7 +281,8 @@ fn from_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<JobRecord> {
         created_at_ms: row.get(2)?,
         updated_at_ms: row.get(3)?,
         status: JobStatus::parse(&row.get::<_, String>(4)?),
-        request: row.get(5)?,
+        request: unpack_request(row.get(5)?, row.get_ref(14)?.as_blob_or_null()?)
+            .map_err(|e| rusqlite::Error::FromSqlConversionFailure(14, rusqlite::types::Type::Blob, e.into()))?,
         // SQLite integers are i64; seeds use all 64 bits, so they are stored bit-cast.
         seed: row.get::<_, i64>(6)? as u64,
         runs_total: row.get::<_, i64>(7)? as u64,
@@ -314,6 +337,11 @@ impl SqliteStore {
         // Version 1 had no start time: add the column (its jobs report no duration).
         if conn.prepare("SELECT started_at_ms FROM jobs LIMIT 0").is_err() {
             conn.execute_batch("ALTER TABLE jobs ADD COLUMN started_at_ms INTEGER")?;
+        }
+        // Version 2 stored requests as text: add the column for compressed ones (the old rows
+        // stay as they are, read from `request`).
+        if conn.prepare("SELECT request_zstd FROM jobs LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN request_zstd BLOB")?;
         }
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS probe (k INTEGER PRIMARY KEY, v BLOB); INSERT OR IGNORE INTO probe VALUES (1, NULL);",
@@ -385,12 +413,13 @@ impl SqliteStore {
         steps: u64,
     ) -> Result<JobRecord, JobError> {
         let now = now_ms();
+        let packed = pack_request(request)?;
         let conn = self.conn();
         self.noted_sized(conn.execute(
-            "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
-             VALUES (?1, ?2, ?2, 'queued', ?3, ?4, ?5, 0, ?6)",
-            params![id, now, request, seed as i64, runs_total as i64, steps as i64],
-        ), request.len())?;
+            "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps)
+             VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6)",
+            params![id, now, packed, seed as i64, runs_total as i64, steps as i64],
+        ), packed.len())?;
         // The row as written (`seq` is the rowid), not read back.
         Ok(JobRecord::inserted(id, conn.last_insert_rowid(), now, request, seed, runs_total, steps))
     }
@@ -548,6 +577,45 @@ mod tests {
         store.finish("new", JobStatus::Succeeded, 10, Some("{}"), None).unwrap();
         let done = store.get("new").unwrap().unwrap().progress_at_rest();
         assert!(done.duration_s.is_some_and(|d| d >= 0.005), "{done:?}");
+    }
+
+    /// A version-2 file (requests as text, no `request_zstd`) opens as version 3: its rows
+    /// keep their text requests and read as before; new rows are stored compressed, a fraction
+    /// of their JSON, and read back the same.
+    #[test]
+    fn a_version_2_store_keeps_its_requests_and_new_ones_are_compressed() {
+        let dir = tempfile::tempdir().unwrap();
+        let old_request = r#"{"v":[1.0,2.0],"theta":[0.0,0.1]}"#;
+        {
+            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
+            let v2 = SCHEMA.replace(",\n    request_zstd  BLOB", "");
+            assert_ne!(v2, SCHEMA);
+            conn.execute_batch(&v2).unwrap();
+            conn.execute(
+                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
+                 VALUES ('old', 1, 2, 'queued', ?1, 1, 10, 0, 2)",
+                [old_request],
+            )
+            .unwrap();
+            conn.pragma_update(None, "user_version", 2).unwrap();
+        }
+        let store = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(store.get("old").unwrap().unwrap().request, old_request);
+        assert_eq!(store.unfinished().unwrap()[0].request, old_request);
+        let values: Vec<String> = (0..50_000).map(|i| (1.0 + 1e-3 * f64::from(i).sin()).to_string()).collect();
+        let new_request = format!(r#"{{"v":[{}],"beta":[{}]}}"#, values.join(","), vec!["0.0"; 50_000].join(","));
+        store.insert("new", &new_request, 1, 10, 50_000).unwrap();
+        assert_eq!(store.get("new").unwrap().unwrap().request, new_request);
+        let (text, packed): (i64, i64) = store
+            .conn()
+            .query_row("SELECT length(request), length(request_zstd) FROM jobs WHERE id = 'new'", [], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .unwrap();
+        assert_eq!(text, 0, "stored once");
+        assert!((packed as usize) < new_request.len() / 2, "{packed} bytes for {} of JSON", new_request.len());
+        let version: i64 = store.conn().query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(version, SCHEMA_VERSION);
     }
 
     #[test]

@@ -706,8 +706,9 @@ async fn a_full_store_answers_507_and_turns_unready() {
     let blocker = blocker.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
     let mut accepted = Vec::new();
     let mut full = None;
+    // Requests are stored compressed: large ones, so that a few of them fill the store.
     for _ in 0..40 {
-        let res = app.post_json("/v1/jobs", &job_of(3000)).await;
+        let res = app.post_json("/v1/jobs", &job_of(30_000)).await;
         match res.status().as_u16() {
             202 => accepted.push(res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned()),
             507 => {

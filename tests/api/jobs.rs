@@ -36,6 +36,7 @@ on_both_stores!(
     listing_is_newest_first_and_paginated,
     a_callback_is_posted_to_an_allowed_host_when_the_job_ends,
     a_job_with_systematic_errors_simulates_them_too,
+    a_large_request_is_stored_compactly,
 );
 
 fn job(runs: u64, seed: u64) -> Value {
@@ -402,4 +403,47 @@ async fn a_job_submitted_on_one_replica_is_watched_and_cancelled_on_another() {
     assert_eq!((later["status"].clone(), later["progress"]["runs_done"].as_u64().unwrap()), (json!("cancelled"), runs));
     a.stop().await;
     b.stop().await;
+}
+
+/// Issue 12, finding 6: a job's request was stored as the JSON of the validated job, every
+/// column spelled out in full (a 4.8 MB request took about 184 MB a row). Now it is stored
+/// zstd-compressed: no larger than the body that was posted, and the job still runs from it.
+async fn a_large_request_is_stored_compactly(backend: Backend) {
+    let mut database_url = None;
+    let Some(app) = spawn_app_on(backend, |c| database_url = c.database_url.clone()).await else { return };
+    let n = 200_000;
+    let v: Vec<f64> = (0..n).map(|i| 1.0 + 0.3 * (i as f64 * 0.05).sin()).collect();
+    let theta: Vec<f64> = (0..n).map(|i| 0.02 * (i as f64 * 0.013).cos()).collect();
+    let body = serde_json::to_vec(&json!({
+        "trajectory": {"v": v, "theta": theta}, "runs": 2, "seed": 7, "every": n, "models": ["exact"]
+    }))
+    .unwrap();
+    let res = app
+        .client
+        .post(app.url("/v1/jobs"))
+        .header("content-type", "application/json")
+        .body(body.clone())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(res.status(), 202);
+    let id = res.json::<Value>().await.unwrap()["id"].as_str().unwrap().to_owned();
+    let sql = "SELECT length(request) + length(request_zstd) FROM jobs WHERE id = ";
+    let stored: i64 = match database_url {
+        None => {
+            let conn = rusqlite::Connection::open(app.data_path().join("jobs.sqlite3")).unwrap();
+            conn.query_row(&format!("{sql}?1"), [&id], |r| r.get(0)).unwrap()
+        }
+        Some(url) => {
+            let (client, connection) = tokio_postgres::connect(&url, tokio_postgres::NoTls).await.unwrap();
+            tokio::spawn(connection);
+            let sql = sql.replace("length(", "octet_length(");
+            client.query_one(&format!("{sql}$1"), &[&id]).await.unwrap().get::<_, i32>(0).into()
+        }
+    };
+    eprintln!("{backend:?}: {stored} bytes stored for a request of {} bytes", body.len());
+    assert!(stored as usize <= body.len(), "{stored} bytes stored for a {} byte request", body.len());
+    let done = wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{id}")), 120).await;
+    assert_eq!(done["status"], "succeeded", "{done}");
+    app.stop().await;
 }
