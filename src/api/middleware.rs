@@ -166,7 +166,8 @@ pub struct MemoryBudget {
 /// is streamed (its whole body is never held) and written a part at a time: at most the
 /// trajectory (v, θ, β: 24 B a step) beside one model's columns (10 f64 and 2 levels: 82 B a
 /// reported step), 106 B a step, where the tersest body (`"v":[1,1,…],"theta":[0,0,…]`)
-/// spends 4 B: 26.5×, rounded up for the allocator.
+/// spends 4 B: 26.5×, rounded up for the allocator. Measured: a 5 M-step request of 50 MB
+/// (`examples/attack.rs`, one model) peaked at 486 MiB RSS, 10× (docs/deploy.md).
 pub const PREDICTION_AMPLIFICATION: u64 = 32;
 
 /// The share of the budget only small requests can use (1/8; 128 MiB of the default 1 GiB,
