@@ -17,7 +17,6 @@ use rand::SeedableRng;
 mod cpu;
 use cpu::cpu_seconds;
 
-
 fn main() {
     let seconds: f64 = std::env::args().nth(1).map_or(3600.0, |s| s.parse().expect("seconds"));
     let truth = NoiseSpec { sigma_v: 0.02, sigma_theta: 0.001, sigma_beta: 0.01, ..Default::default() };

@@ -23,7 +23,6 @@ use cpu::cpu_seconds;
 const DEFAULT_OXTS: &str = "../shared/data/kitti-oxts/2011_10_03_drive_0027_sync/oxts";
 const SEED: u64 = 2027;
 
-
 fn report(label: &str, sample_steps: u64, wall: f64, cpu: f64) -> (f64, f64) {
     let (rate, cpu_rate) = (sample_steps as f64 / wall, sample_steps as f64 / cpu.max(1e-9));
     println!(

@@ -53,7 +53,6 @@ fn read_kitti_steps(dir: &str) -> Trajectory {
     traj
 }
 
-
 /// Sample-steps per second of wall time and per CPU-second.
 fn measure(label: &str, engine: &MonteCarloEngine, threads: usize) -> (f64, f64) {
     let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().expect("pool");

@@ -14,7 +14,6 @@ use driftcast::model::{ExactPropagator, ModelConfig, MomentModel, NoiseModel, St
 mod cpu;
 use cpu::cpu_seconds;
 
-
 fn main() {
     let n: usize = std::env::args().nth(1).map_or(2_000_000, |s| s.parse().expect("steps"));
     let steps: Vec<Step> = (0..n)
