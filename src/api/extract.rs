@@ -111,6 +111,15 @@ impl<S: Send + Sync> axum::extract::FromRequestParts<S> for WsUpgrade {
     }
 }
 
+/// A refused query string as a problem naming the parameter: serde names it first
+/// ("limit: invalid digit found in string"); `known` are the parameters the route takes.
+pub fn query_problem(e: &axum::extract::rejection::QueryRejection, known: &[&str]) -> ApiError {
+    let text = e.body_text();
+    let detail = text.strip_prefix("Failed to deserialize query string: ").unwrap_or(&text).to_owned();
+    let name = detail.split_once(':').map(|(n, _)| n.trim()).filter(|n| known.contains(n));
+    ApiError::BadQuery(FieldError::new(name.map(|n| format!("/{n}")).unwrap_or_default(), detail))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -133,13 +142,4 @@ mod tests {
         assert!(is_json(Some(&header::HeaderValue::from_static("application/json; charset=utf-8"))));
         assert!(!is_json(Some(&header::HeaderValue::from_static("text/plain"))));
     }
-}
-
-/// A refused query string as a problem naming the parameter: serde names it first
-/// ("limit: invalid digit found in string"); `known` are the parameters the route takes.
-pub fn query_problem(e: &axum::extract::rejection::QueryRejection, known: &[&str]) -> ApiError {
-    let text = e.body_text();
-    let detail = text.strip_prefix("Failed to deserialize query string: ").unwrap_or(&text).to_owned();
-    let name = detail.split_once(':').map(|(n, _)| n.trim()).filter(|n| known.contains(n));
-    ApiError::BadQuery(FieldError::new(name.map(|n| format!("/{n}")).unwrap_or_default(), detail))
 }

@@ -252,16 +252,7 @@ async fn list_jobs(
     State(state): State<AppState>,
     params: Result<Query<ListParams>, QueryRejection>,
 ) -> Result<Json<JobList>, ApiError> {
-    let Query(params) = params.map_err(|e| {
-        // serde names the parameter first ("limit: invalid digit found in string").
-        let text = e.body_text();
-        let detail = text.strip_prefix("Failed to deserialize query string: ").unwrap_or(&text).to_owned();
-        let name = detail.split_once(':').map(|(n, _)| n.trim()).filter(|n| ["limit", "before"].contains(n));
-        ApiError::BadQuery(crate::formats::json::FieldError::new(
-            name.map(|n| format!("/{n}")).unwrap_or_default(),
-            detail,
-        ))
-    })?;
+    let Query(params) = params.map_err(|e| super::extract::query_problem(&e, &["limit", "before"]))?;
     let limit = params.limit.unwrap_or(20);
     if !(1..=100).contains(&limit) {
         return Err(ApiError::invalid("/limit", "must be between 1 and 100"));
