@@ -165,7 +165,7 @@ impl SharedSessions {
         Ok(claim)
     }
 
-    /// Write `writes` (fenced by generation) and heartbeat every row this replica owns. Returns
+    /// Write `writes` (fenced by generation) and heartbeat the rows of `held`. Returns
     /// the vehicle ids written, and the sessions of `held` (vehicle id, generation) that this
     /// replica no longer owns: another replica claimed them (or they expired).
     pub async fn write(
@@ -197,13 +197,16 @@ impl SharedSessions {
                 .await?;
             written = rows.iter().map(|r| r.get(0)).collect();
         }
+        // Only the sessions held: a row claimed here and then refused (the replica was full)
+        // is left to expire rather than kept alive by a replica that does not serve it.
+        let held_ids: Vec<&str> = held.iter().map(|(v, _)| v.as_str()).collect();
         let owned: HashSet<(String, i64)> = client
             .query(
                 &format!(
                     "UPDATE stream_sessions SET heartbeat_ms = {DB_NOW_MS} WHERE owner = $1 \
-                     RETURNING vehicle_id, generation"
+                     AND vehicle_id = ANY($2::text[]) RETURNING vehicle_id, generation"
                 ),
-                &[&&*self.replica],
+                &[&&*self.replica, &held_ids],
             )
             .await?
             .iter()
