@@ -382,7 +382,9 @@ impl Connection {
     async fn claim_shared(&mut self, (start, config): (StartMessage, SessionConfig)) -> Then {
         let Some(store) = self.shared.clone() else { return Then::Continue };
         let vehicle_id = start.vehicle_id;
-        let claimed = store.claim(&vehicle_id, &config.fingerprint(), &self.registry.new_session_id()).await;
+        // Session ids count per process: the replica's tag keeps them apart across replicas.
+        let session = format!("{}-{}", store.tag(), self.registry.new_session_id());
+        let claimed = store.claim(&vehicle_id, &config.fingerprint(), &session).await;
         let result = match claimed {
             Ok(SharedClaim::ConfigMismatch) => Err(refusal(ClaimError::ConfigMismatch)),
             Ok(SharedClaim::Claimed { generation, previous }) => {

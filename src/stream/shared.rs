@@ -103,6 +103,14 @@ impl SharedSessions {
         &self.replica
     }
 
+    /// A short tag of this replica for the ids it makes (8 hex digits of a hash of its name).
+    pub fn tag(&self) -> String {
+        use std::hash::{Hash, Hasher};
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        self.replica.hash(&mut h);
+        format!("{:08x}", h.finish() as u32)
+    }
+
     fn ttl_ms(&self) -> i64 {
         self.ttl.as_millis().min(i64::MAX as u128) as i64
     }
