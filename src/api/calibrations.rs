@@ -13,6 +13,7 @@ use super::bag::{BagRequest, TrajectoryBody};
 use super::error::{ApiError, Problem};
 use super::AppState;
 use crate::formats::json::TrajectoryInput;
+use crate::formats::{ReadOptions, ReadReport};
 use crate::honesty::{self, Drive, HonestyError, WindowOptions};
 use crate::predict::NoiseSpec;
 
@@ -100,12 +101,13 @@ pub fn field_error(e: HonestyError) -> ApiError {
     ApiError::invalid(field, e.message)
 }
 
-/// Parse the trajectories into drives; errors point under `/trajectories/i`.
+/// Parse the trajectories into drives, with what reading each did; errors point under
+/// `/trajectories/i`.
 pub fn read_drives(
     trajectories: Vec<TrajectoryInput>,
     rate_hz: Option<f64>,
     max_steps: usize,
-) -> Result<Vec<Drive>, ApiError> {
+) -> Result<(Vec<Drive>, Vec<ReadReport>), ApiError> {
     if trajectories.is_empty() {
         return Err(ApiError::invalid("/trajectories", "give at least one trajectory"));
     }
@@ -115,11 +117,71 @@ pub fn read_drives(
         .enumerate()
         .map(|(i, input)| {
             let at = format!("/trajectories/{i}");
-            let trajectory = input.into_trajectory(budget).map_err(|e| ApiError::InvalidField(e.under(&at)))?;
+            let (trajectory, report) = input
+                .into_trajectory_with(budget, &ReadOptions::default())
+                .map_err(|e| ApiError::InvalidField(e.under(&at)))?;
             budget = budget.saturating_sub(trajectory.len());
-            Drive::from_trajectory(format!("trajectory {i}"), trajectory, rate_hz, &at).map_err(field_error)
+            let drive =
+                Drive::from_trajectory(format!("trajectory {i}"), trajectory, rate_hz, &at).map_err(field_error)?;
+            Ok((drive, report))
         })
-        .collect()
+        .collect::<Result<Vec<_>, _>>()
+        .map(|pairs| pairs.into_iter().unzip())
+}
+
+/// A calibration's or evaluation's answer with the settings it was computed with, every
+/// default filled in, as predictions and jobs echo theirs.
+#[derive(Debug, serde::Serialize)]
+pub struct WithSettings<R> {
+    #[serde(flatten)]
+    pub report: R,
+    pub settings: HonestySettings,
+}
+
+/// The resolved settings of a calibration or an evaluation.
+#[derive(Debug, serde::Serialize)]
+pub struct HonestySettings {
+    /// The noise judged (evaluations), or the fixed terms and the fit's starting point
+    /// (calibrations).
+    pub noise: NoiseSpec,
+    /// The models judged (evaluations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub models: Option<Vec<crate::model::ModelKind>>,
+    /// The terms fitted (calibrations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fit: Option<Vec<String>>,
+    /// Whether per-trajectory corrections were estimated first (calibrations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimate_corrections: Option<bool>,
+    pub window_lengths_s: Vec<f64>,
+    /// Time between window starts (s); null: each window's own length.
+    pub stride_s: Option<f64>,
+    pub max_reference_sd_m: f64,
+    pub min_distance_m: f64,
+    /// sd of each reference coordinate assumed where the format gives none (evaluations).
+    pub reference_sd_m: f64,
+    /// Step rate for trajectories without timestamps; null when none was needed or given.
+    pub rate_hz: Option<f64>,
+    /// What reading each trajectory did, in order: format, plane, dropped or merged records.
+    pub sources: Vec<ReadReport>,
+}
+
+impl HonestySettings {
+    pub fn new(noise: NoiseSpec, windows: &WindowOptions, rate_hz: Option<f64>, sources: Vec<ReadReport>) -> Self {
+        Self {
+            noise,
+            models: None,
+            fit: None,
+            estimate_corrections: None,
+            window_lengths_s: windows.lengths_s.clone(),
+            stride_s: windows.stride_s,
+            max_reference_sd_m: windows.max_reference_sd_m,
+            min_distance_m: windows.min_distance_m,
+            reference_sd_m: windows.reference_sd_m,
+            rate_hz,
+            sources,
+        }
+    }
 }
 
 impl WindowFields {
@@ -159,7 +221,7 @@ impl WindowFields {
     ),
     params(super::bag::BagParams),
     responses(
-        (status = 200, description = "The fitted noise, with intervals", body = Object),
+        (status = 200, description = "The fitted noise, with intervals, and `settings`: the terms fitted, the fixed terms and starting point, the window options and what reading each trajectory did, defaults filled in", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
@@ -168,7 +230,7 @@ impl WindowFields {
 )]
 async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
     honesty_route(&state, body, |request: CalibrationRequest, max_steps| {
-        let drives = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
+        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
         let defaults = honesty::CalibrationOptions::default();
         let options = honesty::CalibrationOptions {
             fit: request.fit.unwrap_or(defaults.fit),
@@ -177,7 +239,13 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
             start_reference_sd_m: defaults.start_reference_sd_m,
             estimate_corrections: request.estimate_corrections,
         };
-        honesty::calibrate(&drives, &options).map_err(field_error)
+        let report = honesty::calibrate(&drives, &options).map_err(field_error)?;
+        let settings = HonestySettings {
+            fit: Some(options.fit.clone()),
+            estimate_corrections: Some(options.estimate_corrections),
+            ..HonestySettings::new(options.start, &options.windows, request.windows.rate_hz, sources)
+        };
+        Ok(WithSettings { report, settings })
     })
     .await
 }

@@ -8,7 +8,7 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
-use super::calibrations::{field_error, read_drives, WindowFields};
+use super::calibrations::{field_error, read_drives, HonestySettings, WindowFields, WithSettings};
 use super::error::{ApiError, Problem};
 use super::AppState;
 use crate::formats::json::TrajectoryInput;
@@ -77,7 +77,7 @@ fn default_lengths() -> Vec<f64> {
     ),
     params(super::bag::BagParams),
     responses(
-        (status = 200, description = "The honesty report", body = Object),
+        (status = 200, description = "The honesty report, and `settings`: the noise and models judged, the window options and what reading each trajectory did, defaults filled in", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
@@ -93,9 +93,14 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
         }
         let options = request.windows.options(request.window_lengths_s, request.reference_sd_m);
         options.validate().map_err(field_error)?;
-        let drives = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
+        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
         let set = crate::honesty::cut_windows(&drives, &options).map_err(field_error)?;
-        Ok(crate::honesty::evaluate(&drives, &set, &request.models, &request.noise))
+        let report = crate::honesty::evaluate(&drives, &set, &request.models, &request.noise);
+        let settings = HonestySettings {
+            models: Some(request.models),
+            ..HonestySettings::new(request.noise, &options, request.windows.rate_hz, sources)
+        };
+        Ok(WithSettings { report, settings })
     })
     .await
 }

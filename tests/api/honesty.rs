@@ -42,6 +42,22 @@ async fn calibrate_then_evaluate_then_predict_on_a_shipped_drive() {
         .post_json("/v1/predictions", &json!({"trajectory": {"v": [1.0, 1.0], "theta": [0.0, 0.0]}, "noise": noise}))
         .await;
     assert_eq!(prediction.status(), 200);
+
+    // Both answers echo what they were computed with, every default filled in.
+    let c = &calibration["settings"];
+    assert_eq!(c["fit"], json!(["sigma_v", "sigma_theta", "sigma_beta"]), "{c}");
+    assert_eq!(
+        (c["estimate_corrections"].as_bool(), c["window_lengths_s"].clone()),
+        (Some(false), json!([10.0, 30.0]))
+    );
+    assert_eq!((c["max_reference_sd_m"].as_f64(), c["min_distance_m"].as_f64()), (Some(0.1), Some(1.0)), "{c}");
+    assert_eq!(c["sources"], json!([{"format": "kitti_oxts", "dropped_records": 0, "merged_records": 0}]), "{c}");
+    assert!(c.get("models").is_none(), "a calibration judges no models: {c}");
+    let e = &report["settings"];
+    assert_eq!(e["models"], json!(["exact", "paper", "linearized"]), "{e}");
+    assert_eq!(e["noise"], noise, "the evaluation's noise is the calibration's");
+    assert_eq!((e["reference_sd_m"].as_f64(), e["stride_s"].clone()), (Some(0.0), Value::Null), "{e}");
+    assert!(e.get("fit").is_none(), "{e}");
     app.stop().await;
 }
 
