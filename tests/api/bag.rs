@@ -127,6 +127,15 @@ async fn post_bag_to(app: &crate::helpers::TestApp, path: &str, name: &str, quer
     app.client.post(url).header("content-type", "application/octet-stream").body(body).send().await.unwrap()
 }
 
+/// The bag's answer reads no file format, the KITTI route's reads `kitti_oxts`; nothing is
+/// dropped from either. Takes the sources out, so that the rest can be compared.
+fn assert_sources(from_bag: &mut Value, from_kitti: &mut Value) {
+    let bag = from_bag["settings"].as_object_mut().unwrap().remove("sources").unwrap();
+    let kitti = from_kitti["settings"].as_object_mut().unwrap().remove("sources").unwrap();
+    assert_eq!(bag, serde_json::json!([{"dropped_records": 0, "merged_records": 0}]));
+    assert_eq!(kitti, serde_json::json!([{"format": "kitti_oxts", "dropped_records": 0, "merged_records": 0}]));
+}
+
 fn assert_numbers_close(what: &str, a: &Value, b: &Value, rel: f64) {
     match (a, b) {
         (Value::Number(x), Value::Number(y)) => {
@@ -281,8 +290,8 @@ async fn calibration_and_evaluation_from_a_bag_equal_the_kitti_route() {
         post_bag_to(&app, "/v1/calibrations", "kitti-0001.mcap", &format!("{topics}&window_lengths_s=2,4&stride_s=1"))
             .await;
     assert_eq!(res.status(), 200);
-    let got: Value = res.json().await.unwrap();
-    let want: Value = app
+    let mut got: Value = res.json().await.unwrap();
+    let mut want: Value = app
         .post_json(
             "/v1/calibrations",
             &serde_json::json!({"trajectories": [kitti.clone()], "window_lengths_s": [2.0, 4.0], "windows": {"stride_s": 1.0}}),
@@ -292,6 +301,8 @@ async fn calibration_and_evaluation_from_a_bag_equal_the_kitti_route() {
         .await
         .unwrap();
     assert!(got["windows"].as_u64().unwrap() > 0, "{got}");
+    // The settings say what was read, which is where the two differ: a bag, a KITTI file.
+    assert_sources(&mut got, &mut want);
     assert_numbers_close("calibration", &got, &want, 1e-6);
 
     // Evaluation as multipart, its options part in the JSON request's vocabulary.
@@ -308,8 +319,8 @@ async fn calibration_and_evaluation_from_a_bag_equal_the_kitti_route() {
     )
     .await;
     assert_eq!(res.status(), 200);
-    let report: Value = res.json().await.unwrap();
-    let want: Value = app
+    let mut report: Value = res.json().await.unwrap();
+    let mut want: Value = app
         .post_json(
             "/v1/evaluations",
             &serde_json::json!({"trajectories": [kitti], "noise": got["noise"], "window_lengths_s": [2.0, 4.0], "windows": {"stride_s": 1.0}}),
@@ -319,6 +330,7 @@ async fn calibration_and_evaluation_from_a_bag_equal_the_kitti_route() {
         .await
         .unwrap();
     assert!(report["models"]["exact"][0]["count"].as_u64().unwrap() > 0, "{report}");
+    assert_sources(&mut report, &mut want);
     assert_numbers_close("evaluation", &report, &want, 1e-6);
 
     // An IMU is no reference; a flat parameter names itself.
