@@ -284,18 +284,25 @@ impl Connection {
         text.len() > HEAVY_MESSAGE_BYTES || self.vehicle.as_ref().is_some_and(|(_, s)| lock(s).config().alert.is_some())
     }
 
-    fn handle_text(&mut self, text: &str) -> Then {
-        match self.dispatch(text) {
-            Ok(then) => then,
-            Err(Refusal::Reply(e)) => {
+    /// Queue a refusal's error reply; close behind it when the refusal ends the connection.
+    fn refuse(&mut self, refused: Refusal) -> Then {
+        match refused {
+            Refusal::Reply(e) => {
                 self.out.push(ServerMessage::Error(e));
                 Then::Continue
             }
-            Err(Refusal::Close(refused)) => {
+            Refusal::Close(refused) => {
                 let (e, frame) = *refused;
                 self.out.push(ServerMessage::Error(e));
                 Then::Close(frame)
             }
+        }
+    }
+
+    fn handle_text(&mut self, text: &str) -> Then {
+        match self.dispatch(text) {
+            Ok(then) => then,
+            Err(refused) => self.refuse(refused),
         }
     }
 
@@ -406,15 +413,7 @@ impl Connection {
                 self.started(vehicle_id, claim);
                 Then::Continue
             }
-            Err(Refusal::Reply(e)) => {
-                self.out.push(ServerMessage::Error(e));
-                Then::Continue
-            }
-            Err(Refusal::Close(refused)) => {
-                let (e, frame) = *refused;
-                self.out.push(ServerMessage::Error(e));
-                Then::Close(frame)
-            }
+            Err(refused) => self.refuse(refused),
         }
     }
 
