@@ -139,12 +139,8 @@ pub struct ServeConfig {
           value_parser = clap::value_parser!(u64).range(10..=60_000))]
     pub stream_checkpoint_ms: u64,
 
-    /// WebSocket streams: outgoing messages queued per connection.
-    #[arg(long, env = "DRIFTCAST_STREAM_QUEUE_CAPACITY", default_value_t = 256)]
-    pub stream_queue_capacity: usize,
-
-    /// WebSocket streams: how long the outgoing queue may stay full before the slow reader is
-    /// closed with 1008, in milliseconds.
+    /// WebSockets: how long a client may leave its replies unread before it is closed with
+    /// 1008 as a slow reader, in milliseconds.
     #[arg(long, env = "DRIFTCAST_STREAM_MAX_LAG_MS", default_value_t = 5_000)]
     pub stream_max_lag_ms: u64,
 

@@ -101,6 +101,7 @@ async fn fleet_events(State(state): State<AppState>, ws: Result<WsUpgrade, ApiEr
     let registry = state.stream.registry.clone();
     let watcher = FleetWatcher {
         changes: registry.subscribe(),
+        looked_at: 0,
         registry,
         seen: HashMap::new(),
         changed: false,
@@ -112,7 +113,9 @@ async fn fleet_events(State(state): State<AppState>, ws: Result<WsUpgrade, ApiEr
 /// One events socket: what it has sent of each vehicle, and whether the fleet changed since.
 struct FleetWatcher {
     registry: Arc<SessionRegistry>,
-    changes: watch::Receiver<u64>,
+    changes: watch::Receiver<()>,
+    /// The change counter when the fleet was last looked at.
+    looked_at: u64,
     /// The change counter at which each vehicle was last sent.
     seen: HashMap<String, u64>,
     /// A change was seen and is not yet sent (kept here: `ready` may be cancelled).
@@ -124,7 +127,8 @@ struct FleetWatcher {
 impl Handler for FleetWatcher {
     async fn open(&mut self, out: &mut Outbox) -> Flow {
         // Read the counter before listing: a change racing the listing is then sent again, never lost.
-        let listed_at = *self.changes.borrow_and_update();
+        let listed_at = self.registry.change_counter();
+        self.looked_at = listed_at;
         let vehicles = self.registry.list();
         for v in &vehicles {
             self.seen.insert(v.vehicle_id.clone(), listed_at);
@@ -133,18 +137,21 @@ impl Handler for FleetWatcher {
     }
 
     async fn ready(&mut self) {
-        if !self.changed {
-            if self.changes.changed().await.is_err() {
+        while !self.changed {
+            self.registry.arm_changes();
+            if self.registry.change_counter() != self.looked_at {
+                self.changed = true;
+            } else if self.changes.changed().await.is_err() {
                 return std::future::pending().await; // the registry lives as long as the server
             }
-            self.changed = true;
         }
         sleep_until(self.next_look).await;
     }
 
     async fn wake(&mut self, out: &mut Outbox) -> Flow {
         self.changed = false;
-        self.changes.borrow_and_update();
+        // Read before listing: a change racing the listing is then sent again, never lost.
+        self.looked_at = self.registry.change_counter();
         let mut events: Vec<FleetEvent> = Vec::new();
         self.registry.sweep();
         let present = self.registry.vehicle_ids();

@@ -2,20 +2,18 @@
 //! `/v1/vehicles/events`, `/v1/jobs/{id}/events`); a socket only says what it does with a
 //! client message and with its own events ([`Handler`]).
 //!
-//! Each connection is two tasks: the reader here, which also wakes the handler and keeps the
-//! connection alive, and a writer that drains a **bounded** queue into the socket. A client
-//! that does not read fills the queue; a send then waits (so a streaming client's own sending
-//! slows down too) and, after `stream_max_lag_ms`, the connection is closed with 1008 and the
-//! queue dropped — nothing is buffered without bound. Every open socket is counted in
-//! [`Sockets`], whose one shutdown signal closes them all with 1001, and shutdown waits for the
-//! count to reach zero. Pings go out every `stream_ping_interval_ms`; a peer silent (not even a
-//! pong) for `stream_idle_timeout_ms` is closed with 1001. Protocol violations close with their
-//! RFC 6455 code: invalid UTF-8 1007, message over the limit 1009, others 1002.
-//!
-//! The reader takes the next client frame only once the writer has sent every reply queued so
-//! far: a socket that has read the client's close can send nothing but its own close (RFC 6455
-//! §5.5.1, and tungstenite refuses), so replies still queued then would be lost. Waiting for
-//! that flush is bounded by the same lag limit (1008).
+//! Each connection is one task that owns the socket: it reads a client message, lets the
+//! handler answer it, and writes the answers itself before it reads the next message (RFC 6455
+//! §5.5.1: once the client's close is read, nothing but our own close may be sent, so replies
+//! still unwritten then would be lost). Writing in the same task costs no hand-over between
+//! tasks per message (docs/deploy.md, "Stream cost"); a client that does not read makes a
+//! write wait and, after `stream_max_lag_ms`, the connection is closed with 1008 — what is
+//! buffered is bounded by the socket's write buffer, never by the client. Every open socket is
+//! counted in [`Sockets`], whose one shutdown signal closes them all with 1001, and shutdown
+//! waits for the count to reach zero. Pings go out every `stream_ping_interval_ms`; a peer
+//! silent (not even a pong) for `stream_idle_timeout_ms` is closed with 1001. Protocol
+//! violations close with their RFC 6455 code: invalid UTF-8 1007, message over the limit 1009,
+//! others 1002.
 
 use std::future::{pending, Future};
 use std::time::Duration;
@@ -23,10 +21,9 @@ use std::time::Duration;
 pub use axum::extract::ws::close_code;
 use axum::extract::ws::{CloseFrame, Message, Utf8Bytes, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
-use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
 use serde::Serialize;
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::watch;
 use tokio::time::{sleep_until, timeout, Instant};
 
 use crate::config::ServeConfig;
@@ -53,7 +50,7 @@ impl Default for Sockets {
 }
 
 impl Sockets {
-    /// Tell every socket to finish its queued messages and close with 1001.
+    /// Tell every socket to close with 1001 after the messages written so far.
     pub fn begin_shutdown(&self) {
         self.shutdown.send_replace(true);
     }
@@ -88,13 +85,13 @@ impl Drop for Tracked {
 
 /// How a connection ends.
 pub enum End {
-    /// Close after the queued messages.
+    /// Close after the messages written so far.
     Close(CloseFrame),
-    /// Close now, dropping the queued messages (the client does not read them).
+    /// The client does not read: close, waiting only briefly for it to take what is written.
     Abort(CloseFrame),
     /// The peer is gone or closed; nothing to send.
     Gone,
-    /// A message of this many bytes was over the limit: close after the queued messages.
+    /// A message of this many bytes was over the limit: close after the messages written so far.
     TooBig(CloseFrame, usize),
 }
 
@@ -140,44 +137,63 @@ pub trait Handler: Send + 'static {
     fn closed(&mut self) {}
 }
 
-/// The bounded queue to the client.
+/// The way to the client: the socket itself, written by the connection's one task.
 pub struct Outbox {
-    queue: mpsc::Sender<Message>,
+    socket: WebSocket,
     lag: Duration,
-    /// Messages queued so far (the writer counts those it has sent).
-    queued: u64,
+    /// Messages written to the socket's buffer but not yet flushed to the kernel.
+    unflushed: bool,
 }
 
 impl Outbox {
-    /// Queue a text message, waiting at most the lag limit for room.
+    /// Write a text message, waiting at most the lag limit for the client to make room. It
+    /// reaches the client when the handler's turn ends (one flush for all its replies).
     pub async fn send(&mut self, text: String) -> Flow {
-        match self.queue.send_timeout(Message::Text(text.into()), self.lag).await {
-            Ok(()) => {
-                self.queued += 1;
-                Ok(())
-            }
-            Err(mpsc::error::SendTimeoutError::Timeout(_)) => Err(slow_reader()),
-            Err(mpsc::error::SendTimeoutError::Closed(_)) => Err(End::Gone),
-        }
+        self.write(Message::Text(text.into())).await
     }
 
     /// Queue `message` as JSON. Our wire types serialise infallibly (no non-string map keys).
     pub async fn send_json(&mut self, message: &impl Serialize) -> Flow {
         self.send(serde_json::to_string(message).unwrap_or_default()).await
     }
+
+    async fn write(&mut self, message: Message) -> Flow {
+        match timeout(self.lag, self.socket.feed(message)).await {
+            Ok(Ok(())) => {
+                self.unflushed = true;
+                Ok(())
+            }
+            Ok(Err(_)) => Err(End::Gone),
+            Err(_) => Err(slow_reader()),
+        }
+    }
+
+    /// Send what is written, waiting at most the lag limit.
+    async fn flush(&mut self) -> Flow {
+        if !self.unflushed {
+            return Ok(());
+        }
+        match timeout(self.lag, self.socket.flush()).await {
+            Ok(Ok(())) => {
+                self.unflushed = false;
+                Ok(())
+            }
+            Ok(Err(_)) => Err(End::Gone),
+            Err(_) => Err(slow_reader()),
+        }
+    }
 }
 
 fn slow_reader() -> End {
     End::Abort(CloseFrame {
         code: close_code::POLICY,
-        reason: "slow reader: the outgoing queue stayed full past the lag limit".into(),
+        reason: "slow reader: the client took none of its replies for the lag limit".into(),
     })
 }
 
 /// The per-socket limits, from the configuration.
 struct Limits {
     max_message: usize,
-    queue: usize,
     lag: Duration,
     ping_every: Duration,
     idle_after: Duration,
@@ -185,8 +201,9 @@ struct Limits {
 
 /// Upgrade to a socket run by `handler`, accepting messages (and frames) up to `max_message`
 /// bytes. The buffers are small so that a thousand idle sockets stay cheap (tungstenite's
-/// default is 128 KiB each way); large messages still arrive. Every kind of socket gets the
-/// same buffers, queue, keep-alive and idle timeout, and counts against one cap
+/// default is 128 KiB each way), and the read buffer smaller still: tungstenite zero-fills it
+/// before every read, twice per message; large messages still arrive, in more reads. Every kind of socket gets the
+/// same buffers, lag limit, keep-alive and idle timeout, and counts against one cap
 /// (`max_sockets`): beyond it the upgrade is answered 503 with `Retry-After`, before any
 /// socket exists. The count is taken here, so a socket being upgraded already counts (an
 /// upgrade that never completes drops it with the closure).
@@ -199,7 +216,6 @@ pub fn upgrade(
 ) -> Response {
     let limits = Limits {
         max_message,
-        queue: config.stream_queue_capacity.max(1),
         lag: Duration::from_millis(config.stream_max_lag_ms),
         ping_every: Duration::from_millis(config.stream_ping_interval_ms.max(1)),
         idle_after: Duration::from_millis(config.stream_idle_timeout_ms.max(1)),
@@ -210,7 +226,7 @@ pub fn upgrade(
     let sockets = sockets.clone();
     ws.max_message_size(max_message)
         .max_frame_size(max_message)
-        .read_buffer_size(16 * 1024)
+        .read_buffer_size(4 * 1024)
         .write_buffer_size(16 * 1024)
         .on_upgrade(move |socket| serve(socket, sockets, limits, handler, tracked))
 }
@@ -229,14 +245,13 @@ fn too_many_sockets(max: usize) -> Response {
 
 async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler: impl Handler, tracked: Tracked) {
     let _tracked = tracked;
-    let (sink, mut source) = socket.split();
-    let (queue, rx) = mpsc::channel(limits.queue);
-    let (abort, abort_rx) = oneshot::channel();
-    let (written_tx, written) = watch::channel(0);
-    let writer = tokio::spawn(write_loop(sink, rx, abort_rx, written_tx));
-    let mut out = Outbox { queue, lag: limits.lag, queued: 0 };
-    let end = match handler.open(&mut out).await {
-        Ok(()) => read_loop(&mut handler, &mut source, &mut out, written, &sockets, &limits).await,
+    let mut out = Outbox { socket, lag: limits.lag, unflushed: false };
+    let opened = match handler.open(&mut out).await {
+        Ok(()) => out.flush().await,
+        Err(end) => Err(end),
+    };
+    let end = match opened {
+        Ok(()) => read_loop(&mut handler, &mut out, &sockets, &limits).await,
         Err(end) => end,
     };
     handler.closed();
@@ -246,23 +261,23 @@ async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler:
         End::TooBig(_, size) => *size <= 4 * limits.max_message,
         _ => true,
     };
-    // The close goes behind the queued messages; if the queue stays full, the writer drops
-    // them and sends the close at once.
-    match end {
-        End::Close(frame) | End::TooBig(frame, _) => {
-            if out.queue.send_timeout(Message::Close(Some(frame.clone())), limits.lag).await.is_err() {
-                let _ = abort.send(frame);
-            }
+    let close = match end {
+        // Behind the replies written so far, which the client still gets.
+        End::Close(frame) | End::TooBig(frame, _) => Some((frame, limits.lag + CLOSE_GRACE)),
+        // The client does not read: what it has not taken by now is not waited for long.
+        End::Abort(frame) => Some((frame, CLOSE_GRACE)),
+        End::Gone => None,
+    };
+    let (mut sink, mut source) = out.socket.split();
+    // Send the close while reading until the client's close reply: closing a socket with
+    // unread input makes the kernel send a reset, which can destroy our close frame before the
+    // client reads it; and a client blocked on sending would never read the close.
+    let closed = async {
+        if let Some((frame, within)) = close {
+            let _ = timeout(within, sink.send(Message::Close(Some(frame)))).await;
         }
-        End::Abort(frame) => {
-            let _ = abort.send(frame);
-        }
-        End::Gone => {}
-    }
-    drop(out);
-    // Meanwhile, read until the client's close reply: closing a socket with unread input makes
-    // the kernel send a reset, which can destroy our close frame before the client reads it;
-    // and a client blocked on sending would never read the close.
+        let _ = timeout(CLOSE_GRACE, sink.close()).await;
+    };
     let drained = async {
         if !drain {
             return;
@@ -279,17 +294,18 @@ async fn serve(socket: WebSocket, sockets: Sockets, limits: Limits, mut handler:
         })
         .await;
     };
-    let _ = tokio::join!(timeout(limits.lag + CLOSE_GRACE, writer), drained);
+    tokio::join!(closed, drained);
 }
 
-async fn read_loop(
-    handler: &mut impl Handler,
-    source: &mut SplitStream<WebSocket>,
-    out: &mut Outbox,
-    mut written: watch::Receiver<u64>,
-    sockets: &Sockets,
-    limits: &Limits,
-) -> End {
+/// What woke the connection.
+enum Event {
+    Shutdown,
+    Handler,
+    Timer,
+    Frame(Option<Result<Message, axum::Error>>),
+}
+
+async fn read_loop(handler: &mut impl Handler, out: &mut Outbox, sockets: &Sockets, limits: &Limits) -> End {
     let mut shutdown = sockets.shutdown.subscribe();
     let shutdown = async move {
         let _ = shutdown.wait_for(|s| *s).await;
@@ -297,45 +313,38 @@ async fn read_loop(
     tokio::pin!(shutdown);
     let mut next_ping = Instant::now() + limits.ping_every;
     let mut last_heard = Instant::now();
-    // Since when the reader waits for the writer to send what is queued.
-    let mut flushing_since: Option<Instant> = None;
+    // One timer, re-armed only when it fires: arming a timer per message costs a lock of the
+    // runtime's timer wheel twice (docs/deploy.md, "Stream cost").
+    let timer = sleep_until(next_ping.min(last_heard + limits.idle_after));
+    tokio::pin!(timer);
     loop {
-        let flushed = *written.borrow_and_update() >= out.queued;
-        if flushed {
-            // The idle clock runs only while the reader listens.
-            if let Some(since) = flushing_since.take() {
-                last_heard += since.elapsed();
-            }
-        } else {
-            flushing_since.get_or_insert_with(Instant::now);
-        }
-        let idle_at = last_heard + limits.idle_after;
-        let flush_by = flushing_since.map(|since| since + limits.lag);
-        let deadline = flush_by.unwrap_or(idle_at).min(next_ping);
-        let flow = tokio::select! {
+        let event = tokio::select! {
             biased;
-            () = &mut shutdown => return End::close(close_code::AWAY, "server shutting down"),
-            () = handler.ready() => handler.wake(out).await,
-            () = sleep_until(deadline) => {
-                if flush_by.is_some_and(|by| by <= Instant::now()) {
-                    return slow_reader();
-                }
-                if flush_by.is_none() && next_ping >= idle_at {
+            () = &mut shutdown => Event::Shutdown,
+            () = handler.ready() => Event::Handler,
+            () = &mut timer => Event::Timer,
+            frame = out.socket.next() => Event::Frame(frame),
+        };
+        let turn = Instant::now();
+        let flow = match event {
+            Event::Shutdown => return End::close(close_code::AWAY, "server shutting down"),
+            Event::Handler => handler.wake(out).await,
+            Event::Timer => {
+                let idle_at = last_heard + limits.idle_after;
+                if turn >= idle_at {
                     return End::close(close_code::AWAY, "idle timeout");
                 }
-                next_ping = Instant::now() + limits.ping_every;
-                // A full queue already means traffic; skipping the ping is fine.
-                if out.queue.try_send(Message::Ping(Default::default())).is_ok() {
-                    out.queued += 1;
-                }
-                Ok(())
+                let pinged = if turn >= next_ping {
+                    next_ping = turn + limits.ping_every;
+                    out.write(Message::Ping(Default::default())).await
+                } else {
+                    Ok(())
+                };
+                timer.as_mut().reset(next_ping.min(idle_at));
+                pinged
             }
-            sent = written.changed(), if !flushed => match sent {
-                Ok(()) => Ok(()),
-                Err(_) => return End::Gone, // the writer ended: the peer is gone
-            },
-            frame = source.next(), if flushed => {
-                last_heard = Instant::now();
+            Event::Frame(frame) => {
+                last_heard = turn;
                 match frame {
                     None | Some(Ok(Message::Close(_))) => return End::Gone,
                     Some(Err(e)) => return read_error(e),
@@ -345,46 +354,18 @@ async fn read_loop(
                 }
             }
         };
+        // Every reply goes out before the next message is read (one flush for all of them); a
+        // message that ends the connection has its replies sent behind it, with the close.
         if let Err(end) = flow {
             return end;
         }
-    }
-}
-
-/// Drain the queue into the socket; on abort, drop what is queued and close at once.
-async fn write_loop(
-    mut sink: SplitSink<WebSocket, Message>,
-    mut rx: mpsc::Receiver<Message>,
-    mut abort: oneshot::Receiver<CloseFrame>,
-    written: watch::Sender<u64>,
-) {
-    let aborted = loop {
-        let message = tokio::select! {
-            biased;
-            frame = &mut abort => break frame.ok(),
-            m = rx.recv() => match m {
-                Some(m) => m,
-                None => break None,
-            },
-        };
-        let is_close = matches!(message, Message::Close(_));
-        tokio::select! {
-            biased;
-            frame = &mut abort => break frame.ok(),
-            sent = sink.send(message) => if sent.is_err() { return },
+        if let Err(end) = out.flush().await {
+            return end;
         }
-        // `send` flushed it to the socket.
-        written.send_modify(|n| *n += 1);
-        if is_close {
-            break None;
-        }
-    };
-    if let Some(frame) = aborted {
-        rx.close();
-        while rx.try_recv().is_ok() {}
-        let _ = timeout(CLOSE_GRACE, sink.send(Message::Close(Some(frame)))).await;
+        // The idle clock runs only while the connection listens: time spent writing to a
+        // client is not the client's silence.
+        last_heard += turn.elapsed();
     }
-    let _ = timeout(CLOSE_GRACE, sink.close()).await;
 }
 
 /// The size of a message refused as too big.

@@ -523,8 +523,13 @@ impl ErrorMessage {
 impl ServerMessage {
     /// The wire form. Serialising these types cannot fail (no maps with non-string keys).
     pub fn to_json(&self) -> String {
-        serde_json::to_string(self).unwrap_or_else(|e| {
-            serde_json::json!({"type": "error", "code": "internal", "detail": e.to_string(), "field": ""}).to_string()
-        })
+        // Sized for a moments message of three models, so it is written without regrowing.
+        let mut buf = Vec::with_capacity(1536);
+        serde_json::to_writer(&mut buf, self)
+            .map_err(|e| e.to_string())
+            .and_then(|()| String::from_utf8(buf).map_err(|e| e.to_string()))
+            .unwrap_or_else(|e| {
+                serde_json::json!({"type": "error", "code": "internal", "detail": e, "field": ""}).to_string()
+            })
     }
 }

@@ -10,7 +10,7 @@
 //! message; nothing awaits while holding either.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -109,8 +109,12 @@ pub struct SessionRegistry {
     max_sessions: usize,
     ttl: Duration,
     next_id: AtomicU64,
-    /// Fleet-wide change counter; the fleet events socket waits on it.
-    changes: watch::Sender<u64>,
+    /// Fleet-wide change counter: each change of a session takes the next value.
+    counter: AtomicU64,
+    /// Wakes the fleet events sockets. It is sent only when one of them waits (`armed`), so a
+    /// step costs an atomic add, not a notification of every socket.
+    changes: watch::Sender<()>,
+    armed: AtomicBool,
     /// Other replicas' vehicles (empty without a shared store), by vehicle id.
     remote: Mutex<HashMap<String, RemoteEntry>>,
     /// Expired shared sessions (vehicle id, generation) whose rows are still to be deleted.
@@ -124,7 +128,9 @@ impl SessionRegistry {
             max_sessions,
             ttl,
             next_id: AtomicU64::new(1),
-            changes: watch::Sender::new(0),
+            counter: AtomicU64::new(0),
+            changes: watch::Sender::new(()),
+            armed: AtomicBool::new(false),
             remote: Mutex::new(HashMap::new()),
             expired: Mutex::new(Vec::new()),
         }
@@ -142,14 +148,39 @@ impl SessionRegistry {
     /// Record a change of `session` at `now_unix_ms` and wake the fleet watchers.
     pub fn touch(&self, session: &mut StreamSession, now_unix_ms: u64) {
         session.updated_unix_ms = now_unix_ms;
-        self.changes.send_modify(|v| {
-            *v += 1;
-            session.version = *v;
-        });
+        session.version = self.next_change();
+        self.wake_fleet();
     }
 
-    /// Subscribe to fleet changes (the value is the change counter).
-    pub fn subscribe(&self) -> watch::Receiver<u64> {
+    /// Take the next value of the change counter (then [`wake_fleet`](Self::wake_fleet), once
+    /// the change can be read).
+    fn next_change(&self) -> u64 {
+        self.counter.fetch_add(1, Ordering::SeqCst) + 1
+    }
+
+    /// Wake a fleet socket waiting for a change.
+    fn wake_fleet(&self) {
+        // SeqCst here and in `arm_changes`: either the waiter reads the change, or this reads
+        // its arming and wakes it.
+        if self.armed.load(Ordering::SeqCst) && self.armed.swap(false, Ordering::SeqCst) {
+            self.changes.send_replace(());
+        }
+    }
+
+    /// The fleet-wide change counter.
+    pub fn change_counter(&self) -> u64 {
+        self.counter.load(Ordering::SeqCst)
+    }
+
+    /// Ask to be woken (through [`subscribe`](Self::subscribe)'s receiver) at the next change.
+    /// Read [`change_counter`](Self::change_counter) after arming: a change before the arming
+    /// shows there, one after it wakes the receiver.
+    pub fn arm_changes(&self) {
+        self.armed.store(true, Ordering::SeqCst);
+    }
+
+    /// The receiver that [`arm_changes`](Self::arm_changes) wakes.
+    pub fn subscribe(&self) -> watch::Receiver<()> {
         self.changes.subscribe()
     }
 
@@ -380,17 +411,20 @@ impl SessionRegistry {
             next.insert(v.vehicle_id, RemoteEntry { updated_ms: v.updated_ms, view, version });
         }
         let removed = !entries.is_empty();
-        if !changed.is_empty() || removed {
-            self.changes.send_modify(|counter| {
-                *counter += 1;
-                for id in &changed {
-                    if let Some(e) = next.get_mut(id) {
-                        e.version = *counter;
-                    }
+        let announce = !changed.is_empty() || removed;
+        if announce {
+            let version = self.next_change();
+            for id in &changed {
+                if let Some(e) = next.get_mut(id) {
+                    e.version = version;
                 }
-            });
+            }
         }
         *entries = next;
+        drop(entries);
+        if announce {
+            self.wake_fleet();
+        }
     }
 
     /// The connection is gone; the session stays resumable for the TTL.

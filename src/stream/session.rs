@@ -231,6 +231,8 @@ pub struct StreamSession {
     id: String,
     vehicle_id: String,
     config: SessionConfig,
+    /// The configuration's resolved noise, once (resolving validates, which allocates).
+    noise_model: crate::model::NoiseModel,
     propagators: Vec<Propagator>,
     nominal: DeadReckoner,
     last_seq: u64,
@@ -258,13 +260,16 @@ pub struct StreamSession {
     pub updated_unix_ms: u64,
     /// Fleet-wide change counter at this session's last change (see the registry).
     pub version: u64,
+    /// The state before the message being applied, to restore when it overflows; reused, so
+    /// that a step allocates nothing for it.
+    undo: SessionState,
 }
 
 /// Everything of a session that its steps and fixes change: what a checkpoint holds in the
 /// shared session store (`src/stream/shared.rs`), so that another replica resumes the vehicle
 /// with the same bits. The configuration is not in it: the resuming `start` message carries it
 /// and must match the stored fingerprint ([`SessionConfig::fingerprint`]).
-#[derive(Serialize, Deserialize)]
+#[derive(Debug, Clone, Serialize, Deserialize)]
 struct SessionState {
     propagators: Vec<Propagator>,
     nominal: DeadReckoner,
@@ -276,6 +281,24 @@ struct SessionState {
     anchored: bool,
     steps_since_origin: u64,
     miscalibrated: bool,
+}
+
+impl SessionState {
+    /// A placeholder, filled by [`StreamSession::save_state`].
+    fn empty() -> Self {
+        Self {
+            propagators: Vec::new(),
+            nominal: DeadReckoner::new(0.0, 0.0, 0.0),
+            last_seq: 0,
+            last_step: None,
+            alert: AlertState::default(),
+            localization_levels: (Level::Ok, Level::Ok),
+            coverage: Vec::new(),
+            anchored: false,
+            steps_since_origin: 0,
+            miscalibrated: false,
+        }
+    }
 }
 
 /// A checkpoint that does not fit the session it is restored into.
@@ -292,6 +315,7 @@ impl StreamSession {
         Self {
             id,
             vehicle_id,
+            noise_model: config.noise_model(),
             config,
             propagators,
             nominal,
@@ -306,23 +330,56 @@ impl StreamSession {
             miscalibrated: false,
             updated_unix_ms: 0,
             version: 0,
+            undo: SessionState::empty(),
         }
+    }
+
+    /// Copy the state that steps and fixes change into `into`, reusing its allocations.
+    fn save_state(&self, into: &mut SessionState) {
+        into.propagators.clone_from(&self.propagators);
+        into.nominal = self.nominal;
+        into.last_seq = self.last_seq;
+        into.last_step = self.last_step;
+        into.alert.clone_from(&self.alert);
+        into.localization_levels = self.localization_levels;
+        into.coverage.clone_from(&self.coverage);
+        into.anchored = self.anchored;
+        into.steps_since_origin = self.steps_since_origin;
+        into.miscalibrated = self.miscalibrated;
+    }
+
+    /// The inverse of [`save_state`](Self::save_state).
+    fn set_state(&mut self, from: &SessionState) {
+        self.propagators.clone_from(&from.propagators);
+        self.nominal = from.nominal;
+        self.last_seq = from.last_seq;
+        self.last_step = from.last_step;
+        self.alert.clone_from(&from.alert);
+        self.localization_levels = from.localization_levels;
+        self.coverage.clone_from(&from.coverage);
+        self.anchored = from.anchored;
+        self.steps_since_origin = from.steps_since_origin;
+        self.miscalibrated = from.miscalibrated;
+    }
+
+    /// Remember the state before a message applies, for [`rollback`](Self::rollback).
+    fn save_undo(&mut self) {
+        let mut undo = std::mem::replace(&mut self.undo, SessionState::empty());
+        self.save_state(&mut undo);
+        self.undo = undo;
+    }
+
+    /// Back to the state before the message (it overflowed).
+    fn rollback(&mut self) {
+        let undo = std::mem::replace(&mut self.undo, SessionState::empty());
+        self.set_state(&undo);
+        self.undo = undo;
     }
 
     /// The session's state as CBOR (RFC 8949; exact for every f64, non-finite ones included).
     pub fn checkpoint(&self) -> Vec<u8> {
-        let state = SessionState {
-            propagators: self.propagators.clone(),
-            nominal: self.nominal,
-            last_seq: self.last_seq,
-            last_step: self.last_step,
-            alert: self.alert.clone(),
-            localization_levels: self.localization_levels,
-            coverage: self.coverage.clone(),
-            anchored: self.anchored,
-            steps_since_origin: self.steps_since_origin,
-            miscalibrated: self.miscalibrated,
-        };
+        let mut state = SessionState::empty();
+        self.save_state(&mut state);
         let mut out = Vec::with_capacity(1024);
         // Writing plain numbers into a Vec cannot fail.
         ciborium::into_writer(&state, &mut out).expect("a session state serializes");
@@ -340,16 +397,7 @@ impl StreamSession {
             return Err(RestoreError("its models differ from the configuration's".into()));
         }
         let mut session = Self::new(id, vehicle_id, config);
-        session.propagators = state.propagators;
-        session.nominal = state.nominal;
-        session.last_seq = state.last_seq;
-        session.last_step = state.last_step;
-        session.alert = state.alert;
-        session.localization_levels = state.localization_levels;
-        session.coverage = state.coverage;
-        session.anchored = state.anchored;
-        session.steps_since_origin = state.steps_since_origin;
-        session.miscalibrated = state.miscalibrated;
+        session.set_state(&state);
         Ok(session)
     }
 
@@ -440,11 +488,12 @@ impl StreamSession {
             Admission::Apply { .. } => m.seq,
         };
         let dt = self.config.step_dt(m.dt, "/dt").map_err(invalid)?;
-        let (step, noise) = self.config.noise_model().step(&Step { v: m.v, theta: m.theta, beta: m.beta, dt }, &noise);
-        let (saved, replies) = (self.clone(), out.len());
+        let (step, noise) = self.noise_model.step(&Step { v: m.v, theta: m.theta, beta: m.beta, dt }, &noise);
+        let replies = out.len();
+        self.save_undo();
         self.advance(&step, &noise, out);
         if self.overflowed() {
-            *self = saved;
+            self.rollback();
             out.truncate(replies);
             return Err(overflow("/v", m.seq));
         }
@@ -490,9 +539,10 @@ impl StreamSession {
             }
             Admission::Apply { skip } => skip,
         };
-        let noise_model = self.config.noise_model();
+        let noise_model = self.noise_model;
         let mut reported = false;
-        let (saved, replies) = (self.clone(), out.len());
+        let replies = out.len();
+        self.save_undo();
         self.in_batch = true;
         // A step's duration as a single `step` message would have it: times rebuilt from
         // durations (or from the rate) and differenced again are off in the last bits, and by
@@ -513,7 +563,8 @@ impl StreamSession {
             reported = self.advance(&step, &noise, out);
             if self.overflowed() {
                 let seq = self.last_seq;
-                *self = saved;
+                self.rollback();
+                self.in_batch = false;
                 out.truncate(replies);
                 return Err(overflow(&format!("/v/{i}"), seq));
             }

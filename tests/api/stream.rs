@@ -539,11 +539,7 @@ async fn the_alert_fires_once_and_clears_after_a_fix() {
 
 #[tokio::test]
 async fn a_slow_reader_is_closed_with_1008() {
-    let app = spawn_app_with(|c| {
-        c.stream_queue_capacity = 4;
-        c.stream_max_lag_ms = 200;
-    })
-    .await;
+    let app = spawn_app_with(|c| c.stream_max_lag_ms = 200).await;
     // A small receive buffer makes the server's writes block early.
     let socket = tokio::net::TcpSocket::new_v4().unwrap();
     socket.set_recv_buffer_size(4096).unwrap();
