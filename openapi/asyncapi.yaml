@@ -12,7 +12,7 @@ info:
     the limit with 1009. Every socket is pinged (DRIFTCAST_STREAM_PING_INTERVAL_MS) and closed
     with 1001 "idle timeout" when nothing, not even a pong, came for
     DRIFTCAST_STREAM_IDLE_TIMEOUT_MS; 1001 "server shutting down" at shutdown; 1008 when its
-    outgoing queue stays full past DRIFTCAST_STREAM_MAX_LAG_MS (a client that does not read).
+    replies stay unread past DRIFTCAST_STREAM_MAX_LAG_MS (a client that does not read).
     A plain HTTP GET on these addresses gets a 426 problem (see openapi.json).
   license:
     name: MIT OR Apache-2.0
