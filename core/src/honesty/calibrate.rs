@@ -321,7 +321,8 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
 
     let (clusters, cluster_kind) = cluster_ids(&problem);
     let covariance = if p > 0 { robust_covariance(&problem, &x_hat, &clusters) } else { Vec::new() };
-    let (noise, reference_sd) = problem.noise_at(&x_hat);
+    // The reference's sd is reported with the estimates below (from `x_hat`), not from here.
+    let (noise, _) = problem.noise_at(&x_hat);
     let mut estimates = BTreeMap::new();
     let names: Vec<String> = problem
         .terms
@@ -342,7 +343,6 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
         };
         estimates.insert(name, Estimate { value, ci95 });
     }
-    let _ = reference_sd;
     let n_clusters = clusters.iter().copied().max().map_or(0, |m| m + 1);
     Ok(CalibrationResult {
         noise,
