@@ -41,6 +41,32 @@ pub struct MeasuredAccumulator {
     sums: MomentSums,
 }
 
+/// One block's measured-input sums, simulated without merging them, for a merge elsewhere with
+/// [`MeasuredAccumulator::merge_block`] in block order (how replicas share the phase). Every
+/// f64 serialises as its bits.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct MeasuredBlock(MomentSums);
+
+impl MeasuredAccumulator {
+    /// Merge `block` as the next block (`blocks_done`), as
+    /// [`MonteCarloEngine::advance_measured`] does: merging a job's blocks in block order gives
+    /// the same bits wherever they were evaluated. Refuses a block of another shape.
+    pub fn merge_block(&mut self, block: &MeasuredBlock) -> Result<(), McError> {
+        if block.0.slots != self.sums.slots || block.0.sums.len() != self.sums.sums.len() {
+            return Err(McError::CheckpointMismatch);
+        }
+        self.merge_next(&block.0);
+        Ok(())
+    }
+
+    fn merge_next(&mut self, block: &MomentSums) {
+        self.sums.add(block);
+        self.blocks_done += 1;
+        self.runs_done = self.sums.runs;
+    }
+}
+
 /// Running sums of moments, `[model][slot][mean_x, mean_y, var_x, var_y, cov_xy]` flattened,
 /// and the number of runs in them.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -113,22 +139,45 @@ impl MonteCarloEngine {
         let models = acc.models.clone();
         let until = until_block.min(self.total_blocks());
         let progress = Progressor::new(control, acc.runs_done, self.setup.runs, self.path.len());
-        let simulate = |block: u64| -> Option<MomentSums> {
-            let mut sums = MomentSums::zeros(models.len(), slots);
-            for lane in 0..self.runs_in_block(block) {
-                self.accumulate_measured_run(&models, block, lane, &mut sums, &progress)?;
-            }
-            Some(sums)
-        };
+        let simulate = |block: u64| self.measure_block(&models, block, &progress);
         let values = 5 * slots * models.len();
         let done =
             for_blocks_in_order(acc.blocks_done, until, control.blocks_per_task, values, &progress, simulate, |b| {
-                acc.sums.add(&b);
-                acc.blocks_done += 1;
-                acc.runs_done = acc.sums.runs;
+                acc.merge_next(&b);
                 progress.runs_merged(acc.runs_done);
             });
         Ok(done)
+    }
+
+    /// Evaluate blocks `first..last` (clamped to the job's blocks) of the measured-input
+    /// evaluation without merging them, for a merge elsewhere with
+    /// [`MeasuredAccumulator::merge_block`] in block order. `None` if cancelled part-way.
+    pub fn measure_blocks(
+        &self,
+        models: &[ModelKind],
+        first: u64,
+        last: u64,
+        control: RunControl,
+    ) -> Option<Vec<MeasuredBlock>> {
+        let last = last.min(self.total_blocks());
+        let first = first.min(last);
+        let progress = Progressor::new(control, 0, self.setup.runs, self.path.len());
+        let simulate = |block: u64| self.measure_block(models, block, &progress);
+        let mut blocks = Vec::with_capacity((last - first) as usize);
+        let values = 5 * self.path.reported.len() * models.len();
+        for_blocks_in_order(first, last, control.blocks_per_task, values, &progress, simulate, |b| {
+            blocks.push(MeasuredBlock(b))
+        })
+        .then_some(blocks)
+    }
+
+    /// One block's runs through the models; `None` if cancelled.
+    fn measure_block(&self, models: &[ModelKind], block: u64, progress: &Progressor) -> Option<MomentSums> {
+        let mut sums = MomentSums::zeros(models.len(), self.path.reported.len());
+        for lane in 0..self.runs_in_block(block) {
+            self.accumulate_measured_run(models, block, lane, &mut sums, progress)?;
+        }
+        Some(sums)
     }
 
     /// The evaluation of the runs merged into `acc` so far.

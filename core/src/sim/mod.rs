@@ -30,7 +30,7 @@ mod tests;
 
 pub use accumulate::{BlockStats, McAccumulator};
 pub use kernel::KernelPath;
-pub use measured::{MeasuredAccumulator, MeasuredEvaluation};
+pub use measured::{MeasuredAccumulator, MeasuredBlock, MeasuredEvaluation};
 
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Mutex;

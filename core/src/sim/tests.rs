@@ -406,6 +406,32 @@ fn measured_evaluation_resumes_from_its_checkpoint_bit_identical() {
     ));
 }
 
+/// Measured-input blocks evaluated apart in uneven chunks (as replicas do), sent through JSON
+/// and merged in block order give the bits of one uninterrupted evaluation; a block of another
+/// shape is refused.
+#[test]
+fn measured_blocks_merged_elsewhere_give_the_same_bits() {
+    let traj = curvy_path(80);
+    let engine =
+        MonteCarloEngine::new(&traj, &NOISE, setup(Distribution::Gaussian, 5 * BLOCK_RUNS as u64 - 3, 5)).unwrap();
+    let kinds = [ModelKind::Exact, ModelKind::Paper];
+    let whole = engine.evaluate_measured(&kinds, RunControl::default()).unwrap().expect("not cancelled");
+    let mut acc = engine.start_measured(&kinds);
+    for (a, b) in [(0, 2), (2, 3), (3, 9)] {
+        let blocks = engine.measure_blocks(&kinds, a, b, RunControl::default()).unwrap();
+        let json = serde_json::to_string(&blocks).unwrap();
+        for block in serde_json::from_str::<Vec<super::MeasuredBlock>>(&json).unwrap() {
+            acc.merge_block(&block).unwrap();
+        }
+    }
+    assert_eq!((acc.blocks_done, acc.runs_done), (5, 5 * BLOCK_RUNS as u64 - 3));
+    assert_eq!(engine.finish_measured(&acc), whole);
+    let one_model = engine.measure_blocks(&kinds[..1], 0, 1, RunControl::default()).unwrap();
+    assert!(matches!(acc.merge_block(&one_model[0]), Err(McError::CheckpointMismatch)));
+    let stop = std::sync::atomic::AtomicBool::new(true);
+    assert!(engine.measure_blocks(&kinds, 0, 2, RunControl { cancel: Some(&stop), ..RunControl::default() }).is_none());
+}
+
 /// Golden digest of one small job, so that kernel rewrites that should not change the streams
 /// (e.g. loop fusion) are checked to give the same bits.
 #[test]
