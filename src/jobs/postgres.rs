@@ -6,7 +6,8 @@
 //! ran out (its replica died) is claimed again. A finished chunk stores its blocks' statistics;
 //! whoever then holds the job row's lock merges the finished chunks that continue the job's
 //! checkpoint, in block order, so the result has the bits of a single-process run however the
-//! chunks were spread (see `shared.rs`).
+//! chunks were spread (see `shared.rs`). A job's measured-input evaluation, when asked, is cut
+//! into chunks numbered after the simulation's once the simulation is merged.
 //!
 //! tokio-postgres is async; the store's interface blocks like SQLite's, so each call runs the
 //! query on the runtime's handle from the blocking thread it is called on.
@@ -93,14 +94,32 @@ const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, s
 const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
      NULL::text, NULL::text, error, started_at_ms, NULL::bytea";
 
-/// Engine blocks per chunk: about 5·10⁷ sample-steps (a fraction of a second of one replica),
-/// at most ~16 MB of block statistics (5 f64 per reported step per block; the reported steps
-/// are at most the steps), and at least 16 chunks a job when it has the blocks, so that several
-/// replicas share even a mid-sized job.
+/// Engine blocks per chunk of the simulation: about 5·10⁷ sample-steps (a fraction of a second
+/// of one replica), at most ~16 MB of block statistics (5 f64 per reported step per block; the
+/// reported steps are at most the steps), and at least 16 chunks a job when it has the blocks,
+/// so that several replicas share even a mid-sized job.
 pub fn chunk_blocks(steps: u64, blocks: u64) -> u64 {
-    let per_block = crate::sim::BLOCK_RUNS as u64 * steps.max(1);
-    let by_time = 50_000_000 / per_block;
-    let by_bytes = 16_000_000 / (40 * steps.max(1));
+    chunk_blocks_by_cost(steps, 40 * steps.max(1), blocks)
+}
+
+/// Evaluating a measured step through one model costs about this many simulated sample-steps
+/// (the models run scalar, one run at a time). Measured on the release build, a 2 000-step path,
+/// 32 blocks, `measure_blocks` against `simulate_blocks`: 17× (exact), 16× (paper), 11×
+/// (linearized).
+const MEASURED_STEP_COST: u64 = 20;
+
+/// Engine blocks per chunk of the measured-input evaluation, by the same rule as
+/// [`chunk_blocks`]: its cost per run-step is `models` × [`MEASURED_STEP_COST`], and a block's
+/// sums are 5 f64 per reported step per model.
+pub fn measured_chunk_blocks(steps: u64, reported: u64, models: u64, blocks: u64) -> u64 {
+    let models = models.max(1);
+    chunk_blocks_by_cost(steps.max(1) * models * MEASURED_STEP_COST, 40 * reported.max(1) * models, blocks)
+}
+
+/// The rule of both: `cost` sample-steps per run, `bytes` of statistics per block.
+fn chunk_blocks_by_cost(cost: u64, bytes: u64, blocks: u64) -> u64 {
+    let by_time = 50_000_000 / (crate::sim::BLOCK_RUNS as u64 * cost.max(1));
+    let by_bytes = 16_000_000 / bytes.max(1);
     by_time.min(by_bytes).min(blocks.div_ceil(16)).clamp(1, 256)
 }
 
@@ -372,6 +391,32 @@ impl PgStore {
         Ok(())
     }
 
+    /// Cut blocks `first..last` into chunks of `per_chunk` to be claimed, in one statement.
+    fn add_chunks(&self, tx: &Tx<'_>, id: &str, first: u64, last: u64, per_chunk: u64) -> Result<(), JobError> {
+        self.run(tx.client().execute(
+            "INSERT INTO job_chunks (job_id, first_block, last_block)
+             SELECT $1, b, LEAST(b + $2::bigint, $4::bigint) FROM generate_series($3::bigint, $4::bigint - 1, $2::bigint) AS b",
+            &[&id, &(per_chunk as i64), &(first as i64), &(last as i64)],
+        ))?;
+        Ok(())
+    }
+
+    /// The job's simulation is merged (blocks `0..first`): open its measured-input evaluation as
+    /// the blocks `first..last` that follow, in chunks of `per_chunk`, claimed and merged like
+    /// the simulation's (inside the merge's transaction).
+    pub fn open_measured_phase(
+        &self,
+        tx: &Tx<'_>,
+        id: &str,
+        first: u64,
+        last: u64,
+        per_chunk: u64,
+    ) -> Result<(), JobError> {
+        self.add_chunks(tx, id, first, last, per_chunk)?;
+        self.run(tx.client().execute("UPDATE jobs SET blocks_total = $2 WHERE id = $1", &[&id, &(last as i64)]))?;
+        Ok(())
+    }
+
     /// End a job inside a transaction (the merge's, so the result is written once).
     pub fn finish_in(
         &self,
@@ -489,12 +534,7 @@ impl JobStore for PgStore {
                  VALUES ($1, $2, $2, 'queued', '', $3, $4, $5, 0, $6, $7) RETURNING seq",
                 &[&id, &now, &packed, &(seed as i64), &(runs_total as i64), &(steps as i64), &(blocks as i64)],
             ))?;
-            // All the chunks in one statement.
-            self.run(tx.client().execute(
-                "INSERT INTO job_chunks (job_id, first_block, last_block)
-                 SELECT $1, b, LEAST(b + $2::bigint, $3::bigint) FROM generate_series(0::bigint, $3::bigint - 1, $2::bigint) AS b",
-                &[&id, &(per_chunk as i64), &(blocks as i64)],
-            ))?;
+            self.add_chunks(&tx, id, 0, blocks, per_chunk)?;
             tx.commit()?;
             Ok(row.get::<_, i64>(0))
         })();

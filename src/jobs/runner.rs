@@ -92,18 +92,19 @@ struct Run {
 /// simulation is done and the measured-input evaluation has begun, that evaluation's merged
 /// blocks too, so a restart in either phase resumes where it was (issue 12, finding 11).
 /// Untagged: a checkpoint written before the second phase existed reads as `Simulating`.
+/// The shared store's merge keeps the same checkpoint (`shared.rs`).
 #[derive(serde::Serialize, serde::Deserialize)]
 #[serde(untagged)]
-enum Checkpoint {
+pub(super) enum Checkpoint {
     Measuring { simulated: McAccumulator, measured: MeasuredAccumulator },
     Simulating(McAccumulator),
 }
 
 /// [`Checkpoint::Measuring`] as it is written, borrowed (the same JSON).
 #[derive(serde::Serialize)]
-struct MeasuringCheckpoint<'a> {
-    simulated: &'a McAccumulator,
-    measured: &'a MeasuredAccumulator,
+pub(super) struct MeasuringCheckpoint<'a> {
+    pub simulated: &'a McAccumulator,
+    pub measured: &'a MeasuredAccumulator,
 }
 
 enum Simulated {
@@ -177,23 +178,18 @@ impl Run {
         };
         let observer = |p: Progress| publisher.progress(p.runs_done, p.sample_steps_done);
         let control = RunControl { cancel: Some(&live.halt), observer: Some(&observer), blocks_per_task: 0 };
-        let mut chunk_blocks = 1u64;
-        while acc.blocks_done < engine.total_blocks() {
-            let until = acc.blocks_done + chunk_blocks;
-            let started = Instant::now();
-            let finished_chunk = engine.advance(acc, until, control).map_err(|e| e.to_string())?;
-            if let Ok(json) = serde_json::to_string(&*acc) {
+        let checkpoint_simulation = |acc: &McAccumulator| {
+            if let Ok(json) = serde_json::to_string(acc) {
                 store.checkpoint(job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
             }
             *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
                 Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
             publisher.progress(acc.runs_done, acc.runs_done * steps);
-            if !finished_chunk {
-                return Ok(Simulated::Halted(acc.runs_done));
-            }
-            if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
-                chunk_blocks *= 2;
-            }
+            Ok(())
+        };
+        let advance = |acc: &mut McAccumulator, until| engine.advance(acc, until, control).map_err(|e| e.to_string());
+        if !run_in_chunks(acc, engine.total_blocks(), |a| a.blocks_done, advance, checkpoint_simulation)? {
+            return Ok(Simulated::Halted(acc.runs_done));
         }
         let mc = engine.finish(acc);
         // Also when a restart resumed after the simulation: the final event carries its moments.
@@ -201,26 +197,24 @@ impl Run {
             Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
         let measured = if spec.evaluate_measured {
             // Its own progress counts from zero: report it after the simulation's, runs at the total.
-            let simulated = spec.runs * steps;
-            let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated + p.sample_steps_done);
+            let simulated_work = spec.runs * steps;
+            let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated_work + p.sample_steps_done);
             let control = RunControl { observer: Some(&measured_observer), ..control };
             let mut measuring = self.measured.take().unwrap_or_else(|| engine.start_measured(&spec.models));
             // Chunked and checkpointed like the simulation, the finished simulation alongside.
-            let mut chunk_blocks = 1u64;
-            while measuring.blocks_done < engine.total_blocks() {
-                let started = Instant::now();
-                let until = measuring.blocks_done + chunk_blocks;
-                let finished_chunk =
-                    engine.advance_measured(&mut measuring, until, control).map_err(|e| e.to_string())?;
-                if let Ok(json) = serde_json::to_string(&MeasuringCheckpoint { simulated: acc, measured: &measuring }) {
-                    store.checkpoint(job.id, acc.runs_done, &json).map_err(|e| e.to_string())?;
+            let simulated = &*acc;
+            let checkpoint_measuring = |measured: &MeasuredAccumulator| {
+                if let Ok(json) = serde_json::to_string(&MeasuringCheckpoint { simulated, measured }) {
+                    store.checkpoint(job.id, simulated.runs_done, &json).map_err(|e| e.to_string())?;
                 }
-                if !finished_chunk {
-                    return Ok(Simulated::Halted(acc.runs_done));
-                }
-                if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
-                    chunk_blocks *= 2;
-                }
+                Ok(())
+            };
+            let advance = |m: &mut MeasuredAccumulator, until| {
+                engine.advance_measured(m, until, control).map_err(|e| e.to_string())
+            };
+            if !run_in_chunks(&mut measuring, engine.total_blocks(), |m| m.blocks_done, advance, checkpoint_measuring)?
+            {
+                return Ok(Simulated::Halted(acc.runs_done));
             }
             Some(engine.finish_measured(&measuring))
         } else {
@@ -229,6 +223,34 @@ impl Run {
         let partial = *publisher.partial.lock().unwrap_or_else(|p| p.into_inner());
         Ok(Simulated::Done { mc, measured, partial })
     }
+}
+
+/// Advance one phase of a job (the simulation, or the measured-input evaluation) in chunks of
+/// blocks, calling `checkpoint` after each: chunks grow from one block, doubling while a chunk
+/// takes less than half of [`CHECKPOINT_INTERVAL`], so a job is checkpointed early and then
+/// about once a second. `Ok(false)` when halted; `state` then holds every block merged before
+/// the stop, and has been checkpointed.
+fn run_in_chunks<S>(
+    state: &mut S,
+    total_blocks: u64,
+    blocks_done: impl Fn(&S) -> u64,
+    mut advance: impl FnMut(&mut S, u64) -> Result<bool, String>,
+    mut checkpoint: impl FnMut(&S) -> Result<(), String>,
+) -> Result<bool, String> {
+    let mut chunk_blocks = 1u64;
+    while blocks_done(state) < total_blocks {
+        let started = Instant::now();
+        let until = blocks_done(state) + chunk_blocks;
+        let finished_chunk = advance(state, until)?;
+        checkpoint(state)?;
+        if !finished_chunk {
+            return Ok(false);
+        }
+        if started.elapsed() < CHECKPOINT_INTERVAL / 2 {
+            chunk_blocks *= 2;
+        }
+    }
+    Ok(true)
 }
 
 /// Compare with the models and store the result.

@@ -8,6 +8,12 @@
 //! the job row's lock. A chunk simulated twice (its first owner's lease ran out) has the same
 //! bits both times; the second copy is dropped. A replica dying mid-merge rolls its transaction
 //! back; the chunks stay finished and the next merge takes them.
+//!
+//! The measured-input evaluation (`evaluate_measured`) is the job's second phase, shared the
+//! same way: once the simulation's blocks `0..B` are merged, the merge opens the evaluation's
+//! blocks as chunks `B..2B` (evaluation block `b - B`) and keeps [`Checkpoint::Measuring`]
+//! (the checkpoint the single-process runner writes), so no replica evaluates the whole phase
+//! alone and a replica dying in it loses only its unfinished chunks.
 
 use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -17,12 +23,12 @@ use std::time::Duration;
 use serde::{Deserialize, Serialize};
 use tokio::sync::watch;
 
-use super::postgres::{ClaimedChunk, PgStore};
-use super::runner::{engine_for, partial};
+use super::postgres::{measured_chunk_blocks, ClaimedChunk, PgStore};
+use super::runner::{engine_for, partial, Checkpoint, MeasuringCheckpoint};
 use super::{callback, JobError, JobEvent, JobEventKind, JobManager, JobProgress, JobSpec, JobStatus, PartialMoments};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
-use crate::sim::{BlockStats, McAccumulator, MonteCarloEngine, RunControl};
+use crate::sim::{BlockStats, McAccumulator, MeasuredBlock, MeasuredEvaluation, MonteCarloEngine, RunControl};
 
 /// How often an idle worker looks for a chunk to claim or a merge to do.
 const IDLE_POLL: Duration = Duration::from_millis(100);
@@ -54,6 +60,78 @@ pub struct Shared {
     lease: Duration,
     engines: Mutex<HashMap<String, Arc<Prepared>>>,
     mirrors: Mutex<HashMap<String, watch::Sender<JobEvent>>>,
+}
+
+impl Prepared {
+    /// Run a claimed chunk's blocks, as its JSON statistics to store: blocks below the
+    /// simulation's total are simulated; those above are the measured-input evaluation's
+    /// blocks, offset by that total. `None` if halted.
+    fn run_blocks(&self, first: u64, last: u64, control: RunControl) -> Option<serde_json::Result<String>> {
+        let simulation_blocks = self.engine.total_blocks();
+        if first < simulation_blocks {
+            let blocks = self.engine.simulate_blocks(first, last, control)?;
+            return Some(serde_json::to_string(&blocks));
+        }
+        let (first, last) = (first - simulation_blocks, last - simulation_blocks);
+        let blocks = self.engine.measure_blocks(&self.spec.models, first, last, control)?;
+        Some(serde_json::to_string(&blocks))
+    }
+
+    /// The merged state the job's stored checkpoint holds, when it is this job's and at
+    /// `blocks_done`; else a fresh start (its chunks are then merged again from block 0).
+    fn resume(&self, checkpoint: Option<&str>, blocks_done: u64) -> Checkpoint {
+        let engine = &self.engine;
+        let fingerprint = engine.start().fingerprint;
+        let resumed = checkpoint.and_then(|c| serde_json::from_str::<Checkpoint>(c).ok()).filter(|c| match c {
+            Checkpoint::Simulating(acc) => acc.fingerprint == fingerprint,
+            Checkpoint::Measuring { simulated, measured } => {
+                simulated.fingerprint == fingerprint
+                    && measured.fingerprint == fingerprint
+                    && measured.models == self.spec.models
+                    && simulated.blocks_done == engine.total_blocks()
+            }
+        });
+        resumed
+            .filter(|c| c.blocks_done(engine.total_blocks()) == blocks_done)
+            .unwrap_or_else(|| Checkpoint::Simulating(engine.start()))
+    }
+
+    /// What a merge publishes, and the job's runs done: progress over the whole job (the
+    /// simulation, then as much again for the measured-input evaluation when asked), so that
+    /// it only goes forward across the two phases; in the second phase the runs stay at the
+    /// total and the moments at the simulation's, as in one process (`runner.rs`).
+    fn progress(&self, merging: &Checkpoint, started_at_ms: Option<i64>) -> (MergedProgress, u64) {
+        let (spec, engine) = (&self.spec, &self.engine);
+        let steps = self.trajectory.len() as u64;
+        let (simulated, measured_runs) = match merging {
+            Checkpoint::Simulating(acc) => (acc, 0),
+            Checkpoint::Measuring { simulated, measured } => (simulated, measured.runs_done),
+        };
+        let phases = if spec.evaluate_measured { 2 } else { 1 };
+        let work_done = (simulated.runs_done + measured_runs) * steps;
+        let elapsed_ms = started_at_ms.map_or(0, |t| super::store::now_ms() - t).max(1);
+        let rate = work_done as f64 * 1000.0 / elapsed_ms as f64;
+        let remaining = (phases * spec.runs * steps).saturating_sub(work_done);
+        let last_slot = engine.reported_steps().len() - 1;
+        let moments = simulated.moments(last_slot);
+        let progress = MergedProgress {
+            sample_steps_per_s: rate,
+            eta_s: (rate > 0.0).then(|| remaining as f64 / rate),
+            partial: Some(partial(&moments, engine.reported_steps()[last_slot], simulated.runs_done)),
+        };
+        (progress, simulated.runs_done)
+    }
+}
+
+impl Checkpoint {
+    /// Blocks merged, counting the measured-input evaluation's after the simulation's
+    /// `simulation_blocks` (the chunks' numbering).
+    fn blocks_done(&self, simulation_blocks: u64) -> u64 {
+        match self {
+            Self::Simulating(acc) => acc.blocks_done,
+            Self::Measuring { measured, .. } => simulation_blocks + measured.blocks_done,
+        }
+    }
 }
 
 impl Shared {
@@ -194,18 +272,18 @@ impl JobManager {
                 }
             });
             let control = RunControl { cancel: Some(&halt), ..RunControl::default() };
-            let blocks = prepared.engine.simulate_blocks(chunk.first_block, chunk.last_block, control);
+            let blocks = prepared.run_blocks(chunk.first_block, chunk.last_block, control);
             done.store(true, Ordering::SeqCst);
             blocks
         });
-        let Some(blocks) = blocks else {
+        let Some(json) = blocks else {
             if self.stopping.load(Ordering::SeqCst) {
                 // Shutting down: hand the chunk over at once instead of after the lease.
                 let _ = sh.store.release(&sh.owner, chunk);
             }
             return;
         };
-        match serde_json::to_string(&blocks) {
+        match json {
             Ok(json) => {
                 if let Err(e) = sh.store.complete(chunk, &json) {
                     tracing::warn!(job = %chunk.job_id, error = %e, "cannot store a chunk; its lease will run out");
@@ -215,7 +293,8 @@ impl JobManager {
         }
     }
 
-    /// Merge the finished chunks that continue the job's checkpoint, in block order, and end
+    /// Merge the finished chunks that continue the job's checkpoint, in block order; open the
+    /// measured-input evaluation's chunks once the simulation is merged (when asked), and end
     /// the job when every block is in. `Ok(false)` when another worker holds the job.
     fn try_merge(&self, id: &str) -> Result<bool, JobError> {
         let sh = self.shared();
@@ -234,47 +313,69 @@ impl JobManager {
                 return Ok(true);
             }
         };
-        let engine = &prepared.engine;
-        let mut acc = state
-            .checkpoint
-            .as_deref()
-            .and_then(|c| serde_json::from_str::<McAccumulator>(c).ok())
-            .filter(|a| a.fingerprint == engine.start().fingerprint && a.blocks_done == state.blocks_done)
-            .unwrap_or_else(|| engine.start());
-        let before = acc.blocks_done;
-        for (first, last, stats) in store.done_chunks(&tx, id, acc.blocks_done)? {
-            if first != acc.blocks_done {
+        let (spec, engine) = (&prepared.spec, &prepared.engine);
+        let simulation_blocks = engine.total_blocks();
+        let mut merging = prepared.resume(state.checkpoint.as_deref(), state.blocks_done);
+        let before = merging.blocks_done(simulation_blocks);
+        for (first, last, stats) in store.done_chunks(&tx, id, before)? {
+            if first != merging.blocks_done(simulation_blocks) {
                 break; // a gap: an earlier chunk is still being simulated
             }
-            let blocks: Vec<BlockStats> =
-                serde_json::from_str(&stats).map_err(|e| JobError::Postgres(format!("chunk statistics: {e}")))?;
-            for block in &blocks {
-                acc.merge_block(block).map_err(|e| JobError::Postgres(format!("chunk statistics: {e}")))?;
+            let corrupt = |e: String| JobError::Postgres(format!("chunk {first}..{last} statistics: {e}"));
+            match &mut merging {
+                Checkpoint::Simulating(acc) if last <= simulation_blocks => {
+                    for block in serde_json::from_str::<Vec<BlockStats>>(&stats).map_err(|e| corrupt(e.to_string()))? {
+                        acc.merge_block(&block).map_err(|e| corrupt(e.to_string()))?;
+                    }
+                }
+                Checkpoint::Measuring { measured, .. } if first >= simulation_blocks => {
+                    for block in
+                        serde_json::from_str::<Vec<MeasuredBlock>>(&stats).map_err(|e| corrupt(e.to_string()))?
+                    {
+                        measured.merge_block(&block).map_err(|e| corrupt(e.to_string()))?;
+                    }
+                }
+                _ => return Err(corrupt("a chunk of the other phase".into())),
             }
-            if acc.blocks_done != last {
-                return Err(JobError::Postgres(format!("chunk {first}..{last} merged to block {}", acc.blocks_done)));
+            if merging.blocks_done(simulation_blocks) != last {
+                return Err(corrupt(format!("merged to block {}", merging.blocks_done(simulation_blocks))));
             }
         }
-        if acc.blocks_done >= state.blocks_total {
-            self.finish_shared(tx, id, &prepared, &acc, state.started_at_ms)?;
-            return Ok(true);
+        let blocks_done = merging.blocks_done(simulation_blocks);
+        match &merging {
+            Checkpoint::Simulating(acc) if blocks_done >= simulation_blocks && spec.evaluate_measured => {
+                let per_chunk = measured_chunk_blocks(
+                    prepared.trajectory.len() as u64,
+                    engine.reported_steps().len() as u64,
+                    spec.models.len() as u64,
+                    simulation_blocks,
+                );
+                store.open_measured_phase(&tx, id, simulation_blocks, 2 * simulation_blocks, per_chunk)?;
+                merging =
+                    Checkpoint::Measuring { simulated: acc.clone(), measured: engine.start_measured(&spec.models) };
+            }
+            Checkpoint::Simulating(acc) if blocks_done >= simulation_blocks => {
+                self.finish_shared(tx, id, &prepared, acc, None, state.started_at_ms)?;
+                return Ok(true);
+            }
+            Checkpoint::Measuring { simulated, measured } if measured.blocks_done >= simulation_blocks => {
+                let measured = engine.finish_measured(measured);
+                self.finish_shared(tx, id, &prepared, simulated, Some(measured), state.started_at_ms)?;
+                return Ok(true);
+            }
+            _ if blocks_done == before => return Ok(false),
+            _ => {}
         }
-        if acc.blocks_done == before {
-            return Ok(false);
-        }
-        let steps = prepared.trajectory.len() as u64;
-        let last_slot = engine.reported_steps().len() - 1;
-        let elapsed_ms = state.started_at_ms.map_or(0, |t| super::store::now_ms() - t).max(1);
-        let rate = (acc.runs_done * steps) as f64 * 1000.0 / elapsed_ms as f64;
-        let remaining = (prepared.spec.runs - acc.runs_done) * steps;
-        let progress = MergedProgress {
-            sample_steps_per_s: rate,
-            eta_s: (rate > 0.0).then(|| remaining as f64 / rate),
-            partial: Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done)),
+        let (progress, runs_done) = prepared.progress(&merging, state.started_at_ms);
+        let checkpoint = match &merging {
+            Checkpoint::Simulating(acc) => serde_json::to_string(acc),
+            Checkpoint::Measuring { simulated, measured } => {
+                serde_json::to_string(&MeasuringCheckpoint { simulated, measured })
+            }
         };
-        let checkpoint = serde_json::to_string(&acc).map_err(|e| JobError::Postgres(e.to_string()))?;
+        let checkpoint = checkpoint.map_err(|e| JobError::Postgres(e.to_string()))?;
         let progress = serde_json::to_string(&progress).map_err(|e| JobError::Postgres(e.to_string()))?;
-        store.save_merge(&tx, id, acc.blocks_done, acc.runs_done, &checkpoint, &progress)?;
+        store.save_merge(&tx, id, blocks_done, runs_done, &checkpoint, &progress)?;
         tx.commit()?;
         Ok(true)
     }
@@ -287,18 +388,12 @@ impl JobManager {
         id: &str,
         prepared: &Prepared,
         acc: &McAccumulator,
+        measured: Option<MeasuredEvaluation>,
         started_at_ms: Option<i64>,
     ) -> Result<(), JobError> {
         let store = &self.shared().store;
         let (spec, engine) = (&prepared.spec, &prepared.engine);
         let mc = engine.finish(acc);
-        let measured = if spec.evaluate_measured {
-            engine
-                .evaluate_measured(&spec.models, RunControl::default())
-                .map_err(|e| JobError::Postgres(e.to_string()))?
-        } else {
-            None
-        };
         let result = assemble_result(&prepared.trajectory, &spec.options(), spec.seed, &mc, measured.as_ref());
         let json = serde_json::to_string(&result).map_err(|e| JobError::Postgres(e.to_string()))?;
         store.finish_in(&tx, id, JobStatus::Succeeded, mc.runs, Some(&json), None)?;
