@@ -207,7 +207,9 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
         (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait"))),
         (status = 503, description = "Shutting down", body = Problem, content_type = "application/problem+json"),
-        (status = 507, description = "The job store is full: the job was not stored", body = Problem, content_type = "application/problem+json"),
+        (status = 507, description = "The job store cannot hold the job, and nothing was stored: it is full, or \
+            (SQLite) the free space, less what the accepted unfinished jobs have reserved, cannot hold what this job \
+            would still write (its checkpoints and result); the detail names the bytes", body = Problem, content_type = "application/problem+json"),
     )
 )]
 async fn create_job(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {

@@ -43,6 +43,12 @@ pub enum JobError {
     /// PostgreSQL cannot be reached (no connection, or it closed): a 503, not a 500.
     #[error("job store (PostgreSQL) unavailable: {0}")]
     StoreUnavailable(String),
+    /// The SQLite store cannot hold what an accepted job would still write (issue 12, finding 10).
+    #[error(
+        "the job needs about {needed} bytes of the job store for its request, checkpoints and result; \
+         the store has room for {room} bytes, {reserved} of them reserved by {jobs} accepted unfinished jobs"
+    )]
+    NoRoom { needed: u64, room: u64, reserved: u64, jobs: u64 },
     /// PostgreSQL answered `disk_full` (SQLSTATE 53100).
     #[error("job store (PostgreSQL): {0}")]
     PostgresFull(String),
@@ -63,7 +69,7 @@ impl JobError {
     /// Did a write fail for want of space (`SQLITE_FULL`: the disk, or the page limit)?
     pub fn is_full(&self) -> bool {
         matches!(self, Self::Sqlite(rusqlite::Error::SqliteFailure(e, _)) if e.code == rusqlite::ErrorCode::DiskFull)
-            || matches!(self, Self::PostgresFull(_))
+            || matches!(self, Self::PostgresFull(_) | Self::NoRoom { .. })
     }
 }
 
@@ -484,7 +490,7 @@ impl JobManager {
             }
             let json = serde_json::to_string(&spec)
                 .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
-            return self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64);
+            return self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64, spec.storage_needed());
         }
         let Ok(slot) = self.queue.try_reserve() else {
             return Err(JobError::QueueFull(self.queued()));
@@ -496,7 +502,7 @@ impl JobManager {
         }
         let json = serde_json::to_string(&spec)
             .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
-        let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64)?;
+        let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64, spec.storage_needed())?;
         let live = self.register(&record, 0);
         drop(spec);
         slot.send(Queued { live, id: id.to_owned() });

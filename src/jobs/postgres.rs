@@ -522,7 +522,17 @@ async fn migrate(client: &mut Object) -> Result<(), JobError> {
 }
 
 impl JobStore for PgStore {
-    fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError> {
+    /// `_reserve_bytes` is not checked: the server cannot see the database's disk; a write
+    /// that finds it full fails with `disk_full`, answered with 507.
+    fn insert(
+        &self,
+        id: &str,
+        request: &str,
+        seed: u64,
+        runs_total: u64,
+        steps: u64,
+        _reserve_bytes: u64,
+    ) -> Result<JobRecord, JobError> {
         let now = now_ms();
         let packed = pack_request(request)?;
         let blocks = runs_total.div_ceil(crate::sim::BLOCK_RUNS as u64);

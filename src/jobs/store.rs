@@ -114,8 +114,9 @@ impl JobRecord {
 
 /// The `user_version` of the schema this build writes; a newer one is refused.
 /// 2 added `started_at_ms` (a version-1 file gains the column on open); 3 added
-/// `request_zstd`, where requests are now stored (older rows keep theirs in `request`).
-pub const SCHEMA_VERSION: i64 = 3;
+/// `request_zstd`, where requests are now stored (older rows keep theirs in `request`); 4 added
+/// `reserved_bytes`, what an accepted job reserves for its later writes.
+pub const SCHEMA_VERSION: i64 = 4;
 
 /// zstd level of stored requests: the default, fast to write (a 5 M-step request in about
 /// 0.1 s) and, on the JSON of float columns, several times smaller than the text.
@@ -148,8 +149,20 @@ const DAMAGED_TODO: &str = "The server will not start on it, so that no job is l
 /// What the job manager and the API need of a store, whichever backend. Every call blocks:
 /// callers on the async runtime go through `spawn_blocking`.
 pub trait JobStore: Send + Sync {
-    /// Store a new `queued` job.
-    fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError>;
+    /// Store a new `queued` job that will still write about `reserve_bytes` (its checkpoints
+    /// and result: [`JobSpec::storage_needed`](super::JobSpec::storage_needed)). The SQLite
+    /// store refuses it ([`JobError::NoRoom`]) when its file system, less what the accepted
+    /// unfinished jobs have reserved, cannot hold that; PostgreSQL's disk is not visible from
+    /// here, so it reserves nothing.
+    fn insert(
+        &self,
+        id: &str,
+        request: &str,
+        seed: u64,
+        runs_total: u64,
+        steps: u64,
+        reserve_bytes: u64,
+    ) -> Result<JobRecord, JobError>;
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError>;
     /// Newest first, summary columns only; `before` is the previous page's last `seq`.
     fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError>;
@@ -178,8 +191,16 @@ pub trait JobStore: Send + Sync {
 }
 
 impl JobStore for SqliteStore {
-    fn insert(&self, id: &str, request: &str, seed: u64, runs_total: u64, steps: u64) -> Result<JobRecord, JobError> {
-        SqliteStore::insert(self, id, request, seed, runs_total, steps)
+    fn insert(
+        &self,
+        id: &str,
+        request: &str,
+        seed: u64,
+        runs_total: u64,
+        steps: u64,
+        reserve_bytes: u64,
+    ) -> Result<JobRecord, JobError> {
+        SqliteStore::insert(self, id, request, seed, runs_total, steps, reserve_bytes)
     }
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         SqliteStore::get(self, id)
@@ -223,6 +244,8 @@ impl JobStore for SqliteStore {
 /// The embedded SQLite backend (the default).
 pub struct SqliteStore {
     conn: Mutex<Connection>,
+    /// The folder holding the file: its file system's free space bounds what may be accepted.
+    dir: std::path::PathBuf,
     /// The last write's failure, while writes fail (readiness reports it).
     write_failure: Mutex<Option<WriteFailure>>,
 }
@@ -258,7 +281,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     result        TEXT,
     error         TEXT,
     started_at_ms INTEGER,
-    request_zstd  BLOB
+    request_zstd  BLOB,
+    reserved_bytes INTEGER NOT NULL DEFAULT 0
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 ";
@@ -269,6 +293,34 @@ const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, s
 /// [`COLUMNS`] with the large ones left empty.
 const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
      NULL, NULL, error, started_at_ms, NULL";
+
+/// What the accepted unfinished jobs have reserved and not yet written (their reservation less
+/// their stored checkpoint and result), and how many they are.
+fn reserved(conn: &Connection) -> Result<(u64, u64), JobError> {
+    let (bytes, jobs): (i64, i64) = conn.query_row(
+        "SELECT COALESCE(SUM(MAX(reserved_bytes - COALESCE(length(checkpoint), 0) - COALESCE(length(result), 0), 0)), 0),
+                count(*)
+         FROM jobs WHERE status IN ('queued', 'running') AND reserved_bytes > 0",
+        [],
+        |r| Ok((r.get(0)?, r.get(1)?)),
+    )?;
+    Ok((bytes.max(0) as u64, jobs.max(0) as u64))
+}
+
+/// The bytes an unprivileged process may still write on the file system holding `dir`
+/// (statvfs: available blocks × fragment size); `None` where it cannot be asked.
+fn free_disk_bytes(dir: &Path) -> Option<u64> {
+    #[cfg(unix)]
+    {
+        let stat = rustix::fs::statvfs(dir).ok()?;
+        Some(stat.f_bavail.saturating_mul(stat.f_frsize))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = dir;
+        None
+    }
+}
 
 pub(crate) fn now_ms() -> i64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as i64)
@@ -343,6 +395,11 @@ impl SqliteStore {
         if conn.prepare("SELECT request_zstd FROM jobs LIMIT 0").is_err() {
             conn.execute_batch("ALTER TABLE jobs ADD COLUMN request_zstd BLOB")?;
         }
+        // Version 3 reserved no space for a job's later writes: add the column (its jobs
+        // reserve none).
+        if conn.prepare("SELECT reserved_bytes FROM jobs LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN reserved_bytes INTEGER NOT NULL DEFAULT 0")?;
+        }
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS probe (k INTEGER PRIMARY KEY, v BLOB); INSERT OR IGNORE INTO probe VALUES (1, NULL);",
         )?;
@@ -351,7 +408,7 @@ impl SqliteStore {
             std::fs::write(dir.join(MARKER), "this folder holds a driftcast job store (jobs.sqlite3)\n")
                 .map_err(|source| JobError::Io { path: dir.join(MARKER).display().to_string(), source })?;
         }
-        Ok(Self { conn: Mutex::new(conn), write_failure: Mutex::new(None) })
+        Ok(Self { conn: Mutex::new(conn), dir: dir.to_path_buf(), write_failure: Mutex::new(None) })
     }
 
     /// Note a write's outcome: a failure is kept (readiness reports it) until a write succeeds.
@@ -390,6 +447,18 @@ impl SqliteStore {
         Ok(())
     }
 
+    /// The bytes the store can still take: its free pages, plus what the file may grow by —
+    /// the free space of its file system (for unprivileged users), within the page limit
+    /// (`DRIFTCAST_STORE_MAX_BYTES`). `None` when the file system cannot be asked.
+    fn room(&self, conn: &Connection) -> Result<Option<u64>, JobError> {
+        let pragma = |name: &str| conn.query_row(&format!("PRAGMA {name}"), [], |r| r.get::<_, i64>(0));
+        let page = pragma("page_size")?.max(512) as u64;
+        let free_pages = pragma("freelist_count")?.max(0) as u64;
+        let page_limit = (pragma("max_page_count")? - pragma("page_count")?).max(0) as u64;
+        let Some(disk) = free_disk_bytes(&self.dir) else { return Ok(None) };
+        Ok(Some(free_pages * page + disk.min(page_limit.saturating_mul(page))))
+    }
+
     /// The store's size in bytes (pages in use × page size).
     pub fn size_bytes(&self) -> Result<u64, JobError> {
         let conn = self.conn();
@@ -404,6 +473,10 @@ impl SqliteStore {
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Store a new job, refused with [`JobError::NoRoom`] when the store cannot hold its
+    /// request (twice: file and write-ahead log) and the `reserve_bytes` it will still write,
+    /// beside what the accepted unfinished jobs have reserved. Checked and written under the
+    /// connection's lock, so concurrent submissions cannot all pass on the same room.
     pub fn insert(
         &self,
         id: &str,
@@ -411,14 +484,22 @@ impl SqliteStore {
         seed: u64,
         runs_total: u64,
         steps: u64,
+        reserve_bytes: u64,
     ) -> Result<JobRecord, JobError> {
         let now = now_ms();
         let packed = pack_request(request)?;
         let conn = self.conn();
+        let needed = reserve_bytes + 2 * packed.len() as u64;
+        if let Some(room) = self.room(&conn)? {
+            let (reserved, jobs) = reserved(&conn)?;
+            if room < reserved + needed {
+                return Err(JobError::NoRoom { needed, room, reserved, jobs });
+            }
+        }
         self.noted_sized(conn.execute(
-            "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps)
-             VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6)",
-            params![id, now, packed, seed as i64, runs_total as i64, steps as i64],
+            "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps, reserved_bytes)
+             VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6, ?7)",
+            params![id, now, packed, seed as i64, runs_total as i64, steps as i64, reserve_bytes.min(i64::MAX as u64) as i64],
         ), packed.len())?;
         // The row as written (`seq` is the rowid), not read back.
         Ok(JobRecord::inserted(id, conn.last_insert_rowid(), now, request, seed, runs_total, steps))
@@ -567,7 +648,7 @@ mod tests {
         let old = store.get("old").unwrap().unwrap();
         assert_eq!(old.started_at_ms, None);
         assert_eq!(old.progress_at_rest().duration_s, None);
-        store.insert("new", "{}", 1, 10, 5).unwrap();
+        store.insert("new", "{}", 1, 10, 5, 0).unwrap();
         store.set_status("new", JobStatus::Running).unwrap();
         let started = store.get("new").unwrap().unwrap().started_at_ms.expect("a start time");
         // A second `running` (a resume after a restart) keeps the first start.
@@ -604,7 +685,7 @@ mod tests {
         assert_eq!(store.unfinished().unwrap()[0].request, old_request);
         let values: Vec<String> = (0..50_000).map(|i| (1.0 + 1e-3 * f64::from(i).sin()).to_string()).collect();
         let new_request = format!(r#"{{"v":[{}],"beta":[{}]}}"#, values.join(","), vec!["0.0"; 50_000].join(","));
-        store.insert("new", &new_request, 1, 10, 50_000).unwrap();
+        store.insert("new", &new_request, 1, 10, 50_000, 0).unwrap();
         assert_eq!(store.get("new").unwrap().unwrap().request, new_request);
         let (text, packed): (i64, i64) = store
             .conn()
@@ -618,13 +699,43 @@ mod tests {
         assert_eq!(version, SCHEMA_VERSION);
     }
 
+    /// A version-3 file (no `reserved_bytes`) opens as version 4: its unfinished jobs reserve
+    /// nothing, a new job's reservation counts until it ends, less what it has written.
+    #[test]
+    fn a_version_3_store_gains_the_reservations() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
+            let v3 = SCHEMA.replace(",\n    reserved_bytes INTEGER NOT NULL DEFAULT 0", "");
+            assert_ne!(v3, SCHEMA);
+            conn.execute_batch(&v3).unwrap();
+            conn.execute(
+                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
+                 VALUES ('old', 1, 2, 'running', '{}', 1, 10, 0, 5)",
+                [],
+            )
+            .unwrap();
+            conn.pragma_update(None, "user_version", 3).unwrap();
+        }
+        let store = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
+        store.insert("new", "{}", 1, 10, 5, 5_000).unwrap();
+        assert_eq!(reserved(&store.conn()).unwrap(), (5_000, 1));
+        store.checkpoint("new", 5, &"7".repeat(1_000)).unwrap();
+        assert_eq!(reserved(&store.conn()).unwrap(), (4_000, 1));
+        store.finish("new", JobStatus::Succeeded, 10, Some("{}"), None).unwrap();
+        assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
+        let version: i64 = store.conn().query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(version, SCHEMA_VERSION);
+    }
+
     #[test]
     fn jobs_survive_reopening_the_file() {
         let dir = tempfile::tempdir().unwrap();
         {
             let store = SqliteStore::open(dir.path()).unwrap();
-            store.insert("a", "{}", u64::MAX, 100, 10).unwrap();
-            store.insert("b", "{}", 7, 100, 10).unwrap();
+            store.insert("a", "{}", u64::MAX, 100, 10, 0).unwrap();
+            store.insert("b", "{}", 7, 100, 10, 0).unwrap();
             store.checkpoint("a", 50, "{\"x\":1}").unwrap();
             store.finish("b", JobStatus::Succeeded, 100, Some("{}"), None).unwrap();
         }

@@ -526,3 +526,140 @@ async fn a_large_request_is_stored_compactly(backend: Backend) {
     assert_eq!(done["status"], "succeeded", "{done}");
     app.stop().await;
 }
+
+/// What the store reserves for a job at submission (issue 12, finding 10) is checked against
+/// what real jobs write: for each shape (reported steps, models, the measured-input phase) the
+/// stored checkpoint and result, read back from the SQLite file, fit in one copy of the
+/// estimate (which counts them twice: file and write-ahead log), and the estimate is not more
+/// than 3 times what they take, so a refusal is not far-fetched either.
+#[tokio::test]
+async fn a_jobs_storage_estimate_covers_what_it_writes() {
+    let app = spawn_app_with(|_| {}).await;
+    let drive = kitti_trajectory("2011_09_30_drive_0033_sync");
+    let steps = 1_594u64;
+    let shapes: [(u64, &[&str], bool); 5] = [
+        (1, &["exact", "paper", "linearized"], true),
+        (1, &["exact"], false),
+        (10, &["exact", "paper", "linearized"], false),
+        (100, &["paper"], true),
+        (1_594, &["linearized"], false),
+    ];
+    for (every, models, measured) in shapes {
+        let body = json!({
+            "trajectory": drive, "runs": 512, "seed": 5, "every": every,
+            "models": models, "evaluate_measured": measured
+        });
+        let res = app.post_json("/v1/jobs", &body).await;
+        assert_eq!(res.status(), 202, "{}", res.text().await.unwrap());
+        let location = res.headers()["location"].to_str().unwrap().to_owned();
+        let done = wait_for_job(&app.client, &app.url(&location), 300).await;
+        assert_eq!(done["status"], "succeeded", "{done}");
+        let id = done["id"].as_str().unwrap().to_owned();
+        let conn = rusqlite::Connection::open_with_flags(
+            app.data_path().join("jobs.sqlite3"),
+            rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY,
+        )
+        .unwrap();
+        let (checkpoint, result): (i64, i64) = conn
+            .query_row("SELECT length(checkpoint), length(result) FROM jobs WHERE id = ?1", [&id], |r| {
+                Ok((r.get(0)?, r.get(1)?))
+            })
+            .unwrap();
+        let written = (checkpoint + result) as u64;
+        let reported = steps.div_ceil(every);
+        let estimate = driftcast::jobs::request::storage_needed(reported, models.len() as u64, measured);
+        eprintln!(
+            "every {every}, {} models, measured {measured}: checkpoint {checkpoint} B, result {result} B, estimate {estimate} B (2 copies)",
+            models.len()
+        );
+        assert!(written <= estimate / 2, "wrote {written} B, more than the estimate's one copy {}", estimate / 2);
+        assert!(
+            estimate / 2 <= 3 * written,
+            "estimate {} B for {written} B written: far too pessimistic",
+            estimate / 2
+        );
+    }
+    app.stop().await;
+}
+
+/// A job every reported step of drive 0033 with three models and the measured-input phase:
+/// about 7 MB to write after it is accepted.
+fn a_job_with_a_large_result(runs: u64) -> Value {
+    json!({
+        "trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"), "runs": runs, "seed": 3, "every": 1,
+        "models": ["exact", "paper", "linearized"], "evaluate_measured": true
+    })
+}
+
+/// The same drive reported every 100 steps, one model: tens of kB.
+fn a_job_with_a_small_result() -> Value {
+    json!({"trajectory": kitti_trajectory("2011_09_30_drive_0033_sync"), "runs": 512, "seed": 3, "every": 100, "models": ["exact"]})
+}
+
+async fn refused_for_room(res: reqwest::Response) -> Value {
+    assert_eq!(res.status(), 507);
+    assert_eq!(res.headers()["content-type"], "application/problem+json");
+    let problem: Value = res.json().await.unwrap();
+    let detail = problem["detail"].as_str().unwrap().to_owned();
+    assert!(detail.contains("checkpoints and result") && detail.contains("room for"), "{problem}");
+    problem
+}
+
+/// Issue 12, finding 10: a job is accepted only if the store can hold what it will still write
+/// (its checkpoints and result), beside what the accepted unfinished jobs have reserved. Here
+/// the store's limit (`--store-max-bytes`, 10 MB) holds one large job: a second is refused with
+/// 507 while the first runs (naming the bytes and the one reserving job), and accepted once
+/// the first is cancelled and its reservation freed; a job too large for the whole store is
+/// refused outright and leaves no row.
+#[tokio::test]
+async fn a_job_the_store_cannot_hold_is_refused_with_507() {
+    let app = spawn_app_with(|c| c.store_max_bytes = Some(10_000_000)).await;
+    let first = app.post_json("/v1/jobs", &a_job_with_a_large_result(1_000_000)).await;
+    assert_eq!(first.status(), 202, "{}", first.text().await.unwrap());
+    let first: Value = first.json().await.unwrap();
+    let second = refused_for_room(app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await).await;
+    assert!(second["detail"].as_str().unwrap().contains("reserved by 1 accepted unfinished jobs"), "{second}");
+    let small = app.post_json("/v1/jobs", &a_job_with_a_small_result()).await;
+    assert_eq!(small.status(), 202, "a small job still fits: {}", small.text().await.unwrap());
+    let cancel = app.client.post(app.url(&format!("/v1/jobs/{}/cancel", first["id"].as_str().unwrap()))).send().await;
+    assert_eq!(cancel.unwrap().status(), 202);
+    wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{}", first["id"].as_str().unwrap())), 30).await;
+    let again = app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await;
+    assert_eq!(again.status(), 202, "the cancelled job's reservation is freed: {}", again.text().await.unwrap());
+    let listed: Value = app.client.get(app.url("/v1/jobs")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(listed["jobs"].as_array().unwrap().len(), 3, "the refused job left no row: {listed}");
+    app.stop().await;
+
+    let tiny = spawn_app_with(|c| c.store_max_bytes = Some(2_000_000)).await;
+    refused_for_room(tiny.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await).await;
+    tiny.stop().await;
+}
+
+/// The same rule on a real small file system: the store on a 4 MiB tmpfs (mounting needs root;
+/// without it the test says so and does nothing) refuses the large job with 507 from the file
+/// system's free space, and runs the small one.
+#[tokio::test]
+async fn a_job_larger_than_the_free_disk_is_refused_with_507() {
+    let mount = tempfile::tempdir().unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=4m", "tmpfs"])
+        .arg(mount.path())
+        .stderr(std::process::Stdio::null())
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("cannot mount a tmpfs here (needs root): skipping the small-file-system test");
+        return;
+    }
+    let dir = mount.path().to_path_buf();
+    let app = spawn_app_with(|c| c.data_dir = dir).await;
+    refused_for_room(app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await).await;
+    let small = app.post_json("/v1/jobs", &a_job_with_a_small_result()).await;
+    assert_eq!(small.status(), 202, "{}", small.text().await.unwrap());
+    let location = small.headers()["location"].to_str().unwrap().to_owned();
+    assert_eq!(wait_for_job(&app.client, &app.url(&location), 120).await["status"], "succeeded");
+    app.stop().await;
+    // Lazily: the stopped server's last workers may still hold the file for a moment.
+    let unmounted = std::process::Command::new("umount").arg("-l").arg(mount.path()).status();
+    assert!(unmounted.is_ok_and(|s| s.success()), "umount {}", mount.path().display());
+}
