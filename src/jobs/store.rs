@@ -447,6 +447,17 @@ impl SqliteStore {
         Ok(())
     }
 
+    /// `Err(JobError::NoRoom)` unless the store's room, less what the accepted unfinished jobs
+    /// have reserved, holds `needed` bytes.
+    fn has_room(&self, conn: &Connection, needed: u64) -> Result<(), JobError> {
+        let Some(room) = self.room(conn)? else { return Ok(()) };
+        let (reserved, jobs) = reserved(conn)?;
+        if room < reserved + needed {
+            return Err(JobError::NoRoom { needed, room, reserved, jobs });
+        }
+        Ok(())
+    }
+
     /// The bytes the store can still take: its free pages, plus what the file may grow by —
     /// the free space of its file system (for unprivileged users), within the page limit
     /// (`DRIFTCAST_STORE_MAX_BYTES`). `None` when the file system cannot be asked.
@@ -490,17 +501,18 @@ impl SqliteStore {
         let packed = pack_request(request)?;
         let conn = self.conn();
         let needed = reserve_bytes + 2 * packed.len() as u64;
-        if let Some(room) = self.room(&conn)? {
-            let (reserved, jobs) = reserved(&conn)?;
-            if room < reserved + needed {
-                return Err(JobError::NoRoom { needed, room, reserved, jobs });
-            }
+        if let Err(no_room) = self.has_room(&conn, needed) {
+            // Readiness, as after a write refused for want of space, stays 503 until a job of
+            // this size would fit.
+            let probe = (needed as usize).clamp(PROBE_MIN_BYTES, PROBE_MAX_BYTES);
+            *self.write_failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(WriteFailure { needed: Some(probe) });
+            return Err(no_room);
         }
         self.noted_sized(conn.execute(
             "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps, reserved_bytes)
              VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6, ?7)",
             params![id, now, packed, seed as i64, runs_total as i64, steps as i64, reserve_bytes.min(i64::MAX as u64) as i64],
-        ), packed.len())?;
+        ), needed as usize)?;
         // The row as written (`seq` is the rowid), not read back.
         Ok(JobRecord::inserted(id, conn.last_insert_rowid(), now, request, seed, runs_total, steps))
     }
@@ -590,7 +602,8 @@ impl SqliteStore {
     }
 
     /// The readiness probe: the store must pass a committed write of a job-sized page run
-    /// (so a full disk or page limit shows) and answer a read of its table.
+    /// (so a full disk or page limit shows) and answer a read of its table; after a refusal
+    /// for want of room, the refused size must also fit beside the reservations.
     pub fn health(&self) -> Result<(), String> {
         // After a refusal for want of space the probe is as large as the refused write, so
         // readiness comes back only when that job would fit.
@@ -599,6 +612,10 @@ impl SqliteStore {
             failure.as_ref().and_then(|f| f.needed).unwrap_or(PROBE_MIN_BYTES)
         };
         let conn = self.conn();
+        // Room beside the reservations too: a job of the refused size must fit.
+        if bytes > PROBE_MIN_BYTES {
+            self.has_room(&conn, bytes as u64).map_err(|e| e.to_string())?;
+        }
         let probe = conn
             .execute_batch(&format!(
                 "BEGIN IMMEDIATE; UPDATE probe SET v = zeroblob({bytes}) WHERE k = 1; COMMIT;

@@ -619,15 +619,19 @@ async fn a_job_the_store_cannot_hold_is_refused_with_507() {
     let first: Value = first.json().await.unwrap();
     let second = refused_for_room(app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await).await;
     assert!(second["detail"].as_str().unwrap().contains("reserved by 1 accepted unfinished jobs"), "{second}");
+    let ready = || async { app.client.get(app.url("/readyz")).send().await.unwrap().status() };
+    assert_eq!(ready().await, 503, "unready until a job of the refused size would fit");
     let small = app.post_json("/v1/jobs", &a_job_with_a_small_result()).await;
     assert_eq!(small.status(), 202, "a small job still fits: {}", small.text().await.unwrap());
     let cancel = app.client.post(app.url(&format!("/v1/jobs/{}/cancel", first["id"].as_str().unwrap()))).send().await;
     assert_eq!(cancel.unwrap().status(), 202);
     wait_for_job(&app.client, &app.url(&format!("/v1/jobs/{}", first["id"].as_str().unwrap())), 30).await;
+    assert_eq!(ready().await, 200, "ready again once the refused job would fit");
     let again = app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await;
     assert_eq!(again.status(), 202, "the cancelled job's reservation is freed: {}", again.text().await.unwrap());
     let listed: Value = app.client.get(app.url("/v1/jobs")).send().await.unwrap().json().await.unwrap();
     assert_eq!(listed["jobs"].as_array().unwrap().len(), 3, "the refused job left no row: {listed}");
+    assert_eq!(ready().await, 200, "an accepted job of the refused size ends the refusal");
     app.stop().await;
 
     let tiny = spawn_app_with(|c| c.store_max_bytes = Some(2_000_000)).await;
