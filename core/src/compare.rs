@@ -13,20 +13,28 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use crate::formats::Trajectory;
-use crate::model::{ModelKind, Moments};
-use crate::predict::{predict, EllipseSeries, ModelSeries, PredictionOptions};
+use crate::model::{ModelKind, Moments, MomentsSeries};
+use crate::predict::{predict, ModelSeries, PredictionOptions};
 use crate::sim::{McResult, MeasuredEvaluation};
 
-/// Moments estimated by Monte Carlo, columnar, one entry per reported step.
+/// Moments estimated by Monte Carlo, columnar, one entry per reported step: unbiased (R − 1)
+/// sample variances, and always the cross term.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct McSeries {
-    pub mean_x: Vec<f64>,
-    pub mean_y: Vec<f64>,
-    /// Unbiased (R − 1) sample variances.
-    pub var_x: Vec<f64>,
-    pub var_y: Vec<f64>,
-    pub cov_xy: Vec<f64>,
+    #[serde(flatten)]
+    #[cfg_attr(
+        feature = "openapi",
+        schema(schema_with = crate::model::schema_with_cross_term::<MomentsSeries, Vec<f64>>)
+    )]
+    pub moments: MomentsSeries,
+}
+
+impl std::ops::Deref for McSeries {
+    type Target = MomentsSeries;
+    fn deref(&self) -> &MomentsSeries {
+        &self.moments
+    }
 }
 
 /// One model against Monte Carlo, step by step and in summary.
@@ -72,7 +80,7 @@ fn ratio(a: f64, b: f64) -> Option<f64> {
 }
 
 /// Compare `model` with `mc` (both at the same reported steps) from `runs` Monte Carlo runs.
-pub fn compare(model: &ModelSeries, mc: &McSeries, runs: u64) -> Comparison {
+pub fn compare(model: &MomentsSeries, mc: &McSeries, runs: u64) -> Comparison {
     let r = runs as f64;
     let n = mc.mean_x.len();
     let var_rel_se = (2.0 / (r - 1.0).max(1.0)).sqrt();
@@ -85,7 +93,7 @@ pub fn compare(model: &ModelSeries, mc: &McSeries, runs: u64) -> Comparison {
         let zy = z(model.mean_y[j], mc.mean_y[j], mc.var_y[j]);
         let rx = ratio(model.var_x[j], mc.var_x[j]);
         let ry = ratio(model.var_y[j], mc.var_y[j]);
-        let rc = model.cov_xy.as_ref().and_then(|c| ratio(c[j], mc.cov_xy[j]));
+        let rc = model.cov_xy.as_ref().zip(mc.cov_xy.as_ref()).and_then(|(c, mc_c)| ratio(c[j], mc_c[j]));
         let mut checks_inside = 0usize;
         for zv in [zx, zy].into_iter().flatten() {
             max_z = max_z.max(zv.abs());
@@ -170,11 +178,8 @@ pub struct JobResult {
 #[derive(Debug, Clone, Serialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct MeasuredEvaluationSeries {
-    pub mean_x: Vec<f64>,
-    pub mean_y: Vec<f64>,
-    pub var_x: Vec<f64>,
-    pub var_y: Vec<f64>,
-    pub cov_xy: Option<Vec<f64>>,
+    #[serde(flatten)]
+    pub moments: MomentsSeries,
     pub comparison: Comparison,
 }
 
@@ -187,32 +192,14 @@ pub fn assemble_result(
     mc: &McResult,
     measured: Option<&MeasuredEvaluation>,
 ) -> JobResult {
-    let column = |f: fn(&Moments) -> f64| mc.moments.iter().map(f).collect::<Vec<_>>();
-    let mc_series = McSeries {
-        mean_x: column(|m| m.mean_x),
-        mean_y: column(|m| m.mean_y),
-        var_x: column(|m| m.var_x),
-        var_y: column(|m| m.var_y),
-        cov_xy: column(|m| m.cov_xy.unwrap_or(0.0)),
-    };
+    let mc_series = McSeries { moments: mc.moments.iter().copied().collect() };
     let prediction = predict(trajectory, options);
-    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(s, &mc_series, mc.runs))).collect();
+    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(&s.moments, &mc_series, mc.runs))).collect();
     let measured = measured.map(|eval| {
         let series = |per_step: &[Moments]| {
-            let column = |f: fn(&Moments) -> f64| per_step.iter().map(f).collect::<Vec<_>>();
-            let has_cov = per_step.first().is_some_and(|m| m.cov_xy.is_some());
-            let series = ModelSeries {
-                mean_x: column(|m| m.mean_x),
-                mean_y: column(|m| m.mean_y),
-                var_x: column(|m| m.var_x),
-                var_y: column(|m| m.var_y),
-                cov_xy: has_cov.then(|| column(|m| m.cov_xy.unwrap_or(0.0))),
-                ellipse: EllipseSeries::default(),
-                localization: Default::default(),
-            };
-            let comparison = compare(&series, &mc_series, mc.runs);
-            let ModelSeries { mean_x, mean_y, var_x, var_y, cov_xy, .. } = series;
-            MeasuredEvaluationSeries { mean_x, mean_y, var_x, var_y, cov_xy, comparison }
+            let moments: MomentsSeries = per_step.iter().copied().collect();
+            let comparison = compare(&moments, &mc_series, mc.runs);
+            MeasuredEvaluationSeries { moments, comparison }
         };
         eval.models.iter().zip(&eval.mean).map(|(kind, per_step)| (*kind, series(per_step))).collect()
     });
@@ -232,25 +219,18 @@ pub fn assemble_result(
 mod tests {
     use super::*;
 
-    fn series(mean: f64, var: f64, n: usize) -> ModelSeries {
-        ModelSeries {
+    fn series(mean: f64, var: f64, n: usize) -> MomentsSeries {
+        MomentsSeries {
             mean_x: vec![mean; n],
             mean_y: vec![mean; n],
             var_x: vec![var; n],
             var_y: vec![var; n],
             cov_xy: Some(vec![0.1 * var; n]),
-            ..Default::default()
         }
     }
 
     fn mc(mean: f64, var: f64, n: usize) -> McSeries {
-        McSeries {
-            mean_x: vec![mean; n],
-            mean_y: vec![mean; n],
-            var_x: vec![var; n],
-            var_y: vec![var; n],
-            cov_xy: vec![0.1 * var; n],
-        }
+        McSeries { moments: series(mean, var, n) }
     }
 
     #[test]

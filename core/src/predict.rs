@@ -11,8 +11,8 @@ use serde::{Deserialize, Serialize};
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::{OnBadTime, Plane, ReadOptions, ReadReport, Trajectory};
 use crate::model::{
-    DeadReckoner, Distribution, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig, ModelKind,
-    MomentModel, Moments, NoiseModel, Origin, Propagator, Step, StepNoise, Systematic,
+    DeadReckoner, Distribution, Ellipse, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig,
+    ModelKind, MomentModel, Moments, MomentsSeries, NoiseModel, Origin, Propagator, Step, StepNoise, Systematic,
 };
 
 /// Sensor noise: sds per step, white-noise densities, systematic errors and known corrections,
@@ -545,18 +545,18 @@ pub fn reported_steps(n: usize, every: usize) -> impl Iterator<Item = usize> {
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct ModelSeries {
-    /// Mean of the x error (m).
-    pub mean_x: Vec<f64>,
-    /// Mean of the y error (m).
-    pub mean_y: Vec<f64>,
-    /// Variance of the x error (m²).
-    pub var_x: Vec<f64>,
-    /// Variance of the y error (m²).
-    pub var_y: Vec<f64>,
-    /// Covariance of the x and y errors (m²); null for the paper's model, which has none.
-    pub cov_xy: Option<Vec<f64>>,
+    #[serde(flatten)]
+    pub moments: MomentsSeries,
     pub ellipse: EllipseSeries,
     pub localization: LocalizationSeries,
+}
+
+/// A model's series reads as its moments (`series.var_x`), the ellipse and sizes beside them.
+impl std::ops::Deref for ModelSeries {
+    type Target = MomentsSeries;
+    fn deref(&self) -> &MomentsSeries {
+        &self.moments
+    }
 }
 
 /// The error ellipse at each reported step.
@@ -571,6 +571,19 @@ pub struct EllipseSeries {
     pub semi_minor: Vec<f64>,
     /// Angle of the major axis from +x (rad).
     pub orientation: Vec<f64>,
+}
+
+impl EllipseSeries {
+    fn with_capacity(n: usize, confidence: f64) -> Self {
+        let column = || Vec::with_capacity(n);
+        Self { confidence, semi_major: column(), semi_minor: column(), orientation: column() }
+    }
+
+    fn push(&mut self, e: &Ellipse) {
+        self.semi_major.push(e.semi_major);
+        self.semi_minor.push(e.semi_minor);
+        self.orientation.push(e.orientation);
+    }
 }
 
 /// The nominal dead-reckoned pose at each reported step.
@@ -657,17 +670,8 @@ impl Settings {
 impl ModelSeries {
     fn with_capacity(n: usize, has_cov: bool, confidence: f64, scale: f64) -> Self {
         Self {
-            mean_x: Vec::with_capacity(n),
-            mean_y: Vec::with_capacity(n),
-            var_x: Vec::with_capacity(n),
-            var_y: Vec::with_capacity(n),
-            cov_xy: has_cov.then(|| Vec::with_capacity(n)),
-            ellipse: EllipseSeries {
-                confidence,
-                semi_major: Vec::with_capacity(n),
-                semi_minor: Vec::with_capacity(n),
-                orientation: Vec::with_capacity(n),
-            },
+            moments: MomentsSeries::with_capacity(n, has_cov),
+            ellipse: EllipseSeries::with_capacity(n, confidence),
             localization: LocalizationSeries {
                 scale,
                 long_radius: Vec::with_capacity(n),
@@ -680,17 +684,8 @@ impl ModelSeries {
 
     fn record(&mut self, model: &impl MomentModel, confidence: f64, heading: f64, t: &LocalizationThresholds) {
         let m = model.moments();
-        self.mean_x.push(m.mean_x);
-        self.mean_y.push(m.mean_y);
-        self.var_x.push(m.var_x);
-        self.var_y.push(m.var_y);
-        if let (Some(out), Some(c)) = (self.cov_xy.as_mut(), m.cov_xy) {
-            out.push(c);
-        }
-        let e = m.ellipse(confidence);
-        self.ellipse.semi_major.push(e.semi_major);
-        self.ellipse.semi_minor.push(e.semi_minor);
-        self.ellipse.orientation.push(e.orientation);
+        self.moments.push(&m);
+        self.ellipse.push(&m.ellipse(confidence));
         let c = localization_check(&m, heading, t);
         let l = &mut self.localization;
         l.long_radius.push(c.size.long_radius);
@@ -849,11 +844,8 @@ impl Prediction {
                 self.models.iter().find_map(|(kind, s)| {
                     let at = format!("/models/{}", kind.name());
                     let e = &s.ellipse;
-                    first(&format!("{at}/mean_x"), &s.mean_x)
-                        .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
-                        .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
-                        .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
-                        .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
+                    s.columns()
+                        .find_map(|(name, column)| first(&format!("{at}/{name}"), column))
                         .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
                         .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
                         .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))
@@ -1008,15 +1000,11 @@ fn write_csv_rows(p: &Prediction, out: &mut impl std::io::Write) -> std::io::Res
             let _ = write!(row, ",{},{}", r.x[j], r.y[j]);
         }
         for s in p.models.values() {
-            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
+            let _ = s.write_csv_fields(j, &mut row);
             let e = &s.ellipse;
             let _ = write!(
                 row,
-                ",{},{},{},{},{cov},{},{},{},{},{}",
-                s.mean_x[j],
-                s.mean_y[j],
-                s.var_x[j],
-                s.var_y[j],
+                ",{},{},{},{},{}",
                 e.semi_major[j],
                 e.semi_minor[j],
                 e.orientation[j],

@@ -93,11 +93,10 @@ pub fn write_csv(report: &DriveReport, path: &Path) -> std::io::Result<()> {
     out.push('\n');
     let mc = &r.monte_carlo;
     for (j, step) in r.step.iter().enumerate() {
-        let _ =
-            write!(out, "{step},{},{},{},{},{}", mc.mean_x[j], mc.mean_y[j], mc.var_x[j], mc.var_y[j], mc.cov_xy[j]);
+        let _ = write!(out, "{step}");
+        let _ = mc.write_csv_fields(j, &mut out);
         for s in r.models.values() {
-            let cov = s.cov_xy.as_ref().map(|c| c[j].to_string()).unwrap_or_default();
-            let _ = write!(out, ",{},{},{},{},{cov}", s.mean_x[j], s.mean_y[j], s.var_x[j], s.var_y[j]);
+            let _ = s.write_csv_fields(j, &mut out);
         }
         out.push('\n');
     }

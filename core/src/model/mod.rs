@@ -9,10 +9,14 @@
 //!
 //! [`Propagator`] wraps the three in an enum so that callers (the prediction runner, the stream
 //! sessions, the Monte Carlo comparison) dispatch statically and keep the state on the stack.
+//!
+//! Their answer, [`Moments`], is the one moments type of the whole service; [`MomentsSeries`]
+//! is its columnar form (module `moments`).
 
 mod ellipse;
 mod exact;
 mod linearized;
+mod moments;
 pub mod noise;
 mod paper;
 mod systematic;
@@ -22,6 +26,9 @@ mod tests;
 pub use ellipse::{chi2_2dof_quantile, Ellipse, Level, LocalizationCheck, LocalizationSize, LocalizationThresholds};
 pub use exact::ExactPropagator;
 pub use linearized::LinearizedPropagator;
+#[cfg(feature = "openapi")]
+pub use moments::schema_with_cross_term;
+pub use moments::{Moments, MomentsSeries};
 pub use noise::{Distribution, NoiseModel, StepNoise, Systematic};
 pub use paper::PaperPropagator;
 pub use systematic::{DEFAULT_HORIZON_S, MAX_NODES, NODE_TOLERANCE};
@@ -40,25 +47,6 @@ pub struct Step {
     /// Duration of the step (s); 0 when the input knows no time. Only the time-based noise terms
     /// (densities, yaw-rate bias) read it.
     pub dt: f64,
-}
-
-/// Moments of the position error (dead-reckoned minus true) after some step.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct Moments {
-    pub mean_x: f64,
-    pub mean_y: f64,
-    pub var_x: f64,
-    pub var_y: f64,
-    /// `None` for a model that does not give the cross term (the paper's).
-    pub cov_xy: Option<f64>,
-}
-
-impl Moments {
-    /// The error ellipse at `confidence` (in (0, 1)); a model without `cov_xy` gives an
-    /// axis-aligned ellipse.
-    pub fn ellipse(&self, confidence: f64) -> Ellipse {
-        Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
-    }
 }
 
 /// Which of the three models.
