@@ -138,11 +138,9 @@ impl JobProgress {
 pub struct PartialMoments {
     pub step: usize,
     pub runs: u64,
-    pub mean_x: f64,
-    pub mean_y: f64,
-    pub var_x: f64,
-    pub var_y: f64,
-    pub cov_xy: f64,
+    #[serde(flatten)]
+    #[schema(schema_with = crate::model::schema_with_cross_term::<crate::model::Moments, f64>)]
+    pub moments: crate::model::Moments,
 }
 
 /// What a job's WebSocket sends: a snapshot on connect, progress, then one final message.

@@ -261,15 +261,7 @@ fn halted(store: &dyn JobStore, job: &Taken<'_>, runs_done: u64) -> Option<JobEv
 }
 
 pub(super) fn partial(m: &Moments, step: usize, runs: u64) -> PartialMoments {
-    PartialMoments {
-        step,
-        runs,
-        mean_x: m.mean_x,
-        mean_y: m.mean_y,
-        var_x: m.var_x,
-        var_y: m.var_y,
-        cov_xy: m.cov_xy.unwrap_or(0.0),
-    }
+    PartialMoments { step, runs, moments: *m }
 }
 
 /// Sample-steps per second since this process took the job up.

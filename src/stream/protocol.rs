@@ -396,12 +396,8 @@ pub struct MomentsMessage {
 /// One model's moments at one step: the scalar counterpart of [`crate::predict::ModelSeries`].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ModelMoments {
-    pub mean_x: f64,
-    pub mean_y: f64,
-    pub var_x: f64,
-    pub var_y: f64,
-    /// null for the paper's model, which has no cross term.
-    pub cov_xy: Option<f64>,
+    #[serde(flatten)]
+    pub moments: Moments,
     pub ellipse: Ellipse,
     /// Autoware-style sizes at the nominal heading.
     pub localization: LocalizationMoments,
@@ -410,11 +406,7 @@ pub struct ModelMoments {
 impl ModelMoments {
     pub fn new(m: &Moments, confidence: f64, heading: f64, localization: &LocalizationThresholds) -> Self {
         Self {
-            mean_x: m.mean_x,
-            mean_y: m.mean_y,
-            var_x: m.var_x,
-            var_y: m.var_y,
-            cov_xy: m.cov_xy,
+            moments: *m,
             ellipse: m.ellipse(confidence),
             localization: LocalizationMoments::new(m, heading, localization),
         }

@@ -414,11 +414,13 @@ async fn job_events_speak_their_published_schema() {
             partial: Some(driftcast::jobs::PartialMoments {
                 step: 107,
                 runs: 4096,
-                mean_x: 1e-4,
-                mean_y: -2e-4,
-                var_x: 0.01,
-                var_y: 0.02,
-                cov_xy: 0.001,
+                moments: driftcast::model::Moments {
+                    mean_x: 1e-4,
+                    mean_y: -2e-4,
+                    var_x: 0.01,
+                    var_y: 0.02,
+                    cov_xy: Some(0.001),
+                },
             }),
             error: failed.then(|| "internal error".to_owned()),
             result_url: None,
