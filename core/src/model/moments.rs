@@ -32,9 +32,19 @@ impl Moments {
         Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
     }
 
+    /// The five numbers in field order, a missing `cov_xy` as 0 (for sums over runs).
+    pub fn to_array(&self) -> [f64; 5] {
+        [self.mean_x, self.mean_y, self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0)]
+    }
+
+    /// [`Moments::to_array`] back, with `cov_xy` when `has_cov`.
+    pub fn from_array([mean_x, mean_y, var_x, var_y, cov_xy]: [f64; 5], has_cov: bool) -> Self {
+        Self { mean_x, mean_y, var_x, var_y, cov_xy: has_cov.then_some(cov_xy) }
+    }
+
     /// Whether every number is finite (JSON has no infinity).
     pub fn is_finite(&self) -> bool {
-        [self.mean_x, self.mean_y, self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0)].iter().all(|x| x.is_finite())
+        self.to_array().iter().all(|x| x.is_finite())
     }
 }
 
@@ -147,5 +157,16 @@ mod tests {
         assert_eq!(serde_json::to_value(&s).unwrap()["cov_xy"], serde_json::Value::Null);
         assert_eq!(s.columns().count(), 4);
         assert_eq!(serde_json::to_value(at(1.0, None)).unwrap()["cov_xy"], serde_json::Value::Null);
+    }
+
+    #[test]
+    fn the_five_numbers_go_to_an_array_and_back() {
+        let m = at(1.5, Some(-0.25));
+        assert_eq!(m.to_array(), [1.5, -1.5, 3.0, 4.5, -0.25]);
+        assert_eq!(Moments::from_array(m.to_array(), true), m);
+        let paper = at(1.5, None);
+        assert_eq!(paper.to_array()[4], 0.0);
+        assert_eq!(Moments::from_array(paper.to_array(), false), paper);
+        assert!(m.is_finite() && !at(f64::INFINITY, None).is_finite() && !at(1.0, Some(f64::NAN)).is_finite());
     }
 }

@@ -142,13 +142,7 @@ impl MonteCarloEngine {
             .map(|(kind, per_slot)| {
                 per_slot
                     .chunks(5)
-                    .map(|s| Moments {
-                        mean_x: s[0] * inv,
-                        mean_y: s[1] * inv,
-                        var_x: s[2] * inv,
-                        var_y: s[3] * inv,
-                        cov_xy: (*kind != ModelKind::Paper).then_some(s[4] * inv),
-                    })
+                    .map(|s| Moments::from_array(std::array::from_fn(|i| s[i] * inv), *kind != ModelKind::Paper))
                     .collect()
             })
             .collect();
@@ -193,13 +187,9 @@ impl MonteCarloEngine {
             }
             if path.reported.get(slot) == Some(&(i + 1)) {
                 for (model, p) in props.iter().enumerate() {
-                    let m = p.moments();
-                    let s = sums.at(model, slot);
-                    s[0] += m.mean_x;
-                    s[1] += m.mean_y;
-                    s[2] += m.var_x;
-                    s[3] += m.var_y;
-                    s[4] += m.cov_xy.unwrap_or(0.0);
+                    for (sum, x) in sums.at(model, slot).iter_mut().zip(p.moments().to_array()) {
+                        *sum += x;
+                    }
                 }
                 slot += 1;
             }
