@@ -30,13 +30,6 @@ pub struct McSeries {
     pub moments: MomentsSeries,
 }
 
-impl std::ops::Deref for McSeries {
-    type Target = MomentsSeries;
-    fn deref(&self) -> &MomentsSeries {
-        &self.moments
-    }
-}
-
 /// One model against Monte Carlo, step by step and in summary.
 #[derive(Debug, Clone, Default, PartialEq, Serialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
@@ -80,7 +73,7 @@ fn ratio(a: f64, b: f64) -> Option<f64> {
 }
 
 /// Compare `model` with `mc` (both at the same reported steps) from `runs` Monte Carlo runs.
-pub fn compare(model: &MomentsSeries, mc: &McSeries, runs: u64) -> Comparison {
+pub fn compare(model: &MomentsSeries, mc: &MomentsSeries, runs: u64) -> Comparison {
     let r = runs as f64;
     let n = mc.mean_x.len();
     let var_rel_se = (2.0 / (r - 1.0).max(1.0)).sqrt();
@@ -194,12 +187,12 @@ pub fn assemble_result(
 ) -> JobResult {
     let mc_series = McSeries { moments: mc.moments.iter().copied().collect() };
     let prediction = predict(trajectory, options);
-    let comparison = prediction.models.iter().map(|(k, s)| (*k, compare(&s.moments, &mc_series, mc.runs))).collect();
+    let comparison =
+        prediction.models.iter().map(|(k, s)| (*k, compare(&s.moments, &mc_series.moments, mc.runs))).collect();
     let measured = measured.map(|eval| {
         let series = |per_step: &[Moments]| {
             let moments: MomentsSeries = per_step.iter().copied().collect();
-            let comparison = compare(&moments, &mc_series, mc.runs);
-            MeasuredEvaluationSeries { moments, comparison }
+            MeasuredEvaluationSeries { comparison: compare(&moments, &mc_series.moments, mc.runs), moments }
         };
         eval.models.iter().zip(&eval.mean).map(|(kind, per_step)| (*kind, series(per_step))).collect()
     });
@@ -220,18 +213,11 @@ mod tests {
     use super::*;
 
     fn series(mean: f64, var: f64, n: usize) -> MomentsSeries {
-        MomentsSeries {
-            mean_x: vec![mean; n],
-            mean_y: vec![mean; n],
-            var_x: vec![var; n],
-            var_y: vec![var; n],
-            cov_xy: Some(vec![0.1 * var; n]),
-        }
+        let m = Moments { mean_x: mean, mean_y: mean, var_x: var, var_y: var, cov_xy: Some(0.1 * var) };
+        std::iter::repeat_n(m, n).collect()
     }
-
-    fn mc(mean: f64, var: f64, n: usize) -> McSeries {
-        McSeries { moments: series(mean, var, n) }
-    }
+    // The Monte Carlo's moments are the same type as a model's.
+    use series as mc;
 
     #[test]
     fn a_perfect_prediction_is_consistent() {

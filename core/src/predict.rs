@@ -844,8 +844,11 @@ impl Prediction {
                 self.models.iter().find_map(|(kind, s)| {
                     let at = format!("/models/{}", kind.name());
                     let e = &s.ellipse;
-                    s.columns()
-                        .find_map(|(name, column)| first(&format!("{at}/{name}"), column))
+                    first(&format!("{at}/mean_x"), &s.mean_x)
+                        .or_else(|| first(&format!("{at}/mean_y"), &s.mean_y))
+                        .or_else(|| first(&format!("{at}/var_x"), &s.var_x))
+                        .or_else(|| first(&format!("{at}/var_y"), &s.var_y))
+                        .or_else(|| s.cov_xy.as_deref().and_then(|c| first(&format!("{at}/cov_xy"), c)))
                         .or_else(|| first(&format!("{at}/ellipse/semi_major"), &e.semi_major))
                         .or_else(|| first(&format!("{at}/ellipse/semi_minor"), &e.semi_minor))
                         .or_else(|| first(&format!("{at}/ellipse/orientation"), &e.orientation))

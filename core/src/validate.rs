@@ -91,7 +91,7 @@ pub fn write_csv(report: &DriveReport, path: &Path) -> std::io::Result<()> {
         let _ = write!(out, ",{k}_mean_x,{k}_mean_y,{k}_var_x,{k}_var_y,{k}_cov_xy");
     }
     out.push('\n');
-    let mc = &r.monte_carlo;
+    let mc = &r.monte_carlo.moments;
     for (j, step) in r.step.iter().enumerate() {
         let _ = write!(out, "{step}");
         let _ = mc.write_csv_fields(j, &mut out);

@@ -632,7 +632,7 @@ impl StreamSession {
     fn overflowed(&self) -> bool {
         let n = &self.nominal;
         !(n.x.is_finite() && n.y.is_finite() && n.heading.is_finite())
-            || self.propagators.iter().any(|p| !p.moments().is_finite())
+            || self.propagators.iter().any(|p| !p.moments().to_array().iter().all(|x| x.is_finite()))
     }
 
     /// The semi-major axis the alert compares with its radius (one function for the alert and

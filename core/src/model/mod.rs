@@ -10,13 +10,13 @@
 //! [`Propagator`] wraps the three in an enum so that callers (the prediction runner, the stream
 //! sessions, the Monte Carlo comparison) dispatch statically and keep the state on the stack.
 //!
-//! Their answer, [`Moments`], is the one moments type of the whole service; [`MomentsSeries`]
-//! is its columnar form (module `moments`).
+//! Their answer, [`Moments`], is the one moments type from the model to the wire, and
+//! [`MomentsSeries`] its columnar form: every answer that carries the five numbers contains one
+//! of the two, flattened (docs/architecture.md, "One moments type").
 
 mod ellipse;
 mod exact;
 mod linearized;
-mod moments;
 pub mod noise;
 mod paper;
 mod systematic;
@@ -26,9 +26,6 @@ mod tests;
 pub use ellipse::{chi2_2dof_quantile, Ellipse, Level, LocalizationCheck, LocalizationSize, LocalizationThresholds};
 pub use exact::ExactPropagator;
 pub use linearized::LinearizedPropagator;
-#[cfg(feature = "openapi")]
-pub use moments::schema_with_cross_term;
-pub use moments::{Moments, MomentsSeries};
 pub use noise::{Distribution, NoiseModel, StepNoise, Systematic};
 pub use paper::PaperPropagator;
 pub use systematic::{DEFAULT_HORIZON_S, MAX_NODES, NODE_TOLERANCE};
@@ -47,6 +44,104 @@ pub struct Step {
     /// Duration of the step (s); 0 when the input knows no time. Only the time-based noise terms
     /// (densities, yaw-rate bias) read it.
     pub dt: f64,
+}
+
+/// Moments of the position error (dead-reckoned minus true) after some step: means (m),
+/// variances and covariance (m²).
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct Moments {
+    pub mean_x: f64,
+    pub mean_y: f64,
+    pub var_x: f64,
+    pub var_y: f64,
+    /// null for a model that does not give the cross term (the paper's).
+    pub cov_xy: Option<f64>,
+}
+
+impl Moments {
+    /// The error ellipse at `confidence` (in (0, 1)); a model without `cov_xy` gives an
+    /// axis-aligned ellipse.
+    pub fn ellipse(&self, confidence: f64) -> Ellipse {
+        Ellipse::from_covariance(self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0), confidence)
+    }
+
+    /// The five numbers in field order, a missing `cov_xy` as 0 (for sums over runs).
+    pub fn to_array(&self) -> [f64; 5] {
+        [self.mean_x, self.mean_y, self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0)]
+    }
+
+    /// [`Moments::to_array`] back, with `cov_xy` when `has_cov`.
+    pub fn from_array([mean_x, mean_y, var_x, var_y, cov_xy]: [f64; 5], has_cov: bool) -> Self {
+        Self { mean_x, mean_y, var_x, var_y, cov_xy: has_cov.then_some(cov_xy) }
+    }
+}
+
+/// The moments at each reported step, columnar: entry j of every column is step j's.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct MomentsSeries {
+    /// Mean of the x error (m).
+    pub mean_x: Vec<f64>,
+    /// Mean of the y error (m).
+    pub mean_y: Vec<f64>,
+    /// Variance of the x error (m²).
+    pub var_x: Vec<f64>,
+    /// Variance of the y error (m²).
+    pub var_y: Vec<f64>,
+    /// Covariance of the x and y errors (m²); null for the paper's model, which has none.
+    pub cov_xy: Option<Vec<f64>>,
+}
+
+impl MomentsSeries {
+    /// Room for `n` steps; with a `cov_xy` column when `has_cov`.
+    pub fn with_capacity(n: usize, has_cov: bool) -> Self {
+        let column = || Vec::with_capacity(n);
+        Self { mean_x: column(), mean_y: column(), var_x: column(), var_y: column(), cov_xy: has_cov.then(column) }
+    }
+
+    /// Append one step's moments (their `cov_xy` only to a series that has the column).
+    pub fn push(&mut self, m: &Moments) {
+        self.mean_x.push(m.mean_x);
+        self.mean_y.push(m.mean_y);
+        self.var_x.push(m.var_x);
+        self.var_y.push(m.var_y);
+        if let (Some(out), Some(c)) = (self.cov_xy.as_mut(), m.cov_xy) {
+            out.push(c);
+        }
+    }
+
+    /// Step `j` as CSV fields, each after a comma: `,mean_x,mean_y,var_x,var_y,cov_xy`, the last
+    /// empty where the series has no `cov_xy`; numbers in full (shortest round-trip form).
+    pub fn write_csv_fields(&self, j: usize, out: &mut impl std::fmt::Write) -> std::fmt::Result {
+        write!(out, ",{},{},{},{},", self.mean_x[j], self.mean_y[j], self.var_x[j], self.var_y[j])?;
+        self.cov_xy.as_ref().map_or(Ok(()), |c| write!(out, "{}", c[j]))
+    }
+}
+
+/// The steps' moments, with a `cov_xy` column when the first step has one (a model's steps
+/// all have it or all lack it).
+impl FromIterator<Moments> for MomentsSeries {
+    fn from_iter<I: IntoIterator<Item = Moments>>(steps: I) -> Self {
+        let mut steps = steps.into_iter().peekable();
+        let has_cov = steps.peek().is_some_and(|m| m.cov_xy.is_some());
+        let mut series = Self::with_capacity(steps.size_hint().0, has_cov);
+        steps.for_each(|m| series.push(&m));
+        series
+    }
+}
+
+/// `T`'s schema with `cov_xy` required and of `C`'s schema (never null): for the Monte Carlo's
+/// moments, which always have the cross term.
+#[cfg(feature = "openapi")]
+pub fn schema_with_cross_term<T: utoipa::PartialSchema, C: utoipa::PartialSchema>(
+) -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+    let mut schema = T::schema();
+    if let utoipa::openapi::RefOr::T(utoipa::openapi::schema::Schema::Object(object)) = &mut schema {
+        object.properties.insert("cov_xy".to_owned(), C::schema());
+        object.required.push("cov_xy".to_owned());
+    }
+    schema
 }
 
 /// Which of the three models.

@@ -1054,3 +1054,19 @@ fn paper_bound_dominates_exact_variance_on_real_kitti_drives() {
     }
     assert!(checked >= 3);
 }
+
+fn moments_at(i: f64, cov: Option<f64>) -> Moments {
+    Moments { mean_x: i, mean_y: -i, var_x: 2.0 * i, var_y: 3.0 * i, cov_xy: cov }
+}
+
+#[test]
+fn a_series_is_its_steps_column_by_column_with_cov_xy_when_they_have_it() {
+    let s: MomentsSeries = [1.0, 2.0].map(|i| moments_at(i, Some(0.5 * i))).into_iter().collect();
+    let want = [[1.0, 2.0], [-1.0, -2.0], [2.0, 4.0], [3.0, 6.0], [0.5, 1.0]];
+    assert_eq!([s.mean_x, s.mean_y, s.var_x, s.var_y, s.cov_xy.unwrap()].map(|c| c.to_vec()), want.map(Vec::from));
+    let paper: MomentsSeries = [moments_at(1.0, None)].into_iter().collect();
+    assert_eq!(serde_json::to_value(paper).unwrap()["cov_xy"], serde_json::Value::Null);
+    let m = moments_at(1.5, Some(-0.25));
+    assert_eq!((m.to_array(), Moments::from_array(m.to_array(), true)), ([1.5, -1.5, 3.0, 4.5, -0.25], m));
+    assert_eq!(Moments::from_array(moments_at(1.5, None).to_array(), false), moments_at(1.5, None));
+}
