@@ -1,6 +1,6 @@
 //! `GET /v1/stream`: one vehicle's odometry in, its error moments out, over a WebSocket.
 //!
-//! The connection runs on the skeleton of [`super::ws`] (bounded writer, keep-alive, shutdown,
+//! The connection runs on the skeleton of [`super::ws`] (replies written in turn, keep-alive, shutdown,
 //! close codes); this is what the stream does with a message: parse it once, apply it to the
 //! vehicle's session and queue the replies. A bad *message* only gets an `error` reply; a binary
 //! frame closes with 1003, a full session table with 1013, a takeover with 4000.
