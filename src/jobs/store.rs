@@ -643,24 +643,29 @@ impl SqliteStore {
 mod tests {
     use super::*;
 
+    /// A store file of schema `version`: today's schema without the column `without` (its SQL
+    /// as in [`SCHEMA`]), holding one job `old` in `status` with `request`.
+    fn old_store(dir: &std::path::Path, without: &str, version: i64, status: &str, request: &str, steps: i64) {
+        let conn = Connection::open(dir.join("jobs.sqlite3")).unwrap();
+        let schema = SCHEMA.replace(without, "");
+        assert_ne!(schema, SCHEMA, "{without:?} is in today's schema");
+        conn.execute_batch(&schema).unwrap();
+        let runs_done = if status == "succeeded" { 10 } else { 0 };
+        conn.execute(
+            "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
+             VALUES ('old', 1, 2, ?1, ?2, 1, 10, ?3, ?4)",
+            params![status, request, runs_done, steps],
+        )
+        .unwrap();
+        conn.pragma_update(None, "user_version", version).unwrap();
+    }
+
     /// A version-1 file (no `started_at_ms`) opens, gains the column, and its jobs keep
     /// working: an old ended job has no duration, a job started now has one.
     #[test]
     fn a_version_1_store_gains_the_start_time() {
         let dir = tempfile::tempdir().unwrap();
-        {
-            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
-            let v1 = SCHEMA.replace(",\n    started_at_ms INTEGER", "");
-            assert_ne!(v1, SCHEMA);
-            conn.execute_batch(&v1).unwrap();
-            conn.execute(
-                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
-                 VALUES ('old', 1, 2, 'succeeded', '{}', 1, 10, 10, 5)",
-                [],
-            )
-            .unwrap();
-            conn.pragma_update(None, "user_version", 1).unwrap();
-        }
+        old_store(dir.path(), ",\n    started_at_ms INTEGER", 1, "succeeded", "{}", 5);
         let store = SqliteStore::open(dir.path()).unwrap();
         let old = store.get("old").unwrap().unwrap();
         assert_eq!(old.started_at_ms, None);
@@ -684,19 +689,7 @@ mod tests {
     fn a_version_2_store_keeps_its_requests_and_new_ones_are_compressed() {
         let dir = tempfile::tempdir().unwrap();
         let old_request = r#"{"v":[1.0,2.0],"theta":[0.0,0.1]}"#;
-        {
-            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
-            let v2 = SCHEMA.replace(",\n    request_zstd  BLOB", "");
-            assert_ne!(v2, SCHEMA);
-            conn.execute_batch(&v2).unwrap();
-            conn.execute(
-                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
-                 VALUES ('old', 1, 2, 'queued', ?1, 1, 10, 0, 2)",
-                [old_request],
-            )
-            .unwrap();
-            conn.pragma_update(None, "user_version", 2).unwrap();
-        }
+        old_store(dir.path(), ",\n    request_zstd  BLOB", 2, "queued", old_request, 2);
         let store = SqliteStore::open(dir.path()).unwrap();
         assert_eq!(store.get("old").unwrap().unwrap().request, old_request);
         assert_eq!(store.unfinished().unwrap()[0].request, old_request);
@@ -721,19 +714,7 @@ mod tests {
     #[test]
     fn a_version_3_store_gains_the_reservations() {
         let dir = tempfile::tempdir().unwrap();
-        {
-            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
-            let v3 = SCHEMA.replace(",\n    reserved_bytes INTEGER NOT NULL DEFAULT 0", "");
-            assert_ne!(v3, SCHEMA);
-            conn.execute_batch(&v3).unwrap();
-            conn.execute(
-                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps)
-                 VALUES ('old', 1, 2, 'running', '{}', 1, 10, 0, 5)",
-                [],
-            )
-            .unwrap();
-            conn.pragma_update(None, "user_version", 3).unwrap();
-        }
+        old_store(dir.path(), ",\n    reserved_bytes INTEGER NOT NULL DEFAULT 0", 3, "running", "{}", 5);
         let store = SqliteStore::open(dir.path()).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
         store.insert("new", "{}", 1, 10, 5, 5_000).unwrap();
