@@ -335,8 +335,8 @@ fn start_message(vehicle_id: &str, report_every: u64) -> String {
 
 /// Resume vehicle `index` and check it (see `--verify`); `Err` says what differs.
 async fn verify_vehicle(shared: &Shared, index: usize) -> Result<(), String> {
-    use driftcast::stream::protocol::{StartMessage, StepMessage};
-    use driftcast::stream::{ServerMessage, SessionConfig, StreamSession};
+    use driftcast::stream::{SessionConfig, StreamSession};
+    use driftcast::wire::stream::{ServerMessage, StartMessage, StepMessage};
     let drive = &shared.drives[index % shared.drives.len()];
     let vehicle_id = format!("{}-{index}", shared.args.prefix);
     let report_every = if shared.args.batch.max(1) == 1 { 1 } else { 1_000_000_000 };
@@ -364,7 +364,7 @@ async fn verify_vehicle(shared: &Shared, index: usize) -> Result<(), String> {
     let _ = sink.send(Message::Close(None)).await;
     // The same steps, one session, uninterrupted.
     let start: StartMessage = serde_json::from_str(&start).map_err(|e| e.to_string())?;
-    let config = SessionConfig::from_start(&start).map_err(|e| e.message)?;
+    let config = SessionConfig::try_from(&start).map_err(|e| e.message)?;
     let mut session = StreamSession::new("local".into(), vehicle_id, config);
     let mut out = Vec::new();
     for seq in 1..=probe {

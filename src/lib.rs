@@ -25,6 +25,8 @@
 //!
 //! Edges:
 //!
+//! * [`wire`] — everything a client sends or receives, parsed once, then converted into the
+//!   validated domain type beside which its conversion lives.
 //! * [`api`] — the HTTP edge: shared state, one error type, a router per resource.
 //! * [`server`] — `run(listener, config, shutdown)`: serve until the shutdown future completes.
 //! * [`jobs`] — the job queue, workers and SQLite store behind `/v1/jobs`.
@@ -43,3 +45,4 @@ pub mod jobs;
 pub mod server;
 pub mod stream;
 pub mod telemetry;
+pub mod wire;

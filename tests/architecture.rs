@@ -11,14 +11,15 @@ const CORE: [&str; 8] = ["compare", "excerpt", "formats", "honesty", "model", "p
 
 /// What each edge module may import besides the core, lowest layer first. Keep in step with the
 /// table in docs/architecture.md.
-const EDGE: [(&str, &[&str]); 9] = [
+const EDGE: [(&str, &[&str]); 10] = [
+    ("wire", &[]),
     ("telemetry", &[]),
     ("config", &[]),
-    ("stream", &["telemetry"]),
-    ("jobs", &["telemetry"]),
-    ("api", &["config", "jobs", "stream", "telemetry"]),
-    ("server", &["api", "config", "jobs", "stream", "telemetry"]),
-    ("cli", &["config", "server", "stream", "telemetry"]),
+    ("stream", &["telemetry", "wire"]),
+    ("jobs", &["telemetry", "wire"]),
+    ("api", &["config", "jobs", "stream", "telemetry", "wire"]),
+    ("server", &["api", "config", "jobs", "stream", "telemetry", "wire"]),
+    ("cli", &["config", "server", "stream", "telemetry", "wire"]),
     ("lib", &[]),
     ("main", &[]),
 ];

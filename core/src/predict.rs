@@ -8,8 +8,8 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::formats::json::{FieldError, TrajectoryInput};
-use crate::formats::{OnBadTime, Plane, ReadOptions, ReadReport, Trajectory};
+use crate::formats::json::FieldError;
+use crate::formats::{ReadOptions, ReadReport, Trajectory};
 use crate::model::{
     DeadReckoner, Distribution, Ellipse, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig,
     ModelKind, MomentModel, Moments, MomentsSeries, NoiseModel, Origin, Propagator, Step, StepNoise, Systematic,
@@ -321,72 +321,6 @@ pub struct LocalizationSeries {
     pub lateral_level: Vec<DiagnosticLevel>,
 }
 
-/// The body of `POST /v1/predictions` (and, field for field, the core of a job request).
-#[derive(Debug, Clone, Deserialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(deny_unknown_fields)]
-pub struct PredictionRequest {
-    #[serde(deserialize_with = "crate::formats::object::object")]
-    pub trajectory: TrajectoryInput,
-    /// Initial heading psi0 (rad); defaults to the file's own (KITTI yaw, first pose) or 0.
-    #[serde(default)]
-    pub initial_heading: Option<f64>,
-    /// sd of the initial heading error (rad, Gaussian).
-    #[serde(default)]
-    #[cfg_attr(feature = "openapi", schema(minimum = 0.0))]
-    pub initial_heading_sd: f64,
-    #[serde(default, deserialize_with = "crate::formats::object::object")]
-    pub noise: NoiseSpec,
-    /// Models to run, each at most once; default `["exact"]`.
-    #[serde(default = "default_models")]
-    #[cfg_attr(feature = "openapi", schema(min_items = 1, max_items = 3))]
-    pub models: Vec<ModelKind>,
-    /// Whether the steps are the true path (`reference`) or the noisy measurements (`measured`).
-    #[serde(default)]
-    pub input: InputKind,
-    /// Report every k-th step, and always the last.
-    #[serde(default = "default_every")]
-    #[cfg_attr(feature = "openapi", schema(minimum = 1, example = 1))]
-    pub every: usize,
-    /// Confidence of the error ellipses.
-    #[serde(default = "default_confidence")]
-    #[cfg_attr(feature = "openapi", schema(example = 0.95, exclusive_minimum = 0.0, exclusive_maximum = 1.0))]
-    pub confidence: f64,
-    /// Scale and thresholds of the localization sizes; default Autoware's.
-    #[serde(default)]
-    pub localization: LocalizationSpec,
-    /// tum and euroc: what to do with a record whose time is not after the previous one.
-    /// Any value but `error` (the default) is refused (422) for the other inputs, which it
-    /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
-    #[serde(default)]
-    pub on_bad_time: OnBadTime,
-    /// Pose formats (tum, euroc, kitti_poses): the ground plane; `auto` takes the plane of
-    /// largest extent and `settings.source.plane` says which. Any value but `auto` (the
-    /// default) is refused (422) for the other inputs.
-    #[serde(default)]
-    pub plane: Plane,
-}
-
-impl PredictionRequest {
-    /// A request for `trajectory` with every option at its default (what a command line starts
-    /// from when its input is a bare trajectory).
-    pub fn new(trajectory: TrajectoryInput) -> Self {
-        Self {
-            trajectory,
-            initial_heading: None,
-            initial_heading_sd: 0.0,
-            noise: NoiseSpec::default(),
-            models: default_models(),
-            input: InputKind::default(),
-            every: default_every(),
-            confidence: default_confidence(),
-            localization: LocalizationSpec::default(),
-            on_bad_time: OnBadTime::default(),
-            plane: Plane::default(),
-        }
-    }
-}
-
 pub fn default_models() -> Vec<ModelKind> {
     vec![ModelKind::Exact]
 }
@@ -448,27 +382,6 @@ impl TryFrom<RequestedOptions> for PredictionOptions {
             read,
             source: ReadReport::default(),
         })
-    }
-}
-
-impl PredictionRequest {
-    /// Validate everything; `max_steps` bounds the trajectory.
-    pub fn into_parts(self, max_steps: usize) -> Result<(Trajectory, PredictionOptions), FieldError> {
-        let options = PredictionOptions::try_from(RequestedOptions {
-            noise: self.noise,
-            models: self.models,
-            input: self.input,
-            initial_heading: self.initial_heading,
-            initial_heading_sd: self.initial_heading_sd,
-            every: self.every,
-            confidence: self.confidence,
-            read: ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
-        })?;
-        let localization = self.localization.thresholds().map_err(|e| e.under("/localization"))?;
-        let (trajectory, source) =
-            self.trajectory.into_trajectory_with(max_steps, &options.read).map_err(FieldError::under_trajectory)?;
-        resolve_noise(&options.noise, &trajectory).map_err(|e| e.under("/noise"))?;
-        Ok((trajectory, PredictionOptions { localization, source, ..options }))
     }
 }
 

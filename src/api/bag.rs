@@ -21,17 +21,17 @@ use axum::extract::{FromRequest, Multipart, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::Json;
 use serde::de::DeserializeOwned;
-use serde::Serialize;
 use serde_json::{Map, Value};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::extract::{parse_json, JsonBody};
 use super::AppState;
 use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::mcap::{read_bag, scan_topics, BagError, BagOptions, TopicInfo};
 use crate::formats::Trajectory;
+use crate::wire::{BagTopic, BagTopics, Problem};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(bag_topics))
@@ -371,30 +371,6 @@ pub fn describe(topics: &[TopicInfo]) -> String {
     crate::formats::mcap::describe_topics(topics)
 }
 
-/// The topics of a bag, as `POST /v1/bags/topics` lists them.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct BagTopics {
-    /// Every topic (channel) of the bag, by name.
-    pub topics: Vec<BagTopic>,
-    /// The file ended before its end magic (a recorder that crashed); what was whole was read.
-    pub truncated: bool,
-}
-
-/// One topic of a bag.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct BagTopic {
-    #[schema(example = "/odom")]
-    pub topic: String,
-    /// The schema name (message type) as in the bag; empty without a schema.
-    #[schema(example = "nav_msgs/msg/Odometry")]
-    pub message_type: String,
-    #[schema(example = "cdr")]
-    pub message_encoding: String,
-    pub message_count: u64,
-    /// Whether driftcast reads this type (as odometry, reference or IMU).
-    pub supported: bool,
-}
-
 /// List a ROS 2 bag's topics.
 ///
 /// The topics of the bag in the body (MCAP, `application/octet-stream`), with their message
@@ -457,6 +433,38 @@ fn percent_decode(s: &str) -> Result<String, String> {
     String::from_utf8(out).map_err(|_| "not UTF-8 after %-decoding".to_owned())
 }
 
+impl BagRequest for crate::wire::PredictionRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectory";
+    const GROUPS: &'static [Group] = &[NOISE, LOCALIZATION];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectory = decoded(t);
+    }
+}
+
+impl BagRequest for crate::wire::JobRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectory";
+    const GROUPS: &'static [Group] = &[NOISE];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectory = decoded(t);
+    }
+}
+
+impl BagRequest for crate::wire::CalibrationRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectories";
+    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectories = vec![decoded(t)];
+    }
+}
+
+impl BagRequest for crate::wire::EvaluationRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectories";
+    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectories = vec![decoded(t)];
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -480,49 +488,4 @@ mod tests {
         assert_eq!(query_to_json("every=1&every=2", &[]).unwrap_err().pointer, "/every");
         assert_eq!(query_to_json("sigma_v=%zz", &[]).unwrap_err().pointer, "/sigma_v");
     }
-}
-
-impl BagRequest for crate::predict::PredictionRequest {
-    const TRAJECTORY_FIELD: &'static str = "trajectory";
-    const GROUPS: &'static [Group] = &[NOISE, LOCALIZATION];
-    fn put_trajectory(&mut self, t: Trajectory) {
-        self.trajectory = decoded(t);
-    }
-}
-
-impl BagRequest for crate::jobs::JobRequest {
-    const TRAJECTORY_FIELD: &'static str = "trajectory";
-    const GROUPS: &'static [Group] = &[NOISE];
-    fn put_trajectory(&mut self, t: Trajectory) {
-        self.trajectory = decoded(t);
-    }
-}
-
-impl BagRequest for super::calibrations::CalibrationRequest {
-    const TRAJECTORY_FIELD: &'static str = "trajectories";
-    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
-    fn put_trajectory(&mut self, t: Trajectory) {
-        self.trajectories = vec![decoded(t)];
-    }
-}
-
-impl BagRequest for super::evaluations::EvaluationRequest {
-    const TRAJECTORY_FIELD: &'static str = "trajectories";
-    const GROUPS: &'static [Group] = &[NOISE, WINDOWS];
-    fn put_trajectory(&mut self, t: Trajectory) {
-        self.trajectories = vec![decoded(t)];
-    }
-}
-
-/// A bag as `multipart/form-data` (the OpenAPI document's schema of it).
-#[derive(utoipa::ToSchema)]
-#[allow(dead_code)] // Documents the parts; they are read by `multipart`.
-pub struct BagUpload {
-    /// The ROS 2 bag (MCAP file).
-    #[schema(value_type = String, format = Binary)]
-    bag: Vec<u8>,
-    /// `application/json`: the route's JSON request without its trajectory, plus the bag's
-    /// options (`odometry_topic`, `reference_topic`, `imu_topic`, `noise_from_bag`).
-    #[schema(value_type = Option<Object>)]
-    options: Option<Value>,
 }

@@ -5,92 +5,20 @@
 use axum::extract::State;
 use axum::http::header;
 use axum::response::{IntoResponse, Response};
-use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::{BagRequest, TrajectoryBody};
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::AppState;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{ReadOptions, ReadReport};
 use crate::honesty::{self, Drive, HonestyError, WindowOptions};
 use crate::predict::NoiseSpec;
+use crate::wire::{CalibrationRequest, Problem, WindowFields};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(create_calibration))
-}
-
-/// How windows are cut (shared by calibrations and evaluations).
-#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct WindowFields {
-    /// Time between window starts (s); default: each window's own length.
-    #[serde(default)]
-    #[schema(exclusive_minimum = 0.0)]
-    pub stride_s: Option<f64>,
-    /// Skip windows whose reference sd at an end is above this (m).
-    #[serde(default = "default_max_reference_sd")]
-    #[schema(minimum = 0.0, example = 0.1)]
-    pub max_reference_sd_m: f64,
-    /// Skip windows whose path is shorter than this (m): the vehicle stands still.
-    #[serde(default = "default_min_distance")]
-    #[schema(minimum = 0.0, example = 1.0)]
-    pub min_distance_m: f64,
-    /// Step rate (Hz) for trajectories without timestamps (the pose formats).
-    #[serde(default)]
-    #[schema(exclusive_minimum = 0.0)]
-    pub rate_hz: Option<f64>,
-}
-
-impl Default for WindowFields {
-    fn default() -> Self {
-        Self {
-            stride_s: None,
-            max_reference_sd_m: default_max_reference_sd(),
-            min_distance_m: default_min_distance(),
-            rate_hz: None,
-        }
-    }
-}
-
-fn default_max_reference_sd() -> f64 {
-    0.1
-}
-
-fn default_min_distance() -> f64 {
-    1.0
-}
-
-/// The body of `POST /v1/calibrations`.
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct CalibrationRequest {
-    /// Trajectories with a reference track, in any trajectory form (KITTI OXTS carries GPS and
-    /// its `pos_accuracy`; the pose formats carry ground truth, and then a reference sd is fitted).
-    #[schema(min_items = 1)]
-    pub trajectories: Vec<TrajectoryInput>,
-    /// Terms to fit (default: `sigma_v`, `sigma_theta`, `sigma_beta`).
-    #[serde(default)]
-    pub fit: Option<Vec<String>>,
-    /// Window lengths (s) to fit on.
-    #[serde(default = "default_fit_lengths")]
-    #[schema(example = json!([5.0, 10.0, 30.0, 60.0]))]
-    pub window_lengths_s: Vec<f64>,
-    /// Fixed values of the terms not fitted, and the starting point of the fitted ones.
-    #[serde(default)]
-    pub noise: NoiseSpec,
-    /// How windows are cut and which are kept.
-    #[serde(default)]
-    pub windows: WindowFields,
-    /// Estimate each trajectory's speed scale and yaw-rate bias from its reference first, fit
-    /// the noise on the corrected steps, and report them in `corrections` (docs/math.md §7.7).
-    #[serde(default)]
-    pub estimate_corrections: bool,
-}
-
-fn default_fit_lengths() -> Vec<f64> {
-    vec![5.0, 10.0, 30.0, 60.0]
 }
 
 /// A `HonestyError` as a 422 naming the field.
@@ -216,7 +144,7 @@ impl WindowFields {
         content(
             (CalibrationRequest = "application/json"),
             ("application/octet-stream"),
-            (super::bag::BagUpload = "multipart/form-data"),
+            (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
     params(super::bag::BagParams),

@@ -3,55 +3,18 @@
 
 use axum::extract::State;
 use axum::response::Response;
-use serde::Deserialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
-use super::calibrations::{field_error, read_drives, HonestySettings, WindowFields, WithSettings};
-use super::error::{ApiError, Problem};
+use super::calibrations::{field_error, read_drives, HonestySettings, WithSettings};
+use super::error::ApiError;
 use super::AppState;
-use crate::formats::json::TrajectoryInput;
-use crate::model::ModelKind;
-use crate::predict::{validate_models, NoiseSpec};
+use crate::predict::validate_models;
+use crate::wire::{EvaluationRequest, Problem};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(create_evaluation))
-}
-
-/// The body of `POST /v1/evaluations`.
-#[derive(Debug, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct EvaluationRequest {
-    /// Trajectories with a reference track, in any trajectory form.
-    #[schema(min_items = 1)]
-    pub trajectories: Vec<TrajectoryInput>,
-    /// The noise to judge (e.g. a calibration's `noise`).
-    #[serde(default)]
-    pub noise: NoiseSpec,
-    /// Models to judge, each at most once.
-    #[serde(default = "all_models")]
-    #[schema(min_items = 1, max_items = 3)]
-    pub models: Vec<ModelKind>,
-    /// Window lengths (s).
-    #[serde(default = "default_lengths")]
-    #[schema(example = json!([10.0, 30.0, 60.0, 120.0]))]
-    pub window_lengths_s: Vec<f64>,
-    /// sd of each reference coordinate (m) for trajectories whose format gives none (poses).
-    #[serde(default)]
-    #[schema(minimum = 0.0)]
-    pub reference_sd_m: f64,
-    /// How windows are cut and which are kept.
-    #[serde(default)]
-    pub windows: WindowFields,
-}
-
-fn all_models() -> Vec<ModelKind> {
-    ModelKind::ALL.to_vec()
-}
-
-fn default_lengths() -> Vec<f64> {
-    vec![10.0, 30.0, 60.0, 120.0]
 }
 
 /// Judge a noise model on real outage windows.
@@ -72,7 +35,7 @@ fn default_lengths() -> Vec<f64> {
         content(
             (EvaluationRequest = "application/json"),
             ("application/octet-stream"),
-            (super::bag::BagUpload = "multipart/form-data"),
+            (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
     params(super::bag::BagParams),

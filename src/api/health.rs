@@ -2,24 +2,15 @@
 
 use axum::extract::State;
 use axum::Json;
-use serde::Serialize;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::AppState;
+use crate::wire::{Health, Problem};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(healthz)).routes(routes!(readyz))
-}
-
-/// Probe answer.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct Health {
-    #[schema(example = "ok")]
-    pub status: &'static str,
-    #[schema(example = "0.1.0")]
-    pub version: &'static str,
 }
 
 /// Liveness: the process is up and serving.

@@ -7,17 +7,19 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use serde_json::value::RawValue;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::extract::WsUpgrade;
 use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
-use crate::jobs::{JobEvent, JobEventKind, JobLimits, JobProgress, JobRecord, JobRequest, JobStatus};
+use crate::jobs::{JobLimits, JobRecord};
+use crate::wire::job::{JobEvent, JobEventKind, JobLinks, JobList, JobRequest, JobStatus, JobView};
+use crate::wire::Problem;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -25,48 +27,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(get_job, delete_job))
         .routes(routes!(cancel_job))
         .routes(routes!(job_events))
-}
-
-/// A job as the API shows it.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct JobView {
-    pub id: String,
-    pub status: JobStatus,
-    /// The RNG seed (returned even when the server chose it): 0 to 2⁶⁴ − 1.
-    #[schema(format = "uint64", minimum = 0, maximum = 18446744073709551615_u64)]
-    pub seed: u64,
-    pub runs: u64,
-    pub steps: u64,
-    pub created_at_ms: i64,
-    pub updated_at_ms: i64,
-    pub progress: JobProgress,
-    /// The settings the job runs with, every default filled in, as a prediction echoes them
-    /// (`input` is `reference`: the trajectory is the simulation's true path). Absent in listings.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub settings: Option<crate::predict::Settings>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-    /// The result, once the job has succeeded (absent in listings).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    #[schema(value_type = Option<crate::compare::JobResult>)]
-    pub result: Option<Box<RawValue>>,
-    pub links: JobLinks,
-}
-
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct JobLinks {
-    #[serde(rename = "self")]
-    pub this: String,
-    /// WebSocket with live progress.
-    pub events: String,
-}
-
-/// One page of jobs, newest first.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct JobList {
-    pub jobs: Vec<JobView>,
-    /// Pass as `before` for the next page; null on the last page.
-    pub next_before: Option<i64>,
 }
 
 #[derive(Debug, Deserialize, utoipa::IntoParams)]
@@ -133,39 +93,6 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
     tokio::task::spawn_blocking(f).await.map_err(|e| ApiError::Internal(e.to_string()))?
 }
 
-/// The largest magnitude of a job's steps, sds and heading: far beyond any vehicle, and small
-/// enough that no sum of squares of the simulation overflows (JSON has no infinity).
-const MAX_MAGNITUDE: f64 = 1e9;
-
-fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
-    let columns = [
-        ("/trajectory/v", Some(&spec.v)),
-        ("/trajectory/theta", Some(&spec.theta)),
-        ("/trajectory/beta", Some(&spec.beta)),
-        ("/trajectory/sigma_v", spec.sigma_v.as_ref()),
-        ("/trajectory/sigma_theta", spec.sigma_theta.as_ref()),
-        ("/trajectory/sigma_beta", spec.sigma_beta.as_ref()),
-    ];
-    for (pointer, values) in columns {
-        if let Some(i) = values.and_then(|v| v.iter().position(|x| x.abs() > MAX_MAGNITUDE)) {
-            return Err(ApiError::invalid(format!("{pointer}/{i}"), format!("must be within ±{MAX_MAGNITUDE:e}")));
-        }
-    }
-    let n = &spec.noise;
-    for (pointer, x) in [
-        ("/noise/sigma_v", n.sigma_v),
-        ("/noise/sigma_theta", n.sigma_theta),
-        ("/noise/sigma_beta", n.sigma_beta),
-        ("/initial_heading", spec.initial_heading),
-        ("/initial_heading_sd", spec.initial_heading_sd),
-    ] {
-        if x.abs() > MAX_MAGNITUDE {
-            return Err(ApiError::invalid(pointer, format!("must be within ±{MAX_MAGNITUDE:e}")));
-        }
-    }
-    Ok(())
-}
-
 /// Launch a Monte Carlo validation job.
 ///
 /// Simulates `runs` noisy dead-reckoning runs of the trajectory (taken as the true path),
@@ -184,7 +111,7 @@ fn check_magnitudes(spec: &crate::jobs::JobSpec) -> Result<(), ApiError> {
         content(
             (JobRequest = "application/json", example = json!(super::examples::job_request())),
             ("application/octet-stream"),
-            (super::bag::BagUpload = "multipart/form-data"),
+            (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
     params(super::bag::BagParams),
@@ -224,8 +151,7 @@ async fn create_job(State(state): State<AppState>, body: TrajectoryBody) -> Resu
     let record = blocking(move || {
         // JSON, or a ROS 2 bag with the options in the query or a multipart part (api/bag.rs).
         let spec = body.handle(limits.max_steps, |request: JobRequest| {
-            let spec = request.into_spec(&limits).map_err(ApiError::InvalidField)?;
-            check_magnitudes(&spec).map(|()| spec)
+            request.into_spec(&limits).map_err(ApiError::InvalidField)
         })?;
         let id = uuid::Uuid::new_v4().to_string();
         Ok(jobs.submit(&id, spec)?)

@@ -347,7 +347,7 @@ pub async fn problem_for_bare_errors(req: Request, next: Next) -> Response {
         .unwrap_or_else(|| status.canonical_reason().unwrap_or("error").to_owned());
     let title = status.canonical_reason().unwrap_or("Error");
     let slug = title.to_ascii_lowercase().replace(' ', "-");
-    let problem = super::error::Problem {
+    let problem = crate::wire::Problem {
         kind: format!("https://driftcast.dev/problems/{slug}"),
         title: title.to_owned(),
         status: status.as_u16(),

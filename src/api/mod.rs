@@ -92,12 +92,12 @@ impl AppState {
         (name = "stream", description = "Live error moments over a WebSocket, and the fleet view"),
     ),
     components(schemas(
-        error::Problem,
-        error::ProblemField,
-        crate::stream::ClientMessage,
-        crate::stream::ServerMessage,
-        crate::stream::FleetEvent,
-        crate::jobs::JobEvent,
+        crate::wire::Problem,
+        crate::wire::ProblemField,
+        crate::wire::ClientMessage,
+        crate::wire::ServerMessage,
+        crate::wire::FleetEvent,
+        crate::wire::JobEvent,
     ))
 )]
 struct ApiDoc;

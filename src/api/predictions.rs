@@ -9,10 +9,12 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::middleware::COMPRESS_IN_HANDLER_BYTES;
 use super::AppState;
-use crate::predict::{first_non_finite, settings, stream_csv, write_json, Prediction, PredictionRequest};
+use crate::predict::{first_non_finite, settings, stream_csv, write_json, Prediction};
+use crate::wire::PredictionRequest;
+use crate::wire::Problem;
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(create_prediction))
@@ -37,7 +39,7 @@ pub fn router() -> OpenApiRouter<AppState> {
         content(
             (PredictionRequest = "application/json", example = json!(super::examples::prediction_request())),
             ("application/octet-stream"),
-            (super::bag::BagUpload = "multipart/form-data"),
+            (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
     params(super::bag::BagParams),

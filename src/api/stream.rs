@@ -20,16 +20,17 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::error::ApiError;
-use super::error::Problem;
 use super::extract::{parse_json_seed, WsUpgrade};
 use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::config::ServeConfig;
-use crate::stream::protocol::CheckpointedMessage;
-use crate::stream::protocol::{ClientSeed, ErrorMessage, Parsed, StartMessage, StartedMessage};
 use crate::stream::registry::{lock, Claim, ClaimError, SharedSession};
 use crate::stream::shared::{SharedClaim, SharedSessions};
-use crate::stream::{ClientMessage, ServerMessage, SessionConfig, SessionRegistry};
+use crate::stream::{SessionConfig, SessionRegistry};
+use crate::wire::stream::{
+    CheckpointedMessage, ClientMessage, ClientSeed, ErrorMessage, Parsed, ServerMessage, StartMessage, StartedMessage,
+};
+use crate::wire::Problem;
 
 /// The stream's share of the application state.
 #[derive(Clone)]
@@ -281,7 +282,8 @@ impl Connection {
     /// Could handling this message take long: a batch of many steps, or any step of a session
     /// with an alert (whose forecast costs up to its horizon in model steps)?
     fn is_heavy(&self, text: &str) -> bool {
-        text.len() > HEAVY_MESSAGE_BYTES || self.vehicle.as_ref().is_some_and(|(_, s)| lock(s).config().alert.is_some())
+        text.len() > HEAVY_MESSAGE_BYTES
+            || self.vehicle.as_ref().is_some_and(|(_, s)| lock(s).config().alert().is_some())
     }
 
     /// Queue a refusal's error reply; close behind it when the refusal ends the connection.
@@ -364,7 +366,7 @@ impl Connection {
             .into());
         }
         let config =
-            SessionConfig::from_start(&start).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
+            SessionConfig::try_from(&start).map_err(|e| ErrorMessage::new("invalid_field", e.pointer, e.message))?;
         if let Some(routed) = self.routed_as.as_deref().filter(|r| *r != start.vehicle_id) {
             return Err(ErrorMessage::new(
                 "invalid_field",

@@ -13,30 +13,24 @@ use std::time::Duration;
 use axum::extract::{Path, State};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Serialize;
 use tokio::sync::watch;
 use tokio::time::{sleep_until, Instant};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::error::{ApiError, Problem};
+use super::error::ApiError;
 use super::extract::WsUpgrade;
 use super::ws::{Flow, Handler, Outbox};
 use super::AppState;
-use crate::stream::registry::{FleetEvent, FleetSnapshot, VehicleRemoved, VehicleUpdate};
-use crate::stream::{SessionRegistry, VehicleView};
+use crate::stream::SessionRegistry;
+use crate::wire::fleet::{FleetEvent, FleetSnapshot, VehicleList, VehicleRemoved, VehicleUpdate, VehicleView};
+use crate::wire::Problem;
 
 /// The shortest interval between two updates of one vehicle on the events socket.
 pub const FLEET_EVENT_INTERVAL: Duration = Duration::from_millis(250);
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new().routes(routes!(list_vehicles)).routes(routes!(fleet_events)).routes(routes!(get_vehicle))
-}
-
-/// Every vehicle with a stream session.
-#[derive(Debug, Serialize, utoipa::ToSchema)]
-pub struct VehicleList {
-    pub vehicles: Vec<VehicleView>,
 }
 
 /// List the vehicles with a live or resumable stream session.

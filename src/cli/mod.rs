@@ -13,7 +13,8 @@ use crate::config::ServeConfig;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{self, Format, OnBadTime, Plane};
 use crate::model::{Distribution, InputKind, ModelKind};
-use crate::predict::{self, predict, NoiseSpec, PredictionRequest};
+use crate::predict::{self, predict, NoiseSpec};
+use crate::wire::PredictionRequest;
 
 /// driftcast — exact dead-reckoning error moments.
 #[derive(Debug, Parser)]

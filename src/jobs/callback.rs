@@ -4,7 +4,7 @@
 
 use crate::formats::json::FieldError;
 
-use super::JobEvent;
+use crate::wire::JobEvent;
 
 /// A callback URL as a request may give it: http(s), to a host on the allow-list.
 pub(super) fn check_url(url: &str, allow: &[String]) -> Result<(), FieldError> {

@@ -21,13 +21,14 @@ use std::collections::HashMap;
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 
-use serde::Serialize;
 use tokio::sync::{mpsc, watch};
 
 pub use callback::CallbackPolicy;
 pub use postgres::PgStore;
-pub use request::{JobLimits, JobRequest, JobSpec};
-pub use store::{JobRecord, JobStatus, JobStore, SqliteStore};
+pub use request::{JobLimits, JobSpec};
+pub use store::{JobRecord, JobStore, SqliteStore};
+
+use crate::wire::job::{JobEvent, JobProgress, JobStatus, PartialMoments};
 
 /// What the jobs layer fails with; the API turns it into a problem once, at its edge.
 #[derive(Debug, thiserror::Error)]
@@ -109,99 +110,6 @@ pub enum StoreBackend {
 /// Run store calls on a blocking thread: rusqlite blocks, the async runtime must not.
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, JobError> + Send + 'static) -> Result<T, JobError> {
     tokio::task::spawn_blocking(f).await.unwrap_or_else(|e| Err(JobError::Aborted(e.to_string())))
-}
-
-/// Progress as the API shows it.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, utoipa::ToSchema)]
-pub struct JobProgress {
-    pub runs_done: u64,
-    pub runs_total: u64,
-    /// While the job runs, its recent simulation speed (0 until measured); once it has ended,
-    /// the mean over its duration: runs done × steps / `duration_s` (0 if it never started).
-    pub sample_steps_per_s: f64,
-    /// Estimated seconds to go; null until measured.
-    pub eta_s: Option<f64>,
-    /// Once the job has ended: the wall-clock seconds from its first start to its end (a job
-    /// resumed after a restart counts the time the server was down); null before, and for a job
-    /// cancelled before it started.
-    pub duration_s: Option<f64>,
-}
-
-impl JobProgress {
-    /// An ended job's progress: its duration and mean speed from when it started and ended.
-    pub fn ended(runs_done: u64, runs_total: u64, steps: u64, started_at_ms: Option<i64>, ended_at_ms: i64) -> Self {
-        let duration_s = started_at_ms.map(|start| (ended_at_ms - start).max(0) as f64 / 1000.0);
-        let sample_steps_per_s = match duration_s {
-            Some(d) if d > 0.0 => (runs_done * steps) as f64 / d,
-            _ => 0.0,
-        };
-        Self { runs_done, runs_total, sample_steps_per_s, eta_s: None, duration_s }
-    }
-}
-
-/// The Monte Carlo moments at the last step so far, so a watcher sees them converge.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize, utoipa::ToSchema)]
-pub struct PartialMoments {
-    pub step: usize,
-    pub runs: u64,
-    #[serde(flatten)]
-    #[schema(schema_with = crate::model::schema_with_cross_term::<crate::model::Moments, f64>)]
-    pub moments: crate::model::Moments,
-}
-
-/// What a job's WebSocket sends: a snapshot on connect, progress, then one final message.
-#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
-pub struct JobEvent {
-    /// `snapshot`, `progress`, `succeeded`, `failed` or `cancelled`.
-    #[serde(rename = "type")]
-    pub kind: JobEventKind,
-    pub id: String,
-    pub status: JobStatus,
-    #[serde(flatten)]
-    pub progress: JobProgress,
-    /// Monte Carlo moments at the last step so far (absent before the first checkpoint).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub partial: Option<PartialMoments>,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub error: Option<String>,
-    /// Where the result is, once there is one.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub result_url: Option<String>,
-}
-
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobEventKind {
-    Snapshot,
-    Progress,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl JobEvent {
-    pub fn is_final(&self) -> bool {
-        self.status.is_final()
-    }
-
-    /// A job with no live measurement: a snapshot while it waits, else its end.
-    pub fn at_rest(id: &str, status: JobStatus, runs_done: u64, runs_total: u64, error: Option<String>) -> Self {
-        let kind = match status {
-            JobStatus::Succeeded => JobEventKind::Succeeded,
-            JobStatus::Failed => JobEventKind::Failed,
-            JobStatus::Cancelled => JobEventKind::Cancelled,
-            _ => JobEventKind::Snapshot,
-        };
-        Self {
-            kind,
-            id: id.to_owned(),
-            status,
-            progress: JobProgress { runs_done, runs_total, ..JobProgress::default() },
-            partial: None,
-            error,
-            result_url: None,
-        }
-    }
 }
 
 /// A job queued or running in this process: its state in memory.

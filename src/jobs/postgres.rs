@@ -18,8 +18,9 @@ use deadpool_postgres::{Manager, ManagerConfig, Object, Pool, RecyclingMethod};
 use tokio::runtime::Handle;
 use tokio_postgres::{NoTls, Row};
 
-use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStatus, JobStore};
+use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStore};
 use super::JobError;
+use crate::wire::job::JobStatus;
 
 /// The schema, one migration per entry; `driftcast_schema` records how many ran. Migrations run
 /// at start under an advisory lock, so replicas starting together run each once.

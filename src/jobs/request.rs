@@ -2,101 +2,41 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::formats::json::{FieldError, TrajectoryInput};
+use crate::formats::json::FieldError;
 use crate::formats::ReadReport;
 use crate::formats::Trajectory;
 use crate::model::{InputKind, ModelKind};
-use crate::predict::{default_confidence, default_every, NoiseSpec, PredictionOptions, RequestedOptions, Settings};
+use crate::predict::{NoiseSpec, PredictionOptions, RequestedOptions, Settings};
+use crate::wire::JobRequest;
 
-/// The body of `POST /v1/jobs`: a prediction request's fields plus the Monte Carlo set-up.
-/// The trajectory is the true path; each run adds noise to it and dead-reckons.
-#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
-pub struct JobRequest {
-    #[serde(deserialize_with = "crate::formats::object::object")]
-    pub trajectory: TrajectoryInput,
-    /// Initial heading psi0 (rad); defaults to the file's own or 0.
-    #[serde(default)]
-    pub initial_heading: Option<f64>,
-    /// sd of the Gaussian initial heading error (rad).
-    #[serde(default)]
-    #[schema(minimum = 0.0)]
-    pub initial_heading_sd: f64,
-    #[serde(default, deserialize_with = "crate::formats::object::object")]
-    pub noise: NoiseSpec,
-    /// Models to compare with the simulation, each at most once; default all three.
-    #[serde(default = "all_models")]
-    #[schema(min_items = 1, max_items = 3)]
-    pub models: Vec<ModelKind>,
-    /// Report every k-th step, and always the last.
-    #[serde(default = "default_every")]
-    #[schema(minimum = 1)]
-    pub every: usize,
-    /// Confidence of the error ellipses.
-    #[serde(default = "default_confidence")]
-    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
-    pub confidence: f64,
-    /// Number of Monte Carlo runs.
-    #[serde(default = "default_runs")]
-    #[schema(minimum = 2, example = 10000)]
-    pub runs: u64,
-    /// RNG seed, any 64-bit unsigned integer (0 to 2⁶⁴ − 1); chosen and returned when absent.
-    /// The same seed gives the same bits.
-    #[serde(default)]
-    #[schema(format = "uint64", minimum = 0, maximum = 18446744073709551615_u64)]
-    pub seed: Option<u64>,
-    /// Also feed each run's noisy measurements to the models (input "measured", docs/math.md §4) and
-    /// report the mean over runs of their predictions.
-    #[serde(default)]
-    pub evaluate_measured: bool,
-    /// POSTed the final status when the job ends (host must be on the server's allow-list).
-    #[serde(default)]
-    pub callback_url: Option<String>,
-    /// tum and euroc: what to do with a record whose time is not after the previous one.
-    /// Any value but `error` (the default) is refused (422) for the other inputs, which it
-    /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
-    #[serde(default)]
-    pub on_bad_time: crate::formats::OnBadTime,
-    /// Pose formats (tum, euroc, kitti_poses): the ground plane (`auto`: of largest extent).
-    /// Any value but `auto` (the default) is refused (422) for the other inputs.
-    #[serde(default)]
-    pub plane: crate::formats::Plane,
-}
-
-fn all_models() -> Vec<ModelKind> {
-    ModelKind::ALL.to_vec()
-}
-
-fn default_runs() -> u64 {
-    10_000
-}
-
-/// A job request after validation: what the worker runs. Stored as JSON.
+/// A job request after validation: what the worker runs. Stored as JSON. Only
+/// [`JobRequest::into_spec`] builds one (the store reads back what it wrote), and only the jobs
+/// layer reads its fields, so a worker never runs an unchecked spec.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JobSpec {
-    pub v: Vec<f64>,
-    pub theta: Vec<f64>,
-    pub beta: Vec<f64>,
-    pub sigma_v: Option<Vec<f64>>,
-    pub sigma_theta: Option<Vec<f64>>,
-    pub sigma_beta: Option<Vec<f64>>,
+    pub(super) v: Vec<f64>,
+    pub(super) theta: Vec<f64>,
+    pub(super) beta: Vec<f64>,
+    pub(super) sigma_v: Option<Vec<f64>>,
+    pub(super) sigma_theta: Option<Vec<f64>>,
+    pub(super) sigma_beta: Option<Vec<f64>>,
     /// Pose times (s), `steps + 1`, when the trajectory has them.
     #[serde(default)]
-    pub t: Option<Vec<f64>>,
-    pub initial_heading: f64,
-    pub initial_heading_sd: f64,
-    pub noise: NoiseSpec,
-    pub models: Vec<ModelKind>,
-    pub every: usize,
-    pub confidence: f64,
-    pub runs: u64,
-    pub seed: u64,
-    pub evaluate_measured: bool,
-    pub callback_url: Option<String>,
+    pub(super) t: Option<Vec<f64>>,
+    pub(super) initial_heading: f64,
+    pub(super) initial_heading_sd: f64,
+    pub(super) noise: NoiseSpec,
+    pub(super) models: Vec<ModelKind>,
+    pub(super) every: usize,
+    pub(super) confidence: f64,
+    pub(super) runs: u64,
+    pub(super) seed: u64,
+    pub(super) evaluate_measured: bool,
+    pub(super) callback_url: Option<String>,
     /// What reading the trajectory did (format, plane, dropped records); empty in the specs
     /// of jobs stored before it was kept.
     #[serde(default)]
-    pub source: ReadReport,
+    pub(super) source: ReadReport,
 }
 
 /// The fields of a stored [`JobSpec`] that its settings are made of, read without its columns
@@ -260,7 +200,7 @@ impl JobRequest {
             ));
         }
         let initial_heading = options.initial_heading.or(t.initial_heading).unwrap_or(0.0);
-        Ok(JobSpec {
+        let spec = JobSpec {
             v: t.v,
             theta: t.theta,
             beta: t.beta,
@@ -279,6 +219,42 @@ impl JobRequest {
             evaluate_measured: self.evaluate_measured,
             callback_url: self.callback_url,
             source,
-        })
+        };
+        check_magnitudes(&spec)?;
+        Ok(spec)
     }
+}
+
+/// The largest magnitude of a job's steps, sds and heading: far beyond any vehicle, and small
+/// enough that no sum of squares of the simulation overflows (JSON has no infinity).
+const MAX_MAGNITUDE: f64 = 1e9;
+
+/// Every step, sd and heading of `spec` within ±[`MAX_MAGNITUDE`]; errors point into the request.
+fn check_magnitudes(spec: &JobSpec) -> Result<(), FieldError> {
+    let columns = [
+        ("/trajectory/v", Some(&spec.v)),
+        ("/trajectory/theta", Some(&spec.theta)),
+        ("/trajectory/beta", Some(&spec.beta)),
+        ("/trajectory/sigma_v", spec.sigma_v.as_ref()),
+        ("/trajectory/sigma_theta", spec.sigma_theta.as_ref()),
+        ("/trajectory/sigma_beta", spec.sigma_beta.as_ref()),
+    ];
+    for (pointer, values) in columns {
+        if let Some(i) = values.and_then(|v| v.iter().position(|x| x.abs() > MAX_MAGNITUDE)) {
+            return Err(FieldError::new(format!("{pointer}/{i}"), format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    let n = &spec.noise;
+    for (pointer, x) in [
+        ("/noise/sigma_v", n.sigma_v),
+        ("/noise/sigma_theta", n.sigma_theta),
+        ("/noise/sigma_beta", n.sigma_beta),
+        ("/initial_heading", spec.initial_heading),
+        ("/initial_heading_sd", spec.initial_heading_sd),
+    ] {
+        if x.abs() > MAX_MAGNITUDE {
+            return Err(FieldError::new(pointer, format!("must be within ±{MAX_MAGNITUDE:e}")));
+        }
+    }
+    Ok(())
 }

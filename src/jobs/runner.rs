@@ -9,7 +9,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{JobEvent, JobEventKind, JobProgress, JobSpec, JobStatus, JobStore, LiveJob, PartialMoments, Queued};
+use super::{JobSpec, JobStore, LiveJob, Queued};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
@@ -17,6 +17,7 @@ use crate::sim::{
     McAccumulator, McResult, McSetup, MeasuredAccumulator, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl,
     Sampler,
 };
+use crate::wire::job::{JobEvent, JobEventKind, JobProgress, JobStatus, PartialMoments};
 
 /// Aim for a checkpoint about this often: chunks of blocks grow from one block until a chunk
 /// takes this long, so a job is checkpointed early and then about once a second.

@@ -25,10 +25,11 @@ use tokio::sync::watch;
 
 use super::postgres::{measured_chunk_blocks, ClaimedChunk, PgStore};
 use super::runner::{engine_for, partial, Checkpoint, MeasuringCheckpoint};
-use super::{callback, JobError, JobEvent, JobEventKind, JobManager, JobProgress, JobSpec, JobStatus, PartialMoments};
+use super::{callback, JobError, JobManager, JobSpec};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::sim::{BlockStats, McAccumulator, MeasuredBlock, MeasuredEvaluation, MonteCarloEngine, RunControl};
+use crate::wire::job::{JobEvent, JobEventKind, JobProgress, JobStatus, PartialMoments};
 
 /// How often an idle worker looks for a chunk to claim or a merge to do.
 const IDLE_POLL: Duration = Duration::from_millis(100);

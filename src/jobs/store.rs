@@ -12,43 +12,7 @@ use std::sync::Mutex;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use super::JobError;
-
-/// Where a job is in its life.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
-#[serde(rename_all = "lowercase")]
-pub enum JobStatus {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl JobStatus {
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Queued => "queued",
-            Self::Running => "running",
-            Self::Succeeded => "succeeded",
-            Self::Failed => "failed",
-            Self::Cancelled => "cancelled",
-        }
-    }
-
-    pub(crate) fn parse(s: &str) -> Self {
-        match s {
-            "queued" => Self::Queued,
-            "running" => Self::Running,
-            "succeeded" => Self::Succeeded,
-            "cancelled" => Self::Cancelled,
-            _ => Self::Failed,
-        }
-    }
-
-    pub fn is_final(self) -> bool {
-        matches!(self, Self::Succeeded | Self::Failed | Self::Cancelled)
-    }
-}
+use crate::wire::job::{JobProgress, JobStatus};
 
 /// One row of the store.
 #[derive(Debug, Clone, PartialEq)]
@@ -97,17 +61,11 @@ impl JobRecord {
     }
 
     /// Its progress as stored: for an ended job, with its duration and mean speed.
-    pub fn progress_at_rest(&self) -> super::JobProgress {
+    pub fn progress_at_rest(&self) -> JobProgress {
         if self.status.is_final() {
-            super::JobProgress::ended(
-                self.runs_done,
-                self.runs_total,
-                self.steps,
-                self.started_at_ms,
-                self.updated_at_ms,
-            )
+            JobProgress::ended(self.runs_done, self.runs_total, self.steps, self.started_at_ms, self.updated_at_ms)
         } else {
-            super::JobProgress { runs_done: self.runs_done, runs_total: self.runs_total, ..Default::default() }
+            JobProgress { runs_done: self.runs_done, runs_total: self.runs_total, ..Default::default() }
         }
     }
 }

@@ -7,10 +7,10 @@
 //! signal changes and hand a vehicle over between connections. The connection handling is in
 //! `api::stream`.
 //!
-//! * [`protocol`] — the JSON messages, one named struct per message type.
+//! * The JSON messages are in [`crate::wire::stream`], one named struct per message type.
 //! * [`session`] — [`StreamSession`]: one vehicle's models, nominal pose, last seq and alert.
 //! * [`registry`] — [`SessionRegistry`]: the sessions by vehicle id, resumable within a TTL,
-//!   and the change signal the fleet view ([`FleetEvent`]) follows.
+//!   and the change signal the fleet view ([`FleetEvent`](crate::wire::FleetEvent)) follows.
 //!
 //! ## Sequence numbers
 //!
@@ -20,11 +20,9 @@
 //! fix with seq n applies after step n − 1. Together with resuming by `vehicle_id`, this makes
 //! delivery loss-free and exactly-once whatever happens to the connections.
 
-pub mod protocol;
 pub mod registry;
 pub mod session;
 pub mod shared;
 
-pub use protocol::{ClientMessage, ServerMessage};
-pub use registry::{FleetEvent, SessionRegistry, VehicleView};
+pub use registry::SessionRegistry;
 pub use session::{SessionConfig, StreamSession};

@@ -14,14 +14,12 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
-use serde::{Deserialize, Serialize};
 use tokio::sync::{oneshot, watch};
 
 use super::session::{SessionConfig, StreamSession};
 use super::shared::{CheckpointWrite, PreviousOwner};
-use crate::honesty::CoverageSummary;
-use crate::model::ModelKind;
 use crate::predict::LocalizationMoments;
+use crate::wire::fleet::{VehicleMoments, VehicleView};
 
 /// A session shared between the registry and the connection that owns it.
 pub type SharedSession = Arc<Mutex<StreamSession>>;
@@ -527,44 +525,10 @@ impl SessionRegistry {
     }
 }
 
-/// One vehicle as the fleet view shows it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct VehicleView {
-    pub vehicle_id: String,
-    pub session: String,
-    /// The last applied seq.
-    pub last_seq: u64,
-    /// Time of the last change, Unix milliseconds.
-    pub updated_unix_ms: u64,
-    /// Whether a connection currently streams for it.
-    pub connected: bool,
-    pub moments: VehicleMoments,
-    /// Present when the session has an alert: whether the radius is exceeded.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub alert_exceeded: Option<bool>,
-    /// The lead model's coverage of the vehicle's fixes (docs/math.md §8).
-    pub honesty: CoverageSummary,
-}
-
-/// The lead model's moments (exact, or the first model listed).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
-pub struct VehicleMoments {
-    pub model: ModelKind,
-    pub mean_x: f64,
-    pub mean_y: f64,
-    pub var_x: f64,
-    pub var_y: f64,
-    /// Semi-major axis (m) of the error ellipse at `confidence`.
-    pub semi_major: f64,
-    pub confidence: f64,
-    /// Autoware-style sizes at the nominal heading.
-    pub localization: LocalizationMoments,
-}
-
 impl VehicleView {
     fn new(s: &StreamSession, connected: bool) -> Self {
         let (model, m) = s.lead_moments();
-        let confidence = s.config().confidence;
+        let confidence = s.config().confidence();
         Self {
             vehicle_id: s.vehicle_id().to_owned(),
             session: s.id().to_owned(),
@@ -579,39 +543,10 @@ impl VehicleView {
                 var_y: m.var_y,
                 semi_major: m.ellipse(confidence).semi_major,
                 confidence,
-                localization: LocalizationMoments::new(&m, s.nominal().heading, &s.config().localization),
+                localization: LocalizationMoments::new(&m, s.nominal().heading, s.config().localization()),
             },
             alert_exceeded: s.alert_exceeded(),
             honesty: s.lead_coverage(),
         }
     }
-}
-
-/// What `GET /v1/vehicles/events` pushes.
-// Nearly every event is a `Vehicle` update, so boxing it would allocate for the common case.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-#[serde(tag = "type", rename_all = "snake_case")]
-pub enum FleetEvent {
-    /// Every vehicle, once, on connect.
-    Snapshot(FleetSnapshot),
-    /// One vehicle changed (at most every 250 ms per vehicle).
-    Vehicle(VehicleUpdate),
-    /// A detached session expired.
-    VehicleRemoved(VehicleRemoved),
-}
-
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct FleetSnapshot {
-    pub vehicles: Vec<VehicleView>,
-}
-
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct VehicleUpdate {
-    pub vehicle: VehicleView,
-}
-
-#[derive(Debug, Clone, Serialize, utoipa::ToSchema)]
-pub struct VehicleRemoved {
-    pub vehicle_id: String,
 }

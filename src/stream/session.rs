@@ -19,7 +19,7 @@ use crate::model::{
 };
 use crate::predict::{check_sd, localization_check, NoiseSpec, PredictionOptions, RequestedOptions};
 
-use super::protocol::{
+use crate::wire::stream::{
     AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixAckMessage, FixMessage, FixModelScore,
     LocalizationAlertMessage, MiscalibratedMessage, ModelMoments, MomentsMessage, NominalPose, ServerMessage,
     StartMessage, StepMessage, StepsMessage,
@@ -33,31 +33,34 @@ pub const MAX_FORECAST_HORIZON: u64 = 100_000;
 /// for any yaw-rate bias sd worth modelling (docs/math.md §7.4).
 pub const MAX_HORIZON_S: f64 = 7.0 * 24.0 * 3600.0;
 
-/// A session's configuration: the validated fields of its `start` message.
+/// A session's configuration: the validated fields of its `start` message. Only
+/// `TryFrom<&StartMessage>` builds one, so a session never runs on an unchecked option.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SessionConfig {
-    pub noise: NoiseSpec,
-    pub models: Vec<ModelKind>,
-    pub input: InputKind,
-    pub initial_heading: f64,
-    pub initial_heading_sd: f64,
-    pub report_every: u64,
-    pub confidence: f64,
-    pub alert: Option<AlertSpec>,
+    noise: NoiseSpec,
+    models: Vec<ModelKind>,
+    input: InputKind,
+    initial_heading: f64,
+    initial_heading_sd: f64,
+    report_every: u64,
+    confidence: f64,
+    alert: Option<AlertSpec>,
     /// Scale and thresholds of the localization sizes.
-    pub localization: LocalizationThresholds,
+    localization: LocalizationThresholds,
     /// Whether level changes of the localization sizes are sent as alerts.
-    pub localization_alert: bool,
+    localization_alert: bool,
     /// Duration of steps that carry no time of their own (1 / `rate_hz`).
-    pub rate_hz: Option<f64>,
+    rate_hz: Option<f64>,
     /// Longest expected time between fixes (s); 0: one hour (docs/math.md §7.4).
-    pub horizon_s: f64,
+    horizon_s: f64,
 }
 
-impl SessionConfig {
+impl TryFrom<&StartMessage> for SessionConfig {
+    type Error = FieldError;
+
     /// Validate a `start` message with the vocabulary of `POST /v1/predictions`; pointers are
     /// relative to the message.
-    pub fn from_start(start: &StartMessage) -> Result<Self, FieldError> {
+    fn try_from(start: &StartMessage) -> Result<Self, FieldError> {
         validate_vehicle_id(&start.vehicle_id)?;
         let options = PredictionOptions::try_from(RequestedOptions {
             noise: start.noise,
@@ -110,6 +113,23 @@ impl SessionConfig {
             rate_hz: start.rate_hz,
             horizon_s,
         })
+    }
+}
+
+impl SessionConfig {
+    /// The alert the session checks, if its start asked for one.
+    pub fn alert(&self) -> Option<&AlertSpec> {
+        self.alert.as_ref()
+    }
+
+    /// Confidence of the error ellipses, in (0, 1).
+    pub fn confidence(&self) -> f64 {
+        self.confidence
+    }
+
+    /// Scale and thresholds of the localization sizes.
+    pub fn localization(&self) -> &LocalizationThresholds {
+        &self.localization
     }
 
     fn model_config(&self) -> ModelConfig {
@@ -813,7 +833,7 @@ mod tests {
         let mut start = json!({"type": "start", "vehicle_id": "v1"});
         start.as_object_mut().unwrap().extend(extra.as_object().unwrap().clone());
         let start: StartMessage = serde_json::from_value(start).unwrap();
-        StreamSession::new("s".into(), "v1".into(), SessionConfig::from_start(&start).unwrap())
+        StreamSession::new("s".into(), "v1".into(), SessionConfig::try_from(&start).unwrap())
     }
 
     fn step(seq: u64, v: f64, theta: f64) -> StepMessage {

@@ -299,8 +299,8 @@ proptest! {
 
     #[test]
     fn the_request_parser_never_panics_on_arbitrary_bytes(bytes in prop::collection::vec(any::<u8>(), 0..2048)) {
-        let _ = driftcast::api::extract::parse_json::<driftcast::predict::PredictionRequest>(&bytes);
-        let _ = driftcast::api::extract::parse_json::<driftcast::jobs::JobRequest>(&bytes);
+        let _ = driftcast::api::extract::parse_json::<driftcast::wire::PredictionRequest>(&bytes);
+        let _ = driftcast::api::extract::parse_json::<driftcast::wire::JobRequest>(&bytes);
     }
 
     #[test]
@@ -312,7 +312,7 @@ proptest! {
         let i = flip % bytes.len();
         bytes[i] = byte;
         bytes.truncate(cut.max(1));
-        let _ = driftcast::api::extract::parse_json::<driftcast::predict::PredictionRequest>(&bytes);
+        let _ = driftcast::api::extract::parse_json::<driftcast::wire::PredictionRequest>(&bytes);
     }
 
     #[test]
@@ -337,7 +337,7 @@ proptest! {
             "initial_heading_sd": heading_sd,
             "every": every,
         });
-        let request: driftcast::predict::PredictionRequest =
+        let request: driftcast::wire::PredictionRequest =
             driftcast::api::extract::parse_json(body.to_string().as_bytes()).map_err(|e| TestCaseError::fail(e.to_string()))?;
         let (trajectory, options) = request.into_parts(10_000).map_err(|e| TestCaseError::fail(e.message))?;
         let p = driftcast::predict::predict(&trajectory, &options);

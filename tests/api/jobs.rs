@@ -464,7 +464,7 @@ async fn a_job_echoes_its_resolved_settings_as_a_prediction_does() {
 #[test]
 fn settings_are_read_from_a_stored_spec_old_or_new() {
     use driftcast::jobs::request::stored_settings;
-    let request: driftcast::jobs::JobRequest = serde_json::from_value(json!({
+    let request: driftcast::wire::JobRequest = serde_json::from_value(json!({
         "trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.1, 0.0]},
         "runs": 10, "every": 2, "models": ["paper"], "initial_heading": 0.5,
     }))

@@ -28,7 +28,7 @@ async fn columnar_prediction_matches_the_library() {
     let got: Value = res.json().await.unwrap();
 
     // The same computation through the library, serialised the same way.
-    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body).unwrap();
+    let request: driftcast::wire::PredictionRequest = serde_json::from_value(body).unwrap();
     let (t, o) = request.into_parts(usize::MAX).unwrap();
     let want = serde_json::to_value(driftcast::predict::predict(&t, &o)).unwrap();
     for key in ["steps", "step", "nominal", "reference"] {
@@ -140,7 +140,7 @@ async fn timed_trajectory_with_systematic_noise() {
     let res = app.post_json("/v1/predictions", &body).await;
     assert_eq!(res.status(), 200);
     let got: Value = res.json().await.unwrap();
-    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
+    let request: driftcast::wire::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
     let (t, o) = request.into_parts(usize::MAX).unwrap();
     let want = serde_json::to_value(driftcast::predict::predict(&t, &o)).unwrap();
     assert_eq!(got["models"], want["models"]);
@@ -289,7 +289,7 @@ async fn a_large_prediction_is_streamed_byte_for_byte_as_the_library_writes_it()
         "noise": {"speed_scale_sd": 0.01},
         "every": 3
     });
-    let request: driftcast::predict::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
+    let request: driftcast::wire::PredictionRequest = serde_json::from_value(body.clone()).unwrap();
     let (trajectory, options) = request.into_parts(usize::MAX).unwrap();
     let whole = driftcast::predict::predict(&trajectory, &options);
     let want_json = serde_json::to_vec(&whole).unwrap();

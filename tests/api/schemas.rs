@@ -398,20 +398,20 @@ async fn job_events_speak_their_published_schema() {
 
     // What the server sends but a short test cannot provoke: a failure, and progress with
     // partial moments (built as the runner builds them).
-    for kind in [driftcast::jobs::JobEventKind::Failed, driftcast::jobs::JobEventKind::Progress] {
-        let failed = kind == driftcast::jobs::JobEventKind::Failed;
-        let event = driftcast::jobs::JobEvent {
+    for kind in [driftcast::wire::JobEventKind::Failed, driftcast::wire::JobEventKind::Progress] {
+        let failed = kind == driftcast::wire::JobEventKind::Failed;
+        let event = driftcast::wire::JobEvent {
             kind,
             id: id.clone(),
-            status: if failed { driftcast::jobs::JobStatus::Failed } else { driftcast::jobs::JobStatus::Running },
-            progress: driftcast::jobs::JobProgress {
+            status: if failed { driftcast::wire::JobStatus::Failed } else { driftcast::wire::JobStatus::Running },
+            progress: driftcast::wire::JobProgress {
                 runs_done: 4096,
                 runs_total: 10_000,
                 sample_steps_per_s: 3.1e7,
                 eta_s: if failed { None } else { Some(0.2) },
                 duration_s: failed.then_some(1.3),
             },
-            partial: Some(driftcast::jobs::PartialMoments {
+            partial: Some(driftcast::wire::PartialMoments {
                 step: 107,
                 runs: 4096,
                 moments: driftcast::model::Moments {

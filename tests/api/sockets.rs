@@ -82,7 +82,7 @@ async fn silent_watchers_are_closed_as_idle() {
 }
 
 /// A stream message is read by its `type` in one pass when the tag comes first, and in two
-/// when it comes later (`src/stream/protocol.rs` `ClientSeed`): both read the same, and name
+/// when it comes later (`src/wire/stream.rs` `ClientSeed`): both read the same, and name
 /// the same field when it is wrong.
 #[tokio::test]
 async fn the_tag_may_come_anywhere_in_a_stream_message() {

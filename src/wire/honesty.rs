@@ -1,0 +1,110 @@
+//! The honesty requests: `POST /v1/calibrations` and `POST /v1/evaluations`.
+
+use serde::Deserialize;
+
+use crate::formats::json::TrajectoryInput;
+use crate::model::ModelKind;
+use crate::predict::NoiseSpec;
+
+/// How windows are cut (shared by calibrations and evaluations).
+#[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct WindowFields {
+    /// Time between window starts (s); default: each window's own length.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub stride_s: Option<f64>,
+    /// Skip windows whose reference sd at an end is above this (m).
+    #[serde(default = "default_max_reference_sd")]
+    #[schema(minimum = 0.0, example = 0.1)]
+    pub max_reference_sd_m: f64,
+    /// Skip windows whose path is shorter than this (m): the vehicle stands still.
+    #[serde(default = "default_min_distance")]
+    #[schema(minimum = 0.0, example = 1.0)]
+    pub min_distance_m: f64,
+    /// Step rate (Hz) for trajectories without timestamps (the pose formats).
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub rate_hz: Option<f64>,
+}
+
+impl Default for WindowFields {
+    fn default() -> Self {
+        Self {
+            stride_s: None,
+            max_reference_sd_m: default_max_reference_sd(),
+            min_distance_m: default_min_distance(),
+            rate_hz: None,
+        }
+    }
+}
+
+fn default_max_reference_sd() -> f64 {
+    0.1
+}
+
+fn default_min_distance() -> f64 {
+    1.0
+}
+
+/// The body of `POST /v1/calibrations`.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationRequest {
+    /// Trajectories with a reference track, in any trajectory form (KITTI OXTS carries GPS and
+    /// its `pos_accuracy`; the pose formats carry ground truth, and then a reference sd is fitted).
+    #[schema(min_items = 1)]
+    pub trajectories: Vec<TrajectoryInput>,
+    /// Terms to fit (default: `sigma_v`, `sigma_theta`, `sigma_beta`).
+    #[serde(default)]
+    pub fit: Option<Vec<String>>,
+    /// Window lengths (s) to fit on.
+    #[serde(default = "default_fit_lengths")]
+    #[schema(example = json!([5.0, 10.0, 30.0, 60.0]))]
+    pub window_lengths_s: Vec<f64>,
+    /// Fixed values of the terms not fitted, and the starting point of the fitted ones.
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// How windows are cut and which are kept.
+    #[serde(default)]
+    pub windows: WindowFields,
+    /// Estimate each trajectory's speed scale and yaw-rate bias from its reference first, fit
+    /// the noise on the corrected steps, and report them in `corrections` (docs/math.md §7.7).
+    #[serde(default)]
+    pub estimate_corrections: bool,
+}
+
+fn default_fit_lengths() -> Vec<f64> {
+    vec![5.0, 10.0, 30.0, 60.0]
+}
+
+/// The body of `POST /v1/evaluations`.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EvaluationRequest {
+    /// Trajectories with a reference track, in any trajectory form.
+    #[schema(min_items = 1)]
+    pub trajectories: Vec<TrajectoryInput>,
+    /// The noise to judge (e.g. a calibration's `noise`).
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Models to judge, each at most once.
+    #[serde(default = "super::job::all_models")]
+    #[schema(min_items = 1, max_items = 3)]
+    pub models: Vec<ModelKind>,
+    /// Window lengths (s).
+    #[serde(default = "default_lengths")]
+    #[schema(example = json!([10.0, 30.0, 60.0, 120.0]))]
+    pub window_lengths_s: Vec<f64>,
+    /// sd of each reference coordinate (m) for trajectories whose format gives none (poses).
+    #[serde(default)]
+    #[schema(minimum = 0.0)]
+    pub reference_sd_m: f64,
+    /// How windows are cut and which are kept.
+    #[serde(default)]
+    pub windows: WindowFields,
+}
+
+fn default_lengths() -> Vec<f64> {
+    vec![10.0, 30.0, 60.0, 120.0]
+}
