@@ -26,7 +26,7 @@ use tokio::sync::{mpsc, watch};
 pub use callback::CallbackPolicy;
 pub use postgres::PgStore;
 pub use request::{JobLimits, JobSpec};
-pub use store::{JobRecord, JobStore, SqliteStore};
+pub use store::{JobRecord, JobStore, NewJob, SqliteStore};
 
 use crate::wire::job::{JobEvent, JobProgress, JobStatus, PartialMoments};
 
@@ -379,6 +379,20 @@ impl JobManager {
         self.queue.max_capacity() - self.queue.capacity()
     }
 
+    /// Store `spec` as the new queued job `id`, with the room it will still need.
+    fn store_spec(&self, id: &str, spec: &JobSpec) -> Result<JobRecord, JobError> {
+        let json = serde_json::to_string(spec)
+            .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
+        self.store.insert(NewJob {
+            id,
+            request: &json,
+            seed: spec.seed,
+            runs_total: spec.runs,
+            steps: spec.steps() as u64,
+            reserve_bytes: spec.storage_needed(),
+        })
+    }
+
     /// Store and enqueue a validated job (call it off the async runtime: it writes the store).
     /// The queue gets the id only; the worker reads the spec back from the store.
     pub fn submit(&self, id: &str, spec: JobSpec) -> Result<JobRecord, JobError> {
@@ -394,9 +408,7 @@ impl JobManager {
             if waiting >= self.queue_capacity {
                 return Err(JobError::QueueFull(waiting));
             }
-            let json = serde_json::to_string(&spec)
-                .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
-            return self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64, spec.storage_needed());
+            return self.store_spec(id, &spec);
         }
         let Ok(slot) = self.queue.try_reserve() else {
             return Err(JobError::QueueFull(self.queued()));
@@ -406,9 +418,7 @@ impl JobManager {
         if waiting > self.queue_capacity {
             return Err(JobError::QueueFull(waiting - 1));
         }
-        let json = serde_json::to_string(&spec)
-            .map_err(|e| JobError::Sqlite(rusqlite::Error::ToSqlConversionFailure(e.into())))?;
-        let record = self.store.insert(id, &json, spec.seed, spec.runs, spec.steps() as u64, spec.storage_needed())?;
+        let record = self.store_spec(id, &spec)?;
         let live = self.register(&record, 0);
         drop(spec);
         slot.send(Queued { live, id: id.to_owned() });

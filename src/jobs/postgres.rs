@@ -18,7 +18,7 @@ use deadpool_postgres::{Manager, ManagerConfig, Object, Pool, RecyclingMethod};
 use tokio::runtime::Handle;
 use tokio_postgres::{NoTls, Row};
 
-use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStore};
+use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStore, NewJob};
 use super::JobError;
 use crate::wire::job::JobStatus;
 
@@ -523,17 +523,10 @@ async fn migrate(client: &mut Object) -> Result<(), JobError> {
 }
 
 impl JobStore for PgStore {
-    /// `_reserve_bytes` is not checked: the server cannot see the database's disk; a write
+    /// `job.reserve_bytes` is not checked: the server cannot see the database's disk; a write
     /// that finds it full fails with `disk_full`, answered with 507.
-    fn insert(
-        &self,
-        id: &str,
-        request: &str,
-        seed: u64,
-        runs_total: u64,
-        steps: u64,
-        _reserve_bytes: u64,
-    ) -> Result<JobRecord, JobError> {
+    fn insert(&self, job: NewJob<'_>) -> Result<JobRecord, JobError> {
+        let NewJob { id, request, seed, runs_total, steps, reserve_bytes: _ } = job;
         let now = now_ms();
         let packed = pack_request(request)?;
         let blocks = runs_total.div_ceil(crate::sim::BLOCK_RUNS as u64);
@@ -550,7 +543,7 @@ impl JobStore for PgStore {
             Ok(row.get::<_, i64>(0))
         })();
         let seq = self.noted(result)?;
-        Ok(JobRecord::inserted(id, seq, now, request, seed, runs_total, steps))
+        Ok(JobRecord::inserted(&job, seq, now))
     }
 
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {

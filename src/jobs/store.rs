@@ -39,21 +39,35 @@ pub struct JobRecord {
     pub error: Option<String>,
 }
 
+/// A job to store: what its row is made of at submission.
+#[derive(Debug, Clone, Copy)]
+pub struct NewJob<'a> {
+    pub id: &'a str,
+    /// The spec as JSON (stored compressed).
+    pub request: &'a str,
+    pub seed: u64,
+    pub runs_total: u64,
+    pub steps: u64,
+    /// What the job will still write (its checkpoints and result:
+    /// [`JobSpec::storage_needed`](super::JobSpec::storage_needed)).
+    pub reserve_bytes: u64,
+}
+
 impl JobRecord {
     /// The row a store has just inserted: queued, nothing run yet (built, not read back).
-    pub fn inserted(id: &str, seq: i64, now_ms: i64, request: &str, seed: u64, runs_total: u64, steps: u64) -> Self {
+    pub fn inserted(job: &NewJob<'_>, seq: i64, now_ms: i64) -> Self {
         Self {
-            id: id.to_owned(),
+            id: job.id.to_owned(),
             seq,
             created_at_ms: now_ms,
             started_at_ms: None,
             updated_at_ms: now_ms,
             status: JobStatus::Queued,
-            request: request.to_owned(),
-            seed,
-            runs_total,
+            request: job.request.to_owned(),
+            seed: job.seed,
+            runs_total: job.runs_total,
             runs_done: 0,
-            steps,
+            steps: job.steps,
             checkpoint: None,
             result: None,
             error: None,
@@ -107,20 +121,11 @@ const DAMAGED_TODO: &str = "The server will not start on it, so that no job is l
 /// What the job manager and the API need of a store, whichever backend. Every call blocks:
 /// callers on the async runtime go through `spawn_blocking`.
 pub trait JobStore: Send + Sync {
-    /// Store a new `queued` job that will still write about `reserve_bytes` (its checkpoints
-    /// and result: [`JobSpec::storage_needed`](super::JobSpec::storage_needed)). The SQLite
+    /// Store a new `queued` job that will still write about `job.reserve_bytes`. The SQLite
     /// store refuses it ([`JobError::NoRoom`]) when its file system, less what the accepted
     /// unfinished jobs have reserved, cannot hold that; PostgreSQL's disk is not visible from
     /// here, so it reserves nothing.
-    fn insert(
-        &self,
-        id: &str,
-        request: &str,
-        seed: u64,
-        runs_total: u64,
-        steps: u64,
-        reserve_bytes: u64,
-    ) -> Result<JobRecord, JobError>;
+    fn insert(&self, job: NewJob<'_>) -> Result<JobRecord, JobError>;
     fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError>;
     /// Newest first, summary columns only; `before` is the previous page's last `seq`.
     fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError>;
@@ -146,57 +151,6 @@ pub trait JobStore: Send + Sync {
     fn health(&self) -> Result<(), String>;
     /// The store's size in bytes.
     fn size_bytes(&self) -> Result<u64, JobError>;
-}
-
-impl JobStore for SqliteStore {
-    fn insert(
-        &self,
-        id: &str,
-        request: &str,
-        seed: u64,
-        runs_total: u64,
-        steps: u64,
-        reserve_bytes: u64,
-    ) -> Result<JobRecord, JobError> {
-        SqliteStore::insert(self, id, request, seed, runs_total, steps, reserve_bytes)
-    }
-    fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
-        SqliteStore::get(self, id)
-    }
-    fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
-        SqliteStore::list(self, limit, before)
-    }
-    fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
-        SqliteStore::unfinished(self)
-    }
-    fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
-        SqliteStore::set_status(self, id, status)
-    }
-    fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
-        SqliteStore::checkpoint(self, id, runs_done, checkpoint)
-    }
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        runs_done: u64,
-        result: Option<&str>,
-        error: Option<&str>,
-    ) -> Result<(), JobError> {
-        SqliteStore::finish(self, id, status, runs_done, result, error)
-    }
-    fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
-        SqliteStore::delete_finished(self, id)
-    }
-    fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError> {
-        SqliteStore::delete_finished_before(self, cutoff_ms)
-    }
-    fn health(&self) -> Result<(), String> {
-        SqliteStore::health(self)
-    }
-    fn size_bytes(&self) -> Result<u64, JobError> {
-        SqliteStore::size_bytes(self)
-    }
 }
 
 /// The embedded SQLite backend (the default).
@@ -428,37 +382,34 @@ impl SqliteStore {
         Ok(Some(free_pages * page + disk.min(page_limit.saturating_mul(page))))
     }
 
-    /// The store's size in bytes (pages in use × page size).
-    pub fn size_bytes(&self) -> Result<u64, JobError> {
-        let conn = self.conn();
-        let pages: i64 = conn.query_row("PRAGMA page_count", [], |r| r.get(0))?;
-        let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
-        Ok((pages * page) as u64)
-    }
-
     fn conn(&self) -> std::sync::MutexGuard<'_, Connection> {
         // A panic while holding the lock cannot leave SQLite inconsistent (it has its own
         // transactions), so a poisoned lock is still usable.
         self.conn.lock().unwrap_or_else(|p| p.into_inner())
     }
 
+    /// Whether the store can be written (the readiness probe).
+    pub fn is_writable(&self) -> bool {
+        self.health().is_ok()
+    }
+
+    /// `PRAGMA integrity_check` == "ok".
+    pub fn integrity_ok(&self) -> Result<bool, JobError> {
+        let s: String = self.conn().query_row("PRAGMA integrity_check", [], |r| r.get(0))?;
+        Ok(s == "ok")
+    }
+}
+
+impl JobStore for SqliteStore {
     /// Store a new job, refused with [`JobError::NoRoom`] when the store cannot hold its
     /// request (twice: file and write-ahead log) and the `reserve_bytes` it will still write,
     /// beside what the accepted unfinished jobs have reserved. Checked and written under the
     /// connection's lock, so concurrent submissions cannot all pass on the same room.
-    pub fn insert(
-        &self,
-        id: &str,
-        request: &str,
-        seed: u64,
-        runs_total: u64,
-        steps: u64,
-        reserve_bytes: u64,
-    ) -> Result<JobRecord, JobError> {
+    fn insert(&self, job: NewJob<'_>) -> Result<JobRecord, JobError> {
         let now = now_ms();
-        let packed = pack_request(request)?;
+        let packed = pack_request(job.request)?;
         let conn = self.conn();
-        let needed = reserve_bytes + 2 * packed.len() as u64;
+        let needed = job.reserve_bytes + 2 * packed.len() as u64;
         if let Err(no_room) = self.has_room(&conn, needed) {
             // Readiness, as after a write refused for want of space, stays 503 until a job of
             // this size would fit.
@@ -469,20 +420,28 @@ impl SqliteStore {
         self.noted_sized(conn.execute(
             "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps, reserved_bytes)
              VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6, ?7)",
-            params![id, now, packed, seed as i64, runs_total as i64, steps as i64, reserve_bytes.min(i64::MAX as u64) as i64],
+            params![
+                job.id,
+                now,
+                packed,
+                job.seed as i64,
+                job.runs_total as i64,
+                job.steps as i64,
+                job.reserve_bytes.min(i64::MAX as u64) as i64
+            ],
         ), needed as usize)?;
         // The row as written (`seq` is the rowid), not read back.
-        Ok(JobRecord::inserted(id, conn.last_insert_rowid(), now, request, seed, runs_total, steps))
+        Ok(JobRecord::inserted(&job, conn.last_insert_rowid(), now))
     }
 
-    pub fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
+    fn get(&self, id: &str) -> Result<Option<JobRecord>, JobError> {
         Ok(self.conn().query_row(&format!("SELECT {COLUMNS} FROM jobs WHERE id = ?1"), [id], from_row).optional()?)
     }
 
     /// Newest first; `before` is the `seq` cursor of the previous page's last job. Summary
     /// columns only: `request`, `checkpoint` and `result` (megabytes for a long trajectory)
     /// come back empty, so a listing reads a few hundred bytes per job.
-    pub fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
+    fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
         let conn = self.conn();
         let mut stmt =
             conn.prepare(&format!("SELECT {SUMMARY_COLUMNS} FROM jobs WHERE seq < ?1 ORDER BY seq DESC LIMIT ?2"))?;
@@ -491,7 +450,7 @@ impl SqliteStore {
     }
 
     /// Jobs to pick up again after a restart, oldest first.
-    pub fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
+    fn unfinished(&self) -> Result<Vec<JobRecord>, JobError> {
         let conn = self.conn();
         let mut stmt = conn
             .prepare(&format!("SELECT {COLUMNS} FROM jobs WHERE status IN ('queued', 'running') ORDER BY seq ASC"))?;
@@ -499,7 +458,7 @@ impl SqliteStore {
         Ok(rows.collect::<Result<_, _>>()?)
     }
 
-    pub fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
+    fn set_status(&self, id: &str, status: JobStatus) -> Result<(), JobError> {
         let result = self.conn().execute(
             "UPDATE jobs SET status = ?2, updated_at_ms = ?3,
                  started_at_ms = CASE WHEN ?2 = 'running' THEN COALESCE(started_at_ms, ?3) ELSE started_at_ms END
@@ -511,7 +470,7 @@ impl SqliteStore {
     }
 
     /// Record merged progress; the checkpoint and the count change together, in one statement.
-    pub fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
+    fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
         let result = self.conn().execute(
             "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, updated_at_ms = ?4 WHERE id = ?1",
             params![id, runs_done as i64, checkpoint, now_ms()],
@@ -521,7 +480,7 @@ impl SqliteStore {
     }
 
     /// The end of a job: its final status with the result or the error.
-    pub fn finish(
+    fn finish(
         &self,
         id: &str,
         status: JobStatus,
@@ -538,7 +497,7 @@ impl SqliteStore {
     }
 
     /// Remove an ended job; `Ok(false)` if there is no such ended job.
-    pub fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
+    fn delete_finished(&self, id: &str) -> Result<bool, JobError> {
         let result = self
             .conn()
             .execute("DELETE FROM jobs WHERE id = ?1 AND status IN ('succeeded', 'failed', 'cancelled')", [id]);
@@ -546,7 +505,7 @@ impl SqliteStore {
     }
 
     /// Remove the jobs that ended before `cutoff_ms`; returns how many.
-    pub fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError> {
+    fn delete_finished_before(&self, cutoff_ms: i64) -> Result<usize, JobError> {
         let result = self.conn().execute(
             "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND updated_at_ms < ?1",
             [cutoff_ms],
@@ -554,15 +513,10 @@ impl SqliteStore {
         self.noted(result)
     }
 
-    /// Whether the store can be written (the readiness probe).
-    pub fn is_writable(&self) -> bool {
-        self.health().is_ok()
-    }
-
     /// The readiness probe: the store must pass a committed write of a job-sized page run
     /// (so a full disk or page limit shows) and answer a read of its table; after a refusal
     /// for want of room, the refused size must also fit beside the reservations.
-    pub fn health(&self) -> Result<(), String> {
+    fn health(&self) -> Result<(), String> {
         // After a refusal for want of space the probe is as large as the refused write, so
         // readiness comes back only when that job would fit.
         let bytes = {
@@ -590,16 +544,23 @@ impl SqliteStore {
         }
     }
 
-    /// `PRAGMA integrity_check` == "ok".
-    pub fn integrity_ok(&self) -> Result<bool, JobError> {
-        let s: String = self.conn().query_row("PRAGMA integrity_check", [], |r| r.get(0))?;
-        Ok(s == "ok")
+    /// The store's size in bytes (pages in use × page size).
+    fn size_bytes(&self) -> Result<u64, JobError> {
+        let conn = self.conn();
+        let pages: i64 = conn.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+        let page: i64 = conn.query_row("PRAGMA page_size", [], |r| r.get(0))?;
+        Ok((pages * page) as u64)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A new job of 10 runs over 5 steps, seed 1, reserving nothing.
+    fn job<'a>(id: &'a str, request: &'a str) -> NewJob<'a> {
+        NewJob { id, request, seed: 1, runs_total: 10, steps: 5, reserve_bytes: 0 }
+    }
 
     /// A store file of schema `version`: today's schema without the column `without` (its SQL
     /// as in [`SCHEMA`]), holding one job `old` in `status` with `request`.
@@ -628,7 +589,7 @@ mod tests {
         let old = store.get("old").unwrap().unwrap();
         assert_eq!(old.started_at_ms, None);
         assert_eq!(old.progress_at_rest().duration_s, None);
-        store.insert("new", "{}", 1, 10, 5, 0).unwrap();
+        store.insert(job("new", "{}")).unwrap();
         store.set_status("new", JobStatus::Running).unwrap();
         let started = store.get("new").unwrap().unwrap().started_at_ms.expect("a start time");
         // A second `running` (a resume after a restart) keeps the first start.
@@ -653,7 +614,7 @@ mod tests {
         assert_eq!(store.unfinished().unwrap()[0].request, old_request);
         let values: Vec<String> = (0..50_000).map(|i| (1.0 + 1e-3 * f64::from(i).sin()).to_string()).collect();
         let new_request = format!(r#"{{"v":[{}],"beta":[{}]}}"#, values.join(","), vec!["0.0"; 50_000].join(","));
-        store.insert("new", &new_request, 1, 10, 50_000, 0).unwrap();
+        store.insert(NewJob { steps: 50_000, ..job("new", &new_request) }).unwrap();
         assert_eq!(store.get("new").unwrap().unwrap().request, new_request);
         let (text, packed): (i64, i64) = store
             .conn()
@@ -675,7 +636,7 @@ mod tests {
         old_store(dir.path(), ",\n    reserved_bytes INTEGER NOT NULL DEFAULT 0", 3, "running", "{}", 5);
         let store = SqliteStore::open(dir.path()).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
-        store.insert("new", "{}", 1, 10, 5, 5_000).unwrap();
+        store.insert(NewJob { reserve_bytes: 5_000, ..job("new", "{}") }).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (5_000, 1));
         store.checkpoint("new", 5, &"7".repeat(1_000)).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (4_000, 1));
@@ -690,8 +651,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         {
             let store = SqliteStore::open(dir.path()).unwrap();
-            store.insert("a", "{}", u64::MAX, 100, 10, 0).unwrap();
-            store.insert("b", "{}", 7, 100, 10, 0).unwrap();
+            store.insert(NewJob { seed: u64::MAX, runs_total: 100, steps: 10, ..job("a", "{}") }).unwrap();
+            store.insert(NewJob { seed: 7, runs_total: 100, steps: 10, ..job("b", "{}") }).unwrap();
             store.checkpoint("a", 50, "{\"x\":1}").unwrap();
             store.finish("b", JobStatus::Succeeded, 100, Some("{}"), None).unwrap();
         }
