@@ -537,10 +537,7 @@ impl VehicleView {
             connected,
             moments: VehicleMoments {
                 model,
-                mean_x: m.mean_x,
-                mean_y: m.mean_y,
-                var_x: m.var_x,
-                var_y: m.var_y,
+                moments: m,
                 semi_major: m.ellipse(confidence).semi_major,
                 confidence,
                 localization: LocalizationMoments::new(&m, s.nominal().heading, s.config().localization()),

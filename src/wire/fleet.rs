@@ -3,7 +3,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::honesty::CoverageSummary;
-use crate::model::ModelKind;
+use crate::model::{ModelKind, Moments};
 use crate::predict::LocalizationMoments;
 
 /// One vehicle as the fleet view shows it.
@@ -29,10 +29,8 @@ pub struct VehicleView {
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct VehicleMoments {
     pub model: ModelKind,
-    pub mean_x: f64,
-    pub mean_y: f64,
-    pub var_x: f64,
-    pub var_y: f64,
+    #[serde(flatten)]
+    pub moments: Moments,
     /// Semi-major axis (m) of the error ellipse at `confidence`.
     pub semi_major: f64,
     pub confidence: f64,
