@@ -1,6 +1,7 @@
-//! `POST /v1/calibrations` and the shared request vocabulary of `POST /v1/evaluations`:
-//! trajectories with a reference track in, fitted noise (or the honesty report) out. The
-//! mathematics is in `crate::honesty`; this file only reads the request and maps errors.
+//! `POST /v1/calibrations`, and what `POST /v1/evaluations` shares with it: trajectories with a
+//! reference track in, fitted noise (or the honesty report) out. The requests and answers are in
+//! `crate::wire::honesty`, the mathematics in `crate::honesty`; this file reads the drives and
+//! maps errors.
 
 use axum::extract::State;
 use axum::http::header;
@@ -14,7 +15,7 @@ use super::AppState;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{ReadOptions, ReadReport};
 use crate::honesty::{self, Drive, HonestyError, WindowOptions};
-use crate::predict::NoiseSpec;
+use crate::wire::honesty::{HonestySettings, WithSettings};
 use crate::wire::{CalibrationRequest, Problem, WindowFields};
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -57,61 +58,6 @@ pub fn read_drives(
         .map(|pairs| pairs.into_iter().unzip())
 }
 
-/// A calibration's or evaluation's answer with the settings it was computed with, every
-/// default filled in, as predictions and jobs echo theirs.
-#[derive(Debug, serde::Serialize)]
-pub struct WithSettings<R> {
-    #[serde(flatten)]
-    pub report: R,
-    pub settings: HonestySettings,
-}
-
-/// The resolved settings of a calibration or an evaluation.
-#[derive(Debug, serde::Serialize)]
-pub struct HonestySettings {
-    /// The noise judged (evaluations), or the fixed terms and the fit's starting point
-    /// (calibrations).
-    pub noise: NoiseSpec,
-    /// The models judged (evaluations only).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub models: Option<Vec<crate::model::ModelKind>>,
-    /// The terms fitted (calibrations only).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub fit: Option<Vec<String>>,
-    /// Whether per-trajectory corrections were estimated first (calibrations only).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub estimate_corrections: Option<bool>,
-    pub window_lengths_s: Vec<f64>,
-    /// Time between window starts (s); null: each window's own length.
-    pub stride_s: Option<f64>,
-    pub max_reference_sd_m: f64,
-    pub min_distance_m: f64,
-    /// sd of each reference coordinate assumed where the format gives none (evaluations).
-    pub reference_sd_m: f64,
-    /// Step rate for trajectories without timestamps; null when none was needed or given.
-    pub rate_hz: Option<f64>,
-    /// What reading each trajectory did, in order: format, plane, dropped or merged records.
-    pub sources: Vec<ReadReport>,
-}
-
-impl HonestySettings {
-    pub fn new(noise: NoiseSpec, windows: &WindowOptions, rate_hz: Option<f64>, sources: Vec<ReadReport>) -> Self {
-        Self {
-            noise,
-            models: None,
-            fit: None,
-            estimate_corrections: None,
-            window_lengths_s: windows.lengths_s.clone(),
-            stride_s: windows.stride_s,
-            max_reference_sd_m: windows.max_reference_sd_m,
-            min_distance_m: windows.min_distance_m,
-            reference_sd_m: windows.reference_sd_m,
-            rate_hz,
-            sources,
-        }
-    }
-}
-
 impl WindowFields {
     pub fn options(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> WindowOptions {
         WindowOptions {
@@ -147,7 +93,7 @@ impl WindowFields {
             (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
-    params(super::bag::BagParams),
+    params(crate::wire::BagParams),
     responses(
         (status = 200, description = "The fitted noise, with intervals, and `settings`: the terms fitted, the fixed terms and starting point, the window options and what reading each trajectory did, defaults filled in", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),

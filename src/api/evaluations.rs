@@ -7,10 +7,11 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
-use super::calibrations::{field_error, read_drives, HonestySettings, WithSettings};
+use super::calibrations::{field_error, read_drives};
 use super::error::ApiError;
 use super::AppState;
 use crate::predict::validate_models;
+use crate::wire::honesty::{HonestySettings, WithSettings};
 use crate::wire::{EvaluationRequest, Problem};
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -38,7 +39,7 @@ pub fn router() -> OpenApiRouter<AppState> {
             (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
-    params(super::bag::BagParams),
+    params(crate::wire::BagParams),
     responses(
         (status = 200, description = "The honesty report, and `settings`: the noise and models judged, the window options and what reading each trajectory did, defaults filled in", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),

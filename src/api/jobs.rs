@@ -7,7 +7,6 @@ use axum::extract::{Path, Query, State};
 use axum::http::{header, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::Json;
-use serde::Deserialize;
 use serde_json::value::RawValue;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -18,7 +17,7 @@ use super::extract::WsUpgrade;
 use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::jobs::{JobLimits, JobRecord};
-use crate::wire::job::{JobEvent, JobEventKind, JobLinks, JobList, JobRequest, JobStatus, JobView};
+use crate::wire::job::{JobEvent, JobEventKind, JobLinks, JobList, JobRequest, JobStatus, JobView, ListParams};
 use crate::wire::Problem;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -27,17 +26,6 @@ pub fn router() -> OpenApiRouter<AppState> {
         .routes(routes!(get_job, delete_job))
         .routes(routes!(cancel_job))
         .routes(routes!(job_events))
-}
-
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct ListParams {
-    /// Jobs per page (1–100, default 20).
-    #[param(minimum = 1, maximum = 100)]
-    pub limit: Option<usize>,
-    /// Cursor from the previous page's `next_before`.
-    pub before: Option<i64>,
 }
 
 /// A job's URL: the API names jobs, the jobs layer is given this to name results.
@@ -114,7 +102,7 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
             (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
-    params(super::bag::BagParams),
+    params(crate::wire::BagParams),
     responses(
         (status = 202, description = "Accepted; see Location", body = JobView,
             headers(("Location" = String, description = "The job's URL")),

@@ -42,7 +42,7 @@ pub fn router() -> OpenApiRouter<AppState> {
             (crate::wire::BagUpload = "multipart/form-data"),
         )
     ),
-    params(super::bag::BagParams),
+    params(crate::wire::BagParams),
     responses(
         (status = 200, description = "Moments per reported step, as JSON (the default) or, when `Accept` prefers \
             `text/csv`, as CSV: one row per reported step, the units in the header's names (`step`, `t_s` when the \

@@ -14,7 +14,6 @@ use axum::extract::rejection::QueryRejection;
 use axum::extract::ws::{CloseFrame, Utf8Bytes};
 use axum::extract::{Query, State};
 use axum::response::Response;
-use serde::Deserialize;
 use tokio::sync::{oneshot, watch};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
@@ -29,6 +28,7 @@ use crate::stream::shared::{SharedClaim, SharedSessions};
 use crate::stream::{SessionConfig, SessionRegistry};
 use crate::wire::stream::{
     CheckpointedMessage, ClientMessage, ClientSeed, ErrorMessage, Parsed, ServerMessage, StartMessage, StartedMessage,
+    StreamParams,
 };
 use crate::wire::Problem;
 
@@ -145,17 +145,6 @@ async fn open_stream(
         routed_as: params.vehicle_id,
     };
     Ok(super::ws::upgrade(ws, &state.sockets, &config, config.stream_max_message_bytes, connection))
-}
-
-/// The query of `GET /v1/stream`.
-#[derive(Debug, Deserialize, utoipa::IntoParams)]
-#[into_params(parameter_in = Query)]
-#[serde(deny_unknown_fields)]
-pub struct StreamParams {
-    /// The vehicle this connection will start, for a gateway that routes each vehicle to one
-    /// replica by it (deploy/nginx.conf hashes on it). When given, the `start` message's
-    /// `vehicle_id` must equal it.
-    pub vehicle_id: Option<String>,
 }
 
 fn close_frame(code: u16, reason: &str) -> CloseFrame {

@@ -1,8 +1,11 @@
-//! The honesty requests: `POST /v1/calibrations` and `POST /v1/evaluations`.
+//! The honesty routes' requests, `POST /v1/calibrations` and `POST /v1/evaluations`, and the
+//! resolved settings their answers echo.
 
 use serde::Deserialize;
 
 use crate::formats::json::TrajectoryInput;
+use crate::formats::ReadReport;
+use crate::honesty::WindowOptions;
 use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
 
@@ -107,4 +110,59 @@ pub struct EvaluationRequest {
 
 fn default_lengths() -> Vec<f64> {
     vec![10.0, 30.0, 60.0, 120.0]
+}
+
+/// A calibration's or evaluation's answer with the settings it was computed with, every
+/// default filled in, as predictions and jobs echo theirs.
+#[derive(Debug, serde::Serialize)]
+pub struct WithSettings<R> {
+    #[serde(flatten)]
+    pub report: R,
+    pub settings: HonestySettings,
+}
+
+/// The resolved settings of a calibration or an evaluation.
+#[derive(Debug, serde::Serialize)]
+pub struct HonestySettings {
+    /// The noise judged (evaluations), or the fixed terms and the fit's starting point
+    /// (calibrations).
+    pub noise: NoiseSpec,
+    /// The models judged (evaluations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub models: Option<Vec<crate::model::ModelKind>>,
+    /// The terms fitted (calibrations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fit: Option<Vec<String>>,
+    /// Whether per-trajectory corrections were estimated first (calibrations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub estimate_corrections: Option<bool>,
+    pub window_lengths_s: Vec<f64>,
+    /// Time between window starts (s); null: each window's own length.
+    pub stride_s: Option<f64>,
+    pub max_reference_sd_m: f64,
+    pub min_distance_m: f64,
+    /// sd of each reference coordinate assumed where the format gives none (evaluations).
+    pub reference_sd_m: f64,
+    /// Step rate for trajectories without timestamps; null when none was needed or given.
+    pub rate_hz: Option<f64>,
+    /// What reading each trajectory did, in order: format, plane, dropped or merged records.
+    pub sources: Vec<ReadReport>,
+}
+
+impl HonestySettings {
+    pub fn new(noise: NoiseSpec, windows: &WindowOptions, rate_hz: Option<f64>, sources: Vec<ReadReport>) -> Self {
+        Self {
+            noise,
+            models: None,
+            fit: None,
+            estimate_corrections: None,
+            window_lengths_s: windows.lengths_s.clone(),
+            stride_s: windows.stride_s,
+            max_reference_sd_m: windows.max_reference_sd_m,
+            min_distance_m: windows.min_distance_m,
+            reference_sd_m: windows.reference_sd_m,
+            rate_hz,
+            sources,
+        }
+    }
 }

@@ -242,3 +242,14 @@ pub struct JobList {
     /// Pass as `before` for the next page; null on the last page.
     pub next_before: Option<i64>,
 }
+
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct ListParams {
+    /// Jobs per page (1–100, default 20).
+    #[param(minimum = 1, maximum = 100)]
+    pub limit: Option<usize>,
+    /// Cursor from the previous page's `next_before`.
+    pub before: Option<i64>,
+}

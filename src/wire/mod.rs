@@ -33,7 +33,7 @@ pub mod stream;
 pub use fleet::{FleetEvent, VehicleList, VehicleView};
 pub use honesty::{CalibrationRequest, EvaluationRequest, WindowFields};
 pub use job::{JobEvent, JobEventKind, JobList, JobProgress, JobRequest, JobStatus, JobView, PartialMoments};
-pub use prediction::{BagTopic, BagTopics, BagUpload, PredictionRequest};
+pub use prediction::{BagParams, BagTopic, BagTopics, BagUpload, PredictionRequest};
 pub use problem::{Problem, ProblemField};
 pub use stream::{ClientMessage, ServerMessage};
 

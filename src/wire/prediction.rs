@@ -132,3 +132,30 @@ pub struct BagUpload {
     #[schema(value_type = Option<Object>)]
     options: Option<Value>,
 }
+
+/// The query parameters of a bag request (documented in the OpenAPI document). Each route
+/// takes those of its JSON request's fields; these are the bag's own and the common ones.
+#[derive(Debug, Default, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)] // The fields document the parameters; they are parsed by `query_to_json`.
+pub struct BagParams {
+    /// Topic with the odometry (`nav_msgs/msg/Odometry`, `geometry_msgs/msg/TwistWithCovarianceStamped`
+    /// or a pose type); optional when the bag has one such topic.
+    odometry_topic: Option<String>,
+    /// Topic with the reference (`sensor_msgs/msg/NavSatFix` or a pose type); optional.
+    reference_topic: Option<String>,
+    /// `sensor_msgs/msg/Imu` topic whose yaw rate gives the heading increments.
+    imu_topic: Option<String>,
+    /// Per-step sds from the message covariances.
+    noise_from_bag: Option<bool>,
+    /// `noise.sigma_v` (and likewise every field of `noise`, `windows` and `localization`).
+    sigma_v: Option<f64>,
+    sigma_theta: Option<f64>,
+    sigma_beta: Option<f64>,
+    /// `gaussian`, `uniform` or `laplace`.
+    distribution: Option<String>,
+    /// Comma-separated: `exact,paper,linearized`.
+    models: Option<String>,
+    every: Option<usize>,
+    confidence: Option<f64>,
+}

@@ -525,3 +525,14 @@ impl ServerMessage {
             })
     }
 }
+
+/// The query of `GET /v1/stream`.
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[serde(deny_unknown_fields)]
+pub struct StreamParams {
+    /// The vehicle this connection will start, for a gateway that routes each vehicle to one
+    /// replica by it (deploy/nginx.conf hashes on it). When given, the `start` message's
+    /// `vehicle_id` must equal it.
+    pub vehicle_id: Option<String>,
+}
