@@ -17,7 +17,7 @@ use super::extract::WsUpgrade;
 use super::ws::{close_code, End, Flow, Handler, Outbox};
 use super::AppState;
 use crate::jobs::{JobLimits, JobRecord};
-use crate::wire::job::{JobEvent, JobEventKind, JobLinks, JobList, JobRequest, JobStatus, JobView, ListParams};
+use crate::wire::job::{JobEvent, JobEventKind, JobLinks, JobList, JobRequest, JobView, ListParams};
 use crate::wire::Problem;
 
 pub fn router() -> OpenApiRouter<AppState> {
@@ -31,18 +31,6 @@ pub fn router() -> OpenApiRouter<AppState> {
 /// A job's URL: the API names jobs, the jobs layer is given this to name results.
 pub fn job_url(id: &str) -> String {
     format!("/v1/jobs/{id}")
-}
-
-impl JobEvent {
-    /// The event a stored record stands for (for watchers of jobs not live in this process).
-    pub fn from_record(record: &JobRecord) -> Self {
-        let event = Self::at_rest(&record.id, record.status, record.runs_done, record.runs_total, record.error.clone());
-        Self {
-            result_url: (record.status == JobStatus::Succeeded).then(|| job_url(&record.id)),
-            progress: record.progress_at_rest(),
-            ..event
-        }
-    }
 }
 
 /// How much of a job a view shows.
@@ -320,7 +308,7 @@ impl Handler for JobWatcher {
     async fn open(&mut self, out: &mut Outbox) -> Flow {
         let Some(mut rx) = self.jobs.watch(&self.record) else {
             // Not live here: it has ended (or is about to be picked up after a restart).
-            out.send_json(&JobEvent::from_record(&self.record)).await?;
+            out.send_json(&self.record.event(job_url)).await?;
             return Err(job_ended());
         };
         let mut first = rx.borrow_and_update().clone();
@@ -355,7 +343,7 @@ impl Handler for JobWatcher {
             // The job left this process (ended): report what the store says.
             let (store, id) = (self.jobs.store.clone(), self.record.id.clone());
             if let Ok(Ok(Some(r))) = tokio::task::spawn_blocking(move || store.get(&id)).await {
-                out.send_json(&JobEvent::from_record(&r)).await?;
+                out.send_json(&r.event(job_url)).await?;
             }
             return Err(job_ended());
         }

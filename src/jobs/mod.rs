@@ -26,7 +26,7 @@ use tokio::sync::{mpsc, watch};
 pub use callback::CallbackPolicy;
 pub use postgres::PgStore;
 pub use request::{JobLimits, JobSpec};
-pub use store::{JobRecord, JobStore, NewJob, SqliteStore};
+pub use store::{JobEnd, JobRecord, JobStore, NewJob, SqliteStore};
 
 use crate::wire::job::{JobEvent, JobProgress, JobStatus, PartialMoments};
 
@@ -145,14 +145,8 @@ impl LiveJob {
     }
 
     /// The event of the job's end now, with its duration and mean speed.
-    fn final_event(
-        &self,
-        status: JobStatus,
-        runs_done: u64,
-        error: Option<String>,
-        result_url: Option<String>,
-        partial: Option<PartialMoments>,
-    ) -> JobEvent {
+    fn final_event(&self, end: JobEnd<'_>, result_url: Option<String>, partial: Option<PartialMoments>) -> JobEvent {
+        let (status, runs_done, error) = (end.status(), end.runs_done(), end.error().map(str::to_owned));
         let (id, runs_total) = {
             let now = self.events.borrow();
             (now.id.clone(), now.progress.runs_total)
@@ -167,17 +161,10 @@ impl LiveJob {
     }
 
     /// The job has ended (and the store says so): publish its final event.
-    fn end(
-        &self,
-        status: JobStatus,
-        runs_done: u64,
-        error: Option<String>,
-        result_url: Option<String>,
-        partial: Option<PartialMoments>,
-    ) -> JobEvent {
+    fn end(&self, end: JobEnd<'_>, result_url: Option<String>, partial: Option<PartialMoments>) -> JobEvent {
         let mut guard = self.status();
-        *guard = status;
-        let event = self.final_event(status, runs_done, error, result_url, partial);
+        *guard = end.status();
+        let event = self.final_event(end, result_url, partial);
         self.events.send_replace(event.clone());
         event
     }
@@ -311,8 +298,9 @@ impl JobManager {
             Err(e) => {
                 tracing::error!(job = %id, error = %e, "job worker panicked");
                 let (store, key) = (self.store.clone(), id.clone());
-                let _ = blocking(move || store.finish(&key, JobStatus::Failed, 0, None, Some("internal error"))).await;
-                (Some(live.end(JobStatus::Failed, 0, Some("internal error".into()), None, None)), None)
+                let end = JobEnd::Failed { error: "internal error" };
+                let _ = blocking(move || store.finish(&key, end)).await;
+                (Some(live.end(end, None, None)), None)
             }
         };
         // None: halted by shutdown, it stays live until the process exits.
@@ -439,9 +427,10 @@ impl JobManager {
             // Not started: end it now. A worker taking it up waits for this lock, then skips it;
             // if the store write fails, it stays queued and the worker ends it (halt is set).
             let runs_done = live.events.borrow().progress.runs_done;
-            self.store.finish(id, JobStatus::Cancelled, runs_done, None, None)?;
-            *status = JobStatus::Cancelled;
-            live.events.send_replace(live.final_event(JobStatus::Cancelled, runs_done, None, None, None));
+            let end = JobEnd::Cancelled { runs_done };
+            self.store.finish(id, end)?;
+            *status = end.status();
+            live.events.send_replace(live.final_event(end, None, None));
         }
         Ok(true)
     }

@@ -18,7 +18,7 @@ use deadpool_postgres::{Manager, ManagerConfig, Object, Pool, RecyclingMethod};
 use tokio::runtime::Handle;
 use tokio_postgres::{NoTls, Row};
 
-use super::store::{now_ms, pack_request, unpack_request, JobRecord, JobStore, NewJob};
+use super::store::{now_ms, pack_request, unpack_request, JobEnd, JobRecord, JobStore, NewJob};
 use super::JobError;
 use crate::wire::job::JobStatus;
 
@@ -419,20 +419,12 @@ impl PgStore {
     }
 
     /// End a job inside a transaction (the merge's, so the result is written once).
-    pub fn finish_in(
-        &self,
-        tx: &Tx<'_>,
-        id: &str,
-        status: JobStatus,
-        runs_done: u64,
-        result: Option<&str>,
-        error: Option<&str>,
-    ) -> Result<(), JobError> {
+    pub fn finish_in(&self, tx: &Tx<'_>, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let c = tx.client();
         self.run(c.execute(
             "UPDATE jobs SET status = $2, runs_done = $3, result = $4, error = $5, updated_at_ms = $6, checkpoint = NULL
              WHERE id = $1",
-            &[&id, &status.as_str(), &(runs_done as i64), &result, &error, &now_ms()],
+            &[&id, &end.status().as_str(), &(end.runs_done() as i64), &end.result(), &end.error(), &now_ms()],
         ))?;
         self.run(c.execute("DELETE FROM job_chunks WHERE job_id = $1", &[&id]))?;
         Ok(())
@@ -595,16 +587,9 @@ impl JobStore for PgStore {
         self.noted(result).map(|_| ())
     }
 
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        runs_done: u64,
-        result: Option<&str>,
-        error: Option<&str>,
-    ) -> Result<(), JobError> {
+    fn finish(&self, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let outcome = self.begin().and_then(|tx| {
-            self.finish_in(&tx, id, status, runs_done, result, error)?;
+            self.finish_in(&tx, id, end)?;
             tx.commit()
         });
         self.noted(outcome)

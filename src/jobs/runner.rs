@@ -9,7 +9,7 @@ use std::sync::atomic::Ordering;
 use std::sync::Mutex;
 use std::time::Instant;
 
-use super::{JobSpec, JobStore, LiveJob, Queued};
+use super::{JobEnd, JobSpec, JobStore, LiveJob, Queued};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
@@ -45,8 +45,9 @@ pub(super) fn execute(
     }
     let fail = |message: String| {
         tracing::error!(job = %queued.id, error = %message, "job failed");
-        let _ = store.finish(&queued.id, JobStatus::Failed, 0, None, Some(&message));
-        Some(live.end(JobStatus::Failed, 0, Some(message), None, None))
+        let end = JobEnd::Failed { error: &message };
+        let _ = store.finish(&queued.id, end);
+        Some(live.end(end, None, None))
     };
     let job = match take_up(store, live, &queued.id) {
         Ok(job) => job,
@@ -61,7 +62,9 @@ pub(super) fn execute(
         Err(message) => fail(message),
         Ok(Simulated::Halted(runs_done)) => halted(store, &job, runs_done),
         Ok(Simulated::Done { mc, measured, partial }) => match finish(store, &job, &run.trajectory, &mc, measured) {
-            Ok(()) => Some(live.end(JobStatus::Succeeded, mc.runs, None, Some(result_url(job.id)), partial)),
+            Ok(result) => {
+                Some(live.end(JobEnd::Succeeded { runs: mc.runs, result: &result }, Some(result_url(job.id)), partial))
+            }
             Err(message) => fail(message),
         },
     };
@@ -254,29 +257,30 @@ fn run_in_chunks<S>(
     Ok(true)
 }
 
-/// Compare with the models and store the result.
+/// Compare with the models and store the result; returns the result's JSON.
 fn finish(
     store: &dyn JobStore,
     job: &Taken<'_>,
     trajectory: &Trajectory,
     mc: &McResult,
     measured: Option<MeasuredEvaluation>,
-) -> Result<(), String> {
+) -> Result<String, String> {
     let spec = &job.spec;
     let result = assemble_result(trajectory, &spec.options(), spec.seed, mc, measured.as_ref());
     let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
-    store.finish(job.id, JobStatus::Succeeded, mc.runs, Some(&json), None).map_err(|e| e.to_string())?;
+    store.finish(job.id, JobEnd::Succeeded { runs: mc.runs, result: &json }).map_err(|e| e.to_string())?;
     tracing::info!(job = %job.id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
-    Ok(())
+    Ok(json)
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.
 fn halted(store: &dyn JobStore, job: &Taken<'_>, runs_done: u64) -> Option<JobEvent> {
     let id = job.id;
     if job.live.cancelled.load(Ordering::SeqCst) {
-        let _ = store.finish(id, JobStatus::Cancelled, runs_done, None, None);
+        let end = JobEnd::Cancelled { runs_done };
+        let _ = store.finish(id, end);
         tracing::info!(job = %id, runs_done, "job cancelled");
-        Some(job.live.end(JobStatus::Cancelled, runs_done, None, None, None))
+        Some(job.live.end(end, None, None))
     } else {
         tracing::info!(job = %id, runs_done, "job checkpointed for shutdown");
         None

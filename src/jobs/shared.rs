@@ -25,7 +25,7 @@ use tokio::sync::watch;
 
 use super::postgres::{measured_chunk_blocks, ClaimedChunk, PgStore};
 use super::runner::{engine_for, partial, Checkpoint, MeasuringCheckpoint};
-use super::{callback, JobError, JobManager, JobSpec};
+use super::{callback, JobEnd, JobError, JobManager, JobSpec};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::sim::{BlockStats, McAccumulator, MeasuredBlock, MeasuredEvaluation, MonteCarloEngine, RunControl};
@@ -308,7 +308,7 @@ impl JobManager {
         let prepared = match sh.prepared(id, Some(&state.request)) {
             Ok(p) => p,
             Err(message) => {
-                store.finish_in(&tx, id, JobStatus::Failed, 0, None, Some(&message))?;
+                store.finish_in(&tx, id, JobEnd::Failed { error: &message })?;
                 tx.commit()?;
                 crate::telemetry::job_finished(JobStatus::Failed.as_str());
                 return Ok(true);
@@ -397,7 +397,7 @@ impl JobManager {
         let mc = engine.finish(acc);
         let result = assemble_result(&prepared.trajectory, &spec.options(), spec.seed, &mc, measured.as_ref());
         let json = serde_json::to_string(&result).map_err(|e| JobError::Postgres(e.to_string()))?;
-        store.finish_in(&tx, id, JobStatus::Succeeded, mc.runs, Some(&json), None)?;
+        store.finish_in(&tx, id, JobEnd::Succeeded { runs: mc.runs, result: &json })?;
         tx.commit()?;
         self.shared().forget(id);
         tracing::info!(job = %id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
@@ -498,11 +498,5 @@ fn event_of(record: &super::JobRecord, progress: Option<&str>, result_url: fn(&s
             result_url: None,
         };
     }
-    let event = JobEvent::at_rest(&record.id, record.status, record.runs_done, record.runs_total, record.error.clone());
-    JobEvent {
-        progress: record.progress_at_rest(),
-        partial: if record.status.is_final() { partial } else { None },
-        result_url: (record.status == JobStatus::Succeeded).then(|| result_url(&record.id)),
-        ..event
-    }
+    JobEvent { partial: if record.status.is_final() { partial } else { None }, ..record.event(result_url) }
 }

@@ -12,7 +12,7 @@ use std::sync::Mutex;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use super::JobError;
-use crate::wire::job::{JobProgress, JobStatus};
+use crate::wire::job::{JobEvent, JobProgress, JobStatus};
 
 /// One row of the store.
 #[derive(Debug, Clone, PartialEq)]
@@ -53,7 +53,61 @@ pub struct NewJob<'a> {
     pub reserve_bytes: u64,
 }
 
+/// How a job ended: what its row keeps, and so what its final event says. A success always
+/// has its result and a failure its message, so a store cannot record one without it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum JobEnd<'a> {
+    /// Every run done; `result` is the result's JSON.
+    Succeeded { runs: u64, result: &'a str },
+    /// Stopped by an error, which the row keeps (with no runs counted).
+    Failed { error: &'a str },
+    /// Stopped by its user after `runs_done` merged runs.
+    Cancelled { runs_done: u64 },
+}
+
+impl JobEnd<'_> {
+    pub fn status(&self) -> JobStatus {
+        match self {
+            Self::Succeeded { .. } => JobStatus::Succeeded,
+            Self::Failed { .. } => JobStatus::Failed,
+            Self::Cancelled { .. } => JobStatus::Cancelled,
+        }
+    }
+
+    pub fn runs_done(&self) -> u64 {
+        match *self {
+            Self::Succeeded { runs, .. } => runs,
+            Self::Failed { .. } => 0,
+            Self::Cancelled { runs_done } => runs_done,
+        }
+    }
+
+    pub fn result(&self) -> Option<&str> {
+        match self {
+            Self::Succeeded { result, .. } => Some(result),
+            _ => None,
+        }
+    }
+
+    pub fn error(&self) -> Option<&str> {
+        match self {
+            Self::Failed { error } => Some(error),
+            _ => None,
+        }
+    }
+}
+
 impl JobRecord {
+    /// The event this stored row stands for (for watchers of a job not live in this process);
+    /// `result_url` names a result.
+    pub fn event(&self, result_url: fn(&str) -> String) -> JobEvent {
+        JobEvent {
+            progress: self.progress_at_rest(),
+            result_url: (self.status == JobStatus::Succeeded).then(|| result_url(&self.id)),
+            ..JobEvent::at_rest(&self.id, self.status, self.runs_done, self.runs_total, self.error.clone())
+        }
+    }
+
     /// The row a store has just inserted: queued, nothing run yet (built, not read back).
     pub fn inserted(job: &NewJob<'_>, seq: i64, now_ms: i64) -> Self {
         Self {
@@ -135,14 +189,7 @@ pub trait JobStore: Send + Sync {
     /// Record merged progress: the checkpoint and the count together.
     fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError>;
     /// The end of a job: its final status with the result or the error.
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        runs_done: u64,
-        result: Option<&str>,
-        error: Option<&str>,
-    ) -> Result<(), JobError>;
+    fn finish(&self, id: &str, end: JobEnd<'_>) -> Result<(), JobError>;
     /// Remove an ended job; `Ok(false)` if there is no such ended job.
     fn delete_finished(&self, id: &str) -> Result<bool, JobError>;
     /// Remove the jobs that ended before `cutoff_ms`; returns how many.
@@ -480,17 +527,10 @@ impl JobStore for SqliteStore {
     }
 
     /// The end of a job: its final status with the result or the error.
-    fn finish(
-        &self,
-        id: &str,
-        status: JobStatus,
-        runs_done: u64,
-        result: Option<&str>,
-        error: Option<&str>,
-    ) -> Result<(), JobError> {
+    fn finish(&self, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let outcome = self.conn().execute(
             "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6 WHERE id = ?1",
-            params![id, status.as_str(), runs_done as i64, result, error, now_ms()],
+            params![id, end.status().as_str(), end.runs_done() as i64, end.result(), end.error(), now_ms()],
         );
         self.noted(outcome)?;
         Ok(())
@@ -596,7 +636,7 @@ mod tests {
         std::thread::sleep(std::time::Duration::from_millis(5));
         store.set_status("new", JobStatus::Running).unwrap();
         assert_eq!(store.get("new").unwrap().unwrap().started_at_ms, Some(started));
-        store.finish("new", JobStatus::Succeeded, 10, Some("{}"), None).unwrap();
+        store.finish("new", JobEnd::Succeeded { runs: 10, result: "{}" }).unwrap();
         let done = store.get("new").unwrap().unwrap().progress_at_rest();
         assert!(done.duration_s.is_some_and(|d| d >= 0.005), "{done:?}");
     }
@@ -640,7 +680,7 @@ mod tests {
         assert_eq!(reserved(&store.conn()).unwrap(), (5_000, 1));
         store.checkpoint("new", 5, &"7".repeat(1_000)).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (4_000, 1));
-        store.finish("new", JobStatus::Succeeded, 10, Some("{}"), None).unwrap();
+        store.finish("new", JobEnd::Succeeded { runs: 10, result: "{}" }).unwrap();
         assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
         let version: i64 = store.conn().query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
         assert_eq!(version, SCHEMA_VERSION);
@@ -654,7 +694,7 @@ mod tests {
             store.insert(NewJob { seed: u64::MAX, runs_total: 100, steps: 10, ..job("a", "{}") }).unwrap();
             store.insert(NewJob { seed: 7, runs_total: 100, steps: 10, ..job("b", "{}") }).unwrap();
             store.checkpoint("a", 50, "{\"x\":1}").unwrap();
-            store.finish("b", JobStatus::Succeeded, 100, Some("{}"), None).unwrap();
+            store.finish("b", JobEnd::Succeeded { runs: 100, result: "{}" }).unwrap();
         }
         let store = SqliteStore::open(dir.path()).unwrap();
         let a = store.get("a").unwrap().unwrap();
