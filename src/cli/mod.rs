@@ -12,6 +12,7 @@ pub mod validation_doc;
 use crate::config::ServeConfig;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{self, Format, OnBadTime, Plane};
+use crate::honesty::{CalibrationOptions, WindowOptions};
 use crate::model::{Distribution, InputKind, ModelKind};
 use crate::predict::{self, predict, NoiseSpec};
 use crate::wire::PredictionRequest;
@@ -488,10 +489,10 @@ pub struct HonestyArgs {
     #[arg(long)]
     pub stride: Option<f64>,
     /// Skip windows whose reference sd at an end is above this (m).
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = WindowOptions::default().max_reference_sd_m)]
     pub max_reference_sd: f64,
     /// Skip windows whose path is shorter than this (m).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = WindowOptions::default().min_distance_m)]
     pub min_distance: f64,
     #[arg(long, default_value_t = 5_000_000)]
     pub max_steps: usize,
@@ -517,8 +518,8 @@ impl HonestyArgs {
             .collect()
     }
 
-    fn windows(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> crate::honesty::WindowOptions {
-        crate::honesty::WindowOptions {
+    fn windows(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> WindowOptions {
+        WindowOptions {
             lengths_s,
             stride_s: self.stride,
             max_reference_sd_m: self.max_reference_sd,
@@ -533,7 +534,7 @@ pub struct CalibrateArgs {
     #[command(flatten)]
     pub drives: HonestyArgs,
     /// Comma-separated window lengths (s) to fit on.
-    #[arg(long, value_delimiter = ',', default_values_t = [5.0, 10.0, 30.0, 60.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = CalibrationOptions::default().windows.lengths_s)]
     pub window_lengths: Vec<f64>,
     /// Comma-separated terms to fit (default: sigma_v,sigma_theta,sigma_beta; also
     /// speed_noise_density, yaw_rate_noise_density, sigma_v_per_m, speed_scale_sd, yaw_rate_bias_sd).
@@ -548,8 +549,8 @@ pub struct CalibrateArgs {
 /// `driftcast calibrate`: the calibration JSON to stdout.
 pub fn run_calibrate(args: CalibrateArgs, out: &mut impl Write) -> Result<(), String> {
     let drives = args.drives.drives()?;
-    let defaults = crate::honesty::CalibrationOptions::default();
-    let options = crate::honesty::CalibrationOptions {
+    let defaults = CalibrationOptions::default();
+    let options = CalibrationOptions {
         fit: if args.fit.is_empty() { defaults.fit.clone() } else { args.fit },
         windows: args.drives.windows(args.window_lengths, 0.0),
         estimate_corrections: args.estimate_corrections,
@@ -571,7 +572,7 @@ pub struct EvaluateArgs {
     #[command(flatten)]
     pub sigmas: NoiseArgs,
     /// Comma-separated window lengths (s).
-    #[arg(long, value_delimiter = ',', default_values_t = [10.0, 30.0, 60.0, 120.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = WindowOptions::default().lengths_s)]
     pub window_lengths: Vec<f64>,
     /// Comma-separated: exact, paper, linearized.
     #[arg(long, value_delimiter = ',', default_value = "exact,paper,linearized")]

@@ -5,7 +5,7 @@ use serde::Deserialize;
 
 use crate::formats::json::TrajectoryInput;
 use crate::formats::ReadReport;
-use crate::honesty::WindowOptions;
+use crate::honesty::{CalibrationOptions, WindowOptions};
 use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
 
@@ -43,11 +43,11 @@ impl Default for WindowFields {
 }
 
 fn default_max_reference_sd() -> f64 {
-    0.1
+    WindowOptions::default().max_reference_sd_m
 }
 
 fn default_min_distance() -> f64 {
-    1.0
+    WindowOptions::default().min_distance_m
 }
 
 /// The body of `POST /v1/calibrations`.
@@ -78,7 +78,7 @@ pub struct CalibrationRequest {
 }
 
 fn default_fit_lengths() -> Vec<f64> {
-    vec![5.0, 10.0, 30.0, 60.0]
+    CalibrationOptions::default().windows.lengths_s
 }
 
 /// The body of `POST /v1/evaluations`.
@@ -109,7 +109,7 @@ pub struct EvaluationRequest {
 }
 
 fn default_lengths() -> Vec<f64> {
-    vec![10.0, 30.0, 60.0, 120.0]
+    WindowOptions::default().lengths_s
 }
 
 /// A calibration's or evaluation's answer with the settings it was computed with, every
