@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use driftcast::formats::mcap::{list_topics, read_bag, BagError, BagOptions};
 use driftcast::formats::{self, Format, Trajectory};
-use driftcast::predict::{predict, PredictionOptions};
+use driftcast::predict::{predict, PredictionOptions, RequestedOptions};
 
 fn data_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data")
@@ -63,7 +63,8 @@ fn odometry_bag_gives_the_kitti_steps_and_moments() {
         let sd = r.sd.as_ref().unwrap();
         assert!(sd.iter().all(|s| *s > 0.0 && *s < 1.0), "{sd:?}");
 
-        let opts = PredictionOptions { models: driftcast::model::ModelKind::ALL.to_vec(), ..Default::default() };
+        let requested = RequestedOptions { models: driftcast::model::ModelKind::ALL.to_vec(), ..Default::default() };
+        let opts = PredictionOptions::try_from(requested).unwrap();
         let (p, pk) = (predict(&t, &opts), predict(&k, &opts));
         for (kind, series) in &p.models {
             let ks = &pk.models[kind];

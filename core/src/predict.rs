@@ -8,7 +8,7 @@ use std::collections::BTreeMap;
 
 use serde::{Deserialize, Serialize};
 
-use crate::formats::json::FieldError;
+use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::{ReadOptions, ReadReport, Trajectory};
 use crate::model::{
     DeadReckoner, Distribution, Ellipse, InputKind, Level, LocalizationCheck, LocalizationThresholds, ModelConfig,
@@ -337,6 +337,7 @@ pub fn default_confidence() -> f64 {
 /// prediction, a job, the stream's `start` and on the command line. They become
 /// [`PredictionOptions`] only through `TryFrom`, which validates each field once (pointers are
 /// relative to the request body), so every entry point refuses the same values the same way.
+/// The default is a prediction request's.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RequestedOptions {
     pub noise: NoiseSpec,
@@ -346,16 +347,42 @@ pub struct RequestedOptions {
     pub initial_heading_sd: f64,
     pub every: usize,
     pub confidence: f64,
+    pub localization: LocalizationSpec,
     /// How to read a file input (`on_bad_time`, `plane`).
     pub read: ReadOptions,
+}
+
+impl Default for RequestedOptions {
+    fn default() -> Self {
+        Self {
+            noise: NoiseSpec::default(),
+            models: default_models(),
+            input: InputKind::Reference,
+            initial_heading: None,
+            initial_heading_sd: 0.0,
+            every: default_every(),
+            confidence: default_confidence(),
+            localization: LocalizationSpec::default(),
+            read: ReadOptions::default(),
+        }
+    }
 }
 
 impl TryFrom<RequestedOptions> for PredictionOptions {
     type Error = FieldError;
 
     fn try_from(requested: RequestedOptions) -> Result<Self, FieldError> {
-        let RequestedOptions { noise, models, input, initial_heading, initial_heading_sd, every, confidence, read } =
-            requested;
+        let RequestedOptions {
+            noise,
+            models,
+            input,
+            initial_heading,
+            initial_heading_sd,
+            every,
+            confidence,
+            localization,
+            read,
+        } = requested;
         noise.validate().map_err(|e| e.under("/noise"))?;
         validate_models(&models).map_err(|e| e.under("/models"))?;
         if let Some(h) = initial_heading {
@@ -370,6 +397,7 @@ impl TryFrom<RequestedOptions> for PredictionOptions {
         if !(confidence > 0.0 && confidence < 1.0) {
             return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
         }
+        let localization = localization.thresholds().map_err(|e| e.under("/localization"))?;
         Ok(PredictionOptions {
             noise,
             models,
@@ -378,45 +406,47 @@ impl TryFrom<RequestedOptions> for PredictionOptions {
             initial_heading_sd,
             every,
             confidence,
-            localization: LocalizationThresholds::default(),
+            localization,
             read,
             source: ReadReport::default(),
         })
     }
 }
 
-/// Everything besides the trajectory that a prediction needs.
+/// Everything besides the trajectory that a prediction needs, validated: outside the core only
+/// `TryFrom<RequestedOptions>` builds one (the default is valid too), so no entry point runs
+/// a model on an unchecked option.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PredictionOptions {
-    pub noise: NoiseSpec,
-    pub models: Vec<ModelKind>,
-    pub input: InputKind,
+    pub(crate) noise: NoiseSpec,
+    pub(crate) models: Vec<ModelKind>,
+    pub(crate) input: InputKind,
     /// Initial heading psi0 (rad); `None` takes the trajectory's own, else 0.
-    pub initial_heading: Option<f64>,
+    pub(crate) initial_heading: Option<f64>,
     /// sd of the initial heading error (rad, Gaussian).
-    pub initial_heading_sd: f64,
+    pub(crate) initial_heading_sd: f64,
     /// Report every k-th step (1-based k, 2k, …) and always the last.
-    pub every: usize,
+    pub(crate) every: usize,
     /// Confidence of the error ellipses, in (0, 1).
-    pub confidence: f64,
+    pub(crate) confidence: f64,
     /// Scale and thresholds of the localization sizes.
-    pub localization: LocalizationThresholds,
+    pub(crate) localization: LocalizationThresholds,
     /// How a file input is read.
-    pub read: ReadOptions,
+    pub(crate) read: ReadOptions,
     /// What reading the input did (format, plane, dropped records), echoed in the response.
-    pub source: ReadReport,
+    pub(crate) source: ReadReport,
 }
 
 impl Default for PredictionOptions {
     fn default() -> Self {
         Self {
             noise: NoiseSpec::default(),
-            models: vec![ModelKind::Exact],
+            models: default_models(),
             input: InputKind::Reference,
             initial_heading: None,
             initial_heading_sd: 0.0,
-            every: 1,
-            confidence: 0.95,
+            every: default_every(),
+            confidence: default_confidence(),
             localization: LocalizationThresholds::default(),
             read: ReadOptions::default(),
             source: ReadReport::default(),
@@ -425,6 +455,57 @@ impl Default for PredictionOptions {
 }
 
 impl PredictionOptions {
+    pub fn noise(&self) -> &NoiseSpec {
+        &self.noise
+    }
+
+    pub fn models(&self) -> &[ModelKind] {
+        &self.models
+    }
+
+    pub fn input(&self) -> InputKind {
+        self.input
+    }
+
+    pub fn initial_heading(&self) -> Option<f64> {
+        self.initial_heading
+    }
+
+    pub fn initial_heading_sd(&self) -> f64 {
+        self.initial_heading_sd
+    }
+
+    pub fn every(&self) -> usize {
+        self.every
+    }
+
+    pub fn confidence(&self) -> f64 {
+        self.confidence
+    }
+
+    pub fn localization(&self) -> &LocalizationThresholds {
+        &self.localization
+    }
+
+    pub fn source(&self) -> &ReadReport {
+        &self.source
+    }
+
+    /// The options with what reading their trajectory did (a job's spec keeps it).
+    pub fn with_source(self, source: ReadReport) -> Self {
+        Self { source, ..self }
+    }
+
+    /// Read `input` under these options (`on_bad_time`, `plane`, at most `max_steps` steps) and
+    /// check the noise against it (a term that needs time needs a trajectory with time); the
+    /// options come back with what the reading did. Errors point into the request body.
+    pub fn read_trajectory(self, input: TrajectoryInput, max_steps: usize) -> Result<(Trajectory, Self), FieldError> {
+        let (trajectory, source) =
+            input.into_trajectory_with(max_steps, &self.read).map_err(FieldError::under_trajectory)?;
+        resolve_noise(&self.noise, &trajectory).map_err(|e| e.under("/noise"))?;
+        Ok((trajectory, Self { source, ..self }))
+    }
+
     pub fn model_config(&self, trajectory: &Trajectory) -> ModelConfig {
         ModelConfig {
             distribution: self.noise.distribution,

@@ -284,13 +284,13 @@ pub fn validate_reports(args: &ValidateArgs) -> Result<Vec<crate::validate::Driv
         }
         let (trajectory, options) = request.into_parts(args.read.max_steps).map_err(|e| request_error(drive, &e))?;
         let name = drive.file_name().map_or_else(|| drive.display().to_string(), |n| n.to_string_lossy().into_owned());
-        if let Some(line) = read_summary(&options.source) {
+        if let Some(line) = read_summary(options.source()) {
             eprintln!("{name}: {line}");
         }
         let report = crate::validate::validate_drive(
             &name,
             &trajectory,
-            options.noise,
+            *options.noise(),
             args.runs,
             args.seed,
             args.every,
@@ -441,7 +441,7 @@ pub fn run_predict(args: PredictArgs, out: &mut impl Write) -> Result<(), String
         request.confidence = confidence;
     }
     let (trajectory, options) = request.into_parts(args.read.max_steps).map_err(|e| request_error(&args.file, &e))?;
-    if let Some(line) = read_summary(&options.source) {
+    if let Some(line) = read_summary(options.source()) {
         eprintln!("{}: {line}", args.file.display());
     }
     let prediction = predict(&trajectory, &options);

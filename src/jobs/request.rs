@@ -54,9 +54,10 @@ struct StoredSettings {
 }
 
 impl StoredSettings {
-    /// The options the models run with: the simulation's true path is their input.
-    fn options(self) -> PredictionOptions {
-        PredictionOptions {
+    /// The options the models run with (the simulation's true path is their input), checked
+    /// again as they are read back: a row another build wrote is not trusted blindly.
+    fn options(self) -> Result<PredictionOptions, String> {
+        let requested = RequestedOptions {
             noise: self.noise,
             models: self.models,
             input: InputKind::Reference,
@@ -64,17 +65,19 @@ impl StoredSettings {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
-            source: self.source,
             ..Default::default()
-        }
+        };
+        PredictionOptions::try_from(requested)
+            .map(|options| options.with_source(self.source))
+            .map_err(|e| format!("the stored spec is invalid at {}: {}", e.pointer, e.message))
     }
 }
 
 /// The settings of the job whose stored spec (JSON) this is.
-pub fn stored_settings(spec_json: &str) -> Result<Settings, serde_json::Error> {
-    let stored: StoredSettings = serde_json::from_str(spec_json)?;
+pub fn stored_settings(spec_json: &str) -> Result<Settings, String> {
+    let stored: StoredSettings = serde_json::from_str(spec_json).map_err(|e| e.to_string())?;
     let initial_heading = stored.initial_heading;
-    Ok(Settings::resolved(&stored.options(), initial_heading))
+    Ok(Settings::resolved(&stored.options()?, initial_heading))
 }
 
 impl JobSpec {
@@ -94,7 +97,7 @@ impl JobSpec {
         }
     }
 
-    pub fn options(&self) -> PredictionOptions {
+    pub fn options(&self) -> Result<PredictionOptions, String> {
         StoredSettings {
             initial_heading: self.initial_heading,
             initial_heading_sd: self.initial_heading_sd,
@@ -108,8 +111,8 @@ impl JobSpec {
     }
 
     /// The resolved settings, as a prediction echoes them.
-    pub fn settings(&self) -> Settings {
-        Settings::resolved(&self.options(), self.initial_heading)
+    pub fn settings(&self) -> Result<Settings, String> {
+        Ok(Settings::resolved(&self.options()?, self.initial_heading))
     }
 
     pub fn steps(&self) -> usize {
@@ -169,6 +172,7 @@ impl JobRequest {
             every: self.every,
             confidence: self.confidence,
             read: crate::formats::ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
+            ..Default::default()
         })?;
         if self.runs < 2 {
             return Err(FieldError::new("/runs", "at least 2 runs are needed for a variance"));
@@ -182,11 +186,7 @@ impl JobRequest {
         if let Some(url) = &self.callback_url {
             super::callback::check_url(url, &limits.callback_allow_hosts)?;
         }
-        let (t, source) = self
-            .trajectory
-            .into_trajectory_with(limits.max_steps, &options.read)
-            .map_err(crate::formats::json::FieldError::under_trajectory)?;
-        crate::predict::resolve_noise(&options.noise, &t).map_err(|e| e.under("/noise"))?;
+        let (t, options) = options.read_trajectory(self.trajectory, limits.max_steps)?;
         let sample_steps = self.runs.saturating_mul(t.len() as u64);
         if sample_steps > limits.max_sample_steps {
             return Err(FieldError::new(
@@ -199,7 +199,7 @@ impl JobRequest {
                 ),
             ));
         }
-        let initial_heading = options.initial_heading.or(t.initial_heading).unwrap_or(0.0);
+        let initial_heading = options.initial_heading().or(t.initial_heading).unwrap_or(0.0);
         let spec = JobSpec {
             v: t.v,
             theta: t.theta,
@@ -209,16 +209,16 @@ impl JobRequest {
             sigma_beta: t.sigmas.sigma_beta,
             t: t.t,
             initial_heading,
-            initial_heading_sd: options.initial_heading_sd,
-            noise: options.noise,
-            models: options.models,
-            every: options.every,
-            confidence: options.confidence,
+            initial_heading_sd: options.initial_heading_sd(),
+            noise: *options.noise(),
+            models: options.models().to_vec(),
+            every: options.every(),
+            confidence: options.confidence(),
             runs: self.runs,
             seed: self.seed.unwrap_or_else(rand::random),
             evaluate_measured: self.evaluate_measured,
             callback_url: self.callback_url,
-            source,
+            source: *options.source(),
         };
         check_magnitudes(&spec)?;
         Ok(spec)

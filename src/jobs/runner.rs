@@ -266,7 +266,7 @@ fn finish(
     measured: Option<MeasuredEvaluation>,
 ) -> Result<String, String> {
     let spec = &job.spec;
-    let result = assemble_result(trajectory, &spec.options(), spec.seed, mc, measured.as_ref());
+    let result = assemble_result(trajectory, &spec.options()?, spec.seed, mc, measured.as_ref());
     let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
     store.finish(job.id, JobEnd::Succeeded { runs: mc.runs, result: &json }).map_err(|e| e.to_string())?;
     tracing::info!(job = %job.id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");

@@ -28,6 +28,7 @@ use super::runner::{engine_for, partial, Checkpoint, MeasuringCheckpoint};
 use super::{callback, JobEnd, JobError, JobManager, JobSpec};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
+use crate::predict::PredictionOptions;
 use crate::sim::{BlockStats, McAccumulator, MeasuredBlock, MeasuredEvaluation, MonteCarloEngine, RunControl};
 use crate::wire::job::{JobEvent, JobEventKind, JobProgress, JobStatus, PartialMoments};
 
@@ -48,6 +49,8 @@ struct MergedProgress {
 
 struct Prepared {
     spec: JobSpec,
+    /// The spec's options, checked as they were read back.
+    options: PredictionOptions,
     trajectory: Trajectory,
     engine: MonteCarloEngine,
 }
@@ -162,8 +165,9 @@ impl Shared {
             },
         };
         let spec: JobSpec = serde_json::from_str(&request).map_err(|e| format!("stored request unreadable: {e}"))?;
+        let options = spec.options()?;
         let (trajectory, engine) = engine_for(&spec)?;
-        let prepared = Arc::new(Prepared { spec, trajectory, engine });
+        let prepared = Arc::new(Prepared { spec, options, trajectory, engine });
         let mut engines = self.engines.lock().unwrap_or_else(|p| p.into_inner());
         if engines.len() >= ENGINE_CACHE {
             engines.clear();
@@ -395,7 +399,7 @@ impl JobManager {
         let store = &self.shared().store;
         let (spec, engine) = (&prepared.spec, &prepared.engine);
         let mc = engine.finish(acc);
-        let result = assemble_result(&prepared.trajectory, &spec.options(), spec.seed, &mc, measured.as_ref());
+        let result = assemble_result(&prepared.trajectory, &prepared.options, spec.seed, &mc, measured.as_ref());
         let json = serde_json::to_string(&result).map_err(|e| JobError::Postgres(e.to_string()))?;
         store.finish_in(&tx, id, JobEnd::Succeeded { runs: mc.runs, result: &json })?;
         tx.commit()?;

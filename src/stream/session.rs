@@ -70,6 +70,7 @@ impl TryFrom<&StartMessage> for SessionConfig {
             initial_heading_sd: start.initial_heading_sd,
             every: start.report_every,
             confidence: start.confidence,
+            localization: start.localization.unwrap_or_default(),
             read: Default::default(),
         })
         .map_err(|mut e| {
@@ -82,10 +83,6 @@ impl TryFrom<&StartMessage> for SessionConfig {
         if let Some(alert) = &start.alert {
             validate_alert(alert).map_err(|e| e.under("/alert"))?;
         }
-        let localization = match &start.localization {
-            Some(spec) => spec.thresholds().map_err(|e| e.under("/localization"))?,
-            None => LocalizationThresholds::default(),
-        };
         if let Some(rate) = start.rate_hz {
             crate::formats::times_from_rate(rate, 0).map_err(|m| FieldError::new("/rate_hz", m))?;
         }
@@ -100,15 +97,15 @@ impl TryFrom<&StartMessage> for SessionConfig {
             }
         };
         Ok(Self {
-            noise: options.noise,
-            models: options.models,
-            input: options.input,
-            initial_heading: options.initial_heading.unwrap_or(0.0),
-            initial_heading_sd: options.initial_heading_sd,
-            report_every: options.every as u64,
-            confidence: options.confidence,
+            noise: *options.noise(),
+            models: options.models().to_vec(),
+            input: options.input(),
+            initial_heading: options.initial_heading().unwrap_or(0.0),
+            initial_heading_sd: options.initial_heading_sd(),
+            report_every: options.every() as u64,
+            confidence: options.confidence(),
             alert: start.alert,
-            localization,
+            localization: *options.localization(),
             localization_alert: start.localization.is_some(),
             rate_hz: start.rate_hz,
             horizon_s,

@@ -8,8 +8,7 @@ use crate::formats::json::{FieldError, TrajectoryInput};
 use crate::formats::{OnBadTime, Plane, ReadOptions, Trajectory};
 use crate::model::{InputKind, ModelKind};
 use crate::predict::{
-    default_confidence, default_every, default_models, resolve_noise, LocalizationSpec, NoiseSpec, PredictionOptions,
-    RequestedOptions,
+    default_confidence, default_every, default_models, LocalizationSpec, NoiseSpec, PredictionOptions, RequestedOptions,
 };
 
 /// The body of `POST /v1/predictions` (and, field for field, the core of a job request).
@@ -86,13 +85,10 @@ impl PredictionRequest {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
+            localization: self.localization,
             read: ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
         })?;
-        let localization = self.localization.thresholds().map_err(|e| e.under("/localization"))?;
-        let (trajectory, source) =
-            self.trajectory.into_trajectory_with(max_steps, &options.read).map_err(FieldError::under_trajectory)?;
-        resolve_noise(&options.noise, &trajectory).map_err(|e| e.under("/noise"))?;
-        Ok((trajectory, PredictionOptions { localization, source, ..options }))
+        options.read_trajectory(self.trajectory, max_steps)
     }
 }
 

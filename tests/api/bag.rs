@@ -31,12 +31,13 @@ async fn bag_prediction_equals_the_kitti_route() {
         Some(&read("2011_09_26_drive_0001_sync.timestamps.txt")),
     )
     .unwrap();
-    let mut options = driftcast::predict::PredictionOptions {
+    let options = driftcast::predict::PredictionOptions::try_from(driftcast::predict::RequestedOptions {
         models: vec![driftcast::model::ModelKind::Exact, driftcast::model::ModelKind::Paper],
         every: 10,
+        noise: driftcast::predict::NoiseSpec { sigma_v: 0.02, ..Default::default() },
         ..Default::default()
-    };
-    options.noise.sigma_v = 0.02;
+    })
+    .unwrap();
     let want = serde_json::to_value(driftcast::predict::predict(&t, &options)).unwrap();
     assert_eq!(got["step"], want["step"]);
     assert_eq!(got["reference"]["x"], want["reference"]["x"], "the GPS track, bit for bit");

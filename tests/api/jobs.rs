@@ -477,11 +477,11 @@ fn settings_are_read_from_a_stored_spec_old_or_new() {
     };
     let spec = request.into_spec(&limits).unwrap();
     let stored = serde_json::to_value(&spec).unwrap();
-    assert_eq!(stored_settings(&stored.to_string()).unwrap(), spec.settings());
-    assert_eq!(spec.settings().initial_heading, 0.5);
+    assert_eq!(stored_settings(&stored.to_string()).unwrap(), spec.settings().unwrap());
+    assert_eq!(spec.settings().unwrap().initial_heading, 0.5);
     let mut old = stored;
     old.as_object_mut().unwrap().remove("source");
-    assert_eq!(stored_settings(&old.to_string()).unwrap(), spec.settings(), "a columnar spec reports nothing");
+    assert_eq!(stored_settings(&old.to_string()).unwrap(), spec.settings().unwrap(), "a columnar spec reports nothing");
 }
 
 /// Issue 12, finding 6: a job's request was stored as the JSON of the validated job, every
