@@ -357,7 +357,7 @@ impl Default for RequestedOptions {
         Self {
             noise: NoiseSpec::default(),
             models: default_models(),
-            input: InputKind::Reference,
+            input: InputKind::default(),
             initial_heading: None,
             initial_heading_sd: 0.0,
             every: default_every(),
@@ -437,18 +437,30 @@ pub struct PredictionOptions {
     pub(crate) source: ReadReport,
 }
 
+/// What the default request asks for (taken as it is: those values are valid).
 impl Default for PredictionOptions {
     fn default() -> Self {
+        let RequestedOptions {
+            noise,
+            models,
+            input,
+            initial_heading,
+            initial_heading_sd,
+            every,
+            confidence,
+            localization: _,
+            read,
+        } = RequestedOptions::default();
         Self {
-            noise: NoiseSpec::default(),
-            models: default_models(),
-            input: InputKind::Reference,
-            initial_heading: None,
-            initial_heading_sd: 0.0,
-            every: default_every(),
-            confidence: default_confidence(),
+            noise,
+            models,
+            input,
+            initial_heading,
+            initial_heading_sd,
+            every,
+            confidence,
             localization: LocalizationThresholds::default(),
-            read: ReadOptions::default(),
+            read,
             source: ReadReport::default(),
         }
     }
@@ -491,7 +503,9 @@ impl PredictionOptions {
         &self.source
     }
 
-    /// The options with what reading their trajectory did (a job's spec keeps it).
+    /// The options with what reading their trajectory did, for a job's spec, which keeps it.
+    /// Public though it sets a field: the report is an echo of the reading, not an option any
+    /// check depends on.
     pub fn with_source(self, source: ReadReport) -> Self {
         Self { source, ..self }
     }

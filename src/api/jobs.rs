@@ -42,11 +42,19 @@ enum Detail {
     Listing,
 }
 
+/// The settings a job's stored spec states; none (and a log line) for a spec that fails its
+/// check as it is read back.
+fn stored_settings(record: &JobRecord) -> Option<crate::predict::Settings> {
+    crate::jobs::request::stored_settings(&record.request)
+        .inspect_err(|e| tracing::warn!(job = %record.id, error = %e, "the job's stored settings cannot be shown"))
+        .ok()
+}
+
 fn view(state: &AppState, record: JobRecord, detail: Detail) -> JobView {
     let live = state.jobs.live(&record.id).map(|l| l.events.borrow().progress);
     let progress = live.unwrap_or_else(|| record.progress_at_rest());
     let full = detail == Detail::Full;
-    let settings = if full { crate::jobs::request::stored_settings(&record.request).ok() } else { None };
+    let settings = if full { stored_settings(&record) } else { None };
     let result = if full { record.result.and_then(|r| RawValue::from_string(r).ok()) } else { None };
     JobView {
         links: JobLinks { this: job_url(&record.id), events: format!("{}/events", job_url(&record.id)) },

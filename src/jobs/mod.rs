@@ -2,8 +2,8 @@
 //! store that makes them survive restarts.
 //!
 //! A job's life: `POST /v1/jobs` validates the request into a [`JobSpec`], stores it `queued`
-//! and puts it — the parsed spec itself, with its [`LiveJob`] — on the queue. A worker runs the
-//! engine block by block on a blocking thread, checkpoints the merged partial sums after every
+//! and puts its id, with its [`LiveJob`], on the queue (a waiting job holds no trajectory in
+//! memory). A worker reads the spec back once, runs the engine block by block on a blocking thread, checkpoints the merged partial sums after every
 //! chunk, and stores the result. The job's state lives in memory: its `LiveJob`, whose `watch`
 //! channel carries the latest [`JobEvent`] to any number of WebSocket watchers, is the source of
 //! every event; the store is written, never read back, while the process runs. After a restart,
@@ -121,6 +121,8 @@ pub struct LiveJob {
     pub events: watch::Sender<JobEvent>,
     /// The job's steps, for its mean speed at the end.
     steps: u64,
+    /// Names a success's result in its final event (the API's URL for it).
+    result_url: fn(&str) -> String,
     /// When a worker first took it up (from the store after a restart), for its duration.
     started_at_ms: Mutex<Option<i64>>,
     /// Queued, running or ended. A worker taking the job up and a cancel of the queued job both
@@ -144,8 +146,9 @@ impl LiveJob {
         open
     }
 
-    /// The event of the job's end now, with its duration and mean speed.
-    fn final_event(&self, end: JobEnd<'_>, result_url: Option<String>, partial: Option<PartialMoments>) -> JobEvent {
+    /// The event of the job's end now, with its duration and mean speed (and, for a success,
+    /// where its result is).
+    fn final_event(&self, end: JobEnd<'_>, partial: Option<PartialMoments>) -> JobEvent {
         let (status, runs_done, error) = (end.status(), end.runs_done(), end.error().map(str::to_owned));
         let (id, runs_total) = {
             let now = self.events.borrow();
@@ -154,17 +157,17 @@ impl LiveJob {
         let started = *self.started_at_ms.lock().unwrap_or_else(|p| p.into_inner());
         JobEvent {
             partial,
-            result_url,
+            result_url: (status == JobStatus::Succeeded).then(|| (self.result_url)(&id)),
             progress: JobProgress::ended(runs_done, runs_total, self.steps, started, store::now_ms()),
             ..JobEvent::at_rest(&id, status, runs_done, runs_total, error)
         }
     }
 
     /// The job has ended (and the store says so): publish its final event.
-    fn end(&self, end: JobEnd<'_>, result_url: Option<String>, partial: Option<PartialMoments>) -> JobEvent {
+    fn end(&self, end: JobEnd<'_>, partial: Option<PartialMoments>) -> JobEvent {
         let mut guard = self.status();
         *guard = end.status();
-        let event = self.final_event(end, result_url, partial);
+        let event = self.final_event(end, partial);
         self.events.send_replace(event.clone());
         event
     }
@@ -286,8 +289,8 @@ impl JobManager {
     async fn work(self: &Arc<Self>, job: Queued) {
         let (id, live) = (job.id.clone(), job.live.clone());
         crate::telemetry::set_jobs_running(self.running.fetch_add(1, Ordering::SeqCst) + 1);
-        let (store, result_url) = (self.store.clone(), self.result_url);
-        let outcome = tokio::task::spawn_blocking(move || runner::execute(&*store, &job, result_url)).await;
+        let store = self.store.clone();
+        let outcome = tokio::task::spawn_blocking(move || runner::execute(&*store, &job)).await;
         let now_running = self.running.fetch_sub(1, Ordering::SeqCst) - 1;
         crate::telemetry::set_jobs_running(now_running);
         if now_running == 0 {
@@ -300,7 +303,7 @@ impl JobManager {
                 let (store, key) = (self.store.clone(), id.clone());
                 let end = JobEnd::Failed { error: "internal error" };
                 let _ = blocking(move || store.finish(&key, end)).await;
-                (Some(live.end(end, None, None)), None)
+                (Some(live.end(end, None)), None)
             }
         };
         // None: halted by shutdown, it stays live until the process exits.
@@ -327,6 +330,7 @@ impl JobManager {
             halt: AtomicBool::new(false),
             events,
             steps: record.steps,
+            result_url: self.result_url,
             started_at_ms: Mutex::new(record.started_at_ms),
             status: Mutex::new(status),
         });
@@ -430,7 +434,7 @@ impl JobManager {
             let end = JobEnd::Cancelled { runs_done };
             self.store.finish(id, end)?;
             *status = end.status();
-            live.events.send_replace(live.final_event(end, None, None));
+            live.events.send_replace(live.final_event(end, None));
         }
         Ok(true)
     }

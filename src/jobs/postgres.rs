@@ -419,11 +419,12 @@ impl PgStore {
     }
 
     /// End a job inside a transaction (the merge's, so the result is written once).
+    /// A job that has already ended keeps its end (a cancel from another replica stands).
     pub fn finish_in(&self, tx: &Tx<'_>, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let c = tx.client();
         self.run(c.execute(
             "UPDATE jobs SET status = $2, runs_done = $3, result = $4, error = $5, updated_at_ms = $6, checkpoint = NULL
-             WHERE id = $1",
+             WHERE id = $1 AND status IN ('queued', 'running')",
             &[&id, &end.status().as_str(), &(end.runs_done() as i64), &end.result(), &end.error(), &now_ms()],
         ))?;
         self.run(c.execute("DELETE FROM job_chunks WHERE job_id = $1", &[&id]))?;
@@ -460,17 +461,6 @@ impl PgStore {
         let c = self.client()?;
         let row = self.run(c.query_opt("SELECT request, request_zstd FROM jobs WHERE id = $1", &[&id]))?;
         row.map(|r| unpack_request(r.get(0), r.get(1)).map_err(JobError::Encoding)).transpose()
-    }
-
-    /// End a job that cannot run (its request or engine is unusable) as failed.
-    pub fn finish_failed(&self, id: &str, message: &str) -> Result<(), JobError> {
-        let tx = self.begin()?;
-        self.run(tx.client().execute(
-            "UPDATE jobs SET status = 'failed', error = $2, updated_at_ms = $3 WHERE id = $1 AND status IN ('queued', 'running')",
-            &[&id, &message, &now_ms()],
-        ))?;
-        self.run(tx.client().execute("DELETE FROM job_chunks WHERE job_id = $1", &[&id]))?;
-        tx.commit()
     }
 
     /// A job's record and its last merge's progress (JSON), for watchers on any replica.

@@ -1,17 +1,17 @@
-//! What a Monte Carlo job is asked to do, and what it answers.
+//! A job's domain type, [`JobSpec`]: what a validated [`JobRequest`] becomes, what a worker
+//! runs and what the store keeps; and what it will still write.
 
 use serde::{Deserialize, Serialize};
 
 use crate::formats::json::FieldError;
-use crate::formats::ReadReport;
-use crate::formats::Trajectory;
+use crate::formats::{ReadOptions, ReadReport, Trajectory};
 use crate::model::{InputKind, ModelKind};
 use crate::predict::{NoiseSpec, PredictionOptions, RequestedOptions, Settings};
 use crate::wire::JobRequest;
 
-/// A job request after validation: what the worker runs. Stored as JSON. Only
-/// [`JobRequest::into_spec`] builds one (the store reads back what it wrote), and only the jobs
-/// layer reads its fields, so a worker never runs an unchecked spec.
+/// A job request after validation: what the worker runs. Stored as JSON. Outside the store's
+/// read-back (which checks its options again), only [`JobRequest::into_spec`] builds one, and
+/// only the jobs layer reads its fields.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct JobSpec {
     pub(super) v: Vec<f64>,
@@ -171,7 +171,7 @@ impl JobRequest {
             initial_heading_sd: self.initial_heading_sd,
             every: self.every,
             confidence: self.confidence,
-            read: crate::formats::ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
+            read: ReadOptions { on_bad_time: self.on_bad_time, plane: self.plane },
             ..Default::default()
         })?;
         if self.runs < 2 {

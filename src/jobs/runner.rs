@@ -13,6 +13,7 @@ use super::{JobEnd, JobSpec, JobStore, LiveJob, Queued};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::model::Moments;
+use crate::predict::PredictionOptions;
 use crate::sim::{
     McAccumulator, McResult, McSetup, MeasuredAccumulator, MeasuredEvaluation, MonteCarloEngine, Progress, RunControl,
     Sampler,
@@ -28,17 +29,15 @@ struct Taken<'a> {
     live: &'a LiveJob,
     id: &'a str,
     spec: JobSpec,
+    /// The spec's options, checked as they were read back.
+    options: PredictionOptions,
     /// The engine's partial sums stored before a restart (JSON), to resume from.
     checkpoint: Option<String>,
 }
 
 /// Run a queued job to its end: the final event, or `None` when halted for shutdown (the job
 /// stays `running` in the store, with its checkpoint), and the job's callback URL.
-pub(super) fn execute(
-    store: &dyn JobStore,
-    queued: &Queued,
-    result_url: fn(&str) -> String,
-) -> (Option<JobEvent>, Option<String>) {
+pub(super) fn execute(store: &dyn JobStore, queued: &Queued) -> (Option<JobEvent>, Option<String>) {
     let live = &*queued.live;
     if !live.take_up() {
         return (Some(live.events.borrow().clone()), None); // cancelled while queued
@@ -47,7 +46,7 @@ pub(super) fn execute(
         tracing::error!(job = %queued.id, error = %message, "job failed");
         let end = JobEnd::Failed { error: &message };
         let _ = store.finish(&queued.id, end);
-        Some(live.end(end, None, None))
+        Some(live.end(end, None))
     };
     let job = match take_up(store, live, &queued.id) {
         Ok(job) => job,
@@ -61,12 +60,12 @@ pub(super) fn execute(
     let ended = match run.simulate(store, &job) {
         Err(message) => fail(message),
         Ok(Simulated::Halted(runs_done)) => halted(store, &job, runs_done),
-        Ok(Simulated::Done { mc, measured, partial }) => match finish(store, &job, &run.trajectory, &mc, measured) {
-            Ok(result) => {
-                Some(live.end(JobEnd::Succeeded { runs: mc.runs, result: &result }, Some(result_url(job.id)), partial))
+        Ok(Simulated::Done { mc, measured, partial }) => {
+            match finish(store, &job, &run.trajectory, &mc, measured, partial) {
+                Ok(event) => Some(event),
+                Err(message) => fail(message),
             }
-            Err(message) => fail(message),
-        },
+        }
     };
     (ended, callback_url)
 }
@@ -79,7 +78,8 @@ fn take_up<'a>(store: &dyn JobStore, live: &'a LiveJob, id: &'a str) -> Result<T
         .ok_or_else(|| "the job's row is gone from the store".to_owned())?;
     let spec =
         serde_json::from_str::<JobSpec>(&record.request).map_err(|e| format!("stored request unreadable: {e}"))?;
-    Ok(Taken { live, id, spec, checkpoint: record.checkpoint })
+    let options = spec.options()?;
+    Ok(Taken { live, id, spec, options, checkpoint: record.checkpoint })
 }
 
 /// A job ready to simulate.
@@ -257,20 +257,21 @@ fn run_in_chunks<S>(
     Ok(true)
 }
 
-/// Compare with the models and store the result; returns the result's JSON.
+/// Compare with the models, store the result, and publish the end that was stored.
 fn finish(
     store: &dyn JobStore,
     job: &Taken<'_>,
     trajectory: &Trajectory,
     mc: &McResult,
     measured: Option<MeasuredEvaluation>,
-) -> Result<String, String> {
-    let spec = &job.spec;
-    let result = assemble_result(trajectory, &spec.options()?, spec.seed, mc, measured.as_ref());
+    partial: Option<PartialMoments>,
+) -> Result<JobEvent, String> {
+    let result = assemble_result(trajectory, &job.options, job.spec.seed, mc, measured.as_ref());
     let json = serde_json::to_string(&result).map_err(|e| e.to_string())?;
-    store.finish(job.id, JobEnd::Succeeded { runs: mc.runs, result: &json }).map_err(|e| e.to_string())?;
+    let end = JobEnd::Succeeded { runs: mc.runs, result: &json };
+    store.finish(job.id, end).map_err(|e| e.to_string())?;
     tracing::info!(job = %job.id, runs = mc.runs, sample_steps = mc.sample_steps, "job succeeded");
-    Ok(json)
+    Ok(job.live.end(end, partial))
 }
 
 /// The engine stopped early: a user cancel ends the job; a shutdown leaves it to resume.
@@ -280,7 +281,7 @@ fn halted(store: &dyn JobStore, job: &Taken<'_>, runs_done: u64) -> Option<JobEv
         let end = JobEnd::Cancelled { runs_done };
         let _ = store.finish(id, end);
         tracing::info!(job = %id, runs_done, "job cancelled");
-        Some(job.live.end(end, None, None))
+        Some(job.live.end(end, None))
     } else {
         tracing::info!(job = %id, runs_done, "job checkpointed for shutdown");
         None

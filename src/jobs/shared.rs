@@ -25,7 +25,7 @@ use tokio::sync::watch;
 
 use super::postgres::{measured_chunk_blocks, ClaimedChunk, PgStore};
 use super::runner::{engine_for, partial, Checkpoint, MeasuringCheckpoint};
-use super::{callback, JobEnd, JobError, JobManager, JobSpec};
+use super::{callback, JobEnd, JobError, JobManager, JobSpec, JobStore};
 use crate::compare::assemble_result;
 use crate::formats::Trajectory;
 use crate::predict::PredictionOptions;
@@ -240,7 +240,7 @@ impl JobManager {
             Ok(p) => p,
             Err(message) => {
                 tracing::error!(job = %chunk.job_id, error = %message, "job failed");
-                let _ = sh.store.finish_failed(&chunk.job_id, &message);
+                let _ = sh.store.finish(&chunk.job_id, JobEnd::Failed { error: &message });
                 return;
             }
         };

@@ -18,7 +18,6 @@ use crate::model::{
     Propagator, Step, StepNoise,
 };
 use crate::predict::{check_sd, localization_check, NoiseSpec, PredictionOptions, RequestedOptions};
-
 use crate::wire::stream::{
     AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixAckMessage, FixMessage, FixModelScore,
     LocalizationAlertMessage, MiscalibratedMessage, ModelMoments, MomentsMessage, NominalPose, ServerMessage,

@@ -1,7 +1,7 @@
 //! The honesty routes' requests, `POST /v1/calibrations` and `POST /v1/evaluations`, and the
 //! resolved settings their answers echo.
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 
 use crate::formats::json::TrajectoryInput;
 use crate::formats::ReadReport;
@@ -92,7 +92,7 @@ pub struct EvaluationRequest {
     #[serde(default)]
     pub noise: NoiseSpec,
     /// Models to judge, each at most once.
-    #[serde(default = "super::job::all_models")]
+    #[serde(default = "super::all_models")]
     #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// Window lengths (s).
@@ -114,7 +114,7 @@ fn default_lengths() -> Vec<f64> {
 
 /// A calibration's or evaluation's answer with the settings it was computed with, every
 /// default filled in, as predictions and jobs echo theirs.
-#[derive(Debug, serde::Serialize)]
+#[derive(Debug, Serialize)]
 pub struct WithSettings<R> {
     #[serde(flatten)]
     pub report: R,
@@ -122,14 +122,14 @@ pub struct WithSettings<R> {
 }
 
 /// The resolved settings of a calibration or an evaluation.
-#[derive(Debug, serde::Serialize)]
+#[derive(Debug, Serialize)]
 pub struct HonestySettings {
     /// The noise judged (evaluations), or the fixed terms and the fit's starting point
     /// (calibrations).
     pub noise: NoiseSpec,
     /// The models judged (evaluations only).
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub models: Option<Vec<crate::model::ModelKind>>,
+    pub models: Option<Vec<ModelKind>>,
     /// The terms fitted (calibrations only).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fit: Option<Vec<String>>,

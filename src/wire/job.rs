@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::value::RawValue;
 
 use crate::formats::json::TrajectoryInput;
+use crate::formats::{OnBadTime, Plane};
 use crate::model::ModelKind;
 use crate::predict::{default_confidence, default_every, NoiseSpec};
 
@@ -25,7 +26,7 @@ pub struct JobRequest {
     #[serde(default, deserialize_with = "crate::formats::object::object")]
     pub noise: NoiseSpec,
     /// Models to compare with the simulation, each at most once; default all three.
-    #[serde(default = "all_models")]
+    #[serde(default = "super::all_models")]
     #[schema(min_items = 1, max_items = 3)]
     pub models: Vec<ModelKind>,
     /// Report every k-th step, and always the last.
@@ -56,15 +57,11 @@ pub struct JobRequest {
     /// Any value but `error` (the default) is refused (422) for the other inputs, which it
     /// would not change: the columnar and row forms, kitti_oxts, kitti_poses, a bag.
     #[serde(default)]
-    pub on_bad_time: crate::formats::OnBadTime,
+    pub on_bad_time: OnBadTime,
     /// Pose formats (tum, euroc, kitti_poses): the ground plane (`auto`: of largest extent).
     /// Any value but `auto` (the default) is refused (422) for the other inputs.
     #[serde(default)]
-    pub plane: crate::formats::Plane,
-}
-
-pub(crate) fn all_models() -> Vec<ModelKind> {
-    ModelKind::ALL.to_vec()
+    pub plane: Plane,
 }
 
 fn default_runs() -> u64 {
@@ -72,7 +69,7 @@ fn default_runs() -> u64 {
 }
 
 /// Where a job is in its life.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum JobStatus {
     Queued,
@@ -137,7 +134,7 @@ impl JobProgress {
 }
 
 /// The Monte Carlo moments at the last step so far, so a watcher sees them converge.
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, serde::Deserialize, utoipa::ToSchema)]
+#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize, utoipa::ToSchema)]
 pub struct PartialMoments {
     pub step: usize,
     pub runs: u64,

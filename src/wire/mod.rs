@@ -1,10 +1,11 @@
 //! The wire: everything a client sends or receives, declared once, in one place.
 //!
-//! Every request body, query, WebSocket message and response the edges speak is a type here (or,
-//! for what the core computes and the service only serialises, a type of the core re-exported
-//! below), with its serde form and its OpenAPI schema. The edges parse a request into one of these
-//! types once, then convert it into the validated domain type it stands for; each conversion
-//! lives beside the domain type and validates every field in one place:
+//! Every request body, query, WebSocket message and response the edges define is a type here,
+//! with its serde form and its OpenAPI schema; what the core computes and the service only
+//! serialises (a prediction, a job's result, a calibration) keeps its one definition in the core,
+//! the main ones re-exported below. The edges parse a request into one of these types once, then
+//! convert it into the validated domain type it stands for, by one conversion beside the wire
+//! type or the domain type:
 //!
 //! | a client sends | parsed as | becomes | by |
 //! | --- | --- | --- | --- |
@@ -14,7 +15,7 @@
 //! | `POST /v1/calibrations`, `/v1/evaluations` | [`CalibrationRequest`], [`EvaluationRequest`] | `honesty` options | `api/calibrations.rs`, `api/evaluations.rs` |
 //!
 //! The option fields a prediction, a job, a stream and the command line share (noise, models,
-//! input, initial heading, reporting, confidence, how a file is read) become
+//! input, initial heading, reporting, confidence, localization, how a file is read) become
 //! `PredictionOptions` through one `TryFrom<RequestedOptions>` in the core, so each is refused
 //! the same way, with the same JSON pointer, wherever it came from. The field declarations stay
 //! one per request: their defaults differ (a job compares all three models, a stream's steps
@@ -42,6 +43,13 @@ pub use crate::compare::JobResult;
 pub use crate::predict::{NoiseSpec, Prediction, Settings};
 
 use serde::Serialize;
+
+use crate::model::ModelKind;
+
+/// The default model list of the requests that compare every model (jobs, evaluations).
+fn all_models() -> Vec<ModelKind> {
+    ModelKind::ALL.to_vec()
+}
 
 /// Probe answer.
 #[derive(Debug, Serialize, utoipa::ToSchema)]

@@ -60,18 +60,19 @@ impl PredictionRequest {
     /// A request for `trajectory` with every option at its default (what a command line starts
     /// from when its input is a bare trajectory).
     pub fn new(trajectory: TrajectoryInput) -> Self {
+        let defaults = RequestedOptions::default();
         Self {
             trajectory,
-            initial_heading: None,
-            initial_heading_sd: 0.0,
-            noise: NoiseSpec::default(),
-            models: default_models(),
-            input: InputKind::default(),
-            every: default_every(),
-            confidence: default_confidence(),
-            localization: LocalizationSpec::default(),
-            on_bad_time: OnBadTime::default(),
-            plane: Plane::default(),
+            initial_heading: defaults.initial_heading,
+            initial_heading_sd: defaults.initial_heading_sd,
+            noise: defaults.noise,
+            models: defaults.models,
+            input: defaults.input,
+            every: defaults.every,
+            confidence: defaults.confidence,
+            localization: defaults.localization,
+            on_bad_time: defaults.read.on_bad_time,
+            plane: defaults.read.plane,
         }
     }
 
