@@ -484,6 +484,35 @@ fn settings_are_read_from_a_stored_spec_old_or_new() {
     assert_eq!(stored_settings(&old.to_string()).unwrap(), spec.settings().unwrap(), "a columnar spec reports nothing");
 }
 
+/// A stored spec is checked again as it is read back: options out of range (a row another
+/// build wrote, or a damaged one) are refused naming the field, for the view's settings and for
+/// the worker alike, instead of run.
+#[test]
+fn a_stored_spec_whose_options_fail_their_check_is_refused_naming_the_field() {
+    use driftcast::jobs::request::stored_settings;
+    let request: driftcast::wire::JobRequest = serde_json::from_value(json!({
+        "trajectory": {"v": [1.0, 1.0, 1.0], "theta": [0.0, 0.1, 0.0]}, "runs": 10,
+    }))
+    .unwrap();
+    let limits = driftcast::jobs::JobLimits {
+        max_steps: 10,
+        max_runs: 100,
+        max_sample_steps: 1000,
+        callback_allow_hosts: Vec::new(),
+    };
+    let stored = serde_json::to_value(request.into_spec(&limits).unwrap()).unwrap();
+    assert!(stored_settings(&stored.to_string()).is_ok());
+    for (field, bad) in [("confidence", json!(1.5)), ("every", json!(0)), ("models", json!([]))] {
+        let mut damaged = stored.clone();
+        damaged[field] = bad;
+        let refused = stored_settings(&damaged.to_string()).unwrap_err();
+        assert!(refused.contains(&format!("/{field}")), "{field}: {refused}");
+        let spec: driftcast::jobs::JobSpec = serde_json::from_value(damaged).unwrap();
+        let refused = spec.options().unwrap_err();
+        assert!(refused.contains(&format!("/{field}")), "{field}: {refused}");
+    }
+}
+
 /// Issue 12, finding 6: a job's request was stored as the JSON of the validated job, every
 /// column spelled out in full (a 4.8 MB request took about 184 MB a row). Now it is stored
 /// zstd-compressed: no larger than the body that was posted, and the job still runs from it.
