@@ -3,8 +3,8 @@
 //!
 //! A job's life: `POST /v1/jobs` validates the request into a [`JobSpec`], stores it `queued`
 //! and puts its id, with its [`LiveJob`], on the queue (a waiting job holds no trajectory in
-//! memory). A worker reads the spec back once, runs the engine block by block on a blocking thread, checkpoints the merged partial sums after every
-//! chunk, and stores the result. The job's state lives in memory: its `LiveJob`, whose `watch`
+//! memory). A worker reads the spec back once, runs the engine block by block on a blocking
+//! thread, checkpoints the merged partial sums after every chunk, and stores the result. The job's state lives in memory: its `LiveJob`, whose `watch`
 //! channel carries the latest [`JobEvent`] to any number of WebSocket watchers, is the source of
 //! every event; the store is written, never read back, while the process runs. After a restart,
 //! `queued` and `running` jobs are read from the store once, put back on the queue, and resume
