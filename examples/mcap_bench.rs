@@ -107,6 +107,7 @@ fn main() {
         imu_topic: None,
         noise_from_bag: false,
         max_steps: usize::MAX,
+        ..Default::default()
     };
     let (cpu0, t0) = (thread_cpu_ns(), Instant::now());
     let file = std::io::BufReader::with_capacity(1 << 20, std::fs::File::open(&path).unwrap());

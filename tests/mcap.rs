@@ -137,7 +137,8 @@ fn truncated_bag_without_index_reads_its_whole_records() {
 #[test]
 fn ambiguous_unknown_and_unsupported_topics_are_named() {
     let all = list_topics(&bag("kitti-0001.mcap")[..]).unwrap();
-    let names: Vec<(&str, u64)> = all.iter().map(|t| (t.topic.as_str(), t.message_count)).collect();
+    assert_eq!(all.more, 0);
+    let names: Vec<(&str, u64)> = all.listed.iter().map(|t| (t.topic.as_str(), t.message_count)).collect();
     assert_eq!(names, vec![("/gps/fix", 108), ("/imu", 108), ("/odom", 108), ("/wheel/twist", 108)]);
 
     let auto = BagOptions { max_steps: 1000, ..Default::default() };
@@ -145,7 +146,7 @@ fn ambiguous_unknown_and_unsupported_topics_are_named() {
         Err(BagError::Topics { field, message, topics }) => {
             assert_eq!(field, "odometry_topic");
             assert!(message.contains("/odom") && message.contains("/wheel/twist"), "{message}");
-            assert_eq!(topics.len(), 4);
+            assert_eq!((topics.listed.len(), topics.more), (4, 0));
         }
         other => panic!("{other:?}"),
     }

@@ -29,7 +29,7 @@ use super::error::ApiError;
 use super::extract::{parse_json, JsonBody};
 use super::AppState;
 use crate::formats::json::{FieldError, TrajectoryInput};
-use crate::formats::mcap::{read_bag, scan_topics, BagError, BagOptions, TopicInfo};
+use crate::formats::mcap::{read_bag_until, scan_topics, BagError, BagLimits, BagOptions, Topics};
 use crate::formats::Trajectory;
 use crate::wire::{BagTopic, BagTopics, Problem};
 
@@ -213,14 +213,15 @@ impl TrajectoryBody {
             BagOptionsSource::Query(q) => query_to_json(&q, T::GROUPS).map_err(ApiError::InvalidField)?,
             BagOptionsSource::Json(json) => parse_json::<Map<String, Value>>(&json)?,
         };
-        let bag_options = take_bag_options(&mut options, max_steps)?;
+        let mut bag_options = take_bag_options(&mut options, max_steps)?;
+        bag_options.limits = BagLimits::for_source(bag.len() as u64);
         if options.contains_key(T::TRAJECTORY_FIELD) {
             return Err(ApiError::invalid(
                 format!("/{}", T::TRAJECTORY_FIELD),
                 "the bag is the trajectory: leave this out of the options",
             ));
         }
-        let (trajectory, _info) = read_bag(&bag[..], &bag_options).map_err(bag_error)?;
+        let (trajectory, _info) = read_bag_until(&bag[..], &bag_options, &|| false).map_err(bag_error)?;
         drop(bag);
         let placeholder = Value::Object(Map::new());
         let placeholder =
@@ -336,11 +337,15 @@ pub fn bag_error(e: BagError) -> ApiError {
         BagError::Message { field, topic, index, message } => {
             ApiError::invalid(format!("/{field}"), format!("topic {topic:?}, message {index}: {message}"))
         }
+        BagError::Limit { limit, message } => {
+            ApiError::invalid("", format!("the bag is over the `{limit}` limit of one request: {message}"))
+        }
+        BagError::Stopped => ApiError::RequestTimeout("the request's deadline passed while its bag was read".into()),
     }
 }
 
 /// `/odom (nav_msgs/msg/Odometry, 108 messages), …`
-pub fn describe(topics: &[TopicInfo]) -> String {
+pub fn describe(topics: &Topics) -> String {
     crate::formats::mcap::describe_topics(topics)
 }
 
@@ -366,17 +371,20 @@ async fn bag_topics(State(state): State<AppState>, req: Request) -> Result<Json<
         return Err(ApiError::UnsupportedMediaType("application/octet-stream (or application/x-mcap)"));
     }
     let bag = body(req, &state).await?;
-    let (topics, truncated) = tokio::task::spawn_blocking(move || scan_topics(&bag[..]))
+    let limits = BagLimits::for_source(bag.len() as u64);
+    let (topics, truncated) = tokio::task::spawn_blocking(move || scan_topics(&bag[..], limits, &|| false))
         .await
         .map_err(|e| ApiError::Internal(e.to_string()))?
         .map_err(bag_error)?;
     Ok(Json(BagTopics {
         truncated,
+        more_topics: topics.more,
         topics: topics
+            .listed
             .into_iter()
             .map(|t| BagTopic {
                 topic: t.topic,
-                message_type: t.message_type,
+                message_type: t.message_type.to_string(),
                 message_encoding: t.message_encoding,
                 message_count: t.message_count,
                 supported: t.supported,

@@ -5,7 +5,7 @@ use std::path::Path;
 
 use clap::Args;
 
-use crate::formats::mcap::{read_bag, BagError, BagOptions};
+use crate::formats::mcap::{read_bag, BagError, BagLimits, BagOptions};
 use crate::formats::Trajectory;
 
 /// The bag's options on the command line (the query parameters of a bag request).
@@ -34,14 +34,18 @@ impl BagArgs {
             imu_topic: self.imu_topic.clone(),
             noise_from_bag: self.noise_from_bag,
             max_steps,
+            limits: BagLimits::default(),
         }
     }
 
     /// Stream the bag from disk (one chunk in memory at a time).
     pub fn read(&self, path: &Path, max_steps: usize) -> Result<Trajectory, String> {
         let file = std::fs::File::open(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let len = file.metadata().map_err(|e| format!("{}: {e}", path.display()))?.len();
         let reader = std::io::BufReader::with_capacity(1 << 20, file);
-        let (trajectory, info) = read_bag(reader, &self.options(max_steps)).map_err(|e| match e {
+        // The file's size bounds its records as a body's does (formats::mcap, "Limits").
+        let options = BagOptions { limits: BagLimits::for_source(len), ..self.options(max_steps) };
+        let (trajectory, info) = read_bag(reader, &options).map_err(|e| match e {
             BagError::Topics { field, message, topics } => format!(
                 "{}: --{}: {message}; the bag's topics: {}",
                 path.display(),

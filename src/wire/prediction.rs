@@ -96,8 +96,11 @@ impl PredictionRequest {
 /// The topics of a bag, as `POST /v1/bags/topics` lists them.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct BagTopics {
-    /// Every topic (channel) of the bag, by name.
+    /// The bag's topics (channels) by name: the first 1,000 (or fewer, when their names add up to
+    /// more than 256 KiB); `more_topics` counts the rest.
     pub topics: Vec<BagTopic>,
+    /// Topics the bag has beyond those listed.
+    pub more_topics: usize,
     /// The file ended before its end magic (a recorder that crashed); what was whole was read.
     pub truncated: bool,
 }

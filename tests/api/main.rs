@@ -8,6 +8,7 @@ mod failover;
 mod helpers;
 mod honesty;
 mod hostile;
+mod hostile_bags;
 mod jobs;
 mod openapi;
 mod pg;

@@ -52,11 +52,32 @@
 //!
 //! **Time.** `Trajectory::t` is the odometry stamps (s from the first), so the time-based noise
 //! terms (densities, yaw-rate bias) apply to bags.
+//!
+//! **Limits** ([`BagLimits`]). A bag is untrusted input: every length in it is a claim, and a
+//! few bytes can claim terabytes. So nothing is allocated from a length before it is bounded:
+//! * the source is read in pieces of at most [`READ_PIECE`] bytes, so a record whose length runs
+//!   past the end of the file buffers at most the file, then ends as a truncated bag;
+//! * no record (at file level or inside a chunk, after decompression) may be longer than the
+//!   record limit, `max(source size, 16 MiB)` — the `mcap` reader's `record_length_limit`,
+//!   checked before it reserves the record's buffer (inside a compressed chunk a record may be
+//!   larger than the file, hence the floor);
+//! * the records read out of the file, decompressed, may add up to at most
+//!   [`RECORD_BYTES_PER_SOURCE_BYTE`] × the source size + 64 MiB: a bag that compresses better
+//!   than that (a zstd bomb) is refused as it is read, not after;
+//! * the samples kept (about 100 bytes per message of a topic in use) may take at most
+//!   `sample_bytes`, checked per message, and a named odometry topic with more than
+//!   `max_steps + 1` messages is refused at the message that passes it;
+//! * a schema's name is shared by the channels that use it, not copied per channel, and the
+//!   topic lists in answers and errors hold at most [`MAX_LISTED_TOPICS`] topics (and
+//!   [`MAX_LISTED_BYTES`] of names), counting the rest.
+//!
+//! CDR messages are decoded in place without allocation ([`super::cdr`]); a string length in a
+//! message is checked against the bytes left before it is skipped.
 
 use std::collections::BTreeMap;
 use std::io::Read;
+use std::sync::Arc;
 
-use ::mcap::records::Record;
 use ::mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use super::cdr::{self, CdrError, Stamp};
@@ -124,8 +145,8 @@ impl MessageType {
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct TopicInfo {
     pub topic: String,
-    /// The schema name (message type), as in the bag.
-    pub message_type: String,
+    /// The schema name (message type), as in the bag; shared by the channels that use it.
+    pub message_type: Arc<str>,
     pub message_encoding: String,
     pub message_count: u64,
     /// Whether driftcast can read it (a known type in CDR).
@@ -142,12 +163,65 @@ pub struct BagOptions {
     pub noise_from_bag: bool,
     /// Refuse more steps than this.
     pub max_steps: usize,
+    /// What reading may cost (module docs, "Limits").
+    pub limits: BagLimits,
+}
+
+/// Pieces the source is read in: a claimed length is never allocated at once.
+pub const READ_PIECE: usize = 1 << 20;
+/// The smallest record limit: a record inside a compressed chunk may be larger than the file.
+pub const MIN_RECORD_LIMIT: usize = 16 << 20;
+/// Decompressed record bytes allowed per byte of the source (real bags compress 2–10×).
+pub const RECORD_BYTES_PER_SOURCE_BYTE: u64 = 64;
+/// Record bytes allowed on top of the per-byte allowance, so small bags are never refused.
+pub const RECORD_BYTES_FLOOR: u64 = 64 << 20;
+/// Most topics an answer or an error lists (the rest are counted).
+pub const MAX_LISTED_TOPICS: usize = 1000;
+/// Most bytes of topic and type names an answer or an error lists.
+pub const MAX_LISTED_BYTES: usize = 256 << 10;
+
+/// What reading one bag may cost (module docs, "Limits").
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BagLimits {
+    /// The source's size in bytes, when known (a request body, a file on disk).
+    pub source_len: Option<u64>,
+    /// Bytes of reduced samples the read may keep.
+    pub sample_bytes: usize,
+}
+
+impl Default for BagLimits {
+    /// An unknown source: records up to [`MIN_RECORD_LIMIT`], 1 GiB of samples.
+    fn default() -> Self {
+        Self { source_len: None, sample_bytes: 1 << 30 }
+    }
+}
+
+impl BagLimits {
+    /// The limits of a source of `len` bytes: samples at most 16 × its size + 8 MiB (an
+    /// odometry message is ~700 bytes of CDR and ~100 of samples, so only a bag compressed
+    /// past 50× reaches it).
+    pub fn for_source(len: u64) -> Self {
+        let sample_bytes = len.saturating_mul(16).saturating_add(8 << 20);
+        Self { source_len: Some(len), sample_bytes: usize::try_from(sample_bytes).unwrap_or(usize::MAX) }
+    }
+
+    /// The longest record accepted.
+    fn record_limit(&self) -> usize {
+        let source = self.source_len.map_or(0, |n| usize::try_from(n).unwrap_or(usize::MAX));
+        source.max(MIN_RECORD_LIMIT)
+    }
+
+    /// The most record bytes (decompressed) the whole read may yield.
+    fn record_bytes(&self) -> u64 {
+        self.source_len
+            .map_or(u64::MAX, |n| n.saturating_mul(RECORD_BYTES_PER_SOURCE_BYTE).saturating_add(RECORD_BYTES_FLOOR))
+    }
 }
 
 /// What was read besides the trajectory.
 #[derive(Debug, Clone, PartialEq)]
 pub struct BagInfo {
-    pub topics: Vec<TopicInfo>,
+    pub topics: Topics,
     pub odometry_topic: String,
     pub reference_topic: Option<String>,
     pub imu_topic: Option<String>,
@@ -164,10 +238,26 @@ pub enum BagError {
     /// A topic role (`field`: `odometry_topic`, `reference_topic`, `imu_topic`) cannot be
     /// resolved: missing, ambiguous, unknown or of an unsupported type. `topics` lists the bag's.
     #[error("{field}: {message}")]
-    Topics { field: &'static str, message: String, topics: Vec<TopicInfo> },
+    Topics { field: &'static str, message: String, topics: Topics },
     /// A message that cannot be used (`index`: 0-based among the topic's messages).
     #[error("{field} {topic:?} message {index}: {message}")]
     Message { field: &'static str, topic: String, index: usize, message: String },
+    /// The bag claims or holds more than reading it may cost ([`BagLimits`]); `limit` names
+    /// the limit (`record`, `record_bytes`, `sample_bytes`, `max_steps`).
+    #[error("over the {limit} limit: {message}")]
+    Limit { limit: &'static str, message: String },
+    /// The caller stopped the read (its client's deadline passed).
+    #[error("the read was stopped before its end")]
+    Stopped,
+}
+
+/// A bag's topics as answers and errors list them: the first ones by name, at most
+/// [`MAX_LISTED_TOPICS`] (and [`MAX_LISTED_BYTES`] of names), and how many more there are.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Topics {
+    pub listed: Vec<TopicInfo>,
+    /// Topics not listed.
+    pub more: usize,
 }
 
 /// One odometry-like message, reduced.
@@ -217,7 +307,7 @@ enum Samples {
 #[derive(Debug)]
 struct ChannelState {
     topic: String,
-    message_type: String,
+    message_type: Arc<str>,
     encoding: String,
     kind: Option<MessageType>,
     count: u64,
@@ -227,54 +317,111 @@ struct ChannelState {
 
 /// Read a bag from any byte source and convert it (module docs).
 pub fn read_bag(source: impl Read, options: &BagOptions) -> Result<(Trajectory, BagInfo), BagError> {
-    let (channels, truncated) = scan(source, options)?;
+    read_bag_until(source, options, &|| false)
+}
+
+/// [`read_bag`], stopping with [`BagError::Stopped`] once `stop()` says so (it is asked every
+/// few thousand records, so a cancelled read ends within milliseconds).
+pub fn read_bag_until(
+    source: impl Read,
+    options: &BagOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<(Trajectory, BagInfo), BagError> {
+    let (channels, truncated) = scan(source, options, stop)?;
     convert(channels, truncated, options)
 }
 
 /// List a bag's topics with their message counts (reads the whole bag, decoding nothing).
-pub fn list_topics(source: impl Read) -> Result<Vec<TopicInfo>, BagError> {
-    scan_topics(source).map(|(topics, _)| topics)
+pub fn list_topics(source: impl Read) -> Result<Topics, BagError> {
+    scan_topics(source, BagLimits::default(), &|| false).map(|(topics, _)| topics)
 }
 
 /// The topics and whether the bag is truncated (reads the whole bag, decoding nothing).
-pub fn scan_topics(source: impl Read) -> Result<(Vec<TopicInfo>, bool), BagError> {
-    let options = BagOptions { odometry_topic: Some(String::new()), ..Default::default() };
-    let (channels, truncated) = scan_with(source, &|_: &ChannelState| false, &options)?;
+pub fn scan_topics(source: impl Read, limits: BagLimits, stop: &dyn Fn() -> bool) -> Result<(Topics, bool), BagError> {
+    let options = BagOptions { odometry_topic: Some(String::new()), limits, ..Default::default() };
+    let (channels, truncated) = scan_guarded(source, &|_: &ChannelState| false, &options, stop)?;
     Ok((topic_list(&channels), truncated))
 }
 
-/// `/odom (nav_msgs/msg/Odometry, 108 messages), …` for error messages.
-pub fn describe_topics(topics: &[TopicInfo]) -> String {
-    if topics.is_empty() {
+/// Longest topic or type name an error message quotes in full.
+const DESCRIBED_NAME_BYTES: usize = 256;
+
+/// `/odom (nav_msgs/msg/Odometry, 108 messages), …` for error messages (names over 256 bytes
+/// cut, with `…`).
+pub fn describe_topics(topics: &Topics) -> String {
+    if topics.listed.is_empty() && topics.more == 0 {
         return "none".into();
     }
-    topics
+    let cut = cut_name;
+    let mut text = topics
+        .listed
         .iter()
         .map(|t| {
-            let kind = if t.message_type.is_empty() { "no schema" } else { &t.message_type };
+            let kind = if t.message_type.is_empty() { "no schema".to_owned() } else { cut(&t.message_type) };
             let unsupported = if t.supported { "" } else { ", unsupported" };
-            format!("{} ({kind}, {} messages{unsupported})", t.topic, t.message_count)
+            format!("{} ({kind}, {} messages{unsupported})", cut(&t.topic), t.message_count)
         })
         .collect::<Vec<_>>()
-        .join(", ")
+        .join(", ");
+    if topics.more > 0 {
+        text.push_str(&format!(", and {} more topics", topics.more));
+    }
+    text
 }
 
-fn topic_list(channels: &BTreeMap<u16, ChannelState>) -> Vec<TopicInfo> {
-    let mut out: Vec<TopicInfo> = channels
-        .values()
-        .map(|c| TopicInfo {
+/// A name as an error message quotes it: whole up to [`DESCRIBED_NAME_BYTES`], else cut with `…`.
+fn cut_name(s: &str) -> String {
+    if s.len() <= DESCRIBED_NAME_BYTES {
+        return s.to_owned();
+    }
+    let mut end = DESCRIBED_NAME_BYTES;
+    while !s.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}…", &s[..end])
+}
+
+/// Most names an error's list of candidate or unsupported topics quotes.
+const QUOTED_TOPICS: usize = 20;
+
+/// `a, b, c` of at most [`QUOTED_TOPICS`] names (each cut), then `and N more`.
+fn quote_names<'a>(names: impl ExactSizeIterator<Item = String> + 'a) -> String {
+    let total = names.len();
+    let mut text = names.take(QUOTED_TOPICS).collect::<Vec<_>>().join(", ");
+    if total > QUOTED_TOPICS {
+        text.push_str(&format!(" and {} more", total - QUOTED_TOPICS));
+    }
+    text
+}
+
+/// The channels as listed (by topic name; [`Topics`] says how many).
+fn topic_list(channels: &BTreeMap<u16, ChannelState>) -> Topics {
+    let mut order: Vec<&ChannelState> = channels.values().collect();
+    order.sort_by(|a, b| a.topic.cmp(&b.topic));
+    let mut listed = Vec::new();
+    let mut bytes = 0usize;
+    for c in &order {
+        bytes = bytes.saturating_add(c.topic.len() + c.message_type.len() + c.encoding.len());
+        if listed.len() == MAX_LISTED_TOPICS || (bytes > MAX_LISTED_BYTES && !listed.is_empty()) {
+            break;
+        }
+        listed.push(TopicInfo {
             topic: c.topic.clone(),
             message_type: c.message_type.clone(),
             message_encoding: c.encoding.clone(),
             message_count: c.count,
             supported: c.kind.is_some(),
-        })
-        .collect();
-    out.sort_by(|a, b| a.topic.cmp(&b.topic));
-    out
+        });
+    }
+    let more = order.len() - listed.len();
+    Topics { listed, more }
 }
 
-fn scan(source: impl Read, options: &BagOptions) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
+fn scan(
+    source: impl Read,
+    options: &BagOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
     let named: Vec<&str> = [&options.odometry_topic, &options.reference_topic, &options.imu_topic]
         .into_iter()
         .flatten()
@@ -288,25 +435,50 @@ fn scan(source: impl Read, options: &BagOptions) -> Result<(BTreeMap<u16, Channe
                 || !all_named
                 || (options.imu_topic.is_none() && c.kind == Some(MessageType::Imu)))
     };
-    scan_with(source, &wanted, options)
+    scan_guarded(source, &wanted, options, stop)
 }
 
-/// The one pass over the records.
+/// [`scan_with`] behind a net: a panic inside the `mcap` crate on a file no fuzzing has yet
+/// found is this file's error, not the caller's crash (tests/hostile_bags.rs fuzzes for them).
+fn scan_guarded(
+    source: impl Read,
+    wanted: &dyn Fn(&ChannelState) -> bool,
+    options: &BagOptions,
+    stop: &dyn Fn() -> bool,
+) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| scan_with(source, wanted, options, stop)))
+        .unwrap_or_else(|_| Err(BagError::Mcap("the MCAP reader failed on this file".into())))
+}
+
+/// Records between two questions to the caller's `stop`.
+const STOP_CHECK_RECORDS: u64 = 4096;
+
+/// The one pass over the records, within the options' [`BagLimits`] (module docs).
 fn scan_with(
     mut source: impl Read,
     wanted: &dyn Fn(&ChannelState) -> bool,
-    _options: &BagOptions,
+    options: &BagOptions,
+    stop: &dyn Fn() -> bool,
 ) -> Result<(BTreeMap<u16, ChannelState>, bool), BagError> {
+    let limits = options.limits;
+    let record_limit = limits.record_limit();
     let mut reader = LinearReader::new_with_options(
         // CRCs are checked for chunks (cheap next to decompression), not for the whole data
         // section, which a truncated bag cannot have.
-        LinearReaderOptions::default().with_validate_chunk_crcs(true).with_skip_end_magic(false),
+        LinearReaderOptions::default()
+            .with_validate_chunk_crcs(true)
+            .with_skip_end_magic(false)
+            .with_record_length_limit(record_limit),
     );
-    let mut schemas: BTreeMap<u16, (String, String)> = BTreeMap::new();
+    let mut schemas: BTreeMap<u16, (Arc<str>, String)> = BTreeMap::new();
     let mut channels: BTreeMap<u16, ChannelState> = BTreeMap::new();
     let mut past_data_end = false;
     let mut truncated = false;
     let mut records = 0u64;
+    let mut record_bytes = 0u64;
+    let mut bytes_read = 0u64;
+    let mut sample_bytes = 0usize;
+    let max_record_bytes = limits.record_bytes();
     while let Some(event) = reader.next_event() {
         let event = match event {
             Ok(e) => e,
@@ -314,16 +486,44 @@ fn scan_with(
                 truncated = true;
                 break;
             }
+            Err(::mcap::McapError::RecordTooLarge { len, .. }) => return Err(record_too_large(len, record_limit)),
+            Err(::mcap::McapError::ChunkTooLarge(len)) => return Err(record_too_large(len, record_limit)),
             Err(e) => return Err(BagError::Mcap(e.to_string())),
         };
         match event {
             LinearReadEvent::ReadRequest(need) => {
-                let buf = reader.insert(need);
+                // At most a piece at a time, and never more than the source has left: the
+                // claimed length is only a claim (module docs).
+                let left = limits
+                    .source_len
+                    .map_or(usize::MAX, |n| usize::try_from(n.saturating_sub(bytes_read)).unwrap_or(usize::MAX));
+                let want = need.min(READ_PIECE).min(left);
+                if want == 0 {
+                    reader.notify_read(0);
+                    continue;
+                }
+                let buf = reader.insert(want);
                 let n = read_some(&mut source, buf).map_err(|e| BagError::Mcap(format!("reading the bag: {e}")))?;
+                bytes_read += n as u64;
                 reader.notify_read(n);
             }
             LinearReadEvent::Record { opcode, data } => {
                 records += 1;
+                record_bytes = record_bytes.saturating_add(data.len() as u64 + 9);
+                if record_bytes > max_record_bytes {
+                    return Err(BagError::Limit {
+                        limit: "record_bytes",
+                        message: format!(
+                            "the bag's records decompress to more than {max_record_bytes} bytes \
+                             ({RECORD_BYTES_PER_SOURCE_BYTE} × its size + {} MiB): a bag that compresses \
+                             better than that is refused",
+                            RECORD_BYTES_FLOOR >> 20
+                        ),
+                    });
+                }
+                if records % STOP_CHECK_RECORDS == 0 && stop() {
+                    return Err(BagError::Stopped);
+                }
                 if past_data_end {
                     continue;
                 }
@@ -346,31 +546,36 @@ fn scan_with(
                     let index = channel.count as usize;
                     channel.count += 1;
                     if channel.samples.is_some() {
-                        collect(channel, index, &data[22..])?;
+                        sample_bytes = sample_bytes.saturating_add(collect(channel, index, &data[22..])?);
+                        check_collected(channel, sample_bytes, options)?;
                     }
                     continue;
                 }
-                let record = ::mcap::parse_record(opcode, data).map_err(|e| BagError::Mcap(e.to_string()))?;
-                match record {
-                    Record::Schema { header, .. } => {
-                        schemas.insert(header.id, (header.name, header.encoding));
+                // Schemas and channels are read by hand too: the `mcap` crate's record parser
+                // allocates a string's claimed length before it checks that the record holds it.
+                match opcode {
+                    ::mcap::records::op::SCHEMA => {
+                        let mut f = Fields::new(data, "schema");
+                        let id = f.u16()?;
+                        let name = f.string()?;
+                        let encoding = f.string()?;
+                        schemas.insert(id, (Arc::from(name), encoding.to_owned()));
                     }
-                    Record::Channel(c) => {
-                        let (message_type, _schema_encoding) =
-                            schemas.get(&c.schema_id).cloned().unwrap_or_else(|| (String::new(), String::new()));
-                        let kind = if c.message_encoding == "cdr" {
-                            MessageType::from_schema_name(&message_type)
-                        } else {
-                            None
-                        };
-                        let mut state = ChannelState {
-                            topic: c.topic,
-                            message_type,
-                            encoding: c.message_encoding,
-                            kind,
-                            count: 0,
-                            samples: None,
-                        };
+                    ::mcap::records::op::CHANNEL => {
+                        let mut f = Fields::new(data, "channel");
+                        let id = f.u16()?;
+                        let schema_id = f.u16()?;
+                        if channels.contains_key(&id) {
+                            // A channel repeated (in every chunk) keeps its state and count.
+                            continue;
+                        }
+                        let topic = f.string()?.to_owned();
+                        let encoding = f.string()?.to_owned();
+                        // The schema's name is shared, not copied per channel (module docs).
+                        let message_type =
+                            schemas.get(&schema_id).map_or_else(|| Arc::from(""), |(name, _)| name.clone());
+                        let kind = if encoding == "cdr" { MessageType::from_schema_name(&message_type) } else { None };
+                        let mut state = ChannelState { topic, message_type, encoding, kind, count: 0, samples: None };
                         if wanted(&state) {
                             state.samples = Some(match kind {
                                 Some(MessageType::Imu) => Samples::Imu(Vec::new()),
@@ -378,8 +583,7 @@ fn scan_with(
                                 _ => Samples::Odom(Vec::new()),
                             });
                         }
-                        // A channel repeated (in every chunk) keeps its count.
-                        channels.entry(c.id).or_insert(state);
+                        channels.insert(id, state);
                     }
                     _ => {}
                 }
@@ -387,6 +591,77 @@ fn scan_with(
         }
     }
     Ok((channels, truncated))
+}
+
+/// The fields of a schema or channel record (little-endian integers; a string is a `u32`
+/// length then UTF-8), each length checked against the bytes left before it is used.
+struct Fields<'a> {
+    data: &'a [u8],
+    pos: usize,
+    record: &'static str,
+}
+
+impl<'a> Fields<'a> {
+    fn new(data: &'a [u8], record: &'static str) -> Self {
+        Self { data, pos: 0, record }
+    }
+
+    fn take(&mut self, n: usize) -> Result<&'a [u8], BagError> {
+        let bytes = self.data.get(self.pos..self.pos.saturating_add(n)).ok_or_else(|| {
+            BagError::Mcap(format!("a {} record ends inside a field (byte {})", self.record, self.pos))
+        })?;
+        self.pos += n;
+        Ok(bytes)
+    }
+
+    fn u16(&mut self) -> Result<u16, BagError> {
+        let b = self.take(2)?;
+        Ok(u16::from_le_bytes([b[0], b[1]]))
+    }
+
+    fn string(&mut self) -> Result<&'a str, BagError> {
+        let b = self.take(4)?;
+        let len = u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize;
+        let bytes = self.take(len)?;
+        std::str::from_utf8(bytes)
+            .map_err(|_| BagError::Mcap(format!("a {} record has a string that is not UTF-8", self.record)))
+    }
+}
+
+/// A record (or chunk) longer than the limit.
+fn record_too_large(len: u64, limit: usize) -> BagError {
+    BagError::Limit {
+        limit: "record",
+        message: format!(
+            "a record claims {len} bytes, over the limit of {limit} (the larger of the file's size and {} MiB)",
+            MIN_RECORD_LIMIT >> 20
+        ),
+    }
+}
+
+/// After a message was kept: the samples' budget, and the steps of a named odometry topic.
+fn check_collected(channel: &ChannelState, sample_bytes: usize, options: &BagOptions) -> Result<(), BagError> {
+    if sample_bytes > options.limits.sample_bytes {
+        return Err(BagError::Limit {
+            limit: "sample_bytes",
+            message: format!(
+                "the messages of the topics in use take more than {} bytes once reduced (at topic {:?}, \
+                 message {}): the bag holds more than its size allows (16 × its size + 8 MiB); name the \
+                 topics to read fewer",
+                options.limits.sample_bytes, channel.topic, channel.count
+            ),
+        });
+    }
+    let is_odometry = options.odometry_topic.as_deref() == Some(channel.topic.as_str());
+    if is_odometry && channel.count > options.max_steps as u64 + 1 {
+        return Err(BagError::Message {
+            field: "odometry_topic",
+            topic: channel.topic.clone(),
+            index: channel.count as usize - 1,
+            message: format!("more than {} steps is over the limit", options.max_steps),
+        });
+    }
+    Ok(())
 }
 
 /// `read` until some bytes or the end (0), retrying interruptions.
@@ -399,7 +674,8 @@ fn read_some(source: &mut impl Read, buf: &mut [u8]) -> std::io::Result<usize> {
     }
 }
 
-fn collect(channel: &mut ChannelState, index: usize, payload: &[u8]) -> Result<(), BagError> {
+/// Decode a message of a channel in use and keep its sample; the bytes kept.
+fn collect(channel: &mut ChannelState, index: usize, payload: &[u8]) -> Result<usize, BagError> {
     let kind = channel.kind.expect("only known types collect");
     let decoded = decode(kind, payload).map_err(|e| BagError::Message {
         field: "topic",
@@ -407,13 +683,21 @@ fn collect(channel: &mut ChannelState, index: usize, payload: &[u8]) -> Result<(
         index,
         message: format!("not a valid {} in CDR: {e}", channel.message_type),
     })?;
-    match (decoded, channel.samples.as_mut()) {
-        (Decoded::Odom(s), Some(Samples::Odom(v))) => v.push(s),
-        (Decoded::Imu(s), Some(Samples::Imu(v))) => v.push(s),
-        (Decoded::Fix(s), Some(Samples::Fix(v))) => v.push(s),
-        _ => {}
-    }
-    Ok(())
+    Ok(match (decoded, channel.samples.as_mut()) {
+        (Decoded::Odom(s), Some(Samples::Odom(v))) => {
+            v.push(s);
+            std::mem::size_of::<OdomSample>()
+        }
+        (Decoded::Imu(s), Some(Samples::Imu(v))) => {
+            v.push(s);
+            std::mem::size_of::<ImuSample>()
+        }
+        (Decoded::Fix(s), Some(Samples::Fix(v))) => {
+            v.push(s);
+            std::mem::size_of::<FixSample>()
+        }
+        _ => 0,
+    })
 }
 
 enum Decoded {
@@ -548,10 +832,10 @@ fn resolve(
             0 => continue,
             1 => return Ok(Some(*candidates[0].0)),
             _ => {
-                let names: Vec<&str> = candidates.iter().map(|(_, c)| c.topic.as_str()).collect();
+                let names = quote_names(candidates.iter().map(|(_, c)| cut_name(&c.topic)));
                 return Err(BagError::Topics {
                     field,
-                    message: format!("the bag has several candidate topics ({}): name one", names.join(", ")),
+                    message: format!("the bag has several candidate topics ({names}): name one"),
                     topics: topics(),
                 });
             }
@@ -561,7 +845,10 @@ fn resolve(
         let unsupported: Vec<String> = channels
             .values()
             .filter(|c| c.kind.is_none())
-            .map(|c| format!("{} ({})", c.topic, if c.message_type.is_empty() { "no schema" } else { &c.message_type }))
+            .map(|c| {
+                let kind = if c.message_type.is_empty() { "no schema".into() } else { cut_name(&c.message_type) };
+                format!("{} ({kind})", cut_name(&c.topic))
+            })
             .collect();
         let mut message = format!(
             "the bag has no topic of a type that can give the steps ({})",
@@ -573,7 +860,7 @@ fn resolve(
                 .join(", ")
         );
         if !unsupported.is_empty() {
-            message.push_str(&format!("; unsupported: {}", unsupported.join(", ")));
+            message.push_str(&format!("; unsupported: {}", quote_names(unsupported.into_iter())));
         }
         return Err(BagError::Topics { field, message, topics: topics() });
     }
