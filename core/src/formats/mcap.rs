@@ -521,7 +521,7 @@ fn scan_with(
                         ),
                     });
                 }
-                if records % STOP_CHECK_RECORDS == 0 && stop() {
+                if records.is_multiple_of(STOP_CHECK_RECORDS) && stop() {
                     return Err(BagError::Stopped);
                 }
                 if past_data_end {

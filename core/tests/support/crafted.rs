@@ -161,7 +161,7 @@ pub fn shared_schema_name(channels: u16, name_bytes: usize) -> Vec<u8> {
 pub fn odometry_payload() -> Vec<u8> {
     let mut p = vec![0, 1, 0, 0];
     let align = |p: &mut Vec<u8>, n: usize| {
-        while (p.len() - 4) % n != 0 {
+        while !(p.len() - 4).is_multiple_of(n) {
             p.push(0);
         }
     };
