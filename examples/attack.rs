@@ -9,7 +9,9 @@
 //!
 //! `ATTACK`: `slowloris` (partial request heads, `ATTACK_N` sockets, default 2000), `forecast`
 //! (stream batches of 3,000 distinct steps with an alert that never fires, `ATTACK_N`
-//! connections, default 4), `methods` (random 1,000-character methods, `ATTACK_N` requests),
+//! connections, default 4), `forecast-steps` (single `step` messages of distinct steps with an
+//! alert that never fires, each sent when the last was answered, `ATTACK_N` connections,
+//! default 4, at most `ATTACK_RATE` a second each if set: issue 28's finding 7), `methods` (random 1,000-character methods, `ATTACK_N` requests),
 //! `predictions` (`ATTACK_N` concurrent predictions of `ATTACK_STEPS` steps, defaults 4 and
 //! 5,000,000). `ATTACK_SECS` (20) bounds the run.
 
@@ -89,6 +91,41 @@ async fn main() {
                         let _ = tokio::time::timeout(Duration::from_millis(50), futures_util::StreamExt::next(&mut ws))
                             .await;
                     }
+                });
+            }
+        }
+        "forecast-steps" => {
+            let rate: f64 = env("ATTACK_RATE", 0.0);
+            for i in 0..env::<usize>("ATTACK_N", 4) {
+                let url = format!("ws://{addr}/v1/stream");
+                tokio::spawn(async move {
+                    use tokio_tungstenite::tungstenite::Message;
+                    let period = (rate > 0.0).then(|| Duration::from_secs_f64(1.0 / rate));
+                    let mut next = Instant::now();
+                    let Ok((mut ws, _)) = tokio_tungstenite::connect_async(url).await else { return };
+                    let start = json!({"type": "start", "vehicle_id": format!("attack-steps-{i}"),
+                        "alert": {"radius_m": 1.0e6}});
+                    let _ = ws.send(Message::text(start.to_string())).await;
+                    let _ = futures_util::StreamExt::next(&mut ws).await; // started
+                    let (mut seq, mut sent) = (1u64, 0u64);
+                    while Instant::now() < until {
+                        let m = json!({"type": "step", "seq": seq, "v": 1.0 + 1e-6 * seq as f64,
+                            "theta": 1e-4 * (seq % 1000) as f64});
+                        if ws.send(Message::text(m.to_string())).await.is_err() {
+                            return;
+                        }
+                        seq += 1;
+                        sent += 1;
+                        // The moments reply (alerts never come: the radius is never reached).
+                        if futures_util::StreamExt::next(&mut ws).await.is_none() {
+                            return;
+                        }
+                        if let Some(p) = period {
+                            next += p;
+                            tokio::time::sleep_until(next.into()).await;
+                        }
+                    }
+                    println!("forecast-steps socket {i}: {sent} steps answered");
                 });
             }
         }

@@ -67,6 +67,10 @@ struct Args {
     /// any difference.
     #[arg(long)]
     verify: bool,
+    /// Start every session with an alert of this radius (m): with a radius never reached, each
+    /// report carries a crossing forecast (the cost bounded by issue 28).
+    #[arg(long)]
+    alert_radius: Option<f64>,
     /// Server processes (repeat for replicas) whose CPU time over the measured window is
     /// reported per acknowledged message: the server's own cost, beside the load generator's.
     #[arg(long = "server-pid")]
@@ -205,7 +209,7 @@ async fn run_vehicle(shared: Arc<Shared>, index: usize) {
         }
         first_connect = false;
         let (mut sink, mut source) = ws.split();
-        let start = start_message(&vehicle_id, report_every);
+        let start = start_message(&vehicle_id, report_every, args.alert_radius);
         if sink.send(Message::text(start)).await.is_err() {
             continue;
         }
@@ -329,8 +333,9 @@ fn vehicle_url(base: &str, vehicle_id: &str) -> String {
     format!("{base}{sep}vehicle_id={vehicle_id}")
 }
 
-fn start_message(vehicle_id: &str, report_every: u64) -> String {
-    format!(r#"{{"type":"start","vehicle_id":"{vehicle_id}","report_every":{report_every}}}"#)
+fn start_message(vehicle_id: &str, report_every: u64, alert_radius: Option<f64>) -> String {
+    let alert = alert_radius.map_or(String::new(), |r| format!(r#","alert":{{"radius_m":{r:?}}}"#));
+    format!(r#"{{"type":"start","vehicle_id":"{vehicle_id}","report_every":{report_every}{alert}}}"#)
 }
 
 /// Resume vehicle `index` and check it (see `--verify`); `Err` says what differs.
@@ -340,7 +345,7 @@ async fn verify_vehicle(shared: &Shared, index: usize) -> Result<(), String> {
     let drive = &shared.drives[index % shared.drives.len()];
     let vehicle_id = format!("{}-{index}", shared.args.prefix);
     let report_every = if shared.args.batch.max(1) == 1 { 1 } else { 1_000_000_000 };
-    let start = start_message(&vehicle_id, report_every);
+    let start = start_message(&vehicle_id, report_every, shared.args.alert_radius);
     let (ws, _) = tokio_tungstenite::connect_async(vehicle_url(&shared.args.url, &vehicle_id))
         .await
         .map_err(|e| format!("connect: {e}"))?;

@@ -39,7 +39,22 @@ channels:
       each model's covariance plus the fix's own `cov`, and carries each model's running coverage
       of the vehicle's fixes at the session's `confidence`; a `miscalibrated` alert is sent when
       the lead model's count of fixes inside leaves the band an honest model stays in with 95 %
-      probability (exact binomial), and again when it returns.
+      probability (exact binomial), and again when it returns. A fix whose `x` or `y` is beyond
+      ±1e9 m, or whose `cov` has an entry above 1e12 m² in magnitude (or not finite), is refused
+      with an `invalid_field` error naming it (`/x`, `/cov/0/0`, …); every number the server
+      sends is finite (a NEES too large for an f64 is `null`, as documented on `FixScore`).
+
+      The alert forecast. With an `alert`, the moments (and an `alert` back below the radius)
+      carry `forecast_step`, the seq at which the ellipse would cross the radius if the step of
+      seq `forecast_seq` repeated, and `forecast_seq`. One message spends at most 1,000 model
+      steps on the forecast: a crossing within 250 steps is always forecast for the message's
+      own seq (within 1,000 when no older forecast is being completed), and so is any, once one
+      is complete, while the steps repeat exactly; a farther look
+      (up to `forecast_horizon`, 100,000 steps) is completed over the next messages, and
+      meanwhile the last complete forecast is sent with the earlier seq it is for
+      (`forecast_seq` < `seq`; null before the first complete one after the start or a fix). How
+      far behind it is depends on how many messages carried the steps, so a forecast is the
+      one computation exactly for `forecast_seq`, not a function of `seq` alone.
 
       What an acknowledgement promises. A reply (`moments`, `ack`, `fix_ack`) means the message
       was applied, in memory, on the replica that answered: it outlives the connection (resume

@@ -15,6 +15,7 @@
 //! | `driftcast_job_store_bytes` | gauge | |
 //! | `driftcast_stream_fixes_scored_total` | counter | `inside` (`true`, `false`): the lead model's ellipse held the fix |
 //! | `driftcast_stream_miscalibrated_total` | counter | `state` (`raised`, `cleared`) |
+//! | `driftcast_stream_forecast_steps_total` | counter | |
 //! | `driftcast_build_info` | gauge (1) | `version` |
 
 use std::sync::OnceLock;
@@ -39,6 +40,7 @@ const BUILD_INFO: &str = "driftcast_build_info";
 const STORE_BYTES: &str = "driftcast_job_store_bytes";
 const FIXES_SCORED: &str = "driftcast_stream_fixes_scored_total";
 const MISCALIBRATED: &str = "driftcast_stream_miscalibrated_total";
+const FORECAST_STEPS: &str = "driftcast_stream_forecast_steps_total";
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
@@ -86,6 +88,7 @@ fn describe() {
     describe_gauge!(BUILD_INFO, "Always 1; the labels tell the build");
     describe_counter!(FIXES_SCORED, "Stream fixes scored against the lead model's ellipse, by whether it held the fix");
     describe_counter!(MISCALIBRATED, "Stream miscalibrated alerts, raised and cleared");
+    describe_counter!(FORECAST_STEPS, "Model steps spent on stream alert forecasts (at most 1,000 per message)");
     describe_gauge!(STORE_BYTES, Unit::Bytes, "Size of the job store (SQLite pages in use)");
 }
 
@@ -102,6 +105,13 @@ pub fn miscalibration(miscalibrated: bool) {
 /// Trajectory steps taken in by `source` (`"predictions"`, `"stream"`).
 pub fn steps_ingested(source: &'static str, steps: u64) {
     counter!(STEPS_INGESTED, "source" => source).increment(steps);
+}
+
+/// Model steps spent on stream alert forecasts (bounded per message, docs/deploy.md).
+pub fn forecast_steps(steps: u64) {
+    if steps > 0 {
+        counter!(FORECAST_STEPS).increment(steps);
+    }
 }
 
 /// A WebSocket session opened; pair with [`ws_closed`] (or hold a [`WsSession`]).

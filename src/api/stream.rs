@@ -232,7 +232,7 @@ impl Handler for Connection {
 
     async fn text(&mut self, text: Utf8Bytes, out: &mut Outbox) -> Flow {
         let then = if self.is_heavy(&text) {
-            // Heavy work (a forecast, a long batch) leaves the async workers: at most `heavy`
+            // Heavy work (a long batch) leaves the async workers: at most `heavy`
             // messages at once, each on a thread of its own.
             let _permit = self.heavy.clone().acquire_owned().await;
             off_runtime(|| self.handle_text(&text))
@@ -268,11 +268,11 @@ impl Handler for Connection {
 }
 
 impl Connection {
-    /// Could handling this message take long: a batch of many steps, or any step of a session
-    /// with an alert (whose forecast costs up to its horizon in model steps)?
+    /// Could handling this message take long: a batch of many steps? (An alert's forecast no
+    /// longer makes a message heavy: it spends at most
+    /// [`crate::stream::session::FORECAST_STEPS_PER_MESSAGE`] model steps per message.)
     fn is_heavy(&self, text: &str) -> bool {
         text.len() > HEAVY_MESSAGE_BYTES
-            || self.vehicle.as_ref().is_some_and(|(_, s)| lock(s).config().alert().is_some())
     }
 
     /// Queue a refusal's error reply; close behind it when the refusal ends the connection.
@@ -315,7 +315,7 @@ impl Connection {
         };
         let session = session.clone();
         let mut s = lock(&session);
-        let before = s.last_seq();
+        let (before, forecast_before) = (s.last_seq(), s.forecast_steps());
         let steps = match message {
             ClientMessage::Step(m) => s.step(&m, &mut self.out).map(|()| true)?,
             ClientMessage::Steps(m) => s.steps(m, self.config.stream_max_batch, &mut self.out).map(|()| true)?,
@@ -341,6 +341,7 @@ impl Connection {
         if steps {
             crate::telemetry::steps_ingested("stream", s.last_seq() - before);
         }
+        crate::telemetry::forecast_steps(s.forecast_steps() - forecast_before);
         self.registry.touch(&mut s, now);
         Ok(Then::Continue)
     }

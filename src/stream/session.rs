@@ -28,6 +28,14 @@ use crate::wire::stream::{
 pub const MAX_VEHICLE_ID_CHARS: usize = 128;
 /// Longest accepted alert forecast horizon, in steps.
 pub const MAX_FORECAST_HORIZON: u64 = 100_000;
+/// Largest accepted magnitude of a fix's coordinates (m): a million km, past any local or
+/// Earth-centred frame, and small enough that the difference of a dead-reckoned position and a
+/// fix (the error a fix scores) is always a finite f64.
+pub const MAX_FIX_COORDINATE_M: f64 = 1e9;
+/// Largest accepted entry of a fix's position covariance (m²): an sd of 1,000 km, which says
+/// nothing of a position any more; larger values only serve to overflow what is derived from
+/// them (a covariance of 1e308 made the ellipse infinite, `null` on the wire; issue 28).
+pub const MAX_FIX_VARIANCE_M2: f64 = 1e12;
 /// Longest accepted `horizon_s` (a week): past it the exact model's quadrature bound is void
 /// for any yaw-rate bias sd worth modelling (docs/math.md §7.4).
 pub const MAX_HORIZON_S: f64 = 7.0 * 24.0 * 3600.0;
@@ -226,19 +234,64 @@ enum Admission {
     Apply { skip: usize },
 }
 
-/// The alert's state: whether the ellipse is past the radius, and the cached forecast.
+/// Model steps of alert forecast one message (`step`, `steps` or `fix`) may spend. A forecast
+/// that needs more (a radius far away, up to `forecast_horizon` = 100 000 steps) is carried on
+/// by the next messages, and meanwhile the last complete one is reported with the seq it is for
+/// (`forecast_seq`): a session with an alert then costs at most about twice one without
+/// (docs/deploy.md, "Forecast cost"), however hostile its steps.
+pub const FORECAST_STEPS_PER_MESSAGE: u64 = 1_000;
+/// Of that budget, the model steps a message spends looking for a crossing near its own seq
+/// while an older search is being completed: a near crossing, the forecast that matters, is
+/// then always answered for the latest seq.
+pub const FORECAST_NEAR_STEPS: u64 = FORECAST_STEPS_PER_MESSAGE / 4;
+
+/// The alert's state: whether the ellipse is past the radius, and the forecast.
 #[derive(Debug, Clone, Default, Serialize, Deserialize)]
 struct AlertState {
     exceeded: bool,
-    /// The forecast computed for repeats of `step`; still exact while the steps repeat it.
-    forecast: Option<CachedForecast>,
+    /// The last complete forecast, and the seq it is for.
+    published: Option<PublishedForecast>,
+    /// The forecast being computed (resumed by the next message when its budget ran out), or
+    /// the last one, kept to be extended while the real steps repeat its step.
+    search: Option<ForecastSearch>,
 }
 
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
-struct CachedForecast {
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+struct PublishedForecast {
+    crossing: Option<u64>,
+    /// The seq whose state and step the forecast starts from.
+    seq: u64,
+}
+
+/// A forecast in progress: the lead model pushed with `step`, from its state after the seq the
+/// search started at, up to seq `at`.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+struct ForecastSearch {
+    model: Propagator,
     step: Step,
     noise: StepNoise,
+    /// The latest seq whose real lead model is the search's (the steps up to it repeated
+    /// `step`): the seq the search answers for.
+    valid_for: u64,
+    at: u64,
+    /// The first seq after the start, up to `at`, whose ellipse is past the radius.
     crossing: Option<u64>,
+    /// Whether every real step since the start was `step` with `noise`: then the real lead
+    /// model after the last seq is bit for bit the search's, so the search answers for the last
+    /// seq too, and keeps answering, one model step per message, while the steps repeat.
+    repeating: bool,
+}
+
+/// What a client is told of the crossing forecast.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct Forecast {
+    /// The seq at which the alert ellipse crosses the radius if the step of seq `seq` repeats
+    /// from there; `None` when it does not within the horizon (or is already past it).
+    pub step: Option<u64>,
+    /// The seq the forecast is for: the last applied one when fresh, an earlier one while a
+    /// newer forecast is still being computed; `None` before the first complete forecast
+    /// (after the start or a fix).
+    pub seq: Option<u64>,
 }
 
 /// The live state of one vehicle's stream.
@@ -259,6 +312,10 @@ pub struct StreamSession {
     /// horizon in model steps); the batch's last moments carry it, so one message costs at
     /// most one forecast however many reports it makes.
     in_batch: bool,
+    /// Forecast model steps the message being applied may still spend (set by each message).
+    forecast_budget: u64,
+    /// Forecast model steps spent since the session was created here (not checkpointed).
+    forecast_steps: u64,
     /// The lead model's last localization levels (long radius, lateral).
     localization_levels: (Level, Level),
     /// Live honesty (docs/math.md §8): each model's coverage of the fixes, aligned with
@@ -339,6 +396,8 @@ impl StreamSession {
             last_step: None,
             alert: AlertState::default(),
             in_batch: false,
+            forecast_budget: 0,
+            forecast_steps: 0,
             localization_levels: (Level::Ok, Level::Ok),
             coverage,
             anchored: false,
@@ -506,6 +565,7 @@ impl StreamSession {
         let dt = self.config.step_dt(m.dt, "/dt").map_err(invalid)?;
         let (step, noise) = self.noise_model.step(&Step { v: m.v, theta: m.theta, beta: m.beta, dt }, &noise);
         let replies = out.len();
+        self.new_message();
         self.save_undo();
         self.advance(&step, &noise, out);
         if self.overflowed() {
@@ -558,6 +618,7 @@ impl StreamSession {
         let noise_model = self.noise_model;
         let mut reported = false;
         let replies = out.len();
+        self.new_message();
         self.save_undo();
         self.in_batch = true;
         // A step's duration as a single `step` message would have it: times rebuilt from
@@ -592,7 +653,8 @@ impl StreamSession {
             // The last report of the batch is this seq's moments: give it the forecast.
             let forecast = self.forecast();
             if let Some(ServerMessage::Moments(m)) = out.last_mut() {
-                m.forecast_step = Some(forecast);
+                m.forecast_step = Some(forecast.step);
+                m.forecast_seq = Some(forecast.seq);
             }
         }
         Ok(())
@@ -605,23 +667,46 @@ impl StreamSession {
         for (name, value) in [("/x", m.x), ("/y", m.y), ("/heading", m.heading)] {
             check_finite(name, value).map_err(invalid)?;
         }
+        for (name, value) in [("/x", m.x), ("/y", m.y)] {
+            if value.abs() > MAX_FIX_COORDINATE_M {
+                return Err(invalid(FieldError::new(
+                    name,
+                    format!("a fix's coordinates must be within ±{MAX_FIX_COORDINATE_M:e} m"),
+                )));
+            }
+        }
         check_sd("/heading_sd", m.heading_sd).map_err(invalid)?;
         validate_covariance(&m.cov).map_err(|e| invalid(e.under("/cov")))?;
         if let Admission::Duplicate = self.admit(m.seq, 1)? {
             self.duplicate(out);
             return Ok(());
         }
+        self.new_message();
+        let replies = out.len();
+        self.save_undo();
         out.push(self.score_fix(m));
         self.check_miscalibration(m.seq, out);
         let origin = Origin { heading: m.heading, heading_sd: m.heading_sd, position_cov: m.cov };
         for p in &mut self.propagators {
             p.reset(&origin);
         }
+        if self.overflowed() {
+            // Bounded covariances keep the sizes finite; a huge localization scale may not.
+            self.rollback();
+            out.truncate(replies);
+            return Err(ErrorMessage::new(
+                "invalid_field",
+                "/cov",
+                format!("the sizes reported after the fix at seq {} overflow: the covariance is too large", m.seq),
+            ));
+        }
         self.nominal = DeadReckoner::new(m.x, m.y, m.heading);
         self.anchored = true;
         self.steps_since_origin = 0;
         self.last_seq = m.seq;
-        self.alert.forecast = None;
+        // The forecasts were of the state the fix replaced.
+        self.alert.published = None;
+        self.alert.search = None;
         self.check_alert(out);
         if self.config.localization_alert {
             self.check_localization(out);
@@ -675,9 +760,11 @@ impl StreamSession {
         self.last_seq += 1;
         self.steps_since_origin += 1;
         self.last_step = Some((*step, *noise));
-        if let Some(cached) = &self.alert.forecast {
-            if cached.step != *step || cached.noise != *noise {
-                self.alert.forecast = None;
+        if let Some(search) = &mut self.alert.search {
+            if search.repeating && (search.step != *step || search.noise != *noise) {
+                // Another step: the search still answers for the seq before it, not this one.
+                search.repeating = false;
+                search.valid_for = self.last_seq - 1;
             }
         }
         if self.config.alert.is_some() {
@@ -694,12 +781,24 @@ impl StreamSession {
         }
     }
 
-    /// Did the last step overflow a model's moments or the nominal pose (JSON has no infinity,
-    /// so such a state could not be reported, nor alerted on)?
+    /// Did the last step overflow a model's moments, what a moments message derives from them
+    /// (ellipse, localization sizes) or the nominal pose? JSON has no infinity (serde writes
+    /// `null` in a field the schema says is a number), so such a state could not be reported,
+    /// nor alerted on.
     fn overflowed(&self) -> bool {
         let n = &self.nominal;
+        let finite = |x: &f64| x.is_finite();
         !(n.x.is_finite() && n.y.is_finite() && n.heading.is_finite())
-            || self.propagators.iter().any(|p| !p.moments().to_array().iter().all(|x| x.is_finite()))
+            || self.propagators.iter().any(|p| {
+                let m = p.moments();
+                if !m.to_array().iter().all(finite) {
+                    return true;
+                }
+                // The ellipse is finite for finite moments; the sizes, times a large scale, may not be.
+                let e = m.ellipse(self.config.confidence);
+                let size = localization_check(&m, n.heading, &self.config.localization).size;
+                ![e.semi_major, e.semi_minor, e.orientation, size.long_radius, size.lateral].iter().all(finite)
+            })
     }
 
     /// The semi-major axis the alert compares with its radius (one function for the alert and
@@ -721,7 +820,7 @@ impl StreamSession {
             return;
         }
         self.alert.exceeded = exceeded;
-        let forecast_step = if exceeded || self.in_batch { None } else { self.forecast() };
+        let forecast = if exceeded || self.in_batch { Forecast::default() } else { self.forecast() };
         out.push(ServerMessage::Alert(AlertMessage {
             seq: self.last_seq,
             model,
@@ -729,7 +828,8 @@ impl StreamSession {
             confidence: alert.confidence,
             semi_major,
             exceeded,
-            forecast_step,
+            forecast_step: forecast.step,
+            forecast_seq: forecast.seq,
         }));
     }
 
@@ -753,32 +853,126 @@ impl StreamSession {
         }));
     }
 
-    /// The seq at which the lead ellipse first passes the radius if the last step repeats:
-    /// computed by pushing those steps through a clone of the lead model (it is ~20 numbers),
-    /// up to the alert's horizon. The result stays exact, and is reused, while the real steps
-    /// repeat the last one; any other step or a fix invalidates it.
-    pub fn forecast(&mut self) -> Option<u64> {
-        let alert = self.config.alert?;
+    /// The seq at which the lead ellipse first passes the radius if the last step repeats,
+    /// found by pushing that step through a clone of the lead model (it is ~20 numbers) up to
+    /// the alert's horizon, with at most the message's forecast budget
+    /// ([`FORECAST_STEPS_PER_MESSAGE`]) of model steps. A search the budget does not finish is
+    /// carried on by the next messages; meanwhile the last complete forecast is answered, with
+    /// the seq it is for. While the real steps repeat the search's step, its answer stays exact
+    /// for the latest seq, and keeping it so costs one model step per step.
+    pub fn forecast(&mut self) -> Forecast {
+        let Some(alert) = self.config.alert else {
+            return Forecast::default();
+        };
+        let last = self.last_seq;
         if self.alert.exceeded {
+            return Forecast { step: None, seq: Some(last) };
+        }
+        let Some((step, noise)) = self.last_step else {
+            // Nothing to repeat yet.
+            return Forecast { step: None, seq: Some(last) };
+        };
+        let lead = self.config.lead_model();
+        if let Some(crossing) = self.near_crossing(step, noise, &alert) {
+            return Forecast { step: Some(crossing), seq: Some(last) };
+        }
+        loop {
+            let search = self.alert.search.get_or_insert_with(|| ForecastSearch {
+                model: self.propagators[lead].clone(),
+                step,
+                noise,
+                valid_for: last,
+                at: last,
+                crossing: None,
+                repeating: true,
+            });
+            if search.repeating {
+                search.valid_for = last;
+            }
+            // It answers for `valid_for`, so it must look `horizon` steps past it.
+            let (target, answers_for) = (search.valid_for + alert.forecast_horizon, search.valid_for);
+            let done = match search.crossing {
+                Some(c) if c > answers_for => Some(Some(c)),
+                Some(_) => {
+                    // The real steps did cross there, and the ellipse is back inside the radius
+                    // (it can shrink on a turn): look again from now.
+                    self.alert.search = None;
+                    continue;
+                }
+                None if search.at >= target => Some(None),
+                None => None,
+            };
+            if let Some(crossing) = done {
+                self.alert.published = Some(PublishedForecast { crossing, seq: answers_for });
+                if search.repeating {
+                    break;
+                }
+                // Out of date as soon as it is done: start the one for now with what is left.
+                self.alert.search = None;
+                continue;
+            }
+            if self.forecast_budget == 0 {
+                break;
+            }
+            let n = (target - search.at).min(self.forecast_budget);
+            let mut spent = 0;
+            while spent < n {
+                search.model.push(&search.step, &search.noise);
+                search.at += 1;
+                spent += 1;
+                if Self::lead_semi_major(&search.model, &alert) > alert.radius_m {
+                    search.crossing = Some(search.at);
+                    break;
+                }
+            }
+            self.forecast_budget -= spent;
+            self.forecast_steps += spent;
+        }
+        match self.alert.published {
+            Some(p) => Forecast { step: p.crossing, seq: Some(p.seq) },
+            None => Forecast::default(),
+        }
+    }
+
+    /// While a search for an older seq is under way, look [`FORECAST_NEAR_STEPS`] ahead of the
+    /// latest seq: a crossing there is the fresh forecast (the first crossing of all), and the
+    /// search that found it replaces the older one.
+    fn near_crossing(&mut self, step: Step, noise: StepNoise, alert: &AlertSpec) -> Option<u64> {
+        let search = self.alert.search.as_ref()?;
+        let done = search.crossing.is_some() || search.at >= search.valid_for + alert.forecast_horizon;
+        if search.repeating || done {
             return None;
         }
-        let (step, noise) = self.last_step?;
-        if let Some(cached) = &self.alert.forecast {
-            if cached.crossing.is_none_or(|c| c > self.last_seq) {
-                return cached.crossing;
-            }
-        }
+        let last = self.last_seq;
         let mut model = self.propagators[self.config.lead_model()].clone();
+        let n = FORECAST_NEAR_STEPS.min(alert.forecast_horizon).min(self.forecast_budget);
+        let mut k = 0;
         let mut crossing = None;
-        for k in 1..=alert.forecast_horizon {
+        while k < n {
             model.push(&step, &noise);
-            if Self::lead_semi_major(&model, &alert) > alert.radius_m {
-                crossing = Some(self.last_seq + k);
+            k += 1;
+            if Self::lead_semi_major(&model, alert) > alert.radius_m {
+                crossing = Some(last + k);
                 break;
             }
         }
-        self.alert.forecast = Some(CachedForecast { step, noise, crossing });
-        crossing
+        self.forecast_budget -= k;
+        self.forecast_steps += k;
+        let c = crossing?;
+        self.alert.search =
+            Some(ForecastSearch { model, step, noise, valid_for: last, at: c, crossing, repeating: true });
+        self.alert.published = Some(PublishedForecast { crossing, seq: last });
+        Some(c)
+    }
+
+    /// Forecast model steps this session has spent since it was created (or restored) here.
+    pub fn forecast_steps(&self) -> u64 {
+        self.forecast_steps
+    }
+
+    /// Give the message being applied its forecast budget.
+    fn new_message(&mut self) {
+        self.forecast_budget = FORECAST_STEPS_PER_MESSAGE;
     }
 
     /// The moments of every model after the last applied seq.
@@ -790,8 +984,14 @@ impl StreamSession {
             .iter()
             .map(|p| (p.kind(), ModelMoments::new(&p.moments(), confidence, heading, localization)))
             .collect();
-        let forecast_step = if self.in_batch { None } else { self.config.alert.map(|_| self.forecast()) };
-        ServerMessage::Moments(MomentsMessage { seq: self.last_seq, models, nominal: self.nominal(), forecast_step })
+        let forecast = if self.in_batch { None } else { self.config.alert.map(|_| self.forecast()) };
+        ServerMessage::Moments(MomentsMessage {
+            seq: self.last_seq,
+            models,
+            nominal: self.nominal(),
+            forecast_step: forecast.map(|f| f.step),
+            forecast_seq: forecast.map(|f| f.seq),
+        })
     }
 }
 
@@ -808,7 +1008,14 @@ fn overflow(pointer: &str, seq: u64) -> ErrorMessage {
 fn validate_covariance(cov: &[[f64; 2]; 2]) -> Result<(), FieldError> {
     for (i, row) in cov.iter().enumerate() {
         for (j, value) in row.iter().enumerate() {
-            check_finite(&format!("/{i}/{j}"), *value)?;
+            let pointer = format!("/{i}/{j}");
+            check_finite(&pointer, *value)?;
+            if value.abs() > MAX_FIX_VARIANCE_M2 {
+                return Err(FieldError::new(
+                    pointer,
+                    format!("must be at most {MAX_FIX_VARIANCE_M2:e} m² in magnitude (an sd of 1,000 km)"),
+                ));
+            }
         }
     }
     if cov[0][1] != cov[1][0] {
@@ -853,7 +1060,7 @@ mod tests {
         let mut s = session(json!({"alert": {"radius_m": 0.5}, "noise": {"sigma_theta": 0.002}}));
         let mut out = Vec::new();
         s.step(&step(1, 1.0, 0.01), &mut out).unwrap();
-        let forecast = s.forecast().expect("crosses within the horizon");
+        let forecast = s.forecast().step.expect("crosses within the horizon");
         // Feed the same step until the forecast seq: the alert fires exactly there.
         let mut fired = None;
         for seq in 2..=forecast + 5 {
@@ -864,6 +1071,135 @@ mod tests {
             }
         }
         assert_eq!(fired, Some(forecast));
+    }
+
+    /// The forecast computed from scratch, without a budget: the lead model after the last
+    /// seq, pushed with the last step up to the horizon (what the cached one must equal).
+    fn fresh_forecast(s: &StreamSession) -> Option<u64> {
+        let alert = s.config.alert.unwrap();
+        let (step, noise) = s.last_step?;
+        if s.alert.exceeded {
+            return None;
+        }
+        let mut model = s.propagators[s.config.lead_model()].clone();
+        (1..=alert.forecast_horizon)
+            .find(|_| {
+                model.push(&step, &noise);
+                StreamSession::lead_semi_major(&model, &alert) > alert.radius_m
+            })
+            .map(|k| s.last_seq + k)
+    }
+
+    fn forecast_of(out: &[ServerMessage]) -> Forecast {
+        out.iter()
+            .rev()
+            .find_map(|m| match m {
+                ServerMessage::Moments(m) => Some(Forecast { step: m.forecast_step?, seq: m.forecast_seq? }),
+                _ => None,
+            })
+            .expect("moments with a forecast")
+    }
+
+    /// Over runs of repeated steps, varied steps and fixes, every forecast a client is sent is
+    /// the fresh computation for the seq it names, that seq lags by at most two searches'
+    /// worth of messages, and it is the latest seq whenever the steps repeat.
+    #[test]
+    fn a_cached_forecast_equals_a_fresh_computation_for_the_seq_it_names() {
+        let horizon: u64 = 2_500; // three messages' budget: some searches span messages
+                                  // Crossings some 450–750 steps after each fix at a speed of 1, beyond the horizon at 0.1.
+        let mut s = session(json!({"noise": {"sigma_v": 0.005, "sigma_theta": 0.0001},
+                                   "alert": {"radius_m": 5.0, "forecast_horizon": horizon}}));
+        let mut states: Vec<StreamSession> = Vec::new();
+        let (mut fresh_answers, mut lagging, mut crossings, mut clear) = (0, 0, 0, 0);
+        let mut out = Vec::new();
+        for seq in 1..=1_500u64 {
+            out.clear();
+            let phase = (seq / 150) % 3;
+            let wobble = (seq as f64 * 0.7).sin();
+            if seq % 300 == 0 {
+                s.fix(&fix(seq, 0.0, 0.0, 0.0, 0.01), &mut out).unwrap();
+            } else if phase == 0 {
+                // Repeats of one step (a straight run, or a steady curve).
+                s.step(&step(seq, 1.0, 0.004 * (seq / 150) as f64), &mut out).unwrap();
+            } else {
+                let v = if phase == 1 { 1.0 + 0.3 * wobble } else { 0.1 + 0.03 * wobble };
+                s.step(&step(seq, v, 0.01 * (seq as f64 * 0.3).cos()), &mut out).unwrap();
+            }
+            states.push(s.clone());
+            let f = forecast_of(&out);
+            let Some(at) = f.seq else {
+                continue; // nothing complete since the start or the fix yet
+            };
+            let per_message = FORECAST_STEPS_PER_MESSAGE - FORECAST_NEAR_STEPS; // for an older search
+            assert!(at <= seq && seq - at <= 2 * horizon.div_ceil(per_message) + 1, "{seq}: {f:?}");
+            assert_eq!(f.step, fresh_forecast(&states[at as usize - 1]), "seq {seq}: the forecast for seq {at}");
+            if at == seq {
+                fresh_answers += 1;
+            } else {
+                lagging += 1;
+            }
+            if f.step.is_some() {
+                crossings += 1;
+            } else {
+                clear += 1;
+            }
+            if phase == 0 && seq % 150 > 10 && seq % 300 > 10 && !s.alert.exceeded {
+                assert_eq!(at, seq, "repeated steps keep the forecast up to date");
+            }
+        }
+        // The drive exercised every case.
+        assert!(
+            fresh_answers > 100 && lagging > 100 && crossings > 100 && clear > 100,
+            "{fresh_answers} fresh, {lagging} lagging, {crossings} crossing, {clear} clear"
+        );
+    }
+
+    /// Finding 7 of issue 28: each step of a session with a never-reached alert paid a full
+    /// 100,000-step forecast. Now no message spends more than its budget of model steps, a
+    /// forecast still completes, and repeated steps keep it up to date for one model step each.
+    #[test]
+    fn a_message_spends_at_most_its_forecast_budget() {
+        let mut s = session(json!({"alert": {"radius_m": 1.0e6}}));
+        let mut out = Vec::new();
+        let mut completed = None;
+        for seq in 1..=300u64 {
+            let before = s.forecast_steps();
+            out.clear();
+            s.step(&step(seq, 1.0 + 1e-3 * seq as f64, 1e-4 * seq as f64), &mut out).unwrap();
+            let spent = s.forecast_steps() - before;
+            assert!(spent <= FORECAST_STEPS_PER_MESSAGE, "seq {seq} spent {spent} model steps");
+            let f = forecast_of(&out);
+            if f.seq.is_some() {
+                assert_eq!(f.step, None, "never reached");
+                completed.get_or_insert(seq);
+            }
+        }
+        // The 100,000-step horizon took 133 messages, the first time: 1,000 steps in the
+        // first, then 750 a message (250 look near the latest seq).
+        let per_message = FORECAST_STEPS_PER_MESSAGE - FORECAST_NEAR_STEPS;
+        assert_eq!(completed, Some(1 + (MAX_FORECAST_HORIZON - FORECAST_STEPS_PER_MESSAGE).div_ceil(per_message)));
+        // A batch pays one message's budget, however many reports it makes.
+        let before = s.forecast_steps();
+        let batch: StepsMessage = serde_json::from_value(json!({"first_seq": 301, "v": vec![1.0; 500],
+                                                                "theta": (0..500).map(|i| 1e-5 * i as f64).collect::<Vec<_>>()}))
+        .unwrap();
+        s.steps(batch, 10_000, &mut out).unwrap();
+        assert!(s.forecast_steps() - before <= FORECAST_STEPS_PER_MESSAGE);
+        // Once a forecast of the repeated step is complete, it stays fresh for one step each.
+        let mut seq = 801;
+        while forecast_of(&out).seq != Some(seq - 1) {
+            out.clear();
+            s.step(&step(seq, 1.0, 0.0), &mut out).unwrap();
+            seq += 1;
+            assert!(seq < 1_200, "the repeated step's forecast never completed");
+        }
+        for seq in seq..seq + 50 {
+            let before = s.forecast_steps();
+            out.clear();
+            s.step(&step(seq, 1.0, 0.0), &mut out).unwrap();
+            assert_eq!(s.forecast_steps() - before, 1, "seq {seq}");
+            assert_eq!(forecast_of(&out), Forecast { step: None, seq: Some(seq) });
+        }
     }
 
     fn fix(seq: u64, x: f64, y: f64, heading: f64, var: f64) -> FixMessage {

@@ -262,8 +262,9 @@ pub struct AlertSpec {
     #[serde(default = "default_confidence")]
     #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
     pub confidence: f64,
-    /// How many steps ahead the crossing forecast looks (default and maximum 100 000: the
-    /// forecast costs up to that many model steps per report).
+    /// How many steps ahead the crossing forecast looks (default and maximum 100 000). A
+    /// message spends at most 1,000 model steps on it, so a longer look is spread over
+    /// messages (the moments' `forecast_seq` says which seq a forecast is for).
     #[serde(default = "default_forecast_horizon")]
     pub forecast_horizon: u64,
 }
@@ -384,13 +385,22 @@ pub struct MomentsMessage {
     pub models: BTreeMap<ModelKind, ModelMoments>,
     pub nominal: NominalPose,
     /// Present when an alert is configured: the seq at which the alert ellipse is forecast to
-    /// cross the radius if the last step's speed and turn rate continue; null when it is
-    /// already past the radius or does not cross within the forecast horizon. Inside a `steps`
-    /// batch only the last moments carry it (a forecast costs up to the horizon in model
-    /// steps, so each message pays for at most one).
+    /// cross the radius if the speed, turn and noise of step `forecast_seq` continue from
+    /// there; null when it is already past the radius, does not cross within the forecast
+    /// horizon, or no forecast is complete yet (`forecast_seq` null). Inside a `steps` batch
+    /// only the last moments carry it. A message spends at most 1,000 model steps on the
+    /// forecast, so one that needs more (a radius far away) is completed by later messages,
+    /// and is `forecast_seq` behind `seq` meanwhile (it can then be ≤ `seq`).
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<u64>)]
     pub forecast_step: Option<Option<u64>>,
+    /// Present with `forecast_step`: the seq the forecast is for, `seq` itself when it is up to
+    /// date (always so for a crossing within 250 steps, or within 1,000 when no older forecast
+    /// is being completed, and once one is complete while the steps repeat exactly); null
+    /// before the first complete forecast after the start or a fix.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(value_type = Option<u64>)]
+    pub forecast_seq: Option<Option<u64>>,
 }
 
 /// One model's moments at one step: the scalar counterpart of [`crate::predict::ModelSeries`].
@@ -440,8 +450,11 @@ pub struct AlertMessage {
     pub semi_major: f64,
     pub exceeded: bool,
     /// The forecast crossing seq, when back below the radius (null otherwise, and inside a
-    /// `steps` batch, whose last moments carry the forecast).
+    /// `steps` batch, whose last moments carry the forecast); as in the moments, for step
+    /// `forecast_seq`.
     pub forecast_step: Option<u64>,
+    /// The seq the forecast is for (see the moments' `forecast_seq`); null when there is none.
+    pub forecast_seq: Option<u64>,
 }
 
 /// The lead model's localization level changed (Autoware's `localization_error_monitor` check:

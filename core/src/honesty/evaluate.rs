@@ -64,16 +64,53 @@ pub fn nees(error: [f64; 2], m: &Moments, reference_var: f64) -> f64 {
 }
 
 /// NEES of `error` against the moments plus an independent covariance `extra` (a reference's
-/// or a fix's own error); infinite when the sum is singular and the error is not at its mean.
+/// or a fix's own error); infinite when the sum is singular and the error is not at its mean,
+/// or when the NEES itself exceeds `f64::MAX`. Never NaN: magnitudes whose products overflow
+/// (variances or errors past ~1e154) are scaled first, which leaves the NEES unchanged; the
+/// direct formula, and its bits, are kept for everything else.
 pub fn nees_with_covariance(error: [f64; 2], m: &Moments, extra: &[[f64; 2]; 2]) -> f64 {
     let (dx, dy) = (error[0] - m.mean_x, error[1] - m.mean_y);
     let (a, c) = (m.var_x + extra[0][0], m.var_y + extra[1][1]);
     let b = m.cov_xy.unwrap_or(0.0) + extra[0][1];
     let det = a * c - b * b;
+    if det.is_finite() {
+        if !(det > 0.0) {
+            return if dx == 0.0 && dy == 0.0 { 0.0 } else { f64::INFINITY };
+        }
+        let nees = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det;
+        if nees.is_finite() {
+            return nees;
+        }
+    }
+    scaled_nees(dx, dy, a, b, c)
+}
+
+/// The NEES `dᵀ Σ⁻¹ d` of `Σ = [[a, b], [b, c]]` computed as `(d/√s)ᵀ (Σ/s)⁻¹ (d/√s)` with `s`
+/// the largest entry, for inputs whose direct products overflow (an infinite determinant, or
+/// an infinite sum of infinite terms: NaN).
+fn scaled_nees(dx: f64, dy: f64, a: f64, b: f64, c: f64) -> f64 {
+    if !(dx.is_finite() && dy.is_finite()) {
+        return f64::INFINITY; // the error itself overflowed: as far off as an f64 can say
+    }
+    let s = a.abs().max(b.abs()).max(c.abs());
+    if !(s.is_finite() && s > 0.0) {
+        // An infinite variance explains any finite error; no variance at all, none but zero.
+        return if s.is_infinite() || (dx == 0.0 && dy == 0.0) { 0.0 } else { f64::INFINITY };
+    }
+    let (a, b, c) = (a / s, b / s, c / s);
+    let r = s.sqrt();
+    let (dx, dy) = (dx / r, dy / r);
+    let det = a * c - b * b;
     if !(det > 0.0) {
         return if dx == 0.0 && dy == 0.0 { 0.0 } else { f64::INFINITY };
     }
-    (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+    // Each term is finite now; their sum may still exceed f64::MAX (then +∞, the NEES's size).
+    let nees = (c * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det;
+    if nees.is_nan() {
+        f64::INFINITY
+    } else {
+        nees
+    }
 }
 
 /// The coverage of one ellipse level.

@@ -46,6 +46,7 @@ pub struct CoverageSummary {
 
 /// One model's running coverage of a vehicle's fixes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, serde::Deserialize)]
+#[serde(from = "StoredCoverage")]
 pub struct FixCoverage {
     confidence: f64,
     /// The χ²₂ quantile at `confidence`: the NEES of the ellipse's boundary.
@@ -53,7 +54,34 @@ pub struct FixCoverage {
     fixes: u64,
     inside: u64,
     finite: u64,
-    nees_sum: f64,
+    /// The running mean of the finite NEES values: a sum of finite values can overflow (two
+    /// NEES of 1e308 made `mean_nees` null, issue 28); their mean never does.
+    nees_mean: f64,
+}
+
+/// [`FixCoverage`] as stored in a session checkpoint, by this version (`nees_mean`) or by one
+/// that kept the sum (`nees_sum`), so that a vehicle checkpointed before resumes after.
+#[derive(serde::Deserialize)]
+struct StoredCoverage {
+    confidence: f64,
+    limit: f64,
+    fixes: u64,
+    inside: u64,
+    finite: u64,
+    #[serde(default)]
+    nees_mean: Option<f64>,
+    #[serde(default)]
+    nees_sum: Option<f64>,
+}
+
+impl From<StoredCoverage> for FixCoverage {
+    fn from(s: StoredCoverage) -> Self {
+        let nees_mean = s
+            .nees_mean
+            .or(s.nees_sum.map(|sum| if s.finite == 0 { 0.0 } else { sum / s.finite as f64 }))
+            .unwrap_or(0.0);
+        Self { confidence: s.confidence, limit: s.limit, fixes: s.fixes, inside: s.inside, finite: s.finite, nees_mean }
+    }
 }
 
 impl FixCoverage {
@@ -61,7 +89,7 @@ impl FixCoverage {
     pub fn new(confidence: f64) -> Self {
         // χ²₂ has CDF 1 − e^{−x/2}, so its quantile is closed-form.
         let limit = -2.0 * (-confidence).ln_1p();
-        Self { confidence, limit, fixes: 0, inside: 0, finite: 0, nees_sum: 0.0 }
+        Self { confidence, limit, fixes: 0, inside: 0, finite: 0, nees_mean: 0.0 }
     }
 
     /// Score the `error` (dead-reckoned minus fixed position) against `moments`, the fix's own
@@ -74,7 +102,8 @@ impl FixCoverage {
         let nees = nees.is_finite().then_some(nees);
         if let Some(x) = nees {
             self.finite += 1;
-            self.nees_sum += x;
+            // Both terms are at most the larger of the mean and x (NEES ≥ 0), so no overflow.
+            self.nees_mean += (x - self.nees_mean) / self.finite as f64;
         }
         FixScore { nees, inside }
     }
@@ -88,7 +117,7 @@ impl FixCoverage {
             inside: self.inside,
             fraction: (self.fixes > 0).then(|| self.inside as f64 / n),
             honest_band: if self.fixes == 0 { [0.0, 1.0] } else { [lo as f64 / n, hi as f64 / n] },
-            mean_nees: (self.finite > 0).then(|| self.nees_sum / self.finite as f64),
+            mean_nees: (self.finite > 0).then_some(self.nees_mean),
             miscalibrated: self.inside < lo || self.inside > hi,
         }
     }
@@ -191,5 +220,40 @@ mod tests {
         assert_eq!(c.record([1.0, 0.0], &zero, &[[0.0; 2]; 2]), FixScore { nees: None, inside: false });
         // 1 of 3: P(K ≤ 1) = 0.0073 < 0.025: flagged.
         assert!(c.summary().miscalibrated);
+    }
+
+    /// Issue 28, finding 9: two fixes far off (NEES 1e308 each) summed to +∞ and `mean_nees`
+    /// was null; a covariance of 1e308 made the NEES NaN. Now the mean is the mean, and every
+    /// NEES a number or explicitly infinite (null, "not finite", and outside).
+    #[test]
+    fn huge_nees_values_keep_a_finite_mean() {
+        let m = Moments { mean_x: 0.0, mean_y: 0.0, var_x: 1.0, var_y: 1.0, cov_xy: Some(0.0) };
+        let mut c = FixCoverage::new(0.95);
+        let e = 1e308f64.sqrt(); // NEES e² / 1 = 1e308 on one axis
+        for _ in 0..3 {
+            let s = c.record([e, 0.0], &m, &[[0.0; 2]; 2]);
+            assert!(s.nees.is_some_and(|x| (x / 1e308 - 1.0).abs() < 1e-12) && !s.inside, "{s:?}");
+        }
+        let mean = c.summary().mean_nees.expect("a mean");
+        assert!((mean / 1e308 - 1.0).abs() < 1e-12, "{mean}");
+        // A fix covariance of 5e307 on a model of 5e307 (the determinant overflows): the error
+        // 1e154 against a variance of 1e308 has NEES 1, inside.
+        let big = Moments { var_x: 5e307, var_y: 5e307, ..m };
+        let s = c.record([1e154, 0.0], &big, &[[5e307, 0.0], [0.0, 5e307]]);
+        assert!(s.nees.is_some_and(|x| (x - 1.0).abs() < 1e-12) && s.inside, "{s:?}");
+        // An error beyond f64 is explicitly infinite.
+        let s = c.record([f64::MAX, f64::MAX], &m, &[[0.0; 2]; 2]);
+        assert_eq!(s, FixScore { nees: None, inside: false });
+        assert!(c.summary().mean_nees.is_some_and(f64::is_finite));
+    }
+
+    /// A checkpoint written before the running mean (with `nees_sum`) restores to the same mean.
+    #[test]
+    fn a_coverage_stored_with_its_sum_restores() {
+        let json = r#"{"confidence":0.95,"limit":5.99,"fixes":3,"inside":2,"finite":2,"nees_sum":9.0}"#;
+        let c: FixCoverage = serde_json::from_str(json).unwrap();
+        assert_eq!(c.summary().mean_nees, Some(4.5));
+        let again: FixCoverage = serde_json::from_str(&serde_json::to_string(&c).unwrap()).unwrap();
+        assert_eq!(again, c);
     }
 }

@@ -37,8 +37,26 @@ pub fn chi2_2dof_quantile(p: f64) -> f64 {
 }
 
 impl Ellipse {
-    /// The region `eᵀ Σ⁻¹ e ≤ χ²₂(confidence)` for `Σ = [[var_x, cov], [cov, var_y]]`.
+    /// The region `eᵀ Σ⁻¹ e ≤ χ²₂(confidence)` for `Σ = [[var_x, cov], [cov, var_y]]`. Finite
+    /// for every finite Σ: variances near `f64::MAX`, whose eigenvalue times the quantile
+    /// overflows, are scaled first (the axes of `Σ / s` times `√s`), so a huge but finite
+    /// covariance never becomes an infinite axis (JSON `null`).
     pub fn from_covariance(var_x: f64, var_y: f64, cov: f64, confidence: f64) -> Self {
+        let e = Self::unscaled(var_x, var_y, cov, confidence);
+        if e.semi_major.is_finite() {
+            return e;
+        }
+        match overflow_scale(var_x, var_y, cov) {
+            Some(s) => {
+                let e = Self::unscaled(var_x / s, var_y / s, cov / s, confidence);
+                let r = s.sqrt();
+                Self { semi_major: e.semi_major * r, semi_minor: e.semi_minor * r, orientation: e.orientation }
+            }
+            None => e,
+        }
+    }
+
+    fn unscaled(var_x: f64, var_y: f64, cov: f64, confidence: f64) -> Self {
         let half_sum = 0.5 * (var_x + var_y);
         let half_diff = 0.5 * (var_x - var_y);
         let radius = half_diff.hypot(cov);
@@ -52,6 +70,13 @@ impl Ellipse {
             orientation: 0.5 * cov.atan2(half_diff) * if radius == 0.0 { 0.0 } else { 1.0 },
         }
     }
+}
+
+/// The largest magnitude of a finite covariance, to divide it by when its eigenvalues overflow
+/// (`None` when an entry is not finite or all are 0: nothing to rescale).
+fn overflow_scale(var_x: f64, var_y: f64, cov: f64) -> Option<f64> {
+    let s = var_x.abs().max(var_y.abs()).max(cov.abs());
+    (s.is_finite() && s > 0.0 && [var_x, var_y, cov].iter().all(|v| v.is_finite())).then_some(s)
 }
 
 /// Autoware's `localization_error_monitor` defaults: scale 3, long radius warn 1.2 m / error
@@ -72,7 +97,24 @@ pub struct LocalizationSize {
 impl LocalizationSize {
     /// The sizes of `Σ = [[var_x, cov], [cov, var_y]]` for a vehicle heading `heading` (rad, from
     /// +x, counter-clockwise), at `scale` standard deviations (module docs).
+    /// Finite for every finite Σ (scaled like [`Ellipse::from_covariance`] when it overflows)
+    /// and a `scale` whose product with the sizes fits an f64.
     pub fn from_covariance(var_x: f64, var_y: f64, cov: f64, heading: f64, scale: f64) -> Self {
+        let size = Self::unscaled(var_x, var_y, cov, heading, scale);
+        if size.long_radius.is_finite() && size.lateral.is_finite() {
+            return size;
+        }
+        match overflow_scale(var_x, var_y, cov) {
+            Some(s) => {
+                let size = Self::unscaled(var_x / s, var_y / s, cov / s, heading, 1.0);
+                let r = s.sqrt();
+                Self { long_radius: scale * (size.long_radius * r), lateral: scale * (size.lateral * r) }
+            }
+            None => size,
+        }
+    }
+
+    fn unscaled(var_x: f64, var_y: f64, cov: f64, heading: f64, scale: f64) -> Self {
         let half_sum = 0.5 * (var_x + var_y);
         let largest = (half_sum + (0.5 * (var_x - var_y)).hypot(cov)).max(0.0);
         let (s, c) = heading.sin_cos();
@@ -241,6 +283,30 @@ mod tests {
         assert_eq!(LocalizationThresholds { warn_lateral_m: 0.4, ..t }.invalid_field().unwrap().0, "warn_lateral_m");
         assert_eq!(LocalizationThresholds { scale: f64::NAN, ..t }.invalid_field().unwrap().0, "scale");
         assert_eq!(t.invalid_field(), None);
+    }
+
+    /// Issue 28, finding 9: a covariance of 1e308 gave an infinite semi-major axis and long
+    /// radius (`null` on the wire). Scaled, they are finite and what the exact arithmetic gives.
+    #[test]
+    fn huge_finite_covariances_give_finite_sizes() {
+        let k = chi2_2dof_quantile(0.95);
+        for (vx, vy, c) in [(1e308, 1e308, 0.0), (f64::MAX, f64::MAX, f64::MAX * 0.999), (1e308, 1.0, -5e307)] {
+            let e = Ellipse::from_covariance(vx, vy, c, 0.95);
+            let size = LocalizationSize::from_covariance(vx, vy, c, 0.4, 3.0);
+            for x in [e.semi_major, e.semi_minor, e.orientation, size.long_radius, size.lateral] {
+                assert!(x.is_finite(), "{vx} {vy} {c}: {e:?} {size:?}");
+            }
+            // λ_max ≤ max(|var|) + |cov| ·… : at least the larger variance, at most twice the largest entry.
+            let largest = vx.max(vy);
+            assert!(e.semi_major >= (k.sqrt() * largest.sqrt()) * (1.0 - 1e-12), "{e:?}");
+            assert!(size.long_radius >= 3.0 * largest.sqrt() * (1.0 - 1e-12), "{size:?}");
+            assert!(size.long_radius <= 3.0 * (2.0 * vx.abs().max(vy.abs()).max(c.abs())).sqrt(), "{size:?}");
+        }
+        // 1e308 round: exactly √(k · 1e308).
+        let e = Ellipse::from_covariance(1e308, 1e308, 0.0, 0.95);
+        assert!((e.semi_major / (k.sqrt() * 1e154) - 1.0).abs() < 1e-12, "{e:?}");
+        // Ordinary covariances keep their bits (the scaled path is only taken on overflow).
+        assert_eq!(Ellipse::from_covariance(4.0, 1.0, 0.5, 0.95), Ellipse::unscaled(4.0, 1.0, 0.5, 0.95));
     }
 
     #[test]
