@@ -92,6 +92,17 @@ async fn a_near_crossing_is_forecast_for_the_latest_seq() {
     app.stop().await;
 }
 
+/// The next message of type `kind`, skipping the alerts that may come before it.
+async fn next_of(c: &mut WsClient, kind: &str) -> Value {
+    loop {
+        let m = c.recv().await;
+        if m["type"] == kind {
+            return m;
+        }
+        assert!(matches!(m["type"].as_str(), Some("alert" | "localization_alert" | "miscalibrated")), "{m}");
+    }
+}
+
 fn fix(seq: u64, x: f64, cov: f64) -> Value {
     json!({"type": "fix", "seq": seq, "x": x, "y": 0.0, "heading": 0.0, "cov": [[cov, 0.0], [0.0, cov]]})
 }
@@ -119,8 +130,8 @@ async fn a_huge_fix_covariance_or_position_is_refused_naming_it() {
     // Nothing was applied: seq 1 is still expected, and the largest accepted fix reports numbers.
     c.send(&fix(1, 1e9, 1e12)).await;
     assert_eq!(c.recv().await["type"], "fix_ack");
-    let m = c.recv().await;
-    assert_eq!((m["type"].as_str(), m["seq"].as_u64()), (Some("moments"), Some(1)), "{m}");
+    let m = next_of(&mut c, "moments").await;
+    assert_eq!(m["seq"], 1, "{m}");
     let exact = &m["models"]["exact"];
     for v in [&exact["ellipse"]["semi_major"], &exact["localization"]["long_radius"], &exact["var_x"]] {
         assert!(v.is_number(), "{m}");
@@ -142,7 +153,7 @@ async fn far_apart_fixes_are_scored_with_numbers() {
         c.send(&fix(seq, x, 1e-12)).await;
         let ack = c.recv().await;
         assert_eq!(ack["type"], "fix_ack", "{ack}");
-        assert_eq!(c.recv().await["type"], "moments");
+        next_of(&mut c, "moments").await;
         if k > 0 {
             let exact = &ack["models"]["exact"];
             assert!(ack["error"][0].as_f64().is_some_and(|e| e.abs() > 1e9), "{ack}");
@@ -153,7 +164,7 @@ async fn far_apart_fixes_are_scored_with_numbers() {
         }
         seq += 1;
         c.send(&json!({"type": "step", "seq": seq, "v": 1.0, "theta": 0.0})).await;
-        assert_eq!(c.recv().await["type"], "moments");
+        next_of(&mut c, "moments").await;
     }
     app.stop().await;
 }
