@@ -60,6 +60,13 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_MAX_CONNECTIONS", default_value_t = 768)]
     pub max_connections: usize,
 
+    /// Most of those connections one client (one peer IP address; one /64 for IPv6) may hold;
+    /// beyond it, its new connection replaces its own oldest idle one, or is answered 503.
+    /// Default: a quarter of `--max-connections`, or all of it with `--trust-forwarded-for`
+    /// (the peer is then the gateway, which must apply its own per-client limits).
+    #[arg(long, env = "DRIFTCAST_MAX_CONNECTIONS_PER_CLIENT")]
+    pub max_connections_per_client: Option<usize>,
+
     /// Most bytes the job store (SQLite) may take; past it, writes fail as on a full disk:
     /// submissions get 507 and `/readyz` turns 503. None by default (the disk is the limit).
     #[arg(long, env = "DRIFTCAST_STORE_MAX_BYTES")]

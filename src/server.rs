@@ -70,11 +70,18 @@ pub async fn run(
     let router = app(state.clone());
     let drain_state = state.clone();
     let (began, mut began_rx) = watch::channel(None::<Instant>);
+    let max_connections = state.config.max_connections.max(1);
     let limits = ConnectionLimits {
         header_read_timeout: Duration::from_secs(state.config.header_read_timeout_s.max(1)),
-        max_connections: state.config.max_connections.max(1),
+        max_connections,
+        per_client: admission::per_client_budget(
+            max_connections,
+            state.config.max_connections_per_client,
+            state.config.trust_forwarded_for,
+        ),
     };
-    let serve = serve_connections(listener, router, limits, async move {
+    let keys = crate::api::middleware::ApiKeys::new(&state.config.api_keys);
+    let serve = serve_connections(listener, router, limits, keys, async move {
         shutdown.await;
         began.send_replace(Some(Instant::now()));
         drain_state.start_draining();
@@ -114,7 +121,13 @@ pub async fn run(
 struct ConnectionLimits {
     header_read_timeout: Duration,
     max_connections: usize,
+    /// Connections one client (peer address) may hold (`admission.rs`).
+    per_client: usize,
 }
+
+/// The header-read timeout of a connection admitted to a probe slot at the cap: a probe's
+/// head is small and sent at once; a slow one must not hold the few probe slots.
+const PROBE_HEADER_TIMEOUT: Duration = Duration::from_secs(2);
 
 /// Accept and serve HTTP/1.1 connections until `shutdown` completes, then close idle
 /// connections at once and wait for the busy ones to finish their request.
@@ -122,14 +135,16 @@ struct ConnectionLimits {
 /// Instead of `axum::serve` (no timer, so a partial or never-sent request head holds its
 /// connection forever, and no cap): hyper's header-read timeout bounds the request head and,
 /// since hyper waits for the next head the same way, the keep-alive idle time; the
-/// connections are capped, a new one at the cap evicts the oldest that has not yet sent a
-/// request (`admission.rs`: held partial heads cannot lock real clients out), and one that
-/// finds every slot serving requests gets a bare 503 and is closed rather than left in the
-/// accept backlog, where it would hide the overload from the client.
+/// connections are capped in total and per client (`admission.rs`: at the cap a newcomer
+/// evicts an unproven or idle connection of the client holding the most slots), a probe that
+/// finds no slot is still answered from a few reserved ones, and any other connection that
+/// finds none gets a bare 503 and is closed rather than left in the accept backlog, where it
+/// would hide the overload from the client.
 async fn serve_connections(
     listener: TcpListener,
     router: axum::Router,
     limits: ConnectionLimits,
+    keys: crate::api::middleware::ApiKeys,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     use hyper_util::rt::{TokioIo, TokioTimer};
@@ -137,7 +152,9 @@ async fn serve_connections(
 
     let mut http = hyper::server::conn::http1::Builder::new();
     http.timer(TokioTimer::new()).header_read_timeout(limits.header_read_timeout).keep_alive(true);
-    let admission = admission::Admission::new(limits.max_connections);
+    let mut probe_http = http.clone();
+    probe_http.keep_alive(false).header_read_timeout(PROBE_HEADER_TIMEOUT.min(limits.header_read_timeout));
+    let admission = admission::Admission::new(limits.max_connections, limits.per_client);
     let (stop_tx, stop_rx) = watch::channel(false);
     tokio::pin!(shutdown);
     loop {
@@ -155,18 +172,31 @@ async fn serve_connections(
             },
         };
         let (router, http, admission, mut stop) = (router.clone(), http.clone(), admission.clone(), stop_rx.clone());
+        let (probe_http, keys) = (probe_http.clone(), keys.clone());
         // Admission may wait for an evicted connection's slot: not on the accept loop.
         tokio::spawn(async move {
-            let Some(admitted) = admission.admit().await else {
-                return refuse_over_capacity(stream, limits.max_connections).await;
+            let admitted = match admission.admit(peer.ip()).await {
+                Ok(admitted) => Arc::new(admitted),
+                Err(admission::Refused::Full) => match admission.probe_slot() {
+                    Some(slot) => return serve_probe(stream, peer, router, probe_http, slot, limits).await,
+                    None => return refuse_over_capacity(stream, Refused::Full, limits).await,
+                },
+                Err(refused) => return refuse_over_capacity(stream, refused, limits).await,
             };
-            let admitted = Arc::new(admitted);
             let _ = stream.set_nodelay(true);
-            let proven = admitted.clone();
+            let tracked = admitted.clone();
             let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
-                proven.proven();
+                let authenticated = !keys.is_empty() && presents_valid_key(&keys, req.headers());
+                // Busy (not evictable) until the response body is sent or dropped.
+                let in_flight = tracked.request_started(authenticated);
                 req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
-                router.clone().oneshot(req.map(axum::body::Body::new))
+                let response = router.clone().oneshot(req.map(axum::body::Body::new));
+                async move {
+                    let response = response.await?;
+                    Ok::<_, std::convert::Infallible>(
+                        response.map(|body| axum::body::Body::new(HoldInFlight { body, _in_flight: in_flight })),
+                    )
+                }
             });
             let conn = http.serve_connection(TokioIo::new(stream), service).with_upgrades();
             tokio::pin!(conn);
@@ -177,8 +207,9 @@ async fn serve_connections(
                     }
                     return;
                 }
-                // Evicted before its first request: close it now.
-                () = admitted.evicted.notified() => return,
+                // Evicted for a newcomer: it was unproven or idle, so this closes it at once
+                // (a request that began since is finished first).
+                () = admitted.evicted.notified() => {}
                 _ = stop.wait_for(|s| *s) => {}
             }
             // Idle: closes now. Busy: finishes its request, then closes.
@@ -189,17 +220,52 @@ async fn serve_connections(
     drop(listener);
     stop_tx.send_replace(true);
     // Every connection holds its slot until it ends.
-    admission.wait_all_closed(limits.max_connections).await;
+    admission.wait_all_closed().await;
     Ok(())
 }
 
-/// Tell a connection beyond the cap why it is refused, then close it.
-async fn refuse_over_capacity(mut stream: tokio::net::TcpStream, max: usize) {
+use admission::Refused;
+
+/// Does the request carry `Authorization: Bearer <a configured key>`?
+fn presents_valid_key(keys: &crate::api::middleware::ApiKeys, headers: &hyper::HeaderMap) -> bool {
+    headers
+        .get(hyper::header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split_once(' '))
+        .is_some_and(|(scheme, key)| scheme.eq_ignore_ascii_case("bearer") && keys.accepts(key.trim()))
+}
+
+/// Why a connection is refused, as the detail of its 503.
+fn refusal_detail(refused: Refused, limits: ConnectionLimits) -> String {
+    match refused {
+        Refused::Full => {
+            format!("the server holds its maximum of {} connections, all busy; try again later", limits.max_connections)
+        }
+        Refused::ClientBudget => format!(
+            "this client holds its maximum of {} connections, all busy; reuse them or try again later",
+            limits.per_client
+        ),
+    }
+}
+
+/// The 503 problem for a refused connection (also sent on a probe slot to non-probes).
+fn refusal_problem(refused: Refused, limits: ConnectionLimits) -> String {
+    let detail = refusal_detail(refused, limits);
+    format!(
+        r#"{{"type":"https://driftcast.dev/problems/unavailable","title":"Service unavailable","status":503,"detail":"{detail}"}}"#
+    )
+}
+
+/// Tell a connection that gets no slot why it is refused, then close it.
+async fn refuse_over_capacity(mut stream: tokio::net::TcpStream, refused: Refused, limits: ConnectionLimits) {
     use tokio::io::AsyncWriteExt;
-    tracing::warn!(max_connections = max, "connection refused: at the connection cap");
-    let body = format!(
-        r#"{{"type":"https://driftcast.dev/problems/unavailable","title":"Service unavailable","status":503,"detail":"the server holds its maximum of {max} connections; try again later"}}"#
+    tracing::warn!(
+        max_connections = limits.max_connections,
+        per_client = limits.per_client,
+        reason = ?refused,
+        "connection refused"
     );
+    let body = refusal_problem(refused, limits);
     let reply = format!(
         "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/problem+json\r\nretry-after: 1\r\n\
          connection: close\r\ncontent-length: {}\r\n\r\n{body}",
@@ -207,6 +273,74 @@ async fn refuse_over_capacity(mut stream: tokio::net::TcpStream, max: usize) {
     );
     let _ = tokio::time::timeout(Duration::from_secs(1), stream.write_all(reply.as_bytes())).await;
     let _ = stream.shutdown().await;
+}
+
+/// Routes a probe slot serves (`GET` or `HEAD`): the orchestrator's probes.
+const PROBE_PATHS: &[&str] = &["/healthz", "/readyz"];
+
+/// Serve one request on a probe slot (a connection that found every regular slot busy): a
+/// probe gets its real answer, so that a full server is not restarted as dead, and anything
+/// else the 503 it would have had. No keep-alive and a short header timeout keep the slot's
+/// hold short.
+async fn serve_probe(
+    stream: tokio::net::TcpStream,
+    peer: std::net::SocketAddr,
+    router: axum::Router,
+    http: hyper::server::conn::http1::Builder,
+    _slot: tokio::sync::OwnedSemaphorePermit,
+    limits: ConnectionLimits,
+) {
+    use axum::response::IntoResponse;
+    use tower::ServiceExt;
+    let service = hyper::service::service_fn(move |mut req: hyper::Request<hyper::body::Incoming>| {
+        let probe = matches!(*req.method(), hyper::Method::GET | hyper::Method::HEAD)
+            && PROBE_PATHS.contains(&req.uri().path());
+        req.extensions_mut().insert(axum::extract::ConnectInfo(peer));
+        let router = router.clone();
+        async move {
+            if probe {
+                return router.oneshot(req.map(axum::body::Body::new)).await;
+            }
+            let mut response = (
+                hyper::StatusCode::SERVICE_UNAVAILABLE,
+                [(hyper::header::CONTENT_TYPE, "application/problem+json"), (hyper::header::RETRY_AFTER, "1")],
+                refusal_problem(Refused::Full, limits),
+            )
+                .into_response();
+            response.headers_mut().insert(hyper::header::CONNECTION, hyper::header::HeaderValue::from_static("close"));
+            Ok(response)
+        }
+    });
+    let conn = http.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
+    if let Err(e) = conn.await {
+        tracing::debug!(error = %e, "probe connection ended with an error");
+    }
+}
+
+/// A response body that keeps its connection marked busy until it is sent (or dropped).
+struct HoldInFlight {
+    body: axum::body::Body,
+    _in_flight: admission::InFlight,
+}
+
+impl hyper::body::Body for HoldInFlight {
+    type Data = axum::body::Bytes;
+    type Error = axum::Error;
+
+    fn poll_frame(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Result<hyper::body::Frame<Self::Data>, Self::Error>>> {
+        hyper::body::Body::poll_frame(std::pin::Pin::new(&mut self.body), cx)
+    }
+
+    fn is_end_stream(&self) -> bool {
+        hyper::body::Body::is_end_stream(&self.body)
+    }
+
+    fn size_hint(&self) -> hyper::body::SizeHint {
+        hyper::body::Body::size_hint(&self.body)
+    }
 }
 
 /// What `run` may spend draining: the deadline less a second for the runtime's own shutdown.

@@ -122,7 +122,8 @@ const MAX_SEGMENT_BYTES: usize = 255;
 
 /// Refusals that need no body: a path segment no resource can have (404, where the static
 /// files would fail with ENAMETOOLONG), a compressed body (415: bodies are read as they are,
-/// so a gzip body would be parsed as JSON), and a `Content-Length` over the limit (413 at once,
+/// so a gzip body would be parsed as JSON), a transfer coding other than `chunked` (400, see
+/// [`unsupported_transfer_coding`]), and a `Content-Length` over the limit (413 at once,
 /// before any of the body is read).
 pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Next) -> Response {
     let path = req.uri().path();
@@ -132,11 +133,11 @@ pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Nex
         ))
         .into_response();
     }
-    if let Some(encoding) = req.headers().get(header::CONTENT_ENCODING) {
-        let encoding = encoding.to_str().unwrap_or("?").trim();
-        if !encoding.eq_ignore_ascii_case("identity") {
-            return ApiError::UnsupportedEncoding(encoding.to_owned()).into_response();
-        }
+    if let Some(encoding) = unsupported_content_coding(req.headers()) {
+        return ApiError::UnsupportedEncoding(encoding).into_response();
+    }
+    if let Some(response) = unsupported_transfer_coding(req.headers()) {
+        return response;
     }
     let declared =
         req.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok());
@@ -147,6 +148,80 @@ pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Nex
         return response;
     }
     next.run(req).await
+}
+
+/// The elements of every `name` header, each comma list split (RFC 9110 §5.6.1: empty
+/// elements do not count), trimmed.
+fn list_elements<'a>(headers: &'a HeaderMap, name: header::HeaderName) -> impl Iterator<Item = String> + 'a {
+    headers
+        .get_all(name)
+        .iter()
+        .flat_map(|v| String::from_utf8_lossy(v.as_bytes()).split(',').map(|e| e.trim().to_owned()).collect::<Vec<_>>())
+        .filter(|e| !e.is_empty())
+}
+
+/// The first content coding other than `identity`, in any `Content-Encoding` header (all of
+/// them, each a comma list: checking only the first line let `identity` hide a `gzip` after it).
+fn unsupported_content_coding(headers: &HeaderMap) -> Option<String> {
+    list_elements(headers, header::CONTENT_ENCODING).find(|coding| !coding.eq_ignore_ascii_case("identity"))
+}
+
+/// A 400 (with `Connection: close`) for a `Transfer-Encoding` that is not exactly `chunked`.
+/// hyper refuses one whose last coding is not `chunked`, but takes `gzip, chunked` and would
+/// hand the handler the still gzip-coded body; no other coding is implemented here (RFC 9112
+/// §6.1). The body's framing is then in doubt, so the connection is not reused.
+///
+/// `Transfer-Encoding` together with `Content-Length` never reaches here: hyper drops the
+/// `Content-Length`, frames the body by the transfer coding alone and closes the connection
+/// after the response (RFC 9112 §6.1 allows exactly that), so nothing can be smuggled behind it.
+fn unsupported_transfer_coding(headers: &HeaderMap) -> Option<Response> {
+    let codings: Vec<String> = list_elements(headers, header::TRANSFER_ENCODING).collect();
+    if codings.is_empty() || (codings.len() == 1 && codings[0].eq_ignore_ascii_case("chunked")) {
+        return None;
+    }
+    let problem = crate::wire::Problem {
+        kind: "https://driftcast.dev/problems/unsupported-transfer-coding".into(),
+        title: "Unsupported transfer coding".into(),
+        status: 400,
+        detail: format!(
+            "Transfer-Encoding: {} is not supported: send the body with Content-Length or as `chunked` alone",
+            codings.join(", ")
+        ),
+        errors: Vec::new(),
+    };
+    let mut response =
+        (axum::http::StatusCode::BAD_REQUEST, serde_json::to_vec(&problem).unwrap_or_default()).into_response();
+    let headers = response.headers_mut();
+    headers.insert(header::CONTENT_TYPE, HeaderValue::from_static("application/problem+json"));
+    headers.insert(header::CONNECTION, HeaderValue::from_static("close"));
+    Some(response)
+}
+
+/// A quality value (RFC 9110 §12.4.2): `0`, `1`, or `0.` / `1.` with at most three decimals
+/// (`1.` only followed by zeros). `None` for anything else (`abc`, `1.5`, `0.1234`, `-0`):
+/// the caller then treats its whole element as malformed and ignores it.
+pub fn qvalue(s: &str) -> Option<f32> {
+    let (int, frac) = s.split_once('.').unwrap_or((s, ""));
+    let ok = frac.len() <= 3
+        && frac.bytes().all(|b| b.is_ascii_digit())
+        && match int {
+            "0" => true,
+            "1" => frac.bytes().all(|b| b == b'0'),
+            _ => false,
+        };
+    ok.then(|| s.parse().ok()).flatten()
+}
+
+/// The weight of a list element's parameters (`;q=…`, name case-insensitive): 1 without one,
+/// `None` when it is malformed (see [`qvalue`]).
+pub fn element_weight<'a>(params: impl Iterator<Item = (&'a str, &'a str)>) -> Option<f32> {
+    let mut weight = 1.0;
+    for (name, value) in params {
+        if name.trim().eq_ignore_ascii_case("q") {
+            weight = qvalue(value.trim())?;
+        }
+    }
+    Some(weight)
 }
 
 /// Memory for `POST /v1/predictions` in flight, in MiB permits. A prediction's working set is
@@ -240,14 +315,15 @@ impl hyper::body::Body for HoldPermit {
     }
 }
 
-/// Does the client take gzip (`Accept-Encoding: gzip`, not `q=0`)?
+/// Does the client take gzip (`Accept-Encoding: gzip` or `*` with a weight above 0)? An
+/// element with a malformed weight (`gzip;q=abc`) is ignored, as in `Accept`.
 pub fn accepts_gzip(headers: &HeaderMap) -> bool {
     headers.get_all(header::ACCEPT_ENCODING).iter().filter_map(|v| v.to_str().ok()).flat_map(|v| v.split(',')).any(
         |p| {
             let mut parts = p.split(';');
             let name = parts.next().unwrap_or("").trim();
-            let zero = parts.any(|q| q.trim().replace(' ', "") == "q=0");
-            (name.eq_ignore_ascii_case("gzip") || name == "*") && !zero
+            let weight = element_weight(parts.map(|param| param.split_once('=').unwrap_or((param, ""))));
+            (name.eq_ignore_ascii_case("gzip") || name == "*") && weight.is_some_and(|q| q > 0.0)
         },
     )
 }
@@ -411,6 +487,48 @@ mod tests {
         let mut h = HeaderMap::new();
         h.insert("x-forwarded-for", HeaderValue::from_static("garbage"));
         assert_eq!(client_ip(&h, Some(peer), true), Some(peer));
+    }
+
+    #[test]
+    fn quality_values_follow_rfc_9110() {
+        for (s, q) in [("0", 0.0), ("1", 1.0), ("0.5", 0.5), ("0.125", 0.125), ("1.000", 1.0), ("0.", 0.0), ("1.", 1.0)]
+        {
+            assert_eq!(qvalue(s), Some(q), "{s}");
+        }
+        for s in ["abc", "1.5", "1.001", "0.1234", "-0", "2", "", ".5", "0.5e0", "+1", "0x1", "NaN", " 1"] {
+            assert_eq!(qvalue(s), None, "{s:?}");
+        }
+        let mut h = HeaderMap::new();
+        for (value, gzip) in [
+            ("gzip", true),
+            ("gzip;q=0", false),
+            ("gzip;q=0.000", false),
+            ("gzip; Q=0", false),
+            ("gzip;q=abc", false),
+            ("gzip;q=1.5", false),
+            ("deflate, *;q=0.5", true),
+        ] {
+            h.insert(header::ACCEPT_ENCODING, HeaderValue::from_static(value));
+            assert_eq!(accepts_gzip(&h), gzip, "{value}");
+        }
+    }
+
+    #[test]
+    fn every_coding_header_is_checked() {
+        let mut h = HeaderMap::new();
+        h.append(header::CONTENT_ENCODING, HeaderValue::from_static("identity"));
+        assert_eq!(unsupported_content_coding(&h), None);
+        h.append(header::CONTENT_ENCODING, HeaderValue::from_static(" , identity, gzip"));
+        assert_eq!(unsupported_content_coding(&h).as_deref(), Some("gzip"));
+        let mut h = HeaderMap::new();
+        h.insert(header::TRANSFER_ENCODING, HeaderValue::from_static("Chunked"));
+        assert!(unsupported_transfer_coding(&h).is_none());
+        h.insert(header::TRANSFER_ENCODING, HeaderValue::from_static("gzip, chunked"));
+        assert_eq!(unsupported_transfer_coding(&h).map(|r| r.status().as_u16()), Some(400));
+        let mut h = HeaderMap::new();
+        h.append(header::TRANSFER_ENCODING, HeaderValue::from_static("chunked"));
+        h.append(header::TRANSFER_ENCODING, HeaderValue::from_static("chunked"));
+        assert!(unsupported_transfer_coding(&h).is_some(), "chunked twice");
     }
 
     #[test]

@@ -315,14 +315,23 @@ impl Representation {
 /// Content negotiation on `Accept` (RFC 9110 §12.5.1): each representation gets the quality of
 /// the most specific media range that matches it (`text/csv` over `text/*` over `*/*`); the
 /// higher quality wins, then the more specific match (`text/csv, */*` is CSV), then JSON (also
-/// when there is no `Accept`). Ranges that do not parse are ignored. A 406 when both qualities are 0.
+/// when there is no `Accept`). Ranges that do not parse are ignored, and so is a range whose
+/// weight is not an RFC 9110 qvalue (`q=abc`, `q=1.5`: 0 to 1, at most three decimals) — as if
+/// it were not there, so `Accept: text/csv;q=abc` alone is JSON, like no `Accept`. (Ignoring
+/// rather than a 400: RFC 9110 §12.5.1 lets a server disregard an `Accept` it cannot use, and a
+/// response is more use to a client than an error over a header it may not control.)
+/// A 406 when both qualities are 0.
 fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
-    let ranges: Vec<mime::Mime> = headers
+    let ranges: Vec<(mime::Mime, f32)> = headers
         .get_all(header::ACCEPT)
         .iter()
         .filter_map(|v| v.to_str().ok())
         .flat_map(|v| v.split(','))
-        .filter_map(|range| range.trim().parse().ok())
+        .filter_map(|range| range.trim().parse::<mime::Mime>().ok())
+        .filter_map(|range| {
+            let q = super::middleware::element_weight(range.params().map(|(n, v)| (n.as_str(), v.as_str())))?;
+            Some((range, q))
+        })
         .collect();
     if ranges.is_empty() {
         return Ok(Representation::Json);
@@ -330,7 +339,7 @@ fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
     let quality = |target: &mime::Mime| {
         ranges
             .iter()
-            .filter_map(|range| {
+            .filter_map(|(range, q)| {
                 let specificity = if range.type_() == mime::STAR {
                     0
                 } else if range.type_() != target.type_() {
@@ -342,15 +351,14 @@ fn negotiate(headers: &HeaderMap) -> Result<Representation, ApiError> {
                 } else {
                     return None;
                 };
-                let q = range.get_param("q").map_or(Some(1.0), |q| q.as_str().parse::<f64>().ok())?;
-                Some((specificity, q.clamp(0.0, 1.0)))
+                Some((specificity, f64::from(*q)))
             })
             .max_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
             .map_or((0.0, 0), |(specificity, q)| (q, specificity))
     };
     let (json, csv) = (quality(&mime::APPLICATION_JSON), quality(&mime::TEXT_CSV));
     if json.0 == 0.0 && csv.0 == 0.0 {
-        let asked: Vec<String> = ranges.iter().map(ToString::to_string).collect();
+        let asked: Vec<String> = ranges.iter().map(|(range, _)| range.to_string()).collect();
         return Err(ApiError::NotAcceptable(format!(
             "Accept: {} allows neither application/json nor text/csv",
             asked.join(", ")
@@ -388,5 +396,12 @@ mod tests {
         assert_eq!(negotiated(&["image/png"]), None);
         assert_eq!(negotiated(&["application/problem+json"]), None);
         assert_eq!(negotiated(&["text/csv;q=0, application/json;q=0"]), None);
+        // Malformed weights (RFC 9110 §12.4.2) make their range malformed: ignored.
+        assert_eq!(negotiated(&["text/csv;q=abc"]), Some(Json));
+        assert_eq!(negotiated(&["text/csv;q=1.5"]), Some(Json));
+        assert_eq!(negotiated(&["text/csv;q=1.5, application/json;q=0.5"]), Some(Json));
+        assert_eq!(negotiated(&["application/json;q=2, text/csv;q=0.001"]), Some(Csv));
+        assert_eq!(negotiated(&["text/csv;Q=0.9, application/json;q=0.8"]), Some(Csv));
+        assert_eq!(negotiated(&["image/png, text/csv;q=0.0001"]), None);
     }
 }

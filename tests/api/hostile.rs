@@ -798,6 +798,9 @@ async fn slow_or_idle_connections_are_closed_and_connections_capped() {
     let app = spawn_app_with(|c| {
         c.header_read_timeout_s = 1;
         c.max_connections = 4;
+        // One client (this test's one address) may hold every slot: see fairness.rs for the
+        // per-client budget.
+        c.max_connections_per_client = Some(4);
     })
     .await;
     // Partial head: closed (hyper answers 408 or just closes) within the timeout.
@@ -829,8 +832,10 @@ async fn slow_or_idle_connections_are_closed_and_connections_capped() {
     assert!(closed.is_ok(), "the oldest silent connection was not the one evicted");
     drop(silent);
     tokio::time::sleep(std::time::Duration::from_millis(200)).await;
-    // 4 connections that have each been served a request and stay open are not evicted: a
-    // fifth is told 503 at once.
+    // 4 connections that have each been served a request and stay open idle: a fifth closes
+    // the least recently used of them (issue 28, finding 8; closing a keep-alive connection
+    // between requests loses nothing). Busy connections are never closed, and a newcomer that
+    // finds every slot busy is told 503 (fairness.rs).
     let mut served = Vec::new();
     for _ in 0..4 {
         let mut c = tokio::net::TcpStream::connect(app.addr).await.unwrap();
@@ -842,7 +847,10 @@ async fn slow_or_idle_connections_are_closed_and_connections_capped() {
     }
     let reply =
         raw_exchange(app.addr, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n", std::time::Duration::from_secs(3)).await;
-    assert!(reply.starts_with("HTTP/1.1 503"), "{reply:?}");
+    assert!(reply.starts_with("HTTP/1.1 200"), "{reply:?}");
+    let mut buf = Vec::new();
+    let closed = tokio::time::timeout(std::time::Duration::from_millis(500), served[0].read_to_end(&mut buf)).await;
+    assert!(closed.is_ok(), "the least recently used idle connection was not the one closed");
     drop(served);
     // Freed by the timeout, the server serves again.
     tokio::time::sleep(std::time::Duration::from_millis(1500)).await;

@@ -5,6 +5,7 @@ mod cli;
 mod deploy;
 mod examples;
 mod failover;
+mod fairness;
 mod helpers;
 mod honesty;
 mod hostile;
