@@ -92,11 +92,12 @@ async fn stall(s: &mut TcpStream) {
     assert!(got.starts_with(b"HTTP/1.1 100"), "{:?}", String::from_utf8_lossy(&got));
 }
 
-/// Finish a [`stall`]ed prediction with a body that is not JSON: a 400, not a closed socket.
+/// Finish a [`stall`]ed prediction with a body that is not a trajectory: answered (a 4xx
+/// problem), not closed, since a busy connection is never evicted.
 async fn finish_stalled(s: &mut TcpStream) {
-    s.write_all(&[b'x'; STALLED_BODY]).await.unwrap();
+    s.write_all(&[b' '; STALLED_BODY]).await.unwrap();
     let response = read_response(s).await;
-    assert_eq!(status(&response), 400, "{response:?}");
+    assert!((400..500).contains(&status(&response)), "{response:?}");
 }
 
 fn status(response: &Option<(String, String)>) -> u16 {
