@@ -6,6 +6,7 @@ mod deploy;
 mod examples;
 mod failover;
 mod forecast;
+mod fairness;
 mod helpers;
 mod honesty;
 mod hostile;
