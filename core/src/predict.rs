@@ -21,7 +21,7 @@ use crate::model::{
 /// white terms add to the per-step variances, the systematic ones are one draw per run.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(deny_unknown_fields, default)]
+#[serde(remote = "Self", deny_unknown_fields, default)]
 pub struct NoiseSpec {
     /// sd of the distance error per step (m).
     #[cfg_attr(feature = "openapi", schema(example = 0.01, minimum = 0.0))]
@@ -65,6 +65,9 @@ pub struct NoiseSpec {
     #[serde(skip_serializing_if = "is_zero")]
     pub yaw_rate_bias: f64,
 }
+
+// A JSON object only: `"noise": [0.1, 0.01]` is refused, on every route (formats/object.rs).
+crate::objects_only!(NoiseSpec, Serialize);
 
 fn is_zero(x: &f64) -> bool {
     *x == 0.0
@@ -176,13 +179,22 @@ pub fn resolved_step(trajectory: &Trajectory, i: usize, noise: &NoiseModel) -> (
     noise.step(&trajectory.step(i), &trajectory.noise(i, &noise.base))
 }
 
-/// A standard deviation must be a finite, non-negative number.
+/// The largest standard deviation accepted (any unit: metres, radians, per metre, per √s):
+/// far beyond any sensor, and small enough that its square summed over any trajectory stays
+/// finite. Above it the variances overflowed and the overflow was blamed on the steps (`/v`,
+/// `/trajectory`) instead of the sd (issue 28, finding 9: `sigma_v = 1e200`).
+pub const MAX_SD: f64 = 1e9;
+
+/// A standard deviation must be a finite, non-negative number, at most [`MAX_SD`].
 pub fn check_sd(pointer: &str, value: f64) -> Result<(), FieldError> {
     if !value.is_finite() {
         return Err(FieldError::new(pointer, "must be a finite number"));
     }
     if value < 0.0 {
         return Err(FieldError::new(pointer, "a standard deviation cannot be negative"));
+    }
+    if value > MAX_SD {
+        return Err(FieldError::new(pointer, format!("must be at most {MAX_SD:e}: its variance would overflow")));
     }
     Ok(())
 }
@@ -205,7 +217,7 @@ pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
 /// Defaults are Autoware `localization_error_monitor`'s: 3σ, 1.2/1.5 m, 0.25/0.3 m.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-#[serde(deny_unknown_fields, default)]
+#[serde(remote = "Self", deny_unknown_fields, default)]
 pub struct LocalizationSpec {
     /// Number of standard deviations the sizes are taken at.
     #[cfg_attr(feature = "openapi", schema(example = 3.0, exclusive_minimum = 0.0))]
@@ -223,6 +235,9 @@ pub struct LocalizationSpec {
     #[cfg_attr(feature = "openapi", schema(example = 0.3, exclusive_minimum = 0.0))]
     pub error_lateral_m: f64,
 }
+
+// A JSON object only: `"localization": [5]` is refused (formats/object.rs).
+crate::objects_only!(LocalizationSpec, Serialize);
 
 impl Default for LocalizationSpec {
     fn default() -> Self {

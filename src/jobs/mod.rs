@@ -45,9 +45,13 @@ pub enum JobError {
     #[error("job store (PostgreSQL) unavailable: {0}")]
     StoreUnavailable(String),
     /// The SQLite store cannot hold what an accepted job would still write (issue 12, finding 10).
+    /// The message gives the job's need rounded up to a MiB and no free room at all: the room
+    /// to the byte let a client size a job that reserves all of it (issue 28, finding 6). The
+    /// exact figures are logged.
     #[error(
-        "the job needs about {needed} bytes of the job store for its request, checkpoints and result; \
-         the store has room for {room} bytes, {reserved} of them reserved by {jobs} accepted unfinished jobs"
+        "the job needs about {} MiB of the job store for its request, checkpoints and result, more than \
+         the store has room for beside the room reserved by {jobs} accepted unfinished jobs",
+        mib_up(*needed)
     )]
     NoRoom { needed: u64, room: u64, reserved: u64, jobs: u64 },
     /// PostgreSQL answered `disk_full` (SQLSTATE 53100).
@@ -64,6 +68,11 @@ pub enum JobError {
     /// A request could not be packed for the store.
     #[error("job store: {0}")]
     Encoding(String),
+}
+
+/// `bytes` in MiB, rounded up (at least 1): coarse enough to say nothing of the store's exact room.
+fn mib_up(bytes: u64) -> u64 {
+    bytes.div_ceil(1 << 20).max(1)
 }
 
 impl JobError {

@@ -107,7 +107,7 @@ pub fn chunk_blocks(steps: u64, blocks: u64) -> u64 {
 /// (the models run scalar, one run at a time). Measured on the release build, a 2 000-step path,
 /// 32 blocks, `measure_blocks` against `simulate_blocks`: 17× (exact), 16× (paper), 11×
 /// (linearized).
-const MEASURED_STEP_COST: u64 = 20;
+pub(crate) const MEASURED_STEP_COST: u64 = 20;
 
 /// Engine blocks per chunk of the measured-input evaluation, by the same rule as
 /// [`chunk_blocks`]: its cost per run-step is `models` × [`MEASURED_STEP_COST`], and a block's

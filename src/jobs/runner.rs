@@ -167,20 +167,16 @@ impl Run {
         let (spec, live, engine, acc) = (&job.spec, job.live, &self.engine, &mut self.acc);
         let steps = self.trajectory.len() as u64;
         let last_slot = engine.reported_steps().len() - 1;
-        let measured_done = self.measured.as_ref().map_or(0, |m| m.runs_done);
-        let rate = RateMeter::new((acc.runs_done + measured_done) * steps);
-        // The whole job's work: the simulation, then (when asked) as much again for the
-        // measured-input evaluation, so that progress only goes forward across the two phases.
-        let phases = if spec.evaluate_measured { 2 } else { 1 };
-        let publisher = Publisher {
-            live,
-            id: job.id,
-            runs_total: spec.runs,
-            work_total: phases * spec.runs * steps,
-            rate: &rate,
-            partial: Mutex::new(None),
-        };
-        let observer = |p: Progress| publisher.progress(p.runs_done, p.sample_steps_done);
+        // Progress in work units: a simulated run-step is one, a run-step of the measured-input
+        // evaluation costs every model's propagation (`MEASURED_STEP_COST` per model), so the
+        // second phase is not counted as a mere repeat of the first (issue 28, finding 9).
+        let simulation_work = spec.runs * steps;
+        let cost = measured_step_cost(spec.models.len());
+        let work_total = simulation_work + if spec.evaluate_measured { cost * simulation_work } else { 0 };
+        let rate = Mutex::new(RateMeter::new(acc.runs_done * steps));
+        let publisher =
+            Publisher { live, id: job.id, runs_total: spec.runs, work_total, rate: &rate, partial: Mutex::new(None) };
+        let observer = |p: Progress| publisher.progress(p.runs_done, None, p.sample_steps_done, 1);
         let control = RunControl { cancel: Some(&live.halt), observer: Some(&observer), blocks_per_task: 0 };
         let checkpoint_simulation = |acc: &McAccumulator| {
             if let Ok(json) = serde_json::to_string(acc) {
@@ -188,7 +184,7 @@ impl Run {
             }
             *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
                 Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
-            publisher.progress(acc.runs_done, acc.runs_done * steps);
+            publisher.progress(acc.runs_done, None, acc.runs_done * steps, 1);
             Ok(())
         };
         let advance = |acc: &mut McAccumulator, until| engine.advance(acc, until, control).map_err(|e| e.to_string());
@@ -200,17 +196,24 @@ impl Run {
         *publisher.partial.lock().unwrap_or_else(|p| p.into_inner()) =
             Some(partial(&acc.moments(last_slot), engine.reported_steps()[last_slot], acc.runs_done));
         let measured = if spec.evaluate_measured {
-            // Its own progress counts from zero: report it after the simulation's, runs at the total.
-            let simulated_work = spec.runs * steps;
-            let measured_observer = |p: Progress| publisher.progress(spec.runs, simulated_work + p.sample_steps_done);
-            let control = RunControl { observer: Some(&measured_observer), ..control };
+            // Its own progress counts from zero: its work comes after the simulation's, its runs
+            // in `measured_runs_done` (the simulation's stay at the total), and its speed is
+            // measured from its own start, so `eta_s` is its remaining work at its own rate.
+            let measured_work = |runs_or_steps: u64| simulation_work + cost * runs_or_steps;
             let mut measuring = self.measured.take().unwrap_or_else(|| engine.start_measured(&spec.models));
+            rate.lock().unwrap_or_else(|p| p.into_inner()).restart(measured_work(measuring.runs_done * steps));
+            let measured_observer = |p: Progress| {
+                publisher.progress(spec.runs, Some(p.runs_done), measured_work(p.sample_steps_done), cost)
+            };
+            let control = RunControl { observer: Some(&measured_observer), ..control };
             // Chunked and checkpointed like the simulation, the finished simulation alongside.
             let simulated = &*acc;
             let checkpoint_measuring = |measured: &MeasuredAccumulator| {
                 if let Ok(json) = serde_json::to_string(&MeasuringCheckpoint { simulated, measured }) {
                     store.checkpoint(job.id, simulated.runs_done, &json).map_err(|e| e.to_string())?;
                 }
+                let done = measured.runs_done;
+                publisher.progress(spec.runs, Some(done), measured_work(done * steps), cost);
                 Ok(())
             };
             let advance = |m: &mut MeasuredAccumulator, until| {
@@ -292,7 +295,14 @@ pub(super) fn partial(m: &Moments, step: usize, runs: u64) -> PartialMoments {
     PartialMoments { step, runs, moments: *m }
 }
 
-/// Sample-steps per second since this process took the job up.
+/// What a run-step of the measured-input evaluation costs, in simulated run-steps: every one
+/// of the job's models propagates its moments over it (the rule the shared store's chunks are
+/// sized by).
+pub(super) fn measured_step_cost(models: usize) -> u64 {
+    super::postgres::MEASURED_STEP_COST * models.max(1) as u64
+}
+
+/// Work units per second since the current phase began (in this process).
 struct RateMeter {
     start: Instant,
     base: u64,
@@ -303,12 +313,17 @@ impl RateMeter {
         Self { start: Instant::now(), base }
     }
 
-    fn rate(&self, sample_steps_done: u64) -> f64 {
+    /// Measure again from now, `base` units done: a new phase has its own speed.
+    fn restart(&mut self, base: u64) {
+        *self = Self::new(base);
+    }
+
+    fn rate(&self, work_done: u64) -> f64 {
         let secs = self.start.elapsed().as_secs_f64();
         if secs < 0.05 {
             return 0.0;
         }
-        sample_steps_done.saturating_sub(self.base) as f64 / secs
+        work_done.saturating_sub(self.base) as f64 / secs
     }
 }
 
@@ -316,34 +331,91 @@ struct Publisher<'a> {
     live: &'a LiveJob,
     id: &'a str,
     runs_total: u64,
-    /// Sample-steps of the whole job (both phases).
+    /// Work units of the whole job (both phases, see [`measured_step_cost`]).
     work_total: u64,
-    rate: &'a RateMeter,
+    rate: &'a Mutex<RateMeter>,
     partial: Mutex<Option<PartialMoments>>,
 }
 
+/// A running job's progress: `work_done` of `work_total` units at `units_per_s`, in a phase
+/// whose run-step costs `step_cost` units (so its speed in run-steps is `units_per_s / step_cost`).
+fn running_progress(
+    runs_done: u64,
+    runs_total: u64,
+    measured_runs_done: Option<u64>,
+    (work_done, work_total): (u64, u64),
+    units_per_s: f64,
+    step_cost: u64,
+) -> JobProgress {
+    let remaining = work_total.saturating_sub(work_done) as f64;
+    JobProgress {
+        runs_done,
+        runs_total,
+        sample_steps_per_s: units_per_s / step_cost.max(1) as f64,
+        eta_s: (units_per_s > 0.0).then(|| remaining / units_per_s),
+        duration_s: None,
+        measured_runs_done,
+    }
+}
+
 impl Publisher<'_> {
-    fn progress(&self, runs_done: u64, sample_steps_done: u64) {
-        let rate = self.rate.rate(sample_steps_done);
+    /// Publish progress: `runs_done` simulated runs, the measured phase's runs when it runs,
+    /// `work_done` units, in a phase whose run-step costs `step_cost` units.
+    fn progress(&self, runs_done: u64, measured_runs_done: Option<u64>, work_done: u64, step_cost: u64) {
+        let rate = self.rate.lock().unwrap_or_else(|p| p.into_inner()).rate(work_done);
+        let progress = running_progress(
+            runs_done,
+            self.runs_total,
+            measured_runs_done,
+            (work_done, self.work_total),
+            rate,
+            step_cost,
+        );
         if rate > 0.0 {
-            crate::telemetry::set_mc_rate(rate);
+            crate::telemetry::set_mc_rate(progress.sample_steps_per_s);
         }
-        let remaining = self.work_total.saturating_sub(sample_steps_done) as f64;
         let event = JobEvent {
             kind: JobEventKind::Progress,
             id: self.id.to_owned(),
             status: JobStatus::Running,
-            progress: JobProgress {
-                runs_done,
-                runs_total: self.runs_total,
-                sample_steps_per_s: rate,
-                eta_s: (rate > 0.0).then(|| remaining / rate),
-                duration_s: None,
-            },
+            progress,
             partial: *self.partial.lock().unwrap_or_else(|p| p.into_inner()),
             error: None,
             result_url: None,
         };
         self.live.events.send_replace(event);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Issue 28, finding 9: the measured-input evaluation was counted as much work again as
+    /// the simulation, so at the end of the simulation `eta_s` said about as long again while
+    /// the evaluation (every model over every run-step) takes tens of times longer; and its
+    /// runs were not shown. Its work now counts at its cost, and its runs are reported.
+    #[test]
+    fn the_measured_phase_counts_at_its_cost_and_shows_its_runs() {
+        let (runs, steps, models) = (1_000u64, 500u64, 3usize);
+        let cost = measured_step_cost(models);
+        assert_eq!(cost, 60, "20 simulated run-steps per model");
+        let total = runs * steps * (1 + cost);
+        // The simulation just done at 1e6 units/s: the evaluation's whole work is still ahead.
+        let at_switch = running_progress(runs, runs, None, (runs * steps, total), 1e6, 1);
+        let eta = at_switch.eta_s.unwrap();
+        assert!((eta - (runs * steps * cost) as f64 / 1e6).abs() < 1e-9, "{at_switch:?}");
+        assert!(eta > 30.0 * (runs * steps) as f64 / 1e6, "tens of times the simulation's time: {eta}");
+        // Half of the evaluation done, at its own speed of 2e4 run-steps/s (1.2e6 units/s).
+        let half = runs * steps + cost * runs * steps / 2;
+        let mid = running_progress(runs, runs, Some(runs / 2), (half, total), 1.2e6, cost);
+        assert_eq!((mid.runs_done, mid.measured_runs_done), (runs, Some(runs / 2)));
+        assert!((mid.sample_steps_per_s - 2e4).abs() < 1e-6, "{mid:?}");
+        // What is left (half the evaluation's run-steps) at its speed.
+        assert!((mid.eta_s.unwrap() - (runs * steps / 2) as f64 / 2e4).abs() < 1e-6, "{mid:?}");
+        // A job without the evaluation: the simulation's run-steps at their speed.
+        let plain = running_progress(400, runs, None, (400 * steps, runs * steps), 1e6, 1);
+        assert!((plain.eta_s.unwrap() - (600 * steps) as f64 / 1e6).abs() < 1e-9);
+        assert_eq!(plain.measured_runs_done, None);
     }
 }

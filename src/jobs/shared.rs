@@ -45,6 +45,10 @@ struct MergedProgress {
     sample_steps_per_s: f64,
     eta_s: Option<f64>,
     partial: Option<PartialMoments>,
+    /// The measured-input evaluation's runs merged, once it has begun (absent in rows written
+    /// before it was kept).
+    #[serde(default)]
+    measured_runs_done: Option<u64>,
 }
 
 struct Prepared {
@@ -103,25 +107,32 @@ impl Prepared {
     /// What a merge publishes, and the job's runs done: progress over the whole job (the
     /// simulation, then as much again for the measured-input evaluation when asked), so that
     /// it only goes forward across the two phases; in the second phase the runs stay at the
-    /// total and the moments at the simulation's, as in one process (`runner.rs`).
+    /// total, the evaluation's own runs are reported beside them, and the moments stay at the
+    /// simulation's, as in one process (`runner.rs`).
     fn progress(&self, merging: &Checkpoint, started_at_ms: Option<i64>) -> (MergedProgress, u64) {
         let (spec, engine) = (&self.spec, &self.engine);
         let steps = self.trajectory.len() as u64;
         let (simulated, measured_runs) = match merging {
-            Checkpoint::Simulating(acc) => (acc, 0),
-            Checkpoint::Measuring { simulated, measured } => (simulated, measured.runs_done),
+            Checkpoint::Simulating(acc) => (acc, None),
+            Checkpoint::Measuring { simulated, measured } => (simulated, Some(measured.runs_done)),
         };
-        let phases = if spec.evaluate_measured { 2 } else { 1 };
-        let work_done = (simulated.runs_done + measured_runs) * steps;
+        // Work units as in one process (`runner.rs`): a run-step of the measured-input
+        // evaluation costs every model's propagation, not one simulated run-step.
+        let cost = super::runner::measured_step_cost(spec.models.len());
+        let simulation_work = spec.runs * steps;
+        let work_total = simulation_work + if spec.evaluate_measured { cost * simulation_work } else { 0 };
+        let sample_steps = (simulated.runs_done + measured_runs.unwrap_or(0)) * steps;
+        let work_done = simulated.runs_done * steps + cost * measured_runs.unwrap_or(0) * steps;
         let elapsed_ms = started_at_ms.map_or(0, |t| super::store::now_ms() - t).max(1);
-        let rate = work_done as f64 * 1000.0 / elapsed_ms as f64;
-        let remaining = (phases * spec.runs * steps).saturating_sub(work_done);
+        let units_per_s = work_done as f64 * 1000.0 / elapsed_ms as f64;
+        let remaining = work_total.saturating_sub(work_done);
         let last_slot = engine.reported_steps().len() - 1;
         let moments = simulated.moments(last_slot);
         let progress = MergedProgress {
-            sample_steps_per_s: rate,
-            eta_s: (rate > 0.0).then(|| remaining as f64 / rate),
+            sample_steps_per_s: sample_steps as f64 * 1000.0 / elapsed_ms as f64,
+            eta_s: (units_per_s > 0.0).then(|| remaining as f64 / units_per_s),
             partial: Some(partial(&moments, engine.reported_steps()[last_slot], simulated.runs_done)),
+            measured_runs_done: measured_runs,
         };
         (progress, simulated.runs_done)
     }
@@ -485,7 +496,12 @@ fn event_of(record: &super::JobRecord, progress: Option<&str>, result_url: fn(&s
     let merged = progress.and_then(|p| serde_json::from_str::<MergedProgress>(p).ok());
     let partial = merged.and_then(|m| m.partial);
     if record.status == JobStatus::Running {
-        let m = merged.unwrap_or(MergedProgress { sample_steps_per_s: 0.0, eta_s: None, partial: None });
+        let m = merged.unwrap_or(MergedProgress {
+            sample_steps_per_s: 0.0,
+            eta_s: None,
+            partial: None,
+            measured_runs_done: None,
+        });
         return JobEvent {
             kind: JobEventKind::Progress,
             id: record.id.clone(),
@@ -496,6 +512,7 @@ fn event_of(record: &super::JobRecord, progress: Option<&str>, result_url: fn(&s
                 sample_steps_per_s: m.sample_steps_per_s,
                 eta_s: m.eta_s,
                 duration_s: None,
+                measured_runs_done: m.measured_runs_done,
             },
             partial,
             error: None,

@@ -141,8 +141,9 @@ impl JobRecord {
 /// The `user_version` of the schema this build writes; a newer one is refused.
 /// 2 added `started_at_ms` (a version-1 file gains the column on open); 3 added
 /// `request_zstd`, where requests are now stored (older rows keep theirs in `request`); 4 added
-/// `reserved_bytes`, what an accepted job reserves for its later writes.
-pub const SCHEMA_VERSION: i64 = 4;
+/// `reserved_bytes`, what an accepted job reserves for its later writes; 5 put the summary
+/// columns before the large ones (a rebuild of the table) and added `written_bytes`.
+pub const SCHEMA_VERSION: i64 = 5;
 
 /// zstd level of stored requests: the default, fast to write (a 5 M-step request in about
 /// 0.1 s) and, on the JSON of float columns, several times smaller than the text.
@@ -224,41 +225,72 @@ struct WriteFailure {
     needed: Option<usize>,
 }
 
+/// The summary columns first, the large ones (a request, a checkpoint, a result: megabytes
+/// each) last: SQLite reads a row's columns in order, following its overflow pages, so a
+/// listing that needs only the leading columns never touches the large ones (issue 28,
+/// finding 9: listing 8 rows took 1.6 s when `error` and `started_at_ms` came after them).
+/// `written_bytes` is what a job has written of its reservation, kept so that the sum of the
+/// reservations does not read the checkpoints either.
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (
     seq           INTEGER PRIMARY KEY AUTOINCREMENT,
     id            TEXT NOT NULL UNIQUE,
     created_at_ms INTEGER NOT NULL,
     updated_at_ms INTEGER NOT NULL,
+    started_at_ms INTEGER,
     status        TEXT NOT NULL,
-    request       TEXT NOT NULL,
     seed          INTEGER NOT NULL,
     runs_total    INTEGER NOT NULL,
     runs_done     INTEGER NOT NULL,
     steps         INTEGER NOT NULL,
-    checkpoint    TEXT,
-    result        TEXT,
+    reserved_bytes INTEGER NOT NULL DEFAULT 0,
+    written_bytes INTEGER NOT NULL DEFAULT 0,
     error         TEXT,
-    started_at_ms INTEGER,
+    request       TEXT NOT NULL,
     request_zstd  BLOB,
-    reserved_bytes INTEGER NOT NULL DEFAULT 0
+    checkpoint    TEXT,
+    result        TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
 ";
 
-const COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps, \
-     checkpoint, result, error, started_at_ms, request_zstd";
+/// The jobs table's columns in [`SCHEMA`]'s order: a file whose table has another order
+/// (written before version 5) is rebuilt in this one when it is opened.
+const LAYOUT: [&str; 17] = [
+    "seq",
+    "id",
+    "created_at_ms",
+    "updated_at_ms",
+    "started_at_ms",
+    "status",
+    "seed",
+    "runs_total",
+    "runs_done",
+    "steps",
+    "reserved_bytes",
+    "written_bytes",
+    "error",
+    "request",
+    "request_zstd",
+    "checkpoint",
+    "result",
+];
 
-/// [`COLUMNS`] with the large ones left empty.
-const SUMMARY_COLUMNS: &str = "id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, \
-     NULL, NULL, error, started_at_ms, NULL";
+const COLUMNS: &str =
+    "id, seq, created_at_ms, updated_at_ms, started_at_ms, status, seed, runs_total, runs_done, steps, \
+     error, request, request_zstd, checkpoint, result";
+
+/// [`COLUMNS`] with the large ones left empty: literals, so SQLite reads only the leading
+/// columns of each row.
+const SUMMARY_COLUMNS: &str =
+    "id, seq, created_at_ms, updated_at_ms, started_at_ms, status, seed, runs_total, runs_done, \
+     steps, error, '', NULL, NULL, NULL";
 
 /// What the accepted unfinished jobs have reserved and not yet written (their reservation less
 /// their stored checkpoint and result), and how many they are.
 fn reserved(conn: &Connection) -> Result<(u64, u64), JobError> {
     let (bytes, jobs): (i64, i64) = conn.query_row(
-        "SELECT COALESCE(SUM(MAX(reserved_bytes - COALESCE(length(checkpoint), 0) - COALESCE(length(result), 0), 0)), 0),
-                count(*)
+        "SELECT COALESCE(SUM(MAX(reserved_bytes - written_bytes, 0)), 0), count(*)
          FROM jobs WHERE status IN ('queued', 'running') AND reserved_bytes > 0",
         [],
         |r| Ok((r.get(0)?, r.get(1)?)),
@@ -291,18 +323,63 @@ fn from_row(row: &rusqlite::Row<'_>) -> rusqlite::Result<JobRecord> {
         seq: row.get(1)?,
         created_at_ms: row.get(2)?,
         updated_at_ms: row.get(3)?,
-        status: JobStatus::parse(&row.get::<_, String>(4)?),
-        request: unpack_request(row.get(5)?, row.get_ref(14)?.as_blob_or_null()?)
-            .map_err(|e| rusqlite::Error::FromSqlConversionFailure(14, rusqlite::types::Type::Blob, e.into()))?,
+        started_at_ms: row.get(4)?,
+        status: JobStatus::parse(&row.get::<_, String>(5)?),
         // SQLite integers are i64; seeds use all 64 bits, so they are stored bit-cast.
         seed: row.get::<_, i64>(6)? as u64,
         runs_total: row.get::<_, i64>(7)? as u64,
         runs_done: row.get::<_, i64>(8)? as u64,
         steps: row.get::<_, i64>(9)? as u64,
-        checkpoint: row.get(10)?,
-        result: row.get(11)?,
-        error: row.get(12)?,
-        started_at_ms: row.get(13)?,
+        error: row.get(10)?,
+        request: unpack_request(row.get(11)?, row.get_ref(12)?.as_blob_or_null()?)
+            .map_err(|e| rusqlite::Error::FromSqlConversionFailure(12, rusqlite::types::Type::Blob, e.into()))?,
+        checkpoint: row.get(13)?,
+        result: row.get(14)?,
+    })
+}
+
+/// The jobs table's columns, in order.
+fn table_columns(conn: &Connection) -> rusqlite::Result<Vec<String>> {
+    let mut stmt = conn.prepare("SELECT name FROM pragma_table_info('jobs') ORDER BY cid")?;
+    let names = stmt.query_map([], |r| r.get(0))?;
+    names.collect()
+}
+
+/// Rebuild the jobs table in [`LAYOUT`]'s order (version 5), in one transaction: every row
+/// copied by column name, what each unfinished job has written counted into `written_bytes`,
+/// and the checkpoints of ended jobs dropped (nothing reads them; a success's was kept
+/// beside its result, 29× the body in all: issue 28, finding 9). The AUTOINCREMENT counter
+/// is carried over, so a deleted job's `seq` is never given again.
+fn rebuild_in_layout(conn: &Connection) -> rusqlite::Result<()> {
+    let create = SCHEMA
+        .replace("CREATE TABLE IF NOT EXISTS jobs (", "CREATE TABLE jobs_v5 (")
+        .replace("CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);", "");
+    let columns = LAYOUT.join(", ");
+    let copied = LAYOUT
+        .map(|c| match c {
+            "written_bytes" => {
+                "COALESCE(length(CAST(checkpoint AS BLOB)), 0) + COALESCE(length(CAST(result AS BLOB)), 0)"
+            }
+            "checkpoint" => "CASE WHEN status IN ('queued', 'running') THEN checkpoint END",
+            other => other,
+        })
+        .join(", ");
+    conn.execute_batch(&format!(
+        "BEGIN IMMEDIATE;
+         {create}
+         INSERT INTO jobs_v5 ({columns}) SELECT {copied} FROM jobs ORDER BY seq;
+         CREATE TEMP TABLE counter AS SELECT seq FROM sqlite_sequence WHERE name = 'jobs';
+         DROP TABLE jobs;
+         ALTER TABLE jobs_v5 RENAME TO jobs;
+         DELETE FROM sqlite_sequence WHERE name = 'jobs';
+         INSERT INTO sqlite_sequence (name, seq)
+             SELECT 'jobs', MAX(COALESCE((SELECT MAX(seq) FROM temp.counter), 0), COALESCE((SELECT MAX(seq) FROM jobs), 0));
+         DROP TABLE temp.counter;
+         CREATE INDEX IF NOT EXISTS jobs_status ON jobs(status);
+         COMMIT;"
+    ))
+    .inspect_err(|_| {
+        let _ = conn.execute_batch("ROLLBACK;");
     })
 }
 
@@ -359,6 +436,15 @@ impl SqliteStore {
         if conn.prepare("SELECT reserved_bytes FROM jobs LIMIT 0").is_err() {
             conn.execute_batch("ALTER TABLE jobs ADD COLUMN reserved_bytes INTEGER NOT NULL DEFAULT 0")?;
         }
+        // Version 4 and older kept the large columns before some summary ones, and had no
+        // `written_bytes`: rebuild the table in today's order (once; it copies every row).
+        if conn.prepare("SELECT written_bytes FROM jobs LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN written_bytes INTEGER NOT NULL DEFAULT 0")?;
+        }
+        if table_columns(&conn)? != LAYOUT {
+            tracing::info!("rebuilding the job store's table with its summary columns first (schema version 5)");
+            rebuild_in_layout(&conn)?;
+        }
         conn.execute_batch(
             "CREATE TABLE IF NOT EXISTS probe (k INTEGER PRIMARY KEY, v BLOB); INSERT OR IGNORE INTO probe VALUES (1, NULL);",
         )?;
@@ -411,7 +497,9 @@ impl SqliteStore {
     fn has_room(&self, conn: &Connection, needed: u64) -> Result<(), JobError> {
         let Some(room) = self.room(conn)? else { return Ok(()) };
         let (reserved, jobs) = reserved(conn)?;
-        if room < reserved + needed {
+        if room < reserved.saturating_add(needed) {
+            // The exact figures are for the operator's log; the client's answer rounds them.
+            tracing::warn!(needed, room, reserved, jobs, "job refused: the job store has no room for it");
             return Err(JobError::NoRoom { needed, room, reserved, jobs });
         }
         Ok(())
@@ -457,13 +545,10 @@ impl JobStore for SqliteStore {
         let packed = pack_request(job.request)?;
         let conn = self.conn();
         let needed = job.reserve_bytes + 2 * packed.len() as u64;
-        if let Err(no_room) = self.has_room(&conn, needed) {
-            // Readiness, as after a write refused for want of space, stays 503 until a job of
-            // this size would fit.
-            let probe = (needed as usize).clamp(PROBE_MIN_BYTES, PROBE_MAX_BYTES);
-            *self.write_failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(WriteFailure { needed: Some(probe) });
-            return Err(no_room);
-        }
+        // A refusal here leaves readiness alone: nothing failed to write, and the room is
+        // what clients' own jobs reserved, so a client could otherwise switch readiness off by
+        // reserving the room and then posting one job too large (issue 28, finding 6).
+        self.has_room(&conn, needed)?;
         self.noted_sized(conn.execute(
             "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, request_zstd, seed, runs_total, runs_done, steps, reserved_bytes)
              VALUES (?1, ?2, ?2, 'queued', '', ?3, ?4, ?5, 0, ?6, ?7)",
@@ -487,7 +572,8 @@ impl JobStore for SqliteStore {
 
     /// Newest first; `before` is the `seq` cursor of the previous page's last job. Summary
     /// columns only: `request`, `checkpoint` and `result` (megabytes for a long trajectory)
-    /// come back empty, so a listing reads a few hundred bytes per job.
+    /// come back empty and, being the last columns of a row, are not read: a listing reads
+    /// a few hundred bytes per job.
     fn list(&self, limit: usize, before: Option<i64>) -> Result<Vec<JobRecord>, JobError> {
         let conn = self.conn();
         let mut stmt =
@@ -519,17 +605,21 @@ impl JobStore for SqliteStore {
     /// Record merged progress; the checkpoint and the count change together, in one statement.
     fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
         let result = self.conn().execute(
-            "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, updated_at_ms = ?4 WHERE id = ?1",
-            params![id, runs_done as i64, checkpoint, now_ms()],
+            "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, written_bytes = ?5, updated_at_ms = ?4 WHERE id = ?1",
+            params![id, runs_done as i64, checkpoint, now_ms(), checkpoint.len() as i64],
         );
         self.noted(result)?;
         Ok(())
     }
 
-    /// The end of a job: its final status with the result or the error.
+    /// The end of a job: its final status with the result or the error. The checkpoint is
+    /// dropped: nothing resumes an ended job, and a success's checkpoint beside its result
+    /// made the row many times what it must hold (issue 28, finding 9).
     fn finish(&self, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let outcome = self.conn().execute(
-            "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6 WHERE id = ?1",
+            "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6, checkpoint = NULL,
+                 written_bytes = COALESCE(length(CAST(?4 AS BLOB)), 0)
+             WHERE id = ?1",
             params![id, end.status().as_str(), end.runs_done() as i64, end.result(), end.error(), now_ms()],
         );
         self.noted(outcome)?;
@@ -553,21 +643,18 @@ impl JobStore for SqliteStore {
         self.noted(result)
     }
 
-    /// The readiness probe: the store must pass a committed write of a job-sized page run
-    /// (so a full disk or page limit shows) and answer a read of its table; after a refusal
-    /// for want of room, the refused size must also fit beside the reservations.
+    /// The readiness probe: the store must pass a committed write of a small job's size (so a
+    /// full disk or page limit shows) and answer a read of its table; after a write that
+    /// really failed for want of space, the probe is as large as that write (capped). What
+    /// accepted jobs have reserved plays no part: reservations are made by clients, and
+    /// readiness must not be theirs to switch off (issue 28, finding 6); a job that does not
+    /// fit beside them is refused with 507 instead.
     fn health(&self) -> Result<(), String> {
-        // After a refusal for want of space the probe is as large as the refused write, so
-        // readiness comes back only when that job would fit.
         let bytes = {
             let failure = self.write_failure.lock().unwrap_or_else(|p| p.into_inner());
             failure.as_ref().and_then(|f| f.needed).unwrap_or(PROBE_MIN_BYTES)
         };
         let conn = self.conn();
-        // Room beside the reservations too: a job of the refused size must fit.
-        if bytes > PROBE_MIN_BYTES {
-            self.has_room(&conn, bytes as u64).map_err(|e| e.to_string())?;
-        }
         let probe = conn
             .execute_batch(&format!(
                 "BEGIN IMMEDIATE; UPDATE probe SET v = zeroblob({bytes}) WHERE k = 1; COMMIT;
@@ -684,6 +771,223 @@ mod tests {
         assert_eq!(reserved(&store.conn()).unwrap(), (0, 0));
         let version: i64 = store.conn().query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
         assert_eq!(version, SCHEMA_VERSION);
+    }
+
+    /// The jobs table of versions 4 and earlier, as it was written: the large columns
+    /// (`request`, `checkpoint`, `result`) before `error`, `started_at_ms` and the others.
+    const SCHEMA_V4: &str = "
+    CREATE TABLE jobs (
+        seq           INTEGER PRIMARY KEY AUTOINCREMENT,
+        id            TEXT NOT NULL UNIQUE,
+        created_at_ms INTEGER NOT NULL,
+        updated_at_ms INTEGER NOT NULL,
+        status        TEXT NOT NULL,
+        request       TEXT NOT NULL,
+        seed          INTEGER NOT NULL,
+        runs_total    INTEGER NOT NULL,
+        runs_done     INTEGER NOT NULL,
+        steps         INTEGER NOT NULL,
+        checkpoint    TEXT,
+        result        TEXT,
+        error         TEXT,
+        started_at_ms INTEGER,
+        request_zstd  BLOB,
+        reserved_bytes INTEGER NOT NULL DEFAULT 0
+    );
+    CREATE INDEX jobs_status ON jobs(status);
+    CREATE TABLE probe (k INTEGER PRIMARY KEY, v BLOB); INSERT INTO probe VALUES (1, NULL);
+    ";
+
+    /// Pages the connection fetched (from its cache or the file) since the last call.
+    fn pages_fetched(conn: &Connection) -> i64 {
+        let mut total = 0;
+        for op in [rusqlite::ffi::SQLITE_DBSTATUS_CACHE_HIT, rusqlite::ffi::SQLITE_DBSTATUS_CACHE_MISS] {
+            let (mut now, mut high) = (0, 0);
+            // SAFETY: the handle is the open connection's, used on this thread under its lock.
+            let rc = unsafe { rusqlite::ffi::sqlite3_db_status(conn.handle(), op, &mut now, &mut high, 1) };
+            assert_eq!(rc, rusqlite::ffi::SQLITE_OK);
+            total += i64::from(now);
+        }
+        total
+    }
+
+    /// Issue 28, finding 9: a version-4 file (large columns before the summary ones) opens as
+    /// version 5, rebuilt in today's column order: every row and the `seq` counter are kept,
+    /// an ended job's checkpoint is dropped, an unfinished job keeps its checkpoint and what
+    /// it wrote counts against its reservation.
+    #[test]
+    fn a_version_4_store_is_rebuilt_with_its_summary_columns_first() {
+        let dir = tempfile::tempdir().unwrap();
+        {
+            let conn = Connection::open(dir.path().join("jobs.sqlite3")).unwrap();
+            conn.execute_batch(SCHEMA_V4).unwrap();
+            let packed = pack_request(r#"{"v":[1.0]}"#).unwrap();
+            for (seq, id, status, checkpoint, result, error) in [
+                (1, "done", "succeeded", Some("c".repeat(5_000)), Some("{\"r\":1}"), None),
+                (2, "gone", "failed", None, None, Some("boom")),
+                (3, "busy", "running", Some("k".repeat(3_000)), None, None),
+                (9, "last", "queued", None, None, None),
+            ] {
+                conn.execute(
+                    "INSERT INTO jobs (seq, id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done,
+                         steps, checkpoint, result, error, started_at_ms, request_zstd, reserved_bytes)
+                     VALUES (?1, ?2, 1, 2, ?3, '', -1, 10, 5, 1, ?4, ?5, ?6, 1, ?7, 10000)",
+                    params![seq, id, status, checkpoint, result, error, packed],
+                )
+                .unwrap();
+            }
+            // The newest job was deleted: its seq must not be given again.
+            conn.execute("DELETE FROM jobs WHERE id = 'last'", []).unwrap();
+            conn.pragma_update(None, "user_version", 4).unwrap();
+        }
+        let store = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(table_columns(&store.conn()).unwrap(), LAYOUT);
+        let version: i64 = store.conn().query_row("PRAGMA user_version", [], |r| r.get(0)).unwrap();
+        assert_eq!(version, SCHEMA_VERSION);
+        let done = store.get("done").unwrap().unwrap();
+        assert_eq!(
+            (done.status, done.checkpoint, done.result.as_deref()),
+            (JobStatus::Succeeded, None, Some("{\"r\":1}"))
+        );
+        assert_eq!((done.seed, done.started_at_ms, done.request.as_str()), (u64::MAX, Some(1), r#"{"v":[1.0]}"#));
+        assert_eq!(store.get("gone").unwrap().unwrap().error.as_deref(), Some("boom"));
+        let busy = store.get("busy").unwrap().unwrap();
+        assert_eq!(busy.checkpoint.as_deref().map(str::len), Some(3_000));
+        assert_eq!(reserved(&store.conn()).unwrap(), (7_000, 1), "the running job wrote 3 000 of its 10 000");
+        let new = store.insert(job("new", "{}")).unwrap();
+        assert_eq!(new.seq, 10, "after the deleted job's 9");
+        assert_eq!(
+            store.list(10, None).unwrap().iter().map(|r| r.id.as_str()).collect::<Vec<_>>(),
+            ["new", "busy", "gone", "done"]
+        );
+        assert!(store.integrity_ok().unwrap());
+        drop(store);
+        // Opening it again rebuilds nothing.
+        let store = SqliteStore::open(dir.path()).unwrap();
+        assert_eq!(store.get("new").unwrap().unwrap().seq, 10);
+    }
+
+    /// Issue 28, finding 9: a job's row after success holds its request and its result, not
+    /// its last checkpoint too.
+    #[test]
+    fn a_succeeded_job_keeps_its_result_and_drops_its_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(dir.path()).unwrap();
+        store.insert(NewJob { reserve_bytes: 3_000_000, ..job("a", "{}") }).unwrap();
+        store.checkpoint("a", 5, &"7".repeat(1_000_000)).unwrap();
+        assert_eq!(reserved(&store.conn()).unwrap(), (2_000_000, 1));
+        let result = "8".repeat(1_000_000);
+        store.finish("a", JobEnd::Succeeded { runs: 10, result: &result }).unwrap();
+        let (row, checkpoint): (i64, Option<i64>) = store
+            .conn()
+            .query_row(
+                "SELECT COALESCE(length(request_zstd), 0) + length(request) + COALESCE(length(checkpoint), 0)
+                        + COALESCE(length(result), 0), length(checkpoint) FROM jobs WHERE id = 'a'",
+                [],
+                |r| Ok((r.get(0)?, r.get(1)?)),
+            )
+            .unwrap();
+        assert_eq!(checkpoint, None);
+        assert!(row < 1_000_100, "{row} bytes for a 1 MB result");
+        assert_eq!(store.get("a").unwrap().unwrap().result.as_deref(), Some(result.as_str()));
+        // A cancelled or failed job keeps none either.
+        store.insert(job("b", "{}")).unwrap();
+        store.checkpoint("b", 5, "{}").unwrap();
+        store.finish("b", JobEnd::Cancelled { runs_done: 5 }).unwrap();
+        assert_eq!(store.get("b").unwrap().unwrap().checkpoint, None);
+    }
+
+    /// Issue 28, finding 9: a listing reads the summary columns of its rows, not their
+    /// multi-MB results and checkpoints: counted in pages SQLite fetched (structurally, not by
+    /// time). Each 2 MB value spans about 500 pages; the listing of 8 rows fetches a handful,
+    /// whereas with the summary columns after the large ones it fetched every overflow page.
+    #[test]
+    fn a_listing_reads_no_result_or_checkpoint() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(dir.path()).unwrap();
+        let big = "9".repeat(2_000_000);
+        for i in 0..8 {
+            let id = format!("job-{i}");
+            store.insert(job(&id, "{}")).unwrap();
+            store.set_status(&id, JobStatus::Running).unwrap();
+            store.checkpoint(&id, 5, &big).unwrap();
+            if i % 2 == 0 {
+                store.finish(&id, JobEnd::Succeeded { runs: 10, result: &big }).unwrap();
+            } else {
+                store.finish(&id, JobEnd::Failed { error: "boom" }).unwrap();
+                // The others back to running with a big checkpoint: unfinished rows list too.
+                store
+                    .conn()
+                    .execute("UPDATE jobs SET checkpoint = ?2, status = 'running' WHERE id = ?1", params![id, big])
+                    .unwrap();
+            }
+        }
+        let conn = store.conn();
+        pages_fetched(&conn);
+        drop(conn);
+        let page = store.list(8, None).unwrap();
+        let fetched = pages_fetched(&store.conn());
+        assert_eq!(page.len(), 8);
+        assert!(page.iter().all(|r| r.started_at_ms.is_some() && r.result.is_none() && r.checkpoint.is_none()));
+        assert_eq!(page[0].status, JobStatus::Running);
+        assert_eq!(page[1].status, JobStatus::Succeeded);
+        assert!(fetched < 40, "the listing fetched {fetched} pages");
+        drop(store);
+        // The same rows in version 4's column order, listed as version 4 did: reaching
+        // `error` and `started_at_ms` walks each row's overflow pages (what the counter would
+        // have seen before the fix).
+        let old = Connection::open(dir.path().join("v4.sqlite3")).unwrap();
+        old.execute_batch(SCHEMA_V4).unwrap();
+        for i in 0..8 {
+            old.execute(
+                "INSERT INTO jobs (id, created_at_ms, updated_at_ms, status, request, seed, runs_total, runs_done, steps,
+                     checkpoint, result, started_at_ms)
+                 VALUES (?1, 1, 2, 'succeeded', '', 1, 10, 10, 5, ?2, ?2, 1700000000000)",
+                params![format!("job-{i}"), big],
+            )
+            .unwrap();
+        }
+        pages_fetched(&old);
+        let mut stmt = old
+            .prepare(
+                "SELECT id, seq, created_at_ms, updated_at_ms, status, '', seed, runs_total, runs_done, steps, NULL, NULL,
+                     error, started_at_ms, NULL FROM jobs ORDER BY seq DESC LIMIT 8",
+            )
+            .unwrap();
+        let rows = stmt.query_map([], |r| r.get::<_, Option<i64>>(13)).unwrap().count();
+        assert_eq!(rows, 8);
+        let fetched_v4 = pages_fetched(&old);
+        assert!(fetched_v4 > 8 * 400, "version 4's listing fetched {fetched_v4} pages");
+    }
+
+    /// Issue 28, finding 6: a job refused for want of room beside the reservations leaves the
+    /// store ready (nothing failed to write, and reservations are clients' to make); a store
+    /// that really cannot write is not ready.
+    #[test]
+    fn readiness_ignores_reservations_and_follows_real_writes() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = SqliteStore::open(dir.path()).unwrap();
+        store.set_max_bytes(4_000_000).unwrap();
+        let room = store.room(&store.conn()).unwrap().unwrap();
+        // A job reserving nearly all the room, then one that does not fit beside it.
+        store.insert(NewJob { reserve_bytes: room - 200_000, ..job("hog", "{}") }).unwrap();
+        let refused = store.insert(NewJob { reserve_bytes: 1_000_000, ..job("big", "{}") }).unwrap_err();
+        assert!(matches!(refused, JobError::NoRoom { .. }), "{refused}");
+        let text = refused.to_string();
+        assert!(text.contains("about 1 MiB") && !text.contains(&room.to_string()), "{text}");
+        assert_eq!(store.health(), Ok(()), "ready: the store can write");
+        // A small job still fits, and the store is still ready.
+        store.insert(NewJob { reserve_bytes: 10_000, ..job("small", "{}") }).unwrap();
+        assert_eq!(store.health(), Ok(()));
+        // Really full: no free page (VACUUM) and the page limit at the file's size.
+        store.conn().execute_batch("VACUUM").unwrap();
+        let size = store.size_bytes().unwrap();
+        store.set_max_bytes(size).unwrap();
+        assert!(store.health().is_err(), "a store that cannot write is not ready");
+        let failed = store.checkpoint("small", 1, &"x".repeat(100_000)).unwrap_err();
+        assert!(failed.is_full(), "{failed}");
+        store.set_max_bytes(size + 8_000_000).unwrap();
+        assert_eq!(store.health(), Ok(()), "ready again once it can write");
     }
 
     #[test]

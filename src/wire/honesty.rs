@@ -11,7 +11,7 @@ use crate::predict::NoiseSpec;
 
 /// How windows are cut (shared by calibrations and evaluations).
 #[derive(Debug, Clone, Deserialize, utoipa::ToSchema)]
-#[serde(deny_unknown_fields)]
+#[serde(remote = "Self", deny_unknown_fields)]
 pub struct WindowFields {
     /// Time between window starts (s); default: each window's own length.
     #[serde(default)]
@@ -30,6 +30,9 @@ pub struct WindowFields {
     #[schema(exclusive_minimum = 0.0)]
     pub rate_hz: Option<f64>,
 }
+
+// A JSON object only: `"windows": [5]` is refused (formats/object.rs).
+driftcast_core::objects_only!(WindowFields);
 
 impl Default for WindowFields {
     fn default() -> Self {

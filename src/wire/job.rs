@@ -113,8 +113,15 @@ pub struct JobProgress {
     /// While the job runs, its recent simulation speed (0 until measured); once it has ended,
     /// the mean over its duration: runs done × steps / `duration_s` (0 if it never started).
     pub sample_steps_per_s: f64,
-    /// Estimated seconds to go; null until measured.
+    /// Estimated seconds to go; null until measured. With `evaluate_measured`, the second
+    /// phase is counted at its cost (each of its run-steps runs every model), not as much again
+    /// as the simulation.
     pub eta_s: Option<f64>,
+    /// With `evaluate_measured`, while the measured-input evaluation (the second phase) runs:
+    /// its runs merged so far, up to `runs_total` (`runs_done`, the simulation's, is then at its
+    /// total). Absent otherwise.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub measured_runs_done: Option<u64>,
     /// Once the job has ended: the wall-clock seconds from its first start to its end (a job
     /// resumed after a restart counts the time the server was down); null before, and for a job
     /// cancelled before it started.
@@ -129,7 +136,7 @@ impl JobProgress {
             Some(d) if d > 0.0 => (runs_done * steps) as f64 / d,
             _ => 0.0,
         };
-        Self { runs_done, runs_total, sample_steps_per_s, eta_s: None, duration_s }
+        Self { runs_done, runs_total, sample_steps_per_s, eta_s: None, duration_s, measured_runs_done: None }
     }
 }
 

@@ -721,8 +721,11 @@ async fn a_full_store_answers_507_and_turns_unready() {
     }
     let full = full.expect("the store never filled");
     assert_eq!(full["status"], 507, "{full}");
+    // Issue 28, finding 6: refused beside the reservations, not by a failed write, so the
+    // store is still ready (a store that really cannot write is unready: `store.rs`'s
+    // readiness test).
     let ready = app.client.get(app.url("/readyz")).send().await.unwrap();
-    assert_eq!(ready.status(), 503, "readiness while writes fail");
+    assert_eq!(ready.status(), 200, "readiness while the store can write");
     // Every accepted job is there, and the refused one left nothing.
     let page: Value = app.client.get(app.url("/v1/jobs?limit=100")).send().await.unwrap().json().await.unwrap();
     assert_eq!(page["jobs"].as_array().unwrap().len(), accepted.len() + 1);

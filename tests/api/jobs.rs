@@ -649,7 +649,9 @@ async fn a_job_the_store_cannot_hold_is_refused_with_507() {
     let second = refused_for_room(app.post_json("/v1/jobs", &a_job_with_a_large_result(512)).await).await;
     assert!(second["detail"].as_str().unwrap().contains("reserved by 1 accepted unfinished jobs"), "{second}");
     let ready = || async { app.client.get(app.url("/readyz")).send().await.unwrap().status() };
-    assert_eq!(ready().await, 503, "unready until a job of the refused size would fit");
+    // Issue 28, finding 6: a refusal for want of room beside the reservations leaves the
+    // store ready (it can write; reservations are clients' to make).
+    assert_eq!(ready().await, 200, "ready: nothing failed to write");
     let small = app.post_json("/v1/jobs", &a_job_with_a_small_result()).await;
     assert_eq!(small.status(), 202, "a small job still fits: {}", small.text().await.unwrap());
     let cancel = app.client.post(app.url(&format!("/v1/jobs/{}/cancel", first["id"].as_str().unwrap()))).send().await;

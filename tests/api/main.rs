@@ -13,6 +13,7 @@ mod openapi;
 mod pg;
 mod predictions;
 mod problems;
+mod readiness;
 mod replay;
 mod restart;
 mod schemas;

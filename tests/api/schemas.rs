@@ -410,6 +410,7 @@ async fn job_events_speak_their_published_schema() {
                 sample_steps_per_s: 3.1e7,
                 eta_s: if failed { None } else { Some(0.2) },
                 duration_s: failed.then_some(1.3),
+                measured_runs_done: None,
             },
             partial: Some(driftcast::wire::PartialMoments {
                 step: 107,
