@@ -142,7 +142,7 @@ impl JobRecord {
 /// 2 added `started_at_ms` (a version-1 file gains the column on open); 3 added
 /// `request_zstd`, where requests are now stored (older rows keep theirs in `request`); 4 added
 /// `reserved_bytes`, what an accepted job reserves for its later writes; 5 put the summary
-/// columns before the large ones (a rebuild of the table) and added `written_bytes`.
+/// columns before the large ones (a rebuild of the table) and added `checkpoint_bytes`.
 pub const SCHEMA_VERSION: i64 = 5;
 
 /// zstd level of stored requests: the default, fast to write (a 5 M-step request in about
@@ -229,8 +229,9 @@ struct WriteFailure {
 /// each) last: SQLite reads a row's columns in order, following its overflow pages, so a
 /// listing that needs only the leading columns never touches the large ones (issue 28,
 /// finding 9: listing 8 rows took 1.6 s when `error` and `started_at_ms` came after them).
-/// `written_bytes` is what a job has written of its reservation, kept so that the sum of the
-/// reservations does not read the checkpoints either.
+/// `checkpoint_bytes` is the size of the job's last checkpoint, what it has written of its
+/// reservation, kept so that the sum of the reservations does not read the checkpoints either
+/// (and kept after the checkpoint itself is dropped at the job's end).
 const SCHEMA: &str = "
 CREATE TABLE IF NOT EXISTS jobs (
     seq           INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -244,7 +245,7 @@ CREATE TABLE IF NOT EXISTS jobs (
     runs_done     INTEGER NOT NULL,
     steps         INTEGER NOT NULL,
     reserved_bytes INTEGER NOT NULL DEFAULT 0,
-    written_bytes INTEGER NOT NULL DEFAULT 0,
+    checkpoint_bytes INTEGER NOT NULL DEFAULT 0,
     error         TEXT,
     request       TEXT NOT NULL,
     request_zstd  BLOB,
@@ -268,7 +269,7 @@ const LAYOUT: [&str; 17] = [
     "runs_done",
     "steps",
     "reserved_bytes",
-    "written_bytes",
+    "checkpoint_bytes",
     "error",
     "request",
     "request_zstd",
@@ -290,7 +291,7 @@ const SUMMARY_COLUMNS: &str =
 /// their stored checkpoint and result), and how many they are.
 fn reserved(conn: &Connection) -> Result<(u64, u64), JobError> {
     let (bytes, jobs): (i64, i64) = conn.query_row(
-        "SELECT COALESCE(SUM(MAX(reserved_bytes - written_bytes, 0)), 0), count(*)
+        "SELECT COALESCE(SUM(MAX(reserved_bytes - checkpoint_bytes, 0)), 0), count(*)
          FROM jobs WHERE status IN ('queued', 'running') AND reserved_bytes > 0",
         [],
         |r| Ok((r.get(0)?, r.get(1)?)),
@@ -346,7 +347,7 @@ fn table_columns(conn: &Connection) -> rusqlite::Result<Vec<String>> {
 }
 
 /// Rebuild the jobs table in [`LAYOUT`]'s order (version 5), in one transaction: every row
-/// copied by column name, what each unfinished job has written counted into `written_bytes`,
+/// copied by column name, each job's checkpoint size kept in `checkpoint_bytes`,
 /// and the checkpoints of ended jobs dropped (nothing reads them; a success's was kept
 /// beside its result, 29× the body in all: issue 28, finding 9). The AUTOINCREMENT counter
 /// is carried over, so a deleted job's `seq` is never given again.
@@ -357,9 +358,7 @@ fn rebuild_in_layout(conn: &Connection) -> rusqlite::Result<()> {
     let columns = LAYOUT.join(", ");
     let copied = LAYOUT
         .map(|c| match c {
-            "written_bytes" => {
-                "COALESCE(length(CAST(checkpoint AS BLOB)), 0) + COALESCE(length(CAST(result AS BLOB)), 0)"
-            }
+            "checkpoint_bytes" => "COALESCE(length(CAST(checkpoint AS BLOB)), 0)",
             "checkpoint" => "CASE WHEN status IN ('queued', 'running') THEN checkpoint END",
             other => other,
         })
@@ -437,9 +436,9 @@ impl SqliteStore {
             conn.execute_batch("ALTER TABLE jobs ADD COLUMN reserved_bytes INTEGER NOT NULL DEFAULT 0")?;
         }
         // Version 4 and older kept the large columns before some summary ones, and had no
-        // `written_bytes`: rebuild the table in today's order (once; it copies every row).
-        if conn.prepare("SELECT written_bytes FROM jobs LIMIT 0").is_err() {
-            conn.execute_batch("ALTER TABLE jobs ADD COLUMN written_bytes INTEGER NOT NULL DEFAULT 0")?;
+        // `checkpoint_bytes`: rebuild the table in today's order (once; it copies every row).
+        if conn.prepare("SELECT checkpoint_bytes FROM jobs LIMIT 0").is_err() {
+            conn.execute_batch("ALTER TABLE jobs ADD COLUMN checkpoint_bytes INTEGER NOT NULL DEFAULT 0")?;
         }
         if table_columns(&conn)? != LAYOUT {
             tracing::info!("rebuilding the job store's table with its summary columns first (schema version 5)");
@@ -605,7 +604,7 @@ impl JobStore for SqliteStore {
     /// Record merged progress; the checkpoint and the count change together, in one statement.
     fn checkpoint(&self, id: &str, runs_done: u64, checkpoint: &str) -> Result<(), JobError> {
         let result = self.conn().execute(
-            "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, written_bytes = ?5, updated_at_ms = ?4 WHERE id = ?1",
+            "UPDATE jobs SET runs_done = ?2, checkpoint = ?3, checkpoint_bytes = ?5, updated_at_ms = ?4 WHERE id = ?1",
             params![id, runs_done as i64, checkpoint, now_ms(), checkpoint.len() as i64],
         );
         self.noted(result)?;
@@ -617,8 +616,7 @@ impl JobStore for SqliteStore {
     /// made the row many times what it must hold (issue 28, finding 9).
     fn finish(&self, id: &str, end: JobEnd<'_>) -> Result<(), JobError> {
         let outcome = self.conn().execute(
-            "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6, checkpoint = NULL,
-                 written_bytes = COALESCE(length(CAST(?4 AS BLOB)), 0)
+            "UPDATE jobs SET status = ?2, runs_done = ?3, result = ?4, error = ?5, updated_at_ms = ?6, checkpoint = NULL
              WHERE id = ?1",
             params![id, end.status().as_str(), end.runs_done() as i64, end.result(), end.error(), now_ms()],
         );

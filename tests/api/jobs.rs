@@ -590,7 +590,8 @@ async fn a_jobs_storage_estimate_covers_what_it_writes() {
         )
         .unwrap();
         let (checkpoint, result): (i64, i64) = conn
-            .query_row("SELECT length(checkpoint), length(result) FROM jobs WHERE id = ?1", [&id], |r| {
+            // The checkpoint itself is dropped at the job's end (issue 28); its size is kept.
+            .query_row("SELECT checkpoint_bytes, length(result) FROM jobs WHERE id = ?1", [&id], |r| {
                 Ok((r.get(0)?, r.get(1)?))
             })
             .unwrap();

@@ -87,9 +87,11 @@ async fn reservations_cannot_switch_readiness_off() {
 #[tokio::test]
 async fn the_measured_phase_reports_its_runs() {
     let app = spawn_app_with(|c| c.job_concurrency = 1).await;
-    let runs = 8 * 256;
+    // 16 blocks of 256 runs: long enough (a few seconds) for the watcher to see the second
+    // phase's chunks merged one after another.
+    let runs = 16 * 256;
     let body = json!({
-        "trajectory": {"v": vec![1.0; 400], "theta": vec![0.001; 400]},
+        "trajectory": {"v": vec![1.0; 2_000], "theta": vec![0.001; 2_000]},
         "runs": runs, "seed": 11, "every": 10, "models": ["exact", "paper", "linearized"], "evaluate_measured": true
     });
     let res = app.post_json("/v1/jobs", &body).await;
