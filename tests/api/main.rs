@@ -16,6 +16,7 @@ mod openapi;
 mod pg;
 mod predictions;
 mod problems;
+mod readiness;
 mod replay;
 mod restart;
 mod schemas;
