@@ -70,12 +70,30 @@ pub struct ServeConfig {
     #[arg(long = "job-retention", env = "DRIFTCAST_JOB_RETENTION_S", default_value_t = 7 * 24 * 3600)]
     pub job_retention_s: u64,
 
-    /// Memory that `POST /v1/predictions` requests in flight may take, in bytes: each reserves
-    /// 32 × its body size (at most what a prediction's working set takes) before it is
-    /// read; a request that finds the budget spent gets 503 with `Retry-After: 1`. A single
-    /// request larger than the whole budget runs alone.
-    #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 1 << 30)]
+    /// Memory that requests in flight with a large body may take, in bytes (1 GiB when unset):
+    /// each `POST` to predictions, calibrations, evaluations, jobs and `/v1/bags/topics`
+    /// reserves its route's multiple of its body size (at most what its working set takes:
+    /// 32 × for predictions, calibrations and evaluations, 8 × for jobs, 2 × for bag topics)
+    /// before it is read; a request that finds the budget spent gets 503 with
+    /// `Retry-After: 1`. A single request larger than the whole budget runs alone.
+    /// `--prediction-memory-budget-bytes` (`DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES`), its
+    /// name when it covered predictions only, is still read when this is not given.
+    #[arg(long, env = "DRIFTCAST_MEMORY_BUDGET_BYTES")]
+    pub memory_budget_bytes: Option<u64>,
+
+    /// The old name of `--memory-budget-bytes` (0: not given), kept so that existing
+    /// deployments keep their budget.
+    #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 0, hide = true)]
     pub prediction_memory_budget_bytes: u64,
+
+    /// Most work one calibration or evaluation may take, in model steps (each outage window's
+    /// steps, once per likelihood evaluation of a calibration's fit, or per model of an
+    /// evaluation): estimated from the request before any work, and refused over this with 422
+    /// naming the field that drives it (`/trajectories`, `/window_lengths_s`,
+    /// `/windows/stride_s`). About 20 ns a step, so the default is at most a few minutes of one
+    /// core, in the worst case the fit can take (it usually converges well before).
+    #[arg(long, env = "DRIFTCAST_MAX_WORK_UNITS", default_value_t = DEFAULT_MAX_WORK_UNITS)]
+    pub max_work_units: u64,
 
     /// Log format: text lines (coloured only on a terminal) or JSON.
     #[arg(long, env = "DRIFTCAST_LOG_FORMAT", value_enum, default_value = "pretty")]
@@ -208,7 +226,23 @@ impl std::str::FromStr for ApiKey {
     }
 }
 
+/// The memory budget when neither its flag nor its old name is given (1 GiB).
+pub const DEFAULT_MEMORY_BUDGET_BYTES: u64 = 1 << 30;
+
+/// The default `--max-work-units`.
+pub const DEFAULT_MAX_WORK_UNITS: u64 = 10_000_000_000;
+
 impl ServeConfig {
+    /// The memory budget in bytes: `--memory-budget-bytes`, else its old name
+    /// `--prediction-memory-budget-bytes`, else 1 GiB.
+    pub fn memory_budget_bytes(&self) -> u64 {
+        match (self.memory_budget_bytes, self.prediction_memory_budget_bytes) {
+            (Some(bytes), _) => bytes,
+            (None, 0) => DEFAULT_MEMORY_BUDGET_BYTES,
+            (None, old) => old,
+        }
+    }
+
     /// The defaults, as `driftcast serve` with no flags and no environment would have them.
     pub fn defaults() -> Self {
         use clap::Parser;
@@ -234,5 +268,31 @@ impl ServeConfig {
             );
         }
         Ok(keys)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(args: &[&str]) -> ServeConfig {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            config: ServeConfig,
+        }
+        Wrapper::parse_from(std::iter::once("driftcast").chain(args.iter().copied())).config
+    }
+
+    /// The memory budget covers every heavy route now, under a name that says so; the old,
+    /// predictions-only name still sets it (deployments keep their budget), the new one wins.
+    #[test]
+    fn the_memory_budget_keeps_its_old_name() {
+        assert_eq!(parse(&[]).memory_budget_bytes(), DEFAULT_MEMORY_BUDGET_BYTES);
+        assert_eq!(parse(&["--prediction-memory-budget-bytes", "1234"]).memory_budget_bytes(), 1234);
+        assert_eq!(parse(&["--memory-budget-bytes", "99"]).memory_budget_bytes(), 99);
+        let both = parse(&["--memory-budget-bytes", "99", "--prediction-memory-budget-bytes", "1234"]);
+        assert_eq!(both.memory_budget_bytes(), 99);
     }
 }

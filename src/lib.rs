@@ -36,7 +36,7 @@
 //! * [`telemetry`] — the Prometheus recorder and the helpers that feed it.
 
 // The pure core, re-exported so that `driftcast::model` and `crate::model` name the same thing.
-pub use driftcast_core::{compare, excerpt, formats, honesty, model, predict, sim, validate};
+pub use driftcast_core::{cancel, compare, excerpt, formats, honesty, model, predict, sim, validate};
 
 pub mod api;
 pub mod cli;

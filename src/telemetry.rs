@@ -15,6 +15,7 @@
 //! | `driftcast_job_store_bytes` | gauge | |
 //! | `driftcast_stream_fixes_scored_total` | counter | `inside` (`true`, `false`): the lead model's ellipse held the fix |
 //! | `driftcast_stream_miscalibrated_total` | counter | `state` (`raised`, `cleared`) |
+//! | `driftcast_cancelled_total` | counter | `route`: calibrations and evaluations whose work stopped because nobody waits for it (timed out, client gone) |
 //! | `driftcast_build_info` | gauge (1) | `version` |
 
 use std::sync::OnceLock;
@@ -39,6 +40,7 @@ const BUILD_INFO: &str = "driftcast_build_info";
 const STORE_BYTES: &str = "driftcast_job_store_bytes";
 const FIXES_SCORED: &str = "driftcast_stream_fixes_scored_total";
 const MISCALIBRATED: &str = "driftcast_stream_miscalibrated_total";
+const CANCELLED: &str = "driftcast_cancelled_total";
 
 static HANDLE: OnceLock<Option<PrometheusHandle>> = OnceLock::new();
 
@@ -87,6 +89,15 @@ fn describe() {
     describe_counter!(FIXES_SCORED, "Stream fixes scored against the lead model's ellipse, by whether it held the fix");
     describe_counter!(MISCALIBRATED, "Stream miscalibrated alerts, raised and cleared");
     describe_gauge!(STORE_BYTES, Unit::Bytes, "Size of the job store (SQLite pages in use)");
+    describe_counter!(
+        CANCELLED,
+        "Requests whose work stopped part-way because nobody waits for it (timed out, client gone)"
+    );
+}
+
+/// The work of a request on `route` (a route template) saw its cancellation and stopped.
+pub fn work_cancelled(route: &'static str) {
+    counter!(CANCELLED, "route" => route).increment(1);
 }
 
 /// A stream fix scored against the lead model (docs/math.md §8).

@@ -21,6 +21,7 @@
 //! * [`compare`] — a model's prediction against Monte Carlo: z-scores, variance ratios, verdict.
 //! * [`honesty`] — GPS-outage windows, NEES and coverage, and noise calibration (docs/math.md §7).
 //! * [`validate`] — the paper's experiment on KITTI drives: simulate, predict, compare.
+//! * [`cancel`] — the token long work looks at to stop when nobody waits for it any more.
 //!
 //! ## Features
 //!
@@ -42,6 +43,7 @@
 //! assert!(exact.var_y.last().unwrap() > exact.var_x.last().unwrap());
 //! ```
 
+pub mod cancel;
 pub mod compare;
 pub mod excerpt;
 pub mod formats;
@@ -51,3 +53,5 @@ pub mod model;
 pub mod predict;
 pub mod sim;
 pub mod validate;
+
+pub use cancel::{CancelToken, Cancelled};

@@ -12,9 +12,10 @@ use utoipa_axum::routes;
 use super::bag::{BagRequest, TrajectoryBody};
 use super::error::ApiError;
 use super::AppState;
+use crate::cancel::CancelToken;
 use crate::formats::json::TrajectoryInput;
 use crate::formats::{ReadOptions, ReadReport};
-use crate::honesty::{self, Drive, HonestyError, WindowOptions};
+use crate::honesty::{self, Drive, HonestyError, RunError, WindowOptions};
 use crate::wire::honesty::{HonestySettings, WithSettings};
 use crate::wire::{CalibrationRequest, Problem, WindowFields};
 
@@ -28,6 +29,64 @@ pub fn field_error(e: HonestyError) -> ApiError {
     let under_windows = ["/stride_s", "/max_reference_sd_m", "/min_distance_m", "/rate_hz"];
     let field = if under_windows.contains(&e.field.as_str()) { format!("/windows{}", e.field) } else { e.field };
     ApiError::invalid(field, e.message)
+}
+
+/// What the work of one calibration or evaluation may take, and its token.
+pub struct Work {
+    pub max_steps: usize,
+    /// `--max-work-units`: model steps, estimated before the work.
+    pub max_work_units: u64,
+    /// Cancelled when nobody waits for the answer any more (see [`honesty_route`]).
+    pub token: CancelToken,
+    /// The route template, for the cancellation counter.
+    pub route: &'static str,
+}
+
+impl Work {
+    /// A 422 when the work estimated before it (`units`, model steps; `per_pass` of them per
+    /// pass over the windows) is over the cap, naming the field that drives it: an overlapping
+    /// stride, more window lengths than the default four, else the trajectories' length.
+    pub fn refuse_over_cap(
+        &self,
+        units: u64,
+        per_pass: u64,
+        passes: u64,
+        windows: &WindowOptions,
+    ) -> Result<(), ApiError> {
+        if units <= self.max_work_units {
+            return Ok(());
+        }
+        let longest = windows.lengths_s.iter().copied().fold(0.0, f64::max);
+        let field = if windows.stride_s.is_some_and(|s| s < longest) {
+            "/windows/stride_s"
+        } else if windows.lengths_s.len() > honesty::CalibrationOptions::default().windows.lengths_s.len() {
+            "/window_lengths_s"
+        } else {
+            "/trajectories"
+        };
+        Err(ApiError::invalid(
+            field,
+            format!(
+                "this request would take up to {units} model steps ({per_pass} per pass over its outage windows × \
+                 {passes} passes), over the server's limit of {} (--max-work-units): give shorter or fewer \
+                 trajectories, fewer window lengths or a longer stride",
+                self.max_work_units
+            ),
+        ))
+    }
+
+    /// A [`RunError`] as the answer: the invalid field, or (cancelled) the timeout the client
+    /// already had or will never read, counted in `driftcast_cancelled_total`.
+    pub fn run_error(&self, e: RunError) -> ApiError {
+        match e {
+            RunError::Invalid(e) => field_error(e),
+            RunError::Cancelled(_) => {
+                crate::telemetry::work_cancelled(self.route);
+                tracing::info!(route = self.route, "work stopped: its request timed out or its client left");
+                ApiError::RequestTimeout("the request's time ran out; its work was stopped".into())
+            }
+        }
+    }
 }
 
 /// Parse the trajectories into drives, with what reading each did; errors point under
@@ -103,8 +162,8 @@ impl WindowFields {
     )
 )]
 async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
-    honesty_route(&state, body, |request: CalibrationRequest, max_steps| {
-        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
+    honesty_route(&state, "/v1/calibrations", body, |request: CalibrationRequest, work| {
+        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, work.max_steps)?;
         let defaults = honesty::CalibrationOptions::default();
         let options = honesty::CalibrationOptions {
             fit: request.fit.unwrap_or(defaults.fit),
@@ -113,7 +172,12 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
             start_reference_sd_m: defaults.start_reference_sd_m,
             estimate_corrections: request.estimate_corrections,
         };
-        let report = honesty::calibrate(&drives, &options).map_err(field_error)?;
+        // The windows' options are checked first: the estimate needs them valid.
+        options.windows.validate().map_err(field_error)?;
+        let per_pass = honesty::pass_work_units(&drives, &options.windows);
+        let units = honesty::calibration_work_units(&drives, &options);
+        work.refuse_over_cap(units, per_pass, units / per_pass.max(1), &options.windows)?;
+        let report = honesty::calibrate_with(&drives, &options, &work.token).map_err(|e| work.run_error(e))?;
         let settings = HonestySettings {
             fit: Some(options.fit.clone()),
             estimate_corrections: Some(options.estimate_corrections),
@@ -127,21 +191,41 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
 /// The frame shared by calibrations and evaluations: the body (JSON or a bag, see
 /// `super::bag`) parsed on a blocking thread — the fit is CPU work — then `run`, and the answer
 /// as JSON.
+///
+/// The blocking thread outlives this future when it is dropped (the timeout middleware's 408,
+/// a client that disconnects): `run` gets a token that a guard held here cancels on drop, and
+/// that cancels itself at the request's deadline, so the work stops within milliseconds of
+/// either instead of computing an answer nobody reads.
 pub async fn honesty_route<T, R>(
     state: &AppState,
+    route: &'static str,
     body: TrajectoryBody,
-    run: fn(T, usize) -> Result<R, ApiError>,
+    run: fn(T, &Work) -> Result<R, ApiError>,
 ) -> Result<Response, ApiError>
 where
     T: BagRequest + Send + 'static,
     R: serde::Serialize + Send + 'static,
 {
-    let max_steps = state.config.max_steps;
+    let timeout = std::time::Duration::from_secs(state.config.request_timeout_s.max(1));
+    let token = CancelToken::with_deadline(std::time::Instant::now() + timeout);
+    let _cancel_on_drop = CancelOnDrop(token.clone());
+    let work = Work { max_steps: state.config.max_steps, max_work_units: state.config.max_work_units, token, route };
     let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let result = body.handle(max_steps, |request: T| run(request, max_steps))?;
+        let result = body.handle(work.max_steps, |request: T| run(request, &work))?;
         serde_json::to_vec(&result).map_err(|e| ApiError::Internal(e.to_string()))
     })
     .await
     .map_err(|e| ApiError::Internal(e.to_string()))??;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
+}
+
+/// Cancels its token when dropped: held by a request's future, so that dropping the future
+/// (timeout, disconnect) stops the blocking work it started. Cancelling a token whose work has
+/// ended is harmless.
+struct CancelOnDrop(CancelToken);
+
+impl Drop for CancelOnDrop {
+    fn drop(&mut self) {
+        self.0.cancel();
+    }
 }

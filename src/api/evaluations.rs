@@ -49,7 +49,7 @@ pub fn router() -> OpenApiRouter<AppState> {
     )
 )]
 async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {
-    super::calibrations::honesty_route(&state, body, |request: EvaluationRequest, max_steps| {
+    super::calibrations::honesty_route(&state, "/v1/evaluations", body, |request: EvaluationRequest, work| {
         request.noise.validate().map_err(|e| ApiError::InvalidField(e.under("/noise")))?;
         validate_models(&request.models).map_err(|e| ApiError::InvalidField(e.under("/models")))?;
         if !(request.reference_sd_m.is_finite() && request.reference_sd_m >= 0.0) {
@@ -57,9 +57,13 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
         }
         let options = request.windows.options(request.window_lengths_s, request.reference_sd_m);
         options.validate().map_err(field_error)?;
-        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, max_steps)?;
-        let set = crate::honesty::cut_windows(&drives, &options).map_err(field_error)?;
-        let report = crate::honesty::evaluate(&drives, &set, &request.models, &request.noise);
+        let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, work.max_steps)?;
+        let per_pass = crate::honesty::pass_work_units(&drives, &options);
+        let units = crate::honesty::evaluation_work_units(&drives, &options, request.models.len());
+        work.refuse_over_cap(units, per_pass, request.models.len() as u64 + 1, &options)?;
+        let set = crate::honesty::cut_windows_with(&drives, &options, &work.token).map_err(|e| work.run_error(e))?;
+        let report = crate::honesty::evaluate_with(&drives, &set, &request.models, &request.noise, &work.token)
+            .map_err(|e| work.run_error(e.into()))?;
         let settings = HonestySettings {
             models: Some(request.models),
             ..HonestySettings::new(request.noise, &options, request.windows.rate_hz, sources)

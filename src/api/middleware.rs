@@ -149,13 +149,13 @@ pub async fn refuse_early(State(max_body): State<usize>, req: Request, next: Nex
     next.run(req).await
 }
 
-/// Memory for `POST /v1/predictions` in flight, in MiB permits. A prediction's working set is
-/// at most [`PREDICTION_AMPLIFICATION`] times its body, so each request reserves that much of
-/// the budget before it is read,
-/// holds it until its response body is sent, and gets a 503 with `Retry-After` when the
-/// budget is spent. A large request (one needing more than [`SMALL_RESERVE`] of the budget)
-/// takes at most the rest, so that heavy requests cannot lock out the small ones: one larger
-/// than the whole budget runs alone among the large.
+/// Memory for the requests in flight that read a large body into memory (the routes of
+/// [`amplification`]), in MiB permits. A request's working set is at most its route's
+/// amplification times its body, so each request reserves that much of the budget before it
+/// is read, holds it until its response body is sent, and gets a 503 with `Retry-After` when
+/// the budget is spent. A large request (one needing more than [`SMALL_RESERVE`] of the
+/// budget) takes at most the rest, so that heavy requests cannot lock out the small ones: one
+/// larger than the whole budget runs alone among the large.
 pub struct MemoryBudget {
     permits: Arc<tokio::sync::Semaphore>,
     total_mib: u32,
@@ -170,6 +170,43 @@ pub struct MemoryBudget {
 /// (`examples/attack.rs`, one model) peaked at 486 MiB RSS, 10× (docs/deploy.md).
 pub const PREDICTION_AMPLIFICATION: u64 = 32;
 
+/// Bytes of memory per byte of body for calibrations and evaluations. A drive keeps v, θ, β,
+/// its times twice (the trajectory's and the drive's) and its reference x, y, heading and sd:
+/// 72 B a step, where the tersest body spends 2 B on each of its 6 columns (`1,`): 6×; its
+/// windows (80 B each, one per step and length at the most overlapping stride, which the work
+/// cap bounds) and, per likelihood evaluation, their moments (56 B) and log-likelihoods come
+/// on top; 32× covers a drive with a few window lengths at that stride. (A bag body: its steps
+/// are CDR messages of 100+ B each, so the drive is a fraction of the bag, held beside it.)
+pub const HONESTY_AMPLIFICATION: u64 = 32;
+
+/// Bytes of memory per byte of a job's body: it is parsed into the job's spec exactly as a
+/// prediction's trajectory (24 B a step from ≥ 4 B of body: 6×, plus the serialised spec it
+/// stores, about the body again); the simulation that follows runs on the job workers, whose
+/// memory `--job-concurrency` bounds, not in the request.
+pub const JOB_AMPLIFICATION: u64 = 8;
+
+/// Bytes of memory per byte of a `POST /v1/bags/topics` body: the bag is held while its
+/// records are scanned, and the answer keeps one line per channel (less than the channel
+/// record it comes from): 2×. Compressed chunks are decompressed one at a time, within the
+/// bag reader's own bounds (`formats::mcap`), not this budget.
+pub const BAG_TOPICS_AMPLIFICATION: u64 = 2;
+
+/// The routes that reserve memory from the [`MemoryBudget`], with their amplification
+/// (bytes of working set per byte of body); `None` for every other request. One table keyed
+/// by route, so a route added later gets a budget by a line here.
+pub fn amplification(method: &Method, path: &str) -> Option<u64> {
+    if method != Method::POST {
+        return None;
+    }
+    match path {
+        "/v1/predictions" => Some(PREDICTION_AMPLIFICATION),
+        "/v1/calibrations" | "/v1/evaluations" => Some(HONESTY_AMPLIFICATION),
+        "/v1/jobs" => Some(JOB_AMPLIFICATION),
+        "/v1/bags/topics" => Some(BAG_TOPICS_AMPLIFICATION),
+        _ => None,
+    }
+}
+
 /// The share of the budget only small requests can use (1/8; 128 MiB of the default 1 GiB,
 /// enough for twenty 100 kB trajectories at once).
 pub const SMALL_RESERVE: u32 = 8;
@@ -180,33 +217,36 @@ impl MemoryBudget {
         Arc::new(Self { permits: Arc::new(tokio::sync::Semaphore::new(total_mib as usize)), total_mib, max_body })
     }
 
-    /// MiB to reserve for a body of `body_bytes`: a small request what it needs, a large one at
-    /// most the budget less the small requests' reserve.
-    fn reservation_mib(&self, body_bytes: u64) -> u32 {
-        let need = (body_bytes.saturating_mul(PREDICTION_AMPLIFICATION) >> 20).max(1);
+    /// MiB to reserve for a body of `body_bytes` on a route amplifying it `factor` times: a
+    /// small request what it needs, a large one at most the budget less the small requests'
+    /// reserve.
+    fn reservation_mib(&self, body_bytes: u64, factor: u64) -> u32 {
+        let need = (body_bytes.saturating_mul(factor) >> 20).max(1);
         let reserve = u64::from((self.total_mib / SMALL_RESERVE).max(1));
         let cap = if need <= reserve { u64::from(self.total_mib) } else { u64::from(self.total_mib) - reserve };
         need.min(cap.max(1)) as u32
     }
 }
 
-/// Middleware: reserve a prediction's memory from the [`MemoryBudget`] (see there).
-pub async fn prediction_budget(State(budget): State<Arc<MemoryBudget>>, req: Request, next: Next) -> Response {
-    if !(req.method() == Method::POST && req.uri().path() == "/v1/predictions") {
+/// Middleware: reserve a request's memory from the [`MemoryBudget`] by its route (see there).
+pub async fn memory_budget(State(budget): State<Arc<MemoryBudget>>, req: Request, next: Next) -> Response {
+    let Some(factor) = amplification(req.method(), req.uri().path()) else {
         return next.run(req).await;
-    }
+    };
     let declared = req
         .headers()
         .get(header::CONTENT_LENGTH)
         .and_then(|v| v.to_str().ok())
         .and_then(|v| v.parse::<u64>().ok())
         .unwrap_or(budget.max_body as u64);
-    let need = budget.reservation_mib(declared);
+    let need = budget.reservation_mib(declared, factor);
     let Ok(permit) = budget.permits.clone().try_acquire_many_owned(need) else {
-        tracing::warn!(need_mib = need, "prediction refused: the memory budget is in use");
-        let mut response = ApiError::Unavailable(
-            "the server's memory budget for predictions is in use by other requests; retry shortly".into(),
-        )
+        let path = req.uri().path();
+        tracing::warn!(need_mib = need, route = path, "request refused: the memory budget is in use");
+        let mut response = ApiError::Unavailable(format!(
+            "the server's memory budget (--memory-budget-bytes) is in use by other requests; this {path} request \
+             needs {need} MiB of it; retry shortly"
+        ))
         .into_response();
         response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         return response;

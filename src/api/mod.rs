@@ -172,8 +172,8 @@ pub fn app(state: AppState) -> Router {
         .layer(CompressionLayer::new())
         .layer(axum::middleware::from_fn_with_state(timeout, middleware::timeout))
         .layer(axum::middleware::from_fn_with_state(
-            middleware::MemoryBudget::new(config.prediction_memory_budget_bytes, body_limit),
-            middleware::prediction_budget,
+            middleware::MemoryBudget::new(config.memory_budget_bytes(), body_limit),
+            middleware::memory_budget,
         ))
         .layer(axum::middleware::from_fn_with_state(body_limit, middleware::refuse_early))
         .layer(axum::middleware::from_fn_with_state(keys, middleware::require_key))

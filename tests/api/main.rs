@@ -1,6 +1,7 @@
 //! One integration-test crate: the real server on port 0, driven through `reqwest`.
 
 mod bag;
+mod budgets;
 mod cli;
 mod deploy;
 mod examples;

@@ -21,10 +21,11 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use super::corrections::{corrected, estimate as estimate_corrections, Corrections};
-use super::evaluate::window_moments;
+use super::evaluate::window_moments_with;
 use super::stats::Z95;
-use super::windows::{cut_windows, Drive, WindowOptions, WindowSet};
-use super::HonestyError;
+use super::windows::{cut_windows_with, pass_work_units, Drive, WindowOptions, WindowSet};
+use super::{HonestyError, RunError};
+use crate::cancel::CancelToken;
 use crate::model::{ModelKind, Moments};
 use crate::predict::NoiseSpec;
 
@@ -135,6 +136,7 @@ struct Problem<'a> {
     /// Whether the last parameter is the reference sd.
     fit_reference: bool,
     evaluations: std::cell::Cell<usize>,
+    token: &'a CancelToken,
 }
 
 impl Problem<'_> {
@@ -147,11 +149,15 @@ impl Problem<'_> {
         (noise, reference_sd)
     }
 
-    /// Log-likelihood of every window at log-parameters `x`.
+    /// Log-likelihood of every window at log-parameters `x`. Once the token is cancelled,
+    /// every window is −∞ at once: the optimiser then runs out its few remaining (free)
+    /// evaluations and the caller sees the token.
     fn window_ll(&self, x: &[f64]) -> Vec<f64> {
         self.evaluations.set(self.evaluations.get() + 1);
         let (noise, reference_sd) = self.noise_at(x);
-        let moments = window_moments(self.drives, &self.set, ModelKind::Exact, &noise);
+        let Ok(moments) = window_moments_with(self.drives, &self.set, ModelKind::Exact, &noise, self.token) else {
+            return vec![f64::NEG_INFINITY; self.set.windows.len()];
+        };
         self.set
             .windows
             .iter()
@@ -246,8 +252,38 @@ pub fn nelder_mead(f: &dyn Fn(&[f64]) -> f64, x0: &[f64], step: f64, ftol: f64, 
     simplex.swap_remove(0)
 }
 
+/// Most likelihood evaluations of each Nelder–Mead run, per fitted term.
+const EVALS_PER_TERM: usize = 300;
+
+/// Most likelihood evaluations [`calibrate`] spends fitting `terms` terms (the reference sd
+/// counted when the drives may need it): three Nelder–Mead runs (each may pass its budget by a
+/// shrink, `terms + 1`, and starts with a simplex of `terms + 1`), then the covariance (two per
+/// term for the scores, one at the optimum and four per pair for the Hessian).
+pub fn max_evaluations(terms: usize) -> u64 {
+    let p = terms as u64;
+    3 * (EVALS_PER_TERM as u64 * p + 2 * (p + 1)) + 2 * p + 1 + 4 * p * p
+}
+
+/// Model steps [`calibrate`] may take on `drives`: one pass over the windows (see
+/// [`pass_work_units`]) per likelihood evaluation, at most [`max_evaluations`], plus the cut.
+/// An upper estimate, made before any work: Nelder–Mead usually converges well before its
+/// budget. The reference sd is counted as fitted (it is unless every drive gives its own).
+pub fn calibration_work_units(drives: &[Drive], options: &CalibrationOptions) -> u64 {
+    pass_work_units(drives, &options.windows).saturating_mul(max_evaluations(options.fit.len() + 1) + 1)
+}
+
 /// Fit the noise on the drives' windows.
 pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<CalibrationResult, HonestyError> {
+    calibrate_with(drives, options, &CancelToken::never()).map_err(RunError::into_invalid)
+}
+
+/// [`calibrate`], stopping with [`RunError::Cancelled`] soon after `token` is cancelled (it is
+/// looked at every few thousand model steps).
+pub fn calibrate_with(
+    drives: &[Drive],
+    options: &CalibrationOptions,
+    token: &CancelToken,
+) -> Result<CalibrationResult, RunError> {
     options.start.validate().map_err(|e| HonestyError::new(format!("/noise{}", e.pointer), e.message))?;
     let mut terms = Vec::new();
     for (i, name) in options.fit.iter().enumerate() {
@@ -256,10 +292,11 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
             return Err(HonestyError::new(
                 format!("/fit/{i}"),
                 format!("unknown term {name:?}; fittable: {}", names.join(", ")),
-            ));
+            )
+            .into());
         };
         if terms.contains(&ti) {
-            return Err(HonestyError::new(format!("/fit/{i}"), format!("{name} is listed twice")));
+            return Err(HonestyError::new(format!("/fit/{i}"), format!("{name} is listed twice")).into());
         }
         terms.push(ti);
     }
@@ -280,15 +317,16 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
     } else {
         drives
     };
-    let set = cut_windows(drives, &options.windows)?;
+    token.check()?;
+    let set = cut_windows_with(drives, &options.windows, token)?;
     if set.windows.is_empty() {
-        return Err(HonestyError::new(
+        return Err(RunError::Invalid(HonestyError::new(
             "/trajectories",
             "no window was kept: the drives are too short for the window lengths, stand still, or their reference is too inaccurate",
-        ));
+        )));
     }
     let fit_reference = set.windows.iter().any(|w| !w.reference_sd_known);
-    let problem = Problem { drives, set, base: options.start, terms, fit_reference, evaluations: 0.into() };
+    let problem = Problem { drives, set, base: options.start, terms, fit_reference, evaluations: 0.into(), token };
 
     let (lo, hi) = (BOUNDS.0.ln(), BOUNDS.1.ln());
     let mut x0: Vec<f64> = problem.terms.iter().map(|&ti| (fittable()[ti].1)(&options.start).max(1e-6).ln()).collect();
@@ -307,9 +345,10 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
         (Vec::new(), objective(&[]))
     } else {
         // Two restarts from the previous optimum: Nelder–Mead can stall on a ridge.
-        let (mut x, mut fx) = nelder_mead(&objective, &x0, 1.0, 1e-7, 300 * p);
+        let (mut x, mut fx) = nelder_mead(&objective, &x0, 1.0, 1e-7, EVALS_PER_TERM * p);
         for _ in 0..2 {
-            let (x2, f2) = nelder_mead(&objective, &x, 0.3, 1e-9, 300 * p);
+            token.check()?;
+            let (x2, f2) = nelder_mead(&objective, &x, 0.3, 1e-9, EVALS_PER_TERM * p);
             let improved = fx - f2 > 1e-6;
             (x, fx) = (x2, f2);
             if !improved {
@@ -319,8 +358,11 @@ pub fn calibrate(drives: &[Drive], options: &CalibrationOptions) -> Result<Calib
         (x.iter().map(|v| v.clamp(lo, hi)).collect(), fx)
     };
 
+    token.check()?;
     let (clusters, cluster_kind) = cluster_ids(&problem);
     let covariance = if p > 0 { robust_covariance(&problem, &x_hat, &clusters) } else { Vec::new() };
+    // A result computed from −∞ likelihoods is no result.
+    token.check()?;
     // The reference's sd is reported with the estimates below (from `x_hat`), not from here.
     let (noise, _) = problem.noise_at(&x_hat);
     let mut estimates = BTreeMap::new();

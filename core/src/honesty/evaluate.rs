@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use super::stats::{binomial_band, mean_nees_bounds, median, median_nees_bounds, wilson_interval};
 use super::windows::{Drive, SkipReason, WindowSet};
+use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
 use crate::model::noise::{NoiseModel, Systematic};
 use crate::model::{chi2_2dof_quantile, InputKind, ModelConfig, ModelKind, MomentModel, Moments, Origin, Propagator};
 use crate::predict::{resolve_noise, resolved_step, NoiseSpec};
@@ -24,6 +25,18 @@ pub const LEVELS: [f64; 3] = [0.5, 0.95, 0.99];
 /// Windows that share a start share one run of the model: it is pushed once to the farthest end
 /// and read at every end on the way (the recursion is O(1) per step).
 pub fn window_moments(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise: &NoiseSpec) -> Vec<Moments> {
+    window_moments_with(drives, set, kind, noise, &CancelToken::never()).unwrap_or_default()
+}
+
+/// [`window_moments`], looking at `token` every [`CHECK_EVERY_STEPS`] model steps.
+pub fn window_moments_with(
+    drives: &[Drive],
+    set: &WindowSet,
+    kind: ModelKind,
+    noise: &NoiseSpec,
+    token: &CancelToken,
+) -> Result<Vec<Moments>, Cancelled> {
+    let mut until_check = CHECK_EVERY_STEPS;
     let longest = set.lengths_s.iter().cloned().fold(0.0, f64::max);
     let mut out = Vec::with_capacity(set.windows.len());
     let mut i = 0;
@@ -46,6 +59,11 @@ pub fn window_moments(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise:
         while i < set.windows.len() && set.windows[i].drive == first.drive && set.windows[i].start == first.start {
             let end = set.windows[i].end;
             while step < end {
+                until_check -= 1;
+                if until_check == 0 {
+                    token.check()?;
+                    until_check = CHECK_EVERY_STEPS;
+                }
                 let (s, n) = resolved_step(trajectory, step, &noise_model);
                 model.push(&s, &n);
                 step += 1;
@@ -54,7 +72,7 @@ pub fn window_moments(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise:
             i += 1;
         }
     }
-    out
+    Ok(out)
 }
 
 /// NEES of `error` against the moments plus `reference_var` on each axis; infinite when the
@@ -134,8 +152,20 @@ pub fn window_scores(
     kind: ModelKind,
     noise: &NoiseSpec,
 ) -> Vec<(usize, f64, f64, f64)> {
-    let moments = window_moments(drives, set, kind, noise);
-    set.windows
+    window_scores_with(drives, set, kind, noise, &CancelToken::never()).unwrap_or_default()
+}
+
+/// [`window_scores`], stopping soon after `token` is cancelled.
+pub fn window_scores_with(
+    drives: &[Drive],
+    set: &WindowSet,
+    kind: ModelKind,
+    noise: &NoiseSpec,
+    token: &CancelToken,
+) -> Result<Vec<(usize, f64, f64, f64)>, Cancelled> {
+    let moments = window_moments_with(drives, set, kind, noise, token)?;
+    Ok(set
+        .windows
         .iter()
         .zip(&moments)
         .map(|(w, m)| {
@@ -144,7 +174,7 @@ pub fn window_scores(
                 .semi_major;
             (w.length, nees(w.error, m, w.reference_var), w.error[0].hypot(w.error[1]), radius)
         })
-        .collect()
+        .collect())
 }
 
 /// Summarise the windows of one length.
@@ -180,9 +210,29 @@ pub fn length_report(length_s: f64, scores: &[(f64, f64, f64)]) -> LengthReport 
 
 /// The report of every model over the windows.
 pub fn evaluate(drives: &[Drive], set: &WindowSet, models: &[ModelKind], noise: &NoiseSpec) -> EvaluationReport {
+    match evaluate_with(drives, set, models, noise, &CancelToken::never()) {
+        Ok(report) => report,
+        // A token nobody cancels: unreachable, but an empty report rather than a panic.
+        Err(Cancelled) => EvaluationReport { windows: 0, models: BTreeMap::new(), skipped: Vec::new() },
+    }
+}
+
+/// Model steps [`evaluate`] takes: one pass over the windows per model, plus the cut.
+pub fn evaluation_work_units(drives: &[Drive], options: &super::WindowOptions, models: usize) -> u64 {
+    super::windows::pass_work_units(drives, options).saturating_mul(models as u64 + 1)
+}
+
+/// [`evaluate`], stopping with [`Cancelled`] soon after `token` is cancelled.
+pub fn evaluate_with(
+    drives: &[Drive],
+    set: &WindowSet,
+    models: &[ModelKind],
+    noise: &NoiseSpec,
+    token: &CancelToken,
+) -> Result<EvaluationReport, Cancelled> {
     let mut out = BTreeMap::new();
     for &kind in models {
-        let scores = window_scores(drives, set, kind, noise);
+        let scores = window_scores_with(drives, set, kind, noise, token)?;
         let per_length = set
             .lengths_s
             .iter()
@@ -194,7 +244,7 @@ pub fn evaluate(drives: &[Drive], set: &WindowSet, models: &[ModelKind], noise: 
             .collect();
         out.insert(kind, per_length);
     }
-    EvaluationReport {
+    Ok(EvaluationReport {
         windows: set.windows.len(),
         models: out,
         skipped: set
@@ -203,7 +253,7 @@ pub fn evaluate(drives: &[Drive], set: &WindowSet, models: &[ModelKind], noise: 
             .zip(&set.skipped)
             .map(|(&length_s, reasons)| Skipped { length_s, reasons: reasons.clone() })
             .collect(),
-    }
+    })
 }
 
 /// The report as a Markdown table: one row per model and window length.

@@ -20,10 +20,14 @@ pub mod stats;
 pub mod synthetic;
 pub mod windows;
 
-pub use calibrate::{calibrate, CalibrationOptions, CalibrationResult, Estimate};
-pub use evaluate::{evaluate, EvaluationReport, LengthReport};
+pub use calibrate::{
+    calibrate, calibrate_with, calibration_work_units, CalibrationOptions, CalibrationResult, Estimate,
+};
+pub use evaluate::{evaluate, evaluate_with, evaluation_work_units, EvaluationReport, LengthReport};
 pub use live::{CoverageSummary, FixCoverage, FixScore};
-pub use windows::{cut_windows, Drive, SkipReason, Window, WindowOptions, WindowSet};
+pub use windows::{
+    cut_windows, cut_windows_with, pass_work_units, Drive, SkipReason, Window, WindowOptions, WindowSet,
+};
 
 /// A request the honesty code cannot serve, naming the offending field (a JSON pointer relative
 /// to the request body, or a CLI option).
@@ -37,6 +41,27 @@ pub struct HonestyError {
 impl HonestyError {
     pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
         Self { field: field.into(), message: message.into() }
+    }
+}
+
+/// Why a cancellable honesty computation ended without a result: the request is invalid, or
+/// its [`crate::cancel::CancelToken`] was cancelled.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RunError {
+    #[error(transparent)]
+    Invalid(#[from] HonestyError),
+    #[error(transparent)]
+    Cancelled(#[from] crate::cancel::Cancelled),
+}
+
+impl RunError {
+    /// For the entry points without a token (whose token is never cancelled): the invalid
+    /// request; a cancellation, which cannot happen there, is named as one rather than panicking.
+    pub fn into_invalid(self) -> HonestyError {
+        match self {
+            Self::Invalid(e) => e,
+            Self::Cancelled(c) => HonestyError::new("", c.to_string()),
+        }
     }
 }
 

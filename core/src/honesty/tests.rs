@@ -117,3 +117,44 @@ fn per_drive_corrections_are_estimated_and_leave_the_white_noise_to_the_fit() {
     }
     assert!(fixed.log_likelihood > raw.log_likelihood);
 }
+
+/// The work estimate made before the cut bounds the pass the cut then takes (each window's
+/// steps), with or without a stride, and is not far above it.
+#[test]
+fn the_work_estimate_bounds_a_pass_over_the_windows() {
+    let noise = truth();
+    let mut rng = StdRng::seed_from_u64(11);
+    let drives: Vec<Drive> = (0..3).map(|d| sampled_drive(&mut rng, &format!("d{d}"), 120.0, &noise, 0.02)).collect();
+    for stride_s in [None, Some(0.5)] {
+        let options =
+            WindowOptions { lengths_s: vec![5.0, 10.0, 30.0], stride_s, min_distance_m: 0.0, ..Default::default() };
+        let set = cut_windows(&drives, &options).unwrap();
+        let pass: u64 = set.windows.iter().map(|w| (w.end - w.start) as u64).sum();
+        let estimate = super::pass_work_units(&drives, &options);
+        assert!(estimate >= pass && estimate <= 2 * pass, "stride {stride_s:?}: estimate {estimate}, pass {pass}");
+    }
+}
+
+/// A cancelled token stops a calibration and an evaluation with `Cancelled`, before or during
+/// the work (its deadline passes while the fit runs: the fit below would take minutes).
+#[test]
+fn a_cancelled_token_stops_calibration_and_evaluation() {
+    use super::RunError;
+    use crate::cancel::{CancelToken, Cancelled};
+    let noise = truth();
+    let mut rng = StdRng::seed_from_u64(5);
+    let drives: Vec<Drive> = (0..2).map(|d| sampled_drive(&mut rng, &format!("d{d}"), 600.0, &noise, 0.02)).collect();
+    let cancelled = CancelToken::never();
+    cancelled.cancel();
+    let options = CalibrationOptions::default();
+    assert_eq!(super::calibrate_with(&drives, &options, &cancelled), Err(RunError::Cancelled(Cancelled)));
+    let set = cut_windows(&drives, &options.windows).unwrap();
+    assert_eq!(super::evaluate_with(&drives, &set, &[ModelKind::Exact], &noise, &cancelled), Err(Cancelled));
+    // Windows starting every step: millions of model steps per likelihood evaluation.
+    let heavy = CalibrationOptions {
+        windows: WindowOptions { lengths_s: vec![60.0, 120.0], stride_s: Some(1e-3), ..options.windows.clone() },
+        ..options
+    };
+    let soon = CancelToken::with_deadline(std::time::Instant::now() + std::time::Duration::from_millis(50));
+    assert_eq!(super::calibrate_with(&drives, &heavy, &soon), Err(RunError::Cancelled(Cancelled)));
+}

@@ -12,7 +12,8 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use super::HonestyError;
+use super::{HonestyError, RunError};
+use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
 use crate::formats::Trajectory;
 use crate::model::DeadReckoner;
 
@@ -199,17 +200,69 @@ fn window_end(t: &[f64], start: usize, length: f64) -> Option<usize> {
 
 /// The nominal dead-reckoned end of steps `start..end` from the reference pose at `start`.
 pub fn dead_reckon_window(trajectory: &Trajectory, start: usize, end: usize) -> [f64; 2] {
+    match dead_reckon_window_with(trajectory, start, end, &CancelToken::never()) {
+        Ok(end) => end,
+        Err(Cancelled) => [f64::NAN; 2],
+    }
+}
+
+/// [`dead_reckon_window`], looking at `token` every [`CHECK_EVERY_STEPS`] steps (one window
+/// can be as long as the drive).
+fn dead_reckon_window_with(
+    trajectory: &Trajectory,
+    start: usize,
+    end: usize,
+    token: &CancelToken,
+) -> Result<[f64; 2], Cancelled> {
     let r = trajectory.reference.as_ref().expect("checked by Drive::new");
     let heading = r.heading.as_ref().map_or(0.0, |h| h[start]);
     let mut dr = DeadReckoner::new(r.x[start], r.y[start], heading);
     for i in start..end {
+        if (i - start) % CHECK_EVERY_STEPS == CHECK_EVERY_STEPS - 1 {
+            token.check()?;
+        }
         dr.push(&trajectory.step(i));
     }
-    [dr.x, dr.y]
+    Ok([dr.x, dr.y])
+}
+
+/// Model steps that one pass over every window of `options` takes on `drives` (each window
+/// pushed from its start to its end): an estimate made before cutting, from each drive's step
+/// count and mean step time, so that a request's cost is known before its work. Windows that
+/// share a start share their run (`evaluate::window_moments`), so the real pass is at most
+/// this, up to irregular step times. Cutting the windows costs about one pass; a calibration
+/// about one per likelihood evaluation ([`super::calibrate::calibration_work_units`]).
+pub fn pass_work_units(drives: &[Drive], options: &WindowOptions) -> u64 {
+    let mut units = 0u64;
+    for drive in drives {
+        let n = drive.trajectory.len();
+        let (Some(first), Some(last)) = (drive.t.first(), drive.t.last()) else { continue };
+        let duration = last - first;
+        if n == 0 || !(duration > 0.0) {
+            continue;
+        }
+        let dt = duration / n as f64;
+        for &length in &options.lengths_s {
+            if !(length.is_finite() && length > 0.0) || length > duration + dt {
+                continue;
+            }
+            let stride = options.stride_s.unwrap_or(length);
+            // f64 → u64 saturates; a start is at least one step after the last.
+            let starts = ((duration / stride).floor() as u64).saturating_add(1).min(n as u64);
+            let steps = ((length / dt).ceil() as u64).saturating_add(1).min(n as u64);
+            units = units.saturating_add(starts.saturating_mul(steps));
+        }
+    }
+    units
 }
 
 /// Cut the windows of every length from every drive.
 pub fn cut_windows(drives: &[Drive], options: &WindowOptions) -> Result<WindowSet, HonestyError> {
+    cut_windows_with(drives, options, &CancelToken::never()).map_err(RunError::into_invalid)
+}
+
+/// [`cut_windows`], stopping with [`RunError::Cancelled`] soon after `token` is cancelled.
+pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &CancelToken) -> Result<WindowSet, RunError> {
     options.validate()?;
     let mut set = WindowSet {
         lengths_s: options.lengths_s.clone(),
@@ -232,12 +285,14 @@ pub fn cut_windows(drives: &[Drive], options: &WindowOptions) -> Result<WindowSe
                 } else {
                     None
                 };
+                // Once a window: a skipped window still costs its distance sum.
+                token.check()?;
                 let distance_m: f64 = trajectory.v[start..end].iter().map(|v| v.abs()).sum();
                 let skip = skip.or((distance_m < options.min_distance_m).then_some(SkipReason::StandingStill));
                 match skip {
                     Some(reason) => *set.skipped[li].entry(reason).or_default() += 1,
                     None => {
-                        let dr = dead_reckon_window(trajectory, start, end);
+                        let dr = dead_reckon_window_with(trajectory, start, end, token)?;
                         let known = reference.sd.is_some();
                         let var = |i: usize| sd(i).unwrap_or(options.reference_sd_m).powi(2);
                         set.windows.push(Window {
