@@ -90,8 +90,9 @@ pub struct ServeConfig {
     /// steps, once per likelihood evaluation of a calibration's fit, or per model of an
     /// evaluation): estimated from the request before any work, and refused over this with 422
     /// naming the field that drives it (`/trajectories`, `/window_lengths_s`,
-    /// `/windows/stride_s`). About 20 ns a step, so the default is at most a few minutes of one
-    /// core, in the worst case the fit can take (it usually converges well before).
+    /// `/windows/stride_s`). At some tens of nanoseconds a step, the default is about a minute
+    /// of one core in the worst case the fit can take (it usually converges well before), and
+    /// lets a calibration of a hundred 160 s drives at the default windows through.
     #[arg(long, env = "DRIFTCAST_MAX_WORK_UNITS", default_value_t = DEFAULT_MAX_WORK_UNITS)]
     pub max_work_units: u64,
 
@@ -230,7 +231,7 @@ impl std::str::FromStr for ApiKey {
 pub const DEFAULT_MEMORY_BUDGET_BYTES: u64 = 1 << 30;
 
 /// The default `--max-work-units`.
-pub const DEFAULT_MAX_WORK_UNITS: u64 = 10_000_000_000;
+pub const DEFAULT_MAX_WORK_UNITS: u64 = 2_000_000_000;
 
 impl ServeConfig {
     /// The memory budget in bytes: `--memory-budget-bytes`, else its old name

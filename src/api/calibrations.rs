@@ -67,8 +67,8 @@ impl Work {
         Err(ApiError::invalid(
             field,
             format!(
-                "this request would take up to {units} model steps ({per_pass} per pass over its outage windows × \
-                 {passes} passes), over the server's limit of {} (--max-work-units): give shorter or fewer \
+                "this request would take up to {units} model steps (the cut of its outage windows, then {per_pass} \
+                 per model pass over them × up to {passes} passes), over the server's limit of {} (--max-work-units): give shorter or fewer \
                  trajectories, fewer window lengths or a longer stride",
                 self.max_work_units
             ),
@@ -174,9 +174,10 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
         };
         // The windows' options are checked first: the estimate needs them valid.
         options.windows.validate().map_err(field_error)?;
-        let per_pass = honesty::pass_work_units(&drives, &options.windows);
+        let per_pass = honesty::model_pass_work_units(&drives, &options.windows);
         let units = honesty::calibration_work_units(&drives, &options);
-        work.refuse_over_cap(units, per_pass, units / per_pass.max(1), &options.windows)?;
+        let passes = honesty::calibrate::max_evaluations(options.fit.len() + 1);
+        work.refuse_over_cap(units, per_pass, passes, &options.windows)?;
         let report = honesty::calibrate_with(&drives, &options, &work.token).map_err(|e| work.run_error(e))?;
         let settings = HonestySettings {
             fit: Some(options.fit.clone()),

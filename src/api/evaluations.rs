@@ -58,9 +58,9 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
         let options = request.windows.options(request.window_lengths_s, request.reference_sd_m);
         options.validate().map_err(field_error)?;
         let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, work.max_steps)?;
-        let per_pass = crate::honesty::pass_work_units(&drives, &options);
+        let per_pass = crate::honesty::model_pass_work_units(&drives, &options);
         let units = crate::honesty::evaluation_work_units(&drives, &options, request.models.len());
-        work.refuse_over_cap(units, per_pass, request.models.len() as u64 + 1, &options)?;
+        work.refuse_over_cap(units, per_pass, request.models.len() as u64, &options)?;
         let set = crate::honesty::cut_windows_with(&drives, &options, &work.token).map_err(|e| work.run_error(e))?;
         let report = crate::honesty::evaluate_with(&drives, &set, &request.models, &request.noise, &work.token)
             .map_err(|e| work.run_error(e.into()))?;

@@ -28,13 +28,13 @@ async fn refused(response: reqwest::Response) -> (String, String) {
     (pointer, problem["detail"].as_str().unwrap_or_default().to_owned())
 }
 
-/// Windows starting at every step of the long drive: ~2.9 M model steps per likelihood
+/// Windows starting at every step (0.1 s) of the long drive: ~1.1 M model steps per likelihood
 /// evaluation. The finding: a 64 KB body cost 15.7 CPU-s, a 197 KB one 205 CPU-s after its 408.
 fn overlapping_calibration() -> Value {
     json!({
         "trajectories": [kitti_trajectory(LONG_DRIVE)],
         "window_lengths_s": [60.0, 120.0],
-        "windows": {"stride_s": 0.001},
+        "windows": {"stride_s": 0.1},
     })
 }
 
@@ -44,12 +44,14 @@ fn overlapping_calibration() -> Value {
 #[tokio::test]
 async fn work_over_the_cap_is_refused_naming_the_field() {
     let app = spawn_app_with(|_| {}).await;
-    let (pointer, detail) = refused(app.post_json("/v1/calibrations", &overlapping_calibration()).await).await;
+    let mut calibration = overlapping_calibration();
+    calibration["window_lengths_s"] = json!((1..=15).map(|i| 10.0 * i as f64).collect::<Vec<_>>());
+    let (pointer, detail) = refused(app.post_json("/v1/calibrations", &calibration).await).await;
     assert_eq!(pointer, "/windows/stride_s", "{detail}");
     assert!(detail.contains("--max-work-units"), "{detail}");
     // An evaluation is one pass per model: it takes thousands of overlapping lengths to pass.
     let mut evaluation = overlapping_calibration();
-    evaluation["window_lengths_s"] = json!((1..=4000).map(|i| 0.0375 * i as f64).collect::<Vec<_>>());
+    evaluation["window_lengths_s"] = json!((1..=7900).map(|i| 0.02 * i as f64).collect::<Vec<_>>());
     let (pointer, detail) = refused(app.post_json("/v1/evaluations", &evaluation).await).await;
     assert_eq!(pointer, "/windows/stride_s", "{detail}");
     // The default request on the same drive is well under it.
@@ -95,23 +97,24 @@ async fn a_timed_out_calibration_stops_its_work() {
 /// A client that gives up (closes its connection) stops the work too, long before the
 /// server's own timeout (120 s by default).
 #[tokio::test]
-async fn a_client_that_leaves_stops_its_evaluation() {
+async fn a_client_that_leaves_stops_its_calibration() {
     let app = spawn_app_with(|c| c.max_work_units = u64::MAX).await;
-    let before = cancelled_total(&app, "/v1/evaluations").await;
-    let mut evaluation = overlapping_calibration();
-    evaluation["window_lengths_s"] = json!((1..=80).map(|i| 1.5 * i as f64).collect::<Vec<_>>());
+    let before = cancelled_total(&app, "/v1/calibrations").await;
     let impatient = reqwest::Client::builder().timeout(Duration::from_millis(1500)).build().unwrap();
-    let sent = impatient.post(app.url("/v1/evaluations")).json(&evaluation).send().await;
-    assert!(sent.is_err_and(|e| e.is_timeout()), "the evaluation should take longer than the client waits");
+    let sent = impatient.post(app.url("/v1/calibrations")).json(&overlapping_calibration()).send().await;
+    match sent {
+        Err(e) => assert!(e.is_timeout(), "{e}"),
+        Ok(r) => panic!("the calibration should take longer than the client waits: {}", r.status()),
+    }
     let mut after = before;
     for _ in 0..100 {
-        after = cancelled_total(&app, "/v1/evaluations").await;
+        after = cancelled_total(&app, "/v1/calibrations").await;
         if after > before {
             break;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
-    assert_eq!(after, before + 1, "the abandoned evaluation's work did not stop");
+    assert_eq!(after, before + 1, "the abandoned calibration's work did not stop");
     app.stop().await;
 }
 

@@ -23,7 +23,7 @@ use serde::Serialize;
 use super::corrections::{corrected, estimate as estimate_corrections, Corrections};
 use super::evaluate::window_moments_with;
 use super::stats::Z95;
-use super::windows::{cut_windows_with, pass_work_units, Drive, WindowOptions, WindowSet};
+use super::windows::{cut_windows_with, model_pass_work_units, pass_work_units, Drive, WindowOptions, WindowSet};
 use super::{HonestyError, RunError};
 use crate::cancel::CancelToken;
 use crate::model::{ModelKind, Moments};
@@ -264,12 +264,16 @@ pub fn max_evaluations(terms: usize) -> u64 {
     3 * (EVALS_PER_TERM as u64 * p + 2 * (p + 1)) + 2 * p + 1 + 4 * p * p
 }
 
-/// Model steps [`calibrate`] may take on `drives`: one pass over the windows (see
-/// [`pass_work_units`]) per likelihood evaluation, at most [`max_evaluations`], plus the cut.
-/// An upper estimate, made before any work: Nelder–Mead usually converges well before its
-/// budget. The reference sd is counted as fitted (it is unless every drive gives its own).
+/// Model steps [`calibrate`] may take on `drives`: the cut ([`pass_work_units`]) and one model
+/// pass over the windows ([`model_pass_work_units`]) per likelihood evaluation, at most
+/// [`max_evaluations`]. An upper estimate, made before any work: Nelder–Mead usually converges
+/// well before its budget. The reference sd is counted as fitted (it is unless every drive
+/// gives its own).
 pub fn calibration_work_units(drives: &[Drive], options: &CalibrationOptions) -> u64 {
-    pass_work_units(drives, &options.windows).saturating_mul(max_evaluations(options.fit.len() + 1) + 1)
+    let per_evaluation = model_pass_work_units(drives, &options.windows);
+    per_evaluation
+        .saturating_mul(max_evaluations(options.fit.len() + 1))
+        .saturating_add(pass_work_units(drives, &options.windows))
 }
 
 /// Fit the noise on the drives' windows.

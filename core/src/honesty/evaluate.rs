@@ -217,9 +217,13 @@ pub fn evaluate(drives: &[Drive], set: &WindowSet, models: &[ModelKind], noise: 
     }
 }
 
-/// Model steps [`evaluate`] takes: one pass over the windows per model, plus the cut.
+/// Model steps [`evaluate`] takes, with the cut before it: one model pass over the windows per
+/// model ([`super::windows::model_pass_work_units`]) and the cut's
+/// ([`super::windows::pass_work_units`]).
 pub fn evaluation_work_units(drives: &[Drive], options: &super::WindowOptions, models: usize) -> u64 {
-    super::windows::pass_work_units(drives, options).saturating_mul(models as u64 + 1)
+    super::windows::model_pass_work_units(drives, options)
+        .saturating_mul(models as u64)
+        .saturating_add(super::windows::pass_work_units(drives, options))
 }
 
 /// [`evaluate`], stopping with [`Cancelled`] soon after `token` is cancelled.

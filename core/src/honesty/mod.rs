@@ -26,7 +26,8 @@ pub use calibrate::{
 pub use evaluate::{evaluate, evaluate_with, evaluation_work_units, EvaluationReport, LengthReport};
 pub use live::{CoverageSummary, FixCoverage, FixScore};
 pub use windows::{
-    cut_windows, cut_windows_with, pass_work_units, Drive, SkipReason, Window, WindowOptions, WindowSet,
+    cut_windows, cut_windows_with, model_pass_work_units, pass_work_units, Drive, SkipReason, Window, WindowOptions,
+    WindowSet,
 };
 
 /// A request the honesty code cannot serve, naming the offending field (a JSON pointer relative

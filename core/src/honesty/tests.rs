@@ -125,13 +125,22 @@ fn the_work_estimate_bounds_a_pass_over_the_windows() {
     let noise = truth();
     let mut rng = StdRng::seed_from_u64(11);
     let drives: Vec<Drive> = (0..3).map(|d| sampled_drive(&mut rng, &format!("d{d}"), 120.0, &noise, 0.02)).collect();
-    for stride_s in [None, Some(0.5)] {
+    for stride_s in [None, Some(0.5), Some(0.1), Some(1e-3)] {
         let options =
             WindowOptions { lengths_s: vec![5.0, 10.0, 30.0], stride_s, min_distance_m: 0.0, ..Default::default() };
         let set = cut_windows(&drives, &options).unwrap();
         let pass: u64 = set.windows.iter().map(|w| (w.end - w.start) as u64).sum();
         let estimate = super::pass_work_units(&drives, &options);
         assert!(estimate >= pass && estimate <= 2 * pass, "stride {stride_s:?}: estimate {estimate}, pass {pass}");
+        // The model's pass runs each start once, to its farthest end.
+        let mut farthest = std::collections::BTreeMap::new();
+        for w in &set.windows {
+            let end = farthest.entry((w.drive, w.start)).or_insert(w.end);
+            *end = (*end).max(w.end);
+        }
+        let model: u64 = farthest.iter().map(|(&(_, start), &end)| (end - start) as u64).sum();
+        let estimate = super::model_pass_work_units(&drives, &options);
+        assert!(estimate >= model && estimate <= 3 * model.max(1), "stride {stride_s:?}: {estimate} vs {model}");
     }
 }
 
@@ -152,7 +161,7 @@ fn a_cancelled_token_stops_calibration_and_evaluation() {
     assert_eq!(super::evaluate_with(&drives, &set, &[ModelKind::Exact], &noise, &cancelled), Err(Cancelled));
     // Windows starting every step: millions of model steps per likelihood evaluation.
     let heavy = CalibrationOptions {
-        windows: WindowOptions { lengths_s: vec![60.0, 120.0], stride_s: Some(1e-3), ..options.windows.clone() },
+        windows: WindowOptions { lengths_s: vec![60.0, 120.0], stride_s: Some(0.1), ..options.windows.clone() },
         ..options
     };
     let soon = CancelToken::with_deadline(std::time::Instant::now() + std::time::Duration::from_millis(50));

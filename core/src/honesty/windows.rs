@@ -226,34 +226,64 @@ fn dead_reckon_window_with(
     Ok([dr.x, dr.y])
 }
 
-/// Model steps that one pass over every window of `options` takes on `drives` (each window
-/// pushed from its start to its end): an estimate made before cutting, from each drive's step
-/// count and mean step time, so that a request's cost is known before its work. Windows that
-/// share a start share their run (`evaluate::window_moments`), so the real pass is at most
-/// this, up to irregular step times. Cutting the windows costs about one pass; a calibration
-/// about one per likelihood evaluation ([`super::calibrate::calibration_work_units`]).
+/// Steps that one pass over every window of `options` takes on `drives`, each window run from
+/// its start to its end (what cutting them costs: each is dead-reckoned): an estimate made
+/// before cutting, from each drive's step count and mean step time, so that a request's cost
+/// is known before its work (up to irregular step times).
 pub fn pass_work_units(drives: &[Drive], options: &WindowOptions) -> u64 {
-    let mut units = 0u64;
-    for drive in drives {
-        let n = drive.trajectory.len();
-        let (Some(first), Some(last)) = (drive.t.first(), drive.t.last()) else { continue };
-        let duration = last - first;
-        if n == 0 || !(duration > 0.0) {
-            continue;
-        }
-        let dt = duration / n as f64;
-        for &length in &options.lengths_s {
-            if !(length.is_finite() && length > 0.0) || length > duration + dt {
-                continue;
-            }
-            let stride = options.stride_s.unwrap_or(length);
-            // f64 → u64 saturates; a start is at least one step after the last.
-            let starts = ((duration / stride).floor() as u64).saturating_add(1).min(n as u64);
-            let steps = ((length / dt).ceil() as u64).saturating_add(1).min(n as u64);
-            units = units.saturating_add(starts.saturating_mul(steps));
-        }
+    drives.iter().map(|d| drive_pass(d, options, false)).fold(0, u64::saturating_add)
+}
+
+/// Model steps one pass of the model over the windows takes (`evaluate::window_moments`, once
+/// per model of an evaluation, once per likelihood evaluation of a calibration): windows that
+/// share a start share one run to the farthest end, which they do for every length when the
+/// stride is given (the starts then depend on the stride only); at most [`pass_work_units`].
+pub fn model_pass_work_units(drives: &[Drive], options: &WindowOptions) -> u64 {
+    drives.iter().map(|d| drive_pass(d, options, true)).fold(0, u64::saturating_add)
+}
+
+/// One drive's share of [`pass_work_units`] (or, `shared`, of [`model_pass_work_units`]).
+fn drive_pass(drive: &Drive, options: &WindowOptions, shared: bool) -> u64 {
+    let each = |length: f64| starts_and_steps(drive, length, options.stride_s.unwrap_or(length));
+    let unshared =
+        options.lengths_s.iter().filter_map(|&l| each(l)).fold(0u64, |u, (a, b)| u.saturating_add(a.saturating_mul(b)));
+    if !(shared && options.stride_s.is_some()) {
+        return unshared;
     }
-    units
+    // One run per start, to the end of its longest window: at most the shortest length's
+    // starts, each of the longest length's steps.
+    let shortest = options.lengths_s.iter().copied().fold(f64::INFINITY, f64::min);
+    let longest = options.lengths_s.iter().copied().fold(0.0, f64::max);
+    match (each(shortest), each(longest)) {
+        (Some((starts, _)), Some((_, steps))) => starts.saturating_mul(steps).min(unshared),
+        // The longest window does not fit: a run is at most the drive.
+        (Some((starts, _)), None) => starts.saturating_mul(drive.trajectory.len() as u64).min(unshared),
+        _ => unshared,
+    }
+}
+
+/// The windows of one length on a drive, estimated from its step count and mean step time:
+/// how many starts have a window that ends in the drive, and the steps of each. `None` when no
+/// window of that length fits.
+fn starts_and_steps(drive: &Drive, length: f64, stride: f64) -> Option<(u64, u64)> {
+    let n = drive.trajectory.len();
+    let duration = drive.t.last()? - drive.t.first()?;
+    if n == 0 || !(duration > 0.0) {
+        return None;
+    }
+    let dt = duration / n as f64;
+    if !(length.is_finite() && length > 0.0) || length > duration + dt {
+        return None;
+    }
+    // A stride under half a step finds no next start (`cut_windows`): one window. f64 → u64
+    // saturates.
+    let starts = if stride < 0.5 * dt {
+        1
+    } else {
+        (((duration - length + dt).max(0.0) / stride).floor() as u64).saturating_add(1).min(n as u64)
+    };
+    let steps = ((length / dt).ceil() as u64).saturating_add(1).min(n as u64);
+    Some((starts, steps))
 }
 
 /// Cut the windows of every length from every drive.
