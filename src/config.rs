@@ -81,9 +81,9 @@ pub struct ServeConfig {
     #[arg(long, env = "DRIFTCAST_MEMORY_BUDGET_BYTES")]
     pub memory_budget_bytes: Option<u64>,
 
-    /// The old name of `--memory-budget-bytes` (0: not given), kept so that existing
-    /// deployments keep their budget.
-    #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 0, hide = true)]
+    /// Deprecated: the old name of `--memory-budget-bytes`, read when that is not given (0:
+    /// not given), so that existing deployments keep their budget.
+    #[arg(long, env = "DRIFTCAST_PREDICTION_MEMORY_BUDGET_BYTES", default_value_t = 0)]
     pub prediction_memory_budget_bytes: u64,
 
     /// Most work one calibration or evaluation may take, in model steps (each outage window's
