@@ -200,10 +200,8 @@ fn window_end(t: &[f64], start: usize, length: f64) -> Option<usize> {
 
 /// The nominal dead-reckoned end of steps `start..end` from the reference pose at `start`.
 pub fn dead_reckon_window(trajectory: &Trajectory, start: usize, end: usize) -> [f64; 2] {
-    match dead_reckon_window_with(trajectory, start, end, &CancelToken::never()) {
-        Ok(end) => end,
-        Err(Cancelled) => [f64::NAN; 2],
-    }
+    // A token nobody cancels: the NaN is never returned.
+    dead_reckon_window_with(trajectory, start, end, &CancelToken::never()).unwrap_or([f64::NAN; 2])
 }
 
 /// [`dead_reckon_window`], looking at `token` every [`CHECK_EVERY_STEPS`] steps (one window
