@@ -12,7 +12,8 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use super::HonestyError;
+use super::{HonestyError, RunError};
+use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
 use crate::formats::Trajectory;
 use crate::model::DeadReckoner;
 
@@ -199,17 +200,97 @@ fn window_end(t: &[f64], start: usize, length: f64) -> Option<usize> {
 
 /// The nominal dead-reckoned end of steps `start..end` from the reference pose at `start`.
 pub fn dead_reckon_window(trajectory: &Trajectory, start: usize, end: usize) -> [f64; 2] {
+    // A token nobody cancels: the NaN is never returned.
+    dead_reckon_window_with(trajectory, start, end, &CancelToken::never()).unwrap_or([f64::NAN; 2])
+}
+
+/// [`dead_reckon_window`], looking at `token` every [`CHECK_EVERY_STEPS`] steps (one window
+/// can be as long as the drive).
+fn dead_reckon_window_with(
+    trajectory: &Trajectory,
+    start: usize,
+    end: usize,
+    token: &CancelToken,
+) -> Result<[f64; 2], Cancelled> {
     let r = trajectory.reference.as_ref().expect("checked by Drive::new");
     let heading = r.heading.as_ref().map_or(0.0, |h| h[start]);
     let mut dr = DeadReckoner::new(r.x[start], r.y[start], heading);
     for i in start..end {
+        if (i - start) % CHECK_EVERY_STEPS == CHECK_EVERY_STEPS - 1 {
+            token.check()?;
+        }
         dr.push(&trajectory.step(i));
     }
-    [dr.x, dr.y]
+    Ok([dr.x, dr.y])
+}
+
+/// Steps that one pass over every window of `options` takes on `drives`, each window run from
+/// its start to its end (what cutting them costs: each is dead-reckoned): an estimate made
+/// before cutting, from each drive's step count and mean step time, so that a request's cost
+/// is known before its work (up to irregular step times).
+pub fn pass_work_units(drives: &[Drive], options: &WindowOptions) -> u64 {
+    drives.iter().map(|d| drive_pass(d, options, false)).fold(0, u64::saturating_add)
+}
+
+/// Model steps one pass of the model over the windows takes (`evaluate::window_moments`, once
+/// per model of an evaluation, once per likelihood evaluation of a calibration): windows that
+/// share a start share one run to the farthest end, which they do for every length when the
+/// stride is given (the starts then depend on the stride only); at most [`pass_work_units`].
+pub fn model_pass_work_units(drives: &[Drive], options: &WindowOptions) -> u64 {
+    drives.iter().map(|d| drive_pass(d, options, true)).fold(0, u64::saturating_add)
+}
+
+/// One drive's share of [`pass_work_units`] (or, `shared`, of [`model_pass_work_units`]).
+fn drive_pass(drive: &Drive, options: &WindowOptions, shared: bool) -> u64 {
+    let each = |length: f64| starts_and_steps(drive, length, options.stride_s.unwrap_or(length));
+    let unshared =
+        options.lengths_s.iter().filter_map(|&l| each(l)).fold(0u64, |u, (a, b)| u.saturating_add(a.saturating_mul(b)));
+    if !(shared && options.stride_s.is_some()) {
+        return unshared;
+    }
+    // One run per start, to the end of its longest window: at most the shortest length's
+    // starts, each of the longest length's steps.
+    let shortest = options.lengths_s.iter().copied().fold(f64::INFINITY, f64::min);
+    let longest = options.lengths_s.iter().copied().fold(0.0, f64::max);
+    match (each(shortest), each(longest)) {
+        (Some((starts, _)), Some((_, steps))) => starts.saturating_mul(steps).min(unshared),
+        // The longest window does not fit: a run is at most the drive.
+        (Some((starts, _)), None) => starts.saturating_mul(drive.trajectory.len() as u64).min(unshared),
+        _ => unshared,
+    }
+}
+
+/// The windows of one length on a drive, estimated from its step count and mean step time:
+/// how many starts have a window that ends in the drive, and the steps of each. `None` when no
+/// window of that length fits.
+fn starts_and_steps(drive: &Drive, length: f64, stride: f64) -> Option<(u64, u64)> {
+    let n = drive.trajectory.len();
+    let duration = drive.t.last()? - drive.t.first()?;
+    if n == 0 || !(duration > 0.0) {
+        return None;
+    }
+    let dt = duration / n as f64;
+    if !(length.is_finite() && length > 0.0) || length > duration + dt {
+        return None;
+    }
+    // A stride under half a step finds no next start (`cut_windows`): one window. f64 → u64
+    // saturates.
+    let starts = if stride < 0.5 * dt {
+        1
+    } else {
+        (((duration - length + dt).max(0.0) / stride).floor() as u64).saturating_add(1).min(n as u64)
+    };
+    let steps = ((length / dt).ceil() as u64).saturating_add(1).min(n as u64);
+    Some((starts, steps))
 }
 
 /// Cut the windows of every length from every drive.
 pub fn cut_windows(drives: &[Drive], options: &WindowOptions) -> Result<WindowSet, HonestyError> {
+    cut_windows_with(drives, options, &CancelToken::never()).map_err(RunError::into_invalid)
+}
+
+/// [`cut_windows`], stopping with [`RunError::Cancelled`] soon after `token` is cancelled.
+pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &CancelToken) -> Result<WindowSet, RunError> {
     options.validate()?;
     let mut set = WindowSet {
         lengths_s: options.lengths_s.clone(),
@@ -232,12 +313,14 @@ pub fn cut_windows(drives: &[Drive], options: &WindowOptions) -> Result<WindowSe
                 } else {
                     None
                 };
+                // Once a window: a skipped window still costs its distance sum.
+                token.check()?;
                 let distance_m: f64 = trajectory.v[start..end].iter().map(|v| v.abs()).sum();
                 let skip = skip.or((distance_m < options.min_distance_m).then_some(SkipReason::StandingStill));
                 match skip {
                     Some(reason) => *set.skipped[li].entry(reason).or_default() += 1,
                     None => {
-                        let dr = dead_reckon_window(trajectory, start, end);
+                        let dr = dead_reckon_window_with(trajectory, start, end, token)?;
                         let known = reference.sd.is_some();
                         let var = |i: usize| sd(i).unwrap_or(options.reference_sd_m).powi(2);
                         set.windows.push(Window {
