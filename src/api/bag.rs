@@ -203,6 +203,18 @@ impl TrajectoryBody {
         max_steps: usize,
         then: impl FnOnce(T) -> Result<R, ApiError>,
     ) -> Result<R, ApiError> {
+        self.handle_until(max_steps, &|| false, then)
+    }
+
+    /// [`Self::handle`], with a bag read that ends (as a 408) once `stop()` says so: the
+    /// request's cancellation token, so that a bag still being read when its client's
+    /// deadline passes stops within milliseconds.
+    pub fn handle_until<T: BagRequest, R>(
+        self,
+        max_steps: usize,
+        stop: &dyn Fn() -> bool,
+        then: impl FnOnce(T) -> Result<R, ApiError>,
+    ) -> Result<R, ApiError> {
         let (bag, source) = match self {
             Self::Json(bytes) => return then(parse_json(&bytes)?),
             Self::Bag { bag, options } => (bag, options),
@@ -221,7 +233,7 @@ impl TrajectoryBody {
                 "the bag is the trajectory: leave this out of the options",
             ));
         }
-        let (trajectory, _info) = read_bag_until(&bag[..], &bag_options, &|| false).map_err(bag_error)?;
+        let (trajectory, _info) = read_bag_until(&bag[..], &bag_options, stop).map_err(bag_error)?;
         drop(bag);
         let placeholder = Value::Object(Map::new());
         let placeholder =

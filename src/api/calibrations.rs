@@ -212,7 +212,8 @@ where
     let _cancel_on_drop = CancelOnDrop(token.clone());
     let work = Work { max_steps: state.config.max_steps, max_work_units: state.config.max_work_units, token, route };
     let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
-        let result = body.handle(work.max_steps, |request: T| run(request, &work))?;
+        let stop = || work.token.is_cancelled();
+        let result = body.handle_until(work.max_steps, &stop, |request: T| run(request, &work))?;
         serde_json::to_vec(&result).map_err(|e| ApiError::Internal(e.to_string()))
     })
     .await
