@@ -16,8 +16,8 @@ fn main() {
         ("huge-record-length.mcap", crafted::huge_record_length()),
         ("large-record-claim.mcap", crafted::large_record_claim()),
         ("huge-record-in-zstd-chunk.mcap", crafted::huge_record_in_zstd_chunk()),
-        ("zstd-bomb-collected.mcap", crafted::zstd_bomb(100_000, true)),
-        ("zstd-bomb-uncollected.mcap", crafted::zstd_bomb(100_000, false)),
+        ("zstd-bomb-collected.mcap", crafted::zstd_bomb(2_000, true)),
+        ("zstd-bomb-uncollected.mcap", crafted::zstd_bomb(2_000, false)),
         ("shared-schema-name.mcap", crafted::shared_schema_name(256, 4096)),
     ];
     for (name, bytes) in crafted {
