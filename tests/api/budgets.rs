@@ -38,6 +38,14 @@ fn overlapping_calibration() -> Value {
     })
 }
 
+/// A calibration that cannot end within seconds on any machine: fifteen overlapping lengths at
+/// every step of the long drive, 8.3·10⁹ work units (what `--max-work-units` refuses by default).
+fn endless_calibration() -> Value {
+    let mut calibration = overlapping_calibration();
+    calibration["window_lengths_s"] = json!((1..=15).map(|i| 10.0 * i as f64).collect::<Vec<_>>());
+    calibration
+}
+
 /// Over `--max-work-units` (its default here), a calibration is refused before any work with a
 /// 422 naming the limit and the field that drives the cost; under a lower cap the other drivers
 /// are named; the existing requests pass under the default.
@@ -79,7 +87,7 @@ async fn a_timed_out_calibration_stops_its_work() {
     })
     .await;
     let before = cancelled_total(&app, "/v1/calibrations").await;
-    let response = app.post_json("/v1/calibrations", &overlapping_calibration()).await;
+    let response = app.post_json("/v1/calibrations", &endless_calibration()).await;
     assert_eq!(response.status(), 408);
     // The work notices within milliseconds; the poll is bounded generously for a loaded machine.
     let mut after = before;
@@ -101,7 +109,7 @@ async fn a_client_that_leaves_stops_its_calibration() {
     let app = spawn_app_with(|c| c.max_work_units = u64::MAX).await;
     let before = cancelled_total(&app, "/v1/calibrations").await;
     let impatient = reqwest::Client::builder().timeout(Duration::from_millis(1500)).build().unwrap();
-    let sent = impatient.post(app.url("/v1/calibrations")).json(&overlapping_calibration()).send().await;
+    let sent = impatient.post(app.url("/v1/calibrations")).json(&endless_calibration()).send().await;
     match sent {
         Err(e) => assert!(e.is_timeout(), "{e}"),
         Ok(r) => panic!("the calibration should take longer than the client waits: {}", r.status()),
