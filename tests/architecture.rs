@@ -7,7 +7,7 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 /// The core modules the service re-exports from `driftcast-core`: any edge module may use them.
-const CORE: [&str; 8] = ["compare", "excerpt", "formats", "honesty", "model", "predict", "sim", "validate"];
+const CORE: [&str; 9] = ["cancel", "compare", "excerpt", "formats", "honesty", "model", "predict", "sim", "validate"];
 
 /// What each edge module may import besides the core, lowest layer first. Keep in step with the
 /// table in docs/architecture.md.

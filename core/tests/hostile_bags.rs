@@ -1,30 +1,36 @@
 //! Bags that claim more than they hold (issue 28, findings 1–4): each is refused with an error,
 //! never an abort, and reading it never has more than a bounded amount of memory allocated at
 //! once. The bound is measured by this test binary's own global allocator, which tracks the
-//! peak of live heap bytes; the cases run one at a time under a lock so that the peaks are each
-//! case's own.
+//! peak of live heap bytes of each thread, so that each case's peak is its own.
 
 mod support;
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
-use std::sync::Mutex;
 
 use driftcast_core::formats::mcap::{read_bag, scan_topics, BagError, BagLimits, BagOptions, MAX_LISTED_TOPICS};
 use support::crafted;
 
 struct PeakAllocator;
 
-static LIVE: AtomicUsize = AtomicUsize::new(0);
-static PEAK: AtomicUsize = AtomicUsize::new(0);
+// Per thread: a case's peak is what its own thread allocated, whatever the other tests'
+// threads (building their bombs) do meanwhile. The readers run on the calling thread.
+thread_local! {
+    // Signed: a thread may free what another allocated.
+    static LIVE: Cell<isize> = const { Cell::new(0) };
+    static PEAK: Cell<isize> = const { Cell::new(0) };
+}
 
 unsafe impl GlobalAlloc for PeakAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         // SAFETY: forwarded to the system allocator with the caller's layout.
         let p = unsafe { System.alloc(layout) };
         if !p.is_null() {
-            let live = LIVE.fetch_add(layout.size(), Ordering::Relaxed) + layout.size();
-            PEAK.fetch_max(live, Ordering::Relaxed);
+            let _ = LIVE.try_with(|live| {
+                live.set(live.get().wrapping_add(layout.size() as isize));
+                let _ = PEAK.try_with(|peak| peak.set(peak.get().max(live.get())));
+            });
         }
         p
     }
@@ -32,23 +38,20 @@ unsafe impl GlobalAlloc for PeakAllocator {
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         // SAFETY: `ptr` was allocated by `alloc` above with this layout.
         unsafe { System.dealloc(ptr, layout) };
-        LIVE.fetch_sub(layout.size(), Ordering::Relaxed);
+        let _ = LIVE.try_with(|live| live.set(live.get().wrapping_sub(layout.size() as isize)));
     }
 }
 
 #[global_allocator]
 static ALLOCATOR: PeakAllocator = PeakAllocator;
 
-static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
-
-/// Run `f` alone and return what it returned with the peak heap bytes allocated above what was
-/// live when it started.
+/// Run `f` and return what it returned with the peak heap bytes its thread allocated above
+/// what that thread had live when it started.
 fn peak_of<R>(f: impl FnOnce() -> R) -> (R, usize) {
-    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|p| p.into_inner());
-    let base = LIVE.load(Ordering::Relaxed);
-    PEAK.store(base, Ordering::Relaxed);
+    let base = LIVE.with(Cell::get);
+    PEAK.with(|p| p.set(base));
     let out = f();
-    (out, PEAK.load(Ordering::Relaxed).saturating_sub(base))
+    (out, PEAK.with(Cell::get).wrapping_sub(base).max(0) as usize)
 }
 
 const MIB: usize = 1 << 20;
