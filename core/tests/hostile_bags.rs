@@ -7,7 +7,7 @@ mod support;
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::Ordering;
 
 use driftcast_core::formats::mcap::{read_bag, scan_topics, BagError, BagLimits, BagOptions, MAX_LISTED_TOPICS};
 use support::crafted;
