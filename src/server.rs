@@ -193,9 +193,9 @@ async fn serve_connections(
                 let response = router.clone().oneshot(req.map(axum::body::Body::new));
                 async move {
                     let response = response.await?;
-                    Ok::<_, std::convert::Infallible>(
-                        response.map(|body| axum::body::Body::new(HoldInFlight { body, _in_flight: in_flight })),
-                    )
+                    Ok::<_, std::convert::Infallible>(response.map(|body| {
+                        axum::body::Body::new(crate::api::middleware::HoldWhileSending { body, guard: in_flight })
+                    }))
                 }
             });
             let conn = http.serve_connection(TokioIo::new(stream), service).with_upgrades();
@@ -314,32 +314,6 @@ async fn serve_probe(
     let conn = http.serve_connection(hyper_util::rt::TokioIo::new(stream), service);
     if let Err(e) = conn.await {
         tracing::debug!(error = %e, "probe connection ended with an error");
-    }
-}
-
-/// A response body that keeps its connection marked busy until it is sent (or dropped).
-struct HoldInFlight {
-    body: axum::body::Body,
-    _in_flight: admission::InFlight,
-}
-
-impl hyper::body::Body for HoldInFlight {
-    type Data = axum::body::Bytes;
-    type Error = axum::Error;
-
-    fn poll_frame(
-        mut self: std::pin::Pin<&mut Self>,
-        cx: &mut std::task::Context<'_>,
-    ) -> std::task::Poll<Option<Result<hyper::body::Frame<Self::Data>, Self::Error>>> {
-        hyper::body::Body::poll_frame(std::pin::Pin::new(&mut self.body), cx)
-    }
-
-    fn is_end_stream(&self) -> bool {
-        hyper::body::Body::is_end_stream(&self.body)
-    }
-
-    fn size_hint(&self) -> hyper::body::SizeHint {
-        hyper::body::Body::size_hint(&self.body)
     }
 }
 

@@ -326,16 +326,17 @@ pub async fn memory_budget(State(budget): State<Arc<MemoryBudget>>, req: Request
         response.headers_mut().insert(header::RETRY_AFTER, HeaderValue::from_static("1"));
         return response;
     };
-    next.run(req).await.map(|body| axum::body::Body::new(HoldPermit { body, _permit: permit }))
+    next.run(req).await.map(|body| axum::body::Body::new(HoldWhileSending { body, guard: permit }))
 }
 
-/// A response body that keeps its memory reservation until it is sent (or dropped).
-struct HoldPermit {
-    body: axum::body::Body,
-    _permit: tokio::sync::OwnedSemaphorePermit,
+/// A response body that holds `guard` (a memory reservation, a connection's busy mark) until
+/// the body is sent or dropped.
+pub struct HoldWhileSending<G> {
+    pub body: axum::body::Body,
+    pub guard: G,
 }
 
-impl hyper::body::Body for HoldPermit {
+impl<G: Unpin> hyper::body::Body for HoldWhileSending<G> {
     type Data = axum::body::Bytes;
     type Error = axum::Error;
 
