@@ -220,19 +220,19 @@ pub fn validate_models(models: &[ModelKind]) -> Result<(), FieldError> {
 #[serde(remote = "Self", deny_unknown_fields, default)]
 pub struct LocalizationSpec {
     /// Number of standard deviations the sizes are taken at.
-    #[cfg_attr(feature = "openapi", schema(example = 3.0, exclusive_minimum = 0.0))]
+    #[cfg_attr(feature = "openapi", schema(example = 3.0, exclusive_minimum = 0.0, maximum = 100.0))]
     pub scale: f64,
     /// Long radius (m) from which the level is `warn`.
-    #[cfg_attr(feature = "openapi", schema(example = 1.2, exclusive_minimum = 0.0))]
+    #[cfg_attr(feature = "openapi", schema(example = 1.2, exclusive_minimum = 0.0, maximum = 1e9))]
     pub warn_long_radius_m: f64,
     /// Long radius (m) from which the level is `error`.
-    #[cfg_attr(feature = "openapi", schema(example = 1.5, exclusive_minimum = 0.0))]
+    #[cfg_attr(feature = "openapi", schema(example = 1.5, exclusive_minimum = 0.0, maximum = 1e9))]
     pub error_long_radius_m: f64,
     /// Lateral size (m) from which the level is `warn`.
-    #[cfg_attr(feature = "openapi", schema(example = 0.25, exclusive_minimum = 0.0))]
+    #[cfg_attr(feature = "openapi", schema(example = 0.25, exclusive_minimum = 0.0, maximum = 1e9))]
     pub warn_lateral_m: f64,
     /// Lateral size (m) from which the level is `error`.
-    #[cfg_attr(feature = "openapi", schema(example = 0.3, exclusive_minimum = 0.0))]
+    #[cfg_attr(feature = "openapi", schema(example = 0.3, exclusive_minimum = 0.0, maximum = 1e9))]
     pub error_lateral_m: f64,
 }
 

@@ -373,9 +373,12 @@ pub fn describe(topics: &Topics) -> String {
     request_body(description = "A ROS 2 bag (MCAP)", content((String = "application/octet-stream"))),
     responses(
         (status = 200, description = "The bag's topics", body = BagTopics),
+        (status = 408, description = "The request's deadline (`--request-timeout-s`) passed; its work was stopped", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not an octet-stream", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "Not a readable MCAP file", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The memory budget (`--memory-budget-bytes`) is in use by other requests; retry after Retry-After", body = Problem,
+            content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 async fn bag_topics(State(state): State<AppState>, req: Request) -> Result<Json<BagTopics>, ApiError> {

@@ -156,9 +156,12 @@ impl WindowFields {
     responses(
         (status = 200, description = "The fitted noise, with intervals, and `settings`: the terms fitted, the fixed terms and starting point, the window options and what reading each trajectory did, defaults filled in", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
+        (status = 408, description = "The request's deadline (`--request-timeout-s`) passed; its work was stopped", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
         (status = 415, description = "Not JSON", body = Problem, content_type = "application/problem+json"),
         (status = 422, description = "A field is invalid", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "The memory budget (`--memory-budget-bytes`) is in use by other requests; retry after Retry-After", body = Problem,
+            content_type = "application/problem+json", headers(("Retry-After" = u64, description = "Seconds to wait"))),
     )
 )]
 async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody) -> Result<Response, ApiError> {

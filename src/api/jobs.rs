@@ -117,7 +117,8 @@ async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T, ApiError> + S
         (status = 422, description = "A field is invalid or the job is over budget", body = Problem, content_type = "application/problem+json"),
         (status = 429, description = "Queue full", body = Problem, content_type = "application/problem+json",
             headers(("Retry-After" = u64, description = "Seconds to wait"))),
-        (status = 503, description = "Shutting down", body = Problem, content_type = "application/problem+json"),
+        (status = 503, description = "Shutting down, or the memory budget (`--memory-budget-bytes`) is in use by other requests (then with Retry-After)", body = Problem, content_type = "application/problem+json",
+            headers(("Retry-After" = u64, description = "Seconds to wait, when the memory budget is in use"))),
         (status = 507, description = "The job store cannot hold the job, and nothing was stored: it is full, or \
             (SQLite) the free space, less what the accepted unfinished jobs have reserved, cannot hold what this job \
             would still write (its checkpoints and result); the detail names the bytes", body = Problem, content_type = "application/problem+json"),

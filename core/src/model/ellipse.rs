@@ -147,6 +147,13 @@ impl Level {
     }
 }
 
+/// The largest `scale` a localization spec may take: sizes are taken at this many standard
+/// deviations at most.
+pub const MAX_SCALE: f64 = 100.0;
+
+/// The largest threshold a localization spec may set, in metres.
+pub const MAX_THRESHOLD_M: f64 = 1e9;
+
 /// The scale and the warn/error thresholds of the two sizes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LocalizationThresholds {
@@ -187,7 +194,8 @@ impl LocalizationThresholds {
         }
     }
 
-    /// The first invalid field (name, reason): every value finite and positive, warn ≤ error.
+    /// The first invalid field (name, reason): every value finite and positive, the scale at most
+    /// [`MAX_SCALE`], the sizes at most [`MAX_THRESHOLD_M`], warn ≤ error.
     pub fn invalid_field(&self) -> Option<(&'static str, &'static str)> {
         let fields = [
             ("scale", self.scale),
@@ -198,6 +206,14 @@ impl LocalizationThresholds {
         ];
         if let Some((name, _)) = fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Some((name, "must be a finite number above 0"));
+        }
+        // Bounded so that a size (scale × a standard deviation) stays finite: an unbounded
+        // scale turned every size into infinity, which was then blamed on the trajectory.
+        if self.scale > MAX_SCALE {
+            return Some(("scale", "must be at most 100 (a number of standard deviations)"));
+        }
+        if let Some((name, _)) = fields[1..].iter().find(|(_, v)| *v > MAX_THRESHOLD_M) {
+            return Some((name, "must be at most 1e9 m"));
         }
         if self.warn_long_radius_m > self.error_long_radius_m {
             return Some(("warn_long_radius_m", "must not exceed error_long_radius_m"));
@@ -213,6 +229,20 @@ impl LocalizationThresholds {
 mod tests {
     use super::*;
     use nalgebra::{Matrix2, Rotation2, SymmetricEigen, Vector2};
+
+    #[test]
+    fn a_scale_or_threshold_too_large_to_stay_finite_is_refused() {
+        let huge_scale = LocalizationThresholds { scale: 1e300, ..LocalizationThresholds::default() };
+        assert_eq!(huge_scale.invalid_field().map(|f| f.0), Some("scale"));
+        let at_cap = LocalizationThresholds { scale: MAX_SCALE, ..LocalizationThresholds::default() };
+        assert_eq!(at_cap.invalid_field(), None);
+        let far = LocalizationThresholds {
+            error_long_radius_m: 1e10,
+            error_lateral_m: 1e10,
+            ..LocalizationThresholds::default()
+        };
+        assert_eq!(far.invalid_field().map(|f| f.0), Some("error_long_radius_m"));
+    }
 
     /// The long radius from a numerical eigen-decomposition and the lateral size from rotating
     /// Σ into the body frame — independent of the closed forms above.
