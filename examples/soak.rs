@@ -1,6 +1,8 @@
-//! Soak (issue 12's goal): steady predictions, jobs watched on their sockets, stream sessions
-//! that disconnect and resume, and the hostile requests of issue 12 at a bounded rate, against
-//! a driftcast server for a fixed time, with the server's RSS sampled and `/healthz` probed
+//! Soak (issues 12 and 28): steady predictions, bag predictions, calibrations, jobs watched on
+//! their sockets, stream sessions that disconnect and resume, and the hostile requests of issues
+//! 12 and 28 at a bounded rate (crafted bags on every bag route, calibrations over the work cap
+//! and ones dropped by their client, a stream socket whose alert never fires, idle keep-alive
+//! connections from another address), against a driftcast server for a fixed time, with the server's RSS sampled and `/healthz` probed
 //! throughout. Fails (exit 1) on any error, a lost or duplicated stream step, a job that does
 //! not succeed, a `/healthz` p99 of 100 ms or more, or RSS still growing after warm-up.
 //!
@@ -13,7 +15,11 @@
 //!
 //! Without `SOAK_URL` it starts the server in this process (RSS then includes the clients).
 //! Knobs: `SOAK_SECS` (60), `SOAK_PREDICTORS` (4), `SOAK_JOBBERS` (2), `SOAK_STREAMS` (20
-//! vehicles at 10 Hz), `SOAK_ATTACK` (1; 0 turns the attacks off).
+//! vehicles at 10 Hz), `SOAK_BAGGERS` (1), `SOAK_CALIBRATORS` (1), `SOAK_ATTACK` (1; 0 turns the
+//! attacks off).
+
+#[path = "../core/tests/support/crafted.rs"]
+mod crafted;
 
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -29,6 +35,8 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
 #[derive(Default)]
 struct Counts {
     predictions: AtomicU64,
+    bag_predictions: AtomicU64,
+    calibrations: AtomicU64,
     jobs: AtomicU64,
     ws_messages: AtomicU64,
     stream_sessions: AtomicU64,
@@ -80,6 +88,64 @@ async fn predictor(client: reqwest::Client, base: String, body: Arc<Vec<u8>>, un
                 0
             }
         };
+    }
+}
+
+/// A 200 whose whole body arrived, or what happened instead.
+async fn succeeded(res: reqwest::Result<reqwest::Response>) -> Result<(), String> {
+    let r = res.map_err(|e| e.to_string())?;
+    let status = r.status();
+    let body = r.bytes().await.map_err(|e| e.to_string())?;
+    if status == 200 {
+        Ok(())
+    } else {
+        Err(format!("{status}: {}", String::from_utf8_lossy(&body[..body.len().min(200)])))
+    }
+}
+
+/// A bag prediction (the shipped KITTI bag) every second; each must succeed.
+async fn bagger(client: reqwest::Client, base: String, until: Instant, counts: Arc<Counts>) {
+    let bag = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/kitti-0001.mcap")).unwrap();
+    while Instant::now() < until {
+        let res = client
+            .post(format!("{base}/v1/predictions?odometry_topic=/kitti/oxts/odometry"))
+            .header("content-type", "application/octet-stream")
+            .body(bag.clone())
+            .send()
+            .await;
+        match succeeded(res).await {
+            Ok(()) => {
+                counts.bag_predictions.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => error(&counts, format!("bag prediction: {e}")),
+        }
+        tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+}
+
+/// The longest shipped KITTI drive as a calibration's trajectory.
+fn long_drive() -> Value {
+    let read = |suffix: &str| {
+        std::fs::read_to_string(format!(
+            "{}/tests/data/kitti-oxts/2011_09_30_drive_0033_sync.{suffix}.txt",
+            env!("CARGO_MANIFEST_DIR")
+        ))
+        .unwrap()
+    };
+    json!({"format": "kitti_oxts", "data": read("oxts"), "timestamps": read("timestamps")})
+}
+
+/// A calibration of the long drive with its default windows, one after another; each must succeed.
+async fn calibrator(client: reqwest::Client, base: String, until: Instant, counts: Arc<Counts>) {
+    let body = json!({"trajectories": [long_drive()]});
+    while Instant::now() < until {
+        match succeeded(client.post(format!("{base}/v1/calibrations")).json(&body).send().await).await {
+            Ok(()) => {
+                counts.calibrations.fetch_add(1, Ordering::Relaxed);
+            }
+            Err(e) => error(&counts, format!("calibration: {e}")),
+        }
+        tokio::time::sleep(Duration::from_secs(2)).await;
     }
 }
 
@@ -221,12 +287,25 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     use tokio_tungstenite::tungstenite::Message;
     let addr = base.trim_start_matches("http://").to_owned();
+    let from = std::net::IpAddr::from([127, 0, 0, 2]);
+    let hostile = reqwest::Client::builder().local_address(from).build().unwrap();
+    let bags: Vec<(&str, Vec<u8>)> = vec![
+        ("2^40 record length", crafted::huge_record_length()),
+        ("1.5 GiB record claim", crafted::large_record_claim()),
+        ("2^40 record in a zstd chunk", crafted::huge_record_in_zstd_chunk()),
+        ("zstd bomb of 10 M messages", crafted::zstd_bomb(10_000_000, true)),
+        ("16 KiB schema name on 65,535 channels", crafted::shared_schema_name(u16::MAX, 16 << 10)),
+    ];
+    let drive = long_drive();
+    let idle = tokio::spawn(idle_keepalive(from, addr.clone(), counts.clone()));
+    let forecast =
+        tokio::spawn(hostile_forecast(format!("{}/v1/stream", base.replace("http://", "ws://")), counts.clone()));
     let mut held = std::collections::VecDeque::new();
     let mut round = 0u64;
     while Instant::now() < until {
         round += 1;
         for _ in 0..20 {
-            if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+            if let Ok(mut s) = connect_from(from, &addr).await {
                 let _ = s.write_all(b"GET /healthz HTTP/1.1\r\nHost: x\r\nX-Slow: ").await;
                 held.push_back(s);
             }
@@ -236,7 +315,7 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
         }
         for i in 0..20u64 {
             let method: String = (0..1000).map(|k| (b'A' + ((round * 31 + i * 7 + k) % 26) as u8) as char).collect();
-            if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+            if let Ok(mut s) = connect_from(from, &addr).await {
                 let head = format!("{method} /v1/jobs HTTP/1.1\r\nHost: x\r\nConnection: close\r\n\r\n");
                 let _ = s.write_all(head.as_bytes()).await;
                 let mut reply = Vec::new();
@@ -249,7 +328,7 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
                 }
             }
         }
-        if let Ok(mut s) = tokio::net::TcpStream::connect(&addr).await {
+        if let Ok(mut s) = connect_from(from, &addr).await {
             let head = "POST /v1/predictions HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n\
                         Content-Length: 999999999999\r\nConnection: close\r\n\r\n{";
             let _ = s.write_all(head.as_bytes()).await;
@@ -273,8 +352,106 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
             }
             let _ = ws.close(None).await;
         }
+        // Issue 28: one crafted bag a round, to each bag route in turn; each must be a 4xx.
+        let (bag_name, bag) = &bags[(round as usize) % bags.len()];
+        let route = BAG_ROUTES[(round as usize / bags.len()) % BAG_ROUTES.len()];
+        let res = hostile
+            .post(format!("{base}{route}odometry_topic=/odom"))
+            .header("content-type", "application/octet-stream")
+            .body(bag.clone())
+            .send()
+            .await;
+        match res {
+            Ok(r) if r.status().is_client_error() => {}
+            other => error(&counts, format!("crafted bag ({bag_name}) to {route}: {other:?}")),
+        }
+        // A calibration over the work cap every round (422, before any work) and, every tenth
+        // round, one that fits under it but whose client gives up after 2 s (its work must stop).
+        let mut endless = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.1}});
+        endless["window_lengths_s"] = json!((1..=15).map(|i| 10.0 * i as f64).collect::<Vec<_>>());
+        match hostile.post(format!("{base}/v1/calibrations")).json(&endless).send().await {
+            Ok(r) if r.status() == 422 => {}
+            other => error(&counts, format!("calibration over the work cap: {other:?}")),
+        }
+        if round % 10 == 0 {
+            let heavy = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.1},
+                "window_lengths_s": [60.0, 120.0]});
+            let sent = hostile.post(format!("{base}/v1/calibrations")).json(&heavy).timeout(Duration::from_secs(2));
+            match sent.send().await {
+                Err(e) if e.is_timeout() => {}
+                other => error(&counts, format!("dropped calibration: {other:?}")),
+            }
+        }
         counts.attacks.fetch_add(1, Ordering::Relaxed);
         tokio::time::sleep(Duration::from_secs(1)).await;
+    }
+    idle.abort();
+    forecast.abort();
+}
+
+/// A TCP connection to `addr` from the attacker's own address, so that the server's per-client
+/// connection budget counts the attacker apart from the honest clients on 127.0.0.1.
+async fn connect_from(from: std::net::IpAddr, addr: &str) -> std::io::Result<tokio::net::TcpStream> {
+    let socket = tokio::net::TcpSocket::new_v4()?;
+    socket.bind(std::net::SocketAddr::new(from, 0))?;
+    socket.connect(addr.parse().map_err(std::io::Error::other)?).await
+}
+
+/// The routes that read a bag, each with the query it needs beside the bag.
+const BAG_ROUTES: [&str; 5] =
+    ["/v1/predictions?", "/v1/jobs?runs=10&", "/v1/calibrations?", "/v1/evaluations?", "/v1/bags/topics?"];
+
+/// 100 idle keep-alive connections from another address, each asking for `/v1/jobs` every 8 s
+/// (issue 28, finding 8): they must neither be refused nor crowd out the honest clients.
+async fn idle_keepalive(from: std::net::IpAddr, addr: String, counts: Arc<Counts>) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut tasks = Vec::new();
+    for i in 0..100u64 {
+        let (addr, counts) = (addr.clone(), counts.clone());
+        tasks.push(tokio::spawn(async move {
+            tokio::time::sleep(Duration::from_millis(i * 80)).await;
+            let Ok(mut s) = connect_from(from, &addr).await else {
+                return error(&counts, "keep-alive connect");
+            };
+            let mut buf = vec![0u8; 64 << 10];
+            loop {
+                if s.write_all(b"GET /v1/jobs HTTP/1.1\r\nHost: x\r\n\r\n").await.is_err() {
+                    // Closed while idle (the server may evict idle keep-alive connections).
+                    return;
+                }
+                match tokio::time::timeout(Duration::from_secs(5), s.read(&mut buf)).await {
+                    Ok(Ok(n)) if buf[..n].starts_with(b"HTTP/1.1 200") => {}
+                    Ok(Ok(0)) | Ok(Err(_)) => return,
+                    other => return error(&counts, format!("keep-alive request: {:?}", other.map(|r| r.map(|n| String::from_utf8_lossy(&buf[..n.min(40)]).into_owned())))),
+                }
+                tokio::time::sleep(Duration::from_secs(8)).await;
+            }
+        }));
+    }
+    for t in tasks {
+        let _ = t.await;
+    }
+}
+
+/// One stream socket whose alert radius is never reached, sending a step whenever the last was
+/// answered (issue 28, finding 7): its replies must keep coming, and the honest vehicles' too.
+async fn hostile_forecast(url: String, counts: Arc<Counts>) {
+    use tokio_tungstenite::tungstenite::Message;
+    let Ok((mut ws, _)) = tokio_tungstenite::connect_async(&url).await else {
+        return error(&counts, "hostile forecast: no upgrade");
+    };
+    let start = json!({"type": "start", "vehicle_id": format!("soak-hostile-{}", std::process::id()),
+        "alert": {"radius_m": 1.0e6}});
+    let _ = ws.send(Message::text(start.to_string())).await;
+    let _ = ws.next().await;
+    for seq in 1u64.. {
+        let m = json!({"type": "step", "seq": seq, "v": 1.0 + 1e-6 * seq as f64, "theta": 1e-4 * (seq % 1000) as f64});
+        if ws.send(Message::text(m.to_string())).await.is_err() {
+            return error(&counts, "hostile forecast: send");
+        }
+        if ws.next().await.is_none() {
+            return error(&counts, "hostile forecast: closed");
+        }
     }
 }
 
@@ -298,6 +475,8 @@ async fn main() -> std::process::ExitCode {
     let predictors: usize = env("SOAK_PREDICTORS", 4);
     let jobbers: usize = env("SOAK_JOBBERS", 2);
     let streams: usize = env("SOAK_STREAMS", 20);
+    let baggers: usize = env("SOAK_BAGGERS", 1);
+    let calibrators: usize = env("SOAK_CALIBRATORS", 1);
     let attack = env("SOAK_ATTACK", 1) != 0;
     let (base, pid) = match std::env::var("SOAK_URL") {
         Ok(url) => (url.trim_end_matches('/').to_owned(), env("SOAK_PID", std::process::id())),
@@ -330,6 +509,12 @@ async fn main() -> std::process::ExitCode {
     }
     for i in 0..jobbers {
         tasks.push(tokio::spawn(jobber(client.clone(), base.clone(), i as u64, until, counts.clone())));
+    }
+    for _ in 0..baggers {
+        tasks.push(tokio::spawn(bagger(client.clone(), base.clone(), until, counts.clone())));
+    }
+    for _ in 0..calibrators {
+        tasks.push(tokio::spawn(calibrator(client.clone(), base.clone(), until, counts.clone())));
     }
     for v in 0..streams {
         tasks.push(tokio::spawn(stream_session(base.clone(), v, until, counts.clone())));
@@ -374,12 +559,14 @@ async fn main() -> std::process::ExitCode {
     let bounded = warm == 0 || (peak as f64) < warm as f64 * 1.5 + 32_768.0;
     let load = |c: &AtomicU64| c.load(Ordering::Relaxed);
     println!(
-        "soak {secs}s: {} predictions ({:.1}/s), {} jobs, {} ws messages, {} queue-full; \
+        "soak {secs}s: {} predictions ({:.1}/s), {} bag predictions, {} calibrations, {} jobs, {} ws messages, {} queue-full; \
          stream: {} vehicles, {} steps acknowledged, {} resumes, {} lost, {} duplicated; {} attack rounds; \
          healthz p50 {:.1} ms, p99 {:.1} ms over {} probes; {errors} errors; \
          rss warm {warm} KiB, peak {peak} KiB, last {last} KiB; metrics {}",
         load(&counts.predictions),
         load(&counts.predictions) as f64 / secs as f64,
+        load(&counts.bag_predictions),
+        load(&counts.calibrations),
         load(&counts.jobs),
         load(&counts.ws_messages),
         load(&counts.busy),

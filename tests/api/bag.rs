@@ -2,7 +2,7 @@
 
 use serde_json::Value;
 
-use crate::helpers::{spawn_app, test_data};
+use crate::helpers::{multipart, spawn_app, test_data};
 
 async fn post_bag(app: &crate::helpers::TestApp, name: &str, query: &str) -> reqwest::Response {
     let body = std::fs::read(test_data(name)).unwrap();
@@ -99,24 +99,6 @@ async fn ambiguous_topics_get_a_422_listing_the_bag() {
 }
 
 /// A `multipart/form-data` body, written by hand (the parts as a browser form sends them).
-fn multipart(parts: &[(&str, &str, &[u8])]) -> (String, Vec<u8>) {
-    let boundary = "driftcast-test-boundary-7f3a";
-    let mut body = Vec::new();
-    for (name, content_type, data) in parts {
-        body.extend_from_slice(
-            format!(
-                "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}\"\r\n\
-                 Content-Type: {content_type}\r\n\r\n"
-            )
-            .as_bytes(),
-        );
-        body.extend_from_slice(data);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
-
 async fn post_multipart(app: &crate::helpers::TestApp, path: &str, parts: &[(&str, &str, &[u8])]) -> reqwest::Response {
     let (content_type, body) = multipart(parts);
     app.client.post(app.url(path)).header("content-type", content_type).body(body).send().await.unwrap()

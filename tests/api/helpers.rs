@@ -181,3 +181,22 @@ pub async fn wait_for_job(client: &reqwest::Client, url: &str, timeout_s: u64) -
         tokio::time::sleep(std::time::Duration::from_millis(100)).await;
     }
 }
+
+/// A `multipart/form-data` body of `(name, content type, bytes)` parts: its content type and bytes.
+pub fn multipart(parts: &[(&str, &str, &[u8])]) -> (String, Vec<u8>) {
+    let boundary = "driftcast-test-boundary-7f3a";
+    let mut body = Vec::new();
+    for (name, content_type, data) in parts {
+        body.extend_from_slice(
+            format!(
+                "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}\"\r\n\
+                 Content-Type: {content_type}\r\n\r\n"
+            )
+            .as_bytes(),
+        );
+        body.extend_from_slice(data);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}

@@ -9,31 +9,11 @@ mod crafted;
 
 use serde_json::Value;
 
-use crate::helpers::spawn_app;
+use crate::helpers::{multipart, spawn_app};
 
 /// The routes that take a bag, with the query each needs beside the bag.
 const ROUTES: [(&str, &str); 4] =
     [("/v1/predictions", ""), ("/v1/jobs", "runs=10"), ("/v1/calibrations", ""), ("/v1/evaluations", "")];
-
-fn multipart(bag: &[u8], options: &str) -> (String, Vec<u8>) {
-    let boundary = "driftcast-hostile-boundary";
-    let mut body = Vec::new();
-    for (name, content_type, data) in
-        [("bag", "application/octet-stream", bag), ("options", "application/json", options.as_bytes())]
-    {
-        body.extend_from_slice(
-            format!(
-                "--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}\"\r\n\
-                 Content-Type: {content_type}\r\n\r\n"
-            )
-            .as_bytes(),
-        );
-        body.extend_from_slice(data);
-        body.extend_from_slice(b"\r\n");
-    }
-    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
-    (format!("multipart/form-data; boundary={boundary}"), body)
-}
 
 /// A 4xx problem+json; its `detail`.
 async fn problem(res: reqwest::Response, what: &str) -> String {
@@ -71,7 +51,8 @@ async fn hostile_bags_on_every_entry_point_are_refused_and_the_server_stays_up()
             assert!(detail.contains(says), "{what} raw to {path}: {detail}");
 
             let options = if query.is_empty() { "{}" } else { r#"{"runs": 10}"# };
-            let (content_type, body) = multipart(bag, options);
+            let (content_type, body) =
+                multipart(&[("bag", "application/octet-stream", bag), ("options", "application/json", options.as_bytes())]);
             let res =
                 app.client.post(app.url(path)).header("content-type", content_type).body(body).send().await.unwrap();
             problem(res, &format!("{what} multipart to {path}")).await;
