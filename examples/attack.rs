@@ -25,9 +25,10 @@
 //! - `bags` (findings 1–4): the crafted bags of `core/tests/support/crafted.rs` (a 2⁴⁰ record
 //!   length, a 1.5 GiB claim, the same in a zstd chunk, a zstd bomb of 10 M messages, one 16 KiB
 //!   schema name shared by 65,535 channels), each to the five bag routes in turn (N, 4).
-//! - `calibrations` (finding 5): N (24) concurrent calibrations of windows at every step of the
-//!   longest shipped drive, each sent again when answered; start the server with
-//!   `--request-timeout-s 10` to see the 408s free the cores.
+//! - `calibrations` (finding 5): N (24) concurrent calibrations of 60 s and 120 s windows every
+//!   `ATTACK_STRIDE_S` (0.3 s: about 1.4·10⁹ work units, under the default cap; the finding's
+//!   0.1 s is now refused before any work) on the longest shipped drive, each sent again when
+//!   answered; start the server with `--request-timeout-s 10` to see the 408s free the cores.
 //! - `topics-large` (finding 5): N (8) concurrent 200 MiB bodies to `/v1/bags/topics`.
 //!
 //! `ATTACK_SECS` (20), `ATTACK_WARM` (10), `ATTACK_AFTER` (60).
@@ -299,7 +300,7 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                 json!({
                     "trajectories": [{"format": "kitti_oxts", "data": read("oxts"), "timestamps": read("timestamps")}],
                     "window_lengths_s": [60.0, 120.0],
-                    "windows": {"stride_s": 0.1},
+                    "windows": {"stride_s": env::<f64>("ATTACK_STRIDE_S", 0.3)},
                 })
                 .to_string(),
             );
@@ -426,7 +427,7 @@ async fn valid_traffic(base: &str, pid: u32, until: Instant) -> Phase {
             next_bag += Duration::from_secs(1);
             phase.valid += 1;
             let r = client
-                .post(format!("{base}/v1/predictions?odometry_topic=/kitti/oxts/odometry"))
+                .post(format!("{base}/v1/predictions?odometry_topic=/odom"))
                 .header("content-type", "application/octet-stream")
                 .body(bag.clone())
                 .send()

@@ -108,7 +108,7 @@ async fn bagger(client: reqwest::Client, base: String, until: Instant, counts: A
     let bag = std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/kitti-0001.mcap")).unwrap();
     while Instant::now() < until {
         let res = client
-            .post(format!("{base}/v1/predictions?odometry_topic=/kitti/oxts/odometry"))
+            .post(format!("{base}/v1/predictions?odometry_topic=/odom"))
             .header("content-type", "application/octet-stream")
             .body(bag.clone())
             .send()
@@ -361,12 +361,21 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
             .body(bag.clone())
             .send()
             .await;
+        // The topic listing of the many-channel bag is a capped 200 that counts the rest.
+        let listing = route == "/v1/bags/topics?" && bag_name.contains("channels");
         match res {
-            Ok(r) if r.status().is_client_error() => {}
+            Ok(r) if r.status().is_client_error() && !listing => {}
+            Ok(r) if r.status() == 200 && listing => {
+                let topics: Value = r.json().await.unwrap_or_default();
+                if topics["more_topics"].as_u64().unwrap_or(0) == 0 {
+                    error(&counts, format!("many-channel topic listing not capped: {}", topics["more_topics"]));
+                }
+            }
             other => error(&counts, format!("crafted bag ({bag_name}) to {route}: {other:?}")),
         }
         // A calibration over the work cap every round (422, before any work) and, every tenth
-        // round, one that fits under it but whose client gives up after 2 s (its work must stop).
+        // round, one under it (about 1.4e9 work units estimated, ~0.2 CPU-s in fact) whose client
+        // gives up after 100 ms.
         let mut endless = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.1}});
         endless["window_lengths_s"] = json!((1..=15).map(|i| 10.0 * i as f64).collect::<Vec<_>>());
         match hostile.post(format!("{base}/v1/calibrations")).json(&endless).send().await {
@@ -374,11 +383,12 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
             other => error(&counts, format!("calibration over the work cap: {other:?}")),
         }
         if round % 10 == 0 {
-            let heavy = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.1},
+            let heavy = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.3},
                 "window_lengths_s": [60.0, 120.0]});
-            let sent = hostile.post(format!("{base}/v1/calibrations")).json(&heavy).timeout(Duration::from_secs(2));
+            let sent = hostile.post(format!("{base}/v1/calibrations")).json(&heavy).timeout(Duration::from_millis(100));
             match sent.send().await {
                 Err(e) if e.is_timeout() => {}
+                Ok(r) if r.status() == 200 => {}
                 other => error(&counts, format!("dropped calibration: {other:?}")),
             }
         }

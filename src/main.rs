@@ -4,6 +4,12 @@ use clap::Parser;
 use driftcast::cli::{run_healthcheck, run_predict, run_validate, Cli, Command};
 use driftcast::config::{LogFormat, ServeConfig};
 
+/// mimalloc returns the pages a burst of large requests freed to the system within seconds;
+/// glibc's malloc kept them (RSS stayed at ~280 MB after the hostile-bag attack, against an 18 MB
+/// plateau: docs/deploy.md, "Measured under attack (issue 28)").
+#[global_allocator]
+static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
