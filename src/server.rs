@@ -33,7 +33,8 @@ pub async fn run(
         Some(url) if url.starts_with("postgres://") || url.starts_with("postgresql://") => {
             let store = PgStore::connect(&url, Duration::from_secs(30)).await.map_err(std::io::Error::other)?;
             tracing::info!("jobs shared through PostgreSQL");
-            let sessions = SharedSessions::new(store.pool(), Duration::from_secs(config.stream_session_ttl_s));
+            let ttl = Duration::from_secs(config.stream_session_ttl_s);
+            let sessions = SharedSessions::connect(store.pool(), ttl).await.map_err(std::io::Error::other)?;
             shared_sessions = Some(sessions);
             StoreBackend::Postgres { store, lease: Duration::from_millis(config.job_lease_ms) }
         }

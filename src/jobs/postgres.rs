@@ -65,27 +65,14 @@ INSERT INTO driftcast_probe VALUES (1, 0);
 -- Requests are stored zstd-compressed (store::pack_request); older rows keep theirs in `request`.
 ALTER TABLE jobs ADD COLUMN request_zstd BYTEA;
 ",
-    STREAM_SESSIONS,
+    RETIRED_STREAM_SESSIONS,
 ];
 
-/// Migration 3: the vehicle sessions the replicas share (`src/stream/shared.rs` reads and writes
-/// them; the schema of the whole database lives here, in one list).
-const STREAM_SESSIONS: &str = "
-CREATE TABLE stream_sessions (
-    vehicle_id   TEXT PRIMARY KEY,
-    session      TEXT NOT NULL,
-    fingerprint  TEXT NOT NULL,
-    owner        TEXT NOT NULL,
-    generation   BIGINT NOT NULL,
-    last_seq     BIGINT NOT NULL DEFAULT 0,
-    state        BYTEA,
-    view         TEXT,
-    detached     BOOLEAN NOT NULL DEFAULT FALSE,
-    heartbeat_ms BIGINT NOT NULL,
-    updated_ms   BIGINT NOT NULL
-);
-CREATE INDEX stream_sessions_owner ON stream_sessions(owner);
-";
+/// Migration 3 created the stream's `stream_sessions` table until the stream created its own
+/// (`stream::shared::SharedSessions::connect`, `IF NOT EXISTS`, so a database where this ran
+/// keeps its table and sessions). The number stays, as a no-op, so that a database's version
+/// means the same jobs schema for every build: one at 3 has run it, one at 2 runs nothing here.
+const RETIRED_STREAM_SESSIONS: &str = "SELECT 1";
 
 /// The database's clock in ms: leases are compared on one clock, whatever the replicas' clocks say.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";

@@ -11,6 +11,9 @@
 //! * [`session`] — [`StreamSession`]: one vehicle's models, nominal pose, last seq and alert.
 //! * [`registry`] — [`SessionRegistry`]: the sessions by vehicle id, resumable within a TTL,
 //!   and the change signal the fleet view ([`FleetEvent`](crate::wire::FleetEvent)) follows.
+//! * [`shared`] — [`SharedSessions`](shared::SharedSessions): the sessions the replicas share
+//!   through PostgreSQL, its table, and the sync task. It imports the registry; the registry
+//!   does not import it.
 //!
 //! ## Sequence numbers
 //!

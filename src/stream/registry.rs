@@ -17,7 +17,6 @@ use std::time::{Duration, Instant};
 use tokio::sync::{oneshot, watch};
 
 use super::session::{SessionConfig, StreamSession};
-use super::shared::{CheckpointWrite, PreviousOwner};
 use crate::predict::LocalizationMoments;
 use crate::wire::fleet::{VehicleMoments, VehicleView};
 
@@ -56,6 +55,30 @@ impl Slot {
             durable: watch::Sender::new(0),
         }
     }
+}
+
+/// What a shared store says about a vehicle's row before this replica claimed it (`shared.rs`
+/// reads it; the registry resumes from it). The registry's side of the store, declared here so
+/// that the registry never imports the store (which imports the registry).
+#[derive(Debug)]
+pub struct PreviousOwner {
+    pub owner: String,
+    pub generation: i64,
+    pub session: String,
+    /// The last checkpoint (none before the first write).
+    pub state: Option<Vec<u8>>,
+}
+
+/// One changed session, as the registry hands it to a shared store to checkpoint.
+pub struct CheckpointWrite {
+    pub vehicle_id: String,
+    pub generation: i64,
+    pub state: Vec<u8>,
+    pub last_seq: u64,
+    pub view: String,
+    pub detached: bool,
+    /// The session's change counter at the checkpoint.
+    pub version: u64,
 }
 
 /// Another replica's vehicle, as the fleet view shows it (`shared.rs` reads them).

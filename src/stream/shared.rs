@@ -18,6 +18,10 @@
 //!
 //! The registry stays free of SQL: the sync task here reads what changed from it and tells it
 //! what was written, lost, or changed elsewhere (the other replicas' vehicles for the fleet view).
+//! The words they exchange ([`CheckpointWrite`], [`PreviousOwner`], [`RemoteVehicle`]) are the
+//! registry's, so this module imports the registry and the registry never imports this one.
+//! The table is this module's too: [`SharedSessions::connect`] creates it (the jobs store only
+//! lends the connection pool).
 
 use std::collections::HashSet;
 use std::sync::Arc;
@@ -25,8 +29,33 @@ use std::time::Duration;
 
 use deadpool_postgres::Pool;
 
-use super::registry::{RemoteVehicle, SessionRegistry};
+use super::registry::{CheckpointWrite, PreviousOwner, RemoteVehicle, SessionRegistry};
 use super::session::StreamSession;
+
+/// The table, owned here: created at start if missing. Until the stream created its own, the
+/// jobs store's migration 3 created it with this very statement (without `IF NOT EXISTS`), so a
+/// database from before has it already and keeps its rows.
+const SCHEMA: &str = "
+CREATE TABLE IF NOT EXISTS stream_sessions (
+    vehicle_id   TEXT PRIMARY KEY,
+    session      TEXT NOT NULL,
+    fingerprint  TEXT NOT NULL,
+    owner        TEXT NOT NULL,
+    generation   BIGINT NOT NULL,
+    last_seq     BIGINT NOT NULL DEFAULT 0,
+    state        BYTEA,
+    view         TEXT,
+    detached     BOOLEAN NOT NULL DEFAULT FALSE,
+    heartbeat_ms BIGINT NOT NULL,
+    updated_ms   BIGINT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS stream_sessions_owner ON stream_sessions(owner);
+";
+
+/// Replicas starting together create the table one at a time: two concurrent `CREATE TABLE IF
+/// NOT EXISTS` can both miss it and one fail on the catalog's unique index. (The jobs store's
+/// migrations hold 7201302.)
+const SCHEMA_LOCK: i64 = 7201303;
 
 /// The database's clock in ms: heartbeats are compared on one clock.
 const DB_NOW_MS: &str = "(extract(epoch from clock_timestamp()) * 1000)::bigint";
@@ -57,28 +86,6 @@ pub enum SharedClaim {
     Claimed { generation: i64, previous: Option<PreviousOwner> },
 }
 
-/// The claimed row before the claim.
-#[derive(Debug)]
-pub struct PreviousOwner {
-    pub owner: String,
-    pub generation: i64,
-    pub session: String,
-    /// The last checkpoint (none before the first write).
-    pub state: Option<Vec<u8>>,
-}
-
-/// One changed session, checkpointed by the sync task.
-pub struct CheckpointWrite {
-    pub vehicle_id: String,
-    pub generation: i64,
-    pub state: Vec<u8>,
-    pub last_seq: u64,
-    pub view: String,
-    pub detached: bool,
-    /// The session's change counter at the checkpoint.
-    pub version: u64,
-}
-
 /// The sessions table of one replica.
 #[derive(Clone)]
 pub struct SharedSessions {
@@ -89,7 +96,18 @@ pub struct SharedSessions {
 }
 
 impl SharedSessions {
-    pub fn new(pool: Pool, ttl: Duration) -> Self {
+    /// The sessions table on `pool`, created if missing.
+    pub async fn connect(pool: Pool, ttl: Duration) -> Result<Self, SharedStoreError> {
+        let mut client = pool.get().await?;
+        let tx = client.transaction().await?;
+        tx.execute("SELECT pg_advisory_xact_lock($1)", &[&SCHEMA_LOCK]).await?;
+        tx.batch_execute(SCHEMA).await?;
+        tx.commit().await?;
+        drop(client);
+        Ok(Self::new(pool, ttl))
+    }
+
+    fn new(pool: Pool, ttl: Duration) -> Self {
         let replica = format!(
             "{}-{}-{:x}",
             hostname(),

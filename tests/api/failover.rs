@@ -160,6 +160,50 @@ async fn a_vehicle_claimed_on_another_replica_closes_its_old_connection_with_400
     b.stop().await;
 }
 
+/// Issue 26: the stream creates its own `stream_sessions` table at start (`IF NOT EXISTS`),
+/// where the jobs store's migration 3 created it before (that migration is a no-op now, its
+/// number kept). A replica started on a database that already has the table, the schema at
+/// version 3 and a vehicle's checkpoint in it (what a replica of an earlier build left: the
+/// same table, the same version) starts, and resumes the vehicle from that checkpoint.
+#[tokio::test]
+async fn a_replica_started_on_a_database_that_has_the_sessions_table_resumes_its_vehicles() {
+    let Some(db) = fresh_database() else { return };
+    let shared = |c: &mut driftcast::config::ServeConfig| {
+        c.database_url = Some(db.clone());
+        c.stream_checkpoint_ms = 50;
+    };
+    let a = spawn_app_with(shared).await;
+    let mut logger = WsClient::stream(&a).await;
+    logger.start("bus-7", start_fields()).await;
+    logger.send(&steps(1, 80)).await;
+    let mut durable = 0;
+    moments_of(&mut logger, 80, &mut durable).await;
+    while durable < 80 {
+        if let Event::Json(m) = logger.next_event().await {
+            if m["type"] == "checkpointed" {
+                durable = m["seq"].as_u64().unwrap();
+            }
+        }
+    }
+    drop(logger);
+    a.stop().await;
+
+    let (client, connection) = tokio_postgres::connect(&db, tokio_postgres::NoTls).await.unwrap();
+    tokio::spawn(connection);
+    let version: i32 = client.query_one("SELECT version FROM driftcast_schema", &[]).await.unwrap().get(0);
+    assert_eq!(version, 3, "the jobs schema keeps its numbering");
+    let rows: i64 = client.query_one("SELECT count(*) FROM stream_sessions", &[]).await.unwrap().get(0);
+    assert_eq!(rows, 1);
+
+    let b = spawn_app_with(shared).await;
+    let mut logger = WsClient::stream(&b).await;
+    let started = logger.start("bus-7", start_fields()).await;
+    assert_eq!((started["resumed"].as_bool(), started["seq"].as_u64()), (Some(true), Some(80)), "{started}");
+    let version: i32 = client.query_one("SELECT version FROM driftcast_schema", &[]).await.unwrap().get(0);
+    assert_eq!(version, 3);
+    b.stop().await;
+}
+
 #[tokio::test]
 async fn the_vehicle_id_query_parameter_must_name_the_started_vehicle() {
     let app = spawn_app().await;
