@@ -896,15 +896,71 @@ pub fn first_non_finite(trajectory: &Trajectory, options: &PredictionOptions) ->
     })
 }
 
-/// `serde_json::to_vec(&predict(trajectory, options))`, byte for byte, written a part at a time:
-/// the shared columns, then each model's, so that at most one model's columns are held (a
-/// whole prediction of 5 M steps and one model is about 600 MB; one part is at most 410 MB).
+/// Why an answer was not written.
+#[derive(Debug, thiserror::Error)]
+pub enum WriteError {
+    /// The number at this JSON pointer (into the answer, as [`Prediction::non_finite`] names
+    /// it) is not finite; found before the first byte was written.
+    #[error("{0} is not finite")]
+    NonFinite(String),
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+}
+
+/// Bytes of the columns of the whole prediction of `trajectory` with `options` (the shared
+/// columns and, per model, 10 `f64` and 2 one-byte levels a reported row): what the writers
+/// below hold to run the models once.
+pub fn prediction_bytes(trajectory: &Trajectory, options: &PredictionOptions) -> u64 {
+    let rows = trajectory.len().div_ceil(options.every.max(1)) as u64;
+    let reference = trajectory.reference.as_ref();
+    let shared = 8 * (5 + u64::from(trajectory.t.is_some()) + 2 * u64::from(reference.is_some()))
+        + u64::from(reference.is_some_and(|r| r.fix_quality.is_some()));
+    rows.saturating_mul(shared + 82 * options.models.len() as u64)
+}
+
+/// The whole prediction when its columns fit in `hold_bytes` ([`prediction_bytes`]): the models
+/// run once, and a non-finite number is refused before anything is written. `None` when it
+/// does not fit; the caller then goes a part at a time.
+fn whole_if_it_fits(
+    trajectory: &Trajectory,
+    options: &PredictionOptions,
+    hold_bytes: u64,
+) -> Result<Option<Prediction>, WriteError> {
+    if prediction_bytes(trajectory, options) > hold_bytes {
+        return Ok(None);
+    }
+    let whole = predict(trajectory, options);
+    match whole.non_finite() {
+        Some(pointer) => Err(WriteError::NonFinite(pointer)),
+        None => Ok(Some(whole)),
+    }
+}
+
+/// `serde_json::to_vec(&predict(trajectory, options))`, byte for byte, written a part at a time
+/// (the shared columns, then each model's), each part dropped once written, after a check that
+/// every number is finite (JSON has none other). When the whole prediction's columns fit in
+/// `hold_bytes`, the models run once, all together, and the check is on what is written.
+/// Otherwise at most one model's columns are held (a whole prediction of 5 M steps and one
+/// model is about 600 MB; one part is at most 410 MB), and each model runs twice: once for the
+/// check ([`first_non_finite`]), once to write.
 pub fn write_json(
     trajectory: &Trajectory,
     options: &PredictionOptions,
+    hold_bytes: u64,
     out: &mut impl std::io::Write,
-) -> std::io::Result<()> {
-    let shared = Predictor::new(trajectory, options, &[], true).next_rows(usize::MAX);
+) -> Result<(), WriteError> {
+    let (shared, mut models) = match whole_if_it_fits(trajectory, options, hold_bytes)? {
+        Some(mut whole) => {
+            let models = std::mem::take(&mut whole.models);
+            (whole, Some(models))
+        }
+        None => {
+            if let Some(pointer) = first_non_finite(trajectory, options) {
+                return Err(WriteError::NonFinite(pointer));
+            }
+            (Predictor::new(trajectory, options, &[], true).next_rows(usize::MAX), None)
+        }
+    };
     let Prediction { steps, step, t, distance, nominal, reference, models: _, notes, settings } = shared;
     out.write_all(b"{\"steps\":")?;
     json(&mut *out, &steps)?;
@@ -931,10 +987,11 @@ pub fn write_json(
         }
         json(&mut *out, &kind)?;
         out.write_all(b":")?;
-        let mut part = Predictor::new(trajectory, options, &[kind], false).next_rows(usize::MAX);
-        let series = part.models.remove(&kind).unwrap_or_default();
-        drop(part);
-        json(&mut *out, &series)?;
+        let series = match &mut models {
+            Some(models) => models.remove(&kind),
+            None => Predictor::new(trajectory, options, &[kind], false).next_rows(usize::MAX).models.remove(&kind),
+        };
+        json(&mut *out, &series.unwrap_or_default())?;
     }
     out.write_all(b"}")?;
     if !notes.is_empty() {
@@ -943,7 +1000,8 @@ pub fn write_json(
     }
     out.write_all(b",\"settings\":")?;
     json(&mut *out, &settings)?;
-    out.write_all(b"}")
+    out.write_all(b"}")?;
+    Ok(())
 }
 
 /// Write `value` as JSON (what `serde_json::to_writer` writes).
@@ -954,13 +1012,22 @@ fn json(out: &mut impl std::io::Write, value: &impl Serialize) -> std::io::Resul
 /// Rows of a streamed CSV run at a time (a few MB of columns at most).
 const CSV_BLOCK_ROWS: usize = 4096;
 
-/// [`write_csv`] of the whole prediction, byte for byte, computed and written a block of rows
-/// at a time, so that nothing of its size is held.
+/// [`write_csv`] of the whole prediction, byte for byte, after the same check as
+/// [`write_json`]'s: the whole prediction, its models run once, when it fits in `hold_bytes`;
+/// otherwise computed and written a block of rows at a time, so that nothing of its size is
+/// held, after a check pass.
 pub fn stream_csv(
     trajectory: &Trajectory,
     options: &PredictionOptions,
+    hold_bytes: u64,
     out: &mut impl std::io::Write,
-) -> std::io::Result<()> {
+) -> Result<(), WriteError> {
+    if let Some(whole) = whole_if_it_fits(trajectory, options, hold_bytes)? {
+        return Ok(write_csv(&whole, out)?);
+    }
+    if let Some(pointer) = first_non_finite(trajectory, options) {
+        return Err(WriteError::NonFinite(pointer));
+    }
     let mut run = Predictor::new(trajectory, options, &options.models, true);
     let block = run.next_rows(CSV_BLOCK_ROWS);
     write_csv_header(&block, out)?;
@@ -1120,9 +1187,11 @@ mod tests {
     fn the_json_written_in_parts_is_the_whole_predictions_json_byte_for_byte() {
         for (trajectory, options) in cases() {
             let whole = serde_json::to_vec(&predict(&trajectory, &options)).unwrap();
-            let mut parts = Vec::new();
-            write_json(&trajectory, &options, &mut parts).unwrap();
-            assert!(parts == whole, "models {:?}, every {}", options.models, options.every);
+            for hold_bytes in [0, u64::MAX] {
+                let mut parts = Vec::new();
+                write_json(&trajectory, &options, hold_bytes, &mut parts).unwrap();
+                assert!(parts == whole, "models {:?}, every {}, hold {hold_bytes}", options.models, options.every);
+            }
         }
     }
 
@@ -1131,9 +1200,11 @@ mod tests {
         for (trajectory, options) in cases() {
             let mut whole = Vec::new();
             write_csv(&predict(&trajectory, &options), &mut whole).unwrap();
-            let mut blocks = Vec::new();
-            stream_csv(&trajectory, &options, &mut blocks).unwrap();
-            assert!(blocks == whole, "models {:?}, every {}", options.models, options.every);
+            for hold_bytes in [0, u64::MAX] {
+                let mut blocks = Vec::new();
+                stream_csv(&trajectory, &options, hold_bytes, &mut blocks).unwrap();
+                assert!(blocks == whole, "models {:?}, every {}, hold {hold_bytes}", options.models, options.every);
+            }
         }
     }
 
@@ -1152,6 +1223,45 @@ mod tests {
         let found = first_non_finite(&trajectory, &options);
         assert_eq!(found.as_deref(), Some("/nominal/x/7001"));
         assert_eq!(found, predict(&trajectory, &options).non_finite());
+    }
+
+    /// Held whole or written a part at a time, the writers refuse the same first non-finite
+    /// number, and write nothing before they do.
+    #[test]
+    fn the_writers_refuse_a_non_finite_number_before_writing_held_whole_or_not() {
+        let (mut trajectory, _) = cases().swap_remove(0);
+        let options = PredictionOptions { models: ModelKind::ALL.to_vec(), ..Default::default() };
+        for (at, v) in [(5000, 1e200), (7001, 1e308)] {
+            trajectory.v[at] = v;
+            if at == 7001 {
+                trajectory.v[7000] = 1e308;
+            }
+            let want = first_non_finite(&trajectory, &options).expect("an overflow");
+            for hold_bytes in [0, u64::MAX] {
+                let mut json = Vec::new();
+                match write_json(&trajectory, &options, hold_bytes, &mut json) {
+                    Err(WriteError::NonFinite(p)) => assert_eq!(p, want, "hold {hold_bytes}"),
+                    other => panic!("hold {hold_bytes}: {other:?}"),
+                }
+                let mut csv = Vec::new();
+                match stream_csv(&trajectory, &options, hold_bytes, &mut csv) {
+                    Err(WriteError::NonFinite(p)) => assert_eq!(p, want, "hold {hold_bytes}"),
+                    other => panic!("hold {hold_bytes}: {other:?}"),
+                }
+                assert!(json.is_empty() && csv.is_empty(), "hold {hold_bytes}: written before the refusal");
+            }
+        }
+    }
+
+    #[test]
+    fn prediction_bytes_counts_the_shared_columns_and_each_models() {
+        let (plain, rich) = (cases().swap_remove(0).0, cases().swap_remove(4).0);
+        let options = |models: Vec<ModelKind>, every| PredictionOptions { models, every, ..Default::default() };
+        // 10 007 steps: 10 007 rows at every step, 3 at every 4096 (the last step is reported).
+        assert_eq!(prediction_bytes(&plain, &options(vec![ModelKind::Exact], 1)), 10_007 * (40 + 82));
+        assert_eq!(prediction_bytes(&plain, &options(ModelKind::ALL.to_vec(), 4096)), 3 * (40 + 3 * 82));
+        // Time (8 B) and a reference with its fix quality (17 B) a row.
+        assert_eq!(prediction_bytes(&rich, &options(vec![ModelKind::Exact], 1)), 10_007 * (40 + 25 + 82));
     }
 
     #[test]

@@ -195,6 +195,15 @@ pub async fn body(req: Request, state: &AppState) -> Result<Bytes, ApiError> {
 }
 
 impl TrajectoryBody {
+    /// Bytes of the body as received (a multipart body: its two parts).
+    pub fn byte_len(&self) -> usize {
+        match self {
+            Self::Json(bytes) => bytes.len(),
+            Self::Bag { bag, options: BagOptionsSource::Query(query) } => bag.len() + query.len(),
+            Self::Bag { bag, options: BagOptionsSource::Json(options) } => bag.len() + options.len(),
+        }
+    }
+
     /// Parse the request (CPU work: call on a blocking thread) and hand it to `then`, whose
     /// field errors are reported against the query parameters when the options came from
     /// the query (`/noise/sigma_v` is `/sigma_v`, `/models/1` is `/models`).

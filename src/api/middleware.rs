@@ -238,11 +238,16 @@ pub struct MemoryBudget {
 }
 
 /// Bytes of memory per byte of prediction request body (see [`MemoryBudget`]). The response
-/// is streamed (its whole body is never held) and written a part at a time: at most the
-/// trajectory (v, θ, β: 24 B a step) beside one model's columns (10 f64 and 2 levels: 82 B a
-/// reported step), 106 B a step, where the tersest body (`"v":[1,1,…],"theta":[0,0,…]`)
-/// spends 4 B: 26.5×, rounded up for the allocator. Measured: a 5 M-step request of 50 MB
-/// (`examples/attack.rs`, one model) peaked at 486 MiB RSS, 10× (docs/deploy.md).
+/// is streamed (its serialised body is never held whole). Its columns are: when they fit in
+/// this many bytes per body byte beside the trajectory (v, θ, β: 24 B a step), the whole
+/// prediction is computed in one pass, every model run once (`predict::prediction_bytes`: the
+/// shared columns, 40 to 65 B a reported step, and 82 B per model); otherwise it is written a
+/// part at a time, at most the trajectory beside one model's columns (10 f64 and 2 levels: 82 B
+/// a reported step), 106 B a step, where the tersest body (`"v":[1,1,…],"theta":[0,0,…]`)
+/// spends 4 B: 26.5×, rounded up for the allocator. (A body of ordinary numbers, 15 B or more
+/// a value, holds the whole prediction of three models at every step.) Measured: a 5 M-step
+/// request of 50 MB (`examples/attack.rs`, one model) peaked at 486 MiB RSS, 10×
+/// (docs/deploy.md).
 pub const PREDICTION_AMPLIFICATION: u64 = 32;
 
 /// Bytes of memory per byte of body for calibrations and evaluations. A drive keeps v, θ, β,

@@ -10,9 +10,9 @@ use utoipa_axum::routes;
 
 use super::bag::TrajectoryBody;
 use super::error::ApiError;
-use super::middleware::COMPRESS_IN_HANDLER_BYTES;
+use super::middleware::{COMPRESS_IN_HANDLER_BYTES, PREDICTION_AMPLIFICATION};
 use super::AppState;
-use crate::predict::{first_non_finite, settings, stream_csv, write_json, Prediction};
+use crate::predict::{settings, stream_csv, write_json, Prediction, WriteError};
 use crate::wire::PredictionRequest;
 use crate::wire::Problem;
 
@@ -82,18 +82,12 @@ async fn create_prediction(
     // Parsing a million-step body, running the models, writing and compressing the answer is
     // CPU work: all of it runs on a blocking thread, which hands the body over in chunks.
     tokio::task::spawn_blocking(move || {
+        let body_bytes = body.byte_len() as u64;
         let prepared = (|| {
             let (trajectory, options) = body.handle(max_steps, |request: PredictionRequest| {
                 request.into_parts(max_steps).map_err(ApiError::InvalidField)
             })?;
             crate::telemetry::steps_ingested("predictions", trajectory.len() as u64);
-            if let Some(pointer) = first_non_finite(&trajectory, &options) {
-                // JSON has no infinity: the moments of absurd inputs (e.g. 1e308 m steps) overflow.
-                return Err(ApiError::invalid(
-                    "/trajectory",
-                    format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
-                ));
-            }
             let settings = match representation {
                 Representation::Json => None,
                 Representation::Csv => Some(
@@ -110,12 +104,27 @@ async fn create_prediction(
                 return;
             }
         };
+        // What the request reserved of the memory budget, less its trajectory (24 B a step): the
+        // whole prediction is held, and its models run once, when it fits there (any body but
+        // the tersest, docs/architecture.md); else the writers go a part at a time.
+        let hold_bytes =
+            PREDICTION_AMPLIFICATION.saturating_mul(body_bytes).saturating_sub(24 * trajectory.len() as u64);
         let mut out = BodyWriter::Pending { start: Vec::new(), head: head_tx, settings, chunks: chunks_tx, gzip };
         let written = match representation {
-            Representation::Json => write_json(&trajectory, &options, &mut out),
-            Representation::Csv => stream_csv(&trajectory, &options, &mut out),
+            Representation::Json => write_json(&trajectory, &options, hold_bytes, &mut out),
+            Representation::Csv => stream_csv(&trajectory, &options, hold_bytes, &mut out),
         };
-        if let Err(e) = written.and_then(|()| out.finish()) {
+        let sent = match written {
+            // Found before the first byte was written: the head is still ours to send.
+            Err(WriteError::NonFinite(pointer)) => out.refuse(ApiError::invalid(
+                "/trajectory",
+                // JSON has no infinity: the moments of absurd inputs (e.g. 1e308 m steps) overflow.
+                format!("the prediction overflows ({pointer} is not finite): the steps or noise are too large"),
+            )),
+            Err(WriteError::Io(e)) => Err(e),
+            Ok(()) => out.finish(),
+        };
+        if let Err(e) = sent {
             tracing::info!(error = %e, "the prediction's response was not sent whole");
         }
     });
@@ -208,6 +217,15 @@ impl BodyWriter {
         next.write_all(&start)?;
         *self = next;
         Ok(())
+    }
+
+    /// Answer with `error` instead of a body: only before any of the body was sent, which the
+    /// writers make sure of (they check before they write); after, the body is cut short.
+    fn refuse(self, error: ApiError) -> std::io::Result<()> {
+        match self {
+            Self::Pending { head, .. } => head.send(Err(error)).map_err(|_| client_gone()),
+            _ => Err(std::io::Error::other(format!("refused after the head was sent: {error:?}"))),
+        }
     }
 
     /// End the body: a small one is sent whole; a streamed one is flushed (with the gzip trailer).
