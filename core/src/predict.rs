@@ -179,11 +179,9 @@ pub fn resolved_step(trajectory: &Trajectory, i: usize, noise: &NoiseModel) -> (
     noise.step(&trajectory.step(i), &trajectory.noise(i, &noise.base))
 }
 
-/// The largest standard deviation accepted (any unit: metres, radians, per metre, per √s):
-/// far beyond any sensor, and small enough that its square summed over any trajectory stays
-/// finite. Above it the variances overflowed and the overflow was blamed on the steps (`/v`,
-/// `/trajectory`) instead of the sd (issue 28, finding 9: `sigma_v = 1e200`).
-pub const MAX_SD: f64 = 1e9;
+/// The largest standard deviation accepted (declared with the noise, in the model, where the
+/// trajectory readers see it too).
+pub use crate::model::noise::MAX_SD;
 
 /// A standard deviation must be a finite, non-negative number, at most [`MAX_SD`].
 pub fn check_sd(pointer: &str, value: f64) -> Result<(), FieldError> {

@@ -346,9 +346,9 @@ pub fn validate(t: &Trajectory, max_steps: usize) -> Result<(), FieldError> {
             if let Some(i) = column.iter().position(|x| *x < 0.0) {
                 return Err(FieldError::new(format!("/{name}/{i}"), "a standard deviation cannot be negative"));
             }
-            // As for the noise's sds: a larger one overflows the variances (crate::predict::MAX_SD).
-            if let Some(i) = column.iter().position(|x| *x > crate::predict::MAX_SD) {
-                let max = crate::predict::MAX_SD;
+            // As for the noise's sds: a larger one overflows the variances (crate::model::noise::MAX_SD).
+            if let Some(i) = column.iter().position(|x| *x > crate::model::noise::MAX_SD) {
+                let max = crate::model::noise::MAX_SD;
                 return Err(FieldError::new(format!("/{name}/{i}"), format!("must be at most {max:e}")));
             }
         }

@@ -76,6 +76,13 @@ fn one_minus_sinc(x: f64) -> f64 {
     }
 }
 
+/// The largest standard deviation accepted (any unit: metres, radians, per metre, per √s):
+/// far beyond any sensor, and small enough that its square summed over any trajectory stays
+/// finite. Above it the variances overflowed and the overflow was blamed on the steps (`/v`,
+/// `/trajectory`) instead of the sd (issue 28, finding 9: `sigma_v = 1e200`). It lives here,
+/// not in `predict`, so that the trajectory readers (`formats`, below `predict`) can use it.
+pub const MAX_SD: f64 = 1e9;
+
 /// Sensor noise of one step: the standard deviations of the three measurement errors.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct StepNoise {
