@@ -68,10 +68,8 @@ fn cpu_s(pid: u32) -> f64 {
 
 /// A TCP connection to the server from the attacker's own address.
 async fn connect_from(from: IpAddr, addr: &str) -> std::io::Result<tokio::net::TcpStream> {
-    let target: SocketAddr = tokio::net::lookup_host(addr)
-        .await?
-        .next()
-        .ok_or_else(|| std::io::Error::other("no address"))?;
+    let target: SocketAddr =
+        tokio::net::lookup_host(addr).await?.next().ok_or_else(|| std::io::Error::other("no address"))?;
     let socket = tokio::net::TcpSocket::new_v4()?;
     socket.bind(SocketAddr::new(from, 0))?;
     socket.connect(target).await
@@ -265,7 +263,8 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                 .map(bytes::Bytes::from)
                 .collect(),
             );
-            let routes = ["/v1/predictions?", "/v1/jobs?runs=10&", "/v1/calibrations?", "/v1/evaluations?", "/v1/bags/topics?"];
+            let routes =
+                ["/v1/predictions?", "/v1/jobs?runs=10&", "/v1/calibrations?", "/v1/evaluations?", "/v1/bags/topics?"];
             for worker in 0..env::<usize>("ATTACK_N", 4) {
                 let (bags, base, client, outcomes) = (bags.clone(), base.to_owned(), client.clone(), outcomes.clone());
                 tokio::spawn(async move {
@@ -292,8 +291,10 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
         }
         "calibrations" => {
             let read = |suffix: &str| {
-                std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/kitti-oxts/").to_owned()
-                    + &format!("2011_09_30_drive_0033_sync.{suffix}.txt"))
+                std::fs::read_to_string(
+                    concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/kitti-oxts/").to_owned()
+                        + &format!("2011_09_30_drive_0033_sync.{suffix}.txt"),
+                )
                 .expect("shipped drive")
             };
             let body = bytes::Bytes::from(
@@ -388,8 +389,11 @@ impl Phase {
 /// Valid traffic until `until`: `/healthz` every 20 ms, a small prediction every 200 ms and a
 /// small bag prediction (the shipped KITTI bag) every second, each expected to succeed.
 async fn valid_traffic(base: &str, pid: u32, until: Instant) -> Phase {
-    let client =
-        reqwest::Client::builder().local_address(IpAddr::from([127, 0, 0, 1])).pool_max_idle_per_host(0).build().unwrap();
+    let client = reqwest::Client::builder()
+        .local_address(IpAddr::from([127, 0, 0, 1]))
+        .pool_max_idle_per_host(0)
+        .build()
+        .unwrap();
     let bag = bytes::Bytes::from(
         std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/kitti-0001.mcap")).expect("shipped bag"),
     );
@@ -446,7 +450,8 @@ async fn main() {
     let base: String = env("ATTACK_URL", "http://127.0.0.1:18182".to_owned());
     let kind: String = env("ATTACK", "slowloris".to_owned());
     let from: IpAddr = env("ATTACK_FROM", IpAddr::from([127, 0, 0, 2]));
-    let (warm, secs, after): (u64, u64, u64) = (env("ATTACK_WARM", 10), env("ATTACK_SECS", 20), env("ATTACK_AFTER", 60));
+    let (warm, secs, after): (u64, u64, u64) =
+        (env("ATTACK_WARM", 10), env("ATTACK_SECS", 20), env("ATTACK_AFTER", 60));
     let pid: u32 = env("ATTACK_PID", 0);
     let peak = Arc::new(AtomicU64::new(0));
     if pid > 0 {

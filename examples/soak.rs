@@ -382,7 +382,7 @@ async fn attacker(client: reqwest::Client, base: String, until: Instant, counts:
             Ok(r) if r.status() == 422 => {}
             other => error(&counts, format!("calibration over the work cap: {other:?}")),
         }
-        if round % 10 == 0 {
+        if round.is_multiple_of(10) {
             let heavy = json!({"trajectories": [drive.clone()], "windows": {"stride_s": 0.3},
                 "window_lengths_s": [60.0, 120.0]});
             let sent = hostile.post(format!("{base}/v1/calibrations")).json(&heavy).timeout(Duration::from_millis(100));
@@ -432,7 +432,15 @@ async fn idle_keepalive(from: std::net::IpAddr, addr: String, counts: Arc<Counts
                 match tokio::time::timeout(Duration::from_secs(5), s.read(&mut buf)).await {
                     Ok(Ok(n)) if buf[..n].starts_with(b"HTTP/1.1 200") => {}
                     Ok(Ok(0)) | Ok(Err(_)) => return,
-                    other => return error(&counts, format!("keep-alive request: {:?}", other.map(|r| r.map(|n| String::from_utf8_lossy(&buf[..n.min(40)]).into_owned())))),
+                    other => {
+                        return error(
+                            &counts,
+                            format!(
+                                "keep-alive request: {:?}",
+                                other.map(|r| r.map(|n| String::from_utf8_lossy(&buf[..n.min(40)]).into_owned()))
+                            ),
+                        )
+                    }
                 }
                 tokio::time::sleep(Duration::from_secs(8)).await;
             }

@@ -51,8 +51,10 @@ async fn hostile_bags_on_every_entry_point_are_refused_and_the_server_stays_up()
             assert!(detail.contains(says), "{what} raw to {path}: {detail}");
 
             let options = if query.is_empty() { "{}" } else { r#"{"runs": 10}"# };
-            let (content_type, body) =
-                multipart(&[("bag", "application/octet-stream", bag), ("options", "application/json", options.as_bytes())]);
+            let (content_type, body) = multipart(&[
+                ("bag", "application/octet-stream", bag),
+                ("options", "application/json", options.as_bytes()),
+            ]);
             let res =
                 app.client.post(app.url(path)).header("content-type", content_type).body(body).send().await.unwrap();
             problem(res, &format!("{what} multipart to {path}")).await;
