@@ -92,6 +92,17 @@ impl Outcomes {
         }
     }
 
+    /// Records a response's status (its body read and dropped) or that none came.
+    async fn answered(&self, response: reqwest::Result<reqwest::Response>) {
+        match response {
+            Ok(r) => {
+                self.record(Ok(r.status().as_u16()));
+                let _ = r.bytes().await;
+            }
+            Err(_) => self.record(Err(())),
+        }
+    }
+
     fn summary(&self) -> String {
         let map = self.by_status.lock().unwrap();
         let mut parts: Vec<String> = map.iter().map(|(s, n)| format!("{s}×{n}")).collect();
@@ -239,13 +250,7 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                             .body(body.clone())
                             .send()
                             .await;
-                        match r {
-                            Ok(r) => {
-                                outcomes.record(Ok(r.status().as_u16()));
-                                let _ = r.bytes().await;
-                            }
-                            Err(_) => outcomes.record(Err(())),
-                        }
+                        outcomes.answered(r).await;
                     }
                 });
             }
@@ -277,13 +282,7 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                             .body(bag.clone())
                             .send()
                             .await;
-                        match r {
-                            Ok(r) => {
-                                outcomes.record(Ok(r.status().as_u16()));
-                                let _ = r.bytes().await;
-                            }
-                            Err(_) => outcomes.record(Err(())),
-                        }
+                        outcomes.answered(r).await;
                         k += 1;
                     }
                 });
@@ -316,13 +315,7 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                             .timeout(until.saturating_duration_since(Instant::now()) + Duration::from_secs(1))
                             .send()
                             .await;
-                        match r {
-                            Ok(r) => {
-                                outcomes.record(Ok(r.status().as_u16()));
-                                let _ = r.bytes().await;
-                            }
-                            Err(_) => outcomes.record(Err(())),
-                        }
+                        outcomes.answered(r).await;
                     }
                 });
             }
@@ -341,13 +334,7 @@ fn start_attack(kind: &str, base: &str, from: IpAddr, until: Instant, outcomes: 
                             .body(body.clone())
                             .send()
                             .await;
-                        match r {
-                            Ok(r) => {
-                                outcomes.record(Ok(r.status().as_u16()));
-                                let _ = r.bytes().await;
-                            }
-                            Err(_) => outcomes.record(Err(())),
-                        }
+                        outcomes.answered(r).await;
                     }
                 });
             }
