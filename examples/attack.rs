@@ -51,9 +51,14 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
 }
 
 fn rss_kib(pid: u32) -> u64 {
+    status_kib(pid, "VmRSS:")
+}
+
+/// One `kB` line of `/proc/PID/status` (`VmRSS:`, `RssAnon:`, …); 0 if there is none.
+fn status_kib(pid: u32, key: &str) -> u64 {
     std::fs::read_to_string(format!("/proc/{pid}/status"))
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmRSS:")).map(str::to_owned))
+        .and_then(|s| s.lines().find(|l| l.starts_with(key)).map(str::to_owned))
         .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
         .unwrap_or(0)
 }
@@ -351,6 +356,9 @@ struct Phase {
     busy: u64,
     errors: u64,
     last_rss_kib: u64,
+    /// The anonymous part of that RSS (the heap, stacks): RSS less the binary's code pages,
+    /// which grow once as an attack runs code the valid traffic never reached.
+    last_anon_kib: u64,
     cpu_s: f64,
 }
 
@@ -358,7 +366,7 @@ impl Phase {
     fn print(&self, name: &str, secs: u64) {
         println!(
             "{name:>6} ({secs:>3} s): healthz n={} p50={:.1} ms p99={:.1} ms max={:.1} ms failed={}; \
-             valid requests {} (503 busy {}, errors {}); RSS at end {} MiB; server CPU {:.1} s",
+             valid requests {} (503 busy {}, errors {}); RSS at end {} MiB (anonymous {} MiB); server CPU {:.1} s",
             self.healthz.len(),
             self.healthz.value_at_quantile(0.5) as f64 / 1000.0,
             self.healthz.value_at_quantile(0.99) as f64 / 1000.0,
@@ -368,6 +376,7 @@ impl Phase {
             self.busy,
             self.errors,
             self.last_rss_kib / 1024,
+            self.last_anon_kib / 1024,
             self.cpu_s,
         );
     }
@@ -393,6 +402,7 @@ async fn valid_traffic(base: &str, pid: u32, until: Instant) -> Phase {
         busy: 0,
         errors: 0,
         last_rss_kib: 0,
+        last_anon_kib: 0,
         cpu_s: 0.0,
     };
     let (mut next_valid, mut next_bag) = (Instant::now(), Instant::now());
@@ -428,6 +438,7 @@ async fn valid_traffic(base: &str, pid: u32, until: Instant) -> Phase {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     phase.last_rss_kib = rss_kib(pid);
+    phase.last_anon_kib = status_kib(pid, "RssAnon:");
     phase.cpu_s = cpu_s(pid) - cpu0;
     phase
 }
@@ -470,5 +481,13 @@ async fn main() {
         after,
         after_phase.last_rss_kib / 1024,
         100.0 * (after_phase.last_rss_kib as f64 / plateau as f64 - 1.0)
+    );
+    let anon_plateau = warm_phase.last_anon_kib.max(1);
+    println!(
+        "anonymous RSS: warm plateau {} MiB, {} s after {} MiB ({:+.1} % of the plateau)",
+        anon_plateau / 1024,
+        after,
+        after_phase.last_anon_kib / 1024,
+        100.0 * (after_phase.last_anon_kib as f64 / anon_plateau as f64 - 1.0)
     );
 }

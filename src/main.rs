@@ -6,9 +6,86 @@ use driftcast::config::{LogFormat, ServeConfig};
 
 /// mimalloc returns the pages a burst of large requests freed to the system within seconds;
 /// glibc's malloc kept them (RSS stayed at ~280 MB after the hostile-bag attack, against an 18 MB
-/// plateau: docs/deploy.md, "Measured under attack (issue 28)").
+/// plateau: docs/deploy.md, "Measured under attack (issue 28)"). `memory` says how it is tuned.
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
+/// What the allocator keeps after a burst, and how it is made to give it back.
+///
+/// After a calibration attack the live heap was 1.9 MiB while RSS stayed at 145 MiB (a counting
+/// allocator measured both): the rest was free memory held by the allocators. Four things held it:
+/// transparent huge pages (mimalloc asks for them; a partly used 2 MiB page stays resident),
+/// free pages each thread keeps for reuse, and purges that mimalloc only performs when a thread
+/// happens to collect, and glibc's arenas, which the C libraries allocate from. So: no huge pages
+/// (the crate's `no_thp` feature), no kept free pages, a thread that forces both allocators'
+/// purges once a second, idle workers that collect their heap, and blocking threads that exit
+/// after two idle seconds (their pages return when they do). docs/deploy.md, "Memory after an
+/// attack".
+mod memory {
+    use libmimalloc_sys::{mi_collect, mi_option_get, mi_option_set, mi_option_t};
+    use std::time::Duration;
+
+    // mimalloc 3's option numbers (include/mimalloc.h, `mi_option_e`); the Rust bindings name
+    // only the version 2 ones. `tune` checks each against its documented default first.
+    const GENERIC_COLLECT: (mi_option_t, i64) = (34, 10_000);
+    const PAGE_FULL_RETAIN: (mi_option_t, i64) = (36, 2);
+
+    /// How long an idle blocking thread (calibrations, bags, the store) waits for work before it
+    /// exits and its allocator pages go back.
+    pub const BLOCKING_KEEP_ALIVE: Duration = Duration::from_secs(2);
+    const PURGE_PERIOD: Duration = Duration::from_secs(1);
+
+    /// Sets mimalloc's retention options; call before the runtime starts.
+    pub fn tune() {
+        // Keep no free page per size class, and collect every 1,000 slow-path allocations, not
+        // 10,000, so a thread that did a large request gives its pages back while it works on.
+        for ((option, default), value) in [(PAGE_FULL_RETAIN, 0), (GENERIC_COLLECT, 1_000)] {
+            // SAFETY: plain getters and setters of the C library's options.
+            unsafe {
+                if i64::from(mi_option_get(option)) == default {
+                    mi_option_set(option, value);
+                } else {
+                    tracing::warn!(option, "mimalloc option is not where version 3 has it; left as it is");
+                }
+            }
+        }
+    }
+
+    /// For the runtime's `on_thread_park`: a worker that goes idle collects its own heap (the
+    /// request bodies it received, freed by the blocking thread that parsed them), at most once
+    /// a second so that a busy worker, which parks between every few messages, pays nothing.
+    pub fn collect_when_idle() {
+        thread_local! {
+            static LAST: std::cell::Cell<Option<std::time::Instant>> = const { std::cell::Cell::new(None) };
+        }
+        let now = std::time::Instant::now();
+        if LAST.get().is_some_and(|last| now.duration_since(last) < PURGE_PERIOD) {
+            return;
+        }
+        LAST.set(Some(now));
+        // SAFETY: collects the calling thread's own heap.
+        unsafe { mi_collect(true) };
+    }
+
+    /// Starts the thread that makes the allocators perform the purges they have scheduled:
+    /// mimalloc's, and glibc's for the C libraries that call `malloc` themselves (zstd for a
+    /// bag's chunks, SQLite): after the hostile-bag attack seven glibc arenas held 17 MiB.
+    pub fn spawn_purger() {
+        let spawned = std::thread::Builder::new().name("driftcast-purge".into()).spawn(|| loop {
+            std::thread::sleep(PURGE_PERIOD);
+            // SAFETY: collects this thread's (tiny) heap and forces the process-wide arena purge;
+            // `malloc_trim` gives glibc's free pages back, in every arena.
+            unsafe {
+                mi_collect(true);
+                #[cfg(all(target_os = "linux", target_env = "gnu"))]
+                libc::malloc_trim(0);
+            }
+        });
+        if let Err(e) = spawned {
+            tracing::warn!(error = %e, "no allocator purge thread; freed memory returns more slowly");
+        }
+    }
+}
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
@@ -36,7 +113,14 @@ fn main() -> std::process::ExitCode {
 
 fn serve(config: ServeConfig) -> Result<(), String> {
     init_logging(config.log_format);
-    let runtime = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
+    memory::tune();
+    memory::spawn_purger();
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .thread_keep_alive(memory::BLOCKING_KEEP_ALIVE)
+        .on_thread_park(memory::collect_when_idle)
+        .build()
+        .map_err(|e| e.to_string())?;
     // `run` drains within the deadline less a second; the runtime gets the rest to wind down
     // (it would otherwise wait for blocking tasks, such as a job mid-segment, indefinitely).
     let deadline = std::time::Duration::from_secs(config.shutdown_deadline_s);
