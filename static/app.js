@@ -6,8 +6,8 @@
 import { postJson } from './js/api.js';
 import { clearErrors, showProblem } from './js/errors.js';
 import {
-  PRESETS, PRESET_NOTES, SAMPLES, applyRequestToForm, jsonTrajectorySteps, loadSample, offerAvailableSamples,
-  optionsFromForm, suggestEvery, trajectoryFromFiles,
+  PRESETS, PRESET_NOTES, SAMPLES, applyRequestToForm, forgetRequestHeading, jsonTrajectorySteps, loadSample,
+  offerAvailableSamples, optionsFromForm, suggestEvery, trajectoryFromFiles,
 } from './js/request.js';
 import { HonestyPanel } from './js/honesty.js';
 import { TrajectoryPlot } from './js/trajectory.js';
@@ -53,8 +53,13 @@ function syncSourceFields() {
 
 async function onSourceChange() {
   syncSourceFields();
+  // A new source brings its own heading: the previous sample's must not rotate it.
+  forgetRequestHeading($);
   const key = $('source').value;
-  if (!SAMPLES[key]) return;
+  if (!SAMPLES[key]) {
+    if (files.data) await onFilesChanged();
+    return;
+  }
   const { request, trajectory } = await loadSample(key);
   if (request) applyRequestToForm(request, $);
   else $('every').value = suggestEvery(jsonTrajectorySteps(trajectory));
@@ -64,6 +69,7 @@ async function onFilesChanged() {
   const names = [files.data?.name, files.timestamps?.name].filter(Boolean);
   $('file-name').textContent = names.length ? `Selected: ${names.join(' + ')}` : '';
   if (!files.data) return;
+  forgetRequestHeading($);
   // Suggest `every` from the size so a 10⁶-step file gives a few thousand plotted points.
   try {
     const t = await trajectoryFromFiles(files.data, null, $('format').value);
@@ -203,6 +209,8 @@ async function launchJob(event) {
 // ───────────── start ─────────────
 
 $('preset').addEventListener('change', applyPreset);
+// A heading typed by the user is theirs, not the loaded request's (`forgetRequestHeading`).
+$('initial_heading').addEventListener('input', () => { delete $('initial_heading').dataset.fromRequest; });
 for (const k of ['sigma_v', 'sigma_theta', 'sigma_beta']) $(k).addEventListener('input', syncPresetFromSigmas);
 $('source').addEventListener('change', () => onSourceChange().catch((e) => showProblem(e, $('form-error'))));
 $('format').addEventListener('change', () => { syncSourceFields(); onFilesChanged(); });

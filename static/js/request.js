@@ -161,8 +161,25 @@ export function applyRequestToForm(req, $) {
   if (req.every) $('every').value = req.every;
   if (req.input) $('input').value = req.input;
   if (req.confidence) $('confidence').value = req.confidence;
-  if (req.initial_heading !== undefined) $('initial_heading').value = req.initial_heading ?? '';
+  if (req.initial_heading !== undefined) {
+    $('initial_heading').value = req.initial_heading ?? '';
+    // The heading belongs to this request's trajectory: `forgetRequestHeading` clears it when
+    // another source is chosen (a user's own value stays).
+    $('initial_heading').dataset.fromRequest = 'true';
+  }
   if (req.initial_heading_sd !== undefined) $('initial_heading_sd').value = req.initial_heading_sd;
+}
+
+/**
+ * Clear the initial heading a loaded request (such as a bundled sample) wrote into the form, so
+ * that the next file is predicted from its own heading, as the CLI and the API do. A heading the
+ * user typed is theirs and stays.
+ */
+export function forgetRequestHeading($) {
+  const field = $('initial_heading');
+  if (field.dataset.fromRequest !== 'true') return;
+  field.value = '';
+  delete field.dataset.fromRequest;
 }
 
 /**

@@ -168,6 +168,14 @@ await check('upload of the shipped KITTI drive (oxts + timestamps) draws the API
   assert(request.trajectory.format === 'kitti_oxts', `format ${request.trajectory.format}`);
   assert(request.trajectory.data === readFileSync(oxtsPath, 'utf8'), 'uploaded data differs from the file');
   assert(request.trajectory.timestamps === readFileSync(timestampsPath, 'utf8'), 'uploaded timestamps differ from the file');
+  // The synthetic sample loaded first wrote its own initial heading (3.697077) into the form;
+  // the upload must be predicted from the file's heading, as the CLI and the API do (issue 27).
+  assert(request.initial_heading === undefined, `the upload sent the sample's initial heading ${request.initial_heading}`);
+  const own = await api('/v1/predictions', { trajectory: request.trajectory, every: request.every });
+  assert(own.status === 200, `POST of the bare file → ${own.status}`);
+  assert(prediction.settings.initial_heading === own.body.settings.initial_heading,
+    `heading ${prediction.settings.initial_heading}, the file's own ${own.body.settings.initial_heading}`);
+  assert(JSON.stringify(prediction.nominal) === JSON.stringify(own.body.nominal), 'the upload\'s path is rotated away from the file\'s own');
   const direct = await api('/v1/predictions', request);
   assert(direct.status === 200, `direct POST → ${direct.status}`);
   assert(JSON.stringify(prediction) === JSON.stringify(direct.body), 'page prediction differs from a direct POST of the same request');
@@ -285,6 +293,9 @@ await check('the TUM sample\'s reference is labelled ground truth', async () => 
   assert(p.settings.source.format === 'tum' && p.reference, `TUM read as ${p.settings.source.format}`);
   const legend = await page.textContent('#trajectory-legend');
   assert(legend.includes('reference track (ground truth), dashed') && !legend.includes('GPS'), `legend: ${legend}`);
+  const tum = await api('/v1/predictions', { trajectory: { format: 'tum', data: readFileSync(join(repo, 'static/samples/tum-freiburg1_xyz-groundtruth-head.txt'), 'utf8') } });
+  assert(p.settings.initial_heading === tum.body.settings.initial_heading,
+    `TUM sample predicted from heading ${p.settings.initial_heading}, its own is ${tum.body.settings.initial_heading}`);
   await page.selectOption('#source', 'upload');
   const again = await page.evaluate(() => window.driftcast.predictions);
   await page.click('#predict');
