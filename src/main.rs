@@ -1,5 +1,7 @@
 //! The driftcast binary: parse the command line, then serve (or run a one-shot command).
 
+use std::io::Write;
+
 use clap::Parser;
 use driftcast::cli::{run_healthcheck, run_predict, run_validate, Cli, Command};
 use driftcast::config::{LogFormat, ServeConfig};
@@ -12,25 +14,63 @@ static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
+    // Not locked here: `serve` logs to stdout from other threads.
+    let mut out = StdoutOrClosed::new(std::io::stdout());
     let result = match cli.command {
         None => serve(cli.serve),
         Some(Command::Serve(config)) => serve(config),
-        Some(Command::Predict(args)) => run_predict(args, &mut std::io::stdout().lock()),
-        Some(Command::Validate(args)) => run_validate(args, &mut std::io::stdout().lock()),
-        Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut std::io::stdout().lock()),
-        Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut std::io::stdout().lock()),
+        Some(Command::Predict(args)) => run_predict(args, &mut out),
+        Some(Command::Validate(args)) => run_validate(args, &mut out),
+        Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut out),
+        Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut out),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
         Some(Command::Replay(args)) => driftcast::cli::replay::run_replay(args),
-        Some(Command::Openapi) => {
-            serde_json::to_string_pretty(&driftcast::api::openapi()).map(|s| println!("{s}")).map_err(|e| e.to_string())
-        }
+        Some(Command::Openapi) => serde_json::to_string_pretty(&driftcast::api::openapi())
+            .map_err(|e| e.to_string())
+            .and_then(|s| writeln!(out, "{s}").map_err(|e| e.to_string())),
     };
+    // The reader left (`driftcast predict … | head`): it has what it wanted, which is no error.
+    if out.closed {
+        return std::process::ExitCode::SUCCESS;
+    }
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("driftcast: {e}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Standard output that remembers whether its reader closed the pipe: then the command's
+/// error is that of a write nobody reads, and the command ends quietly, as Unix tools do.
+struct StdoutOrClosed<W> {
+    inner: W,
+    closed: bool,
+}
+
+impl<W: Write> StdoutOrClosed<W> {
+    fn new(inner: W) -> Self {
+        Self { inner, closed: false }
+    }
+
+    fn note<T>(&mut self, result: std::io::Result<T>) -> std::io::Result<T> {
+        if matches!(&result, Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe) {
+            self.closed = true;
+        }
+        result
+    }
+}
+
+impl<W: Write> Write for StdoutOrClosed<W> {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let result = self.inner.write(buf);
+        self.note(result)
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        let result = self.inner.flush();
+        self.note(result)
     }
 }
 

@@ -294,12 +294,30 @@ fn flatten_error<T: BagRequest>(e: ApiError) -> ApiError {
         } else {
             format!("/{first}")
         };
-        FieldError { pointer, message: f.message }
+        FieldError { pointer, message: without_json_position(&f.message).to_owned() }
     };
     match e {
         ApiError::InvalidField(f) => ApiError::InvalidField(flatten(f)),
         ApiError::MalformedJson(f) => ApiError::InvalidField(flatten(f)),
         other => other,
+    }
+}
+
+/// A serde_json message without its " at line L column C": the position is in the JSON this
+/// module built from the query, which the client never saw; the pointer names the parameter.
+fn without_json_position(message: &str) -> &str {
+    let Some(at) = message.rfind(" at line ") else { return message };
+    let rest = &message[at + " at line ".len()..];
+    let position = rest.split_once(" column ").is_some_and(|(line, column)| {
+        !line.is_empty()
+            && !column.is_empty()
+            && line.bytes().all(|b| b.is_ascii_digit())
+            && column.bytes().all(|b| b.is_ascii_digit())
+    });
+    if position {
+        &message[..at]
+    } else {
+        message
     }
 }
 

@@ -45,7 +45,7 @@ pub enum Command {
     /// Reproduce the paper's experiment: Monte Carlo vs the models on drives or any trajectory.
     Validate(ValidateArgs),
     /// Fit the noise to drives with a reference track (maximum likelihood over outage windows);
-    /// JSON to stdout, whose `noise` is accepted by `predict`/`evaluate --noise`.
+    /// JSON to stdout, whose noise is accepted by predict and evaluate --noise.
     Calibrate(CalibrateArgs),
     /// The honesty report: how often each model's ellipses hold the real error of outage windows.
     Evaluate(EvaluateArgs),
@@ -118,6 +118,10 @@ impl NoiseArgs {
 /// How to read an input: what `POST /v1/predictions` takes, from disk. FILE is a trajectory
 /// file in any format, a KITTI drive folder, a ROS 2 bag (MCAP), or a JSON request exactly as
 /// the API takes it (an object with `trajectory`), or just its trajectory.
+///
+/// Every command that reads a trajectory (`predict`, `validate`, `calibrate`, `evaluate`,
+/// `replay`) flattens this one struct and reads through [`ReadArgs::request`], so that a read
+/// option added here reaches all of them at once.
 #[derive(Debug, Args)]
 pub struct ReadArgs {
     /// The input's format; detected from the content when left out (a folder is a KITTI OXTS
@@ -138,6 +142,11 @@ pub struct ReadArgs {
     #[arg(long, value_parser = clap::builder::PossibleValuesParser::new(["auto", "xy", "xz", "yz"])
         .try_map(|s| s.parse::<Plane>()))]
     pub plane: Option<Plane>,
+    /// A constant step rate (Hz) for an input without times (kitti_poses without its
+    /// times.txt, JSON v/theta): windows are cut in seconds, and the time-based noise terms
+    /// need time.
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
     /// Refuse inputs with more steps than this.
     #[arg(long, default_value_t = 5_000_000)]
     pub max_steps: usize,
@@ -151,6 +160,12 @@ impl ReadArgs {
     /// other input as its `trajectory` with the defaults. The read options given here override
     /// the file's.
     pub fn request(&self, path: &Path) -> Result<PredictionRequest, String> {
+        // Said before anything else: a missing path is not a format question.
+        for p in std::iter::once(path).chain(self.timestamps.as_deref()) {
+            if !p.exists() {
+                return Err(format!("no such file: {}", p.display()));
+            }
+        }
         let at = |e: String| format!("{}: {e}", path.display());
         let mut request = if crate::cli::replay::is_mcap_file(path) {
             let t = self.bag.read(path, self.max_steps)?;
@@ -209,13 +224,33 @@ impl ReadArgs {
         if let Some(plane) = self.plane {
             request.plane = plane;
         }
+        if let Some(rate_hz) = self.rate_hz {
+            if request.trajectory.decoded.is_some() {
+                return Err(at("--rate-hz: a bag or a drive folder carries its own times; leave it out".into()));
+            }
+            request.trajectory.rate_hz = Some(rate_hz);
+        }
         Ok(request)
+    }
+
+    /// The input at `path` as a validated trajectory, what reading did said on stderr: the
+    /// reader of the commands that take no prediction options (`calibrate`, `evaluate`,
+    /// `replay`), through [`Self::request`] as `predict` and `validate` read.
+    pub fn trajectory(&self, path: &Path) -> Result<crate::formats::Trajectory, String> {
+        let (trajectory, options) =
+            self.request(path)?.into_parts(self.max_steps).map_err(|e| request_error(path, &e))?;
+        if let Some(line) = read_summary(options.source()) {
+            eprintln!("{}: {line}", path.display());
+        }
+        Ok(trajectory)
     }
 }
 
 /// A request's error as a command line says it: the input's, or an option's.
 fn request_error(path: &Path, e: &crate::formats::json::FieldError) -> String {
-    if e.pointer.starts_with("/trajectory") || e.pointer.is_empty() {
+    if e.pointer.ends_with("/rate_hz") {
+        format!("{}: --rate-hz: {}", path.display(), e.message)
+    } else if e.pointer.starts_with("/trajectory") || e.pointer.is_empty() {
         // The core names the request field; on the command line it is an option.
         let message = e.message.replace("set on_bad_time to", "set on_bad_time (--on-bad-time) to");
         format!("{}: {message}", path.display())
@@ -476,16 +511,13 @@ fn read_summary(source: &formats::ReadReport) -> Option<String> {
 /// The drives and window cutting shared by `calibrate` and `evaluate`.
 #[derive(Debug, Args)]
 pub struct HonestyArgs {
-    /// Trajectory files with a reference track (for kitti_oxts: drive folders).
+    /// Inputs with a reference track, each read like the FILE of predict: a drive folder, a
+    /// trajectory file in any format, a bag or a request JSON.
     #[arg(required = true)]
     pub files: Vec<PathBuf>,
-    /// The files' format.
-    #[arg(long, default_value = "kitti_oxts", value_parser = format_parser())]
-    pub format: Format,
-    /// Step rate (Hz) for files without timestamps (poses).
-    #[arg(long)]
-    pub rate_hz: Option<f64>,
-    /// Time between window starts (s); default: each window's own length.
+    #[command(flatten)]
+    pub read: ReadArgs,
+    /// Time between window starts (s) [default: each window's own length].
     #[arg(long)]
     pub stride: Option<f64>,
     /// Skip windows whose reference sd at an end is above this (m).
@@ -494,11 +526,6 @@ pub struct HonestyArgs {
     /// Skip windows whose path is shorter than this (m).
     #[arg(long, default_value_t = WindowOptions::default().min_distance_m)]
     pub min_distance: f64,
-    #[arg(long, default_value_t = 5_000_000)]
-    pub max_steps: usize,
-    /// For ROS 2 bags (MCAP, recognised by their magic; --format is then ignored).
-    #[command(flatten)]
-    pub bag: crate::cli::replay::BagArgs,
 }
 
 impl HonestyArgs {
@@ -506,14 +533,12 @@ impl HonestyArgs {
         self.files
             .iter()
             .map(|path| {
-                let trajectory = if crate::cli::replay::is_mcap_file(path) {
-                    self.bag.read(path, self.max_steps)?
-                } else {
-                    formats::read_path(path, self.format, None, self.max_steps)?
-                };
+                let trajectory = self.read.trajectory(path)?;
                 let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
-                crate::honesty::Drive::from_trajectory(name, trajectory, self.rate_hz, "")
-                    .map_err(|e| format!("{}: {}", path.display(), e.message))
+                crate::honesty::Drive::from_trajectory(name, trajectory, None, "").map_err(|e| {
+                    // The core names the request field; here it is the option.
+                    format!("{}: {}", path.display(), e.message.replace("give rate_hz", "give --rate-hz"))
+                })
             })
             .collect()
     }
@@ -530,6 +555,10 @@ impl HonestyArgs {
 }
 
 #[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+        driftcast calibrate tests/data/kitti-oxts/2011_09_26_drive_0001_sync --window-lengths 2,5 > calibration.json\n  \
+        driftcast calibrate tests/data/kitti-0001.mcap --odometry-topic /odom --reference-topic /gps/fix --window-lengths 2,5\n  \
+        driftcast calibrate tests/data/tum-fr2_desk-groundtruth-repeated-time.txt --on-bad-time drop --window-lengths 0.1,0.2")]
 pub struct CalibrateArgs {
     #[command(flatten)]
     pub drives: HonestyArgs,
@@ -541,7 +570,7 @@ pub struct CalibrateArgs {
     #[arg(long, value_delimiter = ',')]
     pub fit: Vec<String>,
     /// Estimate each drive's speed scale and yaw-rate bias from its reference first, fit the
-    /// noise on the corrected steps, and list them under `corrections` (docs/math.md §7.7).
+    /// noise on the corrected steps, and list them under corrections (docs/math.md §7.7).
     #[arg(long)]
     pub estimate_corrections: bool,
 }
@@ -562,10 +591,14 @@ pub fn run_calibrate(args: CalibrateArgs, out: &mut impl Write) -> Result<(), St
 }
 
 #[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+        driftcast evaluate tests/data/kitti-oxts/2011_09_26_drive_0001_sync --noise calibration.json --window-lengths 2,5 --markdown\n  \
+        driftcast evaluate tests/data/kitti-0001.mcap --odometry-topic /odom --reference-topic /gps/fix --window-lengths 2,5\n  \
+        driftcast evaluate tests/data/kitti-poses-00-head.txt --rate-hz 10 --sigma-v 0.05 --window-lengths 2 --reference-sd 0.01")]
 pub struct EvaluateArgs {
     #[command(flatten)]
     pub drives: HonestyArgs,
-    /// A JSON file holding a noise object, or a `driftcast calibrate` output (its `noise`);
+    /// A JSON file holding a noise object, or a driftcast calibrate output (its noise);
     /// overrides the --sigma-* options.
     #[arg(long)]
     pub noise: Option<PathBuf>,
@@ -578,7 +611,7 @@ pub struct EvaluateArgs {
     #[arg(long, value_delimiter = ',', default_value = "exact,paper,linearized")]
     pub models: Vec<ModelKind>,
     /// sd of each reference coordinate (m) for files that give none; a calibration's
-    /// `reference_sd` estimate is used when --noise is a calibration output.
+    /// reference_sd estimate is used when --noise is a calibration output.
     #[arg(long)]
     pub reference_sd: Option<f64>,
     /// Print a Markdown table instead of JSON.

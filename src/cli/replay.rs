@@ -82,12 +82,21 @@ use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
 
 #[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+        driftcast replay tests/data/kitti-0001.mcap --odometry-topic /odom --reference-topic /gps/fix --vehicle-id bag-1 --speed 5 --fix-every 20\n  \
+        driftcast replay tests/data/kitti-oxts/2011_09_26_drive_0001_sync --vehicle-id kitti-1 --speed 0\n  \
+        driftcast replay tests/data/tum-fr2_desk-groundtruth-repeated-time.txt --on-bad-time drop --vehicle-id tum-1")]
 pub struct ReplayArgs {
-    /// A ROS 2 bag (MCAP) or a trajectory file of any format (see `predict`).
+    /// The input, read like the FILE of predict: a ROS 2 bag, a drive folder, a trajectory file
+    /// in any format or a request JSON.
     pub file: PathBuf,
+    #[command(flatten)]
+    pub read: crate::cli::ReadArgs,
     /// The server's stream endpoint.
     #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
     pub url: String,
+    /// The vehicle to stream as; a vehicle with a live session of another configuration is
+    /// refused (no retry): choose another id.
     #[arg(long, default_value = "replay-1")]
     pub vehicle_id: String,
     /// Steps per second at --speed 1 for a file without times (a bag, KITTI OXTS, TUM and
@@ -100,18 +109,12 @@ pub struct ReplayArgs {
     /// Send a fix from the reference track after every k steps (0: none).
     #[arg(long, default_value_t = 0)]
     pub fix_every: usize,
-    #[arg(long, value_enum, default_value = "json")]
-    pub format: crate::formats::Format,
-    #[arg(long)]
-    pub timestamps: Option<PathBuf>,
-    #[command(flatten)]
-    pub bag: BagArgs,
     #[command(flatten)]
     pub noise: crate::cli::NoiseArgs,
     /// Comma-separated: exact, paper, linearized.
     #[arg(long, value_delimiter = ',', default_value = "exact")]
     pub models: Vec<ModelKind>,
-    /// Most steps in one `steps` message.
+    /// Most steps in one steps message.
     #[arg(long, default_value_t = 500)]
     pub batch: usize,
     /// Give up after this many reconnects in a row.
@@ -265,28 +268,56 @@ fn batch_end(items: &[Item], from: usize, batch: usize, due_until: usize) -> usi
     to
 }
 
+/// Why a connect failed: worth another try (the network, a full or briefly unavailable
+/// server), or not (the server refused this start for good: trying again would be refused
+/// again).
+#[derive(Debug)]
+enum ConnectError {
+    Transient(String),
+    Refused(String),
+}
+
+/// The stream's `error` codes of a start that can succeed later; any other refusal is
+/// permanent (`config_mismatch`: the vehicle has a session of another configuration;
+/// `invalid_field`: the start itself is wrong).
+const TRANSIENT_START_ERRORS: [&str; 2] = ["too_many_sessions", "store_unavailable"];
+
 /// Connect, start (or resume) the vehicle's session; the seq to send next.
-async fn connect(config: &ReplayConfig) -> Result<(Socket, u64), String> {
-    let (mut ws, _) =
-        tokio_tungstenite::connect_async(config.url.as_str()).await.map_err(|e| format!("{}: {e}", config.url))?;
+async fn connect(config: &ReplayConfig) -> Result<(Socket, u64), ConnectError> {
+    let transient = |e: String| ConnectError::Transient(e);
+    let (mut ws, _) = tokio_tungstenite::connect_async(config.url.as_str())
+        .await
+        .map_err(|e| ConnectError::Transient(format!("{}: {e}", config.url)))?;
     let start = json!({
         "type": "start", "vehicle_id": config.vehicle_id, "noise": config.noise, "models": config.models,
         "initial_heading": config.initial_heading, "report_every": 1_000_000_000u64,
     });
-    ws.send(Message::text(start.to_string())).await.map_err(|e| e.to_string())?;
+    ws.send(Message::text(start.to_string())).await.map_err(|e| transient(e.to_string()))?;
     loop {
         match ws.next().await {
             Some(Ok(Message::Text(t))) => {
-                let v: Value = serde_json::from_str(&t).map_err(|e| e.to_string())?;
+                let v: Value = serde_json::from_str(&t).map_err(|e| transient(e.to_string()))?;
                 match v["type"].as_str() {
                     Some("started") => return Ok((ws, v["seq"].as_u64().unwrap_or(0) + 1)),
-                    Some("error") => return Err(format!("the server refused the start: {}", v["detail"])),
+                    Some("error") => {
+                        let code = v["code"].as_str().unwrap_or("");
+                        let why = format!(
+                            "the server refused the start of {} ({code}): {}",
+                            config.vehicle_id,
+                            v["detail"].as_str().unwrap_or("")
+                        );
+                        return Err(if TRANSIENT_START_ERRORS.contains(&code) {
+                            ConnectError::Transient(why)
+                        } else {
+                            ConnectError::Refused(why)
+                        });
+                    }
                     _ => continue,
                 }
             }
             Some(Ok(_)) => continue,
-            Some(Err(e)) => return Err(e.to_string()),
-            None => return Err("the server closed the connection".into()),
+            Some(Err(e)) => return Err(transient(e.to_string())),
+            None => return Err(transient("the server closed the connection".into())),
         }
     }
 }
@@ -306,7 +337,9 @@ pub async fn replay(
     'connection: loop {
         let (ws, next_seq) = match connect(config).await {
             Ok(c) => c,
-            Err(e) => {
+            // Asking again would be refused again: say so now.
+            Err(ConnectError::Refused(why)) => return Err(format!("{why} (not retried)")),
+            Err(ConnectError::Transient(e)) => {
                 failures += 1;
                 if failures > config.max_reconnects {
                     return Err(format!("giving up after {failures} failed connects: {e}"));
@@ -409,11 +442,7 @@ pub async fn replay(
 
 /// `driftcast replay`.
 pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
-    let trajectory = if is_mcap_file(&args.file) {
-        args.bag.read(&args.file, usize::MAX)?
-    } else {
-        crate::formats::read_path(&args.file, args.format, args.timestamps.as_deref(), usize::MAX)?
-    };
+    let trajectory = args.read.trajectory(&args.file)?;
     if args.fix_every > 0 && trajectory.reference.is_none() {
         return Err(format!("{}: --fix-every needs a reference track, and the file has none", args.file.display()));
     }

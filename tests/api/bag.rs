@@ -260,6 +260,8 @@ async fn a_job_from_a_bag_takes_its_options_from_the_query() {
         assert_eq!(res.status(), 422, "{query}");
         let p: Value = res.json().await.unwrap();
         assert_eq!(p["errors"][0]["pointer"], pointer, "{query}: {p}");
+        // The client wrote a query, not JSON: no position in a document it never saw.
+        assert!(!p.to_string().contains(" at line "), "{query}: {p}");
     }
     app.stop().await;
 }

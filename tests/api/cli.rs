@@ -2,7 +2,7 @@
 
 use std::process::Command;
 
-use crate::helpers::test_data;
+use crate::helpers::{spawn_app, test_data};
 
 fn driftcast(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_driftcast")).args(args).output().expect("run driftcast")
@@ -351,7 +351,7 @@ fn validate_reads_any_format_with_its_distribution_and_models() {
 
 #[test]
 fn every_option_has_help_and_each_command_ends_with_examples() {
-    for command in ["predict", "validate"] {
+    for command in ["predict", "validate", "calibrate", "evaluate", "replay"] {
         let out = driftcast(&[command, "-h"]);
         let help = String::from_utf8(out.stdout).unwrap();
         let lines: Vec<&str> = help.lines().collect();
@@ -388,4 +388,185 @@ fn docs_validation_excerpt_regenerates_from_the_shipped_drive() {
         regenerated,
         "docs/validation.md is stale: rerun the command at its top"
     );
+}
+
+/// `driftcast` with `args`, off the async runtime (the server under test runs on it).
+async fn driftcast_async(args: Vec<String>) -> std::process::Output {
+    tokio::task::spawn_blocking(move || Command::new(env!("CARGO_BIN_EXE_driftcast")).args(&args).output().unwrap())
+        .await
+        .unwrap()
+}
+
+/// The bundled samples with the read options each needs, and the format reading reports
+/// (none for a bag).
+fn bundled_samples() -> Vec<(Vec<String>, Option<&'static str>)> {
+    let data = |p: &str| test_data(p).to_str().unwrap().to_owned();
+    let owned = |a: &[&str]| a.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+    vec![
+        (vec![data("kitti-oxts/2011_09_26_drive_0001_sync")], Some("kitti_oxts")),
+        (
+            vec![
+                data("kitti-oxts/2011_09_26_drive_0017_sync.oxts.txt"),
+                "--timestamps".into(),
+                data("kitti-oxts/2011_09_26_drive_0017_sync.timestamps.txt"),
+            ],
+            Some("kitti_oxts"),
+        ),
+        (
+            [vec![data("kitti-0001.mcap")], owned(&["--odometry-topic", "/odom", "--reference-topic", "/gps/fix"])]
+                .concat(),
+            None,
+        ),
+        (vec![data("tum-freiburg1_xyz-groundtruth-head.txt")], Some("tum")),
+        (
+            [
+                vec![data("tum-fr2_desk-groundtruth-repeated-time.txt")],
+                owned(&["--on-bad-time", "drop", "--plane", "xy"]),
+            ]
+            .concat(),
+            Some("tum"),
+        ),
+        (vec![data("euroc-V102_groundtruth-head.csv")], Some("euroc")),
+        ([vec![data("kitti-poses-00-head.txt")], owned(&["--rate-hz", "10"])].concat(), Some("kitti_poses")),
+    ]
+}
+
+/// `validate`, `calibrate` and `evaluate` read every bundled sample as `predict` does, with
+/// the same options (issue 27: they took drive folders only, and no --on-bad-time).
+#[test]
+fn every_command_reads_the_bundled_samples_as_predict_does() {
+    // Windows short enough for the short samples, and no minimum path (a desk scene moves a
+    // few centimetres).
+    let windows = ["--window-lengths", "0.05,1", "--min-distance", "0"];
+    for (input, format) in bundled_samples() {
+        let input: Vec<&str> = input.iter().map(String::as_str).collect();
+        let runs: [Vec<&str>; 4] = [
+            [&["predict"][..], &input, &["--every", "1000"]].concat(),
+            [&["validate"][..], &input, &["--runs", "50", "--every", "1000", "--models", "exact"]].concat(),
+            [&["calibrate"][..], &input, &windows].concat(),
+            [&["evaluate"][..], &input, &windows, &["--markdown"]].concat(),
+        ];
+        for args in runs {
+            let out = driftcast(&args);
+            let stderr = String::from_utf8_lossy(&out.stderr);
+            assert!(out.status.success(), "{args:?}: {stderr}");
+            if let Some(format) = format {
+                assert!(stderr.contains(&format!("read as {format}")), "{args:?}: {stderr}");
+            }
+            assert!(!out.stdout.is_empty(), "{args:?}");
+        }
+    }
+}
+
+/// `replay` reads them too, and streams each to the real server.
+#[tokio::test]
+async fn replay_streams_every_bundled_sample() {
+    let app = spawn_app().await;
+    let url = format!("ws://{}/v1/stream", app.addr);
+    for (i, (input, format)) in bundled_samples().into_iter().enumerate() {
+        let vehicle = format!("sample-{i}");
+        let mut args = vec!["replay".to_owned()];
+        args.extend(input.clone());
+        args.extend(["--url", &url, "--vehicle-id", &vehicle, "--speed", "0", "--quiet"].map(String::from));
+        let out = driftcast_async(args).await;
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{input:?}: {stderr}");
+        if let Some(format) = format {
+            assert!(stderr.contains(&format!("read as {format}")), "{input:?}: {stderr}");
+        }
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(stdout.contains(&format!(" as {vehicle} in ")) && stdout.contains(" steps and "), "{stdout}");
+        let state: serde_json::Value =
+            app.client.get(app.url(&format!("/v1/vehicles/{vehicle}"))).send().await.unwrap().json().await.unwrap();
+        assert!(state["last_seq"].as_u64().unwrap() > 10, "{input:?}: {state}");
+    }
+    app.stop().await;
+}
+
+/// A path that does not exist is said so, by every command that reads one.
+#[test]
+fn a_missing_path_is_said_so_by_every_command() {
+    let missing = "/nonexistent/drive_0027_sync";
+    for args in [
+        vec!["predict", missing],
+        vec!["validate", missing],
+        vec!["calibrate", missing],
+        vec!["evaluate", missing],
+        vec!["replay", missing, "--url", "ws://127.0.0.1:9/v1/stream"],
+        vec![
+            "predict",
+            test_data("kitti-oxts/2011_09_26_drive_0017_sync.oxts.txt").to_str().unwrap().to_owned().leak(),
+            "--timestamps",
+            missing,
+        ],
+    ] {
+        let out = driftcast(&args);
+        assert!(!out.status.success(), "{args:?}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(err.trim_end(), format!("driftcast: no such file: {missing}"), "{args:?}");
+    }
+}
+
+/// A permanent refusal (the vehicle has a live session of another configuration) ends the
+/// replay at once with the server's reason, instead of 20 retries (issue 27).
+#[tokio::test]
+async fn replay_stops_at_a_permanent_refusal_without_retrying() {
+    let app = spawn_app().await;
+    let url = format!("ws://{}/v1/stream", app.addr);
+    let bag = test_data("kitti-oxts/2011_09_26_drive_0001_sync").to_str().unwrap().to_owned();
+    let run = |extra: &[&str]| {
+        let mut args: Vec<String> =
+            [&bag, "--url", &url, "--vehicle-id", "truck-7", "--speed", "0", "--quiet"].map(String::from).to_vec();
+        args.insert(0, "replay".into());
+        args.extend(extra.iter().map(|s| s.to_string()));
+        driftcast_async(args)
+    };
+    let first = run(&[]).await;
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    let second = run(&["--sigma-v", "0.5"]).await;
+    assert!(!second.status.success());
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert!(
+        err.contains("config_mismatch") && err.contains("different configuration") && err.contains("not retried"),
+        "{err}"
+    );
+    assert!(!err.contains("giving up"), "{err}");
+    app.stop().await;
+}
+
+/// `evaluate --markdown` with a window length no window has: a dash, not `NaN %`.
+#[test]
+fn evaluate_markdown_shows_a_dash_where_no_window_was_kept() {
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "2,1000", "--markdown"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8(out.stdout).unwrap();
+    assert!(!table.contains("NaN"), "{table}");
+    let empty = table.lines().find(|l| l.starts_with("| exact | 1000 |")).expect("a row for 1000 s");
+    assert_eq!(empty, "| exact | 1000 | 0 | – | – | – | – | – | – | – |", "{table}");
+    let full = table.lines().find(|l| l.starts_with("| exact | 2 |")).expect("a row for 2 s");
+    assert!(full.contains(" %"), "{full}");
+}
+
+/// `predict … | head`: the reader leaving is no error (exit 0, nothing on stderr).
+#[test]
+fn predict_into_a_closed_pipe_ends_quietly() {
+    use std::io::{BufRead, BufReader};
+    // 4,543 rows of CSV: far more than a pipe holds, so the writer meets the closed pipe.
+    let drive = test_data("kitti-oxts/2011_09_30_drive_0033_sync.oxts.txt");
+    let stamps = test_data("kitti-oxts/2011_09_30_drive_0033_sync.timestamps.txt");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_driftcast"))
+        .args(["predict", drive.to_str().unwrap(), "--timestamps", stamps.to_str().unwrap(), "--models", "exact,paper"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = String::new();
+    BufReader::new(child.stdout.take().unwrap()).read_line(&mut first).unwrap();
+    assert!(first.starts_with("step,"), "{first}");
+    // The reader is dropped here: the pipe is closed.
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{:?}: {stderr}", out.status);
+    assert!(!stderr.contains("Broken pipe") && !stderr.contains("driftcast:"), "{stderr}");
 }

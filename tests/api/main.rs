@@ -18,6 +18,7 @@ mod pg;
 mod predictions;
 mod problems;
 mod readiness;
+mod readme;
 mod replay;
 mod restart;
 mod schemas;

@@ -16,7 +16,6 @@ mod text;
 pub mod tum;
 
 use std::fmt;
-use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
@@ -422,38 +421,6 @@ pub fn parse_text_with(
         Format::Tum => tum::parse_with(data, options),
         Format::Euroc => euroc::parse_with(data, options),
     }
-}
-
-/// Read a trajectory file of any format from disk (a KITTI drive folder works for
-/// `kitti_oxts`; `timestamps` is `timestamps.txt` for concatenated OXTS frames or a KITTI
-/// poses `times.txt`), validated for at most `max_steps` steps. What the command line reads.
-pub fn read_path(
-    path: &Path,
-    format: Format,
-    timestamps: Option<&Path>,
-    max_steps: usize,
-) -> Result<Trajectory, String> {
-    let read = |p: &Path| std::fs::read_to_string(p).map_err(|e| format!("{}: {e}", p.display()));
-    let trajectory = match format {
-        Format::Json => {
-            let text = read(path)?;
-            let input: json::TrajectoryInput =
-                serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
-            return input.into_trajectory(max_steps).map_err(|e| format!("{}: {e}", path.display()));
-        }
-        Format::KittiOxts if path.is_dir() => kitti_oxts::read_drive_dir(path).map_err(|e| e.to_string())?,
-        Format::KittiOxts => {
-            let ts = timestamps.ok_or("kitti_oxts needs --timestamps unless FILE is a drive folder")?;
-            parse_text(format, &read(path)?, Some(&read(ts)?)).map_err(|e| e.to_string())?
-        }
-        Format::KittiPoses => {
-            let times = timestamps.map(read).transpose()?;
-            parse_text(format, &read(path)?, times.as_deref()).map_err(|e| e.to_string())?
-        }
-        _ => parse_text(format, &read(path)?, None).map_err(|e| e.to_string())?,
-    };
-    json::validate(&trajectory, max_steps).map_err(|e| e.to_string())?;
-    Ok(trajectory)
 }
 
 #[cfg(test)]

@@ -306,6 +306,11 @@ pub fn markdown_table(report: &EvaluationReport) -> String {
     );
     for (kind, rows) in &report.models {
         for r in rows {
+            if r.count == 0 {
+                // No window of this length: there is no fraction or NEES to show (not NaN %).
+                let _ = writeln!(out, "| {} | {} | 0 |{}", kind.name(), r.length_s, " – |".repeat(7));
+                continue;
+            }
             let pct = |c: &Coverage| format!("{:.0} %", 100.0 * c.fraction);
             let _ = writeln!(
                 out,
