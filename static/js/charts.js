@@ -33,7 +33,10 @@ const Y_LABEL_PX = 16;
  */
 function yTickFilter(u, splits) {
   const kept = [];
-  const order = splits.map((v, i) => i).sort((a, b) => (splits[a] === 0 ? -1 : splits[b] === 0 ? 1 : 0));
+  // On the symmetric-log scale the decades far from zero come next (±1 before ±0.001).
+  const symlog = u.scales.y.distr === 4;
+  const order = splits.map((v, i) => i).sort((a, b) => (splits[a] === 0 ? -1 : splits[b] === 0 ? 1
+    : symlog ? Math.abs(splits[b]) - Math.abs(splits[a]) : 0));
   const out = splits.map(() => null);
   for (const i of order) {
     const y = u.valToPos(splits[i], 'y');
@@ -43,6 +46,24 @@ function yTickFilter(u, splits) {
     }
   }
   return out;
+}
+
+/**
+ * The ticks of a symmetric-log axis: 0 and ±10^k for each decade from the linear threshold
+ * (`asinh`) to the range's ends. uPlot's own splits of an asinh axis are irregular (0.02,
+ * 0.002, 2.0e-4, 0, −0.001) and on some ranges fail altogether (a RangeError at phone width).
+ */
+function symlogSplits(u, axisIdx, min, max) {
+  const threshold = u.scales.y.asinh;
+  const top = Math.max(Math.abs(min), Math.abs(max));
+  if (!(threshold > 0 && top > 0 && Number.isFinite(top))) return [0];
+  const lo = Math.floor(Math.log10(threshold));
+  const hi = Math.ceil(Math.log10(top));
+  const decades = [];
+  for (let k = Math.max(lo, hi - 30); k <= hi; k++) decades.push(10 ** k);
+  const negative = decades.map((d) => -d).filter((v) => v >= min).reverse();
+  const positive = decades.filter((v) => v <= max);
+  return [...negative, ...(min <= 0 && max >= 0 ? [0] : []), ...positive];
 }
 
 /**
@@ -66,7 +87,10 @@ export function lineChart(el, { title, x, series, bands = [], scale = 'linear', 
     scales: { x: xScale === 'log' ? { time: false, distr: 3, range: (u, min, max) => [min, max] } : { time: false }, y },
     axes: [
       { label: xLabel, space: xTickSpace, values: (u, splits) => splits.map(fmtTick) },
-      { label: yLabel, size: 72, filter: yTickFilter, values: (u, splits) => splits.map(fmtTick) },
+      {
+        label: yLabel, size: 72, filter: yTickFilter, values: (u, splits) => splits.map(fmtTick),
+        ...(scale === 'symlog' ? { splits: symlogSplits } : {}),
+      },
     ],
     // Legend markers drawn in the series' own line style, so solid (x) and dashed (y) tell apart.
     legend: { live: true, markers: { width: 2, dash: (u, i) => (u.series[i].dash?.length ? 'dashed' : 'solid') } },
