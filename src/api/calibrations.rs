@@ -154,7 +154,7 @@ impl WindowFields {
     ),
     params(crate::wire::BagParams),
     responses(
-        (status = 200, description = "The fitted noise, with intervals, and `settings`: the terms fitted, the fixed terms and starting point, the window options and what reading each trajectory did, defaults filled in", body = Object),
+        (status = 200, description = "The fitted noise, with intervals, and `settings`: the terms fitted, the fixed terms and starting point, the window options and what reading each trajectory did, defaults filled in; `warnings` (absent when empty) says why a result may mean nothing: a trajectory whose steps are its reference's own increments (ground truth only), a per-step sigma_v larger than the median step", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 408, description = "The request's deadline (`--request-timeout-s`) passed; its work was stopped", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
@@ -187,7 +187,8 @@ async fn create_calibration(State(state): State<AppState>, body: TrajectoryBody)
             estimate_corrections: Some(options.estimate_corrections),
             ..HonestySettings::new(options.start, &options.windows, request.windows.rate_hz, sources)
         };
-        Ok(WithSettings { report, settings })
+        let warnings = honesty::warnings::meaningless_results(&drives, &report.noise);
+        Ok(WithSettings { report, settings, warnings })
     })
     .await
 }

@@ -41,7 +41,7 @@ pub fn router() -> OpenApiRouter<AppState> {
     ),
     params(crate::wire::BagParams),
     responses(
-        (status = 200, description = "The honesty report, and `settings`: the noise and models judged, the window options and what reading each trajectory did, defaults filled in", body = Object),
+        (status = 200, description = "The honesty report, and `settings`: the noise and models judged, the window options and what reading each trajectory did, defaults filled in; `warnings` (absent when empty) says why a result may mean nothing: a trajectory whose steps are its reference's own increments (ground truth compared with itself), a per-step sigma_v larger than the median step", body = Object),
         (status = 400, description = "Malformed JSON, or a query parameter with a JSON or multipart body", body = Problem, content_type = "application/problem+json"),
         (status = 408, description = "The request's deadline (`--request-timeout-s`) passed; its work was stopped", body = Problem, content_type = "application/problem+json"),
         (status = 413, description = "Body over the limit", body = Problem, content_type = "application/problem+json"),
@@ -71,7 +71,8 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
             models: Some(request.models),
             ..HonestySettings::new(request.noise, &options, request.windows.rate_hz, sources)
         };
-        Ok(WithSettings { report, settings })
+        let warnings = crate::honesty::warnings::meaningless_results(&drives, &request.noise);
+        Ok(WithSettings { report, settings, warnings })
     })
     .await
 }

@@ -586,6 +586,7 @@ pub fn run_calibrate(args: CalibrateArgs, out: &mut impl Write) -> Result<(), St
         ..defaults
     };
     let result = crate::honesty::calibrate(&drives, &options).map_err(|e| honesty_option_error(&e))?;
+    warn(&crate::honesty::warnings::meaningless_results(&drives, &result.noise));
     serde_json::to_writer_pretty(&mut *out, &result).map_err(|e| e.to_string())?;
     writeln!(out).map_err(|e| e.to_string())
 }
@@ -630,6 +631,13 @@ pub fn read_noise_file(path: &Path) -> Result<(NoiseSpec, Option<f64>), String> 
     Ok((noise, reference_sd))
 }
 
+/// A result's warnings, on stderr (stdout holds the answer).
+fn warn(warnings: &[String]) {
+    for w in warnings {
+        eprintln!("driftcast: warning: {w}");
+    }
+}
+
 fn honesty_option_error(e: &crate::honesty::HonestyError) -> String {
     let option = e.field.trim_start_matches('/').replace('_', "-");
     format!("{}: {}", if option.is_empty() { "input".into() } else { format!("option {option}") }, e.message)
@@ -648,6 +656,7 @@ pub fn run_evaluate(args: EvaluateArgs, out: &mut impl Write) -> Result<(), Stri
     let drives = args.drives.drives()?;
     let set = crate::honesty::cut_windows(&drives, &windows).map_err(|e| honesty_option_error(&e))?;
     let report = crate::honesty::evaluate(&drives, &set, &args.models, &noise);
+    warn(&crate::honesty::warnings::meaningless_results(&drives, &noise));
     if args.markdown {
         write!(out, "{}", crate::honesty::evaluate::markdown_table(&report)).map_err(|e| e.to_string())
     } else {

@@ -122,6 +122,10 @@ pub struct WithSettings<R> {
     #[serde(flatten)]
     pub report: R,
     pub settings: HonestySettings,
+    /// Why the result, computed correctly, may mean nothing (a ground-truth-only file, a
+    /// per-step σ larger than the step); absent when there is nothing to say.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub warnings: Vec<String>,
 }
 
 /// The resolved settings of a calibration or an evaluation.

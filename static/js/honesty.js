@@ -28,6 +28,7 @@ export class HonestyPanel {
     this.report = null;
     this.$('honesty-status').textContent = why;
     this.$('honesty-error').hidden = true;
+    this.showWarnings([]);
     clearChart(this.$('chart-honesty'));
     this.table([]);
   }
@@ -38,6 +39,7 @@ export class HonestyPanel {
     const status = this.$('honesty-status');
     this.$('honesty-error').hidden = true;
     status.textContent = 'Evaluating…';
+    this.showWarnings([]);
     const body = { trajectories: [trajectory], noise, models, window_lengths_s: parseLengths(this.$('honesty-lengths').value) };
     const t0 = performance.now();
     const { body: report } = await postJson('v1/evaluations', body);
@@ -49,8 +51,16 @@ export class HonestyPanel {
     const empty = Array.isArray(lengths) ? lengths.filter((L) => Object.values(report.models).every((rows) => !rows.find((r) => r.length_s === L)?.count)) : [];
     status.textContent = `${report.windows} windows judged, ${skipped} skipped, in ${Math.round(performance.now() - t0)} ms.` +
       (empty.length ? ` No window of ${empty.join(', ')} s fits in this trajectory.` : '');
+    this.showWarnings(report.warnings ?? []);
     this.render();
     return report;
+  }
+
+  /** The server's reasons why this report may mean nothing (e.g. ground truth against itself). */
+  showWarnings(warnings) {
+    const list = this.$('honesty-warnings');
+    list.replaceChildren(...warnings.map((w) => Object.assign(document.createElement('li'), { textContent: `Warning: ${w}` })));
+    list.hidden = warnings.length === 0;
   }
 
   render() {

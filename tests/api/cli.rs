@@ -570,3 +570,22 @@ fn predict_into_a_closed_pipe_ends_quietly() {
     assert!(out.status.success(), "{:?}: {stderr}", out.status);
     assert!(!stderr.contains("Broken pipe") && !stderr.contains("driftcast:"), "{stderr}");
 }
+
+/// calibrate and evaluate say on stderr why a result means nothing (the JSON stays on stdout).
+#[test]
+fn calibrate_and_evaluate_warn_on_stderr_about_ground_truth_only_files() {
+    let poses = test_data("kitti-poses-00-head.txt");
+    for command in ["calibrate", "evaluate"] {
+        let out = driftcast(&[command, poses.to_str().unwrap(), "--rate-hz", "10", "--window-lengths", "2"]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{command}: {err}");
+        assert!(
+            err.contains("driftcast: warning: kitti-poses-00-head.txt: its steps are its reference's own increments"),
+            "{command}: {err}"
+        );
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("the answer is JSON still");
+    }
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "2"]);
+    assert!(out.status.success() && !String::from_utf8_lossy(&out.stderr).contains("warning"));
+}

@@ -130,3 +130,46 @@ async fn calibration_reports_per_drive_corrections_on_request() {
     assert_eq!(problem["errors"][0]["pointer"], "/estimate_corrections", "{problem}");
     app.stop().await;
 }
+
+/// A result computed correctly that means nothing says so (issue 27, finding 6): a pose file
+/// is ground truth only (its steps are its reference's increments), and the paper's 10 Hz
+/// per-step σ_v is larger than a 100 Hz file's steps. A GPS drive has no warnings.
+#[tokio::test]
+async fn meaningless_calibrations_and_evaluations_carry_warnings() {
+    let app = spawn_app().await;
+    let tum = std::fs::read_to_string(crate::helpers::test_data("kitti-poses-00-head.txt")).unwrap();
+    let poses = json!({"format": "kitti_poses", "data": tum});
+    let windows = json!({"rate_hz": 10.0, "min_distance_m": 0.0});
+    let calibration: Value = app
+        .post_json("/v1/calibrations", &json!({"trajectories": [poses], "window_lengths_s": [2.0], "windows": windows}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    let warnings = calibration["warnings"].as_array().unwrap_or_else(|| panic!("{calibration}"));
+    assert_eq!(warnings.len(), 1, "{warnings:?}");
+    assert!(warnings[0].as_str().unwrap().starts_with("trajectory 0: its steps are its reference's own increments"));
+
+    let tum = std::fs::read_to_string(crate::helpers::test_data("tum-freiburg1_xyz-groundtruth-head.txt")).unwrap();
+    let body = json!({"trajectories": [{"format": "tum", "data": tum}], "window_lengths_s": [1.0],
+                      "windows": {"min_distance_m": 0.0}, "noise": {"sigma_v": 0.01}});
+    let evaluation: Value = app.post_json("/v1/evaluations", &body).await.json().await.unwrap();
+    let warnings: Vec<&str> = evaluation["warnings"]
+        .as_array()
+        .unwrap_or_else(|| panic!("{evaluation}"))
+        .iter()
+        .filter_map(Value::as_str)
+        .collect();
+    assert_eq!(warnings.len(), 2, "{warnings:?}");
+    assert!(warnings[1].starts_with("sigma_v is 0.01 m per step, more than the median step of"), "{warnings:?}");
+
+    let drive = kitti_trajectory("2011_09_26_drive_0001_sync");
+    let evaluation: Value = app
+        .post_json("/v1/evaluations", &json!({"trajectories": [drive], "window_lengths_s": [2.0]}))
+        .await
+        .json()
+        .await
+        .unwrap();
+    assert!(evaluation["models"].is_object() && evaluation.get("warnings").is_none(), "{evaluation}");
+    app.stop().await;
+}

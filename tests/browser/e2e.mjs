@@ -247,6 +247,8 @@ await check('the honesty panel shows coverage against window length for each mod
     assert(want.every((v, k) => v == null || (lo[k] <= v && v <= hi[k])), `${model}: bounds do not enclose the coverage`);
   }
   assert(chart.bands === 1 + models.length, `bands ${chart.bands}`);
+  // GPS against odometry: nothing to warn about.
+  assert(!report.warnings && await page.$eval('#honesty-warnings', (el) => el.hidden), `warnings on a KITTI drive: ${report.warnings}`);
   const canvas = await canvasStats('#chart-honesty canvas', MODEL_RGB);
   assert(canvas.colour > 50, `honesty chart has no model line (${canvas.colour} px)`);
   await page.locator('.panel-honesty').screenshot({ path: join(shots, 'honesty.png') });
@@ -296,6 +298,13 @@ await check('the TUM sample\'s reference is labelled ground truth', async () => 
   const tum = await api('/v1/predictions', { trajectory: { format: 'tum', data: readFileSync(join(repo, 'static/samples/tum-freiburg1_xyz-groundtruth-head.txt'), 'utf8') } });
   assert(p.settings.initial_heading === tum.body.settings.initial_heading,
     `TUM sample predicted from heading ${p.settings.initial_heading}, its own is ${tum.body.settings.initial_heading}`);
+  // Ground truth judged against itself, at 100 Hz with the paper's 10 Hz per-step noise: the
+  // server's warnings are shown in the honesty panel (issue 27, finding 6).
+  await page.waitForFunction(() => window.driftcast.lastEvaluation?.request.trajectories[0].format === 'tum', null, { timeout: 60000 });
+  const { report } = await page.evaluate(() => window.driftcast.lastEvaluation);
+  assert(report.warnings?.length === 2, `TUM warnings: ${JSON.stringify(report.warnings)}`);
+  const shown = await page.$$eval('#honesty-warnings li', (lis) => lis.filter((li) => li.offsetParent).map((li) => li.textContent));
+  assert(shown.length === 2 && /own increments/.test(shown[0]) && /sigma_v is 0.01 m per step/.test(shown[1]), `shown: ${shown}`);
   await page.selectOption('#source', 'upload');
   const again = await page.evaluate(() => window.driftcast.predictions);
   await page.click('#predict');

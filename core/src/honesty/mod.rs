@@ -7,6 +7,8 @@
 //!   bounds, NEES with χ² bounds, per model and window length.
 //! * [`calibrate`] — maximum-likelihood noise from the windows, with cluster-robust intervals.
 //! * [`live`] — the running coverage of a streaming vehicle's fixes, and its binomial test.
+//! * [`warnings`] — why a result computed correctly may mean nothing (ground truth only, a
+//!   per-step σ larger than the step).
 //!
 //! Pure: no HTTP, no async, no CLI types. The steps of a drive are what its sensors gave, so the
 //! models run with measured input (docs/math.md, measured input).
@@ -18,6 +20,7 @@ pub mod evaluate;
 pub mod live;
 pub mod stats;
 pub mod synthetic;
+pub mod warnings;
 pub mod windows;
 
 pub use calibrate::{
