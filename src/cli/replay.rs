@@ -284,7 +284,7 @@ const TRANSIENT_START_ERRORS: [&str; 2] = ["too_many_sessions", "store_unavailab
 
 /// Connect, start (or resume) the vehicle's session; the seq to send next.
 async fn connect(config: &ReplayConfig) -> Result<(Socket, u64), ConnectError> {
-    let transient = |e: String| ConnectError::Transient(e);
+    let transient = ConnectError::Transient;
     let (mut ws, _) = tokio_tungstenite::connect_async(config.url.as_str())
         .await
         .map_err(|e| ConnectError::Transient(format!("{}: {e}", config.url)))?;

@@ -32,7 +32,7 @@ pub fn steps_retrace_reference(drive: &Drive) -> bool {
         path += step.v.abs();
         let off = (reckoner.x - reference.x[i + 1]).hypot(reckoner.y - reference.y[i + 1]);
         // A non-finite offset (a NaN reference point) is no retracing either.
-        if !(off <= 1e-9 * (1.0 + path)) {
+        if off.is_nan() || off > 1e-9 * (1.0 + path) {
             return false;
         }
     }
