@@ -34,7 +34,9 @@
 //! (`scale = cos lat_0`, `x = scale·R·lon`, `y = scale·R·ln tan(π(90 + lat)/360)`), minus the first
 //! point; with `yaw` measured from east, counter-clockwise, it is in the frame the steps are
 //! dead-reckoned in from `initial_heading = yaw_0`. `fix_quality` is `posmode`, `sd` is `posacc`
-//! (field 24, the north/east position accuracy in metres) and `heading` is `yaw` per frame.
+//! (field 24, the north/east position accuracy in metres) and `heading` is `yaw` per frame. A frame
+//! is *no fix* (fix quality 0) unless `navstat` is 4 (locked), `numsats` is at least 4 and
+//! `posmode` is above 0 ([`usable_fix`]): its position is kept as a placeholder, never scored.
 
 use std::fs;
 use std::io;
@@ -68,6 +70,8 @@ struct Frame {
     vl: f64,
     posacc: f64,
     posmode: u8,
+    /// Whether the receiver says the position is usable ([`usable_fix`]).
+    usable: bool,
 }
 
 /// A `timestamps.txt` time: whole seconds since 1970-01-01 (UTC, no leap seconds) and nanoseconds.
@@ -160,7 +164,7 @@ fn gps_track(frames: &[Frame]) -> ReferenceTrack {
     ReferenceTrack {
         x,
         y,
-        fix_quality: Some(frames.iter().map(|f| f.posmode).collect()),
+        fix_quality: Some(frames.iter().map(|f| if f.usable { f.posmode } else { 0 }).collect()),
         sd: Some(frames.iter().map(|f| f.posacc).collect()),
         heading: Some(frames.iter().map(|f| f.yaw).collect()),
         t: None,
@@ -168,7 +172,7 @@ fn gps_track(frames: &[Frame]) -> ReferenceTrack {
 }
 
 fn parse_frame(line_no: usize, line: &str) -> Result<Frame, FormatError> {
-    let [lat, lon, _alt, _roll, _pitch, yaw, _vn, _ve, vf, vl, .., posacc, _velacc, _navstat, _numsats, posmode_value, _velmode, _orimode] =
+    let [lat, lon, _alt, _roll, _pitch, yaw, _vn, _ve, vf, vl, .., posacc, _velacc, navstat, numsats, posmode_value, _velmode, _orimode] =
         parse_record(FMT, line_no, line, Separator::Whitespace, &FIELDS, false)?;
     if lat.abs() >= 90.0 {
         return Err(FormatError::new(FMT, Some(line_no), "lat", format!("latitude {lat} is not inside (−90, 90)")));
@@ -179,7 +183,22 @@ fn parse_frame(line_no: usize, line: &str) -> Result<Frame, FormatError> {
     if !(posacc >= 0.0) {
         return Err(FormatError::new(FMT, Some(line_no), "posacc", format!("position accuracy {posacc} is negative")));
     }
-    Ok(Frame { lat, lon, yaw, vf, vl, posacc, posmode: posmode(line_no, posmode_value)? })
+    let posmode = posmode(line_no, posmode_value)?;
+    Ok(Frame { lat, lon, yaw, vf, vl, posacc, posmode, usable: usable_fix(navstat, numsats, posmode) })
+}
+
+/// The OXTS navigation status of a solution that navigates ("locked"; 0 is invalid, 1 raw IMU
+/// only, 2 initialising, 3 locking).
+pub const NAVSTAT_LOCKED: f64 = 4.0;
+
+/// The fewest satellites that give a position (three coordinates and the clock).
+pub const MIN_SATELLITES: f64 = 4.0;
+
+/// Whether a frame's GPS position is a usable fix: the navigation is locked (`navstat` 4), at
+/// least [`MIN_SATELLITES`] satellites are in view (`numsats`), and there is a position solution
+/// (`posmode` above 0). Every other frame is *no fix* (fix quality 0), whatever its `posacc`.
+fn usable_fix(navstat: f64, numsats: f64, posmode: u8) -> bool {
+    navstat == NAVSTAT_LOCKED && numsats >= MIN_SATELLITES && posmode > 0
 }
 
 /// `posmode` as a fix quality. Some files write it as a float (`4.00000000000000`), and
@@ -320,7 +339,7 @@ mod tests {
     /// A frame line with the given values and plausible others (posmode 4).
     fn frame_line(lat: f64, lon: f64, yaw: f64, vf: f64, vl: f64) -> String {
         let mut values = vec!["0".to_string(); 30];
-        for (name, value) in [("lat", lat), ("lon", lon), ("yaw", yaw), ("vf", vf), ("vl", vl), ("posmode", 4.0)] {
+        for (name, value) in [("lat", lat), ("lon", lon), ("yaw", yaw), ("vf", vf), ("vl", vl), ("navstat", 4.0), ("numsats", 8.0), ("posmode", 4.0)] {
             values[FIELDS.iter().position(|f| *f == name).unwrap()] = format!("{value:e}");
         }
         values.join(" ")
@@ -452,5 +471,22 @@ mod tests {
         let data = format!("{line}\n{line}\n");
         let reference = parse(&data, &timestamps_every(100_000_000, 2)).unwrap().reference.unwrap();
         assert_eq!(reference.fix_quality, Some(vec![0, 0]));
+    }
+
+    #[test]
+    fn an_unlocked_navigation_or_too_few_satellites_is_no_fix() {
+        let with = |name: &str, value: &str| {
+            let mut values: Vec<String> = frame_line(49.0, 8.4, 0.0, 1.0, 0.0).split(' ').map(String::from).collect();
+            values[FIELDS.iter().position(|f| *f == name).unwrap()] = value.into();
+            values.join(" ")
+        };
+        let good = frame_line(49.0, 8.4, 0.0, 1.0, 0.0);
+        for (name, value) in [("navstat", "3"), ("navstat", "0"), ("numsats", "3"), ("posmode", "0")] {
+            let data = format!("{good}\n{}\n{good}\n", with(name, value));
+            let reference = parse(&data, &timestamps_every(100_000_000, 3)).unwrap().reference.unwrap();
+            assert_eq!(reference.fix_quality, Some(vec![4, 0, 4]), "{name} {value}");
+            assert_eq!((reference.no_fix_count(), reference.no_fix_runs()), (1, vec![(1, 1)]));
+            assert!(reference.has_fix(0) && !reference.has_fix(1));
+        }
     }
 }

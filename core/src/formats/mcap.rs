@@ -39,7 +39,11 @@
 //!
 //! **Reference.** Positions are taken at each odometry stamp, linearly interpolated between the
 //! reference messages around it (held at the first or last outside their span), relative to the
-//! one at the first odometry stamp. `NavSatFix` is projected like the KITTI GPS (the devkit's
+//! one at the first odometry stamp. A `NavSatFix` reference has gaps, and they are never
+//! bridged: a fix with `status` −1, a NaN latitude or longitude, or a covariance type other than
+//! 1–3 (0 is ROS's "unknown") is *no fix*, not an error; and a step is interpolated only between
+//! two usable fixes at most [`FIX_GAP_PERIODS`] × the fix period apart (the median interval of the
+//! topic's messages), else it has no fix either (fix quality 0, its position a placeholder). `NavSatFix` is projected like the KITTI GPS (the devkit's
 //! Mercator, scale `cos lat` of the first fix); its status gives the fix quality (−1 → 0 no
 //! fix, 0 → 1 single, 1/2 → 2 augmented), and its covariance the reference sd
 //! `sqrt((var_e + var_n)/2)` (absent when a fix's covariance type is 0, unknown). A pose
@@ -773,13 +777,20 @@ fn decode(kind: MessageType, payload: &[u8]) -> Result<Decoded, CdrError> {
         }
         MessageType::NavSatFix => {
             let m = cdr::nav_sat_fix(payload)?;
+            // No fix (quality 0): the receiver says so (status −1), the position is NaN (the
+            // NMEA and u-blox drivers' convention during an outage), or the covariance type is
+            // not one ROS defines as known (0 is COVARIANCE_TYPE_UNKNOWN, above 3 undefined).
+            let usable = m.status >= 0
+                && m.latitude.is_finite()
+                && m.longitude.is_finite()
+                && (1..=3).contains(&m.position_covariance_type);
             let quality = match m.status {
-                i8::MIN..=-1 => 0,
+                _ if !usable => 0,
                 0 => 1,
                 _ => 2,
             };
             let c = m.position_covariance;
-            let var_h = (m.position_covariance_type != 0).then(|| 0.5 * (c[0] + c[4]));
+            let var_h = usable.then(|| 0.5 * (c[0] + c[4]));
             Decoded::Fix(FixSample { stamp: m.stamp, lat: m.latitude, lon: m.longitude, quality, var_h })
         }
     })
@@ -1121,6 +1132,22 @@ fn bag_sigmas(
 /// One reference point: stamp (ns), position (m), fix quality, horizontal variance, yaw.
 type RefPoint = (i64, f64, f64, Option<u8>, Option<f64>, Option<f64>);
 
+/// How far apart (ns) two fixes may be for a step between them to take a fix: 1.5 × the fix
+/// period (the median interval between the reference's messages, usable or not), so that one
+/// late or dropped message is not an outage but two are. `None` with fewer than two messages.
+pub const FIX_GAP_PERIODS: f64 = 1.5;
+
+fn fix_tolerance_ns(stamps: &mut [i64]) -> Option<i64> {
+    stamps.sort_unstable();
+    let mut intervals: Vec<i64> = stamps.windows(2).map(|w| w[1] - w[0]).filter(|&d| d > 0).collect();
+    if intervals.is_empty() {
+        return None;
+    }
+    let mid = intervals.len() / 2;
+    let (_, median, _) = intervals.select_nth_unstable(mid);
+    Some((FIX_GAP_PERIODS * *median as f64).round() as i64)
+}
+
 /// The reference at each odometry stamp (module docs); `odom_headings` are the odometry's
 /// orientations, used when the reference has none (a fix).
 fn reference_track(
@@ -1130,14 +1157,23 @@ fn reference_track(
     odom_headings: Option<Vec<f64>>,
 ) -> Result<ReferenceTrack, (usize, String)> {
     let is_fix = matches!(reference, Samples::Fix(_));
+    let mut tolerance_ns = None;
     let mut points: Vec<RefPoint> = match reference {
         Samples::Fix(fixes) => {
-            let Some(first) = fixes.first() else { return Err((0, "the reference topic has no messages".into())) };
-            if let Some(i) = fixes.iter().position(|f| !(f.lat.abs() < 90.0 && f.lon.abs() <= 180.0)) {
+            if fixes.is_empty() {
+                return Err((0, "the reference topic has no messages".into()));
+            }
+            tolerance_ns = fix_tolerance_ns(&mut fixes.iter().map(|f| f.stamp.nanos()).collect::<Vec<_>>());
+            // Fixes flagged unusable are outages, not positions: only usable ones are kept
+            // (a NaN position among them is no fix, a finite one out of range an error).
+            if let Some(i) =
+                fixes.iter().position(|f| f.quality != 0 && !(f.lat.abs() < 90.0 && f.lon.abs() <= 180.0))
+            {
                 return Err((i, "latitude/longitude out of range".into()));
             }
-            let scale = first.lat.to_radians().cos();
-            fixes
+            let usable: Vec<&FixSample> = fixes.iter().filter(|f| f.quality != 0).collect();
+            let scale = usable.first().map_or(1.0, |f| f.lat.to_radians().cos());
+            usable
                 .iter()
                 .map(|f| {
                     let x = scale * EARTH_RADIUS_M * f.lon.to_radians();
@@ -1149,8 +1185,20 @@ fn reference_track(
         Samples::Odom(poses) => poses.iter().map(|p| (p.stamp.nanos(), p.x, p.y, None, p.var_xy, p.yaw)).collect(),
         Samples::Imu(_) => unreachable!("an IMU is never a reference"),
     };
-    if points.is_empty() {
+    if points.is_empty() && !is_fix {
         return Err((0, "the reference topic has no messages".into()));
+    }
+    if points.is_empty() {
+        // Not one usable fix: a reference without a fix anywhere (all outage), not an error.
+        let n = odom.len();
+        return Ok(ReferenceTrack {
+            x: vec![0.0; n],
+            y: vec![0.0; n],
+            fix_quality: Some(vec![0; n]),
+            sd: None,
+            heading: odom_headings,
+            t: Some(times.to_vec()),
+        });
     }
     if let Some(i) = points.iter().position(|p| !(p.1.is_finite() && p.2.is_finite())) {
         return Err((i, "a reference position is not finite".into()));
@@ -1163,16 +1211,19 @@ fn reference_track(
     let (mut x, mut y) = (Vec::with_capacity(odom.len()), Vec::with_capacity(odom.len()));
     let mut quality = Vec::with_capacity(if has_quality { odom.len() } else { 0 });
     let mut sd = Vec::with_capacity(if has_sd { odom.len() } else { 0 });
+    let near = |d: i64| tolerance_ns.is_none_or(|tol| d <= tol);
     let mut j = 0;
     for s in odom {
         let t = s.stamp.nanos();
         while j < points.len() && points[j].0 < t {
             j += 1;
         }
-        // points[j] is the first at or after t.
+        // points[j] is the first at or after t. A fix is interpolated only between two usable
+        // fixes at most the tolerance apart, and held past the ends only within it: a step in
+        // a gap has no fix (quality 0), and its position is the nearer fix's, a placeholder.
         let (px, py, q, var, yaw) = match (j.checked_sub(1).map(|k| &points[k]), points.get(j)) {
             (_, Some(b)) if b.0 == t => (b.1, b.2, b.3, b.4, b.5),
-            (Some(a), Some(b)) => {
+            (Some(a), Some(b)) if near(b.0 - a.0) => {
                 let w = (t - a.0) as f64 / (b.0 - a.0) as f64;
                 let lerp = |u: f64, v: f64| u + (v - u) * w;
                 let var = a.4.zip(b.4).map(|(u, v)| lerp(u, v));
@@ -1181,8 +1232,12 @@ fn reference_track(
                 // The worse of the two fixes.
                 (lerp(a.1, b.1), lerp(a.2, b.2), a.3.zip(b.3).map(|(u, v)| u.min(v)), var, yaw)
             }
-            (Some(a), None) => (a.1, a.2, a.3, a.4, a.5),
-            (None, Some(b)) => (b.1, b.2, b.3, b.4, b.5),
+            (Some(a), Some(b)) => {
+                let nearer = if t - a.0 <= b.0 - t { a } else { b };
+                (nearer.1, nearer.2, Some(0), nearer.4, nearer.5)
+            }
+            (Some(a), None) => (a.1, a.2, if near(t - a.0) { a.3 } else { Some(0) }, a.4, a.5),
+            (None, Some(b)) => (b.1, b.2, if near(b.0 - t) { b.3 } else { Some(0) }, b.4, b.5),
             (None, None) => unreachable!("points is not empty"),
         };
         x.push(px);
@@ -1208,4 +1263,82 @@ fn reference_track(
         heading: if has_yaw { Some(heading) } else { odom_headings },
         t: Some(times.to_vec()),
     })
+}
+
+#[cfg(test)]
+mod reference_gap_tests {
+    use super::*;
+
+    fn stamp(ms: i64) -> Stamp {
+        Stamp { sec: (ms / 1000) as i32, nanosec: ((ms % 1000) * 1_000_000) as u32 }
+    }
+
+    fn odom(ms: i64) -> OdomSample {
+        OdomSample {
+            stamp: stamp(ms),
+            x: 0.0,
+            y: 0.0,
+            yaw: Some(0.0),
+            vx: 1.0,
+            vy: 0.0,
+            wz: 0.0,
+            var_vx: 0.0,
+            var_vy: 0.0,
+            var_wz: 0.0,
+            var_yaw: 0.0,
+            var_xy: None,
+        }
+    }
+
+    /// A fix as `decode` makes it: quality 0 for an unusable one.
+    fn fix(ms: i64, lon: f64, quality: u8) -> FixSample {
+        FixSample { stamp: stamp(ms), lat: 49.0, lon, quality, var_h: (quality != 0).then_some(0.01) }
+    }
+
+    #[test]
+    fn unusable_and_missing_fixes_are_gaps_never_bridged() {
+        // Odometry every 50 ms for 2 s; fixes every 100 ms, one unusable at 500 ms (a NaN
+        // position), none from 1000 to 1600 ms.
+        let odometry: Vec<OdomSample> = (0..=40).map(|i| odom(50 * i)).collect();
+        let times: Vec<f64> = (0..=40).map(|i| 0.05 * i as f64).collect();
+        let mut fixes = Vec::new();
+        for k in 0..=20 {
+            let ms = 100 * k;
+            if (1100..1600).contains(&ms) {
+                continue;
+            }
+            let mut f = fix(ms, 8.4 + 1e-5 * k as f64, 1);
+            if ms == 500 {
+                f = FixSample { lon: f64::NAN, quality: 0, var_h: None, ..f };
+            }
+            fixes.push(f);
+        }
+        let track = reference_track(Samples::Fix(fixes), &odometry, &times, None).unwrap();
+        let q = track.fix_quality.as_ref().unwrap();
+        let no_fix: Vec<usize> = (0..q.len()).filter(|&i| q[i] == 0).collect();
+        // 400..600 ms have only fixes 200 ms apart around them (> 1.5 × 100 ms): 450, 500, 550
+        // (500 itself was the NaN fix); 1000..1600 ms: 1050..1550.
+        assert_eq!(no_fix, [9, 10, 11].into_iter().chain(21..=31).collect::<Vec<_>>());
+        // Interpolated between fixes 100 ms apart: 250 ms lies halfway between fixes 2 and 3.
+        assert!(((track.x[5] - track.x[4]) - (track.x[6] - track.x[5])).abs() < 1e-6);
+        assert!(track.x.iter().chain(&track.y).all(|v| v.is_finite()));
+        assert_eq!(track.sd.as_ref().map(Vec::len), Some(41));
+    }
+
+    #[test]
+    fn a_reference_without_one_usable_fix_is_all_outage() {
+        let odometry: Vec<OdomSample> = (0..=4).map(|i| odom(100 * i)).collect();
+        let times: Vec<f64> = (0..=4).map(|i| 0.1 * i as f64).collect();
+        let fixes = (0..=4).map(|i| fix(100 * i, f64::NAN, 0)).collect();
+        let track = reference_track(Samples::Fix(fixes), &odometry, &times, None).unwrap();
+        assert_eq!(track.fix_quality, Some(vec![0; 5]));
+        assert_eq!(track.no_fix_runs(), vec![(0, 4)]);
+    }
+
+    #[test]
+    fn a_finite_position_out_of_range_is_still_an_error() {
+        let odometry = vec![odom(0), odom(100)];
+        let fixes = vec![fix(0, 8.4, 1), FixSample { lat: 95.0, ..fix(100, 8.4, 1) }];
+        assert!(reference_track(Samples::Fix(fixes), &odometry, &[0.0, 0.1], None).is_err());
+    }
 }

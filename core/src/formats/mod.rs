@@ -70,6 +70,40 @@ pub struct ReferenceTrack {
     pub t: Option<Vec<f64>>,
 }
 
+impl ReferenceTrack {
+    /// Whether point `i` is a usable fix: a source marks a point without one (an outage, a
+    /// fix its receiver flags unusable, no message near the step) with fix quality 0, and its
+    /// position is then only a placeholder, never a measurement.
+    #[inline]
+    pub fn has_fix(&self, i: usize) -> bool {
+        self.fix_quality.as_ref().is_none_or(|q| q[i] != 0)
+    }
+
+    /// Points without a usable fix.
+    pub fn no_fix_count(&self) -> usize {
+        self.fix_quality.as_ref().map_or(0, |q| q.iter().filter(|&&q| q == 0).count())
+    }
+
+    /// The runs of points without a fix, as `(first, last)` indices (inclusive), in order.
+    pub fn no_fix_runs(&self) -> Vec<(usize, usize)> {
+        let Some(q) = self.fix_quality.as_ref() else { return Vec::new() };
+        let mut runs = Vec::new();
+        let mut i = 0;
+        while i < q.len() {
+            if q[i] != 0 {
+                i += 1;
+                continue;
+            }
+            let first = i;
+            while i < q.len() && q[i] == 0 {
+                i += 1;
+            }
+            runs.push((first, i - 1));
+        }
+        runs
+    }
+}
+
 impl Trajectory {
     pub fn len(&self) -> usize {
         self.v.len()

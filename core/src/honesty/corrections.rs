@@ -66,6 +66,15 @@ pub fn estimate(drive: &Drive) -> Corrections {
         if drive.t[end] - drive.t[start] < SEGMENT_S {
             continue;
         }
+        // A segment that ends in an outage waits for the next fix; one from an outage starts
+        // again there: no chord to or from a placeholder position.
+        if !reference.has_fix(end) {
+            continue;
+        }
+        if !reference.has_fix(start) {
+            start = end;
+            continue;
+        }
         let chord = (reference.x[end] - reference.x[start]).hypot(reference.y[end] - reference.y[start]);
         if chord >= MIN_CHORD_M {
             actual += chord;

@@ -180,6 +180,9 @@ pub struct EvaluationReport {
     pub windows: usize,
     pub models: BTreeMap<ModelKind, Vec<LengthReport>>,
     pub skipped: Vec<Skipped>,
+    /// Per drive, its reference's points without a fix and where they are: windows whose end
+    /// has no fix are not scored (`skipped`, `no_fix`).
+    pub references: Vec<super::outages::FixGaps>,
 }
 
 /// Per window: (length index, NEES, |error|, 95 % semi-major axis).
@@ -250,7 +253,9 @@ pub fn evaluate(drives: &[Drive], set: &WindowSet, models: &[ModelKind], noise: 
     match evaluate_with(drives, set, models, noise, &CancelToken::never()) {
         Ok(report) => report,
         // A token nobody cancels: unreachable, but an empty report rather than a panic.
-        Err(Cancelled) => EvaluationReport { windows: 0, models: BTreeMap::new(), skipped: Vec::new() },
+        Err(Cancelled) => {
+            EvaluationReport { windows: 0, models: BTreeMap::new(), skipped: Vec::new(), references: Vec::new() }
+        }
     }
 }
 
@@ -293,6 +298,10 @@ pub fn evaluate_with(
             .iter()
             .zip(&set.skipped)
             .map(|(&length_s, reasons)| Skipped { length_s, reasons: reasons.clone() })
+            .collect(),
+        references: drives
+            .iter()
+            .filter_map(|d| d.trajectory.reference.as_ref().map(|r| super::outages::FixGaps::of(r, &d.t)))
             .collect(),
     })
 }

@@ -7,6 +7,8 @@
 //!   bounds, NEES with χ² bounds, per model and window length.
 //! * [`calibrate`] — maximum-likelihood noise from the windows, with cluster-robust intervals.
 //! * [`live`] — the running coverage of a streaming vehicle's fixes, and its binomial test.
+//! * [`outages`] — a recording's GPS outages (real, or masked by the request): each
+//!   dead-reckoned from the fix before it and scored against the fix after it.
 //!
 //! Pure: no HTTP, no async, no CLI types. The steps of a drive are what its sensors gave, so the
 //! models run with measured input (docs/math.md, measured input).
@@ -16,6 +18,7 @@ pub mod calibrate;
 pub mod corrections;
 pub mod evaluate;
 pub mod live;
+pub mod outages;
 pub mod stats;
 pub mod synthetic;
 pub mod windows;
@@ -25,6 +28,7 @@ pub use calibrate::{
 };
 pub use evaluate::{evaluate, evaluate_with, evaluation_work_units, EvaluationReport, LengthReport};
 pub use live::{CoverageSummary, FixCoverage, FixScore};
+pub use outages::{outage_work_units, outages, outages_with, OutageOptions, OutageReport};
 pub use windows::{
     cut_windows, cut_windows_with, model_pass_work_units, pass_work_units, Drive, SkipReason, Window, WindowOptions,
     WindowSet,

@@ -1,4 +1,4 @@
-//! Small statistics for the honesty report: binomial (Wilson) intervals, χ² quantiles with an
+//! Small statistics for the honesty report: binomial (Wilson, and exact Clopper–Pearson) intervals, χ² quantiles with an
 //! even number of degrees of freedom, medians.
 
 /// Median of the values (the mean of the two middle ones for an even count); NaN when empty.
@@ -31,6 +31,56 @@ pub fn wilson_interval(k: usize, n: usize) -> [f64; 2] {
     let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
     let half = Z95 / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
     [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// The exact (Clopper–Pearson 1934) two-sided interval at `level` for `k` successes out of `n`:
+/// the `p` at which `P(X ≥ k) = α/2` and `P(X ≤ k) = α/2`, `α = 1 − level`, found by
+/// bisection on the binomial distribution (no normal or beta approximation: outages are few).
+/// `[0, 1]` for `n = 0`.
+pub fn clopper_pearson(k: usize, n: usize, level: f64) -> [f64; 2] {
+    if n == 0 || k > n {
+        return [0.0, 1.0];
+    }
+    let alpha = 1.0 - level;
+    // P(X ≤ k) for X ~ Bin(n, p), summed in log space (terms underflow for large n).
+    let cdf = |k: usize, p: f64| -> f64 {
+        if p <= 0.0 {
+            return 1.0;
+        }
+        if p >= 1.0 {
+            return if k >= n { 1.0 } else { 0.0 };
+        }
+        let (lp, lq) = (p.ln(), (-p).ln_1p());
+        let mut log_choose = 0.0; // ln C(n, 0)
+        let mut sum = 0.0;
+        for j in 0..=k {
+            if j > 0 {
+                log_choose += ((n - j + 1) as f64).ln() - (j as f64).ln();
+            }
+            sum += (log_choose + j as f64 * lp + (n - j) as f64 * lq).exp();
+        }
+        sum.min(1.0)
+    };
+    // A root of a function that decreases in p (each CDF does).
+    let solve = |f: &dyn Fn(f64) -> f64| {
+        let (mut lo, mut hi) = (0.0_f64, 1.0_f64);
+        for _ in 0..200 {
+            let mid = 0.5 * (lo + hi);
+            if f(mid) > 0.0 {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+            if hi - lo < 1e-15 {
+                break;
+            }
+        }
+        0.5 * (lo + hi)
+    };
+    // Lower: P(X ≥ k) = 1 − P(X ≤ k − 1) rises with p; upper: P(X ≤ k) falls with p.
+    let lower = if k == 0 { 0.0 } else { solve(&|p| alpha / 2.0 - (1.0 - cdf(k - 1, p))) };
+    let upper = if k == n { 1.0 } else { solve(&|p| cdf(k, p) - alpha / 2.0) };
+    [lower, upper]
 }
 
 /// The range of observed coverage fractions that an honest model (true probability `p`) gives
@@ -114,6 +164,22 @@ pub fn median_nees_bounds(n: usize) -> [f64; 2] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn clopper_pearson_matches_its_closed_forms_and_tables() {
+        // k = 0 and k = n have closed forms: 1 − (α/2)^(1/n) and (α/2)^(1/n).
+        let edge = 0.025_f64.powf(0.1);
+        let [lo, hi] = clopper_pearson(0, 10, 0.95);
+        assert!(lo == 0.0 && (hi - (1.0 - edge)).abs() < 1e-12, "{hi}");
+        let [lo, hi] = clopper_pearson(10, 10, 0.95);
+        assert!((lo - edge).abs() < 1e-12 && hi == 1.0, "{lo}");
+        // R's binom.test(5, 10): 0.1870860 0.8129140; binom.test(19, 20): 0.7512672 0.9987349.
+        let [lo, hi] = clopper_pearson(5, 10, 0.95);
+        assert!((lo - 0.187_086_0).abs() < 1e-7 && (hi - 0.812_914_0).abs() < 1e-7, "{lo} {hi}");
+        let [lo, hi] = clopper_pearson(19, 20, 0.95);
+        assert!((lo - 0.751_267_2).abs() < 1e-7 && (hi - 0.998_734_9).abs() < 1e-7, "{lo} {hi}");
+        assert_eq!(clopper_pearson(0, 0, 0.95), [0.0, 1.0]);
+    }
 
     #[test]
     fn chi2_quantiles_match_tables() {

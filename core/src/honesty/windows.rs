@@ -146,7 +146,8 @@ impl WindowOptions {
 pub enum SkipReason {
     /// The reference sd at an end is above the threshold.
     ReferenceAccuracy,
-    /// The reference has no fix at an end (KITTI `posmode` 0).
+    /// The reference has no fix at an end (KITTI `posmode` 0, a bag's outage: an unusable or
+    /// missing `NavSatFix`): a window is never scored against a placeholder.
     NoFix,
     /// The path is shorter than the minimum distance.
     StandingStill,
@@ -306,7 +307,7 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
             let mut start = 0;
             while let Some(end) = window_end(t, start, length) {
                 let sd = |i: usize| reference.sd.as_ref().map(|s| s[i]);
-                let skip = if reference.fix_quality.as_ref().is_some_and(|q| q[start] == 0 || q[end] == 0) {
+                let skip = if !(reference.has_fix(start) && reference.has_fix(end)) {
                     Some(SkipReason::NoFix)
                 } else if [sd(start), sd(end)].into_iter().flatten().any(|s| s > options.max_reference_sd_m) {
                     Some(SkipReason::ReferenceAccuracy)
