@@ -19,6 +19,8 @@ The bags (all small):
   kitti-0001.mcap             zstd chunks, with summary and indexes
   kitti-0001-lz4.mcap         lz4 chunks
   kitti-0001-truncated.mcap   no index or summary, uncompressed, cut at 60 % of its bytes
+  kitti-0001-nan-fix.mcap     zstd; /gps/fix from 3 to 9 s after the start: status -1, NaN lat/lon
+  kitti-0001-missing-fix.mcap zstd; no /gps/fix from 3 to 9 s after the start
   unsupported.mcap            only a sensor_msgs/msg/LaserScan and a std_msgs/msg/String topic
 """
 
@@ -153,7 +155,10 @@ def diag(n, values):
     return out
 
 
-def kitti_messages():
+def kitti_messages(outage=None):
+    """The drive's messages; `outage` = (start_s, end_s, mode) makes the GPS fail from start_s to
+    end_s after the first stamp (inclusive): mode "nan" sends status -1 with NaN latitude and
+    longitude (the NMEA and u-blox drivers' convention), "missing" sends no fix at all."""
     base = os.path.join(DATA, "kitti-oxts", DRIVE)
     frames = [[float(x) for x in line.split()] for line in open(base + ".oxts.txt") if line.strip()]
     stamps = [stamp_ns(line) for line in open(base + ".timestamps.txt") if line.strip()]
@@ -198,19 +203,30 @@ def kitti_messages():
             position_covariance=diag(3, [posacc**2, posacc**2, (2 * posacc) ** 2]),
             position_covariance_type=2,
         )
+        if outage is not None and outage[0] <= (ns - stamps[0]) * 1e-9 <= outage[1]:
+            if outage[2] == "missing":
+                continue
+            fix = dict(fix, status=dict(status=-1, service=1), latitude=math.nan, longitude=math.nan)
         yield "/gps/fix", "sensor_msgs/msg/NavSatFix", fix, ns
 
 
-def write(name, compression, indexed=True):
+def write(name, compression, indexed=True, outage=None):
     path = os.path.join(DATA, name)
     w = BagWriter(path, compression, indexed)
-    for topic, datatype, msg, ns in kitti_messages():
+    for topic, datatype, msg, ns in kitti_messages(outage):
         w.write(topic, datatype, msg, ns)
     w.close()
     return path
 
 
+def write_outage_bags():
+    """The same drive with a GPS outage from 3 to 9 s: NaN fixes, or none."""
+    write("kitti-0001-nan-fix.mcap", CompressionType.ZSTD, outage=(3.0, 9.0, "nan"))
+    write("kitti-0001-missing-fix.mcap", CompressionType.ZSTD, outage=(3.0, 9.0, "missing"))
+
+
 def main():
+    write_outage_bags()
     write("kitti-0001.mcap", CompressionType.ZSTD)
     write("kitti-0001-lz4.mcap", CompressionType.LZ4)
     path = write("kitti-0001-truncated.mcap", CompressionType.NONE, indexed=False)

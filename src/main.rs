@@ -19,6 +19,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Validate(args)) => run_validate(args, &mut std::io::stdout().lock()),
         Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut std::io::stdout().lock()),
         Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut std::io::stdout().lock()),
+        Some(Command::Outages(args)) => driftcast::cli::run_outages(args, &mut std::io::stdout().lock()),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
         Some(Command::Replay(args)) => driftcast::cli::replay::run_replay(args),
         Some(Command::Openapi) => {

@@ -622,9 +622,15 @@ pub struct NominalSeries {
 pub struct ReferenceSeries {
     pub x: Vec<f64>,
     pub y: Vec<f64>,
-    /// Fix quality of the reference where the file reports it (KITTI `posmode`).
+    /// Fix quality of the reference where the file reports it (KITTI `posmode`); 0 is no fix,
+    /// and its `x`, `y` are then a placeholder, not a measurement.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub fix_quality: Option<Vec<u8>>,
+    /// Points of the whole trajectory (not only the reported ones) without a usable fix.
+    pub no_fix_points: usize,
+    /// The runs of points without a fix over the whole trajectory, as `[first, last]` point
+    /// numbers (0 the start, i the end of step i): the GPS outages, never interpolated across.
+    pub gaps: Vec<[usize; 2]>,
 }
 
 /// A whole prediction, columnar: entry j of every array belongs to step `step[j]`.
@@ -841,6 +847,8 @@ impl<'a> Predictor<'a> {
                 x: out.step.iter().map(|&s| r.x[s]).collect(),
                 y: out.step.iter().map(|&s| r.y[s]).collect(),
                 fix_quality: r.fix_quality.as_ref().map(|q| out.step.iter().map(|&s| q[s]).collect()),
+                no_fix_points: r.no_fix_count(),
+                gaps: r.no_fix_runs().into_iter().map(|(a, b)| [a, b]).collect(),
             });
         }
         out.models = self.models.iter().map(Propagator::kind).zip(series).collect();

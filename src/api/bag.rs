@@ -462,6 +462,14 @@ impl BagRequest for crate::wire::CalibrationRequest {
     }
 }
 
+impl BagRequest for crate::wire::OutageRequest {
+    const TRAJECTORY_FIELD: &'static str = "trajectories";
+    const GROUPS: &'static [Group] = &[NOISE];
+    fn put_trajectory(&mut self, t: Trajectory) {
+        self.trajectories = vec![decoded(t)];
+    }
+}
+
 impl BagRequest for crate::wire::EvaluationRequest {
     const TRAJECTORY_FIELD: &'static str = "trajectories";
     const GROUPS: &'static [Group] = &[NOISE, WINDOWS];

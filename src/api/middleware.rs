@@ -280,7 +280,7 @@ pub fn amplification(method: &Method, path: &str) -> Option<u64> {
     }
     match path {
         "/v1/predictions" => Some(PREDICTION_AMPLIFICATION),
-        "/v1/calibrations" | "/v1/evaluations" => Some(HONESTY_AMPLIFICATION),
+        "/v1/calibrations" | "/v1/evaluations" | "/v1/outages" => Some(HONESTY_AMPLIFICATION),
         "/v1/jobs" => Some(JOB_AMPLIFICATION),
         "/v1/bags/topics" => Some(BAG_TOPICS_AMPLIFICATION),
         _ => None,

@@ -9,6 +9,7 @@ pub mod extract;
 mod health;
 mod jobs;
 mod metrics;
+mod outages;
 pub use jobs::job_url;
 pub mod middleware;
 mod predictions;
@@ -109,6 +110,7 @@ fn resources() -> OpenApiRouter<AppState> {
         .merge(predictions::router())
         .merge(calibrations::router())
         .merge(evaluations::router())
+        .merge(outages::router())
         .merge(bag::router())
         .merge(jobs::router())
         .merge(stream::router())

@@ -49,6 +49,10 @@ pub enum Command {
     Calibrate(CalibrateArgs),
     /// The honesty report: how often each model's ellipses hold the real error of outage windows.
     Evaluate(EvaluateArgs),
+    /// A recording's GPS outages (real, or synthetic with --mask/--every): each dead-reckoned
+    /// from the fix before it and scored against the fix after it; JSON to stdout, as
+    /// `POST /v1/outages` answers.
+    Outages(OutagesArgs),
     /// Probe a running server's `/healthz` (exit 0 if it answers 200, else 1); for container
     /// `HEALTHCHECK`s, where there is no curl.
     Healthcheck(HealthcheckArgs),
@@ -501,21 +505,34 @@ pub struct HonestyArgs {
     pub bag: crate::cli::replay::BagArgs,
 }
 
+/// The drives of `files` (bags by their magic, else `format`), as `calibrate`, `evaluate` and
+/// `outages` read them.
+fn read_drives(
+    files: &[PathBuf],
+    format: Format,
+    timestamps: Option<&Path>,
+    rate_hz: Option<f64>,
+    max_steps: usize,
+    bag: &crate::cli::replay::BagArgs,
+) -> Result<Vec<crate::honesty::Drive>, String> {
+    files
+        .iter()
+        .map(|path| {
+            let trajectory = if crate::cli::replay::is_mcap_file(path) {
+                bag.read(path, max_steps)?
+            } else {
+                formats::read_path(path, format, timestamps, max_steps)?
+            };
+            let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
+            crate::honesty::Drive::from_trajectory(name, trajectory, rate_hz, "")
+                .map_err(|e| format!("{}: {}", path.display(), e.message))
+        })
+        .collect()
+}
+
 impl HonestyArgs {
     fn drives(&self) -> Result<Vec<crate::honesty::Drive>, String> {
-        self.files
-            .iter()
-            .map(|path| {
-                let trajectory = if crate::cli::replay::is_mcap_file(path) {
-                    self.bag.read(path, self.max_steps)?
-                } else {
-                    formats::read_path(path, self.format, None, self.max_steps)?
-                };
-                let name = path.file_name().map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into());
-                crate::honesty::Drive::from_trajectory(name, trajectory, self.rate_hz, "")
-                    .map_err(|e| format!("{}: {}", path.display(), e.message))
-            })
-            .collect()
+        read_drives(&self.files, self.format, None, self.rate_hz, self.max_steps, &self.bag)
     }
 
     fn windows(&self, lengths_s: Vec<f64>, reference_sd_m: f64) -> WindowOptions {
@@ -621,4 +638,114 @@ pub fn run_evaluate(args: EvaluateArgs, out: &mut impl Write) -> Result<(), Stri
         serde_json::to_writer_pretty(&mut *out, &report).map_err(|e| e.to_string())?;
         writeln!(out).map_err(|e| e.to_string())
     }
+}
+
+#[derive(Debug, Args)]
+#[command(after_help = "Examples:\n  \
+    driftcast outages tests/data/kitti-oxts/2011_09_26_drive_0093_sync.oxts.txt \
+      --timestamps tests/data/kitti-oxts/2011_09_26_drive_0093_sync.timestamps.txt\n  \
+    driftcast outages tests/data/kitti-oxts/2011_09_26_drive_0001_sync --mask 2:3,6:4 --min-s 2\n  \
+    driftcast outages drive.mcap --every 60 --duration 10 --models exact")]
+pub struct OutagesArgs {
+    /// Recordings with a reference track: drive folders or files in --format, or ROS 2 bags.
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// The files' format (bags are recognised by their magic).
+    #[arg(long, default_value = "kitti_oxts", value_parser = format_parser())]
+    pub format: Format,
+    /// kitti_oxts: the drive's timestamps.txt, when FILE is the concatenated frame lines (one
+    /// FILE); kitti_poses: its times.txt.
+    #[arg(long)]
+    pub timestamps: Option<PathBuf>,
+    /// Step rate (Hz) for files without timestamps (poses).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    #[arg(long, default_value_t = 5_000_000)]
+    pub max_steps: usize,
+    #[command(flatten)]
+    pub bag: crate::cli::replay::BagArgs,
+    /// A JSON file holding a noise object, or a `driftcast calibrate` output (its `noise`);
+    /// overrides the --sigma-* options.
+    #[arg(long)]
+    pub noise: Option<PathBuf>,
+    #[command(flatten)]
+    pub sigmas: NoiseArgs,
+    /// Comma-separated: exact, paper, linearized.
+    #[arg(long, value_delimiter = ',', default_value = "exact,paper,linearized")]
+    pub models: Vec<ModelKind>,
+    /// The shortest real outage reported (s).
+    #[arg(long, default_value_t = crate::honesty::outages::DEFAULT_MIN_S, allow_negative_numbers = true)]
+    pub min_s: f64,
+    /// The ellipse level each re-acquisition error is checked against.
+    #[arg(long, default_value_t = 0.95)]
+    pub confidence: f64,
+    /// sd of each reference coordinate (m) for files that give none.
+    #[arg(long)]
+    pub reference_sd: Option<f64>,
+    /// Synthetic outages, comma-separated START:DURATION in seconds from the start.
+    #[arg(long, value_delimiter = ',', value_parser = mask_span, conflicts_with = "every")]
+    pub mask: Vec<crate::wire::MaskSpanInput>,
+    /// A synthetic outage of --duration every this many seconds.
+    #[arg(long, requires = "duration")]
+    pub every: Option<f64>,
+    /// The length of each --every outage (s).
+    #[arg(long, requires = "every")]
+    pub duration: Option<f64>,
+}
+
+fn mask_span(text: &str) -> Result<crate::wire::MaskSpanInput, String> {
+    let (start, duration) = text.split_once(':').ok_or("a span is START:DURATION (seconds)")?;
+    let number = |s: &str| s.trim().parse::<f64>().map_err(|e| format!("{s:?}: {e}"));
+    Ok(crate::wire::MaskSpanInput { start_s: number(start)?, duration_s: number(duration)? })
+}
+
+/// `driftcast outages`: the outage report as JSON to stdout, the request `POST /v1/outages`
+/// would get made from the options.
+pub fn run_outages(args: OutagesArgs, out: &mut impl Write) -> Result<(), String> {
+    let (noise, fitted_reference_sd) = match &args.noise {
+        Some(path) => read_noise_file(path)?,
+        None => (args.sigmas.spec(Distribution::Gaussian), None),
+    };
+    noise.validate().map_err(|e| format!("option {}: {}", e.pointer.trim_start_matches('/'), e.message))?;
+    predict::validate_models(&args.models).map_err(|e| format!("option models: {}", e.message))?;
+    let request = crate::wire::OutageRequest {
+        trajectories: Vec::new(),
+        noise,
+        models: args.models.clone(),
+        min_s: args.min_s,
+        confidence: args.confidence,
+        reference_sd_m: args.reference_sd.or(fitted_reference_sd).unwrap_or(0.0),
+        mask: (!args.mask.is_empty()).then(|| args.mask.clone()),
+        every_s: args.every,
+        duration_s: args.duration,
+        rate_hz: args.rate_hz,
+    };
+    let options = request.options().map_err(|e| outage_option_error(&e))?;
+    if args.timestamps.is_some() && args.files.len() > 1 {
+        return Err("option --timestamps: goes with one FILE".into());
+    }
+    let drives =
+        read_drives(&args.files, args.format, args.timestamps.as_deref(), args.rate_hz, args.max_steps, &args.bag)?;
+    let report =
+        crate::honesty::outages(&drives, &options, &args.models, &noise).map_err(|e| outage_option_error(&e))?;
+    serde_json::to_writer_pretty(&mut *out, &report).map_err(|e| e.to_string())?;
+    writeln!(out).map_err(|e| e.to_string())
+}
+
+/// An outage option's error under its command-line name (`/mask/1/start_s` is --mask's second
+/// span, `/every_s` is --every).
+fn outage_option_error(e: &crate::honesty::HonestyError) -> String {
+    let mut parts = e.field.trim_start_matches('/').split('/');
+    let option = match parts.next().unwrap_or("") {
+        "mask" => match parts.next() {
+            Some(i) => format!("--mask (span {})", i.parse::<usize>().map_or(0, |i| i + 1)),
+            None => "--mask".into(),
+        },
+        "every_s" => "--every".into(),
+        "duration_s" => "--duration".into(),
+        "min_s" => "--min-s".into(),
+        "reference_sd_m" => "--reference-sd".into(),
+        other => format!("--{}", other.replace('_', "-")),
+    };
+    format!("option {option}: {}", e.message)
 }

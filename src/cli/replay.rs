@@ -142,8 +142,9 @@ pub enum Item {
     },
 }
 
-/// The steps of `t` with a fix from its reference after every `fix_every` steps. The fix's
-/// heading is the odometry's own (initial heading plus the increments): a GPS gives no heading.
+/// The steps of `t` with a fix from its reference after every `fix_every` steps, where the
+/// reference has one (no fix is sent from an outage's placeholder). The fix's heading is the
+/// odometry's own (initial heading plus the increments): a GPS gives no heading.
 pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item> {
     let mut out = Vec::with_capacity(t.len() + t.len() / fix_every.max(1));
     let mut heading = initial_heading;
@@ -157,7 +158,8 @@ pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item
             sigmas: [sd(&t.sigmas.sigma_v, i), sd(&t.sigmas.sigma_theta, i), sd(&t.sigmas.sigma_beta, i)],
             dt: t.t.as_ref().map(|t| t[i + 1] - t[i]),
         });
-        if let (Some(r), true) = (&t.reference, fix_every > 0 && (i + 1) % fix_every == 0 && i + 1 < t.len()) {
+        let due = fix_every > 0 && (i + 1) % fix_every == 0 && i + 1 < t.len();
+        if let Some(r) = t.reference.as_ref().filter(|r| due && r.has_fix(i + 1)) {
             let var = r.sd.as_ref().map_or(0.0, |s| s[i + 1] * s[i + 1]);
             out.push(Item::Fix { x: r.x[i + 1], y: r.y[i + 1], heading, var });
         }

@@ -1,11 +1,12 @@
-//! The honesty routes' requests, `POST /v1/calibrations` and `POST /v1/evaluations`, and the
-//! resolved settings their answers echo.
+//! The honesty routes' requests, `POST /v1/calibrations`, `POST /v1/evaluations` and
+//! `POST /v1/outages`, and the resolved settings their answers echo.
 
 use serde::{Deserialize, Serialize};
 
 use crate::formats::json::TrajectoryInput;
 use crate::formats::ReadReport;
-use crate::honesty::{CalibrationOptions, WindowOptions};
+use crate::honesty::outages::{MaskSpan, OutageOptions, SyntheticOutages, DEFAULT_MIN_S};
+use crate::honesty::{CalibrationOptions, HonestyError, WindowOptions};
 use crate::model::ModelKind;
 use crate::predict::NoiseSpec;
 
@@ -168,4 +169,121 @@ impl HonestySettings {
             sources,
         }
     }
+}
+
+/// The body of `POST /v1/outages`.
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OutageRequest {
+    /// Recordings with a reference track, in any trajectory form (a bag: its `NavSatFix`).
+    #[schema(min_items = 1)]
+    pub trajectories: Vec<TrajectoryInput>,
+    /// The noise the models predict with (e.g. a calibration's `noise`).
+    #[serde(default)]
+    pub noise: NoiseSpec,
+    /// Models to predict with, each at most once.
+    #[serde(default = "super::all_models")]
+    #[schema(min_items = 1, max_items = 3)]
+    pub models: Vec<ModelKind>,
+    /// The shortest real outage reported (s): a run of steps without a usable fix at least this
+    /// long, from the last fix before it to the first after it. Synthetic outages are always
+    /// reported.
+    #[serde(default = "default_min_s")]
+    #[schema(minimum = 0.0, example = 5.0)]
+    pub min_s: f64,
+    /// The ellipse level each re-acquisition error is checked against.
+    #[serde(default = "default_confidence")]
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
+    pub confidence: f64,
+    /// sd of each reference coordinate (m) for trajectories whose format gives none (poses).
+    #[serde(default)]
+    #[schema(minimum = 0.0)]
+    pub reference_sd_m: f64,
+    /// Synthetic outages: no fix strictly inside each span (s from the recording's start). Not
+    /// with `every_s`.
+    #[serde(default)]
+    pub mask: Option<Vec<MaskSpanInput>>,
+    /// Synthetic outages of `duration_s` every `every_s` seconds from the start (both or neither;
+    /// not with `mask`).
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub every_s: Option<f64>,
+    /// The length of each `every_s` outage (s).
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub duration_s: Option<f64>,
+    /// Step rate for trajectories without timestamps.
+    #[serde(default)]
+    #[schema(exclusive_minimum = 0.0)]
+    pub rate_hz: Option<f64>,
+}
+
+/// One synthetic outage of `POST /v1/outages`.
+#[derive(Debug, Clone, Copy, Deserialize, Serialize, utoipa::ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MaskSpanInput {
+    /// Start (s from the recording's first point).
+    pub start_s: f64,
+    /// Length (s).
+    pub duration_s: f64,
+}
+
+fn default_min_s() -> f64 {
+    DEFAULT_MIN_S
+}
+
+fn default_confidence() -> f64 {
+    OutageOptions::default().confidence
+}
+
+impl OutageRequest {
+    /// The outage options the request names; the numbers themselves are checked by
+    /// [`OutageOptions::validate`] against the drives.
+    pub fn options(&self) -> Result<OutageOptions, HonestyError> {
+        let synthetic = match (&self.mask, self.every_s, self.duration_s) {
+            (Some(_), Some(_), _) => return Err(HonestyError::new("/every_s", "give mask or every_s, not both")),
+            (Some(_), None, Some(_)) => {
+                return Err(HonestyError::new("/duration_s", "goes with every_s; each mask span has its own"))
+            }
+            (Some(spans), None, None) => SyntheticOutages::Mask(
+                spans.iter().map(|s| MaskSpan { start_s: s.start_s, duration_s: s.duration_s }).collect(),
+            ),
+            (None, Some(every_s), Some(duration_s)) => SyntheticOutages::Every { every_s, duration_s },
+            (None, Some(_), None) => return Err(HonestyError::new("/duration_s", "every_s needs duration_s")),
+            (None, None, Some(_)) => return Err(HonestyError::new("/every_s", "duration_s needs every_s")),
+            (None, None, None) => SyntheticOutages::None,
+        };
+        Ok(OutageOptions {
+            min_s: self.min_s,
+            confidence: self.confidence,
+            reference_sd_m: self.reference_sd_m,
+            synthetic,
+        })
+    }
+}
+
+/// The resolved settings of an outage report.
+#[derive(Debug, Serialize)]
+pub struct OutageSettings {
+    pub noise: NoiseSpec,
+    pub models: Vec<ModelKind>,
+    pub min_s: f64,
+    pub confidence: f64,
+    pub reference_sd_m: f64,
+    /// The synthetic outages asked for (null: none).
+    pub mask: Option<Vec<MaskSpanInput>>,
+    pub every_s: Option<f64>,
+    pub duration_s: Option<f64>,
+    /// Step rate for trajectories without timestamps; null when none was given.
+    pub rate_hz: Option<f64>,
+    /// What reading each trajectory did, in order.
+    pub sources: Vec<ReadReport>,
+}
+
+/// An outage report with the settings it was computed with.
+#[derive(Debug, Serialize)]
+pub struct WithOutageSettings {
+    #[serde(flatten)]
+    pub report: crate::honesty::OutageReport,
+    pub settings: OutageSettings,
 }

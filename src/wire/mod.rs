@@ -13,6 +13,7 @@
 //! | `POST /v1/jobs` | [`JobRequest`] | `jobs::JobSpec` | `JobRequest::into_spec` (`jobs/request.rs`) |
 //! | the stream's `start` | [`stream::StartMessage`] | `stream::SessionConfig` | `TryFrom<&StartMessage>` (`stream/session.rs`) |
 //! | `POST /v1/calibrations`, `/v1/evaluations` | [`CalibrationRequest`], [`EvaluationRequest`] | `honesty` options | `api/calibrations.rs`, `api/evaluations.rs` |
+//! | `POST /v1/outages`, `driftcast outages` | [`OutageRequest`] | `honesty::OutageOptions` | [`OutageRequest::options`] |
 //!
 //! The option fields a prediction, a job, a stream and the command line share (noise, models,
 //! input, initial heading, reporting, confidence, localization, how a file is read) become
@@ -32,7 +33,7 @@ pub mod problem;
 pub mod stream;
 
 pub use fleet::{FleetEvent, VehicleList, VehicleView};
-pub use honesty::{CalibrationRequest, EvaluationRequest, WindowFields};
+pub use honesty::{CalibrationRequest, EvaluationRequest, MaskSpanInput, OutageRequest, WindowFields};
 pub use job::{JobEvent, JobEventKind, JobList, JobProgress, JobRequest, JobStatus, JobView, PartialMoments};
 pub use prediction::{BagParams, BagTopic, BagTopics, BagUpload, PredictionRequest};
 pub use problem::{Problem, ProblemField};

@@ -389,3 +389,35 @@ fn docs_validation_excerpt_regenerates_from_the_shipped_drive() {
         "docs/validation.md is stale: rerun the command at its top"
     );
 }
+
+#[test]
+fn outages_reports_a_real_outage_and_synthetic_ones_and_names_a_bad_option() {
+    // Drive 0093 loses its GPS solution (posmode 0) twice; the second is reacquired.
+    let base = test_data("kitti-oxts/2011_09_26_drive_0093_sync");
+    let (data, timestamps) = (format!("{}.oxts.txt", base.display()), format!("{}.timestamps.txt", base.display()));
+    let out = driftcast(&["outages", &data, "--timestamps", &timestamps, "--models", "exact"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let outages = report["outages"].as_array().unwrap();
+    assert!(outages.iter().all(|o| o["synthetic"] == false && o["duration_s"].as_f64().unwrap() >= 5.0), "{report}");
+    assert!(outages.iter().any(|o| o["models"]["exact"]["nees"].is_number()), "{report}");
+    assert!(report["references"][0]["no_fix_points"].as_u64().unwrap() > 0);
+
+    let drive = test_data("kitti-oxts/2011_09_26_drive_0001_sync");
+    let out = driftcast(&["outages", drive.to_str().unwrap(), "--mask", "2:3,6:4"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["summary"]["synthetic"], 2, "{}", report["summary"]);
+    assert_eq!(report["summary"]["models"]["paper"]["count"], 2);
+
+    let out = driftcast(&["outages", drive.to_str().unwrap(), "--mask", "2:3,8:40"]);
+    assert!(!out.status.success());
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("option --mask (span 2)") && stderr.contains("outside the recording"), "{stderr}");
+    let out = driftcast(&["outages", drive.to_str().unwrap(), "--min-s", "-1"]);
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("option --min-s"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

@@ -14,6 +14,7 @@ mod hostile;
 mod hostile_bags;
 mod jobs;
 mod openapi;
+mod outages;
 mod pg;
 mod predictions;
 mod problems;

@@ -339,7 +339,16 @@ mod tests {
     /// A frame line with the given values and plausible others (posmode 4).
     fn frame_line(lat: f64, lon: f64, yaw: f64, vf: f64, vl: f64) -> String {
         let mut values = vec!["0".to_string(); 30];
-        for (name, value) in [("lat", lat), ("lon", lon), ("yaw", yaw), ("vf", vf), ("vl", vl), ("navstat", 4.0), ("numsats", 8.0), ("posmode", 4.0)] {
+        for (name, value) in [
+            ("lat", lat),
+            ("lon", lon),
+            ("yaw", yaw),
+            ("vf", vf),
+            ("vl", vl),
+            ("navstat", 4.0),
+            ("numsats", 8.0),
+            ("posmode", 4.0),
+        ] {
             values[FIELDS.iter().position(|f| *f == name).unwrap()] = format!("{value:e}");
         }
         values.join(" ")

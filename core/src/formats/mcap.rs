@@ -1166,8 +1166,7 @@ fn reference_track(
             tolerance_ns = fix_tolerance_ns(&mut fixes.iter().map(|f| f.stamp.nanos()).collect::<Vec<_>>());
             // Fixes flagged unusable are outages, not positions: only usable ones are kept
             // (a NaN position among them is no fix, a finite one out of range an error).
-            if let Some(i) =
-                fixes.iter().position(|f| f.quality != 0 && !(f.lat.abs() < 90.0 && f.lon.abs() <= 180.0))
+            if let Some(i) = fixes.iter().position(|f| f.quality != 0 && !(f.lat.abs() < 90.0 && f.lon.abs() <= 180.0))
             {
                 return Err((i, "latitude/longitude out of range".into()));
             }

@@ -509,19 +509,15 @@ pub fn outages_with(
             })
             .collect(),
     };
-    let references = drives
-        .iter()
-        .filter_map(|d| d.trajectory.reference.as_ref().map(|r| FixGaps::of(r, &d.t)))
-        .collect();
+    let references =
+        drives.iter().filter_map(|d| d.trajectory.reference.as_ref().map(|r| FixGaps::of(r, &d.t))).collect();
     Ok(OutageReport { references, outages: report_outages, summary })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::{
-        noise::NoiseModel, InputKind, ModelConfig, MomentModel, Origin, Propagator, Systematic,
-    };
+    use crate::model::{noise::NoiseModel, InputKind, ModelConfig, MomentModel, Origin, Propagator, Systematic};
     use crate::predict::resolved_step;
 
     fn kitti_drive() -> Drive {
@@ -662,7 +658,10 @@ mod tests {
         assert_eq!(field(OutageOptions { min_s: -1.0, ..Default::default() }), "/min_s");
         assert_eq!(field(OutageOptions { confidence: 1.0, ..Default::default() }), "/confidence");
         let mask = |start_s, duration_s| OutageOptions {
-            synthetic: SyntheticOutages::Mask(vec![MaskSpan { start_s: 1.0, duration_s: 1.0 }, MaskSpan { start_s, duration_s }]),
+            synthetic: SyntheticOutages::Mask(vec![
+                MaskSpan { start_s: 1.0, duration_s: 1.0 },
+                MaskSpan { start_s, duration_s },
+            ]),
             ..Default::default()
         };
         assert_eq!(field(mask(-1.0, 1.0)), "/mask/1/start_s");
