@@ -182,7 +182,7 @@ pub struct EvaluationReport {
     pub skipped: Vec<Skipped>,
     /// Per drive, its reference's points without a fix and where they are: windows whose end
     /// has no fix are not scored (`skipped`, `no_fix`).
-    pub references: Vec<super::outages::FixGaps>,
+    pub references: Vec<super::windows::FixGaps>,
 }
 
 /// Per window: (length index, NEES, |error|, 95 % semi-major axis).
@@ -301,7 +301,7 @@ pub fn evaluate_with(
             .collect(),
         references: drives
             .iter()
-            .filter_map(|d| d.trajectory.reference.as_ref().map(|r| super::outages::FixGaps::of(r, &d.t)))
+            .filter_map(|d| d.trajectory.reference.as_ref().map(|r| super::windows::FixGaps::of(r, &d.t)))
             .collect(),
     })
 }

@@ -26,10 +26,10 @@ use serde::Serialize;
 
 use super::evaluate::{nees_with_covariance, window_moments_with};
 use super::stats::clopper_pearson;
+pub use super::windows::FixGaps;
 use super::windows::{dead_reckon_window, Drive, Window, WindowSet};
 use super::{HonestyError, RunError};
 use crate::cancel::CancelToken;
-use crate::formats::ReferenceTrack;
 use crate::model::{chi2_2dof_quantile, ModelKind, Moments};
 use crate::predict::NoiseSpec;
 
@@ -256,30 +256,6 @@ pub struct ModelCoverage {
     pub consistent: Option<bool>,
     /// Mean NEES (2 for an honest model; null without outages).
     pub mean_nees: Option<f64>,
-}
-
-/// The reference's own fixes on one trajectory.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
-pub struct FixGaps {
-    /// Reference points (steps + 1).
-    pub points: usize,
-    /// Points without a usable fix in the recording (the mask not counted).
-    pub no_fix_points: usize,
-    /// The runs of points without a fix, as `[start_s, end_s]`: the first and last such point.
-    pub gaps_s: Vec<[f64; 2]>,
-}
-
-impl FixGaps {
-    /// The gaps of `reference` at times `t`.
-    pub fn of(reference: &ReferenceTrack, t: &[f64]) -> Self {
-        let t0 = t.first().copied().unwrap_or(0.0);
-        Self {
-            points: reference.x.len(),
-            no_fix_points: reference.no_fix_count(),
-            gaps_s: reference.no_fix_runs().into_iter().map(|(a, b)| [t[a] - t0, t[b] - t0]).collect(),
-        }
-    }
 }
 
 /// The summary over all outages.

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use super::{HonestyError, RunError};
 use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
-use crate::formats::Trajectory;
+use crate::formats::{ReferenceTrack, Trajectory};
 use crate::model::DeadReckoner;
 
 /// One drive with a reference track and the time of every reference point.
@@ -182,6 +182,30 @@ pub struct WindowSet {
     pub windows: Vec<Window>,
     /// Per length index: skipped windows by reason.
     pub skipped: Vec<BTreeMap<SkipReason, usize>>,
+}
+
+/// The reference's own fixes on one trajectory.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FixGaps {
+    /// Reference points (steps + 1).
+    pub points: usize,
+    /// Points without a usable fix in the recording (the mask not counted).
+    pub no_fix_points: usize,
+    /// The runs of points without a fix, as `[start_s, end_s]`: the first and last such point.
+    pub gaps_s: Vec<[f64; 2]>,
+}
+
+impl FixGaps {
+    /// The gaps of `reference` at times `t`.
+    pub fn of(reference: &ReferenceTrack, t: &[f64]) -> Self {
+        let t0 = t.first().copied().unwrap_or(0.0);
+        Self {
+            points: reference.x.len(),
+            no_fix_points: reference.no_fix_count(),
+            gaps_s: reference.no_fix_runs().into_iter().map(|(a, b)| [t[a] - t0, t[b] - t0]).collect(),
+        }
+    }
 }
 
 /// The end index for a window of `length` from `start`: the time nearest `t_s + length`,
