@@ -314,13 +314,14 @@ fn find(drives: &[Drive], options: &OutageOptions) -> (Vec<Found>, usize) {
         let n = t.len();
         let mut i = 0;
         while i < n {
-            if reference.has_fix(i) && !masked(i) {
+            let usable = |i: usize| reference.has_fix(i) && !masked(i);
+            if usable(i) {
                 i += 1;
                 continue;
             }
             let first = i;
             let mut synthetic = false;
-            while i < n && !(reference.has_fix(i) && !masked(i)) {
+            while i < n && !usable(i) {
                 synthetic |= masked(i);
                 i += 1;
             }
