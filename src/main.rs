@@ -100,6 +100,7 @@ fn main() -> std::process::ExitCode {
         Some(Command::Validate(args)) => run_validate(args, &mut out),
         Some(Command::Calibrate(args)) => driftcast::cli::run_calibrate(args, &mut out),
         Some(Command::Evaluate(args)) => driftcast::cli::run_evaluate(args, &mut out),
+        Some(Command::Outages(args)) => driftcast::cli::run_outages(args, &mut out),
         Some(Command::Healthcheck(args)) => run_healthcheck(&args),
         Some(Command::Replay(args)) => driftcast::cli::replay::run_replay(args),
         Some(Command::Openapi) => serde_json::to_string_pretty(&driftcast::api::openapi())

@@ -14,7 +14,7 @@ use serde::Serialize;
 
 use super::{HonestyError, RunError};
 use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
-use crate::formats::Trajectory;
+use crate::formats::{ReferenceTrack, Trajectory};
 use crate::model::DeadReckoner;
 
 /// One drive with a reference track and the time of every reference point.
@@ -146,7 +146,8 @@ impl WindowOptions {
 pub enum SkipReason {
     /// The reference sd at an end is above the threshold.
     ReferenceAccuracy,
-    /// The reference has no fix at an end (KITTI `posmode` 0).
+    /// The reference has no fix at an end (KITTI `posmode` 0, a bag's outage: an unusable or
+    /// missing `NavSatFix`): a window is never scored against a placeholder.
     NoFix,
     /// The path is shorter than the minimum distance.
     StandingStill,
@@ -181,6 +182,30 @@ pub struct WindowSet {
     pub windows: Vec<Window>,
     /// Per length index: skipped windows by reason.
     pub skipped: Vec<BTreeMap<SkipReason, usize>>,
+}
+
+/// The reference's own fixes on one trajectory.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
+pub struct FixGaps {
+    /// Reference points (steps + 1).
+    pub points: usize,
+    /// Points without a usable fix in the recording (the mask not counted).
+    pub no_fix_points: usize,
+    /// The runs of points without a fix, as `[start_s, end_s]`: the first and last such point.
+    pub gaps_s: Vec<[f64; 2]>,
+}
+
+impl FixGaps {
+    /// The gaps of `reference` at times `t`.
+    pub fn of(reference: &ReferenceTrack, t: &[f64]) -> Self {
+        let t0 = t.first().copied().unwrap_or(0.0);
+        Self {
+            points: reference.x.len(),
+            no_fix_points: reference.no_fix_count(),
+            gaps_s: reference.no_fix_runs().into_iter().map(|(a, b)| [t[a] - t0, t[b] - t0]).collect(),
+        }
+    }
 }
 
 /// The end index for a window of `length` from `start`: the time nearest `t_s + length`,
@@ -306,7 +331,7 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
             let mut start = 0;
             while let Some(end) = window_end(t, start, length) {
                 let sd = |i: usize| reference.sd.as_ref().map(|s| s[i]);
-                let skip = if reference.fix_quality.as_ref().is_some_and(|q| q[start] == 0 || q[end] == 0) {
+                let skip = if !(reference.has_fix(start) && reference.has_fix(end)) {
                     Some(SkipReason::NoFix)
                 } else if [sd(start), sd(end)].into_iter().flatten().any(|s| s > options.max_reference_sd_m) {
                     Some(SkipReason::ReferenceAccuracy)
