@@ -29,8 +29,8 @@ mod memory {
 
     // mimalloc 3's option numbers (include/mimalloc.h, `mi_option_e`); the Rust bindings name
     // only the version 2 ones. `tune` checks each against its documented default first.
-    const GENERIC_COLLECT: (mi_option_t, i64) = (34, 10_000);
-    const PAGE_FULL_RETAIN: (mi_option_t, i64) = (36, 2);
+    const GENERIC_COLLECT: (mi_option_t, std::ffi::c_long) = (34, 10_000);
+    const PAGE_FULL_RETAIN: (mi_option_t, std::ffi::c_long) = (36, 2);
 
     /// How long an idle blocking thread (calibrations, bags, the store) waits for work before it
     /// exits and its allocator pages go back.
@@ -44,7 +44,7 @@ mod memory {
         for ((option, default), value) in [(PAGE_FULL_RETAIN, 0), (GENERIC_COLLECT, 1_000)] {
             // SAFETY: plain getters and setters of the C library's options.
             unsafe {
-                if i64::from(mi_option_get(option)) == default {
+                if mi_option_get(option) == default {
                     mi_option_set(option, value);
                 } else {
                     tracing::warn!(option, "mimalloc option is not where version 3 has it; left as it is");
