@@ -12,17 +12,17 @@ use driftcast::config::{LogFormat, ServeConfig};
 #[global_allocator]
 static ALLOCATOR: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
-/// What the allocator keeps after a burst, and how it is made to give it back.
+/// What the allocators keep after a burst, and how they are made to give it back.
 ///
 /// After a calibration attack the live heap was 1.9 MiB while RSS stayed at 145 MiB (a counting
-/// allocator measured both): the rest was free memory held by the allocators. Four things held it:
-/// transparent huge pages (mimalloc asks for them; a partly used 2 MiB page stays resident),
-/// free pages each thread keeps for reuse, and purges that mimalloc only performs when a thread
-/// happens to collect, and glibc's arenas, which the C libraries allocate from. So: no huge pages
-/// (the crate's `no_thp` feature), no kept free pages, a thread that forces both allocators'
-/// purges once a second, idle workers that collect their heap, and blocking threads that exit
-/// after two idle seconds (their pages return when they do). docs/deploy.md, "Memory after an
-/// attack".
+/// allocator measured both): the rest was free memory the allocators kept. Four things kept it:
+/// transparent huge pages (mimalloc asks for them; a partly used 2 MiB page stays resident), the
+/// free pages each thread keeps for reuse, purges that mimalloc performs only when some thread
+/// happens to collect, and glibc's arenas, which the C libraries (zstd, SQLite) allocate from.
+/// So: no huge pages (the crate's `no_thp` feature), no kept free pages, glibc with a fixed mmap
+/// threshold and two arenas, a thread that forces both allocators' purges once a second, idle
+/// workers that collect their own heap, and blocking threads that exit after two idle seconds
+/// (their pages return when they do). docs/deploy.md, "Measured under attack (issue 28)".
 mod memory {
     use libmimalloc_sys::{mi_collect, mi_option_get, mi_option_set, mi_option_t};
     use std::time::Duration;
@@ -39,6 +39,19 @@ mod memory {
 
     /// Sets mimalloc's retention options; call before the runtime starts.
     pub fn tune() {
+        // glibc, for the C libraries: a fixed mmap threshold (glibc raises it after each large
+        // free, and a large block then lives in an arena whose top `malloc_trim` does not give
+        // back), trimming from 128 KiB, and two arenas, not eight per core. Measured after the
+        // bag attack: six arenas held 14 MiB with `malloc_trim` alone, none with these.
+        #[cfg(all(target_os = "linux", target_env = "gnu"))]
+        for (parameter, value) in
+            [(libc::M_MMAP_THRESHOLD, 128 << 10), (libc::M_TRIM_THRESHOLD, 128 << 10), (libc::M_ARENA_MAX, 2)]
+        {
+            // SAFETY: `mallopt` only sets a parameter (under the arenas' locks).
+            if unsafe { libc::mallopt(parameter, value) } != 1 {
+                tracing::warn!(parameter, value, "glibc refused a malloc parameter; left as it is");
+            }
+        }
         // Keep no free page per size class, and collect every 1,000 slow-path allocations, not
         // 10,000, so a thread that did a large request gives its pages back while it works on.
         for ((option, default), value) in [(PAGE_FULL_RETAIN, 0), (GENERIC_COLLECT, 1_000)] {
