@@ -77,6 +77,7 @@ channels:
       moments: {$ref: '#/components/messages/moments'}
       ack: {$ref: '#/components/messages/ack'}
       alert: {$ref: '#/components/messages/alert'}
+      distance_alert: {$ref: '#/components/messages/distance_alert'}
       localization_alert: {$ref: '#/components/messages/localization_alert'}
       fix_ack: {$ref: '#/components/messages/fix_ack'}
       miscalibrated: {$ref: '#/components/messages/miscalibrated'}
@@ -135,6 +136,18 @@ operations:
     channel: {$ref: '#/channels/stream'}
     messages:
       - {$ref: '#/channels/stream/messages/alert'}
+  sendStreamDistanceAlert:
+    action: send
+    title: The server warns that the vehicle drove too far since its last fix
+    description: |
+      Sent when the start's `alert` has `max_distance_m`: at the step where the distance driven
+      since the last fix (or the start; the sum of the steps' |v|) first passes it
+      (`exceeded: true`), and at the fix that ends that run (`exceeded: false`). The moments then
+      carry `distance_since_fix_m`. The rule needs no noise model (Eagleye's `th_dr_distance`);
+      set it beside `radius_m`, or alone.
+    channel: {$ref: '#/channels/stream'}
+    messages:
+      - {$ref: '#/channels/stream/messages/distance_alert'}
   sendStreamLocalizationAlert:
     action: send
     title: The server reports a change of the Autoware-style localization level
@@ -288,6 +301,19 @@ components:
             properties:
               type:
                 const: alert
+    distance_alert:
+      name: distance_alert
+      title: Distance alert
+      summary: The distance since the last fix passed the limit (or a fix ended the run).
+      contentType: application/json
+      payload:
+        allOf:
+          - $ref: './openapi.json#/components/schemas/DistanceAlertMessage'
+          - type: object
+            required: [type]
+            properties:
+              type:
+                const: distance_alert
     localization_alert:
       name: localization_alert
       title: Localization alert

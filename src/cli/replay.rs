@@ -106,9 +106,26 @@ pub struct ReplayArgs {
     /// Time factor: 1 real time, 10 ten times faster, 0 as fast as the server takes them.
     #[arg(long, default_value_t = 1.0)]
     pub speed: f64,
-    /// Send a fix from the reference track after every k steps (0: none).
+    /// Send a fix from the reference track after every k steps (0: none). Only where the
+    /// recording has a usable fix: none is made up across its outages.
     #[arg(long, default_value_t = 0)]
     pub fix_every: usize,
+    /// sd (rad) of the heading each fix sends. A fix carries the odometry's own heading (a GPS
+    /// gives none), whose error is what the odometry accumulated; by default its sd is that
+    /// dead-reckoned sd, from the noise (docs/math.md, "Replay's fixes"). Give a value when the
+    /// vehicle's heading is known better at a fix (a dual-antenna GPS, a compass).
+    #[arg(long)]
+    pub fix_heading_sd: Option<f64>,
+    /// Alert when the exact model's 95 % ellipse grows past this radius (m).
+    #[arg(long)]
+    pub alert_radius: Option<f64>,
+    /// Alert when the vehicle drives this far (m) on dead reckoning alone since its last fix.
+    #[arg(long)]
+    pub alert_distance: Option<f64>,
+    /// Ask for the Autoware-style localization alerts (long radius 1.2/1.5 m, lateral
+    /// 0.25/0.3 m at 3 sd), and report the time spent at warn and error.
+    #[arg(long)]
+    pub localization: bool,
     #[command(flatten)]
     pub noise: crate::cli::NoiseArgs,
     /// Comma-separated: exact, paper, linearized.
@@ -141,14 +158,47 @@ pub enum Item {
         x: f64,
         y: f64,
         heading: f64,
+        /// sd of the heading (rad).
+        heading_sd: f64,
         var: f64,
     },
 }
 
+/// The sd of the heading each fix sends.
+#[derive(Debug, Clone, PartialEq)]
+pub enum FixHeadingSd {
+    /// One value for every fix.
+    Given(f64),
+    /// Entry i after step i: the odometry's own heading's sd ([`dead_reckoned_heading_sd`]).
+    DeadReckoned(Vec<f64>),
+}
+
+/// The sd (rad) of the odometry's own heading after each step: the heading error is the sum of
+/// the increments' errors (docs/math.md §2), so its variance is the initial heading's plus every
+/// step's σ_θ² (with the yaw-rate noise density over the step's time), plus (σ_b·t)² for a
+/// yaw-rate bias of sd σ_b. A fix that sends this heading does not correct it: the error the
+/// odometry has accumulated stays, and the fix says how large it is.
+pub fn dead_reckoned_heading_sd(t: &Trajectory, noise: &NoiseSpec, initial_sd: f64) -> Result<Vec<f64>, String> {
+    let model = noise.resolve(t.has_time()).map_err(|e| format!("{}: {}", e.pointer, e.message))?;
+    let bias_sd = noise.systematic().yaw_rate_bias_sd;
+    let mut var = initial_sd * initial_sd;
+    let mut elapsed = 0.0;
+    Ok((0..t.len())
+        .map(|i| {
+            let raw = t.step(i);
+            let (step, sd) = model.step(&raw, &t.noise(i, &model.base));
+            var += sd.sigma_theta * sd.sigma_theta;
+            elapsed += step.dt;
+            (var + (bias_sd * elapsed).powi(2)).sqrt()
+        })
+        .collect())
+}
+
 /// The steps of `t` with a fix from its reference after every `fix_every` steps, where the
-/// reference has one (no fix is sent from an outage's placeholder). The fix's heading is the
-/// odometry's own (initial heading plus the increments): a GPS gives no heading.
-pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item> {
+/// reference has one (no fix is sent from an outage's placeholder), with the fix's own
+/// position covariance. The fix's heading is the odometry's own (initial heading plus the
+/// increments): a GPS gives no heading; its sd is `heading_sd`'s.
+pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize, heading_sd: &FixHeadingSd) -> Vec<Item> {
     let mut out = Vec::with_capacity(t.len() + t.len() / fix_every.max(1));
     let mut heading = initial_heading;
     let sd = |o: &Option<Vec<f64>>, i: usize| o.as_ref().map(|s| s[i]);
@@ -164,7 +214,11 @@ pub fn items(t: &Trajectory, initial_heading: f64, fix_every: usize) -> Vec<Item
         let due = fix_every > 0 && (i + 1) % fix_every == 0 && i + 1 < t.len();
         if let Some(r) = t.reference.as_ref().filter(|r| due && r.has_fix(i + 1)) {
             let var = r.sd.as_ref().map_or(0.0, |s| s[i + 1] * s[i + 1]);
-            out.push(Item::Fix { x: r.x[i + 1], y: r.y[i + 1], heading, var });
+            let heading_sd = match heading_sd {
+                FixHeadingSd::Given(sd) => *sd,
+                FixHeadingSd::DeadReckoned(sd) => sd[i],
+            };
+            out.push(Item::Fix { x: r.x[i + 1], y: r.y[i + 1], heading, heading_sd, var });
         }
     }
     out
@@ -186,9 +240,10 @@ pub fn schedule(items: &[Item], t: &[f64], speed: f64) -> Vec<f64> {
         .collect()
 }
 
-/// How a replay went.
+/// How a replay went (as far as it went, when it gave up).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ReplaySummary {
+    /// Steps and fixes sent, and the server confirmed.
     pub steps: u64,
     pub fixes: u64,
     pub reconnects: u32,
@@ -199,7 +254,44 @@ pub struct ReplaySummary {
     pub last_moments: Option<Value>,
     /// The server's last `fix_ack`: each model's coverage of the fixes (docs/math.md §8).
     pub last_fix_ack: Option<Value>,
+    /// The largest semi-major axis (m) of the lead model's ellipse the server reported (in
+    /// moments and alerts; moments come at least before every fix, where the ellipse peaks).
+    pub peak_semi_major: Option<f64>,
+    /// The lead model's localization level changes (`localization_alert`s), in order: the seq
+    /// and the worse of its long-radius and lateral levels.
+    pub level_changes: Vec<(u64, String)>,
     pub seconds: f64,
+}
+
+impl ReplaySummary {
+    /// Seconds spent at each level other than ok, by the clock `time_of_seq` (the time at the
+    /// end of the item of that seq), up to `end` s: `(warn, error)`.
+    pub fn time_at_levels(&self, time_of_seq: impl Fn(u64) -> f64, end: f64) -> (f64, f64) {
+        let (mut warn, mut error) = (0.0, 0.0);
+        for (k, (seq, level)) in self.level_changes.iter().enumerate() {
+            let until = self.level_changes.get(k + 1).map_or(end, |(next, _)| time_of_seq(*next));
+            let span = (until - time_of_seq(*seq)).max(0.0);
+            match level.as_str() {
+                "warn" => warn += span,
+                "error" => error += span,
+                _ => {}
+            }
+        }
+        (warn, error)
+    }
+}
+
+/// A replay that stopped before its end: why, and what it had done.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ReplayFailure {
+    pub why: String,
+    pub summary: ReplaySummary,
+}
+
+impl std::fmt::Display for ReplayFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.why)
+    }
 }
 
 /// What a replay sends and how.
@@ -210,6 +302,10 @@ pub struct ReplayConfig {
     pub noise: NoiseSpec,
     pub models: Vec<ModelKind>,
     pub initial_heading: f64,
+    /// The start's `alert` (radius, distance since the last fix), if any.
+    pub alert: Option<Value>,
+    /// Whether the start asks for the localization alerts.
+    pub localization: bool,
     /// Items per second (0: unpaced), when there is no `schedule`.
     pub items_per_second: f64,
     /// When each item is due (s after the start, non-decreasing): a bag's stamps over --speed.
@@ -225,8 +321,8 @@ type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStre
 /// The JSON of `items[from..to]` (one fix, or consecutive steps) starting at seq `from + 1`.
 fn message(items: &[Item], from: usize, to: usize) -> String {
     match items[from] {
-        Item::Fix { x, y, heading, var } => json!({
-            "type": "fix", "seq": from + 1, "x": x, "y": y, "heading": heading,
+        Item::Fix { x, y, heading, heading_sd, var } => json!({
+            "type": "fix", "seq": from + 1, "x": x, "y": y, "heading": heading, "heading_sd": heading_sd,
             "cov": [[var, 0.0], [0.0, var]],
         })
         .to_string(),
@@ -290,10 +386,16 @@ async fn connect(config: &ReplayConfig) -> Result<(Socket, u64), ConnectError> {
     let (mut ws, _) = tokio_tungstenite::connect_async(config.url.as_str())
         .await
         .map_err(|e| ConnectError::Transient(format!("{}: {e}", config.url)))?;
-    let start = json!({
+    let mut start = json!({
         "type": "start", "vehicle_id": config.vehicle_id, "noise": config.noise, "models": config.models,
         "initial_heading": config.initial_heading, "report_every": 1_000_000_000u64,
     });
+    if let Some(alert) = &config.alert {
+        start["alert"] = alert.clone();
+    }
+    if config.localization {
+        start["localization"] = json!({});
+    }
     ws.send(Message::text(start.to_string())).await.map_err(|e| transient(e.to_string()))?;
     loop {
         match ws.next().await {
@@ -330,21 +432,30 @@ pub async fn replay(
     items: &[Item],
     config: &ReplayConfig,
     mut progress: impl FnMut(usize, usize),
-) -> Result<ReplaySummary, String> {
+) -> Result<ReplaySummary, ReplayFailure> {
     let started = Instant::now();
     let mut summary = ReplaySummary::default();
     let mut dropped = false;
     let mut failures = 0u32;
     let total = items.len();
+    // The model alerts and the fleet view follow (the session's lead: exact if running).
+    let lead = config.models.iter().find(|&&m| m == ModelKind::Exact).or(config.models.first()).copied();
+    let lead = lead.map_or("", ModelKind::name);
+    // Items the server confirmed, for the summary of a replay that gives up.
+    let mut confirmed = 0usize;
+    let fail = |why: String, summary: ReplaySummary, confirmed: usize| ReplayFailure {
+        why,
+        summary: finish(summary, &items[..confirmed.min(total)], started),
+    };
     'connection: loop {
         let (ws, next_seq) = match connect(config).await {
             Ok(c) => c,
             // Asking again would be refused again: say so now.
-            Err(ConnectError::Refused(why)) => return Err(format!("{why} (not retried)")),
+            Err(ConnectError::Refused(why)) => return Err(fail(format!("{why} (not retried)"), summary, confirmed)),
             Err(ConnectError::Transient(e)) => {
                 failures += 1;
                 if failures > config.max_reconnects {
-                    return Err(format!("giving up after {failures} failed connects: {e}"));
+                    return Err(fail(format!("giving up after {failures} failed connects: {e}"), summary, confirmed));
                 }
                 tokio::time::sleep(Duration::from_millis(100 * u64::from(failures.min(20)))).await;
                 continue;
@@ -353,7 +464,7 @@ pub async fn replay(
         let (mut sink, mut source) = ws.split();
         let mut at = (next_seq - 1) as usize;
         // Replies confirm through `confirmed`; stop when the last item is confirmed.
-        let mut confirmed = at;
+        confirmed = at;
         loop {
             if confirmed >= total {
                 let _ = sink.send(Message::Close(None)).await;
@@ -386,10 +497,14 @@ pub async fn replay(
                 biased;
                 frame = source.next() => match frame {
                     Some(Ok(Message::Text(t))) => {
-                        let v: Value = serde_json::from_str(&t).map_err(|e| e.to_string())?;
+                        let v: Value = match serde_json::from_str(&t) {
+                            Ok(v) => v,
+                            Err(e) => return Err(fail(format!("the server sent what is not JSON: {e}"), summary, confirmed)),
+                        };
                         match v["type"].as_str() {
                             Some("moments") => {
                                 confirmed = confirmed.max(v["seq"].as_u64().unwrap_or(0) as usize);
+                                peak(&mut summary, v["models"][lead]["ellipse"]["semi_major"].as_f64());
                                 summary.last_moments = Some(v);
                             }
                             Some("ack") => {
@@ -398,13 +513,28 @@ pub async fn replay(
                                     summary.duplicates += 1;
                                 }
                             }
-                            Some("alert") | Some("localization_alert") | Some("miscalibrated") => summary.alerts += 1,
+                            Some("alert") => {
+                                summary.alerts += 1;
+                                peak(&mut summary, v["semi_major"].as_f64());
+                            }
+                            Some("localization_alert") => {
+                                summary.alerts += 1;
+                                let worst = ["error", "warn"]
+                                    .into_iter()
+                                    .find(|l| v["long_radius_level"] == *l || v["lateral_level"] == *l)
+                                    .unwrap_or("ok");
+                                summary.level_changes.push((v["seq"].as_u64().unwrap_or(0), worst.to_owned()));
+                            }
+                            Some("distance_alert") | Some("miscalibrated") => summary.alerts += 1,
                             Some("fix_ack") => summary.last_fix_ack = Some(v),
                             Some("error") if v["code"] == "seq_gap" => {
                                 // Resume where the server says.
                                 at = v["expected"].as_u64().map_or(at, |s| (s - 1) as usize);
                             }
-                            Some("error") => return Err(format!("the server refused a message: {}", v["detail"])),
+                            Some("error") => {
+                                let why = format!("the server refused a message: {}", v["detail"]);
+                                return Err(fail(why, summary, confirmed));
+                            }
                             _ => {}
                         }
                     }
@@ -412,7 +542,7 @@ pub async fn replay(
                         summary.reconnects += 1;
                         failures += 1;
                         if failures > config.max_reconnects {
-                            return Err(format!("giving up after {failures} disconnects"));
+                            return Err(fail(format!("giving up after {failures} disconnects"), summary, confirmed));
                         }
                         continue 'connection;
                     }
@@ -436,10 +566,22 @@ pub async fn replay(
             }
         }
     }
-    summary.steps = items.iter().filter(|i| matches!(i, Item::Step { .. })).count() as u64;
-    summary.fixes = total as u64 - summary.steps;
+    Ok(finish(summary, items, started))
+}
+
+/// The counts and time of a summary whose replay confirmed `done`.
+fn finish(mut summary: ReplaySummary, done: &[Item], started: Instant) -> ReplaySummary {
+    summary.steps = done.iter().filter(|i| matches!(i, Item::Step { .. })).count() as u64;
+    summary.fixes = done.len() as u64 - summary.steps;
     summary.seconds = started.elapsed().as_secs_f64();
-    Ok(summary)
+    summary
+}
+
+/// Keep the largest semi-major axis seen.
+fn peak(summary: &mut ReplaySummary, semi_major: Option<f64>) {
+    if let Some(a) = semi_major {
+        summary.peak_semi_major = Some(summary.peak_semi_major.map_or(a, |p| p.max(a)));
+    }
 }
 
 /// `driftcast replay`.
@@ -451,21 +593,48 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     if !(args.rate > 0.0 && args.rate.is_finite() && args.speed >= 0.0 && args.speed.is_finite()) {
         return Err("--rate must be above 0 and --speed at least 0".into());
     }
+    for (flag, value) in [
+        ("--fix-heading-sd", args.fix_heading_sd),
+        ("--alert-radius", args.alert_radius),
+        ("--alert-distance", args.alert_distance),
+    ] {
+        if value.is_some_and(|v| !(v.is_finite() && v >= 0.0) || (flag != "--fix-heading-sd" && v == 0.0)) {
+            return Err(format!("{flag} must be a finite number above 0 (an sd may be 0)"));
+        }
+    }
     let noise = args.noise.spec(NoiseSpec::default().distribution);
     let initial_heading = trajectory.initial_heading.unwrap_or(0.0);
-    let items = items(&trajectory, initial_heading, args.fix_every);
+    let heading_sd = match args.fix_heading_sd {
+        Some(sd) => FixHeadingSd::Given(sd),
+        None => FixHeadingSd::DeadReckoned(
+            dead_reckoned_heading_sd(&trajectory, &noise, 0.0).map_err(|e| format!("the noise: {e}"))?,
+        ),
+    };
+    let items = items(&trajectory, initial_heading, args.fix_every, &heading_sd);
     // A bag (or any file with times) is paced by its own clock: a step is due at its end time
     // over --speed, a fix with the step before it. Without times, at --rate; fixes take no time.
     let schedule = match (&trajectory.t, args.speed > 0.0) {
         (Some(t), true) => Some(schedule(&items, t, args.speed)),
         _ => None,
     };
+    let alert = (args.alert_radius.is_some() || args.alert_distance.is_some()).then(|| {
+        let mut alert = json!({});
+        if let Some(r) = args.alert_radius {
+            alert["radius_m"] = json!(r);
+        }
+        if let Some(d) = args.alert_distance {
+            alert["max_distance_m"] = json!(d);
+        }
+        alert
+    });
     let config = ReplayConfig {
         url: args.url.clone(),
         vehicle_id: args.vehicle_id.clone(),
         noise,
         models: args.models.clone(),
         initial_heading,
+        alert,
+        localization: args.localization,
         items_per_second: args.rate * args.speed,
         schedule,
         batch: args.batch,
@@ -475,31 +644,105 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     let runtime = tokio::runtime::Runtime::new().map_err(|e| e.to_string())?;
     let quiet = args.quiet;
     let mut last_print = Instant::now() - Duration::from_secs(1);
-    let summary = runtime.block_on(replay(&items, &config, |sent, total| {
+    let outcome = runtime.block_on(replay(&items, &config, |sent, total| {
         if !quiet && (last_print.elapsed() >= Duration::from_millis(200) || sent == total) {
             last_print = Instant::now();
             let width = 30;
             let filled = sent * width / total.max(1);
             eprint!("\r[{}{}] {sent}/{total}", "#".repeat(filled), " ".repeat(width - filled));
         }
-    }))?;
+    }));
     if !quiet {
         eprintln!();
     }
-    println!(
-        "{}: {} steps and {} fixes as {} in {:.1} s; {} reconnects, {} duplicates, {} alerts",
+    let (summary, failure) = match outcome {
+        Ok(summary) => (summary, None),
+        Err(ReplayFailure { why, summary }) => (summary, Some(why)),
+    };
+    // The summary is written also when the replay gave up: what was scored still counts. A
+    // closed stdout (`| head`) ends the summary, not the process.
+    let mut text = String::new();
+    write_summary(&mut text, &args, &trajectory, &items, &summary, &heading_sd, failure.is_some());
+    {
+        use std::io::Write;
+        let _ = std::io::stdout().lock().write_all(text.as_bytes());
+    }
+    match failure {
+        Some(why) => Err(why),
+        None => Ok(()),
+    }
+}
+
+/// The time (s from the start of the recording, or at `--rate`) at the end of the item of each
+/// seq: a fix at the time of the step before it.
+fn item_times(items: &[Item], trajectory: &Trajectory, rate: f64) -> Vec<f64> {
+    let mut steps = 0usize;
+    items
+        .iter()
+        .map(|item| {
+            if matches!(item, Item::Step { .. }) {
+                steps += 1;
+            }
+            match &trajectory.t {
+                Some(t) => t[steps] - t[0],
+                None => steps as f64 / rate,
+            }
+        })
+        .collect()
+}
+
+/// The summary `driftcast replay` prints on stdout.
+fn write_summary(
+    out: &mut String,
+    args: &ReplayArgs,
+    trajectory: &Trajectory,
+    items: &[Item],
+    summary: &ReplaySummary,
+    heading_sd: &FixHeadingSd,
+    gave_up: bool,
+) {
+    use std::fmt::Write;
+    let _ = writeln!(
+        out,
+        "{}: {} steps and {} fixes as {} in {:.1} s{}; {} reconnects, {} duplicates, {} alerts",
         args.file.display(),
         summary.steps,
         summary.fixes,
         args.vehicle_id,
         summary.seconds,
+        if gave_up { " before it gave up" } else { "" },
         summary.reconnects,
         summary.duplicates,
         summary.alerts
     );
+    if let Some(r) = trajectory.reference.as_ref().filter(|_| args.fix_every > 0) {
+        let heading = match heading_sd {
+            FixHeadingSd::Given(sd) => format!("heading sd {sd} rad (--fix-heading-sd)"),
+            FixHeadingSd::DeadReckoned(_) => "heading sd the odometry's own, dead-reckoned".to_owned(),
+        };
+        let _ = writeln!(
+            out,
+            "  fixes: one every {} steps where the recording has one ({} of {} points have none), {heading}",
+            args.fix_every,
+            r.no_fix_count(),
+            r.x.len()
+        );
+    }
+    if let Some(peak) = summary.peak_semi_major {
+        let _ = writeln!(out, "  peak semi-major axis of the lead model's ellipse: {peak:.3} m");
+    }
+    if args.localization {
+        let times = item_times(items, trajectory, args.rate);
+        let done = (summary.steps + summary.fixes) as usize;
+        let end = done.checked_sub(1).map_or(0.0, |k| times[k.min(times.len() - 1)]);
+        let at = |seq: u64| times[(seq as usize).clamp(1, times.len()) - 1];
+        let (warn, error) = summary.time_at_levels(at, end);
+        let _ = writeln!(out, "  localization level: {warn:.1} s at warn, {error:.1} s at error (of {end:.1} s)");
+    }
     if let Some(m) = &summary.last_moments {
         for (model, mm) in m["models"].as_object().into_iter().flatten() {
-            println!(
+            let _ = writeln!(
+                out,
                 "  {model}: semi-major {} m at seq {}, long radius {} m, lateral {} m ({}, {})",
                 mm["ellipse"]["semi_major"],
                 m["seq"],
@@ -513,7 +756,8 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
     if let Some(ack) = &summary.last_fix_ack {
         for (model, score) in ack["models"].as_object().into_iter().flatten() {
             let c = &score["coverage"];
-            println!(
+            let _ = writeln!(
+                out,
                 "  {model}: {} of {} scored fixes inside the {} ellipse (an honest model: {:.2}–{:.2} of them), \
                  mean NEES {} (honest: 2){}",
                 c["inside"],
@@ -526,5 +770,4 @@ pub fn run_replay(args: ReplayArgs) -> Result<(), String> {
             );
         }
     }
-    Ok(())
 }

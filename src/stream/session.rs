@@ -19,7 +19,7 @@ use crate::model::{
 };
 use crate::predict::{check_sd, localization_check, NoiseSpec, PredictionOptions, RequestedOptions};
 use crate::wire::stream::{
-    AckMessage, AlertMessage, AlertSpec, ErrorMessage, FixAckMessage, FixMessage, FixModelScore,
+    AckMessage, AlertMessage, AlertSpec, DistanceAlertMessage, ErrorMessage, FixAckMessage, FixMessage, FixModelScore,
     LocalizationAlertMessage, MiscalibratedMessage, ModelMoments, MomentsMessage, NominalPose, ServerMessage,
     StartMessage, StepMessage, StepsMessage,
 };
@@ -51,7 +51,9 @@ pub struct SessionConfig {
     initial_heading_sd: f64,
     report_every: u64,
     confidence: f64,
-    alert: Option<AlertSpec>,
+    alert: Option<RadiusAlert>,
+    /// The distance since the last fix past which a `distance_alert` is sent.
+    max_distance_m: Option<f64>,
     /// Scale and thresholds of the localization sizes.
     localization: LocalizationThresholds,
     /// Whether level changes of the localization sizes are sent as alerts.
@@ -87,9 +89,10 @@ impl TryFrom<&StartMessage> for SessionConfig {
             }
             e
         })?;
-        if let Some(alert) = &start.alert {
-            validate_alert(alert).map_err(|e| e.under("/alert"))?;
-        }
+        let (alert, max_distance_m) = match &start.alert {
+            Some(spec) => validate_alert(spec).map_err(|e| e.under("/alert"))?,
+            None => (None, None),
+        };
         if let Some(rate) = start.rate_hz {
             crate::formats::times_from_rate(rate, 0).map_err(|m| FieldError::new("/rate_hz", m))?;
         }
@@ -111,7 +114,8 @@ impl TryFrom<&StartMessage> for SessionConfig {
             initial_heading_sd: options.initial_heading_sd(),
             report_every: options.every() as u64,
             confidence: options.confidence(),
-            alert: start.alert,
+            alert,
+            max_distance_m,
             localization: *options.localization(),
             localization_alert: start.localization.is_some(),
             rate_hz: start.rate_hz,
@@ -121,9 +125,14 @@ impl TryFrom<&StartMessage> for SessionConfig {
 }
 
 impl SessionConfig {
-    /// The alert the session checks, if its start asked for one.
-    pub fn alert(&self) -> Option<&AlertSpec> {
+    /// The radius alert the session checks, if its start asked for one.
+    pub fn alert(&self) -> Option<&RadiusAlert> {
         self.alert.as_ref()
+    }
+
+    /// The distance since the last fix past which the session alerts, if its start set one.
+    pub fn max_distance_m(&self) -> Option<f64> {
+        self.max_distance_m
     }
 
     /// Confidence of the error ellipses, in (0, 1).
@@ -205,9 +214,25 @@ pub fn validate_vehicle_id(id: &str) -> Result<(), FieldError> {
     Ok(())
 }
 
-fn validate_alert(alert: &AlertSpec) -> Result<(), FieldError> {
-    if !(alert.radius_m.is_finite() && alert.radius_m > 0.0) {
-        return Err(FieldError::new("/radius_m", "must be a finite number above 0"));
+/// The alert on the lead model's error ellipse: its semi-major axis at `confidence` against
+/// `radius_m`, with a crossing forecast up to `forecast_horizon` steps ahead.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RadiusAlert {
+    pub radius_m: f64,
+    pub confidence: f64,
+    pub forecast_horizon: u64,
+}
+
+/// The start's `alert` as the radius alert and the distance limit it asks for (at least one).
+fn validate_alert(alert: &AlertSpec) -> Result<(Option<RadiusAlert>, Option<f64>), FieldError> {
+    let positive = |pointer: &str, value: Option<f64>| match value {
+        Some(v) if !(v.is_finite() && v > 0.0) => Err(FieldError::new(pointer, "must be a finite number above 0")),
+        _ => Ok(value),
+    };
+    let radius_m = positive("/radius_m", alert.radius_m)?;
+    let max_distance_m = positive("/max_distance_m", alert.max_distance_m)?;
+    if radius_m.is_none() && max_distance_m.is_none() {
+        return Err(FieldError::new("/radius_m", "an alert needs radius_m, max_distance_m or both"));
     }
     if !(alert.confidence > 0.0 && alert.confidence < 1.0) {
         return Err(FieldError::new("/confidence", "must be strictly between 0 and 1"));
@@ -215,7 +240,12 @@ fn validate_alert(alert: &AlertSpec) -> Result<(), FieldError> {
     if alert.forecast_horizon > MAX_FORECAST_HORIZON {
         return Err(FieldError::new("/forecast_horizon", format!("must be at most {MAX_FORECAST_HORIZON}")));
     }
-    Ok(())
+    let radius = radius_m.map(|radius_m| RadiusAlert {
+        radius_m,
+        confidence: alert.confidence,
+        forecast_horizon: alert.forecast_horizon,
+    });
+    Ok((radius, max_distance_m))
 }
 
 fn check_finite(pointer: &str, value: f64) -> Result<(), FieldError> {
@@ -329,6 +359,9 @@ pub struct StreamSession {
     steps_since_origin: u64,
     /// The lead model's last announced miscalibration.
     miscalibrated: bool,
+    /// Distance driven since the last fix (or the start), and whether a `distance_alert` said
+    /// it passed the limit.
+    distance: DistanceSinceFix,
     /// Set by the owner of the clock (the connection), read by the fleet view.
     pub updated_unix_ms: u64,
     /// Fleet-wide change counter at this session's last change (see the registry).
@@ -354,6 +387,18 @@ struct SessionState {
     anchored: bool,
     steps_since_origin: u64,
     miscalibrated: bool,
+    /// Absent from checkpoints written before the distance alert: zero, as after a fix.
+    #[serde(default)]
+    distance: DistanceSinceFix,
+}
+
+/// The distance driven on dead reckoning alone since the last fix (or the start).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+struct DistanceSinceFix {
+    /// Sum of the steps' |v| (m).
+    metres: f64,
+    /// Whether it passed the session's `max_distance_m` (and was alerted).
+    exceeded: bool,
 }
 
 impl SessionState {
@@ -370,6 +415,7 @@ impl SessionState {
             anchored: false,
             steps_since_origin: 0,
             miscalibrated: false,
+            distance: DistanceSinceFix::default(),
         }
     }
 }
@@ -403,6 +449,7 @@ impl StreamSession {
             anchored: false,
             steps_since_origin: 0,
             miscalibrated: false,
+            distance: DistanceSinceFix::default(),
             updated_unix_ms: 0,
             version: 0,
             undo: SessionState::empty(),
@@ -421,6 +468,7 @@ impl StreamSession {
         into.anchored = self.anchored;
         into.steps_since_origin = self.steps_since_origin;
         into.miscalibrated = self.miscalibrated;
+        into.distance = self.distance;
     }
 
     /// The inverse of [`save_state`](Self::save_state).
@@ -435,6 +483,7 @@ impl StreamSession {
         self.anchored = from.anchored;
         self.steps_since_origin = from.steps_since_origin;
         self.miscalibrated = from.miscalibrated;
+        self.distance = from.distance;
     }
 
     /// Remember the state before a message applies, for [`rollback`](Self::rollback).
@@ -497,8 +546,15 @@ impl StreamSession {
         self.coverage[self.config.lead_model()].summary()
     }
 
+    /// Whether an alert of the session is raised (the radius, the distance since the last fix);
+    /// `None` when its start asked for none.
     pub fn alert_exceeded(&self) -> Option<bool> {
-        self.config.alert.map(|_| self.alert.exceeded)
+        let radius = self.config.alert.map(|_| self.alert.exceeded);
+        let distance = self.config.max_distance_m.map(|_| self.distance.exceeded);
+        match (radius, distance) {
+            (None, None) => None,
+            (r, d) => Some(r.unwrap_or(false) || d.unwrap_or(false)),
+        }
     }
 
     /// The lead model's kind and moments (see [`SessionConfig::lead_model`]).
@@ -703,6 +759,7 @@ impl StreamSession {
         self.nominal = DeadReckoner::new(m.x, m.y, m.heading);
         self.anchored = true;
         self.steps_since_origin = 0;
+        self.end_distance_run(m.seq, out);
         self.last_seq = m.seq;
         // The forecasts were of the state the fix replaced.
         self.alert.published = None;
@@ -760,6 +817,10 @@ impl StreamSession {
         self.last_seq += 1;
         self.steps_since_origin += 1;
         self.last_step = Some((*step, *noise));
+        self.distance.metres += step.v.abs();
+        if let Some(limit) = self.config.max_distance_m {
+            self.check_distance(limit, out);
+        }
         if let Some(search) = &mut self.alert.search {
             if search.repeating && (search.step != *step || search.noise != *noise) {
                 // Another step: the search still answers for the seq before it, not this one.
@@ -803,7 +864,7 @@ impl StreamSession {
 
     /// The semi-major axis the alert compares with its radius (one function for the alert and
     /// the forecast, so that the forecast predicts exactly what the alert will do).
-    fn lead_semi_major(model: &Propagator, alert: &AlertSpec) -> f64 {
+    fn lead_semi_major(model: &Propagator, alert: &RadiusAlert) -> f64 {
         model.moments().ellipse(alert.confidence).semi_major
     }
 
@@ -831,6 +892,34 @@ impl StreamSession {
             forecast_step: forecast.step,
             forecast_seq: forecast.seq,
         }));
+    }
+
+    /// Emit a `distance_alert` when the distance since the last fix first passes the limit.
+    fn check_distance(&mut self, limit: f64, out: &mut Vec<ServerMessage>) {
+        if self.distance.exceeded || self.distance.metres <= limit {
+            return;
+        }
+        self.distance.exceeded = true;
+        out.push(ServerMessage::DistanceAlert(DistanceAlertMessage {
+            seq: self.last_seq,
+            max_distance_m: limit,
+            distance_m: self.distance.metres,
+            exceeded: true,
+        }));
+    }
+
+    /// A fix ends the run on dead reckoning: the distance restarts from zero, and an alert
+    /// raised during the run is cleared.
+    fn end_distance_run(&mut self, seq: u64, out: &mut Vec<ServerMessage>) {
+        if let (Some(limit), true) = (self.config.max_distance_m, self.distance.exceeded) {
+            out.push(ServerMessage::DistanceAlert(DistanceAlertMessage {
+                seq,
+                max_distance_m: limit,
+                distance_m: self.distance.metres,
+                exceeded: false,
+            }));
+        }
+        self.distance = DistanceSinceFix::default();
     }
 
     /// Emit a `localization_alert` when either level of the lead model changes, either way.
@@ -937,7 +1026,7 @@ impl StreamSession {
     /// While a search for an older seq is under way, look [`FORECAST_NEAR_STEPS`] ahead of the
     /// latest seq: a crossing there is the fresh forecast (the first crossing of all), and the
     /// search that found it replaces the older one.
-    fn near_crossing(&mut self, step: Step, noise: StepNoise, alert: &AlertSpec) -> Option<u64> {
+    fn near_crossing(&mut self, step: Step, noise: StepNoise, alert: &RadiusAlert) -> Option<u64> {
         let search = self.alert.search.as_ref()?;
         let done = search.crossing.is_some() || search.at >= search.valid_for + alert.forecast_horizon;
         if search.repeating || done {
@@ -991,6 +1080,7 @@ impl StreamSession {
             nominal: self.nominal(),
             forecast_step: forecast.map(|f| f.step),
             forecast_seq: forecast.map(|f| f.seq),
+            distance_since_fix_m: self.config.max_distance_m.map(|_| self.distance.metres),
         })
     }
 }
@@ -1415,5 +1505,75 @@ mod tests {
                 assert_eq!(batched.checkpoint(), single.checkpoint(), "with_dt {with_dt}");
             }
         }
+    }
+
+    fn distance_alerts(out: &[ServerMessage]) -> Vec<DistanceAlertMessage> {
+        out.iter()
+            .filter_map(|m| match m {
+                ServerMessage::DistanceAlert(a) => Some(*a),
+                _ => None,
+            })
+            .collect()
+    }
+
+    /// Issue 24: the distance driven since the last fix, alerted once past the limit and
+    /// cleared by the next fix, with the radius alert or without it; kept by a checkpoint.
+    #[test]
+    fn the_distance_since_the_last_fix_is_alerted_and_a_fix_clears_it() {
+        let mut s = session(json!({"alert": {"max_distance_m": 5.5}, "report_every": 1}));
+        assert!(s.config().alert().is_none(), "no radius alert was asked for");
+        let mut out = Vec::new();
+        for seq in 1..=10 {
+            // Reversing counts: the distance is the sum of |v|.
+            let v = if seq == 3 { -1.0 } else { 1.0 };
+            s.step(&step(seq, v, 0.0), &mut out).unwrap();
+        }
+        let alerts = distance_alerts(&out);
+        assert_eq!(alerts.len(), 1, "{alerts:?}");
+        assert_eq!((alerts[0].seq, alerts[0].distance_m, alerts[0].exceeded), (6, 6.0, true));
+        assert_eq!(s.alert_exceeded(), Some(true));
+        let last = out.iter().rev().find_map(|m| match m {
+            ServerMessage::Moments(m) => Some(m.distance_since_fix_m),
+            _ => None,
+        });
+        assert_eq!(last, Some(Some(10.0)));
+
+        // The state survives a checkpoint (another replica resumes it).
+        let config = s.config().clone();
+        let mut s = StreamSession::restore("s".into(), "v1".into(), config, &s.checkpoint()).unwrap();
+        out.clear();
+        s.fix(&fix(11, 0.0, 0.0, 0.0, 0.0), &mut out).unwrap();
+        let cleared = distance_alerts(&out);
+        assert_eq!(cleared.len(), 1);
+        assert_eq!((cleared[0].seq, cleared[0].distance_m, cleared[0].exceeded), (11, 10.0, false));
+        assert_eq!(s.alert_exceeded(), Some(false));
+        out.clear();
+        for seq in 12..=16 {
+            s.step(&step(seq, 1.0, 0.0), &mut out).unwrap();
+        }
+        assert!(distance_alerts(&out).is_empty(), "5 m since the fix is inside 5.5 m");
+        s.step(&step(17, 1.0, 0.0), &mut out).unwrap();
+        assert_eq!(distance_alerts(&out).len(), 1);
+
+        // Without the limit the moments say nothing of the distance.
+        let mut plain = session(json!({"report_every": 1}));
+        out.clear();
+        plain.step(&step(1, 1.0, 0.0), &mut out).unwrap();
+        assert!(matches!(&out[0], ServerMessage::Moments(m) if m.distance_since_fix_m.is_none()));
+        assert_eq!(plain.alert_exceeded(), None);
+    }
+
+    #[test]
+    fn an_alert_needs_a_radius_or_a_distance_and_each_must_be_positive() {
+        let config = |alert: serde_json::Value| {
+            let start: StartMessage =
+                serde_json::from_value(json!({"type": "start", "vehicle_id": "v1", "alert": alert})).unwrap();
+            SessionConfig::try_from(&start).map(|_| ()).map_err(|e| e.pointer)
+        };
+        assert_eq!(config(json!({})), Err("/alert/radius_m".to_owned()));
+        assert_eq!(config(json!({"max_distance_m": -1.0})), Err("/alert/max_distance_m".to_owned()));
+        assert_eq!(config(json!({"radius_m": 0.0, "max_distance_m": 10.0})), Err("/alert/radius_m".to_owned()));
+        assert_eq!(config(json!({"radius_m": 2.0, "max_distance_m": 10.0})), Ok(()));
+        assert_eq!(config(json!({"radius_m": 2.0})), Ok(()));
     }
 }

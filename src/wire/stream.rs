@@ -158,6 +158,7 @@ pub enum ServerMessage {
     Moments(MomentsMessage),
     Ack(AckMessage),
     Alert(AlertMessage),
+    DistanceAlert(DistanceAlertMessage),
     LocalizationAlert(LocalizationAlertMessage),
     FixAck(FixAckMessage),
     Miscalibrated(MiscalibratedMessage),
@@ -251,13 +252,23 @@ pub fn default_stream_input() -> InputKind {
     InputKind::Measured
 }
 
-/// An alert on the error ellipse of the exact model (or the first model listed).
+/// Alerts on the dead reckoning: the error ellipse of the exact model (or the first model
+/// listed) past a radius, the distance driven since the last fix past a limit, or both. At
+/// least one of `radius_m` and `max_distance_m`.
 #[derive(Debug, Clone, Copy, PartialEq, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct AlertSpec {
-    /// Radius (m) the semi-major axis must not exceed.
+    /// Radius (m) the semi-major axis must not exceed: an `alert` message when it crosses it.
+    #[serde(default)]
     #[schema(example = 5.0, exclusive_minimum = 0.0)]
-    pub radius_m: f64,
+    pub radius_m: Option<f64>,
+    /// Distance (m) the vehicle may drive on dead reckoning alone: a `distance_alert` message
+    /// when the distance since the last fix (or the start; the sum of the steps' |v|) passes it,
+    /// and another at the next fix. The rule GNSS-denied monitors use (Eagleye's
+    /// `th_dr_distance`); it needs no noise model, so it holds when the model is miscalibrated.
+    #[serde(default)]
+    #[schema(example = 200.0, exclusive_minimum = 0.0)]
+    pub max_distance_m: Option<f64>,
     /// Confidence of the ellipse compared with the radius; default 0.95.
     #[serde(default = "default_confidence")]
     #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
@@ -401,6 +412,10 @@ pub struct MomentsMessage {
     #[serde(skip_serializing_if = "Option::is_none")]
     #[schema(value_type = Option<u64>)]
     pub forecast_seq: Option<Option<u64>>,
+    /// Present when `alert.max_distance_m` is set: the distance (m) driven since the last fix
+    /// (or the start), the sum of the steps' |v|.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub distance_since_fix_m: Option<f64>,
 }
 
 /// One model's moments at one step: the scalar counterpart of [`crate::predict::ModelSeries`].
@@ -455,6 +470,18 @@ pub struct AlertMessage {
     pub forecast_step: Option<u64>,
     /// The seq the forecast is for (see the moments' `forecast_seq`); null when there is none.
     pub forecast_seq: Option<u64>,
+}
+
+/// The distance driven since the last fix (or the start) passed `max_distance_m`
+/// (`exceeded: true`), or a fix ended the run (`exceeded: false`, `distance_m` the run's length).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
+pub struct DistanceAlertMessage {
+    /// The step at which the distance passed the limit, or the fix that ended the run.
+    pub seq: u64,
+    pub max_distance_m: f64,
+    /// Distance (m) driven since the last fix, at `seq`.
+    pub distance_m: f64,
+    pub exceeded: bool,
 }
 
 /// The lead model's localization level changed (Autoware's `localization_error_monitor` check:

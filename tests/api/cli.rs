@@ -531,6 +531,34 @@ async fn replay_stops_at_a_permanent_refusal_without_retrying() {
         "{err}"
     );
     assert!(!err.contains("giving up"), "{err}");
+    // The summary is printed also when the replay stops early.
+    let summary = String::from_utf8_lossy(&second.stdout);
+    assert!(summary.contains("0 steps and 0 fixes as truck-7 in") && summary.contains("before it gave up"), "{summary}");
+    app.stop().await;
+}
+
+/// `replay` on a bag with a real outage, with the distance alert and the Autoware levels: the
+/// summary says how many points have no fix, the peak ellipse and the time at each level.
+#[tokio::test]
+async fn replay_summarises_alerts_levels_and_the_recordings_outage() {
+    let app = spawn_app().await;
+    let url = format!("ws://{}/v1/stream", app.addr);
+    let bag = test_data("kitti-0001-missing-fix.mcap").to_str().unwrap().to_owned();
+    let args = [
+        "replay", &bag, "--odometry-topic", "/odom", "--reference-topic", "/gps/fix", "--url", &url,
+        "--vehicle-id", "tunnel-1", "--speed", "0", "--quiet", "--fix-every", "5", "--sigma-theta", "0.002",
+        "--alert-distance", "20", "--alert-radius", "0.5", "--localization",
+    ];
+    let out = driftcast_async(args.map(String::from).to_vec()).await;
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("fixes: one every 5 steps where the recording has one ("), "{stdout}");
+    assert!(!stdout.contains("(0 of"), "the bag has an outage: {stdout}");
+    assert!(stdout.contains("heading sd the odometry's own, dead-reckoned"), "{stdout}");
+    assert!(stdout.contains("peak semi-major axis of the lead model's ellipse:"), "{stdout}");
+    assert!(stdout.contains("s at warn,") && stdout.contains("s at error (of"), "{stdout}");
+    let alerts: u64 = stdout.split(" alerts").next().unwrap().rsplit(' ').next().unwrap().parse().unwrap();
+    assert!(alerts >= 2, "a distance alert raised and cleared at least: {stdout}");
     app.stop().await;
 }
 
