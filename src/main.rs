@@ -169,6 +169,14 @@ fn serve(config: ServeConfig) -> Result<(), String> {
     init_logging(config.log_format);
     memory::tune();
     memory::spawn_purger();
+    // A job's Monte Carlo runs on rayon's global pool: at the compute priority, like the long
+    // work of requests (api/compute.rs), so that probes and streams go first.
+    if let Err(e) = rayon::ThreadPoolBuilder::new()
+        .start_handler(|_| driftcast::api::compute::lower_this_threads_priority())
+        .build_global()
+    {
+        tracing::warn!(error = %e, "the Monte Carlo pool keeps the default priority");
+    }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .thread_keep_alive(memory::BLOCKING_KEEP_ALIVE)

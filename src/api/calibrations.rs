@@ -215,13 +215,15 @@ where
     let token = CancelToken::with_deadline(std::time::Instant::now() + timeout);
     let _cancel_on_drop = CancelOnDrop(token.clone());
     let work = Work { max_steps: state.config.max_steps, max_work_units: state.config.max_work_units, token, route };
-    let json = tokio::task::spawn_blocking(move || -> Result<Vec<u8>, ApiError> {
+    // On the compute pool (`api/compute.rs`): a queue of one thread per core at a lower
+    // priority, so that probes and streams are answered while calibrations run.
+    let json = super::compute::run(move || -> Result<Vec<u8>, ApiError> {
         let stop = || work.token.is_cancelled();
         let result = body.handle_until(work.max_steps, &stop, |request: T| run(request, &work))?;
         serde_json::to_vec(&result).map_err(|e| ApiError::Internal(e.to_string()))
     })
     .await
-    .map_err(|e| ApiError::Internal(e.to_string()))??;
+    .ok_or_else(|| ApiError::Internal(format!("the work of {route} panicked")))??;
     Ok(([(header::CONTENT_TYPE, "application/json")], json).into_response())
 }
 

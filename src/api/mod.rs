@@ -2,6 +2,7 @@
 
 pub mod bag;
 mod calibrations;
+pub mod compute;
 pub mod error;
 mod evaluations;
 mod examples;

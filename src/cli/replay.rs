@@ -147,13 +147,7 @@ pub struct ReplayArgs {
 pub enum Item {
     /// `dt`: the step's duration (s) when the trajectory has times (a bag's stamps), sent so
     /// that the stream's time-based noise terms apply.
-    Step {
-        v: f64,
-        theta: f64,
-        beta: f64,
-        sigmas: [Option<f64>; 3],
-        dt: Option<f64>,
-    },
+    Step { v: f64, theta: f64, beta: f64, sigmas: [Option<f64>; 3], dt: Option<f64> },
     Fix {
         x: f64,
         y: f64,

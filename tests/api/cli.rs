@@ -533,7 +533,10 @@ async fn replay_stops_at_a_permanent_refusal_without_retrying() {
     assert!(!err.contains("giving up"), "{err}");
     // The summary is printed also when the replay stops early.
     let summary = String::from_utf8_lossy(&second.stdout);
-    assert!(summary.contains("0 steps and 0 fixes as truck-7 in") && summary.contains("before it gave up"), "{summary}");
+    assert!(
+        summary.contains("0 steps and 0 fixes as truck-7 in") && summary.contains("before it gave up"),
+        "{summary}"
+    );
     app.stop().await;
 }
 
@@ -545,9 +548,28 @@ async fn replay_summarises_alerts_levels_and_the_recordings_outage() {
     let url = format!("ws://{}/v1/stream", app.addr);
     let bag = test_data("kitti-0001-missing-fix.mcap").to_str().unwrap().to_owned();
     let args = [
-        "replay", &bag, "--odometry-topic", "/odom", "--reference-topic", "/gps/fix", "--url", &url,
-        "--vehicle-id", "tunnel-1", "--speed", "0", "--quiet", "--fix-every", "5", "--sigma-theta", "0.002",
-        "--alert-distance", "20", "--alert-radius", "0.5", "--localization",
+        "replay",
+        &bag,
+        "--odometry-topic",
+        "/odom",
+        "--reference-topic",
+        "/gps/fix",
+        "--url",
+        &url,
+        "--vehicle-id",
+        "tunnel-1",
+        "--speed",
+        "0",
+        "--quiet",
+        "--fix-every",
+        "5",
+        "--sigma-theta",
+        "0.002",
+        "--alert-distance",
+        "20",
+        "--alert-radius",
+        "0.5",
+        "--localization",
     ];
     let out = driftcast_async(args.map(String::from).to_vec()).await;
     let stdout = String::from_utf8_lossy(&out.stdout);
