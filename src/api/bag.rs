@@ -77,7 +77,7 @@ pub const LOCALIZATION: Group = Group {
 };
 
 /// Query parameters whose JSON field is a list (comma-separated in the query).
-const LISTS: [&str; 3] = ["models", "fit", "window_lengths_s"];
+const LISTS: [&str; 4] = ["models", "fit", "window_lengths_s", "levels"];
 /// The bag's own options, not fields of the JSON request.
 const BAG_FIELDS: [&str; 4] = ["odometry_topic", "reference_topic", "imu_topic", "noise_from_bag"];
 

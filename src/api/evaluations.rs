@@ -20,9 +20,13 @@ pub fn router() -> OpenApiRouter<AppState> {
 
 /// Judge a noise model on real outage windows.
 ///
-/// For each model and window length: the count of windows, the coverage of the 50/95/99 %
-/// ellipses with binomial bounds, the mean and median NEES with the bounds of an honest model,
-/// the median error and the median predicted 95 % radius; and the windows skipped, by reason.
+/// Every window with a fix at both ends is scored (the reference filter `max_reference_sd_m` is
+/// off unless asked for). For each model and window length: the count of windows, of drives and
+/// their effective numbers, the coverage of the 50/95/99 % (or `levels`) ellipses with binomial
+/// and drive-cluster bootstrap intervals, the mean NEES (with its cluster interval) and the
+/// median NEES with the bounds of an honest model, a Kolmogorov–Smirnov test of the NEES against
+/// χ²₂, the median error and the median predicted 95 % radius; and the windows skipped, by
+/// reason, with how many drives they came from.
 #[utoipa::path(
     post,
     path = "/v1/evaluations",
@@ -58,6 +62,7 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
         if !(request.reference_sd_m.is_finite() && request.reference_sd_m >= 0.0) {
             return Err(ApiError::invalid("/reference_sd_m", "must be a finite, non-negative number"));
         }
+        crate::honesty::evaluate::validate_levels(&request.levels).map_err(field_error)?;
         let options = request.windows.options(request.window_lengths_s, request.reference_sd_m);
         options.validate().map_err(field_error)?;
         let (drives, sources) = read_drives(request.trajectories, request.windows.rate_hz, work.max_steps)?;
@@ -65,10 +70,18 @@ async fn create_evaluation(State(state): State<AppState>, body: TrajectoryBody) 
         let units = crate::honesty::evaluation_work_units(&drives, &options, request.models.len());
         work.refuse_over_cap(units, per_pass, request.models.len() as u64, &options)?;
         let set = crate::honesty::cut_windows_with(&drives, &options, &work.token).map_err(|e| work.run_error(e))?;
-        let report = crate::honesty::evaluate_with(&drives, &set, &request.models, &request.noise, &work.token)
-            .map_err(|e| work.run_error(e.into()))?;
+        let report = crate::honesty::evaluate::evaluate_at_levels_with(
+            &drives,
+            &set,
+            &request.models,
+            &request.noise,
+            &request.levels,
+            &work.token,
+        )
+        .map_err(|e| work.run_error(e.into()))?;
         let settings = HonestySettings {
             models: Some(request.models),
+            levels: Some(request.levels),
             ..HonestySettings::new(request.noise, &options, request.windows.rate_hz, sources)
         };
         let warnings = crate::honesty::warnings::meaningless_results(&drives, &request.noise);

@@ -524,9 +524,11 @@ pub struct HonestyArgs {
     /// Time between window starts (s) [default: each window's own length].
     #[arg(long)]
     pub stride: Option<f64>,
-    /// Skip windows whose reference sd at an end is above this (m).
-    #[arg(long, default_value_t = WindowOptions::default().max_reference_sd_m)]
-    pub max_reference_sd: f64,
+    /// The reference filter, off unless given: skip windows whose reference sd at an end is
+    /// above this (m). Without it every window with a fix at both ends is scored, the
+    /// reference's sd in its covariance; the report counts what the filter removed.
+    #[arg(long)]
+    pub max_reference_sd: Option<f64>,
     /// Skip windows whose path is shorter than this (m).
     #[arg(long, default_value_t = WindowOptions::default().min_distance_m)]
     pub min_distance: f64,
@@ -625,6 +627,9 @@ pub struct EvaluateArgs {
     /// reference_sd estimate is used when --noise is a calibration output.
     #[arg(long)]
     pub reference_sd: Option<f64>,
+    /// Comma-separated ellipse levels whose coverage is counted, each in (0, 1).
+    #[arg(long, value_delimiter = ',', default_values_t = crate::honesty::evaluate::LEVELS.to_vec())]
+    pub levels: Vec<f64>,
     /// Print a Markdown table instead of JSON.
     #[arg(long)]
     pub markdown: bool,
@@ -665,7 +670,11 @@ pub fn run_evaluate(args: EvaluateArgs, out: &mut impl Write) -> Result<(), Stri
     let windows = args.drives.windows(args.window_lengths, reference_sd);
     let drives = args.drives.drives()?;
     let set = crate::honesty::cut_windows(&drives, &windows).map_err(|e| honesty_option_error(&e))?;
-    let report = crate::honesty::evaluate(&drives, &set, &args.models, &noise);
+    crate::honesty::evaluate::validate_levels(&args.levels).map_err(|e| honesty_option_error(&e))?;
+    let never = crate::cancel::CancelToken::never();
+    let report =
+        crate::honesty::evaluate::evaluate_at_levels_with(&drives, &set, &args.models, &noise, &args.levels, &never)
+            .map_err(|e| e.to_string())?;
     warn(&crate::honesty::warnings::meaningless_results(&drives, &noise));
     if args.markdown {
         write!(out, "{}", crate::honesty::evaluate::markdown_table(&report)).map_err(|e| e.to_string())

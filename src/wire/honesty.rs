@@ -18,10 +18,13 @@ pub struct WindowFields {
     #[serde(default)]
     #[schema(exclusive_minimum = 0.0)]
     pub stride_s: Option<f64>,
-    /// Skip windows whose reference sd at an end is above this (m).
-    #[serde(default = "default_max_reference_sd")]
-    #[schema(minimum = 0.0, example = 0.1)]
-    pub max_reference_sd_m: f64,
+    /// The reference filter, off by default (null): skip windows whose reference sd at an end
+    /// is above this (m). Without it every window with a fix at both ends is scored, the
+    /// reference's reported sd in its covariance; `skipped` counts what the filter removed and
+    /// from how many drives.
+    #[serde(default)]
+    #[schema(minimum = 0.0, example = json!(null))]
+    pub max_reference_sd_m: Option<f64>,
     /// Skip windows whose path is shorter than this (m): the vehicle stands still.
     #[serde(default = "default_min_distance")]
     #[schema(minimum = 0.0, example = 1.0)]
@@ -39,15 +42,11 @@ impl Default for WindowFields {
     fn default() -> Self {
         Self {
             stride_s: None,
-            max_reference_sd_m: default_max_reference_sd(),
+            max_reference_sd_m: None,
             min_distance_m: default_min_distance(),
             rate_hz: None,
         }
     }
-}
-
-fn default_max_reference_sd() -> f64 {
-    WindowOptions::default().max_reference_sd_m
 }
 
 fn default_min_distance() -> f64 {
@@ -110,6 +109,14 @@ pub struct EvaluationRequest {
     /// How windows are cut and which are kept.
     #[serde(default)]
     pub windows: WindowFields,
+    /// Ellipse levels whose coverage is counted, each in (0, 1), at most 16.
+    #[serde(default = "default_levels")]
+    #[schema(min_items = 1, max_items = 16, example = json!([0.5, 0.95, 0.99]))]
+    pub levels: Vec<f64>,
+}
+
+fn default_levels() -> Vec<f64> {
+    crate::honesty::evaluate::LEVELS.to_vec()
 }
 
 fn default_lengths() -> Vec<f64> {
@@ -147,8 +154,12 @@ pub struct HonestySettings {
     pub window_lengths_s: Vec<f64>,
     /// Time between window starts (s); null: each window's own length.
     pub stride_s: Option<f64>,
-    pub max_reference_sd_m: f64,
+    /// The reference filter; null: off (every window with a fix at both ends scored).
+    pub max_reference_sd_m: Option<f64>,
     pub min_distance_m: f64,
+    /// The ellipse levels counted (evaluations only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub levels: Option<Vec<f64>>,
     /// sd of each reference coordinate assumed where the format gives none (evaluations).
     pub reference_sd_m: f64,
     /// Step rate for trajectories without timestamps; null when none was needed or given.
@@ -168,6 +179,7 @@ impl HonestySettings {
             stride_s: windows.stride_s,
             max_reference_sd_m: windows.max_reference_sd_m,
             min_distance_m: windows.min_distance_m,
+            levels: None,
             reference_sd_m: windows.reference_sd_m,
             rate_hz,
             sources,

@@ -543,9 +543,17 @@ fn evaluate_markdown_shows_a_dash_where_no_window_was_kept() {
     let table = String::from_utf8(out.stdout).unwrap();
     assert!(!table.contains("NaN"), "{table}");
     let empty = table.lines().find(|l| l.starts_with("| exact | 1000 |")).expect("a row for 1000 s");
-    assert_eq!(empty, "| exact | 1000 | 0 | – | – | – | – | – | – | – |", "{table}");
+    assert_eq!(empty, "| exact | 1000 | 0 | 0 | – | – | – | – | – | – | – | – |", "{table}");
     let full = table.lines().find(|l| l.starts_with("| exact | 2 |")).expect("a row for 2 s");
     assert!(full.contains(" %"), "{full}");
+    // Every window is scored (no reference filter by default), and the skips say so.
+    assert!(table.contains("Skipped windows"), "{table}");
+    assert!(!table.contains("reference accuracy"), "{table}");
+    // `--levels` counts the coverage at the levels asked for.
+    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "2", "--levels", "0.9", "--markdown"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let table = String::from_utf8(out.stdout).unwrap();
+    assert!(table.contains("in 90 % (cluster 95 % CI)") && !table.contains("in 95 %"), "{table}");
 }
 
 /// `predict … | head`: the reader leaving is no error (exit 0, nothing on stderr).

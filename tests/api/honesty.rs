@@ -50,7 +50,8 @@ async fn calibrate_then_evaluate_then_predict_on_a_shipped_drive() {
         (c["estimate_corrections"].as_bool(), c["window_lengths_s"].clone()),
         (Some(false), json!([10.0, 30.0]))
     );
-    assert_eq!((c["max_reference_sd_m"].as_f64(), c["min_distance_m"].as_f64()), (Some(0.1), Some(1.0)), "{c}");
+    // The reference filter is off by default: every window with a fix at both ends is fitted.
+    assert_eq!((c["max_reference_sd_m"].clone(), c["min_distance_m"].as_f64()), (Value::Null, Some(1.0)), "{c}");
     assert_eq!(c["sources"], json!([{"format": "kitti_oxts", "dropped_records": 0, "merged_records": 0}]), "{c}");
     assert!(c.get("models").is_none(), "a calibration judges no models: {c}");
     let e = &report["settings"];
@@ -58,6 +59,65 @@ async fn calibrate_then_evaluate_then_predict_on_a_shipped_drive() {
     assert_eq!(e["noise"], noise, "the evaluation's noise is the calibration's");
     assert_eq!((e["reference_sd_m"].as_f64(), e["stride_s"].clone()), (Some(0.0), Value::Null), "{e}");
     assert!(e.get("fit").is_none(), "{e}");
+    app.stop().await;
+}
+
+/// Issue 23: a drive whose GPS reports a poor accuracy everywhere (`pos_accuracy` 2.5 m) is
+/// scored by default, its accuracy in the covariance; the reference filter, asked for, removes
+/// every window and the report says how many and from how many drives. The answer carries the
+/// statistics that cannot flatter: drive counts, effective counts, drive-cluster intervals and
+/// the KS test, at the requested levels.
+#[tokio::test]
+async fn evaluations_score_every_window_and_carry_the_robust_statistics() {
+    let app = spawn_app().await;
+    let mut drive = kitti_trajectory("2011_09_30_drive_0033_sync");
+    // pos_accuracy is the 24th of the 30 OXTS columns.
+    let poor: Vec<String> = drive["data"]
+        .as_str()
+        .unwrap()
+        .lines()
+        .map(|line| {
+            let mut columns: Vec<&str> = line.split_whitespace().collect();
+            columns[23] = "2.5";
+            columns.join(" ")
+        })
+        .collect();
+    drive["data"] = json!(poor.join("\n"));
+    let body = json!({"trajectories": [drive], "models": ["exact"], "window_lengths_s": [10.0, 30.0],
+        "windows": {"stride_s": 5.0}, "levels": [0.5, 0.68, 0.95]});
+    let response = app.post_json("/v1/evaluations", &body).await;
+    assert_eq!(response.status(), 200);
+    let report: Value = response.json().await.unwrap();
+    assert_eq!(report["settings"]["max_reference_sd_m"], Value::Null, "{}", report["settings"]);
+    assert_eq!(report["settings"]["levels"], json!([0.5, 0.68, 0.95]));
+    let ten = &report["models"]["exact"][0];
+    let count = ten["count"].as_u64().unwrap();
+    // The filter is checked before the distance: a standing window it removes counts as its.
+    let standing = report["skipped"][0]["reasons"]["standing_still"].as_u64().unwrap_or(0);
+    assert!(count >= 5, "the poor-reference windows are scored: {ten}");
+    assert_eq!(ten["drives"], 1);
+    assert!((ten["effective_drives"].as_f64().unwrap() - 1.0).abs() < 1e-12, "{ten}");
+    // 10 s windows every 5 s overlap by half: about half as many effective windows.
+    let effective = ten["effective_windows"].as_f64().unwrap();
+    assert!(effective < 0.6 * count as f64 && effective > 0.4 * count as f64, "{ten}");
+    let levels: Vec<f64> = ten["coverage"].as_array().unwrap().iter().map(|c| c["level"].as_f64().unwrap()).collect();
+    assert_eq!(levels, [0.5, 0.68, 0.95]);
+    for c in ten["coverage"].as_array().unwrap() {
+        let ci = (c["cluster_ci95"][0].as_f64().unwrap(), c["cluster_ci95"][1].as_f64().unwrap());
+        // One drive: every resample is that drive, so the interval is its fraction.
+        assert!((ci.0 - c["fraction"].as_f64().unwrap()).abs() < 1e-12 && ci.0 == ci.1, "{c}");
+    }
+    let p = ten["ks_p"].as_f64().unwrap();
+    assert!((0.0..=1.0).contains(&p) && ten["ks_statistic"].as_f64().unwrap() > 0.0, "{ten}");
+    assert!(ten["mean_nees_cluster_ci95"][0].as_f64().unwrap() <= ten["mean_nees"].as_f64().unwrap() + 1e-12);
+    // The same windows with the filter on: all removed, and counted with their drive.
+    let mut filtered = body.clone();
+    filtered["windows"]["max_reference_sd_m"] = json!(0.1);
+    let report: Value = app.post_json("/v1/evaluations", &filtered).await.json().await.unwrap();
+    assert_eq!(report["models"]["exact"][0]["count"], 0, "{report}");
+    let skipped = &report["skipped"][0];
+    assert_eq!(skipped["reasons"]["reference_accuracy"].as_u64(), Some(count + standing), "{skipped}");
+    assert_eq!(skipped["drives"]["reference_accuracy"], 1, "{skipped}");
     app.stop().await;
 }
 
@@ -82,6 +142,13 @@ async fn bad_honesty_requests_are_422_naming_the_field() {
             "/windows/stride_s",
         ),
         ("/v1/evaluations", json!({"trajectories": [no_reference]}), "/trajectories/0"),
+        ("/v1/evaluations", json!({"trajectories": [drive.clone()], "levels": [0.5, 1.5]}), "/levels/1"),
+        ("/v1/evaluations", json!({"trajectories": [drive.clone()], "levels": []}), "/levels"),
+        (
+            "/v1/evaluations",
+            json!({"trajectories": [drive.clone()], "windows": {"max_reference_sd_m": -0.1}}),
+            "/windows/max_reference_sd_m",
+        ),
     ];
     for (path, body, pointer) in cases {
         let response = app.post_json(path, &body).await;

@@ -6,12 +6,25 @@
 //! and reference noise `R = (sd_start² + sd_end²)·I`, the NEES is
 //! `(e − μ)ᵀ (Σ + R)⁻¹ (e − μ)`. An honest Gaussian model makes it χ²₂: mean 2, median
 //! 2 ln 2 = 1.386, and the p-ellipse holds the error with probability p.
+//!
+//! **Statistics that cannot flatter** (issue 23). The windows of one drive are not independent
+//! (they share its systematic errors, and with a stride shorter than the window they share
+//! steps), so next to the binomial figures each length reports: intervals of every coverage and
+//! of the mean NEES from a drive-cluster bootstrap ([`super::stats::cluster_bootstrap_ratio`]); the
+//! effective number of windows (per drive, its windows times the time they cover over the sum of
+//! their durations: non-overlapping windows count one each, windows overlapping by half count
+//! half) and of drives (Kish's `(Σ n)²/Σ n²`); and a Kolmogorov–Smirnov test of the NEES against
+//! χ²₂ whose p-value uses the effective window count. The honest bands use the effective count
+//! too.
 
 use std::collections::BTreeMap;
 
 use serde::Serialize;
 
-use super::stats::{binomial_band, mean_nees_bounds, median, median_nees_bounds, wilson_interval};
+use super::stats::{
+    binomial_band, chi2_2_cdf, cluster_bootstrap_ratio, effective_clusters, ks_p_value, ks_statistic,
+    mean_nees_bounds, median, median_nees_bounds, wilson_interval, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED,
+};
 use super::windows::{Drive, SkipReason, WindowSet};
 use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
 use crate::model::noise::{NoiseModel, Systematic};
@@ -20,6 +33,22 @@ use crate::predict::{resolve_noise, resolved_step, NoiseSpec};
 
 /// Ellipse levels the report counts.
 pub const LEVELS: [f64; 3] = [0.5, 0.95, 0.99];
+
+/// The most levels one report counts (each costs a bootstrap per length and model).
+pub const MAX_LEVELS: usize = 16;
+
+/// Check requested ellipse levels: one to [`MAX_LEVELS`], each strictly between 0 and 1.
+pub fn validate_levels(levels: &[f64]) -> Result<(), super::HonestyError> {
+    if levels.is_empty() || levels.len() > MAX_LEVELS {
+        return Err(super::HonestyError::new("/levels", format!("name 1 to {MAX_LEVELS} levels")));
+    }
+    for (i, &l) in levels.iter().enumerate() {
+        if !(l > 0.0 && l < 1.0) {
+            return Err(super::HonestyError::new(format!("/levels/{i}"), "must be a number strictly between 0 and 1"));
+        }
+    }
+    Ok(())
+}
 
 /// Each window's model moments (without the reference noise), in the order of `set.windows`.
 /// Windows that share a start share one run of the model: it is pushed once to the farthest end
@@ -142,8 +171,11 @@ pub struct Coverage {
     pub fraction: f64,
     /// 95 % Wilson interval of the true coverage given the count.
     pub ci95: [f64; 2],
-    /// The fractions an honest model gives in 95 % of samples of this many windows.
+    /// The fractions an honest model gives in 95 % of samples of this many (effective) windows.
     pub honest_band: [f64; 2],
+    /// 95 % interval of the coverage from a drive-cluster bootstrap (drives resampled with
+    /// replacement, fixed seed): what the windows say once their drives' correlation is counted.
+    pub cluster_ci95: [f64; 2],
 }
 
 /// One model at one window length.
@@ -152,10 +184,19 @@ pub struct LengthReport {
     pub length_s: f64,
     /// Windows used.
     pub count: usize,
+    /// Drives with at least one window.
+    pub drives: usize,
+    /// The windows' effective number: per drive, its windows times the time they cover over the
+    /// sum of their durations (equal to `count` when windows do not overlap; see the module docs).
+    pub effective_windows: f64,
+    /// The drives' effective number, `(Σ n_d)² / Σ n_d²` over the windows per drive.
+    pub effective_drives: f64,
     pub coverage: Vec<Coverage>,
     pub mean_nees: f64,
-    /// 95 % bounds of the mean NEES of an honest model (χ² with 2·count dof; windows of one
-    /// length do not overlap at the default stride).
+    /// 95 % interval of the mean NEES from the drive-cluster bootstrap.
+    pub mean_nees_cluster_ci95: [f64; 2],
+    /// 95 % bounds of the mean NEES of an honest model (χ² with 2·n dof, n the effective
+    /// windows rounded).
     pub mean_nees_bounds: [f64; 2],
     pub median_nees: f64,
     /// 95 % bounds of the median NEES of an honest model (2 ln 2 = 1.386 expected).
@@ -164,13 +205,22 @@ pub struct LengthReport {
     pub median_error_m: f64,
     /// Median semi-major axis of the predicted 95 % ellipse, reference noise included (m).
     pub median_radius95_m: f64,
+    /// The Kolmogorov–Smirnov distance between the NEES's empirical CDF and χ²₂'s, `1 − e^{−x/2}`.
+    pub ks_statistic: f64,
+    /// Its p-value (asymptotic Kolmogorov distribution, Stephens' correction, at the effective
+    /// window count): small when the NEES are not χ²₂ (too large: optimistic; too small:
+    /// pessimistic; the median NEES says which).
+    pub ks_p: f64,
 }
 
 /// Skipped windows of one length.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Skipped {
     pub length_s: f64,
+    /// Windows skipped, by reason (`reference_accuracy` only when the reference filter is on).
     pub reasons: BTreeMap<SkipReason, usize>,
+    /// Drives with at least one window skipped, by reason.
+    pub drives: BTreeMap<SkipReason, usize>,
 }
 
 /// The whole report.
@@ -185,13 +235,25 @@ pub struct EvaluationReport {
     pub references: Vec<super::windows::FixGaps>,
 }
 
-/// Per window: (length index, NEES, |error|, 95 % semi-major axis).
-pub fn window_scores(
-    drives: &[Drive],
-    set: &WindowSet,
-    kind: ModelKind,
-    noise: &NoiseSpec,
-) -> Vec<(usize, f64, f64, f64)> {
+/// One scored window.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct WindowScore {
+    /// Index of its drive (a cluster of the bootstrap).
+    pub drive: usize,
+    /// Index of its nominal length.
+    pub length: usize,
+    /// Its start and end time on the drive (s).
+    pub start_s: f64,
+    pub end_s: f64,
+    pub nees: f64,
+    /// |error| (m).
+    pub error_m: f64,
+    /// Semi-major axis of the 95 % ellipse, reference noise included (m).
+    pub radius95_m: f64,
+}
+
+/// Every window's score, in the order of `set.windows`.
+pub fn window_scores(drives: &[Drive], set: &WindowSet, kind: ModelKind, noise: &NoiseSpec) -> Vec<WindowScore> {
     window_scores_with(drives, set, kind, noise, &CancelToken::never()).unwrap_or_default()
 }
 
@@ -202,7 +264,7 @@ pub fn window_scores_with(
     kind: ModelKind,
     noise: &NoiseSpec,
     token: &CancelToken,
-) -> Result<Vec<(usize, f64, f64, f64)>, Cancelled> {
+) -> Result<Vec<WindowScore>, Cancelled> {
     let moments = window_moments_with(drives, set, kind, noise, token)?;
     Ok(set
         .windows
@@ -212,39 +274,106 @@ pub fn window_scores_with(
             let radius = Moments { var_x: m.var_x + w.reference_var, var_y: m.var_y + w.reference_var, ..*m }
                 .ellipse(0.95)
                 .semi_major;
-            (w.length, nees(w.error, m, w.reference_var), w.error[0].hypot(w.error[1]), radius)
+            let t = &drives[w.drive].t;
+            WindowScore {
+                drive: w.drive,
+                length: w.length,
+                start_s: t[w.start],
+                end_s: t[w.end],
+                nees: nees(w.error, m, w.reference_var),
+                error_m: w.error[0].hypot(w.error[1]),
+                radius95_m: radius,
+            }
         })
         .collect())
 }
 
-/// Summarise the windows of one length.
-pub fn length_report(length_s: f64, scores: &[(f64, f64, f64)]) -> LengthReport {
+/// Summarise the windows of one length at the default [`LEVELS`].
+pub fn length_report(length_s: f64, scores: &[WindowScore]) -> LengthReport {
+    length_report_at(length_s, scores, &LEVELS)
+}
+
+/// The effective number of windows (module docs): per drive, its count times the time its
+/// windows cover over the sum of their durations.
+pub fn effective_windows(scores: &[WindowScore]) -> f64 {
+    let mut by_drive: BTreeMap<usize, Vec<(f64, f64)>> = BTreeMap::new();
+    for s in scores {
+        by_drive.entry(s.drive).or_default().push((s.start_s, s.end_s));
+    }
+    by_drive
+        .into_values()
+        .map(|mut spans| {
+            let total: f64 = spans.iter().map(|(a, b)| b - a).sum();
+            spans.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let (mut covered, mut reach) = (0.0, f64::NEG_INFINITY);
+            for (a, b) in &spans {
+                let from = a.max(reach);
+                if *b > from {
+                    covered += b - from;
+                }
+                reach = reach.max(*b);
+            }
+            let n = spans.len() as f64;
+            if total > 0.0 {
+                n * covered / total
+            } else {
+                n
+            }
+        })
+        .sum()
+}
+
+/// Summarise the windows of one length: coverage at each of `levels`, with binomial and
+/// drive-cluster intervals, NEES statistics and the KS test (module docs).
+pub fn length_report_at(length_s: f64, scores: &[WindowScore], levels: &[f64]) -> LengthReport {
     let n = scores.len();
-    let nees: Vec<f64> = scores.iter().map(|s| s.0).collect();
-    let coverage = LEVELS
+    let nees: Vec<f64> = scores.iter().map(|s| s.nees).collect();
+    // Per drive, in drive order: (windows, their NEES).
+    let mut by_drive: BTreeMap<usize, Vec<f64>> = BTreeMap::new();
+    for s in scores {
+        by_drive.entry(s.drive).or_default().push(s.nees);
+    }
+    let sizes: Vec<usize> = by_drive.values().map(Vec::len).collect();
+    let effective = effective_windows(scores);
+    // The honest bands and bounds at the effective count (at least one window when any).
+    let n_eff = if n == 0 { 0 } else { (effective.round() as usize).clamp(1, n) };
+    let coverage = levels
         .iter()
         .map(|&level| {
             let limit = chi2_2dof_quantile(level);
             let inside = nees.iter().filter(|&&x| x <= limit).count();
+            let clusters: Vec<(f64, f64)> = by_drive
+                .values()
+                .map(|v| (v.iter().filter(|&&x| x <= limit).count() as f64, v.len() as f64))
+                .collect();
             Coverage {
                 level,
                 inside,
                 fraction: if n == 0 { f64::NAN } else { inside as f64 / n as f64 },
                 ci95: wilson_interval(inside, n),
-                honest_band: binomial_band(level, n),
+                honest_band: binomial_band(level, n_eff),
+                cluster_ci95: cluster_bootstrap_ratio(&clusters, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED).ci95,
             }
         })
         .collect();
+    let nees_clusters: Vec<(f64, f64)> = by_drive.values().map(|v| (v.iter().sum(), v.len() as f64)).collect();
+    let ks = ks_statistic(&nees, chi2_2_cdf);
     LengthReport {
         length_s,
         count: n,
+        drives: by_drive.len(),
+        effective_windows: effective,
+        effective_drives: effective_clusters(&sizes),
         coverage,
         mean_nees: if n == 0 { f64::NAN } else { nees.iter().sum::<f64>() / n as f64 },
-        mean_nees_bounds: mean_nees_bounds(n),
+        mean_nees_cluster_ci95: cluster_bootstrap_ratio(&nees_clusters, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED).ci95,
+        mean_nees_bounds: mean_nees_bounds(n_eff),
         median_nees: median(&nees),
-        median_nees_bounds: median_nees_bounds(n),
-        median_error_m: median(&scores.iter().map(|s| s.1).collect::<Vec<_>>()),
-        median_radius95_m: median(&scores.iter().map(|s| s.2).collect::<Vec<_>>()),
+        median_nees_bounds: median_nees_bounds(n_eff),
+        median_error_m: median(&scores.iter().map(|s| s.error_m).collect::<Vec<_>>()),
+        median_radius95_m: median(&scores.iter().map(|s| s.radius95_m).collect::<Vec<_>>()),
+        ks_statistic: ks,
+        ks_p: ks_p_value(ks, effective),
     }
 }
 
@@ -276,6 +405,18 @@ pub fn evaluate_with(
     noise: &NoiseSpec,
     token: &CancelToken,
 ) -> Result<EvaluationReport, Cancelled> {
+    evaluate_at_levels_with(drives, set, models, noise, &LEVELS, token)
+}
+
+/// [`evaluate_with`] counting the coverage at `levels` (each in (0, 1)) instead of [`LEVELS`].
+pub fn evaluate_at_levels_with(
+    drives: &[Drive],
+    set: &WindowSet,
+    models: &[ModelKind],
+    noise: &NoiseSpec,
+    levels: &[f64],
+    token: &CancelToken,
+) -> Result<EvaluationReport, Cancelled> {
     let mut out = BTreeMap::new();
     for &kind in models {
         let scores = window_scores_with(drives, set, kind, noise, token)?;
@@ -284,8 +425,8 @@ pub fn evaluate_with(
             .iter()
             .enumerate()
             .map(|(li, &l)| {
-                let s: Vec<_> = scores.iter().filter(|s| s.0 == li).map(|s| (s.1, s.2, s.3)).collect();
-                length_report(l, &s)
+                let s: Vec<_> = scores.iter().filter(|s| s.length == li).copied().collect();
+                length_report_at(l, &s, levels)
             })
             .collect();
         out.insert(kind, per_length);
@@ -296,8 +437,8 @@ pub fn evaluate_with(
         skipped: set
             .lengths_s
             .iter()
-            .zip(&set.skipped)
-            .map(|(&length_s, reasons)| Skipped { length_s, reasons: reasons.clone() })
+            .zip(set.skipped.iter().zip(&set.skipped_drives))
+            .map(|(&length_s, (reasons, drives))| Skipped { length_s, reasons: reasons.clone(), drives: drives.clone() })
             .collect(),
         references: drives
             .iter()
@@ -306,56 +447,106 @@ pub fn evaluate_with(
     })
 }
 
-/// The report as a Markdown table: one row per model and window length.
+/// A percentage with its interval, `93.0 % (89–96)`; a dash for no windows.
+pub fn percent_with_interval(fraction: f64, ci: [f64; 2]) -> String {
+    if fraction.is_nan() {
+        return "–".into();
+    }
+    format!("{:.1} % ({:.0}–{:.0})", 100.0 * fraction, 100.0 * ci[0], 100.0 * ci[1])
+}
+
+/// A p-value in a table: two significant digits, in exponent form when small.
+pub fn p_value(p: f64) -> String {
+    if p.is_nan() {
+        "–".into()
+    } else if p < 1e-3 {
+        format!("{p:.1e}")
+    } else {
+        format!("{p:.3}")
+    }
+}
+
+/// The report as a Markdown table: one row per model and window length, the coverage at each
+/// level with its drive-cluster bootstrap interval.
 pub fn markdown_table(report: &EvaluationReport) -> String {
     use std::fmt::Write as _;
-    let mut out = String::from(
-        "| model | window s | windows | in 50 % | in 95 % (95 % CI) | in 99 % | mean NEES (honest 95 %) | median NEES (honest 95 %) | median error m | median 95 % radius m |\n\
-         |---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n",
+    let levels: Vec<f64> = report
+        .models
+        .values()
+        .flatten()
+        .next()
+        .map_or_else(|| LEVELS.to_vec(), |r| r.coverage.iter().map(|c| c.level).collect());
+    let mut out = String::from("| model | window s | windows (effective) | drives (effective) |");
+    for l in &levels {
+        let _ = write!(out, " in {} % (cluster 95 % CI) |", 100.0 * l);
+    }
+    out.push_str(
+        " mean NEES (cluster 95 % CI) | median NEES (honest 95 %) | KS p vs χ²₂ | median error m | median 95 % radius m |\n|---|---:|---:|---:|",
     );
+    out.push_str(&"---:|".repeat(levels.len() + 5));
+    out.push('\n');
     for (kind, rows) in &report.models {
         for r in rows {
             if r.count == 0 {
                 // No window of this length: there is no fraction or NEES to show (not NaN %).
-                let _ = writeln!(out, "| {} | {} | 0 |{}", kind.name(), r.length_s, " – |".repeat(7));
+                let _ =
+                    writeln!(out, "| {} | {} | 0 | 0 |{}", kind.name(), r.length_s, " – |".repeat(levels.len() + 5));
                 continue;
             }
-            let pct = |c: &Coverage| format!("{:.0} %", 100.0 * c.fraction);
-            let _ = writeln!(
+            let _ = write!(
                 out,
-                "| {} | {} | {} | {} | {} ({:.0}–{:.0}) | {} | {:.2} ({:.2}–{:.2}) | {:.2} ({:.2}–{:.2}) | {:.2} | {:.2} |",
+                "| {} | {} | {} ({:.1}) | {} ({:.1}) |",
                 kind.name(),
                 r.length_s,
                 r.count,
-                pct(&r.coverage[0]),
-                pct(&r.coverage[1]),
-                100.0 * r.coverage[1].ci95[0],
-                100.0 * r.coverage[1].ci95[1],
-                pct(&r.coverage[2]),
+                r.effective_windows,
+                r.drives,
+                r.effective_drives
+            );
+            for c in &r.coverage {
+                let _ = write!(out, " {} |", percent_with_interval(c.fraction, c.cluster_ci95));
+            }
+            let _ = writeln!(
+                out,
+                " {:.2} ({:.2}–{:.2}) | {:.2} ({:.2}–{:.2}) | {} | {:.2} | {:.2} |",
                 r.mean_nees,
-                r.mean_nees_bounds[0],
-                r.mean_nees_bounds[1],
+                r.mean_nees_cluster_ci95[0],
+                r.mean_nees_cluster_ci95[1],
                 r.median_nees,
                 r.median_nees_bounds[0],
                 r.median_nees_bounds[1],
+                p_value(r.ks_p),
                 r.median_error_m,
                 r.median_radius95_m
             );
         }
     }
-    let skipped: Vec<String> = report
-        .skipped
+    let _ = writeln!(out, "\n{}", skipped_sentence(&report.skipped));
+    out
+}
+
+/// "Skipped windows — 10 s: 3 no GPS fix (from 2 drives); …", or that none was skipped.
+pub fn skipped_sentence(skipped: &[Skipped]) -> String {
+    let parts: Vec<String> = skipped
         .iter()
         .filter(|s| !s.reasons.is_empty())
         .map(|s| {
-            let reasons: Vec<String> = s.reasons.iter().map(|(r, n)| format!("{n} {}", skip_name(*r))).collect();
+            let reasons: Vec<String> = s
+                .reasons
+                .iter()
+                .map(|(r, n)| {
+                    let drives = s.drives.get(r).copied().unwrap_or(0);
+                    format!("{n} {} (from {drives} drive{})", skip_name(*r), if drives == 1 { "" } else { "s" })
+                })
+                .collect();
             format!("{} s: {}", s.length_s, reasons.join(", "))
         })
         .collect();
-    if !skipped.is_empty() {
-        let _ = writeln!(out, "\nSkipped windows — {}.", skipped.join("; "));
+    if parts.is_empty() {
+        "Skipped windows: none.".into()
+    } else {
+        format!("Skipped windows — {}.", parts.join("; "))
     }
-    out
 }
 
 pub fn skip_name(r: SkipReason) -> &'static str {

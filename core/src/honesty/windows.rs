@@ -4,9 +4,12 @@
 //! A window of nominal length L starts at reference point `s` and ends at the point `e` whose
 //! time is nearest `t_s + L` (within half a step). Starts follow each other by the stride
 //! (default: the window length, so windows of one length do not overlap). A window is skipped,
-//! and counted under its reason, when the reference at either end is worse than the accuracy
-//! threshold or has no fix, or when the vehicle stands still (its path is shorter than
-//! `min_distance_m`): a standing vehicle tests only the reference noise.
+//! and counted under its reason (with the drives it came from), when the reference has no fix at
+//! either end, when the vehicle stands still (its path is shorter than `min_distance_m`: a
+//! standing vehicle tests only the reference noise), or, only if the reference filter is asked
+//! for (`max_reference_sd_m`, off by default), when the reference at either end reports an sd
+//! above it. The reference's reported sd goes into the covariance of every window: a window
+//! whose reference is poor is scored against a wider ellipse, not dropped (issue 23).
 
 use std::collections::BTreeMap;
 
@@ -88,8 +91,10 @@ pub struct WindowOptions {
     pub lengths_s: Vec<f64>,
     /// Time between window starts (s); `None`: the window's own length.
     pub stride_s: Option<f64>,
-    /// Skip windows whose reference sd at either end is above this (m).
-    pub max_reference_sd_m: f64,
+    /// The reference filter: skip windows whose reference sd at either end is above this (m).
+    /// `None` (the default): every window with a fix at both ends is scored, its reference sd
+    /// in the covariance.
+    pub max_reference_sd_m: Option<f64>,
     /// Skip windows whose path is shorter than this (m): the vehicle stands still.
     pub min_distance_m: f64,
     /// sd of each reference coordinate (m) for drives whose file gives none (poses).
@@ -101,7 +106,7 @@ impl Default for WindowOptions {
         Self {
             lengths_s: vec![10.0, 30.0, 60.0, 120.0],
             stride_s: None,
-            max_reference_sd_m: 0.1,
+            max_reference_sd_m: None,
             min_distance_m: 1.0,
             reference_sd_m: 0.0,
         }
@@ -127,8 +132,12 @@ impl WindowOptions {
                 return Err(HonestyError::new("/stride_s", "must be a positive number of seconds"));
             }
         }
+        if let Some(v) = self.max_reference_sd_m {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(HonestyError::new("/max_reference_sd_m", "must be a finite, non-negative number"));
+            }
+        }
         for (name, v) in [
-            ("/max_reference_sd_m", self.max_reference_sd_m),
             ("/min_distance_m", self.min_distance_m),
             ("/reference_sd_m", self.reference_sd_m),
         ] {
@@ -182,6 +191,8 @@ pub struct WindowSet {
     pub windows: Vec<Window>,
     /// Per length index: skipped windows by reason.
     pub skipped: Vec<BTreeMap<SkipReason, usize>>,
+    /// Per length index: how many drives had at least one window skipped, by reason.
+    pub skipped_drives: Vec<BTreeMap<SkipReason, usize>>,
 }
 
 /// The reference's own fixes on one trajectory.
@@ -321,6 +332,7 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
         lengths_s: options.lengths_s.clone(),
         windows: Vec::new(),
         skipped: vec![BTreeMap::new(); options.lengths_s.len()],
+        skipped_drives: vec![BTreeMap::new(); options.lengths_s.len()],
     };
     for (d, drive) in drives.iter().enumerate() {
         let trajectory = &drive.trajectory;
@@ -328,12 +340,16 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
         let t = &drive.t;
         for (li, &length) in options.lengths_s.iter().enumerate() {
             let stride = options.stride_s.unwrap_or(length);
+            let mut drive_skips: BTreeMap<SkipReason, usize> = BTreeMap::new();
             let mut start = 0;
             while let Some(end) = window_end(t, start, length) {
                 let sd = |i: usize| reference.sd.as_ref().map(|s| s[i]);
                 let skip = if !(reference.has_fix(start) && reference.has_fix(end)) {
                     Some(SkipReason::NoFix)
-                } else if [sd(start), sd(end)].into_iter().flatten().any(|s| s > options.max_reference_sd_m) {
+                } else if options
+                    .max_reference_sd_m
+                    .is_some_and(|limit| [sd(start), sd(end)].into_iter().flatten().any(|s| s > limit))
+                {
                     Some(SkipReason::ReferenceAccuracy)
                 } else {
                     None
@@ -343,7 +359,7 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
                 let distance_m: f64 = trajectory.v[start..end].iter().map(|v| v.abs()).sum();
                 let skip = skip.or((distance_m < options.min_distance_m).then_some(SkipReason::StandingStill));
                 match skip {
-                    Some(reason) => *set.skipped[li].entry(reason).or_default() += 1,
+                    Some(reason) => *drive_skips.entry(reason).or_default() += 1,
                     None => {
                         let dr = dead_reckon_window_with(trajectory, start, end, token)?;
                         let known = reference.sd.is_some();
@@ -367,6 +383,10 @@ pub fn cut_windows_with(drives: &[Drive], options: &WindowOptions, token: &Cance
                 if start >= t.len() {
                     break;
                 }
+            }
+            for (reason, n) in drive_skips {
+                *set.skipped[li].entry(reason).or_default() += n;
+                *set.skipped_drives[li].entry(reason).or_default() += 1;
             }
         }
     }
@@ -410,10 +430,17 @@ mod tests {
             assert!(w.error[0].abs() < 1e-9 && w.error[1].abs() < 1e-9);
             assert!((w.reference_var - 2.0 * 0.02f64.powi(2)).abs() < 1e-15);
         }
+        // A poor reference is scored by default (its sd in the covariance) ...
         let bad = straight(600, 0.5);
-        let set = cut_windows(&[bad], &options).unwrap();
+        let set = cut_windows(std::slice::from_ref(&bad), &options).unwrap();
+        assert_eq!(set.windows.iter().filter(|w| w.length == 0).count(), 6);
+        assert!(set.skipped[0].is_empty());
+        // ... and dropped only when the filter is asked for, counted with its drives.
+        let filtered = WindowOptions { max_reference_sd_m: Some(0.1), ..options };
+        let set = cut_windows(&[bad.clone(), bad], &filtered).unwrap();
         assert!(set.windows.is_empty());
-        assert_eq!(set.skipped[0][&SkipReason::ReferenceAccuracy], 6);
+        assert_eq!(set.skipped[0][&SkipReason::ReferenceAccuracy], 12);
+        assert_eq!(set.skipped_drives[0][&SkipReason::ReferenceAccuracy], 2);
     }
 
     #[test]
@@ -422,6 +449,7 @@ mod tests {
         d.trajectory.v.iter_mut().for_each(|v| *v = 0.001);
         let set = cut_windows(&[d], &WindowOptions { lengths_s: vec![10.0], ..Default::default() }).unwrap();
         assert_eq!(set.skipped[0][&SkipReason::StandingStill], 2);
+        assert_eq!(set.skipped_drives[0][&SkipReason::StandingStill], 1);
         let t = Trajectory { v: vec![1.0], theta: vec![0.0], beta: vec![0.0], ..Default::default() };
         let e = Drive::new("x", t, vec![0.0, 0.1], "/trajectories/0").unwrap_err();
         assert_eq!(e.field, "/trajectories/0");
