@@ -40,12 +40,7 @@ driftcast_core::objects_only!(WindowFields);
 
 impl Default for WindowFields {
     fn default() -> Self {
-        Self {
-            stride_s: None,
-            max_reference_sd_m: None,
-            min_distance_m: default_min_distance(),
-            rate_hz: None,
-        }
+        Self { stride_s: None, max_reference_sd_m: None, min_distance_m: default_min_distance(), rate_hz: None }
     }
 }
 

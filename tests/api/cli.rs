@@ -550,7 +550,8 @@ fn evaluate_markdown_shows_a_dash_where_no_window_was_kept() {
     assert!(table.contains("Skipped windows"), "{table}");
     assert!(!table.contains("reference accuracy"), "{table}");
     // `--levels` counts the coverage at the levels asked for.
-    let out = driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "2", "--levels", "0.9", "--markdown"]);
+    let out =
+        driftcast(&["evaluate", drive.to_str().unwrap(), "--window-lengths", "2", "--levels", "0.9", "--markdown"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let table = String::from_utf8(out.stdout).unwrap();
     assert!(table.contains("in 90 % (cluster 95 % CI)") && !table.contains("in 95 %"), "{table}");

@@ -19,7 +19,9 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use super::calibrate::{calibrate, default_fit, systematic_fit, CalibrationOptions, CalibrationResult};
-use super::evaluate::{length_report, p_value, percent_with_interval, skip_name, window_scores, LengthReport, WindowScore};
+use super::evaluate::{
+    length_report, p_value, percent_with_interval, skip_name, window_scores, LengthReport, WindowScore,
+};
 use super::stats::{BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED};
 use super::windows::{cut_windows, Drive, SkipReason, WindowOptions};
 use crate::formats::{self, Format};
@@ -319,10 +321,8 @@ fn run_split(
     let lengths = options.lengths_s.len();
     let folds: Vec<_> = kind.folds(drives).into_iter().filter(|f| !(f.1.is_empty() || f.2.is_empty())).collect();
     // The folds are independent: each fits on its own training drives.
-    let outputs: Vec<FoldOutput> = folds
-        .into_par_iter()
-        .map(|fold| run_fold(drives, options, kind, fold, day_fits))
-        .collect::<Result<_, _>>()?;
+    let outputs: Vec<FoldOutput> =
+        folds.into_par_iter().map(|fold| run_fold(drives, options, kind, fold, day_fits)).collect::<Result<_, _>>()?;
     let mut result = SplitResult {
         kind,
         folds: outputs.len(),
@@ -397,7 +397,11 @@ pub fn verdict(r: &LengthReport) -> Verdict {
     let level = |l: f64| r.coverage.iter().find(|c| (c.level - l).abs() < 1e-9);
     if let Some(c) = level(0.95) {
         if !(c.cluster_ci95[0] <= 0.95 && 0.95 <= c.cluster_ci95[1]) {
-            fails.push(format!("95 % cluster CI {:.0}–{:.0} % misses 95 %", 100.0 * c.cluster_ci95[0], 100.0 * c.cluster_ci95[1]));
+            fails.push(format!(
+                "95 % cluster CI {:.0}–{:.0} % misses 95 %",
+                100.0 * c.cluster_ci95[0],
+                100.0 * c.cluster_ci95[1]
+            ));
         }
         if c.fraction < 0.90 {
             fails.push(format!("95 % coverage {:.1} % < 90 %", 100.0 * c.fraction));
@@ -446,7 +450,8 @@ pub fn worst_split(a: &Accuracy, li: usize) -> Option<(SplitKind, Verdict)> {
         .filter_map(|s| {
             let r = s.rows.get(SELECTED)?.get(li)?;
             let v = verdict(r);
-            let distance = r.coverage.iter().find(|c| (c.level - 0.95).abs() < 1e-9).map_or(0.0, |c| (c.fraction - 0.95).abs());
+            let distance =
+                r.coverage.iter().find(|c| (c.level - 0.95).abs() < 1e-9).map_or(0.0, |c| (c.fraction - 0.95).abs());
             Some((rank(&v), distance, s.kind, v))
         })
         .max_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)))
@@ -487,7 +492,11 @@ pub fn markdown(a: &Accuracy) -> String {
                     Verdict::Fails(_) => "fails",
                 };
                 c95.map_or(v.to_string(), |c| {
-                    format!("{v}: {} n_eff {:.0}", percent_with_interval(c.fraction, c.cluster_ci95), r.effective_windows)
+                    format!(
+                        "{v}: {} n_eff {:.0}",
+                        percent_with_interval(c.fraction, c.cluster_ci95),
+                        r.effective_windows
+                    )
                 })
             });
             let _ = write!(out, " {cell} |");
@@ -520,8 +529,13 @@ fn split_markdown(out: &mut String, s: &SplitResult) {
                 let _ = writeln!(out, "| {name} | {} | 0 | 0 |{}", r.length_s, " – |".repeat(9));
                 continue;
             }
-            let cov = |i: usize| r.coverage.get(i).map_or("–".into(), |c| percent_with_interval(c.fraction, c.cluster_ci95));
-            let band = r.coverage.get(1).map_or("–".into(), |c| format!("{:.0}–{:.0} %", 100.0 * c.honest_band[0], 100.0 * c.honest_band[1]));
+            let cov = |i: usize| {
+                r.coverage.get(i).map_or("–".into(), |c| percent_with_interval(c.fraction, c.cluster_ci95))
+            };
+            let band = r
+                .coverage
+                .get(1)
+                .map_or("–".into(), |c| format!("{:.0}–{:.0} %", 100.0 * c.honest_band[0], 100.0 * c.honest_band[1]));
             let _ = writeln!(
                 out,
                 "| {name} | {} | {} ({:.1}) | {} ({:.1}) | {} | {} | {band} | {} | {:.2} ({:.2}–{:.2}) | {:.2} ({:.2}–{:.2}) | {} | {:.2} | {:.2} |",
@@ -548,10 +562,8 @@ fn split_markdown(out: &mut String, s: &SplitResult) {
     let lengths: Vec<f64> = s.rows.values().next().map_or_else(Vec::new, |r| r.iter().map(|r| r.length_s).collect());
     out.push('\n');
     for (li, l) in lengths.iter().enumerate() {
-        let reasons: Vec<String> = s.skipped[li]
-            .iter()
-            .map(|(k, (n, d))| format!("{n} {} (from {d} drives)", skip_name(*k)))
-            .collect();
+        let reasons: Vec<String> =
+            s.skipped[li].iter().map(|(k, (n, d))| format!("{n} {} (from {d} drives)", skip_name(*k))).collect();
         let (fw, fd) = s.filter_would_remove[li];
         let _ = writeln!(
             out,
@@ -559,7 +571,8 @@ fn split_markdown(out: &mut String, s: &SplitResult) {
             if reasons.is_empty() { "none".into() } else { reasons.join(", ") }
         );
     }
-    let chosen: Vec<usize> = (0..variants().len()).map(|v| s.selections.iter().filter(|x| x.chosen == v).count()).collect();
+    let chosen: Vec<usize> =
+        (0..variants().len()).map(|v| s.selections.iter().filter(|x| x.chosen == v).count()).collect();
     let _ = writeln!(
         out,
         "\nSelected by AIC on the training drives: {}.",

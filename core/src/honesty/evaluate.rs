@@ -22,8 +22,8 @@ use std::collections::BTreeMap;
 use serde::Serialize;
 
 use super::stats::{
-    binomial_band, chi2_2_cdf, cluster_bootstrap_ratio, effective_clusters, ks_p_value, ks_statistic,
-    mean_nees_bounds, median, median_nees_bounds, wilson_interval, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED,
+    binomial_band, chi2_2_cdf, cluster_bootstrap_ratio, effective_clusters, ks_p_value, ks_statistic, mean_nees_bounds,
+    median, median_nees_bounds, wilson_interval, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED,
 };
 use super::windows::{Drive, SkipReason, WindowSet};
 use crate::cancel::{CancelToken, Cancelled, CHECK_EVERY_STEPS};
@@ -342,10 +342,8 @@ pub fn length_report_at(length_s: f64, scores: &[WindowScore], levels: &[f64]) -
         .map(|&level| {
             let limit = chi2_2dof_quantile(level);
             let inside = nees.iter().filter(|&&x| x <= limit).count();
-            let clusters: Vec<(f64, f64)> = by_drive
-                .values()
-                .map(|v| (v.iter().filter(|&&x| x <= limit).count() as f64, v.len() as f64))
-                .collect();
+            let clusters: Vec<(f64, f64)> =
+                by_drive.values().map(|v| (v.iter().filter(|&&x| x <= limit).count() as f64, v.len() as f64)).collect();
             Coverage {
                 level,
                 inside,
@@ -438,7 +436,11 @@ pub fn evaluate_at_levels_with(
             .lengths_s
             .iter()
             .zip(set.skipped.iter().zip(&set.skipped_drives))
-            .map(|(&length_s, (reasons, drives))| Skipped { length_s, reasons: reasons.clone(), drives: drives.clone() })
+            .map(|(&length_s, (reasons, drives))| Skipped {
+                length_s,
+                reasons: reasons.clone(),
+                drives: drives.clone(),
+            })
             .collect(),
         references: drives
             .iter()

@@ -394,7 +394,12 @@ pub fn outages_with(
             distance_m: drive.trajectory.v[f.before..f.after].iter().map(|v| v.abs()).sum(),
         });
     }
-    let set = WindowSet { lengths_s: vec![longest], windows, skipped: vec![BTreeMap::new()], skipped_drives: vec![BTreeMap::new()] };
+    let set = WindowSet {
+        lengths_s: vec![longest],
+        windows,
+        skipped: vec![BTreeMap::new()],
+        skipped_drives: vec![BTreeMap::new()],
+    };
     let mut moments: BTreeMap<ModelKind, Vec<Moments>> = BTreeMap::new();
     for &kind in models {
         moments.insert(kind, window_moments_with(drives, &set, kind, noise, token)?);

@@ -167,3 +167,31 @@ fn a_cancelled_token_stops_calibration_and_evaluation() {
     let soon = CancelToken::with_deadline(std::time::Instant::now() + std::time::Duration::from_millis(50));
     assert_eq!(super::calibrate_with(&drives, &heavy, &soon), Err(RunError::Cancelled(Cancelled)));
 }
+
+/// Overlapping windows count for the time they cover: three 10 s windows every 5 s on one
+/// drive cover 20 s, two windows' worth; a lone window on another drive counts one. Kish's
+/// effective drive count weighs the drives by their windows: (3 + 1)² / (3² + 1²) = 1.6.
+#[test]
+fn overlapping_windows_are_counted_for_the_time_they_cover() {
+    use super::evaluate::{effective_windows, length_report, WindowScore};
+    let score = |drive, start_s: f64, nees| WindowScore {
+        drive,
+        length: 0,
+        start_s,
+        end_s: start_s + 10.0,
+        nees,
+        error_m: 1.0,
+        radius95_m: 1.0,
+    };
+    let scores = [score(0, 0.0, 0.5), score(0, 5.0, 1.0), score(0, 10.0, 9.0), score(1, 0.0, 2.0)];
+    assert!((effective_windows(&scores) - 3.0).abs() < 1e-12);
+    let r = length_report(10.0, &scores);
+    assert_eq!((r.count, r.drives), (4, 2));
+    assert!((r.effective_windows - 3.0).abs() < 1e-12 && (r.effective_drives - 1.6).abs() < 1e-12, "{r:?}");
+    // The 95 % limit is 5.99: drive 0 has 2 of 3 inside, drive 1 1 of 1; resampling two drives
+    // gives 2/3 (both drive 0), 3/4 (one each) or 1 (both drive 1).
+    let c = &r.coverage[1];
+    assert_eq!(c.inside, 3);
+    assert!((c.cluster_ci95[0] - 2.0 / 3.0).abs() < 1e-12 && (c.cluster_ci95[1] - 1.0).abs() < 1e-12, "{c:?}");
+    assert!(r.ks_statistic > 0.0 && (0.0..=1.0).contains(&r.ks_p));
+}

@@ -137,10 +137,7 @@ impl WindowOptions {
                 return Err(HonestyError::new("/max_reference_sd_m", "must be a finite, non-negative number"));
             }
         }
-        for (name, v) in [
-            ("/min_distance_m", self.min_distance_m),
-            ("/reference_sd_m", self.reference_sd_m),
-        ] {
+        for (name, v) in [("/min_distance_m", self.min_distance_m), ("/reference_sd_m", self.reference_sd_m)] {
             if !(v.is_finite() && v >= 0.0) {
                 return Err(HonestyError::new(name, "must be a finite, non-negative number"));
             }
