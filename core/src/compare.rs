@@ -18,7 +18,8 @@ use crate::predict::{predict, ModelSeries, PredictionOptions};
 use crate::sim::{McResult, MeasuredEvaluation};
 
 /// Moments estimated by Monte Carlo, columnar, one entry per reported step: unbiased (R − 1)
-/// sample variances, and always the cross term.
+/// sample variances, always the cross term, and the heading terms (null only for a job resumed
+/// from a checkpoint written before they existed).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct McSeries {
@@ -42,6 +43,14 @@ pub struct Comparison {
     pub ratio_var_y: Vec<Option<f64>>,
     /// Predicted / MC covariance; null for a model without covariance or a zero MC covariance.
     pub ratio_cov_xy: Vec<Option<f64>>,
+    /// Predicted / MC variance of the heading error; null for a model without heading terms
+    /// (the paper's) or a zero MC variance. Not part of the summary, which stays the position's.
+    pub ratio_var_heading: Vec<Option<f64>>,
+    /// (predicted − MC) / standard error of the covariance of the x (y) error with the heading
+    /// error, the standard error `sqrt((var_x var_ψ + cov_xψ²)/(R − 1))` (Gaussian errors); null
+    /// for a model without heading terms or a zero MC variance.
+    pub z_cov_x_heading: Vec<Option<f64>>,
+    pub z_cov_y_heading: Vec<Option<f64>>,
     pub summary: ComparisonSummary,
 }
 
@@ -112,6 +121,18 @@ pub fn compare(model: &MomentsSeries, mc: &MomentsSeries, runs: u64) -> Comparis
         out.ratio_var_x.push(rx);
         out.ratio_var_y.push(ry);
         out.ratio_cov_xy.push(rc);
+        let heading =
+            |c: &Option<Vec<f64>>, m: &Option<Vec<f64>>| c.as_ref().zip(m.as_ref()).map(|(c, m)| (c[j], m[j]));
+        let var_h = heading(&model.var_heading, &mc.var_heading);
+        out.ratio_var_heading.push(var_h.and_then(|(p, m)| ratio(p, m)));
+        let z_cov = |pred: &Option<Vec<f64>>, mc_cov: &Option<Vec<f64>>, var: f64| {
+            let (p, m) = heading(pred, mc_cov)?;
+            let (_, mc_var_h) = var_h?;
+            let se = ((var * mc_var_h + m * m) / (r - 1.0).max(1.0)).sqrt();
+            ratio(p - m, se).or((p == m).then_some(0.0))
+        };
+        out.z_cov_x_heading.push(z_cov(&model.cov_x_heading, &mc.cov_x_heading, mc.var_x[j]));
+        out.z_cov_y_heading.push(z_cov(&model.cov_y_heading, &mc.cov_y_heading, mc.var_y[j]));
     }
     let rms = if log_count > 0 { (sum_log2 / log_count as f64).sqrt() } else { 0.0 };
     let geo = if log_count > 0 { (sum_log / log_count as f64).exp() } else { 1.0 };
@@ -213,7 +234,14 @@ mod tests {
     use super::*;
 
     fn series(mean: f64, var: f64, n: usize) -> MomentsSeries {
-        let m = Moments { mean_x: mean, mean_y: mean, var_x: var, var_y: var, cov_xy: Some(0.1 * var) };
+        let m = Moments {
+            mean_x: mean,
+            mean_y: mean,
+            var_x: var,
+            var_y: var,
+            cov_xy: Some(0.1 * var),
+            ..Default::default()
+        };
         std::iter::repeat_n(m, n).collect()
     }
     // The Monte Carlo's moments are the same type as a model's.
@@ -225,6 +253,26 @@ mod tests {
         assert_eq!(c.summary.verdict, "consistent with Monte Carlo");
         assert_eq!(c.summary.share_inside_95, 1.0);
         assert_eq!(c.ratio_cov_xy[0], Some(1.0));
+        // Neither side has heading terms here.
+        assert_eq!(c.ratio_var_heading[0], None);
+    }
+
+    #[test]
+    fn heading_terms_are_compared_when_both_sides_have_them() {
+        let with_heading = |var_h: f64, cov: f64| -> MomentsSeries {
+            let m =
+                Moments { mean_x: 0.0, mean_y: 0.0, var_x: 4.0, var_y: 1.0, cov_xy: Some(0.0), ..Default::default() };
+            std::iter::repeat_n(m.with_heading(Some([0.0, var_h, cov, -cov])), 2).collect()
+        };
+        let c = compare(&with_heading(0.02, 0.1), &with_heading(0.01, 0.1), 10_001);
+        assert_eq!(c.ratio_var_heading, [Some(2.0); 2]);
+        assert_eq!(c.z_cov_x_heading, [Some(0.0); 2]);
+        // se = sqrt((4·0.01 + 0.1²)/10⁴) = sqrt(5e-6); off by 0.01 → z ≈ 4.47.
+        let c = compare(&with_heading(0.01, 0.11), &with_heading(0.01, 0.1), 10_001);
+        let want = 0.01 / 5e-6f64.sqrt();
+        assert!((c.z_cov_x_heading[0].unwrap() - want).abs() < 1e-9 * want, "{:?}", c.z_cov_x_heading);
+        let paper: MomentsSeries = series(0.0, 4.0, 2);
+        assert_eq!(compare(&paper, &with_heading(0.01, 0.1), 10_001).z_cov_y_heading, [None; 2]);
     }
 
     #[test]

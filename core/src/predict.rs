@@ -695,9 +695,11 @@ impl Settings {
 }
 
 impl ModelSeries {
+    /// Room for `n` steps; a model with `cov_xy` also has the heading terms (only the paper's
+    /// model lacks both).
     fn with_capacity(n: usize, has_cov: bool, confidence: f64, scale: f64) -> Self {
         Self {
-            moments: MomentsSeries::with_capacity(n, has_cov),
+            moments: MomentsSeries::with_columns(n, has_cov, has_cov),
             ellipse: EllipseSeries::with_capacity(n, confidence),
             localization: LocalizationSeries {
                 scale,
@@ -1048,8 +1050,10 @@ pub fn stream_csv(
 /// (`Accept: text/csv`) and `driftcast predict`. The header names carry the units:
 /// `step`, `t_s` (when the input has time), `distance_m`, the nominal pose `x_m, y_m,
 /// heading_rad`, the reference `ref_x_m, ref_y_m` (when the input has one), then per model
-/// (`exact_`, `paper_`, `linearized_`) `mean_x_m, mean_y_m, var_x_m2, var_y_m2, cov_xy_m2`
-/// (empty for the paper's model, which has none), the ellipse at the prediction's confidence
+/// (`exact_`, `paper_`, `linearized_`) `mean_x_m, mean_y_m, var_x_m2, var_y_m2, cov_xy_m2`,
+/// the heading terms `mean_heading_rad, var_heading_rad2, cov_x_heading_m_rad,
+/// cov_y_heading_m_rad` (cov_xy and the heading terms empty for the paper's model, which has
+/// none), the ellipse at the prediction's confidence
 /// `ellipse95_semi_major_m, ellipse95_semi_minor_m, ellipse95_orientation_rad` (95 for 0.95),
 /// and the localization sizes `long_radius_m, lateral_m`. Numbers are written in full
 /// (shortest round-trip form).
@@ -1073,7 +1077,7 @@ fn write_csv_header(p: &Prediction, out: &mut impl std::io::Write) -> std::io::R
     }
     for kind in p.models.keys() {
         let name = kind.name();
-        for col in ["mean_x_m", "mean_y_m", "var_x_m2", "var_y_m2", "cov_xy_m2"] {
+        for col in MomentsSeries::CSV_COLUMNS {
             header.push(format!("{name}_{col}"));
         }
         for col in ["semi_major_m", "semi_minor_m", "orientation_rad"] {

@@ -85,10 +85,11 @@ pub fn markdown_table(reports: &[DriveReport]) -> String {
 /// Per reported step: MC moments and each model's moments side by side.
 pub fn write_csv(report: &DriveReport, path: &Path) -> std::io::Result<()> {
     let r = &report.result;
-    let mut out = String::from("step,mc_mean_x,mc_mean_y,mc_var_x,mc_var_y,mc_cov_xy");
-    for kind in r.models.keys() {
-        let k = kind.name();
-        let _ = write!(out, ",{k}_mean_x,{k}_mean_y,{k}_var_x,{k}_var_y,{k}_cov_xy");
+    let mut out = String::from("step");
+    for prefix in std::iter::once("mc").chain(r.models.keys().map(|k| k.name())) {
+        for col in crate::model::MomentsSeries::CSV_COLUMNS {
+            let _ = write!(out, ",{prefix}_{col}");
+        }
     }
     out.push('\n');
     let mc = &r.monte_carlo.moments;

@@ -203,7 +203,7 @@ mod tests {
 
     #[test]
     fn coverage_scores_against_model_plus_fix_covariance() {
-        let m = Moments { mean_x: 0.0, mean_y: 0.0, var_x: 1.0, var_y: 1.0, cov_xy: Some(0.0) };
+        let m = Moments { mean_x: 0.0, mean_y: 0.0, var_x: 1.0, var_y: 1.0, cov_xy: Some(0.0), ..Default::default() };
         let mut c = FixCoverage::new(0.95);
         // Error (2, 0) against variance 1 + 1 on x: NEES 2, inside (limit 5.99).
         let s = c.record([2.0, 0.0], &m, &[[1.0, 0.0], [0.0, 1.0]]);
@@ -227,7 +227,7 @@ mod tests {
     /// NEES a number or explicitly infinite (null, "not finite", and outside).
     #[test]
     fn huge_nees_values_keep_a_finite_mean() {
-        let m = Moments { mean_x: 0.0, mean_y: 0.0, var_x: 1.0, var_y: 1.0, cov_xy: Some(0.0) };
+        let m = Moments { mean_x: 0.0, mean_y: 0.0, var_x: 1.0, var_y: 1.0, cov_xy: Some(0.0), ..Default::default() };
         let mut c = FixCoverage::new(0.95);
         let e = 1e308f64.sqrt(); // NEES e² / 1 = 1e308 on one axis
         for _ in 0..3 {

@@ -46,6 +46,15 @@ pub struct ExactPropagator {
     var_x: f64,
     var_y: f64,
     cov_xy: f64,
+    /// Var ψ̃_k: the origin's heading variance plus Σ σθ_j² (docs/math.md eq. 2.14).
+    #[serde(default)]
+    var_heading: f64,
+    /// W_k = E[ψ̃_k sin ψ̃_k], by W_k = a_k W_{k−1} + E[θ̃_k sin θ̃_k] A_{k−1} (eq. 2.16).
+    #[serde(default)]
+    heading_sin: f64,
+    /// Cov(e_x, ψ̃) and Cov(e_y, ψ̃) on the white-noise path (eq. 2.17).
+    #[serde(default)]
+    cov_heading: [f64; 2],
     /// Factors of the last step's noise: most streams have constant sigmas, so they are reused.
     cached: Option<(StepNoise, StepFactors)>,
     /// The per-run systematic errors, when there are any (docs/math.md §7); the white-noise
@@ -78,6 +87,9 @@ impl ExactPropagator {
             var_x: 0.0,
             var_y: 0.0,
             cov_xy: 0.0,
+            var_heading: 0.0,
+            heading_sin: 0.0,
+            cov_heading: [0.0; 2],
             cached: None,
             sys: (!config.systematic.is_zero())
                 .then(|| Box::new(SystematicState::new(&config.systematic, config.input))),
@@ -105,13 +117,16 @@ impl MomentModel for ExactPropagator {
     fn push(&mut self, step: &Step, noise: &StepNoise) {
         let f = self.factors(noise);
         self.heading += step.theta;
+        // The heading error through this step (docs/math.md §2.5), before A moves on: W uses A_{k−1}.
+        self.var_heading += noise.sigma_theta * noise.sigma_theta;
+        self.heading_sin = f.a * self.heading_sin + f.theta_sin * self.a_prod;
         if let Some(sys) = self.sys.as_deref_mut() {
             self.a_deficit += self.a_prod * f.one_minus_a;
             self.a_prod *= f.a;
             self.b_deficit += self.b_prod * f.one_minus_b;
             self.b_prod *= f.b;
             let prods = [self.a_prod, self.a_deficit, self.b_prod, self.b_deficit];
-            sys.push(step, self.heading + step.beta, &f, prods, noise.sigma_v * noise.sigma_v);
+            sys.push(step, self.heading + step.beta, &f, prods, noise.sigma_v * noise.sigma_v, self.heading_sin);
             return;
         }
         let (s, c) = crate::math::sin_cos_checked(self.heading + step.beta);
@@ -164,6 +179,12 @@ impl MomentModel for ExactPropagator {
         self.var_y += 2.0 * vp * (c * self.hc + s * self.gs);
         self.cov_xy += vp * (s * (self.gc - self.hc) + c * (self.gs - self.hs));
 
+        // Covariance with the heading error: E[ψ̃ (cos, sin)(φ + ε_k)] = p_k W_k (−sin φ, cos φ) (eq. 2.17);
+        // later heading noise is independent of this step's term and has zero mean.
+        let vpw = vp * self.heading_sin;
+        self.cov_heading[0] -= vpw * s;
+        self.cov_heading[1] += vpw * c;
+
         // This step's terms for the sums seen by later steps: G_k, H_k without the slip factor.
         let g = self.a_deficit * (2.0 - self.a_deficit) - 0.5 * self.b_deficit;
         let h = 0.5 * self.b_deficit;
@@ -173,7 +194,9 @@ impl MomentModel for ExactPropagator {
     fn moments(&self) -> Moments {
         if let Some(sys) = &self.sys {
             let [mean_x, mean_y, var_x, var_y, cov_xy] = sys.moments();
-            return Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy) };
+            let heading = sys.heading_moments(self.var_heading);
+            return Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy), ..Moments::default() }
+                .with_heading(Some(heading));
         }
         Moments {
             mean_x: self.mean_x,
@@ -181,6 +204,11 @@ impl MomentModel for ExactPropagator {
             var_x: self.var_x,
             var_y: self.var_y,
             cov_xy: Some(self.cov_xy),
+            // Symmetric noise: the heading error has zero mean (a known bias is corrected in the steps).
+            mean_heading: Some(0.0),
+            var_heading: Some(self.var_heading),
+            cov_x_heading: Some(self.cov_heading[0]),
+            cov_y_heading: Some(self.cov_heading[1]),
         }
     }
 
@@ -204,6 +232,10 @@ impl MomentModel for ExactPropagator {
         self.var_x = origin.position_cov[0][0];
         self.var_y = origin.position_cov[1][1];
         self.cov_xy = origin.position_cov[0][1];
+        // The fix's heading error is Gaussian with sd s0 and independent of its position error.
+        self.var_heading = s0;
+        self.heading_sin = s0 * (-0.5 * s0).exp();
+        self.cov_heading = [0.0; 2];
         if let Some(sys) = self.sys.as_deref_mut() {
             sys.reset(origin);
         }

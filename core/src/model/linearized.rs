@@ -90,10 +90,22 @@ impl MomentModel for LinearizedPropagator {
     }
 
     fn moments(&self) -> Moments {
-        if let Some(p) = &self.aug {
-            return Moments { mean_x: 0.0, mean_y: 0.0, var_x: p[(0, 0)], var_y: p[(1, 1)], cov_xy: Some(p[(0, 1)]) };
+        // The (x, y, ψ) block of the (possibly augmented) covariance; the mean error is zero.
+        let block = |p: &dyn Fn(usize, usize) -> f64| Moments {
+            mean_x: 0.0,
+            mean_y: 0.0,
+            var_x: p(0, 0),
+            var_y: p(1, 1),
+            cov_xy: Some(p(0, 1)),
+            mean_heading: Some(0.0),
+            var_heading: Some(p(2, 2)),
+            cov_x_heading: Some(p(0, 2)),
+            cov_y_heading: Some(p(1, 2)),
+        };
+        match &self.aug {
+            Some(p) => block(&|i, j| p[(i, j)]),
+            None => block(&|i, j| self.p[(i, j)]),
         }
-        Moments { mean_x: 0.0, mean_y: 0.0, var_x: self.p[(0, 0)], var_y: self.p[(1, 1)], cov_xy: Some(self.p[(0, 1)]) }
     }
 
     fn reset(&mut self, origin: &Origin) {

@@ -47,7 +47,8 @@ pub struct Step {
 }
 
 /// Moments of the position error (dead-reckoned minus true) after some step: means (m),
-/// variances and covariance (m²).
+/// variances and covariance (m²); and of the heading error ψ̃ (dead-reckoned minus true heading,
+/// rad) with its covariance with the position error (docs/math.md §2.5, §5, §7.8).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[cfg_attr(feature = "openapi", derive(utoipa::ToSchema))]
 pub struct Moments {
@@ -57,6 +58,18 @@ pub struct Moments {
     pub var_y: f64,
     /// null for a model that does not give the cross term (the paper's).
     pub cov_xy: Option<f64>,
+    /// Mean of the heading error (rad); null for a model without heading terms (the paper's).
+    #[serde(default)]
+    pub mean_heading: Option<f64>,
+    /// Variance of the heading error (rad²); null for the paper's model.
+    #[serde(default)]
+    pub var_heading: Option<f64>,
+    /// Covariance of the x error and the heading error (m·rad); null for the paper's model.
+    #[serde(default)]
+    pub cov_x_heading: Option<f64>,
+    /// Covariance of the y error and the heading error (m·rad); null for the paper's model.
+    #[serde(default)]
+    pub cov_y_heading: Option<f64>,
 }
 
 impl Moments {
@@ -71,9 +84,20 @@ impl Moments {
         [self.mean_x, self.mean_y, self.var_x, self.var_y, self.cov_xy.unwrap_or(0.0)]
     }
 
-    /// [`Moments::to_array`] back, with `cov_xy` when `has_cov`.
+    /// [`Moments::to_array`] back, with `cov_xy` when `has_cov` (and no heading terms).
     pub fn from_array([mean_x, mean_y, var_x, var_y, cov_xy]: [f64; 5], has_cov: bool) -> Self {
-        Self { mean_x, mean_y, var_x, var_y, cov_xy: has_cov.then_some(cov_xy) }
+        Self { mean_x, mean_y, var_x, var_y, cov_xy: has_cov.then_some(cov_xy), ..Self::default() }
+    }
+
+    /// The heading terms in field order `[mean, var, cov_x, cov_y]`, when the model gives them.
+    pub fn heading(&self) -> Option<[f64; 4]> {
+        Some([self.mean_heading?, self.var_heading?, self.cov_x_heading?, self.cov_y_heading?])
+    }
+
+    /// These moments with the heading terms `[mean, var, cov_x, cov_y]` (or none).
+    pub fn with_heading(self, heading: Option<[f64; 4]>) -> Self {
+        let get = |i: usize| heading.map(|h| h[i]);
+        Self { mean_heading: get(0), var_heading: get(1), cov_x_heading: get(2), cov_y_heading: get(3), ..self }
     }
 }
 
@@ -91,16 +115,58 @@ pub struct MomentsSeries {
     pub var_y: Vec<f64>,
     /// Covariance of the x and y errors (m²); null for the paper's model, which has none.
     pub cov_xy: Option<Vec<f64>>,
+    /// Mean of the heading error (rad); null for the paper's model, which has no heading terms.
+    #[serde(default)]
+    pub mean_heading: Option<Vec<f64>>,
+    /// Variance of the heading error (rad²); null for the paper's model.
+    #[serde(default)]
+    pub var_heading: Option<Vec<f64>>,
+    /// Covariance of the x error and the heading error (m·rad); null for the paper's model.
+    #[serde(default)]
+    pub cov_x_heading: Option<Vec<f64>>,
+    /// Covariance of the y error and the heading error (m·rad); null for the paper's model.
+    #[serde(default)]
+    pub cov_y_heading: Option<Vec<f64>>,
 }
 
 impl MomentsSeries {
-    /// Room for `n` steps; with a `cov_xy` column when `has_cov`.
+    /// The names of [`Self::write_csv_fields`]'s columns, with their units.
+    pub const CSV_COLUMNS: [&'static str; 9] = [
+        "mean_x_m",
+        "mean_y_m",
+        "var_x_m2",
+        "var_y_m2",
+        "cov_xy_m2",
+        "mean_heading_rad",
+        "var_heading_rad2",
+        "cov_x_heading_m_rad",
+        "cov_y_heading_m_rad",
+    ];
+
+    /// Room for `n` steps; with a `cov_xy` column when `has_cov` (and no heading columns).
     pub fn with_capacity(n: usize, has_cov: bool) -> Self {
-        let column = || Vec::with_capacity(n);
-        Self { mean_x: column(), mean_y: column(), var_x: column(), var_y: column(), cov_xy: has_cov.then(column) }
+        Self::with_columns(n, has_cov, false)
     }
 
-    /// Append one step's moments (their `cov_xy` only to a series that has the column).
+    /// Room for `n` steps; with a `cov_xy` column when `has_cov`, the four heading columns when
+    /// `has_heading`.
+    pub fn with_columns(n: usize, has_cov: bool, has_heading: bool) -> Self {
+        let column = || Vec::with_capacity(n);
+        Self {
+            mean_x: column(),
+            mean_y: column(),
+            var_x: column(),
+            var_y: column(),
+            cov_xy: has_cov.then(column),
+            mean_heading: has_heading.then(column),
+            var_heading: has_heading.then(column),
+            cov_x_heading: has_heading.then(column),
+            cov_y_heading: has_heading.then(column),
+        }
+    }
+
+    /// Append one step's moments (their `cov_xy` and heading terms only to a series that has
+    /// the columns).
     pub fn push(&mut self, m: &Moments) {
         self.mean_x.push(m.mean_x);
         self.mean_y.push(m.mean_y);
@@ -109,23 +175,54 @@ impl MomentsSeries {
         if let (Some(out), Some(c)) = (self.cov_xy.as_mut(), m.cov_xy) {
             out.push(c);
         }
+        let columns = [&mut self.mean_heading, &mut self.var_heading, &mut self.cov_x_heading, &mut self.cov_y_heading];
+        for (column, value) in
+            columns.into_iter().zip([m.mean_heading, m.var_heading, m.cov_x_heading, m.cov_y_heading])
+        {
+            if let (Some(out), Some(v)) = (column.as_mut(), value) {
+                out.push(v);
+            }
+        }
     }
 
-    /// Step `j` as CSV fields, each after a comma: `,mean_x,mean_y,var_x,var_y,cov_xy`, the last
-    /// empty where the series has no `cov_xy`; numbers in full (shortest round-trip form).
+    /// Step `j`'s moments back.
+    pub fn get(&self, j: usize) -> Moments {
+        let at = |c: &Option<Vec<f64>>| c.as_ref().map(|c| c[j]);
+        Moments {
+            mean_x: self.mean_x[j],
+            mean_y: self.mean_y[j],
+            var_x: self.var_x[j],
+            var_y: self.var_y[j],
+            cov_xy: at(&self.cov_xy),
+            mean_heading: at(&self.mean_heading),
+            var_heading: at(&self.var_heading),
+            cov_x_heading: at(&self.cov_x_heading),
+            cov_y_heading: at(&self.cov_y_heading),
+        }
+    }
+
+    /// Step `j` as CSV fields, each after a comma: `,mean_x,mean_y,var_x,var_y,cov_xy` and the
+    /// four heading terms (`,mean_heading,var_heading,cov_x_heading,cov_y_heading`), each empty
+    /// where the series has no such column; numbers in full (shortest round-trip form).
     pub fn write_csv_fields(&self, j: usize, out: &mut impl std::fmt::Write) -> std::fmt::Result {
         write!(out, ",{},{},{},{},", self.mean_x[j], self.mean_y[j], self.var_x[j], self.var_y[j])?;
-        self.cov_xy.as_ref().map_or(Ok(()), |c| write!(out, "{}", c[j]))
+        self.cov_xy.as_ref().map_or(Ok(()), |c| write!(out, "{}", c[j]))?;
+        for column in [&self.mean_heading, &self.var_heading, &self.cov_x_heading, &self.cov_y_heading] {
+            out.write_char(',')?;
+            column.as_ref().map_or(Ok(()), |c| write!(out, "{}", c[j]))?;
+        }
+        Ok(())
     }
 }
 
-/// The steps' moments, with a `cov_xy` column when the first step has one (a model's steps
-/// all have it or all lack it).
+/// The steps' moments, with a `cov_xy` column when the first step has one and the heading
+/// columns when it has those (a model's steps all have them or all lack them).
 impl FromIterator<Moments> for MomentsSeries {
     fn from_iter<I: IntoIterator<Item = Moments>>(steps: I) -> Self {
         let mut steps = steps.into_iter().peekable();
         let has_cov = steps.peek().is_some_and(|m| m.cov_xy.is_some());
-        let mut series = Self::with_capacity(steps.size_hint().0, has_cov);
+        let has_heading = steps.peek().is_some_and(|m| m.heading().is_some());
+        let mut series = Self::with_columns(steps.size_hint().0, has_cov, has_heading);
         steps.for_each(|m| series.push(&m));
         series
     }

@@ -55,6 +55,28 @@ impl Distribution {
     }
 }
 
+/// `sin(x)/x − cos x` without cancellation for small x (Taylor series up to x¹⁶, error < 1e-17
+/// there): `Σ_{k≥1} (−1)^{k+1} 2k x^{2k} / (2k+1)!`.
+fn sinc_minus_cos(x: f64) -> f64 {
+    if x == 0.0 {
+        return 0.0;
+    }
+    if x < 0.5 {
+        let x2 = x * x;
+        // term_k = (−1)^{k+1} x^{2k} / (2k+1)!, weighted by 2k.
+        let mut term = x2 / 6.0;
+        let mut sum = 2.0 * term;
+        for k in 2..=8u32 {
+            let k = f64::from(k);
+            term *= -x2 / ((2.0 * k) * (2.0 * k + 1.0));
+            sum += 2.0 * k * term;
+        }
+        sum
+    } else {
+        x.sin() / x - x.cos()
+    }
+}
+
 /// `1 − sin(x)/x` without cancellation for small x (Taylor series up to x¹⁴, error < 1e-17 there).
 fn one_minus_sinc(x: f64) -> f64 {
     if x == 0.0 {
@@ -73,6 +95,22 @@ fn one_minus_sinc(x: f64) -> f64 {
         sum
     } else {
         1.0 - x.sin() / x
+    }
+}
+
+impl Distribution {
+    /// `E[X sin X]` of a noise with sd `sd` (= −f′(1)): what a heading noise contributes to the
+    /// covariance of the position and heading errors (docs/math.md eq. 2.15). Gaussian
+    /// `s² e^{−s²/2}`, uniform `sin h/h − cos h` (h = s√3), Laplace `2β²/(1 + β²)²` (β = s/√2).
+    pub fn sin_moment(self, sd: f64) -> f64 {
+        match self {
+            Self::Gaussian => sd * sd * (-0.5 * sd * sd).exp(),
+            Self::Uniform => sinc_minus_cos((sd * 3f64.sqrt()).abs()),
+            Self::Laplace => {
+                let b2 = 0.5 * sd * sd;
+                2.0 * b2 / ((1.0 + b2) * (1.0 + b2))
+            }
+        }
     }
 }
 
@@ -190,6 +228,8 @@ pub(crate) struct StepFactors {
     /// q = f_beta(2), and 1 − q.
     pub q: f64,
     pub one_minus_q: f64,
+    /// `E[θ̃ sin θ̃]` of the heading-increment noise ([`Distribution::sin_moment`]).
+    pub theta_sin: f64,
 }
 
 impl StepFactors {
@@ -207,6 +247,7 @@ impl StepFactors {
             one_minus_p,
             q: 1.0 - one_minus_q,
             one_minus_q,
+            theta_sin: dist.sin_moment(noise.sigma_theta),
         }
     }
 }
@@ -236,6 +277,51 @@ mod tests {
             // All three families have 1 − f(t) = sd² t²/2 − O(sd⁴) near zero.
             let leading = 0.5 * sd * sd;
             assert!(((d - leading) / leading).abs() < 1e-6, "{dist:?}: {d}");
+        }
+    }
+
+    /// `E[X sin X]` against a midpoint-rule integral over the density (Gaussian and Laplace
+    /// on ±40 sd, uniform on its support), for small and large sds.
+    #[test]
+    fn sin_moment_matches_numerical_integration() {
+        for sd in [1e-3, 0.05, 0.3, 1.0, 2.5] {
+            for dist in Distribution::ALL {
+                let (lo, hi, density): (f64, f64, Box<dyn Fn(f64) -> f64>) = match dist {
+                    Distribution::Gaussian => (
+                        -40.0 * sd,
+                        40.0 * sd,
+                        Box::new(move |x: f64| {
+                            (-0.5 * (x / sd).powi(2)).exp() / (sd * (2.0 * std::f64::consts::PI).sqrt())
+                        }),
+                    ),
+                    Distribution::Uniform => {
+                        let h = sd * 3f64.sqrt();
+                        (-h, h, Box::new(move |_| 0.5 / h))
+                    }
+                    Distribution::Laplace => {
+                        let b = sd / 2f64.sqrt();
+                        (-40.0 * sd, 40.0 * sd, Box::new(move |x: f64| (-x.abs() / b).exp() / (2.0 * b)))
+                    }
+                };
+                let n = 400_000;
+                let h = (hi - lo) / n as f64;
+                let integral: f64 = (0..n)
+                    .map(|i| {
+                        let x = lo + (i as f64 + 0.5) * h;
+                        x * x.sin() * density(x) * h
+                    })
+                    .sum();
+                let got = dist.sin_moment(sd);
+                assert!((got - integral).abs() <= 1e-8 * integral.abs(), "{dist:?} sd {sd}: {got} vs {integral}");
+            }
+        }
+    }
+
+    #[test]
+    fn sinc_minus_cos_series_joins_the_direct_formula() {
+        for x in [0.499_999, 0.5, 0.3, 0.1] {
+            let direct = f64::sin(x) / x - f64::cos(x);
+            assert!((sinc_minus_cos(x) - direct).abs() < 1e-15, "{x}");
         }
     }
 

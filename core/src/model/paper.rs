@@ -102,6 +102,8 @@ impl MomentModel for PaperPropagator {
             var_x: self.base_var_x + 4.0 * n * self.sum1_x + 2.0 * n * self.sum2_x,
             var_y: self.base_var_y + 4.0 * n * self.sum1_y + 2.0 * n * self.sum2_y,
             cov_xy: None,
+            // The paper has no heading terms.
+            ..Moments::default()
         }
     }
 

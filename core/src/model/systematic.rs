@@ -42,6 +42,9 @@ struct NodeState {
     cov_w: [f64; 3],
     /// E[S | b]: the expected dead-reckoned displacement (not the error).
     mean_s: [f64; 2],
+    /// Cov(e, ψ̃ | b) (x, y): eq. 2.17 on the shifted course.
+    #[serde(default)]
+    cov_heading: [f64; 2],
 }
 
 /// The systematic-error state of the exact model.
@@ -49,6 +52,9 @@ struct NodeState {
 pub(crate) struct SystematicState {
     input: InputKind,
     scale_var: f64,
+    /// σ_b² (rad²/s²).
+    #[serde(default)]
+    bias_var: f64,
     /// Bias value at each node (rad/s) and its weight.
     bias: Vec<f64>,
     weight: Vec<f64>,
@@ -71,6 +77,7 @@ impl SystematicState {
         Self {
             input,
             scale_var: sys.speed_scale_sd * sys.speed_scale_sd,
+            bias_var: sys.yaw_rate_bias_sd * sys.yaw_rate_bias_sd,
             bias,
             weight,
             cov_states: vec![NodeState::default(); cov_nodes],
@@ -96,9 +103,10 @@ impl SystematicState {
     }
 
     /// One step. `heading` is the course's heading (already advanced), `f` the step's factors,
-    /// `prods` = (A_k, 1 − A_k, B_k, 1 − B_k) through this step, `sv2` = σ_v².
+    /// `prods` = (A_k, 1 − A_k, B_k, 1 − B_k) through this step, `sv2` = σ_v², `heading_sin` =
+    /// W_k = E[ψ̃_k sin ψ̃_k] of the white heading error (docs/math.md eq. 2.16).
     #[inline]
-    pub fn push(&mut self, step: &Step, course: f64, f: &StepFactors, prods: [f64; 4], sv2: f64) {
+    pub fn push(&mut self, step: &Step, course: f64, f: &StepFactors, prods: [f64; 4], sv2: f64, heading_sin: f64) {
         let [a_prod, a_deficit, b_prod, b_deficit] = prods;
         self.tau += step.dt;
         let v = step.v;
@@ -126,6 +134,9 @@ impl SystematicState {
                     st.mean[1] += v * (ds - s * ap_deficit);
                     st.mean_s[0] += v * c * ap;
                     st.mean_s[1] += v * s * ap;
+                    let vpw = v * f.p * heading_sin;
+                    st.cov_heading[0] -= vpw * s;
+                    st.cov_heading[1] += vpw * c;
                     white_cov(st, v, c, s, f, sv2, g_own, h_own, bq, g, h);
                 }
             }
@@ -134,6 +145,9 @@ impl SystematicState {
                 // The measured course carries the bias: the covariance is the white one on it.
                 st.mean_s[0] += v * c0;
                 st.mean_s[1] += v * s0;
+                let vpw = v * f.p * heading_sin;
+                st.cov_heading[0] -= vpw * s0;
+                st.cov_heading[1] += vpw * c0;
                 white_cov(st, v, c0, s0, f, sv2, g_own, h_own, bq, g, h);
                 // Means per node: Σ vᵐ[(c, s) − R(−δ)(c, s)/(A p)] (eq. 7.8), guarded like §4.
                 let ap_safe = if ap.abs() < f64::EPSILON { f64::EPSILON.copysign(ap) } else { ap };
@@ -197,6 +211,48 @@ impl SystematicState {
             cov[2] += c[2];
         }
         [mean[0], mean[1], cov[0], cov[1], cov[2]]
+    }
+}
+
+impl SystematicState {
+    /// The unconditional heading terms `[mean, var, cov_x, cov_y]` (docs/math.md §7.8), given
+    /// the white heading variance `white_var` (origin included). Given b the heading error is
+    /// white plus b τ: mean 0, variance `white_var + σ_b² τ²`; the cross terms follow from the
+    /// law of total covariance, `E_b[Cov(e, ψ̃ | b)] + Cov_b(E[e | b], b τ)`. The scale factor k
+    /// does not enter: it is independent of the heading and has zero mean.
+    pub fn heading_moments(&self, white_var: f64) -> [f64; 4] {
+        let tau = self.tau;
+        let mean_of = |j: usize| -> [f64; 2] {
+            match self.input {
+                InputKind::Reference => self.cov_states[j].mean,
+                InputKind::Measured => self.means[j],
+            }
+        };
+        let mut mean = [0.0; 2];
+        for j in 0..self.nodes() {
+            let m = mean_of(j);
+            mean[0] += self.weight[j] * m[0];
+            mean[1] += self.weight[j] * m[1];
+        }
+        let mut cov = [0.0; 2];
+        for j in 0..self.nodes() {
+            let w = self.weight[j];
+            let m = mean_of(j);
+            let heading_mean = self.bias[j] * tau;
+            cov[0] += w * (m[0] - mean[0]) * heading_mean;
+            cov[1] += w * (m[1] - mean[1]) * heading_mean;
+            if self.input == InputKind::Reference {
+                let c = self.cov_states[j].cov_heading;
+                cov[0] += w * c[0];
+                cov[1] += w * c[1];
+            }
+        }
+        if self.input == InputKind::Measured {
+            let c = self.cov_states[0].cov_heading;
+            cov[0] += c[0];
+            cov[1] += c[1];
+        }
+        [0.0, white_var + self.bias_var * tau * tau, cov[0], cov[1]]
     }
 }
 
@@ -346,35 +402,97 @@ mod tests {
         (mean, second)
     }
 
+    /// `E[X sin X]` of a noise of sd `sd`, differentiated by hand from the characteristic
+    /// functions of docs/math.md eq. 2.1 (`−f′(1)`), independently of `noise.rs`.
+    fn slope(dist: Distribution, sd: f64) -> f64 {
+        match dist {
+            Distribution::Gaussian => sd * sd * (-0.5 * sd * sd).exp(),
+            Distribution::Uniform => {
+                let h = sd * 3f64.sqrt();
+                h.sin() / h - h.cos()
+            }
+            Distribution::Laplace => {
+                let b2 = 0.5 * sd * sd;
+                2.0 * b2 / ((1.0 + b2) * (1.0 + b2))
+            }
+        }
+    }
+
+    /// `E[e ψ̃_n | b]` (x, y) after `n` steps: the white cross term on the shifted course,
+    /// `Σ_k v_k p (−sin φ'_k, cos φ'_k) W_k` with `W_k = e^{−s0²/2}(s0² a^k + k d a^{k−1})` (the
+    /// constant-noise form of Σ_j E[u_j sin] Π_{i≠j} a_i), plus `E[e | b]·b τ_n`.
+    fn conditional_heading(
+        traj: &Trajectory,
+        n: usize,
+        noise: &StepNoise,
+        dist: Distribution,
+        s0: f64,
+        b: f64,
+    ) -> [f64; 2] {
+        let a = dist.cf(noise.sigma_theta, 1.0);
+        let d = slope(dist, noise.sigma_theta);
+        let p = dist.cf(noise.sigma_beta, 1.0);
+        let origin_a = (-0.5 * s0 * s0).exp();
+        let t = traj.t.as_ref().unwrap();
+        let tau_n = t[n] - t[0];
+        let (mut psi, mut cross, mut mean) = (PSI0, [0.0; 2], [0.0; 2]);
+        for k in 0..n {
+            psi += traj.theta[k];
+            let phi = psi + traj.beta[k];
+            let shifted = phi + b * (t[k + 1] - t[0]);
+            let steps = (k + 1) as f64;
+            let w = origin_a * (s0 * s0 * a.powf(steps) + steps * d * a.powf(steps - 1.0));
+            let big_a = origin_a * a.powf(steps);
+            let v = traj.v[k];
+            cross[0] -= v * p * w * shifted.sin();
+            cross[1] += v * p * w * shifted.cos();
+            mean[0] += v * (shifted.cos() * big_a * p - phi.cos());
+            mean[1] += v * (shifted.sin() * big_a * p - phi.sin());
+        }
+        [cross[0] + mean[0] * b * tau_n, cross[1] + mean[1] * b * tau_n]
+    }
+
     /// Brute force: the O(n²) conditional sums integrated over z ~ N(0, 1) by the trapezoid rule
     /// on [−12, 12] with h = 0.005 (error far below 1e-14 for these entire integrands).
     fn brute(traj: &Trajectory, n: usize, noise: &StepNoise, dist: Distribution, s0: f64, sys: Systematic) -> Moments {
         let h = 0.005;
         let points = (24.0 / h) as i64;
-        let (mut m1, mut m2) = ([0.0; 2], [0.0; 3]);
+        let (mut m1, mut m2, mut mh) = ([0.0; 2], [0.0; 3], [0.0; 2]);
         let mut total = 0.0;
         for j in 0..=points {
             let z = -12.0 + j as f64 * h;
             let w = (-0.5 * z * z).exp() * if j == 0 || j == points { 0.5 } else { 1.0 };
-            let (m, s) = conditional_raw(traj, n, noise, dist, s0, sys.speed_scale_sd, sys.yaw_rate_bias_sd * z);
+            let b = sys.yaw_rate_bias_sd * z;
+            let (m, s) = conditional_raw(traj, n, noise, dist, s0, sys.speed_scale_sd, b);
+            let c = conditional_heading(traj, n, noise, dist, s0, b);
             total += w;
-            (0..2).for_each(|c| m1[c] += w * m[c]);
-            (0..3).for_each(|c| m2[c] += w * s[c]);
+            (0..2).for_each(|i| m1[i] += w * m[i]);
+            (0..3).for_each(|i| m2[i] += w * s[i]);
+            (0..2).for_each(|i| mh[i] += w * c[i]);
             if sys.yaw_rate_bias_sd == 0.0 {
                 total = 1.0;
-                m1 = m;
-                m2 = s;
+                (m1, m2, mh) = (m, s, c);
                 break;
             }
         }
         (0..2).for_each(|c| m1[c] /= total);
         (0..3).for_each(|c| m2[c] /= total);
+        (0..2).for_each(|c| mh[c] /= total);
+        let t = traj.t.as_ref().unwrap();
+        let tau = t[n] - t[0];
+        let var_heading =
+            s0 * s0 + n as f64 * noise.sigma_theta * noise.sigma_theta + (sys.yaw_rate_bias_sd * tau).powi(2);
         Moments {
             mean_x: m1[0],
             mean_y: m1[1],
             var_x: m2[0] - m1[0] * m1[0],
             var_y: m2[1] - m1[1] * m1[1],
             cov_xy: Some(m2[2] - m1[0] * m1[1]),
+            // E[ψ̃] = 0, so Cov(e, ψ̃) = E[e ψ̃].
+            mean_heading: Some(0.0),
+            var_heading: Some(var_heading),
+            cov_x_heading: Some(mh[0]),
+            cov_y_heading: Some(mh[1]),
         }
     }
 
@@ -387,7 +505,15 @@ mod tests {
             ("var_x", got.var_x, want.var_x, scale_var),
             ("var_y", got.var_y, want.var_y, scale_var),
             ("cov_xy", got.cov_xy.unwrap(), want.cov_xy.unwrap(), scale_var),
+            ("mean_heading", got.mean_heading.unwrap(), want.mean_heading.unwrap(), 1.0),
+            ("var_heading", got.var_heading.unwrap(), want.var_heading.unwrap(), want.var_heading.unwrap()),
         ];
+        // The cross terms relative to sqrt(var · var_heading), as they cross zero.
+        let scale_cross = (scale_var * want.var_heading.unwrap()).sqrt();
+        let pairs = pairs.into_iter().chain([
+            ("cov_x_heading", got.cov_x_heading.unwrap(), want.cov_x_heading.unwrap(), scale_cross),
+            ("cov_y_heading", got.cov_y_heading.unwrap(), want.cov_y_heading.unwrap(), scale_cross),
+        ]);
         for (name, g, w, scale) in pairs {
             assert!(
                 (g - w).abs() <= tol * scale,
@@ -467,7 +593,8 @@ mod tests {
         }
     }
 
-    /// Exact against 10⁵ Monte Carlo runs (20 seeds × 5000), σ_b·T = 1 rad and a 5 % scale sd.
+    /// Exact against 10⁵ Monte Carlo runs (20 seeds × 5000), σ_b·T = 1 rad and a 5 % scale sd,
+    /// the position and the heading terms.
     /// The standard errors come from the spread of the 20 batch estimates (the error is far from
     /// Gaussian with a 1 rad heading drift, so the Gaussian formula for a variance's sd would not
     /// do); every reported step must be within 5 of them.
@@ -503,8 +630,13 @@ mod tests {
         let b = batches as f64;
         for (slot, &step) in steps.iter().enumerate() {
             let e = &want[step - 1];
-            let get = |m: &Moments, c: usize| [m.mean_x, m.mean_y, m.var_x, m.var_y, m.cov_xy.unwrap()][c];
-            for (c, name) in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy"].iter().enumerate() {
+            let get = |m: &Moments, c: usize| {
+                let h = m.heading().unwrap();
+                [m.mean_x, m.mean_y, m.var_x, m.var_y, m.cov_xy.unwrap(), h[0], h[1], h[2], h[3]][c]
+            };
+            let names = ["mean_x", "mean_y", "var_x", "var_y", "cov_xy"];
+            let heading = ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"];
+            for (c, name) in names.iter().chain(&heading).enumerate() {
                 let xs: Vec<f64> = estimates.iter().map(|m| get(&m[slot], c)).collect();
                 let avg = xs.iter().sum::<f64>() / b;
                 let sd = (xs.iter().map(|x| (x - avg) * (x - avg)).sum::<f64>() / (b - 1.0)).sqrt();

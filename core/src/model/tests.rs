@@ -217,6 +217,7 @@ fn brute_force_raw(dist: Distribution, steps: &[Step], noise: &[StepNoise], orig
                 var_x: pc[0][0] + exx - ex * ex,
                 var_y: pc[1][1] + eyy - ey * ey,
                 cov_xy: Some(pc[0][1] + exy - ex * ey),
+                ..Default::default()
             },
             scale_mean: abs_mean,
             scale_xx: abs_xx + ex * ex,
@@ -316,7 +317,7 @@ fn brute_force_centred(dist: Distribution, steps: &[Step], noise: &[StepNoise], 
             cov_xy += (exy - mx_i * my_k) + (eyx - my_i * mx_k);
         }
         out.push(Reference {
-            m: Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy) },
+            m: Moments { mean_x, mean_y, var_x, var_y, cov_xy: Some(cov_xy), ..Default::default() },
             scale_mean: abs_mean,
             scale_xx: 0.0,
             scale_yy: 0.0,
@@ -380,6 +381,119 @@ fn exact_matches_raw_double_sum_on_random_paths_all_families() {
             }
         }
     }
+}
+
+/// `−f′(1) = E[X sin X]` of a noise of sd `sd`, differentiated by hand from the [`cf`] table
+/// (not from `noise.rs`): Gaussian `sd² e^{−sd²/2}`, uniform `sin h/h − cos h`, Laplace
+/// `2b²/(1 + b²)²`. The uniform form loses ~log10(3/h²) digits for small h, harmless for the
+/// sds used below (h ≥ 0.05: ~1e-13 relative).
+fn cf_slope(dist: Distribution, sd: f64) -> f64 {
+    match dist {
+        Distribution::Gaussian => sd * sd * (-0.5 * sd * sd).exp(),
+        Distribution::Uniform => {
+            let h = sd * 3f64.sqrt();
+            if h == 0.0 {
+                0.0
+            } else {
+                h.sin() / h - h.cos()
+            }
+        }
+        Distribution::Laplace => {
+            let b2 = 0.5 * sd * sd;
+            2.0 * b2 / ((1.0 + b2) * (1.0 + b2))
+        }
+    }
+}
+
+/// The heading terms after every step by direct enumeration (docs/math.md §2.5), O(n³): for each
+/// step k ≤ n and each heading noise u_j (j = 0 the origin's), `E[u_j cos(φ_k + ε_k)]` is
+/// `−sin φ_k · p_k · (−f_j′(1)) · Π_{i≤k, i≠j} f_i(1)`, the product multiplied out literally;
+/// the noises after k contribute nothing (independent, zero mean). Returns
+/// `[var_heading, cov_x_heading, cov_y_heading]` and Σ|terms| of the cross sums.
+fn brute_force_heading(
+    dist: Distribution,
+    steps: &[Step],
+    noise: &[StepNoise],
+    origin: &Origin,
+) -> Vec<([f64; 3], f64)> {
+    let phi = courses(steps, origin.heading);
+    let s0 = origin.heading_sd;
+    let origin_a = (-0.5 * s0 * s0).exp();
+    let origin_slope = s0 * s0 * origin_a;
+    let mut var = s0 * s0;
+    let (mut cx, mut cy, mut scale) = (0.0, 0.0, 0.0);
+    let mut out = Vec::new();
+    for k in 0..steps.len() {
+        var += noise[k].sigma_theta * noise[k].sigma_theta;
+        // Σ_j E[u_j sin ε_k]/p_k over the heading noises up to k.
+        let mut w = origin_slope;
+        for i in 0..=k {
+            w *= cf(dist, noise[i].sigma_theta, 1.0);
+        }
+        for j in 0..=k {
+            let mut term = origin_a * cf_slope(dist, noise[j].sigma_theta);
+            for (i, n) in noise.iter().enumerate().take(k + 1) {
+                if i != j {
+                    term *= cf(dist, n.sigma_theta, 1.0);
+                }
+            }
+            w += term;
+        }
+        let vpw = steps[k].v * cf(dist, noise[k].sigma_beta, 1.0) * w;
+        cx -= vpw * phi[k].sin();
+        cy += vpw * phi[k].cos();
+        scale += vpw.abs();
+        out.push(([var, cx, cy], scale));
+    }
+    out
+}
+
+/// The exact model's heading terms against [`brute_force_heading`] at ≤ 1e-9 relative (the
+/// cross terms relative to Σ|terms|, as they cross zero), all families, with and without an
+/// origin heading sd; the mean is zero. Measured input gives the same terms on the same steps
+/// (the plug-in of docs/math.md §4).
+#[test]
+fn exact_heading_terms_match_direct_enumeration_all_families() {
+    let mut rng = StdRng::seed_from_u64(0x5eed_0025);
+    for dist in Distribution::ALL {
+        for heading_sd in [0.0, 0.2] {
+            let n = 60;
+            let steps = random_path(&mut rng, n);
+            let noise = random_noise(&mut rng, n, (0.1, 0.1), (0.03, 0.3), (0.05, 0.2));
+            let origin = Origin { heading: rng.random_range(-3.0..3.0), heading_sd, ..Origin::default() };
+            let exact = run_exact(dist, origin, &steps, &noise);
+            let measured = run(ModelKind::Exact, &config(dist, InputKind::Measured, origin), &steps, &noise);
+            let brute = brute_force_heading(dist, &steps, &noise, &origin);
+            for (k, ((e, (b, scale)), m)) in exact.iter().zip(&brute).zip(&measured).enumerate() {
+                let at = |q: &str| format!("{dist:?} heading_sd {heading_sd} step {}: {q}", k + 1);
+                assert_eq!(e.mean_heading, Some(0.0), "{}", at("mean_heading"));
+                assert_close(&at("var_heading"), e.var_heading.unwrap(), b[0], 1e-12 * b[0]);
+                assert_close(&at("cov_x_heading"), e.cov_x_heading.unwrap(), b[1], 1e-9 * scale);
+                assert_close(&at("cov_y_heading"), e.cov_y_heading.unwrap(), b[2], 1e-9 * scale);
+                assert_eq!(m.heading(), e.heading(), "{}", at("measured"));
+            }
+        }
+    }
+}
+
+#[test]
+fn the_paper_model_has_no_heading_terms_and_a_reset_restarts_them() {
+    let steps = curvy_path(20);
+    let noise = constant_noise(20, MC_NOISE);
+    let cfg = config(Distribution::Gaussian, InputKind::Reference, Origin::default());
+    let paper = run(ModelKind::Paper, &cfg, &steps, &noise);
+    assert!(paper.iter().all(|m| m.heading().is_none()));
+    let series: MomentsSeries = paper.into_iter().collect();
+    let json = serde_json::to_value(&series).unwrap();
+    for key in ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"] {
+        assert_eq!(json[key], serde_json::Value::Null, "{key}");
+    }
+    // A fix with heading sd 0.1: the heading variance restarts at 0.01, the cross terms at 0.
+    let mut m = ExactPropagator::new(&cfg);
+    steps.iter().zip(&noise).for_each(|(s, n)| m.push(s, n));
+    assert!(m.moments().cov_x_heading.unwrap().abs() > 0.0);
+    m.reset(&Origin { heading_sd: 0.1, ..Origin::default() });
+    assert_eq!(m.moments().heading(), Some([0.0, 0.1 * 0.1, 0.0, 0.0]));
 }
 
 /// Small noise (the paper's sigmas, constant or varying ±50 % per step): the raw form would keep
@@ -499,6 +613,31 @@ struct McStats {
     se_var: [f64; 2],
     cov: f64,
     se_cov: f64,
+    /// Heading error: mean, variance, covariance with x and with y, and their standard errors.
+    heading: [f64; 4],
+    se_heading: [f64; 4],
+}
+
+/// The sample covariance of `a` and `b` (R − 1) and its standard error sd(z)/√R, z = da·db.
+fn sample_cov(a: &[f64], b: &[f64]) -> (f64, f64) {
+    let r = a.len() as f64;
+    let (ma, mb) = (a.iter().sum::<f64>() / r, b.iter().sum::<f64>() / r);
+    let z: Vec<f64> = a.iter().zip(b).map(|(x, y)| (x - ma) * (y - mb)).collect();
+    let mz = z.iter().sum::<f64>() / r;
+    let m2z = z.iter().map(|x| (x - mz) * (x - mz)).sum::<f64>() / r;
+    (mz * r / (r - 1.0), (m2z / r).sqrt())
+}
+
+fn sample_stats_with_heading(ex: &[f64], ey: &[f64], eh: &[f64]) -> McStats {
+    let mut s = sample_stats(ex, ey);
+    let r = eh.len() as f64;
+    let mean = eh.iter().sum::<f64>() / r;
+    let (var, se_var) = sample_cov(eh, eh);
+    let (cx, se_cx) = sample_cov(ex, eh);
+    let (cy, se_cy) = sample_cov(ey, eh);
+    s.heading = [mean, var, cx, cy];
+    s.se_heading = [(var / r).sqrt(), se_var, se_cx, se_cy];
+    s
 }
 
 fn sample_stats(ex: &[f64], ey: &[f64]) -> McStats {
@@ -521,6 +660,8 @@ fn sample_stats(ex: &[f64], ey: &[f64]) -> McStats {
         se_var: [((m4x - m2x * m2x) / r).sqrt(), ((m4y - m2y * m2y) / r).sqrt()],
         cov: mz * unbias,
         se_cov: (m2z / r).sqrt(),
+        heading: [0.0; 4],
+        se_heading: [0.0; 4],
     }
 }
 
@@ -557,6 +698,8 @@ fn monte_carlo(
     let l22 = (pc[1][1] - l21 * l21).max(0.0).sqrt();
     let mut ex = vec![Vec::with_capacity(runs); checkpoints.len()];
     let mut ey = vec![Vec::with_capacity(runs); checkpoints.len()];
+    let mut eh = vec![Vec::with_capacity(runs); checkpoints.len()];
+    let true_heading: Vec<f64> = courses(steps, origin.heading).iter().zip(steps).map(|(p, s)| p - s.beta).collect();
     for _ in 0..runs {
         let (z1, z2): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
         let (mut x, mut y) = (l11 * z1, l21 * z1 + l22 * z2);
@@ -572,11 +715,12 @@ fn monte_carlo(
             if next < checkpoints.len() && k + 1 == checkpoints[next] {
                 ex[next].push(x - truth[k].0);
                 ey[next].push(y - truth[k].1);
+                eh[next].push(psi - true_heading[k]);
                 next += 1;
             }
         }
     }
-    ex.iter().zip(&ey).map(|(x, y)| sample_stats(x, y)).collect()
+    ex.iter().zip(&ey).zip(&eh).map(|((x, y), h)| sample_stats_with_heading(x, y, h)).collect()
 }
 
 /// Exact model vs simulation at every 10th step: means within 4 standard errors, variances and
@@ -595,6 +739,10 @@ fn assert_exact_matches_monte_carlo(dist: Distribution, noise: &[StepNoise], ori
         assert_close(&at("var_x"), m.var_x, s.var[0], 5.0 * s.se_var[0]);
         assert_close(&at("var_y"), m.var_y, s.var[1], 5.0 * s.se_var[1]);
         assert_close(&at("cov_xy"), m.cov_xy.unwrap(), s.cov, 5.0 * s.se_cov);
+        let h = m.heading().unwrap();
+        for (i, q) in ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"].into_iter().enumerate() {
+            assert_close(&at(q), h[i], s.heading[i], 5.0 * s.se_heading[i]);
+        }
     }
     let last = mc.last().unwrap();
     let bias_z = (last.mean[0] / last.se_mean[0]).abs().max((last.mean[1] / last.se_mean[1]).abs());
@@ -856,10 +1004,16 @@ fn linearized_rel_diff(steps: &[Step], noise: &[StepNoise]) -> f64 {
         .zip(&lin)
         .map(|(e, l)| {
             let scale = (e.var_x * e.var_y).sqrt();
+            let (eh, lh) = (e.heading().unwrap(), l.heading().unwrap());
+            // The cross terms relative to sqrt(var · var_heading): they cross zero.
+            let cross = |i: usize, var: f64| ((lh[i] - eh[i]) / (var * eh[1]).sqrt()).abs();
             ((l.var_x - e.var_x) / e.var_x)
                 .abs()
                 .max(((l.var_y - e.var_y) / e.var_y).abs())
                 .max(((l.cov_xy.unwrap() - e.cov_xy.unwrap()) / scale).abs())
+                .max(((lh[1] - eh[1]) / eh[1]).abs())
+                .max(cross(2, e.var_x))
+                .max(cross(3, e.var_y))
         })
         .fold(0.0, f64::max)
 }
@@ -1056,7 +1210,7 @@ fn paper_bound_dominates_exact_variance_on_real_kitti_drives() {
 }
 
 fn moments_at(i: f64, cov: Option<f64>) -> Moments {
-    Moments { mean_x: i, mean_y: -i, var_x: 2.0 * i, var_y: 3.0 * i, cov_xy: cov }
+    Moments { mean_x: i, mean_y: -i, var_x: 2.0 * i, var_y: 3.0 * i, cov_xy: cov, ..Default::default() }
 }
 
 #[test]

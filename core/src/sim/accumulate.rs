@@ -39,6 +39,17 @@ struct StepStats {
     /// Σ (e_x − mean_x)(e_y − mean_y) over the runs.
     #[serde(with = "f64_bits")]
     c_xy: Vec<f64>,
+    /// The heading error ψ̃: mean, Σ (ψ̃ − mean)², and Σ (e_x − mean_x)(ψ̃ − mean), likewise y.
+    /// Empty in a checkpoint written before the heading terms existed: it resumes with its
+    /// position moments unchanged and no heading terms (see [`StepStats::has_heading`]).
+    #[serde(default, with = "f64_bits")]
+    mean_h: Vec<f64>,
+    #[serde(default, with = "f64_bits")]
+    m2_h: Vec<f64>,
+    #[serde(default, with = "f64_bits")]
+    c_xh: Vec<f64>,
+    #[serde(default, with = "f64_bits")]
+    c_yh: Vec<f64>,
 }
 
 impl StepStats {
@@ -49,11 +60,24 @@ impl StepStats {
             m2_x: vec![0.0; slots],
             m2_y: vec![0.0; slots],
             c_xy: vec![0.0; slots],
+            mean_h: vec![0.0; slots],
+            m2_h: vec![0.0; slots],
+            c_xh: vec![0.0; slots],
+            c_yh: vec![0.0; slots],
         }
     }
 
     fn len(&self) -> usize {
         self.mean_x.len()
+    }
+
+    /// Whether the heading columns are there (not an old checkpoint's).
+    fn has_heading(&self) -> bool {
+        [&self.mean_h, &self.m2_h, &self.c_xh, &self.c_yh].iter().all(|c| c.len() == self.len())
+    }
+
+    fn drop_heading(&mut self) {
+        [&mut self.mean_h, &mut self.m2_h, &mut self.c_xh, &mut self.c_yh].into_iter().for_each(Vec::clear);
     }
 }
 
@@ -62,17 +86,19 @@ impl BlockStats {
         Self { runs: runs as u64, stats: StepStats::zeros(slots) }
     }
 
-    /// Record reported step `slot` from the lanes' dead-reckoned positions and the true one;
-    /// only the first `runs` lanes are real runs (the last block may be partial).
+    /// Record reported step `slot` from the lanes' dead-reckoned positions `x, y` and headings
+    /// `h` and the true ones; only the first `runs` lanes are real runs (the last block may be
+    /// partial).
     ///
     /// The sums run in [`SUM_LANES`] interleaved partial sums, combined in a fixed order at the
     /// end: the compiler can vectorise that (it may not reorder one serial f64 sum), and the
     /// result is still the same on every machine. Always inlined, so that it is compiled into
     /// each copy of the kernel (AVX2 or portable) rather than once for the baseline target.
     #[inline(always)]
-    pub(crate) fn record(&mut self, slot: usize, x: &[f64], y: &[f64], true_x: f64, true_y: f64) {
+    pub(crate) fn record(&mut self, slot: usize, x: &[f64], y: &[f64], h: &[f64], truth: [f64; 3]) {
+        let [true_x, true_y, true_h] = truth;
         let n = self.runs as usize;
-        let (x, y) = (&x[..n], &y[..n]);
+        let (x, y, h) = (&x[..n], &y[..n], &h[..n]);
         // One reduction per loop: with two accumulators in one loop LLVM's SLP vectoriser packs
         // (x, y) pairs instead of four lanes of x, and shuffles every iteration.
         let inv_n = 1.0 / n as f64;
@@ -90,6 +116,15 @@ impl BlockStats {
             d * d
         });
         s.c_xy[slot] = lane_sum(x, y, |a, b| ((a - true_x) - mx) * ((b - true_y) - my));
+        // The heading error after the position sums, which it leaves untouched.
+        let mh = lane_sum(h, h, |a, _| a - true_h) * inv_n;
+        s.mean_h[slot] = mh;
+        s.m2_h[slot] = lane_sum(h, h, |a, _| {
+            let d = (a - true_h) - mh;
+            d * d
+        });
+        s.c_xh[slot] = lane_sum(x, h, |a, b| ((a - true_x) - mx) * ((b - true_h) - mh));
+        s.c_yh[slot] = lane_sum(y, h, |a, b| ((a - true_y) - my) * ((b - true_h) - mh));
     }
 }
 
@@ -156,6 +191,7 @@ impl McAccumulator {
         let weight = nb / n;
         let cross = na * nb / n;
         let (a, b) = (&mut self.stats, &block.stats);
+        let heading = a.has_heading() && b.has_heading();
         for i in 0..a.len() {
             let dx = b.mean_x[i] - a.mean_x[i];
             let dy = b.mean_y[i] - a.mean_y[i];
@@ -164,25 +200,39 @@ impl McAccumulator {
             a.m2_x[i] += b.m2_x[i] + dx * dx * cross;
             a.m2_y[i] += b.m2_y[i] + dy * dy * cross;
             a.c_xy[i] += b.c_xy[i] + dx * dy * cross;
+            if heading {
+                let dh = b.mean_h[i] - a.mean_h[i];
+                a.mean_h[i] += dh * weight;
+                a.m2_h[i] += b.m2_h[i] + dh * dh * cross;
+                a.c_xh[i] += b.c_xh[i] + dx * dh * cross;
+                a.c_yh[i] += b.c_yh[i] + dy * dh * cross;
+            }
+        }
+        if !heading {
+            a.drop_heading();
         }
         self.runs_done += block.runs;
         self.blocks_done += 1;
     }
 
-    /// Mean and unbiased (n − 1) variances and covariance at reported slot `slot`.
+    /// Mean and unbiased (n − 1) variances and covariances at reported slot `slot`; the heading
+    /// terms unless the checkpoint predates them.
     pub fn moments(&self, slot: usize) -> Moments {
         let s = &self.stats;
         let dof = self.runs_done.saturating_sub(1).max(1) as f64;
+        let heading =
+            s.has_heading().then(|| [s.mean_h[slot], s.m2_h[slot] / dof, s.c_xh[slot] / dof, s.c_yh[slot] / dof]);
         Moments {
             mean_x: s.mean_x[slot],
             mean_y: s.mean_y[slot],
             var_x: s.m2_x[slot] / dof,
             var_y: s.m2_y[slot] / dof,
             cov_xy: Some(s.c_xy[slot] / dof),
+            ..Moments::default()
         }
+        .with_heading(heading)
     }
 }
-
 /// Serialise `Vec<f64>` as the IEEE bit patterns, so a JSON round trip is exact.
 pub(super) mod f64_bits {
     use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -203,7 +253,8 @@ mod tests {
 
     fn block_of(xs: &[f64], ys: &[f64]) -> BlockStats {
         let mut b = BlockStats::new(xs.len(), 1);
-        b.record(0, xs, ys, 1.0, -2.0);
+        let hs: Vec<f64> = xs.iter().zip(ys).map(|(x, y)| 0.3 * x - 0.1 * y * y).collect();
+        b.record(0, xs, ys, &hs, [1.0, -2.0, 0.5]);
         b
     }
 
@@ -227,11 +278,40 @@ mod tests {
             (m.var_x, whole.var_x),
             (m.var_y, whole.var_y),
             (m.cov_xy.unwrap(), whole.cov_xy.unwrap()),
+            (m.mean_heading.unwrap(), whole.mean_heading.unwrap()),
+            (m.var_heading.unwrap(), whole.var_heading.unwrap()),
+            (m.cov_x_heading.unwrap(), whole.cov_x_heading.unwrap()),
+            (m.cov_y_heading.unwrap(), whole.cov_y_heading.unwrap()),
         ] {
             assert!((a - b).abs() < 1e-14, "{a} vs {b}");
         }
         assert_eq!(acc.runs_done, 37);
         assert_eq!(acc.blocks_done, 4);
+    }
+
+    /// A checkpoint written before the heading terms resumes with its position moments and no
+    /// heading terms, also after merging a new block.
+    #[test]
+    fn a_checkpoint_without_heading_columns_resumes_without_heading_terms() {
+        let mut acc = McAccumulator::new(7, 1);
+        acc.merge_next(&block_of(&[1.0, 2.0, 4.0], &[0.0, 1.0, -1.0]));
+        let mut json: serde_json::Value = serde_json::to_value(&acc).unwrap();
+        for key in ["mean_h", "m2_h", "c_xh", "c_yh"] {
+            json["stats"].as_object_mut().unwrap().remove(key);
+        }
+        let mut old: McAccumulator = serde_json::from_value(json).unwrap();
+        let want = Moments {
+            mean_heading: None,
+            var_heading: None,
+            cov_x_heading: None,
+            cov_y_heading: None,
+            ..acc.moments(0)
+        };
+        assert_eq!(old.moments(0), want);
+        old.merge_next(&block_of(&[3.0], &[2.0]));
+        acc.merge_next(&block_of(&[3.0], &[2.0]));
+        assert_eq!(old.moments(0).heading(), None);
+        assert_eq!(old.moments(0).to_array(), acc.moments(0).to_array());
     }
 
     #[test]

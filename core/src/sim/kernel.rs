@@ -182,10 +182,12 @@ impl NoiseFamily for LaplaceNoise {
     }
 }
 
-/// What a block walker must provide: advance all lanes by one step, expose their positions.
+/// What a block walker must provide: advance all lanes by one step, expose their positions and
+/// headings (or, for the fast kernel, their errors).
 pub(crate) trait LaneSimulator {
     fn step(&mut self, path: &SimPath, i: usize);
     fn positions(&self) -> (&[f64], &[f64]);
+    fn headings(&self) -> &[f64];
 }
 
 /// Walk a block through every step: record the reported steps, report progress and check for
@@ -209,8 +211,8 @@ pub(crate) fn walk_block<S: LaneSimulator>(
             sim.step(path, i);
             if path.reported.get(slot) == Some(&(i + 1)) {
                 let (x, y) = sim.positions();
-                let (tx, ty) = truth.map_or((0.0, 0.0), |t| (t.x[slot], t.y[slot]));
-                stats.record(slot, x, y, tx, ty);
+                let truth = truth.map_or([0.0; 3], |t| [t.x[slot], t.y[slot], t.heading[slot]]);
+                stats.record(slot, x, y, sim.headings(), truth);
                 slot += 1;
             }
         }
@@ -353,6 +355,11 @@ impl<D: NoiseFamily> LaneSimulator for RunBlock<D> {
     #[inline(always)]
     fn positions(&self) -> (&[f64], &[f64]) {
         (&self.ex, &self.ey)
+    }
+
+    #[inline(always)]
+    fn headings(&self) -> &[f64] {
+        &self.psi_err
     }
 }
 

@@ -138,7 +138,8 @@ pub struct McResult {
     pub runs: u64,
     /// Reported steps, 1-based.
     pub steps: Vec<usize>,
-    /// Mean error and unbiased (R − 1) variances and covariance, one per reported step.
+    /// Mean error and unbiased (R − 1) variances and covariances (position and heading), one
+    /// per reported step.
     pub moments: Vec<Moments>,
     /// Runs × steps simulated.
     pub sample_steps: u64,
@@ -157,6 +158,7 @@ pub enum McOutcome {
 pub(crate) struct TrueTrack {
     x: Vec<f64>,
     y: Vec<f64>,
+    heading: Vec<f64>,
 }
 
 impl TrueTrack {
@@ -164,7 +166,9 @@ impl TrueTrack {
     /// zero noise (`x + 0·z == x`) gives exactly zero error.
     fn new(path: &SimPath, sin_cos: impl Fn(f64) -> (f64, f64)) -> Self {
         let (mut psi, mut x, mut y) = (path.psi0, 0.0, 0.0);
-        let mut track = Self { x: Vec::with_capacity(path.reported.len()), y: Vec::with_capacity(path.reported.len()) };
+        let slots = path.reported.len();
+        let mut track =
+            Self { x: Vec::with_capacity(slots), y: Vec::with_capacity(slots), heading: Vec::with_capacity(slots) };
         let mut slot = 0;
         for i in 0..path.len() {
             psi += path.theta[i];
@@ -174,6 +178,7 @@ impl TrueTrack {
             if path.reported.get(slot) == Some(&(i + 1)) {
                 track.x.push(x);
                 track.y.push(y);
+                track.heading.push(psi);
                 slot += 1;
             }
         }
@@ -252,7 +257,7 @@ impl SimPath {
         if reported.last() != Some(&n) {
             reported.push(n);
         }
-        let empty = TrueTrack { x: Vec::new(), y: Vec::new() };
+        let empty = TrueTrack { x: Vec::new(), y: Vec::new(), heading: Vec::new() };
         let sys = noise.systematic;
         let mut path = Self {
             v: steps.iter().map(|s| s.v).collect(),

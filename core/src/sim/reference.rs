@@ -132,6 +132,10 @@ impl LaneSimulator for ReferenceBlock {
     fn positions(&self) -> (&[f64], &[f64]) {
         (&self.x, &self.y)
     }
+
+    fn headings(&self) -> &[f64] {
+        &self.psi
+    }
 }
 
 /// Simulate the first `runs` lanes of block `block` with the reference sampler.

@@ -49,8 +49,18 @@ fn finished(outcome: McOutcome) -> McResult {
     }
 }
 
+/// The position moments' bits, as before the heading terms existed (the golden digest's input).
+fn position_bits(r: &McResult) -> Vec<u64> {
+    r.moments.iter().flat_map(|m| m.to_array()).map(f64::to_bits).collect()
+}
+
 fn bits(r: &McResult) -> Vec<u64> {
-    r.moments.iter().flat_map(|m| [m.mean_x, m.mean_y, m.var_x, m.var_y, m.cov_xy.unwrap()]).map(f64::to_bits).collect()
+    // The heading terms too: they must be as deterministic as the position's.
+    r.moments
+        .iter()
+        .flat_map(|m| [m.mean_x, m.mean_y, m.var_x, m.var_y, m.cov_xy.unwrap()].into_iter().chain(m.heading().unwrap()))
+        .map(f64::to_bits)
+        .collect()
 }
 
 fn with_threads<T: Send>(threads: usize, f: impl FnOnce() -> T + Send) -> T {
@@ -182,6 +192,19 @@ fn check_against_exact_with(noise: &StepNoise, dist: Distribution, sampler: Samp
         let (got, want) = (m.cov_xy.unwrap(), e.cov_xy.unwrap());
         let se = ((e.var_x * e.var_y + want * want) / r).sqrt();
         assert!((got - want).abs() < 5.0 * se, "{ctx}: cov {got} vs {want} (se {se:e})");
+        // The heading terms, their standard errors from the simulation's own estimates: the
+        // heading error is a plain sum of the noises, close to Gaussian after ten steps.
+        let (h, eh) = (m.heading().unwrap(), e.heading().unwrap());
+        let ses = [
+            (h[1] / r).sqrt(),
+            (2.0 / r).sqrt() * h[1],
+            ((m.var_x * h[1] + h[2] * h[2]) / r).sqrt(),
+            ((m.var_y * h[1] + h[3] * h[3]) / r).sqrt(),
+        ];
+        for (i, name) in ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"].into_iter().enumerate() {
+            let (got, want, se) = (h[i], eh[i], ses[i]);
+            assert!((got - want).abs() < 5.0 * se, "{ctx}: {name} {got} vs {want} (se {se:e})");
+        }
     }
     // The heading noise must matter here, or the test would not test the angle moments.
     let last = exact.last().unwrap();
@@ -439,7 +462,10 @@ fn golden_digest_of_a_small_job() {
     let traj = curvy_path(50);
     let digests = Distribution::ALL.map(|dist| {
         let engine = MonteCarloEngine::new(&traj, &NOISE, setup(dist, 300, 77)).unwrap();
-        bits(&finished(engine.run(RunControl::default()))).into_iter().fold(0u64, |h, b| rng::splitmix64(h ^ b))
+        // The position moments only: the heading terms, added later, must leave them untouched.
+        position_bits(&finished(engine.run(RunControl::default())))
+            .into_iter()
+            .fold(0u64, |h, b| rng::splitmix64(h ^ b))
     });
     assert_eq!(digests, GOLDEN, "{digests:#018x?}");
 }
