@@ -253,6 +253,11 @@ components:
       name: moments
       title: Moments
       summary: Error moments after a step or fix.
+      description: >-
+        Per model, the position error's mean, variances and covariance, and the heading error's
+        mean (`mean_heading`, rad), variance (`var_heading`, rad²) and covariances with the x and
+        y errors (`cov_x_heading`, `cov_y_heading`, m·rad), null for the paper's model, which has
+        no heading terms (docs/math.md §2.5).
       contentType: application/json
       payload:
         allOf:

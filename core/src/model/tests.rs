@@ -426,13 +426,14 @@ fn brute_force_heading(
     for k in 0..steps.len() {
         var += noise[k].sigma_theta * noise[k].sigma_theta;
         // Σ_j E[u_j sin ε_k]/p_k over the heading noises up to k.
+        let upto = &noise[..=k];
         let mut w = origin_slope;
-        for i in 0..=k {
-            w *= cf(dist, noise[i].sigma_theta, 1.0);
+        for n in upto {
+            w *= cf(dist, n.sigma_theta, 1.0);
         }
-        for j in 0..=k {
-            let mut term = origin_a * cf_slope(dist, noise[j].sigma_theta);
-            for (i, n) in noise.iter().enumerate().take(k + 1) {
+        for (j, nj) in upto.iter().enumerate() {
+            let mut term = origin_a * cf_slope(dist, nj.sigma_theta);
+            for (i, n) in upto.iter().enumerate() {
                 if i != j {
                     term *= cf(dist, n.sigma_theta, 1.0);
                 }
