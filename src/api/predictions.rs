@@ -47,7 +47,8 @@ pub fn router() -> OpenApiRouter<AppState> {
         (status = 200, description = "Moments per reported step, as JSON (the default) or, when `Accept` prefers \
             `text/csv`, as CSV: one row per reported step, the units in the header's names (`step`, `t_s` when the \
             input has time, `distance_m`, `x_m`, `y_m`, `heading_rad`, `ref_x_m`, `ref_y_m` when it has a reference, \
-            then per model `<model>_mean_x_m`, `_mean_y_m`, `_var_x_m2`, `_var_y_m2`, `_cov_xy_m2` (empty for the \
+            then per model `<model>_mean_x_m`, `_mean_y_m`, `_var_x_m2`, `_var_y_m2`, `_cov_xy_m2`, `_mean_heading_rad`, \
+            `_var_heading_rad2`, `_cov_x_heading_m_rad`, `_cov_y_heading_m_rad` (the last five empty for the \
             paper's model), `_ellipse95_semi_major_m`, `_ellipse95_semi_minor_m`, `_ellipse95_orientation_rad` (95: \
             the confidence in %), `_long_radius_m`, `_lateral_m`). The CSV's `Driftcast-Settings` header holds the \
             JSON's `settings`.",

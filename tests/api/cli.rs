@@ -36,6 +36,12 @@ fn predict_prints_one_csv_row_per_reported_step_from_a_kitti_drive_folder() {
     assert!(rows.iter().all(|r| r.len() == header.len()));
     let paper_cov = header.iter().position(|h| *h == "paper_cov_xy_m2").unwrap();
     assert_eq!(rows[0][paper_cov], "", "the paper's model has no covariance");
+    for col in ["mean_heading_rad", "var_heading_rad2", "cov_x_heading_m_rad", "cov_y_heading_m_rad"] {
+        let at = |model: &str| header.iter().position(|h| *h == format!("{model}_{col}")).unwrap();
+        assert_eq!(rows[0][at("paper")], "", "the paper's model has no heading terms: {col}");
+        let exact: f64 = rows[10][at("exact")].parse().unwrap();
+        assert!(exact.is_finite(), "exact_{col}");
+    }
     let exact_var: f64 = rows[10][header.iter().position(|h| *h == "exact_var_x_m2").unwrap()].parse().unwrap();
     assert!(exact_var > 0.0 && exact_var.is_finite());
     // Time and distance only grow; the drive lasts about 10 s at 10 Hz.

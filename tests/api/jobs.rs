@@ -64,6 +64,18 @@ async fn a_job_reproduces_the_exact_model_on_a_real_drive(backend: Backend) {
     assert_eq!(result["runs"], 20_000);
     let steps = result["step"].as_array().unwrap().len();
     assert_eq!(result["monte_carlo"]["var_x"].as_array().unwrap().len(), steps);
+    // The simulation estimates the heading terms too, and they agree with the exact model's
+    // within 5 standard errors at every reported step.
+    for field in ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"] {
+        assert_eq!(result["monte_carlo"][field].as_array().map(Vec::len), Some(steps), "monte_carlo.{field}");
+        assert!(result["models"]["paper"][field].is_null(), "paper.{field}");
+    }
+    let compared = &result["comparison"]["exact"];
+    for field in ["z_cov_x_heading", "z_cov_y_heading"] {
+        for z in compared[field].as_array().unwrap() {
+            assert!(z.as_f64().unwrap().abs() < 5.0, "{field}: {}", compared[field]);
+        }
+    }
     // The tolerance is the verdict's own: every mean within 5 standard errors of the MC mean,
     // every variance within 5 sampling standard errors (sqrt(2/(R−1)) relative).
     let exact = &result["comparison"]["exact"]["summary"];

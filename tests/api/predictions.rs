@@ -35,10 +35,28 @@ async fn columnar_prediction_matches_the_library() {
         assert_eq!(got[key], want[key], "{key}");
     }
     for model in ["exact", "paper", "linearized"] {
-        for field in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "ellipse"] {
+        for field in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy", "ellipse"].into_iter().chain(HEADING) {
             assert_eq!(got["models"][model][field], want["models"][model][field], "{model}.{field}");
         }
     }
+    // The heading terms (docs/math.md §2.5): a column per reported step for the exact and
+    // linearized models, null for the paper's, which has none.
+    let reported = got["step"].as_array().unwrap().len();
+    for field in HEADING {
+        assert!(got["models"]["paper"][field].is_null(), "paper.{field}: {}", got["models"]["paper"][field]);
+        for model in ["exact", "linearized"] {
+            let column = got["models"][model][field].as_array().unwrap_or_else(|| panic!("{model}.{field}"));
+            assert_eq!(column.len(), reported, "{model}.{field}");
+            assert!(column.iter().all(Value::is_f64), "{model}.{field}");
+        }
+    }
+    let last =
+        |model: &str, field: &str| got["models"][model][field].as_array().unwrap().last().unwrap().as_f64().unwrap();
+    // Var ψ after 500 steps of σθ = 0.001 rad: 500·10⁻⁶ rad², exactly the sum for both models.
+    for model in ["exact", "linearized"] {
+        assert!((last(model, "var_heading") - 5e-4).abs() <= 1e-15, "{model}: {}", last(model, "var_heading"));
+    }
+    assert!(last("exact", "cov_x_heading").abs() + last("exact", "cov_y_heading").abs() > 0.0);
 
     assert_eq!(got["steps"], 500);
     let steps: Vec<u64> = serde_json::from_value(got["step"].clone()).unwrap();
@@ -50,6 +68,9 @@ async fn columnar_prediction_matches_the_library() {
     assert!(got["reference"].is_null());
     app.stop().await;
 }
+
+/// The four heading fields of every model's moments.
+const HEADING: [&str; 4] = ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"];
 
 #[tokio::test]
 async fn rows_and_columns_give_the_same_answer() {
@@ -234,7 +255,17 @@ async fn accept_text_csv_answers_the_clis_csv_with_units_and_settings() {
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
     assert_eq!(header[..8], ["step", "t_s", "distance_m", "x_m", "y_m", "heading_rad", "ref_x_m", "ref_y_m"]);
     for model in ["exact", "paper", "linearized"] {
-        for col in ["mean_x_m", "var_y_m2", "cov_xy_m2", "ellipse95_semi_major_m", "ellipse95_orientation_rad"] {
+        for col in [
+            "mean_x_m",
+            "var_y_m2",
+            "cov_xy_m2",
+            "mean_heading_rad",
+            "var_heading_rad2",
+            "cov_x_heading_m_rad",
+            "cov_y_heading_m_rad",
+            "ellipse95_semi_major_m",
+            "ellipse95_orientation_rad",
+        ] {
             assert!(header.contains(&format!("{model}_{col}").as_str()), "{model}_{col} in {header:?}");
         }
     }
@@ -256,6 +287,8 @@ async fn accept_text_csv_answers_the_clis_csv_with_units_and_settings() {
             ("distance_m", "/distance"),
             ("x_m", "/nominal/x"),
             ("exact_var_x_m2", "/models/exact/var_x"),
+            ("exact_cov_x_heading_m_rad", "/models/exact/cov_x_heading"),
+            ("linearized_var_heading_rad2", "/models/linearized/var_heading"),
             ("linearized_ellipse95_semi_minor_m", "/models/linearized/ellipse/semi_minor"),
         ] {
             let values = json.pointer(pointer).unwrap().as_array().unwrap();

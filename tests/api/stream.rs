@@ -56,6 +56,10 @@ async fn protocol_round_trip() {
     for key in ["mean_x", "mean_y", "var_x", "var_y", "cov_xy"] {
         assert!(exact[key].is_number(), "{key}: {m}");
     }
+    // The heading terms (docs/math.md §2.5): one step with the default noise.
+    for key in ["mean_heading", "var_heading", "cov_x_heading", "cov_y_heading"] {
+        assert!(exact[key].is_number(), "{key}: {m}");
+    }
     for key in ["semi_major", "semi_minor", "orientation"] {
         assert!(exact["ellipse"][key].is_number(), "{key}: {m}");
     }
