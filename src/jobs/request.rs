@@ -129,12 +129,12 @@ impl JobSpec {
 /// The bytes a job with `reported` reported steps and `models` models will still write to the
 /// store once accepted: its largest checkpoint and its result, each counted twice (the row in
 /// the database file, and its pages in the write-ahead log until they are copied back). A
-/// checkpoint holds 5 u64 per reported step (at most 21 bytes each in JSON), and as many again
-/// per model in the measured-input phase; the result's sizes per reported step were measured
+/// checkpoint holds 9 u64 per reported step (the five position and four heading sums, at most 21
+/// bytes each in JSON), and 5 per model in the measured-input phase; the result's sizes per reported step were measured
 /// on real jobs and rounded up (`tests/api/jobs.rs`, the storage-estimate test).
 pub fn storage_needed(reported: u64, models: u64, evaluate_measured: bool) -> u64 {
     let measured_models = if evaluate_measured { models } else { 0 };
-    let checkpoint = 512 + 105 * reported * (1 + measured_models);
+    let checkpoint = 512 + 189 * reported + 105 * reported * measured_models;
     let result = RESULT_BYTES
         + reported * (RESULT_BYTES_PER_STEP + models * RESULT_BYTES_PER_STEP_AND_MODEL)
         + reported * measured_models * RESULT_BYTES_PER_STEP_AND_MEASURED_MODEL;
@@ -147,8 +147,10 @@ pub fn storage_needed(reported: u64, models: u64, evaluate_measured: bool) -> u6
 /// about 650 B, 140 B, 268 B and 169 B; each is taken about 25 % larger, as the JSON of a
 /// float is up to 24 characters and most are 18 to 20.
 const RESULT_BYTES: u64 = 2_048;
-const RESULT_BYTES_PER_STEP: u64 = 180;
-const RESULT_BYTES_PER_STEP_AND_MODEL: u64 = 340;
+// With the heading terms (issue 25): four more Monte Carlo columns per step, and per model four
+// more columns and three more comparison columns.
+const RESULT_BYTES_PER_STEP: u64 = 270;
+const RESULT_BYTES_PER_STEP_AND_MODEL: u64 = 480;
 const RESULT_BYTES_PER_STEP_AND_MEASURED_MODEL: u64 = 210;
 
 /// Limits a job must respect.
