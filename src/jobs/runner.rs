@@ -111,6 +111,9 @@ pub(super) struct MeasuringCheckpoint<'a> {
     pub measured: &'a MeasuredAccumulator,
 }
 
+// Made once per job and moved once: its size (the result's moments, heading terms included)
+// costs nothing worth an allocation.
+#[allow(clippy::large_enum_variant)]
 enum Simulated {
     /// Stopped early (cancel or shutdown) after this many runs.
     Halted(u64),
