@@ -163,6 +163,26 @@ impl SystematicState {
         }
     }
 
+    /// The position error's mean given the bias of node `j`.
+    #[inline]
+    fn node_mean(&self, j: usize) -> [f64; 2] {
+        match self.input {
+            InputKind::Reference => self.cov_states[j].mean,
+            InputKind::Measured => self.means[j],
+        }
+    }
+
+    /// The unconditional mean of the position error: the nodes' means, weighted (eq. 7.7).
+    fn mean(&self) -> [f64; 2] {
+        let mut mean = [0.0; 2];
+        for j in 0..self.nodes() {
+            let m = self.node_mean(j);
+            mean[0] += self.weight[j] * m[0];
+            mean[1] += self.weight[j] * m[1];
+        }
+        mean
+    }
+
     /// The unconditional moments: (mean x, mean y, var x, var y, cov xy).
     pub fn moments(&self) -> [f64; 5] {
         let k2 = self.scale_var;
@@ -176,18 +196,8 @@ impl SystematicState {
                 st.cov[2] + k2 * (cs[2] + m[0] * m[1]),
             ]
         };
-        let mean_of = |j: usize| -> [f64; 2] {
-            match self.input {
-                InputKind::Reference => self.cov_states[j].mean,
-                InputKind::Measured => self.means[j],
-            }
-        };
-        let mut mean = [0.0; 2];
-        for j in 0..self.nodes() {
-            let m = mean_of(j);
-            mean[0] += self.weight[j] * m[0];
-            mean[1] += self.weight[j] * m[1];
-        }
+        let mean_of = |j: usize| self.node_mean(j);
+        let mean = self.mean();
         // Law of total covariance (eq. 7.7): E[Cov | b] + Cov(E[· | b]).
         let mut cov = [0.0; 3];
         for j in 0..self.nodes() {
@@ -222,18 +232,8 @@ impl SystematicState {
     /// does not enter: it is independent of the heading and has zero mean.
     pub fn heading_moments(&self, white_var: f64) -> [f64; 4] {
         let tau = self.tau;
-        let mean_of = |j: usize| -> [f64; 2] {
-            match self.input {
-                InputKind::Reference => self.cov_states[j].mean,
-                InputKind::Measured => self.means[j],
-            }
-        };
-        let mut mean = [0.0; 2];
-        for j in 0..self.nodes() {
-            let m = mean_of(j);
-            mean[0] += self.weight[j] * m[0];
-            mean[1] += self.weight[j] * m[1];
-        }
+        let mean_of = |j: usize| self.node_mean(j);
+        let mean = self.mean();
         let mut cov = [0.0; 2];
         for j in 0..self.nodes() {
             let w = self.weight[j];
